@@ -1,0 +1,27 @@
+"""Error types the CLI maps to exit codes.
+
+`UserError` is anything a user can cause and fix (a spec, a flag, a corrupt artifact,
+bad data): exit 2 with one line.  `RunError` is a failure at run time: exit 1.
+"""
+
+from __future__ import annotations
+
+
+class UserError(Exception):
+    """Bad input. The message is one line naming what and where."""
+
+    exit_code = 2
+
+
+class SpecError(UserError):
+    """A pipeline spec that cannot be run as written."""
+
+
+class CorruptArtifactError(UserError):
+    """An artifact whose files no longer match its manifest."""
+
+
+class RunError(Exception):
+    """A stage or command failed while running."""
+
+    exit_code = 1

@@ -1,0 +1,213 @@
+"""How a stage program declares itself to the engine, and what it gets when it runs.
+
+A stage program is a module under `stages/` that defines, at module level:
+
+    PROGRAM = Program(
+        name="train_wam",
+        output_kind="checkpoint",
+        inputs={"cache": Input("latent-cache")},
+        params={"steps": Param(int, 1000, "optimizer steps")},
+    )
+
+    def main(ctx: StageContext) -> dict: ...   # returns a metrics summary
+
+Modules keep their heavy imports (torch, model code) inside functions so that planning,
+which imports every program's declaration, stays fast.  The engine launches `main`
+under torchrun through `pipeline.entry`; `main` reads inputs only through
+`ctx.inputs[...]` and writes only below `ctx.out_dir` (the payload that becomes the
+artifact) and `ctx.checkpoint_dir` (persistent across attempts, for resume).
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from pipeline.errors import SpecError
+
+# Name -> module of every built-in program.  Kept as strings so nothing is imported
+# until a spec actually names the program.
+BUILTIN_PROGRAMS: dict[str, str] = {
+    "smoke_data": "stages.smoke_data",
+    "smoke_train": "stages.smoke_train",
+    "smoke_report": "stages.smoke_report",
+}
+
+PARAM_TYPES = (int, float, str, bool, list)
+
+
+@dataclass(frozen=True)
+class Param:
+    """A typed stage parameter with its default."""
+
+    type: type
+    default: Any
+    doc: str = ""
+    choices: tuple | None = None
+
+    def check(self, value: Any, where: str) -> Any:
+        """Return `value` coerced to this param's type, or raise naming `where`."""
+        if self.type is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        ok = isinstance(value, self.type) and not (
+            self.type in (int, float) and isinstance(value, bool)
+        )
+        if not ok:
+            raise SpecError(
+                f"{where}: expected {self.type.__name__}, got {type(value).__name__} {value!r}"
+            )
+        if self.choices is not None and value not in self.choices:
+            raise SpecError(f"{where}: {value!r} is not one of {list(self.choices)}")
+        return value
+
+
+@dataclass(frozen=True)
+class Input:
+    """A named input a program needs: an artifact of one of `kinds`."""
+
+    kinds: tuple[str, ...] | str
+    doc: str = ""
+    optional: bool = False
+
+    @property
+    def kind_set(self) -> tuple[str, ...]:
+        return (self.kinds,) if isinstance(self.kinds, str) else tuple(self.kinds)
+
+
+@dataclass(frozen=True)
+class Program:
+    name: str
+    output_kind: str
+    inputs: dict[str, Input] = field(default_factory=dict)
+    params: dict[str, Param] = field(default_factory=dict)
+    doc: str = ""
+    # True for programs that train with the checkpoint manager (resume applies).
+    resumable: bool = False
+
+    def resolve_params(self, given: dict[str, Any], where: str) -> dict[str, Any]:
+        """Defaults overlaid with `given`, each checked; unknown keys suggest the closest."""
+        from pipeline.spec import unknown_key_error
+
+        resolved = {k: p.default for k, p in self.params.items()}
+        for key, value in given.items():
+            if key not in self.params:
+                raise unknown_key_error(f"{where}.{key}", key, self.params)
+            resolved[key] = self.params[key].check(value, f"{where}.{key}")
+        return resolved
+
+
+@dataclass(frozen=True)
+class LoadedProgram:
+    program: Program
+    module: str
+    main: Callable[["StageContext"], dict | None]
+
+
+def load_program(name: str, where: str) -> LoadedProgram:
+    """Import a program by registered name; `where` names the spec location on error."""
+    from pipeline.spec import closest
+
+    module_name = BUILTIN_PROGRAMS.get(name)
+    if module_name is None:
+        hint = closest(name, BUILTIN_PROGRAMS)
+        raise SpecError(
+            f"{where}: unknown program {name!r}"
+            + (f" (did you mean {hint!r}?)" if hint else f"; known: {sorted(BUILTIN_PROGRAMS)}")
+        )
+    module = importlib.import_module(module_name)
+    program = getattr(module, "PROGRAM", None)
+    main = getattr(module, "main", None)
+    if not isinstance(program, Program) or not callable(main):
+        raise SpecError(f"{where}: module {module_name} does not define PROGRAM and main()")
+    return LoadedProgram(program, module_name, main)
+
+
+@dataclass(frozen=True)
+class InputArtifact:
+    """A committed, verified artifact handed to a stage."""
+
+    name: str
+    id: str
+    kind: str
+    stage: str
+    version: int
+    digest: str
+    path: Path
+    manifest: dict
+
+    def file(self, relpath: str) -> Path:
+        return self.path / relpath
+
+
+@dataclass
+class StageContext:
+    """Everything a stage program may touch."""
+
+    stage: str
+    program: str
+    params: dict[str, Any]
+    seed: int
+    inputs: dict[str, InputArtifact]
+    work_dir: Path
+    out_dir: Path
+    checkpoint_dir: Path
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def is_rank0(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def run_dir(self) -> Path:
+        """Run records (metrics, event files): kept in the artifact, outside its digest."""
+        return self.out_dir / "run"
+
+    def to_json(self) -> dict:
+        return {
+            "stage": self.stage,
+            "program": self.program,
+            "params": self.params,
+            "seed": self.seed,
+            "inputs": {
+                k: {
+                    "name": a.name, "id": a.id, "kind": a.kind, "stage": a.stage,
+                    "version": a.version, "digest": a.digest, "path": str(a.path),
+                }
+                for k, a in self.inputs.items()
+            },
+            "work_dir": str(self.work_dir),
+            "out_dir": str(self.out_dir),
+            "checkpoint_dir": str(self.checkpoint_dir),
+            "extra": self.extra,
+        }
+
+    @classmethod
+    def from_json(cls, data: dict) -> "StageContext":
+        inputs = {}
+        for key, a in data["inputs"].items():
+            path = Path(a["path"])
+            manifest = json.loads((path / "MANIFEST.json").read_text())
+            inputs[key] = InputArtifact(
+                a["name"], a["id"], a["kind"], a["stage"], a["version"], a["digest"], path, manifest
+            )
+        return cls(
+            stage=data["stage"],
+            program=data["program"],
+            params=data["params"],
+            seed=data["seed"],
+            inputs=inputs,
+            work_dir=Path(data["work_dir"]),
+            out_dir=Path(data["out_dir"]),
+            checkpoint_dir=Path(data["checkpoint_dir"]),
+            rank=int(os.environ.get("RANK", 0)),
+            world_size=int(os.environ.get("WORLD_SIZE", 1)),
+            local_rank=int(os.environ.get("LOCAL_RANK", 0)),
+            extra=data.get("extra", {}),
+        )
