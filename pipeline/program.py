@@ -39,6 +39,13 @@ BUILTIN_PROGRAMS: dict[str, str] = {
 
 PARAM_TYPES = (int, float, str, bool, list)
 
+# Exit codes a stage process uses to tell the engine how it ended.
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_BAD_INPUT = 2          # a UserError inside the stage (corrupt input, bad data)
+EXIT_NONFINITE = 65         # NaN/inf loss: stopped, last good checkpoint kept
+EXIT_PREEMPTED = 75         # saved on a signal; rerun resumes (EX_TEMPFAIL)
+
 
 @dataclass(frozen=True)
 class Param:
@@ -107,16 +114,29 @@ class LoadedProgram:
     main: Callable[["StageContext"], dict | None]
 
 
+def registered_programs() -> dict[str, str]:
+    """Built-in programs plus those named in $BRAINWAM_PROGRAMS ("name=module,...") —
+    how a site adds its own stage programs without editing this package."""
+    programs = dict(BUILTIN_PROGRAMS)
+    for item in filter(None, os.environ.get("BRAINWAM_PROGRAMS", "").split(",")):
+        name, sep, module = item.strip().partition("=")
+        if not sep or not name or not module:
+            raise SpecError(f"$BRAINWAM_PROGRAMS: {item!r} is not name=module")
+        programs[name] = module
+    return programs
+
+
 def load_program(name: str, where: str) -> LoadedProgram:
     """Import a program by registered name; `where` names the spec location on error."""
     from pipeline.spec import closest
 
-    module_name = BUILTIN_PROGRAMS.get(name)
+    programs = registered_programs()
+    module_name = programs.get(name)
     if module_name is None:
-        hint = closest(name, BUILTIN_PROGRAMS)
+        hint = closest(name, programs)
         raise SpecError(
             f"{where}: unknown program {name!r}"
-            + (f" (did you mean {hint!r}?)" if hint else f"; known: {sorted(BUILTIN_PROGRAMS)}")
+            + (f" (did you mean {hint!r}?)" if hint else f"; known: {sorted(programs)}")
         )
     module = importlib.import_module(module_name)
     program = getattr(module, "PROGRAM", None)

@@ -1,0 +1,261 @@
+"""The `brainwam` command line.
+
+Exit codes: 0 ok; 1 a failure at run time; 2 bad input (spec, flags, data) with one
+line saying what and where.  `--debug` shows tracebacks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+from pathlib import Path
+
+from pipeline.errors import RunError, UserError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2
+        self.exit(2, f"error: {self.prog}: {message}\n")
+
+
+def _common() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(add_help=False)
+    # SUPPRESS: given before or after the command, the flag is not reset by the other.
+    p.add_argument("--store", type=Path, default=argparse.SUPPRESS,
+                   help="artifact store folder (default: $BRAINWAM_STORE or ./brainwam-store)")
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                   help="show tracebacks")
+    return p
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = _common()
+    parser = _Parser(prog="brainwam", description=__doc__.splitlines()[0], parents=[common])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    def spec_args(p):
+        p.add_argument("spec", help="a spec file, or a built-in spec name (tiny, navsim, ablations)")
+        p.add_argument("--set", dest="overrides", action="append", default=[],
+                       metavar="STAGE.KEY=VALUE", help="override a param, resources.X or frozen")
+        p.add_argument("--force", action="append", default=[], metavar="STAGE")
+        p.add_argument("--downstream", action="append", default=[], metavar="STAGE",
+                       help="run STAGE and what depends on it; upstream taken as it is")
+        p.add_argument("--only", action="append", default=[], metavar="STAGE")
+        p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("run", parents=[common], help="run a pipeline")
+    spec_args(p)
+    p.add_argument("--executor", default="local", help="local (default) or slurm")
+    p.add_argument("--dry-run", action="store_true", help="plan only")
+    p.add_argument("--quiet", action="store_true")
+    p = sub.add_parser("plan", parents=[common], help="what would run and why")
+    spec_args(p)
+    p = sub.add_parser("artifacts", parents=[common], help="list artifacts")
+    p.add_argument("--json", action="store_true")
+    p = sub.add_parser("show", parents=[common], help="one artifact's manifest")
+    p.add_argument("ref")
+    p.add_argument("--json", action="store_true")
+    p = sub.add_parser("lineage", parents=[common], help="an artifact's upstream graph")
+    p.add_argument("ref")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--json", action="store_true")
+    g.add_argument("--dot", action="store_true")
+    p = sub.add_parser("verify", parents=[common], help="re-hash artifacts (exit 1 if corrupt)")
+    p.add_argument("ref", nargs="?")
+    p = sub.add_parser("gc", parents=[common], help="drop abandoned work and old checkpoints")
+    p.add_argument("--keep", type=int, default=2, help="checkpoints kept per run")
+    p.add_argument("--dry-run", action="store_true")
+    p = sub.add_parser("world", parents=[common], help="the synthetic driving world")
+    wsub = p.add_subparsers(dest="world_command", required=True, parser_class=_Parser)
+    w = wsub.add_parser("generate", parents=[common], help="write synthetic MCAP logs")
+    w.add_argument("--out", type=Path, required=True)
+    w.add_argument("--logs", type=int, default=8)
+    w.add_argument("--seconds", type=float, default=20.0)
+    w.add_argument("--seed", type=int, default=0)
+    w.add_argument("--workers", type=int, default=0, help="processes (0: one per core)")
+    p = sub.add_parser("params", parents=[common], help="parameter counts per module")
+    p.add_argument("--model", default="paper", choices=["tiny", "small", "paper"])
+    p.add_argument("--json", action="store_true")
+    return parser
+
+
+# -- commands --------------------------------------------------------------------------------
+
+def _store(args):
+    from artifacts.store import Store
+
+    return Store(getattr(args, "store", None))
+
+
+def _load(args):
+    from pipeline.bind import bind
+    from pipeline.spec import load_spec
+
+    spec = load_spec(args.spec, args.overrides)
+    return spec, bind(spec)
+
+
+def cmd_plan(args) -> int:
+    from pipeline.plan import plan
+
+    spec, bound = _load(args)
+    decisions = plan(_store(args), spec, bound, force=args.force, only=args.only,
+                     downstream=args.downstream)
+    if args.json:
+        print(json.dumps({"spec": spec.source, "stages": {k: d.to_json() for k, d in decisions.items()}},
+                         indent=2))
+        return 0
+    for name in spec.topo_order():
+        d = decisions[name]
+        print(f"{name:<16} {d.action:<7} {'; '.join(d.reasons)}")
+    return 0
+
+
+def cmd_run(args) -> int:
+    from pipeline.engine import Engine
+    from pipeline.executors import make_executor
+    from pipeline.report import Reporter
+
+    if args.dry_run:
+        return cmd_plan(args)
+    spec, bound = _load(args)
+    engine = Engine(_store(args), spec, bound, make_executor(args.executor), force=args.force,
+                    only=args.only, downstream=args.downstream,
+                    reporter=Reporter(quiet=args.quiet), argv=sys.argv[1:])
+
+    def on_signal(signum, _frame):
+        engine.stop.set()
+
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR2):
+        signal.signal(sig, on_signal)
+    results = engine.run()
+    if args.json:
+        print(json.dumps({"stages": {k: r.to_json() for k, r in results.items()}}, indent=2))
+    failed = [r for r in results.values() if r.status == "failed"]
+    if not failed:
+        return 0
+    return 2 if all(r.bad_input for r in failed) else 1
+
+
+def _summary_row(m: dict) -> str:
+    size = sum(f["size"] for f in m["files"].values())
+    extra = f" step {m['step']}" if "step" in m else ""
+    return (f"{m['id']}  {m['stage'] + ':v' + str(m['version']):<22} {m['kind']:<13} "
+            f"{size / 1e6:9.2f} MB  {m['digest'][:12]}{extra}")
+
+
+def cmd_artifacts(args) -> int:
+    manifests = _store(args).all()
+    if args.json:
+        print(json.dumps([{k: m[k] for k in ("id", "stage", "version", "kind", "digest",
+                                             "fingerprint", "created")} for m in manifests],
+                         indent=2))
+    else:
+        for m in manifests:
+            print(_summary_row(m))
+    return 0
+
+
+def cmd_show(args) -> int:
+    m = _store(args).get(args.ref)
+    if args.json:
+        print(json.dumps(m, indent=2, sort_keys=True))
+        return 0
+    print(_summary_row(m))
+    for key in ("program", "fingerprint", "params", "seed", "code", "environment", "metrics",
+                "resumed_from"):
+        if m.get(key) is not None:
+            value = m[key]
+            if key == "code":
+                value = {k: v for k, v in value.items() if k != "files"}
+            print(f"  {key}: {json.dumps(value, sort_keys=True)}")
+    for inp in m.get("inputs", []):
+        print(f"  input {inp['name']}: {inp['stage']}:v{inp['version']} {inp['id']} {inp['digest'][:12]}")
+    print(f"  files: {len(m['files'])}")
+    return 0
+
+
+def cmd_lineage(args) -> int:
+    from artifacts.lineage import lineage, to_dot
+
+    graph = lineage(_store(args), args.ref)
+    if args.json:
+        print(json.dumps(graph, indent=2, sort_keys=True))
+    elif args.dot:
+        print(to_dot(graph), end="")
+    else:
+        for node in graph["artifacts"].values():
+            ups = [e for e in graph["edges"] if e["to"] == node["id"]]
+            src = ", ".join(f"{e['input']}={graph['artifacts'][e['from']]['ref']}" for e in ups)
+            print(f"{node['ref']:<22} {node['kind']:<13} {node['digest'][:12]}  {src}")
+    return 0
+
+
+def cmd_verify(args) -> int:
+    store = _store(args)
+    manifests = [store.get(args.ref)] if args.ref else store.all()
+    bad = 0
+    for m in manifests:
+        problems = store.check(m, full=True)
+        for problem in problems:
+            print(f"corrupt: {m['stage']}:v{m['version']} {problem}")
+        bad += bool(problems)
+    if not args.ref:
+        for problem in store.unreadable:
+            print(f"corrupt: {problem}")
+            bad += 1
+    print(f"verified {len(manifests)} artifacts: {len(manifests)} checked, {bad} corrupt")
+    return 1 if bad else 0
+
+
+def cmd_gc(args) -> int:
+    from artifacts.gc import collect
+
+    for item in collect(_store(args), keep=args.keep, dry_run=args.dry_run):
+        print(("would remove " if args.dry_run else "removed ") + item)
+    return 0
+
+
+def cmd_world(args) -> int:
+    from drive.world import generate
+
+    manifest = generate(args.out, logs=args.logs, seconds=args.seconds, seed=args.seed,
+                        workers=args.workers)
+    print(f"wrote {len(manifest.get('logs', []))} logs to {args.out}")
+    return 0
+
+
+def cmd_params(args) -> int:
+    from model.params import param_counts
+
+    counts = param_counts(args.model)
+    if args.json:
+        print(json.dumps(counts, indent=2))
+    else:
+        for name, n in counts.items():
+            print(f"{name:<22} {n:>15,d}  ({n / 1e6:,.1f}M)")
+    return 0
+
+
+COMMANDS = {"run": cmd_run, "plan": cmd_plan, "artifacts": cmd_artifacts, "show": cmd_show,
+            "lineage": cmd_lineage, "verify": cmd_verify, "gc": cmd_gc, "world": cmd_world,
+            "params": cmd_params}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except (UserError, RunError) as exc:
+        if getattr(args, "debug", False):
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,301 @@
+"""Run a bound spec: decide each stage as its inputs become known, launch what must
+run (independent stages side by side while worker slots allow), commit outputs as
+artifacts, register checkpoints as they complete, and record the run in the ledger.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import threading
+import time
+import uuid
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from artifacts.atomic import write_json
+from artifacts.store import Store
+from pipeline.bind import BoundStage
+from pipeline.checkpoints import complete_steps, step_dir
+from pipeline.errors import UserError
+from pipeline.executors.base import Executor, StageJob
+from pipeline.plan import Decision, decide, select, unselected_input
+from pipeline.program import (
+    EXIT_BAD_INPUT, EXIT_NONFINITE, EXIT_PREEMPTED, InputArtifact, StageContext,
+)
+from pipeline.provenance import environment, git_state
+from pipeline.report import Reporter
+from pipeline.spec import PipelineSpec
+
+CHECKPOINT_POLL_S = 2.0
+
+
+@dataclass
+class StageResult:
+    status: str                    # ran | cached | resumed | failed | skipped
+    artifact: str | None = None
+    reason: str = ""
+    resumed_from_step: int | None = None
+    bad_input: bool = False
+    checkpoints: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        return {"status": self.status, "artifact": self.artifact, "reason": self.reason,
+                "resumed_from_step": self.resumed_from_step}
+
+
+class Engine:
+    def __init__(self, store: Store, spec: PipelineSpec, bound: dict[str, BoundStage],
+                 executor: Executor, *, force=(), only=(), downstream=(),
+                 reporter: Reporter | None = None, argv: list[str] | None = None):
+        self.store, self.spec, self.bound, self.executor = store, spec, bound, executor
+        self.force, self.only, self.downstream = set(force), list(only), list(downstream)
+        self.reporter = reporter or Reporter()
+        self.stop = threading.Event()
+        self.run_id = time.strftime("%Y%m%d-%H%M%S") + f"-{socket.gethostname()}-{os.getpid()}"
+        self.argv = argv or []
+
+    # -- the scheduling loop -------------------------------------------------------------
+    def run(self) -> dict[str, StageResult]:
+        selected = select(self.spec, self.only, self.downstream)
+        results: dict[str, StageResult] = {}
+        done: dict[str, dict] = {}
+        needed = self.spec.upstream_of(selected)
+        pending = [n for n in self.spec.topo_order() if n in needed]
+        running: dict[Future, tuple[str, int]] = {}
+        used = 0
+        self._ledger(results, final=False)
+        with ThreadPoolExecutor(max_workers=max(1, len(pending))) as pool:
+            while pending or running:
+                for name in list(pending):
+                    b = self.bound[name]
+                    failed_up = [u for u in b.upstream.values()
+                                 if u in results and results[u].status in ("failed", "skipped")]
+                    if failed_up or (self.stop.is_set() and name in selected):
+                        why = f"upstream {failed_up[0]} {results[failed_up[0]].status}" \
+                            if failed_up else "run interrupted"
+                        results[name] = StageResult("skipped", reason=why)
+                        self.reporter.done(name, results[name])
+                        pending.remove(name)
+                        continue
+                    if not all(u in done for u in b.upstream.values()):
+                        continue
+                    if name not in selected:
+                        try:
+                            latest = unselected_input(self.store, name)
+                        except UserError as exc:
+                            results[name] = StageResult("failed", reason=str(exc), bad_input=True)
+                            self.reporter.done(name, results[name])
+                            pending.remove(name)
+                            continue
+                        results[name] = StageResult("cached", latest["id"],
+                                                    "not selected: using its latest artifact")
+                        done[name] = latest
+                        self.reporter.done(name, results[name])
+                        pending.remove(name)
+                        continue
+                    try:
+                        d = decide(self.store, self.spec, b, done, forced=name in self.force)
+                    except UserError as exc:
+                        results[name] = StageResult("failed", reason=str(exc), bad_input=True)
+                        self.reporter.done(name, results[name])
+                        pending.remove(name)
+                        continue
+                    if d.action == "cached":
+                        results[name] = StageResult("cached", d.artifact["id"], "; ".join(d.reasons))
+                        done[name] = d.artifact
+                        self.reporter.done(name, results[name])
+                        pending.remove(name)
+                        continue
+                    need = min(b.spec.resources.nproc_per_node, self.executor.slots())
+                    if running and used + need > self.executor.slots():
+                        continue
+                    used += need
+                    pending.remove(name)
+                    self.reporter.started(name, d)
+                    running[pool.submit(self._execute, b, d)] = (name, need)
+                if not running:
+                    if pending and not self.stop.is_set():
+                        continue
+                    break
+                finished, _ = wait(list(running), timeout=0.5, return_when=FIRST_COMPLETED)
+                self.reporter.tick()
+                for fut in finished:
+                    name, need = running.pop(fut)
+                    used -= need
+                    result = fut.result()
+                    results[name] = result
+                    if result.status in ("ran", "resumed", "cached"):
+                        done[name] = self.store.get(result.artifact)
+                    self.reporter.done(name, result)
+                    self._ledger(results, final=False)
+        self._ledger(results, final=True)
+        return results
+
+    # -- one stage -------------------------------------------------------------------------
+    def _execute(self, b: BoundStage, d: Decision) -> StageResult:
+        lock = self.store.stage_lock(b.name, d.fingerprint)
+        lock.acquire(on_wait=lambda owner: self.reporter.note(
+            b.name, f"waiting: another run (pid {owner.get('pid')} on {owner.get('host')}) "
+                    f"holds this stage"))
+        try:
+            existing = self.store.find(b.name, d.fingerprint)
+            if existing is not None and b.name not in self.force and not self.store.check(existing):
+                return StageResult("cached", existing["id"], "committed by a concurrent run")
+            for name, manifest in d.inputs.items():
+                problems = self.store.check(manifest)
+                if problems:
+                    return StageResult("failed", reason=f"input {name} is corrupt: {problems[0]}",
+                                       bad_input=True)
+            return self._attempt(b, d)
+        finally:
+            lock.release()
+
+    def _attempt(self, b: BoundStage, d: Decision) -> StageResult:
+        work = self.store.work_dir(b.name, d.fingerprint)
+        out, ckpt, logs = work / "out", work / "checkpoints", work / "logs"
+        shutil.rmtree(out, ignore_errors=True)
+        for p in (out, ckpt, logs):
+            p.mkdir(parents=True, exist_ok=True)
+        inputs = {
+            name: InputArtifact(name, m["id"], m["kind"], m["stage"], m["version"], m["digest"],
+                                self.store.path_of(m["id"]), m)
+            for name, m in d.inputs.items()
+        }
+        ctx = StageContext(b.name, b.program.name, b.params, self.spec.seed, inputs, work, out, ckpt,
+                           extra={"run_id": self.run_id, "fingerprint": d.fingerprint})
+        write_json(work / "context.json", ctx.to_json())
+        attempt = len(list(logs.glob("attempt-*.log"))) + 1
+        job = StageJob(b.name, d.fingerprint, work, work / "context.json",
+                       logs / f"attempt-{attempt}.log", b.spec.resources, attempt)
+        started = time.time()
+        watcher = _CheckpointWatcher(self, b, d, ckpt, self.reporter)
+        watcher.start()
+        self.reporter.watch(b.name, work / "progress.json")
+        try:
+            rc = self.executor.run(job, self.stop)
+        finally:
+            watcher.finish()
+            self.reporter.unwatch(b.name)
+        ended = time.time()
+        record = {"attempt": attempt, "executor": self.executor.name, "run_id": self.run_id,
+                  "started": started, "ended": ended, "exit_code": rc,
+                  "log": str(job.log_path.relative_to(self.store.root))}
+        with open(work / "attempts.jsonl", "a") as f:
+            f.write(json.dumps(record) + "\n")
+        if rc != 0:
+            return StageResult("failed", reason=_failure_reason(rc, job.log_path),
+                               bad_input=rc == EXIT_BAD_INPUT, checkpoints=watcher.registered)
+        summary = _read_json(out / "run" / "summary.json")
+        env_record = _read_json(out / "run" / "environment.json")
+        attempts = [json.loads(line) for line in (work / "attempts.jsonl").read_text().splitlines()]
+        resumed_from = summary.get("resumed_from_step")
+        manifest, _ = self.store.commit(out, kind=b.program.output_kind, stage=b.name,
+                                        fingerprint=d.fingerprint, record={
+            **self._lineage_record(b, d),
+            "environment": {**environment(), **env_record,
+                            "world_size": b.spec.resources.world_size,
+                            "nodes": b.spec.resources.nodes, "executor": self.executor.name},
+            "started": attempts[0]["started"], "ended": ended,
+            "metrics": summary, "attempts": attempts,
+            "resumed_from": watcher.checkpoint_for(resumed_from) if resumed_from else None,
+            "checkpoints": watcher.registered,
+        })
+        status = "resumed" if resumed_from else "ran"
+        reason = f"from step {resumed_from}" if resumed_from else "; ".join(d.reasons)
+        return StageResult(status, manifest["id"], reason, resumed_from, checkpoints=watcher.registered)
+
+    def _lineage_record(self, b: BoundStage, d: Decision) -> dict:
+        return {
+            "program": b.program.name,
+            "params": b.params,
+            "seed": self.spec.seed,
+            "spec": {"source": self.spec.source, "name": self.spec.name},
+            "inputs": [{"name": n, "id": m["id"], "kind": m["kind"], "stage": m["stage"],
+                        "version": m["version"], "digest": m["digest"]}
+                       for n, m in sorted(d.inputs.items())],
+            "code": {**git_state(), "digest": d.code["digest"], "files": d.code["files"]},
+            "run_id": self.run_id,
+        }
+
+    def _ledger(self, results: dict[str, StageResult], final: bool) -> None:
+        write_json(self.store.runs_dir / f"{self.run_id}.json", {
+            "run_id": self.run_id, "spec": self.spec.source, "argv": self.argv,
+            "executor": self.executor.name, "host": socket.gethostname(), "pid": os.getpid(),
+            "finished": final, "time": time.time(),
+            "stages": {k: v.to_json() for k, v in results.items()},
+        })
+
+
+class _CheckpointWatcher:
+    """Registers each complete checkpoint of a running stage as an artifact."""
+
+    def __init__(self, engine: Engine, b: BoundStage, d: Decision, ckpt: Path, reporter: Reporter):
+        self.engine, self.b, self.d, self.ckpt, self.reporter = engine, b, d, ckpt, reporter
+        self.registered: list[str] = []
+        self._by_step: dict[int, str] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        for manifest in self._known():
+            self._by_step[manifest["step"]] = manifest["id"]
+
+    def _known(self) -> list[dict]:
+        return [m for m in self.engine.store.all()
+                if m["stage"] == f"{self.b.name}.ckpt" and m["fingerprint"] == self.d.fingerprint]
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def finish(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._sweep()
+
+    def checkpoint_for(self, step: int) -> dict:
+        return {"step": step, "checkpoint": self._by_step.get(step)}
+
+    def _loop(self) -> None:
+        while not self._stop.wait(CHECKPOINT_POLL_S):
+            self._sweep()
+
+    def _sweep(self) -> None:
+        for step in complete_steps(self.ckpt):
+            if step in self._by_step:
+                continue
+            try:
+                manifest, _ = self.engine.store.commit(
+                    step_dir(self.ckpt, step), kind="checkpoint", stage=f"{self.b.name}.ckpt",
+                    fingerprint=self.d.fingerprint, link=True,
+                    record={**self.engine._lineage_record(self.b, self.d), "step": step,
+                            "environment": environment()})
+            except FileNotFoundError:
+                continue  # removed by retention while we looked; a newer one exists
+            self._by_step[step] = manifest["id"]
+            self.registered.append(manifest["id"])
+            self.reporter.note(self.b.name, f"checkpoint step {step} -> "
+                                            f"{self.b.name}.ckpt:v{manifest['version']}")
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, ValueError):
+        return {}
+
+
+def _failure_reason(rc: int, log_path: Path) -> str:
+    try:
+        lines = log_path.read_text(errors="replace").splitlines()
+    except FileNotFoundError:
+        lines = []
+    errors = [ln for ln in lines if ln.startswith("error:")]
+    detail = errors[-1][len("error:"):].strip() if errors else ""
+    if rc == EXIT_PREEMPTED:
+        return "preempted: saved a checkpoint; rerun to resume"
+    if rc == EXIT_NONFINITE:
+        return detail or "non-finite loss; last good checkpoint kept"
+    tail = detail or (lines[-1].strip() if lines else "")
+    return f"exit code {rc}: {tail} (log: {log_path})"

@@ -1,0 +1,86 @@
+"""The process torchrun starts for every stage: `python -m pipeline.entry --context F`.
+
+It sets up torch.distributed when there is more than one rank (gloo on CPU, NCCL on
+CUDA), builds the `StageContext`, runs the program's `main`, and on rank 0 writes the
+returned summary to `out/run/summary.json` for the engine.  User errors become exit 2
+with their one-line message; nothing else is swallowed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from pipeline.errors import UserError
+from pipeline.program import EXIT_BAD_INPUT, StageContext, load_program
+
+
+def _init_distributed(world_size: int) -> None:
+    if world_size <= 1:
+        return
+    import torch
+    import torch.distributed as dist
+
+    if torch.cuda.is_available():
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", 0)))
+        dist.init_process_group("cuda:nccl,cpu:gloo")
+    else:
+        dist.init_process_group("gloo")
+
+
+def _shutdown_distributed() -> None:
+    if "torch" not in sys.modules:
+        return
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def _environment(world_size: int) -> dict:
+    """What only the stage process can see: torch build, device, threads."""
+    import torch
+
+    cuda = torch.cuda.is_available()
+    return {
+        "torch": torch.__version__,
+        "cuda": torch.version.cuda,
+        "device": torch.cuda.get_device_name(0) if cuda else "cpu",
+        "threads": torch.get_num_threads(),
+        "world_size": world_size,
+        "restart_count": int(os.environ.get("TORCHELASTIC_RESTART_COUNT", 0)),
+    }
+
+
+def run(context_path: Path) -> int:
+    data = json.loads(Path(context_path).read_text())
+    ctx = StageContext.from_json(data)
+    loaded = load_program(ctx.program, f"stage {ctx.stage}")
+    _init_distributed(ctx.world_size)
+    try:
+        summary = loaded.main(ctx) or {}
+    except UserError as exc:
+        print(f"error: stage {ctx.stage}: {exc}", file=sys.stderr, flush=True)
+        return EXIT_BAD_INPUT
+    finally:
+        _shutdown_distributed()
+    if ctx.is_rank0:
+        from artifacts.atomic import write_json
+
+        write_json(ctx.run_dir / "summary.json", summary)
+        write_json(ctx.run_dir / "environment.json", _environment(ctx.world_size))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="pipeline.entry")
+    parser.add_argument("--context", required=True, type=Path)
+    args = parser.parse_args(argv)
+    return run(args.context)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,15 @@
+"""Executors run one attempt of one stage; the engine decides what and when."""
+
+from pipeline.executors.base import Executor, StageJob
+from pipeline.executors.local import LocalExecutor
+
+
+def make_executor(name: str) -> Executor:
+    if name == "local":
+        return LocalExecutor()
+    from pipeline.errors import UserError
+
+    raise UserError(f"--executor {name!r}: unknown executor (known: local)")
+
+
+__all__ = ["Executor", "StageJob", "LocalExecutor", "make_executor"]

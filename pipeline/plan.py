@@ -1,0 +1,200 @@
+"""Fingerprints and the decision for each stage: cached, or run and why.
+
+A stage's fingerprint hashes its program, the code version of the modules that program
+imports, its resolved params, the pipeline seed, and the payload digests of its input
+artifacts.  A stage is cached when an artifact with its fingerprint exists and its
+files are intact; otherwise the reasons compare it with the stage's latest artifact.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from artifacts.hashing import sha256_json
+from artifacts.store import Store
+from pipeline.bind import BoundStage
+from pipeline.codeversion import code_version
+from pipeline.errors import SpecError, UserError
+from pipeline.spec import PipelineSpec
+
+
+@dataclass
+class Decision:
+    stage: str
+    action: str                          # "cached" | "run" | "wait" (on an upstream that runs)
+    reasons: list[str] = field(default_factory=list)
+    fingerprint: str | None = None
+    artifact: dict | None = None         # the cached (or frozen) artifact's manifest
+    inputs: dict[str, dict] = field(default_factory=dict)   # input name -> manifest
+    code: dict | None = None
+    resume_step: int | None = None
+
+    def to_json(self) -> dict:
+        return {
+            "action": self.action,
+            "reasons": self.reasons,
+            "fingerprint": self.fingerprint,
+            "artifact": self.artifact["id"] if self.artifact else None,
+            "resume_step": self.resume_step,
+        }
+
+
+def fingerprint(bound: BoundStage, seed: int, code: dict, inputs: dict[str, dict]) -> str:
+    return sha256_json({
+        "program": bound.program.name,
+        "code": code["digest"],
+        "params": bound.params,
+        "seed": seed,
+        "inputs": {k: m["digest"] for k, m in sorted(inputs.items())},
+    })
+
+
+def resolve_pinned(store: Store, bound: BoundStage, source: str) -> dict[str, dict]:
+    out = {}
+    for name, ref in bound.pinned.items():
+        where = f"{source}: stages.{bound.name}.inputs.{name}"
+        try:
+            manifest = store.get(ref)
+        except UserError as exc:
+            raise SpecError(f"{where}: {exc}") from None
+        wanted = bound.program.inputs[name].kind_set
+        if manifest["kind"] not in wanted:
+            raise SpecError(f"{where}: {ref} is a {manifest['kind']}, but "
+                            f"{bound.program.name} expects a {' or '.join(wanted)}")
+        out[name] = manifest
+    return out
+
+
+def _diff_reasons(prev: dict, bound: BoundStage, seed: int, code: dict,
+                  inputs: dict[str, dict]) -> list[str]:
+    reasons = []
+    if prev.get("program") != bound.program.name:
+        reasons.append(f"program changed ({prev.get('program')} -> {bound.program.name})")
+    old_params = prev.get("params", {})
+    changed = sorted(k for k in set(old_params) | set(bound.params)
+                     if old_params.get(k) != bound.params.get(k))
+    if changed:
+        reasons.append("params changed: " + ", ".join(
+            f"{k} ({old_params.get(k)!r} -> {bound.params.get(k)!r})" for k in changed))
+    if prev.get("seed") != seed:
+        reasons.append(f"seed changed ({prev.get('seed')} -> {seed})")
+    old_files = prev.get("code", {}).get("files", {})
+    files = sorted(f for f in set(old_files) | set(code["files"])
+                   if old_files.get(f) != code["files"].get(f))
+    if files:
+        reasons.append("code changed: " + ", ".join(files))
+    old_inputs = {i["name"]: i["digest"] for i in prev.get("inputs", [])}
+    names = sorted(n for n in set(old_inputs) | set(inputs)
+                   if old_inputs.get(n) != (inputs[n]["digest"] if n in inputs else None))
+    if names:
+        reasons.append("inputs changed: " + ", ".join(names))
+    return reasons or ["fingerprint changed"]
+
+
+def decide(store: Store, spec: PipelineSpec, bound: BoundStage, upstream_done: dict[str, dict],
+           *, forced: bool = False) -> Decision:
+    """Decide one stage whose upstream stages are all resolved in `upstream_done`
+    (stage -> manifest of its output)."""
+    name = bound.name
+    if bound.spec.frozen:
+        latest = store.latest(name)
+        if latest is None:
+            raise SpecError(f"{spec.source}: stages.{name}: frozen, but the store has no "
+                            f"artifact for it yet (run it once unfrozen)")
+        problems = store.check(latest)
+        if problems:
+            raise UserError(f"frozen stage {name}: {problems[0]}")
+        return Decision(name, "cached", ["frozen: using the recorded artifact"],
+                        latest["fingerprint"], latest)
+    inputs = {k: upstream_done[up] for k, up in bound.upstream.items()}
+    inputs.update(resolve_pinned(store, bound, spec.source))
+    code = code_version(bound.module)
+    fp = fingerprint(bound, spec.seed, code, inputs)
+    decision = Decision(name, "run", [], fp, None, inputs, code)
+    existing = store.find(name, fp)
+    if existing is not None:
+        problems = store.check(existing)
+        if problems:
+            decision.reasons.append(f"output missing or corrupt: {problems[0]}")
+        elif forced:
+            decision.reasons.append("forced")
+        else:
+            decision.action, decision.artifact = "cached", existing
+            decision.reasons.append(f"fingerprint matches {name}:v{existing['version']}")
+            return decision
+    elif forced:
+        decision.reasons.append("forced")
+    if existing is None:
+        prev = store.latest(name)
+        decision.reasons.extend(
+            ["new: no artifact for this stage yet"] if prev is None
+            else _diff_reasons(prev, bound, spec.seed, code, inputs))
+    decision.resume_step = latest_complete_step(store, name, fp)
+    if decision.resume_step is not None:
+        decision.reasons.append(f"resumes from step {decision.resume_step}")
+    return decision
+
+
+def latest_complete_step(store: Store, stage: str, fp: str) -> int | None:
+    from pipeline.checkpoints import complete_steps
+
+    steps = complete_steps(store.work_dir(stage, fp) / "checkpoints")
+    return steps[-1] if steps else None
+
+
+def unselected_input(store: Store, name: str) -> dict:
+    """The artifact a stage outside the selection contributes: its latest one."""
+    latest = store.latest(name)
+    if latest is None:
+        raise SpecError(f"stage {name} is needed as an input but is outside the selection "
+                        f"and has no artifact yet; run it first")
+    return latest
+
+
+def select(spec: PipelineSpec, only: list[str], downstream: list[str]) -> set[str]:
+    """The stages a run may execute; the rest are taken from the store as they are."""
+    for name in [*only, *downstream]:
+        if name not in spec.stages:
+            raise SpecError(f"no stage {name!r} in {spec.source}")
+    if only:
+        return set(only)
+    if downstream:
+        out = set()
+        for name in downstream:
+            out |= spec.downstream_of(name)
+        return out
+    return set(spec.stages)
+
+
+def plan(store: Store, spec: PipelineSpec, bound: dict[str, BoundStage], *,
+         force: list[str] = (), only: list[str] = (), downstream: list[str] = ()) -> dict[str, Decision]:
+    """What a run would do, without side effects.
+
+    A stage below one that runs cannot know its input digests yet: it is reported as
+    `wait`; at run time it reruns only if that upstream's output actually changed.
+    """
+    selected = select(spec, list(only), list(downstream))
+    for name in force:
+        if name not in spec.stages:
+            raise SpecError(f"--force {name}: no stage {name!r} in {spec.source}")
+    decisions: dict[str, Decision] = {}
+    done: dict[str, dict] = {}
+    needed = spec.upstream_of(selected)
+    for name in [n for n in spec.topo_order() if n in needed]:
+        b = bound[name]
+        if name not in selected:
+            latest = unselected_input(store, name)
+            decisions[name] = Decision(name, "cached", ["not selected: using its latest artifact"],
+                                       latest["fingerprint"], latest)
+            done[name] = latest
+            continue
+        pending = [up for up in b.upstream.values() if up not in done]
+        if pending:
+            decisions[name] = Decision(name, "wait", [
+                f"waits for {', '.join(pending)}; reruns only if their output changes"])
+            continue
+        d = decide(store, spec, b, done, forced=name in force)
+        decisions[name] = d
+        if d.action == "cached":
+            done[name] = d.artifact
+    return decisions

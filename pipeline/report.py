@@ -1,0 +1,82 @@
+"""DAG progress for people: one line per event on stderr, and the running stages'
+step, loss and ETA (read from the `progress.json` their rank 0 keeps up to date)."""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+from rich.console import Console
+
+STATUS_STYLE = {"ran": "green", "resumed": "green", "cached": "cyan", "failed": "bold red",
+                "skipped": "yellow"}
+PROGRESS_EVERY_S = 5.0
+
+
+def _fmt_eta(seconds) -> str:
+    if seconds is None:
+        return "?"
+    seconds = int(seconds)
+    return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else \
+        f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+class Reporter:
+    def __init__(self, quiet: bool = False, stream=None):
+        self.console = Console(file=stream or sys.stderr, highlight=False,
+                               force_terminal=None, soft_wrap=True)
+        self.quiet = quiet
+        self._watched: dict[str, Path] = {}
+        self._last: dict[str, tuple] = {}
+        self._last_print = 0.0
+        self._lock = threading.Lock()
+
+    def _print(self, text: str) -> None:
+        if not self.quiet:
+            with self._lock:
+                self.console.print(text)
+
+    def started(self, stage: str, decision) -> None:
+        why = "; ".join(decision.reasons)
+        self._print(f"[bold]▶ {stage}[/bold]: running ({why})")
+
+    def note(self, stage: str, text: str) -> None:
+        self._print(f"  {stage}: {text}")
+
+    def done(self, stage: str, result) -> None:
+        style = STATUS_STYLE.get(result.status, "")
+        art = f" → {result.artifact}" if result.artifact else ""
+        reason = f" ({result.reason})" if result.reason else ""
+        self._print(f"[{style}]● {stage}: {result.status}[/{style}]{art}{reason}")
+
+    def watch(self, stage: str, progress_file: Path) -> None:
+        with self._lock:
+            self._watched[stage] = progress_file
+
+    def unwatch(self, stage: str) -> None:
+        with self._lock:
+            self._watched.pop(stage, None)
+
+    def tick(self) -> None:
+        now = time.monotonic()
+        if now - self._last_print < PROGRESS_EVERY_S:
+            return
+        self._last_print = now
+        with self._lock:
+            watched = dict(self._watched)
+        for stage, path in watched.items():
+            try:
+                p = json.loads(path.read_text())
+            except (FileNotFoundError, ValueError):
+                continue
+            key = (p.get("step"), p.get("total"))
+            if self._last.get(stage) == key:
+                continue
+            self._last[stage] = key
+            loss = p.get("loss")
+            loss_txt = f"loss {loss:.4g}" if isinstance(loss, (int, float)) else ""
+            self._print(f"  {stage}: step {p.get('step')}/{p.get('total')} {loss_txt} "
+                        f"eta {_fmt_eta(p.get('eta_s'))}")

@@ -1,0 +1,59 @@
+"""Shared fixtures: the `brainwam` CLI in-process and as a real subprocess."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@dataclass
+class Result:
+    rc: int
+    out: str
+    err: str
+
+    def json(self):
+        return json.loads(self.out)
+
+
+@pytest.fixture
+def cli(capsys, tmp_path):
+    """Run `brainwam ARGS` in this process (fast); `--store` defaults to a temp store."""
+    from pipeline.cli import main
+
+    store = tmp_path / "store"
+
+    def run(*args: str, store_dir: Path | None = None) -> Result:
+        saved = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR2)}
+        argv = [*map(str, args)]
+        if "--store" not in argv and argv and argv[0] not in ("world", "params"):
+            argv += ["--store", str(store_dir or store)]
+        try:
+            rc = main(argv)
+        except SystemExit as exc:
+            rc = exc.code if isinstance(exc.code, int) else 2
+        finally:
+            for s, h in saved.items():
+                signal.signal(s, h)
+        captured = capsys.readouterr()
+        return Result(rc, captured.out, captured.err)
+
+    run.store = store
+    return run
+
+
+def run_cli_process(args: list[str], env: dict | None = None, timeout: float = 300) -> Result:
+    """Run `python -m pipeline.cli ARGS` as a real process."""
+    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout, cwd=REPO,
+                          env={**os.environ, **(env or {})})
+    return Result(proc.returncode, proc.stdout, proc.stderr)

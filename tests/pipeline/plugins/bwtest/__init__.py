@@ -1,0 +1,1 @@
+"""Stage programs used only by the engine tests (registered via $BRAINWAM_PROGRAMS)."""
