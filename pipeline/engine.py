@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import socket
 import threading
@@ -55,7 +56,7 @@ class Engine:
         self.force, self.only, self.downstream = set(force), list(only), list(downstream)
         self.reporter = reporter or Reporter()
         self.stop = threading.Event()
-        self.run_id = time.strftime("%Y%m%d-%H%M%S") + f"-{socket.gethostname()}-{os.getpid()}"
+        self.run_id = time.strftime("%Y%m%d-%H%M%S") + f"-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
         self.argv = argv or []
 
     # -- the scheduling loop -------------------------------------------------------------
@@ -187,6 +188,7 @@ class Engine:
         with open(work / "attempts.jsonl", "a") as f:
             f.write(json.dumps(record) + "\n")
         if rc != 0:
+            rc = _worker_exit_code(job.log_path, rc)
             return StageResult("failed", reason=_failure_reason(rc, job.log_path),
                                bad_input=rc == EXIT_BAD_INPUT, checkpoints=watcher.registered)
         summary = _read_json(out / "run" / "summary.json")
@@ -284,6 +286,17 @@ def _read_json(path: Path) -> dict:
         return json.loads(path.read_text())
     except (FileNotFoundError, ValueError):
         return {}
+
+
+def _worker_exit_code(log_path: Path, agent_rc: int) -> int:
+    """torchrun exits 1 whatever its worker returned; its failure summary in the log
+    names the root-cause worker's exit code, which says how the stage ended."""
+    try:
+        text = log_path.read_text(errors="replace")
+    except FileNotFoundError:
+        return agent_rc
+    codes = re.findall(r"exitcode\s*:\s*(-?\d+)", text)
+    return int(codes[-1]) if codes else agent_rc
 
 
 def _failure_reason(rc: int, log_path: Path) -> str:

@@ -17,6 +17,7 @@ def plugins(tmp_path, monkeypatch):
     shutil.copytree(PLUGINS, root, ignore=shutil.ignore_patterns("__pycache__"))
     monkeypatch.setenv("PYTHONPATH", f"{root}:{Path.cwd()}")
     monkeypatch.setenv("BRAINWAM_PROGRAMS", "t_echo=bwtest.echo,t_report=bwtest.report")
+    monkeypatch.setenv("BRAINWAM_LOCAL_SLOTS", "4")  # the test stages mostly wait
     monkeypatch.syspath_prepend(str(root))
     for name in [m for m in sys.modules if m == "bwtest" or m.startswith("bwtest.")]:
         del sys.modules[name]
