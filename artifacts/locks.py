@@ -58,7 +58,8 @@ class FileLock:
             return False
         owner = self.owner()
         if owner and owner.get("host") == socket.gethostname():
-            return not _pid_alive(int(owner.get("pid", -1)))
+            pids = [owner.get("pid", -1), *owner.get("workers", [])]
+            return not any(_pid_alive(int(p)) for p in pids)
         return age > self.stale_after
 
     def _try_create(self) -> bool:
@@ -111,6 +112,17 @@ class FileLock:
                 os.utime(self.path)
             except FileNotFoundError:
                 return
+
+    def add_worker(self, pid: int) -> None:
+        """Record a process that works under this lock: the lock stays live while any
+        of them runs, even if its taker was killed (a rerun then waits, never races)."""
+        owner = self.owner()
+        if not owner or owner.get("token") != self.token:
+            return
+        owner["workers"] = [*owner.get("workers", []), pid]
+        tmp = self.path.with_name(f".{self.path.name}.{uuid.uuid4().hex[:6]}")
+        tmp.write_text(json.dumps(owner))
+        os.replace(tmp, self.path)
 
     def release(self) -> None:
         self._stop.set()

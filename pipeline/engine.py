@@ -151,11 +151,11 @@ class Engine:
                 if problems:
                     return StageResult("failed", reason=f"input {name} is corrupt: {problems[0]}",
                                        bad_input=True)
-            return self._attempt(b, d)
+            return self._attempt(b, d, lock)
         finally:
             lock.release()
 
-    def _attempt(self, b: BoundStage, d: Decision) -> StageResult:
+    def _attempt(self, b: BoundStage, d: Decision, lock) -> StageResult:
         work = self.store.work_dir(b.name, d.fingerprint)
         out, ckpt, logs = work / "out", work / "checkpoints", work / "logs"
         shutil.rmtree(out, ignore_errors=True)
@@ -171,8 +171,13 @@ class Engine:
         write_json(work / "context.json", ctx.to_json())
         attempt = len(list(logs.glob("attempt-*.log"))) + 1
         job = StageJob(b.name, d.fingerprint, work, work / "context.json",
-                       logs / f"attempt-{attempt}.log", b.spec.resources, attempt)
+                       logs / f"attempt-{attempt}.log", b.spec.resources, attempt,
+                       on_spawn=lock.add_worker)
         started = time.time()
+        record = {"attempt": attempt, "executor": self.executor.name, "run_id": self.run_id,
+                  "started": started, "ended": None, "exit_code": None,
+                  "log": str(job.log_path.relative_to(self.store.root))}
+        _append_jsonl(work / "attempts.jsonl", record)  # a killed attempt leaves this much
         watcher = _CheckpointWatcher(self, b, d, ckpt, self.reporter)
         watcher.start()
         self.reporter.watch(b.name, work / "progress.json")
@@ -182,18 +187,15 @@ class Engine:
             watcher.finish()
             self.reporter.unwatch(b.name)
         ended = time.time()
-        record = {"attempt": attempt, "executor": self.executor.name, "run_id": self.run_id,
-                  "started": started, "ended": ended, "exit_code": rc,
-                  "log": str(job.log_path.relative_to(self.store.root))}
-        with open(work / "attempts.jsonl", "a") as f:
-            f.write(json.dumps(record) + "\n")
+        _append_jsonl(work / "attempts.jsonl", {**record, "ended": ended,
+                                                "exit_code": _worker_exit_code(job.log_path, rc)})
         if rc != 0:
             rc = _worker_exit_code(job.log_path, rc)
             return StageResult("failed", reason=_failure_reason(rc, job.log_path),
                                bad_input=rc == EXIT_BAD_INPUT, checkpoints=watcher.registered)
         summary = _read_json(out / "run" / "summary.json")
         env_record = _read_json(out / "run" / "environment.json")
-        attempts = [json.loads(line) for line in (work / "attempts.jsonl").read_text().splitlines()]
+        attempts = _read_attempts(work / "attempts.jsonl")
         resumed_from = summary.get("resumed_from_step")
         manifest, _ = self.store.commit(out, kind=b.program.output_kind, stage=b.name,
                                         fingerprint=d.fingerprint, record={
@@ -286,6 +288,26 @@ def _read_json(path: Path) -> dict:
         return json.loads(path.read_text())
     except (FileNotFoundError, ValueError):
         return {}
+
+
+def _append_jsonl(path: Path, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _read_attempts(path: Path) -> list[dict]:
+    """One record per attempt: the latest line written for each attempt number (an
+    attempt killed with the engine keeps `exit_code: null`)."""
+    by_attempt: dict[int, dict] = {}
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue  # a torn last line from a crash
+        by_attempt[rec["attempt"]] = rec
+    return [by_attempt[k] for k in sorted(by_attempt)]
 
 
 def _worker_exit_code(log_path: Path, agent_rc: int) -> int:

@@ -6,6 +6,7 @@ import threading
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 from pipeline.spec import Resources
 
@@ -24,6 +25,7 @@ class StageJob:
     resources: Resources
     attempt: int
     env: dict[str, str] = field(default_factory=dict)
+    on_spawn: Callable[[int], None] | None = None   # told the pid of each launched process
 
     def worker_command(self) -> list[str]:
         return ["-m", "pipeline.entry", "--context", str(self.context_path)]

@@ -38,6 +38,8 @@ class LocalExecutor(Executor):
         with open(job.log_path, "ab") as log:
             proc = subprocess.Popen(self.command(job), stdout=log, stderr=subprocess.STDOUT,
                                     env=env, cwd=os.getcwd(), start_new_session=True)
+            if job.on_spawn:
+                job.on_spawn(proc.pid)
             signalled = False
             while True:
                 try:
