@@ -1,0 +1,86 @@
+"""Frame changes, footprints and polylines, vectorised over leading axes."""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+
+from drive.pdm.inputs import VehicleParameters
+
+# Footprint point order (as nuPlan's box corners): front-left, rear-left, rear-right,
+# front-right, then the centre. Indices 0 and 3 span the front bumper.
+FRONT_LEFT, REAR_LEFT, REAR_RIGHT, FRONT_RIGHT, CENTER = range(5)
+
+
+def principal_value(angle: np.ndarray | float) -> np.ndarray:
+    """Wrap to [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
+def local_to_global(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """(..., 3) poses in the frame `origin` = (x, y, heading) -> global poses."""
+    poses = np.asarray(poses, dtype=np.float64)
+    c, s = np.cos(origin[2]), np.sin(origin[2])
+    x = origin[0] + c * poses[..., 0] - s * poses[..., 1]
+    y = origin[1] + s * poses[..., 0] + c * poses[..., 1]
+    return np.stack([x, y, principal_value(poses[..., 2] + origin[2])], axis=-1)
+
+
+def global_to_local(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    poses = np.asarray(poses, dtype=np.float64)
+    c, s = np.cos(origin[2]), np.sin(origin[2])
+    dx, dy = poses[..., 0] - origin[0], poses[..., 1] - origin[1]
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, principal_value(poses[..., 2] - origin[2])], axis=-1)
+
+
+def box_points(center: np.ndarray, length: np.ndarray | float, width: np.ndarray | float) -> np.ndarray:
+    """(..., 3) centre poses -> (..., 5, 2): four corners (FL, RL, RR, FR) and the centre."""
+    c, s = np.cos(center[..., 2]), np.sin(center[..., 2])
+    hl, hw = np.asarray(length) / 2.0, np.asarray(width) / 2.0
+    fwd = np.stack([c, s], -1)
+    left = np.stack([-s, c], -1)
+    xy = center[..., :2]
+    hl, hw = np.broadcast_to(hl, c.shape)[..., None], np.broadcast_to(hw, c.shape)[..., None]
+    pts = [xy + hl * fwd + hw * left, xy - hl * fwd + hw * left, xy - hl * fwd - hw * left, xy + hl * fwd - hw * left, xy]
+    return np.stack(pts, axis=-2)
+
+
+def ego_points(states: np.ndarray, vehicle: VehicleParameters) -> np.ndarray:
+    """(..., 11) rear-axle states -> (..., 5, 2) footprint corners and centre."""
+    h = states[..., 2]
+    off = vehicle.rear_axle_to_center
+    center = np.stack([states[..., 0] + off * np.cos(h), states[..., 1] + off * np.sin(h), h], -1)
+    return box_points(center, vehicle.length, vehicle.width)
+
+
+def polygons_from_points(points: np.ndarray) -> np.ndarray:
+    """(..., 5, 2) footprint points -> array of shapely Polygons from the four corners."""
+    return shapely.polygons(points[..., :4, :])
+
+
+def polyline_headings(xy: np.ndarray) -> np.ndarray:
+    """Heading of each vertex of an (M, 2) polyline (the last repeats the final segment)."""
+    d = np.diff(xy, axis=0)
+    h = np.arctan2(d[:, 1], d[:, 0])
+    return np.concatenate([h, h[-1:]])
+
+
+def dedupe_polyline(xy: np.ndarray) -> np.ndarray:
+    """Drop consecutive repeated vertices (they have no heading)."""
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-9])
+    return xy[keep]
+
+
+def cumulative_length(xy: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+
+
+def interpolate_polyline(xy: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Poses (x, y, heading) at arc lengths `s`, held at the ends."""
+    cum = cumulative_length(xy)
+    s = np.clip(s, 0.0, cum[-1])
+    x = np.interp(s, cum, xy[:, 0])
+    y = np.interp(s, cum, xy[:, 1])
+    seg = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(xy) - 2)
+    d = xy[seg + 1] - xy[seg]
+    return np.stack([x, y, np.arctan2(d[..., 1], d[..., 0])], axis=-1)

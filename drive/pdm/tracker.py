@@ -1,0 +1,147 @@
+"""Batched LQR trajectory tracker (the PDM tracker's formulation).
+
+Velocity and curvature profiles are fitted to the reference poses by regularised least
+squares (jerk and curvature-rate penalties). Each step then solves two one-step LQR
+problems over a 10-step horizon: longitudinal (state: speed; input: acceleration) and
+lateral (state: lateral error, heading error, steering angle; input: steering rate).
+Below 0.2 m/s a proportional controller brings the vehicle to rest.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from drive.pdm.geometry import principal_value
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    q_longitudinal: float = 10.0
+    r_longitudinal: float = 1.0
+    q_lateral: tuple[float, float, float] = (1.0, 10.0, 0.0)
+    r_lateral: float = 1.0
+    dt: float = 0.1
+    horizon: int = 10
+    jerk_penalty: float = 1e-4
+    curvature_rate_penalty: float = 1e-2
+    initial_curvature_penalty: float = 1e-10
+    stopping_gain: float = 0.5
+    stopping_velocity: float = 0.2
+
+
+def _profile(initial: np.ndarray, rates: np.ndarray, dt: float) -> np.ndarray:
+    """initial (B,) and rates (B, K) -> (B, K+1) integrated profile."""
+    return initial[:, None] + np.concatenate([np.zeros((len(initial), 1)), np.cumsum(rates * dt, axis=1)], axis=1)
+
+
+def _lower_ones(m: int) -> np.ndarray:
+    # L[k, j] = 1 for j < k: displacement k depends on rates 0..k-1.
+    return np.tril(np.ones((m, m - 1)), k=-1)
+
+
+def fit_velocity_profile(poses: np.ndarray, cfg: TrackerConfig) -> np.ndarray:
+    """(B, N, 3) poses -> (B, N-1) speeds, one per displacement."""
+    dt = cfg.dt
+    disp = np.diff(poses[..., :2], axis=1)  # (B, M, 2)
+    b, m, _ = disp.shape
+    hv = np.stack([np.cos(poses[:, :-1, 2]), np.sin(poses[:, :-1, 2])], -1)  # (B, M, 2)
+    low = _lower_ones(m)
+    # A: (B, M, 2, M) then flattened to (B, 2M, M)
+    a = np.empty((b, m, 2, m))
+    a[..., 0] = hv * dt
+    a[..., 1:] = hv[..., None] * (dt * dt) * low[None, :, None, :]
+    a = a.reshape(b, 2 * m, m)
+    y = disp.reshape(b, 2 * m)
+    diff = np.eye(m - 1, k=1)[: m - 2] - np.eye(m - 1)[: m - 2]  # (M-2, M-1) first differences
+    reg = np.zeros((m, m))
+    reg[1:, 1:] = cfg.jerk_penalty * diff.T @ diff
+    ata = np.einsum("bki,bkj->bij", a, a) + reg
+    aty = np.einsum("bki,bk->bi", a, y)
+    x = np.linalg.solve(ata, aty[..., None])[..., 0]
+    return _profile(x[:, 0], x[:, 1:], dt)
+
+
+def fit_curvature_profile(poses: np.ndarray, velocity: np.ndarray, cfg: TrackerConfig) -> np.ndarray:
+    """(B, N, 3) poses and (B, N-1) speeds -> (B, N-1) curvatures."""
+    dt = cfg.dt
+    dh = principal_value(np.diff(poses[..., 2], axis=1))  # (B, M)
+    b, m = dh.shape
+    a = np.empty((b, m, m))
+    a[..., 0] = velocity * dt
+    a[..., 1:] = velocity[..., None] * (dt * dt) * _lower_ones(m)[None]
+    reg = np.diag(np.concatenate([[cfg.initial_curvature_penalty], np.full(m - 1, cfg.curvature_rate_penalty)]))
+    ata = np.einsum("bki,bkj->bij", a, a) + reg
+    aty = np.einsum("bki,bk->bi", a, dh)
+    x = np.linalg.solve(ata, aty[..., None])[..., 0]
+    return _profile(x[:, 0], x[:, 1:], dt)
+
+
+class BatchLQRTracker:
+    """Tracks a batch of (B, T, >=3) reference pose sequences, one step at a time."""
+
+    def __init__(self, reference: np.ndarray, wheelbase: float, cfg: TrackerConfig = TrackerConfig()) -> None:
+        self.cfg = cfg
+        self.wheelbase = wheelbase
+        self.poses = np.asarray(reference[..., :3], dtype=np.float64)
+        self.velocity = fit_velocity_profile(self.poses, cfg)
+        self.curvature = fit_curvature_profile(self.poses, self.velocity, cfg)
+
+    def command(self, step: int, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Acceleration and steering-rate commands (B,) for states (B, 11) at `step`."""
+        cfg = self.cfg
+        last = self.velocity.shape[1] - 1
+        ref = self.poses[:, step]
+        dx, dy = states[:, 0] - ref[:, 0], states[:, 1] - ref[:, 1]
+        lat_err = -dx * np.sin(ref[:, 2]) + dy * np.cos(ref[:, 2])
+        head_err = principal_value(states[:, 2] - ref[:, 2])
+        v0 = states[:, 3]
+        v_ref = self.velocity[:, min(step + cfg.horizon, last)]
+        idx = np.minimum(np.arange(step, step + cfg.horizon), last)
+        kappa = self.curvature[:, idx]
+
+        # Longitudinal: reach v_ref at the end of the horizon with one constant acceleration.
+        b_lon = cfg.horizon * cfg.dt
+        accel = -(b_lon * cfg.q_longitudinal) / (b_lon * cfg.q_longitudinal * b_lon + cfg.r_longitudinal) * (v0 - v_ref)
+        v_prof = v0[:, None] + accel[:, None] * cfg.dt * np.arange(cfg.horizon)[None]
+        steer_rate = self._lateral(np.stack([lat_err, head_err, states[:, 7]], -1), v_prof, kappa)
+
+        stop = (v_ref <= cfg.stopping_velocity) & (v0 <= cfg.stopping_velocity)
+        accel = np.where(stop, -cfg.stopping_gain * (v0 - v_ref), accel)
+        steer_rate = np.where(stop, 0.0, steer_rate)
+        return accel, steer_rate
+
+    def _lateral(self, x0: np.ndarray, v_prof: np.ndarray, kappa: np.ndarray) -> np.ndarray:
+        """Steering rate from a one-step LQR on the lateral error dynamics over the horizon.
+
+        Each step's state matrix is [[1, v dt, 0], [0, 1, v dt / L], [0, 0, 1]]; their
+        product stays unit upper triangular, so composing them over the horizon reduces
+        to (exclusive) cumulative sums instead of 3x3 matrix products.
+        """
+        cfg = self.cfg
+        dt = cfg.dt
+        a = v_prof * dt  # (B, H)
+        c = a / self.wheelbase
+        g = -v_prof * kappa * dt
+
+        def excl(x: np.ndarray) -> np.ndarray:  # sums over the steps before each step
+            return np.cumsum(x, axis=1) - x
+
+        m01 = a.sum(1)
+        m12 = c.sum(1)
+        m02 = (a * excl(c)).sum(1)
+        b2_before = dt * np.arange(cfg.horizon)[None]
+        b1_terms = c * b2_before
+        b1 = b1_terms.sum(1)
+        b0 = (a * excl(b1_terms)).sum(1)
+        b2 = np.full(len(x0), dt * cfg.horizon)
+        g1 = g.sum(1)
+        g0 = (a * excl(g)).sum(1)
+        e0 = x0[:, 0] + m01 * x0[:, 1] + m02 * x0[:, 2] + g0
+        e1 = principal_value(x0[:, 1] + m12 * x0[:, 2] + g1)
+        e2 = principal_value(x0[:, 2])
+        q0, q1, q2 = cfg.q_lateral
+        num = b0 * q0 * e0 + b1 * q1 * e1 + b2 * q2 * e2
+        den = b0 * q0 * b0 + b1 * q1 * b1 + b2 * q2 * b2 + cfg.r_lateral
+        return -num / den
