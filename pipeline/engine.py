@@ -31,7 +31,7 @@ from pipeline.provenance import environment, git_state
 from pipeline.report import Reporter
 from pipeline.spec import PipelineSpec
 
-CHECKPOINT_POLL_S = 2.0
+CHECKPOINT_POLL_S = 0.5
 
 
 @dataclass
@@ -173,6 +173,7 @@ class Engine:
         job = StageJob(b.name, d.fingerprint, work, work / "context.json",
                        logs / f"attempt-{attempt}.log", b.spec.resources, attempt,
                        on_spawn=lock.add_worker)
+        (work / "progress.json").unlink(missing_ok=True)  # it speaks for this attempt only
         started = time.time()
         record = {"attempt": attempt, "executor": self.executor.name, "run_id": self.run_id,
                   "started": started, "ended": None, "exit_code": None,
@@ -187,11 +188,12 @@ class Engine:
             watcher.finish()
             self.reporter.unwatch(b.name)
         ended = time.time()
-        _append_jsonl(work / "attempts.jsonl", {**record, "ended": ended,
-                                                "exit_code": _worker_exit_code(job.log_path, rc)})
         if rc != 0:
-            rc = _worker_exit_code(job.log_path, rc)
-            return StageResult("failed", reason=_failure_reason(rc, job.log_path),
+            rc = _worker_exit_code(job.log_path, work / "progress.json", rc)
+        _append_jsonl(work / "attempts.jsonl", {**record, "ended": ended, "exit_code": rc})
+        if rc != 0:
+            return StageResult("failed", reason=_failure_reason(rc, job.log_path,
+                                                                work / "progress.json"),
                                bad_input=rc == EXIT_BAD_INPUT, checkpoints=watcher.registered)
         summary = _read_json(out / "run" / "summary.json")
         env_record = _read_json(out / "run" / "environment.json")
@@ -310,9 +312,13 @@ def _read_attempts(path: Path) -> list[dict]:
     return [by_attempt[k] for k in sorted(by_attempt)]
 
 
-def _worker_exit_code(log_path: Path, agent_rc: int) -> int:
-    """torchrun exits 1 whatever its worker returned; its failure summary in the log
-    names the root-cause worker's exit code, which says how the stage ended."""
+def _worker_exit_code(log_path: Path, progress_path: Path, agent_rc: int) -> int:
+    """How the stage ended.  torchrun exits 1 whatever its worker returned: the
+    root-cause exit code is in its failure summary, or — when the agent itself was
+    signalled and printed none — in the final state rank 0 left in progress.json."""
+    final = _read_json(progress_path)
+    if final.get("exit_code") is not None and final.get("state") != "running":
+        return int(final["exit_code"])
     try:
         text = log_path.read_text(errors="replace")
     except FileNotFoundError:
@@ -321,16 +327,17 @@ def _worker_exit_code(log_path: Path, agent_rc: int) -> int:
     return int(codes[-1]) if codes else agent_rc
 
 
-def _failure_reason(rc: int, log_path: Path) -> str:
+def _failure_reason(rc: int, log_path: Path, progress_path: Path) -> str:
     try:
         lines = log_path.read_text(errors="replace").splitlines()
     except FileNotFoundError:
         lines = []
     errors = [ln for ln in lines if ln.startswith("error:")]
     detail = errors[-1][len("error:"):].strip() if errors else ""
+    message = _read_json(progress_path).get("message")
     if rc == EXIT_PREEMPTED:
-        return "preempted: saved a checkpoint; rerun to resume"
+        return f"preempted: {message or 'saved a checkpoint'}; rerun to resume"
     if rc == EXIT_NONFINITE:
-        return detail or "non-finite loss; last good checkpoint kept"
+        return message or detail or "non-finite loss; last good checkpoint kept"
     tail = detail or (lines[-1].strip() if lines else "")
     return f"exit code {rc}: {tail} (log: {log_path})"

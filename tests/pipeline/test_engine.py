@@ -188,3 +188,32 @@ def test_two_concurrent_runs_share_one_store(tmp_path, plugins):
                             text=True, cwd=REPO)
     assert verify.returncode == 0, verify.stdout
     assert not list((store / "locks").glob("stage-*.lock"))
+
+
+def test_frozen_stage_uses_its_recorded_artifact(tmp_path, cli, plugins):
+    path = spec(tmp_path)
+    res = cli("run", path, "--json", "--set", "a.frozen=true")
+    assert res.rc == 2 and "frozen, but the store has no artifact" in res.err
+    assert cli("run", path).rc == 0
+    first = cli("show", "a:latest", "--json").json()["id"]
+    res = cli("run", path, "--json", "--set", "a.frozen=true", "--set", "a.value=99")
+    st = res.json()["stages"]
+    assert st["a"] == {"status": "cached", "artifact": first,
+                       "reason": "frozen: using the recorded artifact", "resumed_from_step": None}
+    assert st["b"]["status"] == "cached"
+
+
+def test_gc_keeps_referenced_and_newest_checkpoints(tmp_path, cli):
+    path = tmp_path / "g.toml"
+    path.write_text('[stages.train]\nprogram = "smoke_train"\n'
+                    'params = { steps = 8, save_every = 2, keep_last = 2, sleep_per_step = 0.6 }\n')
+    assert cli("run", path).rc == 0
+    ckpts = [a for a in cli("artifacts", "--json").json() if a["stage"] == "train.ckpt"]
+    assert len(ckpts) == 4  # every committed checkpoint was registered while it ran
+    res = cli("gc", "--keep", "2")
+    assert "train.ckpt:v1 (step 2)" in res.out and "train.ckpt:v2 (step 4)" in res.out
+    left = [a["version"] for a in cli("artifacts", "--json").json() if a["stage"] == "train.ckpt"]
+    assert left == [3, 4]
+    assert not (cli.store / "work" / "train").exists() or not any((cli.store / "work" / "train").iterdir())
+    assert cli("verify").rc == 0
+    assert set(statuses(cli("run", path, "--json")).values()) == {"cached"}

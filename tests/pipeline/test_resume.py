@@ -57,18 +57,22 @@ def final(store: Path) -> dict:
     return json.loads(out.stdout)
 
 
+def wait_for_checkpoint(store: Path, proc, step: int = 8) -> None:
+    deadline = time.monotonic() + 120
+    pattern = f"*/checkpoints/step-{step:09d}/COMMITTED.json"
+    while not list((store / "work" / "train").glob(pattern)):
+        assert time.monotonic() < deadline and proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+
+
 def test_sigkill_whole_run_then_rerun_resumes_bit_identical(tmp_path):
     spec = tmp_path / "resume.toml"
     spec.write_text(SPEC)
-    clean, killed = tmp_path / "clean", tmp_path / "killed"
+    clean, killed, stopped = tmp_path / "clean", tmp_path / "killed", tmp_path / "stopped"
 
     ref = brainwam("run", spec, "--store", clean, "--json")
     victim = brainwam("run", spec, "--store", killed, "--json")
-    ckpts = killed / "work" / "train"
-    deadline = time.monotonic() + 120
-    while not list(ckpts.glob("*/checkpoints/step-000000008/COMMITTED.json")):
-        assert time.monotonic() < deadline and victim.poll() is None, victim.communicate()
-        time.sleep(0.05)
+    wait_for_checkpoint(killed, victim)
     assert kill_everything_under(killed) >= 3
     victim.wait()
     out, err = ref.communicate(timeout=240)
@@ -88,3 +92,23 @@ def test_sigkill_whole_run_then_rerun_resumes_bit_identical(tmp_path):
     # The lineage records both attempts and the checkpoint the run resumed from.
     assert len(b["attempts"]) == 2 and b["resumed_from"]["checkpoint"]
     assert b["resumed_from"]["step"] == result["resumed_from_step"]
+
+    # SIGTERM to `brainwam run` (a local preemption): the stage saves at the next step
+    # boundary and stops "preempted"; plan says where a rerun resumes; it does.
+    polite = brainwam("run", spec, "--store", stopped, "--json")
+    wait_for_checkpoint(stopped, polite)
+    polite.send_signal(signal.SIGTERM)
+    out, err = polite.communicate(timeout=120)
+    assert polite.returncode == 1, err
+    stage = json.loads(out)["stages"]["train"]
+    assert stage["status"] == "failed" and "preempted" in stage["reason"], stage
+    plan = subprocess.run([sys.executable, "-m", "pipeline.cli", "plan", str(spec), "--store",
+                           str(stopped), "--json"], capture_output=True, text=True, cwd=REPO)
+    step = json.loads(plan.stdout)["stages"]["train"]["resume_step"]
+    assert step is not None and step >= 8
+    rerun = brainwam("run", spec, "--store", stopped, "--json")
+    out, err = rerun.communicate(timeout=240)
+    result = json.loads(out)["stages"]["train"]
+    assert result["status"] == "resumed" and result["resumed_from_step"] == step
+    c = final(stopped)
+    assert c["files"]["model.safetensors"]["sha256"] == a["files"]["model.safetensors"]["sha256"]
