@@ -1,0 +1,131 @@
+"""Writes logs in the contract of drive/logs.py: Foxglove protobuf + project JSON.
+
+Everything is built in memory and returned as bytes so the caller can write it
+atomically; the bytes depend only on the messages (no wall-clock fields).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+
+from drive import logs as L
+from drive.schemas import schema_bytes
+
+LIBRARY = "brainwam-drive/1"
+
+
+def quat_from_yaw(yaw: float) -> tuple[float, float, float, float]:
+    return (0.0, 0.0, float(np.sin(yaw / 2.0)), float(np.cos(yaw / 2.0)))
+
+
+def _stamp(msg_stamp, t_ns: int) -> None:
+    msg_stamp.FromNanoseconds(int(t_ns))
+
+
+class LogWriter:
+    """Raw mcap writer with schemas registered once per name."""
+
+    def __init__(self, chunk_size: int = 32 * 1024) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self._buf = io.BytesIO()
+        # zstd: most bytes in these logs are JSON and agent markers; small JPEGs barely grow.
+        # Small chunks: a damaged file loses little, and a time window reads little.
+        self._w = Writer(self._buf, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w.start(profile="", library=LIBRARY)
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+
+    def _channel(self, topic: str, schema: str, schema_encoding: str, data: bytes, msg_encoding: str) -> int:
+        if topic in self._channels:
+            return self._channels[topic]
+        if schema not in self._schemas:
+            self._schemas[schema] = self._w.register_schema(name=schema, encoding=schema_encoding, data=data)
+        cid = self._w.register_channel(topic=topic, message_encoding=msg_encoding, schema_id=self._schemas[schema])
+        self._channels[topic] = cid
+        return cid
+
+    def proto(self, topic: str, msg, t_ns: int) -> None:
+        from mcap_protobuf.schema import build_file_descriptor_set
+
+        name = type(msg).DESCRIPTOR.full_name
+        if topic not in self._channels:
+            fds = build_file_descriptor_set(type(msg)).SerializeToString()
+            self._channel(topic, name, "protobuf", fds, "protobuf")
+        self._w.add_message(channel_id=self._channels[topic], log_time=int(t_ns),
+                            publish_time=int(t_ns), data=msg.SerializeToString())
+
+    def json(self, topic: str, schema: str, obj: dict, t_ns: int) -> None:
+        cid = self._channel(topic, schema, "jsonschema", schema_bytes(schema), "json")
+        data = json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
+        self._w.add_message(channel_id=cid, log_time=int(t_ns), publish_time=int(t_ns), data=data)
+
+    def metadata(self, name: str, values: dict[str, str]) -> None:
+        self._w.add_metadata(name, {k: str(v) for k, v in values.items()})
+
+    def finish(self) -> bytes:
+        self._w.finish()
+        return self._buf.getvalue()
+
+    # ------------------------------------------------------------- foxglove helpers
+    def image(self, camera: str, jpeg: bytes, t_ns: int) -> None:
+        from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+        m = CompressedImage(frame_id=L.camera_frame(camera), format="jpeg", data=jpeg)
+        _stamp(m.timestamp, t_ns)
+        self.proto(L.image_topic(camera), m, t_ns)
+
+    def calibration(self, camera: str, width: int, height: int, K: np.ndarray, t_ns: int) -> None:
+        from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+
+        P = np.zeros((3, 4))
+        P[:, :3] = K
+        m = CameraCalibration(frame_id=L.camera_frame(camera), width=int(width), height=int(height),
+                              distortion_model="plumb_bob", D=[0.0] * 5,
+                              K=[float(v) for v in np.asarray(K).ravel()],
+                              R=[float(v) for v in np.eye(3).ravel()],
+                              P=[float(v) for v in P.ravel()])
+        _stamp(m.timestamp, t_ns)
+        self.proto(L.calibration_topic(camera), m, t_ns)
+
+    def transform(self, parent: str, child: str, xyz, quat, t_ns: int) -> None:
+        from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+
+        m = FrameTransform(parent_frame_id=parent, child_frame_id=child)
+        _stamp(m.timestamp, t_ns)
+        m.translation.x, m.translation.y, m.translation.z = (float(v) for v in xyz)
+        m.rotation.x, m.rotation.y, m.rotation.z, m.rotation.w = (float(v) for v in quat)
+        self.proto(L.TF_TOPIC, m, t_ns)
+
+    def agents(self, entities: list[dict], deleted: list[str], t_ns: int) -> None:
+        """entities: dicts with id, category, x, y, z, heading, length, width, height, vx, vy, color."""
+        from foxglove_schemas_protobuf.SceneEntityDeletion_pb2 import SceneEntityDeletion
+        from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+        m = SceneUpdate()
+        for tid in deleted:
+            d = m.deletions.add()
+            _stamp(d.timestamp, t_ns)
+            d.type = SceneEntityDeletion.MATCHING_ID
+            d.id = tid
+        for a in entities:
+            e = m.entities.add()
+            _stamp(e.timestamp, t_ns)
+            e.frame_id = L.MAP_FRAME
+            e.id = a["id"]
+            e.lifetime.FromNanoseconds(200_000_000)   # shown until the next refresh
+            for key in ("category", "vx", "vy"):
+                kv = e.metadata.add()
+                kv.key = key
+                kv.value = a[key] if key == "category" else f"{a[key]:.4f}"
+            c = e.cubes.add()
+            c.pose.position.x, c.pose.position.y, c.pose.position.z = a["x"], a["y"], a["height"] / 2.0
+            qx, qy, qz, qw = quat_from_yaw(a["heading"])
+            c.pose.orientation.x, c.pose.orientation.y, c.pose.orientation.z, c.pose.orientation.w = qx, qy, qz, qw
+            c.size.x, c.size.y, c.size.z = a["length"], a["width"], a["height"]
+            r, g, b = a.get("color", (0.6, 0.6, 0.6))
+            c.color.r, c.color.g, c.color.b, c.color.a = r, g, b, 1.0
+        self.proto(L.AGENTS_TOPIC, m, t_ns)

@@ -1,0 +1,158 @@
+"""JSON schemas (jsonschema, draft 2020-12) of the custom log messages.
+
+They travel inside every log as the channel's schema (encoding `jsonschema`) and the
+reader validates each message against its own copy, so a log from another writer is
+held to the same contract.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+
+_XY = {"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 2}
+_POLYLINE = {"type": "array", "items": _XY, "minItems": 2}
+_POLYGON = {"type": "array", "items": _XY, "minItems": 3}
+_ID = {"type": "string", "minLength": 1}
+_STAMP = {"type": "integer", "minimum": 0}
+
+EGO_DYNAMICS = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "brainwam.EgoDynamics",
+    "description": "Ego velocity and acceleration in the rear-axle frame (x forward, y left).",
+    "type": "object",
+    "required": ["timestamp_ns", "velocity", "acceleration"],
+    "properties": {
+        "timestamp_ns": _STAMP,
+        "frame_id": {"type": "string"},
+        "velocity": _XY,
+        "acceleration": _XY,
+        "yaw_rate": {"type": "number"},
+    },
+}
+
+DRIVING_COMMAND = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "brainwam.DrivingCommand",
+    "description": "NAVSIM driving command and a natural-language navigation instruction.",
+    "type": "object",
+    "required": ["timestamp_ns", "command", "instruction"],
+    "properties": {
+        "timestamp_ns": _STAMP,
+        "command": {"enum": ["left", "straight", "right", "unknown"]},
+        "instruction": {"type": "string"},
+    },
+}
+
+TRAFFIC_LIGHTS = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "brainwam.TrafficLightStates",
+    "description": "Signal state of each lane connector controlled by a traffic light.",
+    "type": "object",
+    "required": ["timestamp_ns", "states"],
+    "properties": {
+        "timestamp_ns": _STAMP,
+        "states": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "required": ["lane_connector_id", "state"],
+                "properties": {
+                    "lane_connector_id": _ID,
+                    "state": {"enum": ["green", "yellow", "red", "unknown"]},
+                },
+            },
+        },
+    },
+}
+
+_LANE_COMMON = {
+    "id": _ID,
+    "centerline": _POLYLINE,
+    "left_boundary": _POLYLINE,
+    "right_boundary": _POLYLINE,
+    "speed_limit": {"type": "number", "exclusiveMinimum": 0},
+}
+
+MAP = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "brainwam.Map",
+    "description": "Lane-level map in the `map` frame (metres).",
+    "type": "object",
+    "required": ["map_id", "lanes", "lane_connectors", "intersections", "drivable_areas"],
+    "properties": {
+        "map_id": _ID,
+        "frame_id": {"type": "string"},
+        "lanes": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "required": ["id", "centerline", "left_boundary", "right_boundary"],
+                "properties": {
+                    **_LANE_COMMON,
+                    "predecessors": {"type": "array", "items": _ID},
+                    "successors": {"type": "array", "items": _ID},
+                },
+            },
+        },
+        "lane_connectors": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "required": ["id", "centerline", "left_boundary", "right_boundary",
+                             "incoming_lane", "outgoing_lane"],
+                "properties": {
+                    **_LANE_COMMON,
+                    "incoming_lane": _ID,
+                    "outgoing_lane": _ID,
+                    "intersection_id": _ID,
+                    "has_traffic_light": {"type": "boolean"},
+                    "turn": {"enum": ["left", "straight", "right"]},
+                },
+            },
+        },
+        "intersections": {
+            "type": "array",
+            "items": {"type": "object", "required": ["id", "polygon"],
+                      "properties": {"id": _ID, "polygon": _POLYGON}},
+        },
+        "drivable_areas": {
+            "type": "array",
+            "items": {"type": "object", "required": ["id", "polygon"],
+                      "properties": {"id": _ID, "polygon": _POLYGON}},
+        },
+        "crosswalks": {
+            "type": "array",
+            "items": {"type": "object", "required": ["id", "polygon"],
+                      "properties": {"id": _ID, "polygon": _POLYGON}},
+        },
+    },
+}
+
+ROUTE = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "brainwam.Route",
+    "description": "The ego's route: lane and lane-connector ids in driving order.",
+    "type": "object",
+    "required": ["timestamp_ns", "lane_ids"],
+    "properties": {
+        "timestamp_ns": _STAMP,
+        "lane_ids": {"type": "array", "items": _ID, "minItems": 1},
+    },
+}
+
+SCHEMAS: dict[str, dict] = {
+    s["title"]: s for s in (EGO_DYNAMICS, DRIVING_COMMAND, TRAFFIC_LIGHTS, MAP, ROUTE)
+}
+
+
+def schema_bytes(name: str) -> bytes:
+    return json.dumps(SCHEMAS[name], sort_keys=True, separators=(",", ":")).encode()
+
+
+@lru_cache(maxsize=None)
+def validator(name: str):
+    import jsonschema
+
+    cls = jsonschema.validators.validator_for(SCHEMAS[name])
+    return cls(SCHEMAS[name])

@@ -1,0 +1,242 @@
+"""Generate a folder of synthetic MCAP logs plus `log_set.json`, in parallel across logs.
+
+Each log depends only on (seed, index): its generator is seeded from
+`SeedSequence([seed, index])`, so the same seed gives byte-identical files regardless of
+the number of workers.  Workers are started with `spawn` (safe beside torch, torchrl
+and opencv); each returns its bytes and the parent writes them atomically.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from drive import logs as L
+
+LOG_SET_FILE = "log_set.json"
+LOG_SET_FORMAT = "brainwam.log-set"
+LOG_SET_VERSION = 1
+BASE_TIME_NS = 1_700_000_000 * 1_000_000_000
+STATE_HZ = 10
+CAMERA_HZ = 2
+GENERATOR = "brainwam-synthetic-world/1"
+WARMUP_S = 3.0
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    seconds: float = 20.0
+    width: int = 128            # camera frame width (px)
+    height: int = 64
+    views: int = 1              # 1: front; 3: front, left, right
+    jpeg_quality: int = 90
+
+    def check(self) -> None:
+        from pipeline.errors import UserError
+
+        if not (6.5 <= self.seconds <= 600):
+            raise UserError(f"world: seconds must be in [6.5, 600] (a scene needs 6 s), got {self.seconds}")
+        if self.width < 16 or self.height < 16 or self.width % 16 or self.height % 16:
+            raise UserError(f"world: camera size {self.width}x{self.height} must be multiples of 16, >= 16")
+        if self.views not in (1, 3):
+            raise UserError(f"world: views must be 1 or 3, got {self.views}")
+        if not (10 <= self.jpeg_quality <= 100):
+            raise UserError(f"world: jpeg_quality must be in [10, 100], got {self.jpeg_quality}")
+
+
+def log_id_for(seed: int, index: int) -> str:
+    return f"synth-s{seed}-{index:05d}"
+
+
+_TEMPLATES = {
+    "turn": ("Turn {d} at the intersection ahead.", "At the next intersection, turn {d}.",
+             "Take the {d} turn at the junction."),
+    "through": ("Go straight through the intersection.", "Continue straight at the junction.",
+                "Cross the intersection and keep going straight."),
+    "bend": ("Follow the road as it bends to the {d}.", "Stay in your lane through the {d} curve.",
+             "Keep following the road around the {d} bend."),
+    "lane": ("Keep driving in your lane.", "Follow the current lane.", "Continue along this road."),
+}
+
+
+def _command(scn, s_front: float, variant: int) -> tuple[str, str]:
+    """The NAVSIM command from the route, and the instruction that says it in words."""
+    if scn.junction_s is not None:
+        conn_end = scn.world.ego.route.lanes[1][2]
+        ahead = scn.junction_s - s_front
+        if ahead < 60.0 and s_front < conn_end:
+            if scn.turn == "straight":
+                return "straight", _TEMPLATES["through"][variant]
+            return scn.turn, _TEMPLATES["turn"][variant].format(d=scn.turn)
+        return "straight", _TEMPLATES["lane"][variant]
+    if scn.bend is not None:
+        return "straight", _TEMPLATES["bend"][variant].format(d=scn.bend)
+    return "straight", _TEMPLATES["lane"][variant]
+
+
+def _bgr(color: tuple[float, float, float]) -> tuple[int, int, int]:
+    r, g, b = color
+    return (int(b * 255), int(g * 255), int(r * 255))
+
+
+def generate_log(seed: int, index: int, cfg: WorldConfig) -> tuple[bytes, dict]:
+    """Simulate, render and write one log; returns its bytes and its manifest entry."""
+    import cv2
+
+    from drive.logwriter import LogWriter, quat_from_yaw
+    from drive.vehicle import EGO
+    from drive.world.layout import LAYOUTS, make_layout
+    from drive.world.render import Box, Renderer, StaticScene, camera_rig, signal_boxes
+    from drive.world.sim import DT, populate
+
+    cv2.setNumThreads(0)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(index)]))
+    kind = LAYOUTS[(index + seed) % len(LAYOUTS)]
+    length = 12.0 * (cfg.seconds + 6.0) + 40.0
+    world_map = make_layout(kind, rng, length)
+    scn = populate(world_map, rng, cfg.seconds, warmup=WARMUP_S)
+    variant = int(rng.integers(3))
+    world = scn.world
+    ego = world.ego
+    # Run the traffic for a while before recording, so the log starts mid-motion rather
+    # than on spawn transients (the first scene's history is then already smooth).
+    for _ in range(int(round(WARMUP_S / DT))):
+        world.step()
+    log_id = log_id_for(seed, index)
+
+    w = LogWriter()
+    w.metadata(L.LOG_INFO_METADATA, {
+        "log_id": log_id, "generator": GENERATOR, "seed": str(seed), "index": str(index),
+        "layout": kind, "route_turn": scn.turn, "state_hz": str(STATE_HZ), "camera_hz": str(CAMERA_HZ),
+        "vehicle": json.dumps(EGO.to_json(), sort_keys=True),
+    })
+    t0 = BASE_TIME_NS
+    w.json(L.MAP_TOPIC, "brainwam.Map", world_map.to_json(), t0)
+    w.json(L.ROUTE_TOPIC, "brainwam.Route", {"timestamp_ns": t0, "lane_ids": scn.ego_lanes}, t0)
+    rig = camera_rig(cfg.views, cfg.width, cfg.height)
+    renderers = [Renderer(spec) for spec in rig]
+    for spec in rig:
+        w.transform(L.EGO_FRAME, L.camera_frame(spec.name), (spec.x, 0.0, spec.z), spec.quaternion(), t0)
+    static = StaticScene(world_map)
+    signalised = [(lid, lane.signal_group) for lid, lane in world_map.lanes.items() if lane.signal_group is not None]
+
+    n_steps = int(round(cfg.seconds * STATE_HZ))
+    frame_every = STATE_HZ // CAMERA_HZ
+    gone: list[str] = []
+    min_speed, max_decel = float("inf"), 0.0
+    for step in range(n_steps + 1):
+        t_ns = t0 + step * 100_000_000
+        pose = ego.pose()
+        kappa = float(ego.route.path.kappa_at(ego.s))
+        w.transform(L.MAP_FRAME, L.EGO_FRAME, (pose[0], pose[1], 0.0), quat_from_yaw(pose[2]), t_ns)
+        w.json(L.DYNAMICS_TOPIC, "brainwam.EgoDynamics", {
+            "timestamp_ns": t_ns, "frame_id": L.EGO_FRAME,
+            "velocity": [round(ego.v, 5), 0.0],
+            "acceleration": [round(ego.a, 5), round(ego.v * ego.v * kappa, 5)],
+            "yaw_rate": round(ego.v * kappa, 6),
+        }, t_ns)
+        command, instruction = _command(scn, ego.s + ego.front, variant)
+        w.json(L.COMMAND_TOPIC, "brainwam.DrivingCommand",
+               {"timestamp_ns": t_ns, "command": command, "instruction": instruction}, t_ns)
+        w.json(L.LIGHTS_TOPIC, "brainwam.TrafficLightStates", {
+            "timestamp_ns": t_ns,
+            "states": [{"lane_connector_id": lid, "state": world.signals.state(g, world.t)} for lid, g in signalised],
+        }, t_ns)
+        entities, boxes = [], []
+        for v in world.vehicles:
+            if not v.alive:
+                continue
+            c = v.center_pose()
+            entities.append({"id": v.id, "category": "vehicle", "x": float(c[0]), "y": float(c[1]),
+                             "heading": float(c[2]), "length": v.length, "width": v.width, "height": v.height,
+                             "vx": v.v * np.cos(c[2]), "vy": v.v * np.sin(c[2]), "color": v.color})
+            boxes.append(Box(c[0], c[1], c[2], v.length, v.width, v.height, _bgr(v.color), brake=v.a < -0.5))
+        for p in world.pedestrians:
+            vel = p.velocity
+            entities.append({"id": p.id, "category": "pedestrian", "x": float(p.pos[0]), "y": float(p.pos[1]),
+                             "heading": p.heading, "length": p.length, "width": p.width, "height": p.height,
+                             "vx": float(vel[0]), "vy": float(vel[1]), "color": p.color})
+            boxes.append(Box(p.pos[0], p.pos[1], p.heading, p.length, p.width, p.height, _bgr(p.color)))
+        for o in world.statics:
+            entities.append({"id": o.id, "category": o.category, "x": float(o.pos[0]), "y": float(o.pos[1]),
+                             "heading": o.heading, "length": o.length, "width": o.width, "height": o.height,
+                             "vx": 0.0, "vy": 0.0, "color": o.color})
+            boxes.append(Box(o.pos[0], o.pos[1], o.heading, o.length, o.width, o.height, _bgr(o.color)))
+        w.agents(entities, gone, t_ns)
+        if step % frame_every == 0:
+            boxes += signal_boxes(static, lambda g: world.signals.state(g, world.t))
+            for spec, r in zip(rig, renderers):
+                img = r.render(pose, static, boxes)
+                ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
+                if not ok:
+                    raise RuntimeError("JPEG encoding failed")
+                w.calibration(spec.name, spec.width, spec.height, spec.K, t_ns)
+                w.image(spec.name, jpg.tobytes(), t_ns)
+        min_speed = min(min_speed, ego.v)
+        max_decel = max(max_decel, -ego.a)
+        if step < n_steps:
+            gone = world.step()
+            assert abs(world.t - WARMUP_S - (step + 1) * DT) < 1e-6
+    data = w.finish()
+    entry = {
+        "log_id": log_id,
+        "file": f"{log_id}.mcap",
+        "bytes": len(data),
+        "sha256": hashlib.sha256(data).hexdigest(),
+        "layout": kind,
+        "route_turn": scn.turn,
+        "seconds": cfg.seconds,
+        "agents": len(world.vehicles) + len(world.pedestrians) + len(world.statics),
+        "ego_min_speed": round(min_speed, 3),
+        "ego_max_decel": round(max_decel, 3),
+    }
+    return data, entry
+
+
+def _job(args: tuple[int, int, WorldConfig]) -> tuple[bytes, dict]:
+    return generate_log(*args)
+
+
+def generate(out_dir: str | Path, logs: int, seconds: float, seed: int, workers: int = 1,
+             *, width: int = 128, height: int = 64, views: int = 1, jpeg_quality: int = 90) -> dict:
+    """Write `logs` logs of `seconds` each into `out_dir`, plus log_set.json; returns it."""
+    from artifacts.atomic import write_bytes, write_json
+    from pipeline.errors import UserError
+
+    if logs < 1:
+        raise UserError(f"world: logs must be >= 1, got {logs}")
+    if workers < 1:
+        raise UserError(f"world: workers must be >= 1, got {workers}")
+    cfg = WorldConfig(float(seconds), int(width), int(height), int(views), int(jpeg_quality))
+    cfg.check()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [(int(seed), i, cfg) for i in range(logs)]
+    entries = []
+    if workers == 1 or logs == 1:
+        results = map(_job, jobs)
+        for data, entry in results:
+            write_bytes(out / entry["file"], data)
+            entries.append(entry)
+    else:
+        with mp.get_context("spawn").Pool(min(workers, logs)) as pool:
+            for data, entry in pool.imap(_job, jobs):
+                write_bytes(out / entry["file"], data)
+                entries.append(entry)
+    manifest = {
+        "format": LOG_SET_FORMAT,
+        "version": LOG_SET_VERSION,
+        "generator": GENERATOR,
+        "seed": int(seed),
+        "config": asdict(cfg),
+        "state_hz": STATE_HZ,
+        "camera_hz": CAMERA_HZ,
+        "logs": entries,
+    }
+    write_json(out / LOG_SET_FILE, manifest)
+    return manifest

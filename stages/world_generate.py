@@ -1,0 +1,47 @@
+"""Stage program: generate a set of synthetic driving logs (MCAP) with a manifest.
+
+Output kind "log-set": `<log_id>.mcap` files and `log_set.json` directly in the
+artifact payload.  The seed comes from the spec (ctx.seed); the same seed and params give
+byte-identical logs.
+"""
+
+from __future__ import annotations
+
+from pipeline.program import Param, Program, StageContext
+
+PROGRAM = Program(
+    name="world_generate",
+    output_kind="log-set",
+    params={
+        "logs": Param(int, 8, "number of logs"),
+        "seconds": Param(float, 20.0, "length of each log in seconds"),
+        "workers": Param(int, 2, "parallel worker processes"),
+        "camera_width": Param(int, 128, "camera frame width in pixels (multiple of 16)"),
+        "camera_height": Param(int, 64, "camera frame height in pixels (multiple of 16)"),
+        "views": Param(int, 1, "cameras: 1 = front, 3 = front, left, right", choices=(1, 3)),
+        "jpeg_quality": Param(int, 90, "JPEG quality of the camera frames"),
+    },
+    doc="Procedural driving world -> MCAP logs in the contract of docs/logs.md.",
+)
+
+
+def main(ctx: StageContext) -> dict:
+    from drive.world.generate import generate
+
+    p = ctx.params
+    if not ctx.is_rank0:
+        return {}
+    manifest = generate(
+        ctx.out_dir, logs=p["logs"], seconds=p["seconds"], seed=ctx.seed, workers=p["workers"],
+        width=p["camera_width"], height=p["camera_height"], views=p["views"],
+        jpeg_quality=p["jpeg_quality"],
+    )
+    layouts: dict[str, int] = {}
+    for e in manifest["logs"]:
+        layouts[e["layout"]] = layouts.get(e["layout"], 0) + 1
+    return {
+        "logs": len(manifest["logs"]),
+        "bytes": sum(e["bytes"] for e in manifest["logs"]),
+        "layouts": layouts,
+        "seed": ctx.seed,
+    }

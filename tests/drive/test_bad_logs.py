@@ -1,0 +1,120 @@
+"""Bad input gives one clear line naming file, topic and log time."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from drive.logs import LogError, open_log
+from pipeline.errors import UserError
+from tests.drive.conftest import rewrite
+
+T0 = 1_700_000_000 * 1_000_000_000
+SEC = 1_000_000_000
+
+
+def _err(path) -> str:
+    with pytest.raises(UserError) as info:
+        open_log(path)
+    assert isinstance(info.value, LogError)
+    msg = str(info.value)
+    assert "\n" not in msg and str(path) in msg
+    return msg
+
+
+def test_truncated_file(log_paths, tmp_path):
+    data = log_paths[0].read_bytes()
+    bad = tmp_path / "truncated.mcap"
+    bad.write_bytes(data[: len(data) // 2])
+    msg = _err(bad)
+    assert "truncated" in msg and "log time" in msg
+
+
+def test_not_an_mcap_file(tmp_path):
+    bad = tmp_path / "notes.mcap"
+    bad.write_text("this is not a log\n")
+    assert "not an MCAP file" in _err(bad)
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    assert "MCAP" in _err(empty)
+    assert "cannot open" in _err(tmp_path / "missing.mcap")
+
+
+def test_missing_topic(log_paths, tmp_path):
+    bad = tmp_path / "no_dynamics.mcap"
+    rewrite(log_paths[0], bad, lambda *m: None if m[0] == "/ego/dynamics" else m)
+    msg = _err(bad)
+    assert "topic /ego/dynamics" in msg and "required topic missing" in msg
+
+
+def test_wrong_schema(log_paths, tmp_path):
+    bad = tmp_path / "wrong_schema.mcap"
+    rewrite(log_paths[0], bad,
+            lambda topic, s, e, t, d: (topic, "foxglove.PoseInFrame" if topic == "/tf" else s, e, t, d))
+    msg = _err(bad)
+    assert "topic /tf" in msg and "foxglove.PoseInFrame" in msg and "foxglove.FrameTransform" in msg
+    assert "log time 0.000 s" in msg
+
+
+def test_message_breaking_its_json_schema(log_paths, tmp_path):
+    bad = tmp_path / "bad_command.mcap"
+
+    def breaks(topic, s, e, t, d):
+        if topic == "/ego/command" and t == T0 + 4 * SEC:
+            obj = json.loads(d)
+            obj["command"] = "u-turn"
+            d = json.dumps(obj).encode()
+        return topic, s, e, t, d
+
+    rewrite(log_paths[0], bad, breaks)
+    msg = _err(bad)
+    assert "topic /ego/command" in msg and "log time 4.000 s" in msg and "command" in msg
+
+
+@pytest.mark.parametrize("damage", ["garbage", "cut"])
+def test_corrupt_jpeg(log_paths, tmp_path, damage):
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+    bad = tmp_path / f"jpeg_{damage}.mcap"
+
+    def corrupt(topic, s, e, t, d):
+        if topic == "/cam_front/image_rect_compressed" and t == T0 + 3 * SEC:
+            m = CompressedImage.FromString(d)
+            m.data = b"\x00\x01not a jpeg" if damage == "garbage" else m.data[: len(m.data) // 2]
+            d = m.SerializeToString()
+        return topic, s, e, t, d
+
+    rewrite(log_paths[0], bad, corrupt)
+    msg = _err(bad)
+    assert "topic /cam_front/image_rect_compressed" in msg and "log time 3.000 s" in msg
+    assert "JPEG" in msg
+
+
+def test_undecodable_protobuf(log_paths, tmp_path):
+    bad = tmp_path / "bad_proto.mcap"
+    rewrite(log_paths[0], bad, lambda topic, s, e, t, d: (
+        topic, s, e, t, b"\xff\xff\xff" if topic == "/markers/agents" and t == T0 + 2 * SEC else d))
+    msg = _err(bad)
+    assert "topic /markers/agents" in msg and "log time 2.000 s" in msg and "cannot decode" in msg
+
+
+def test_time_gap(log_paths, tmp_path):
+    bad = tmp_path / "gap.mcap"
+
+    def drop(topic, s, e, t, d):
+        if topic == "/tf" and T0 + 5 * SEC < t < T0 + 6 * SEC:
+            return None
+        return topic, s, e, t, d
+
+    rewrite(log_paths[0], bad, drop)
+    msg = _err(bad)
+    assert "topic /tf" in msg and "time gap of 1.000 s" in msg and "log time 5.000 s" in msg
+
+
+def test_dropped_camera_frame_is_a_gap(log_paths, tmp_path):
+    bad = tmp_path / "frame_gap.mcap"
+    rewrite(log_paths[0], bad, lambda topic, s, e, t, d: None if (
+        topic == "/cam_front/image_rect_compressed" and t == T0 + 7 * SEC) else (topic, s, e, t, d))
+    msg = _err(bad)
+    assert "topic /cam_front/image_rect_compressed" in msg and "log time 6.500 s" in msg
