@@ -35,6 +35,15 @@ BUILTIN_PROGRAMS: dict[str, str] = {
     "smoke_data": "stages.smoke_data",
     "smoke_train": "stages.smoke_train",
     "smoke_report": "stages.smoke_report",
+    "world_generate": "stages.world_generate",
+    "cache_latents": "stages.cache_latents",
+    "metric_cache": "stages.metric_cache",
+    "train_wam": "stages.train_wam",
+    "train_vla": "stages.train_vla",
+    "train_coord": "stages.train_coord",
+    "eval_async": "stages.eval_async",
+    "bench_latency": "stages.bench_latency",
+    "compare_reports": "stages.compare_reports",
 }
 
 PARAM_TYPES = (int, float, str, bool, list)
@@ -138,7 +147,10 @@ def load_program(name: str, where: str) -> LoadedProgram:
             f"{where}: unknown program {name!r}"
             + (f" (did you mean {hint!r}?)" if hint else f"; known: {sorted(programs)}")
         )
-    module = importlib.import_module(module_name)
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise SpecError(f"{where}: program {name!r}: cannot import {module_name} ({exc})") from None
     program = getattr(module, "PROGRAM", None)
     main = getattr(module, "main", None)
     if not isinstance(program, Program) or not callable(main):
