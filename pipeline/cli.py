@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 from pathlib import Path
@@ -47,9 +48,25 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", parents=[common], help="run a pipeline")
     spec_args(p)
-    p.add_argument("--executor", default="local", help="local (default) or slurm")
+    p.add_argument("--executor", default="local", choices=["local", "slurm"],
+                   help="local (default) or slurm (one job per stage)")
     p.add_argument("--dry-run", action="store_true", help="plan only")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--no-wait", action="store_true",
+                   help="slurm: submit and return; follow with `brainwam status SPEC`")
+    p.add_argument("--signal-lead", type=int, default=None, metavar="S",
+                   help="slurm: warn a job S seconds before its time limit to save "
+                        "(default: a tenth of the limit, 10..300 s)")
+    p.add_argument("--max-timeouts", type=int, default=3, metavar="N",
+                   help="slurm: requeues after a time-limit save, per stage (default 3)")
+    p = sub.add_parser("status", parents=[common],
+                       help="each stage's Slurm job and state for the latest submission of SPEC")
+    p.add_argument("spec")
+    p.add_argument("--json", action="store_true")
+    p = sub.add_parser("cancel", parents=[common],
+                       help="cancel the Slurm jobs of the latest submission of SPEC")
+    p.add_argument("spec")
+    p.add_argument("--json", action="store_true")
     p = sub.add_parser("plan", parents=[common], help="what would run and why")
     spec_args(p)
     p = sub.add_parser("artifacts", parents=[common], help="list artifacts")
@@ -74,7 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--logs", type=int, default=8)
     w.add_argument("--seconds", type=float, default=20.0)
     w.add_argument("--seed", type=int, default=0)
-    w.add_argument("--workers", type=int, default=0, help="processes (0: one per core)")
+    w.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                   help="processes generating logs in parallel (default: one per core)")
     p = sub.add_parser("params", parents=[common], help="parameter counts per module")
     p.add_argument("--model", default="paper", choices=["tiny", "small", "paper"])
     p.add_argument("--json", action="store_true")
@@ -120,6 +138,8 @@ def cmd_run(args) -> int:
 
     if args.dry_run:
         return cmd_plan(args)
+    if args.executor == "slurm":
+        return cmd_run_slurm(args)
     spec, bound = _load(args)
     engine = Engine(_store(args), spec, bound, make_executor(args.executor), force=args.force,
                     only=args.only, downstream=args.downstream,
@@ -137,6 +157,87 @@ def cmd_run(args) -> int:
     if not failed:
         return 0
     return 2 if all(r.bad_input for r in failed) else 1
+
+
+def _exit_code(results) -> int:
+    failed = [r for r in results.values() if r.status == "failed"]
+    if not failed:
+        return 0
+    return 2 if all(r.bad_input for r in failed) else 1
+
+
+def cmd_run_slurm(args) -> int:
+    from pipeline.bind import bind
+    from pipeline.report import Reporter
+    from pipeline.spec import apply_overrides, parse_spec, read_spec_text
+    from pipeline.submission import SlurmOptions, submit, wait
+
+    if args.max_timeouts < 0 or (args.signal_lead is not None and args.signal_lead < 1):
+        raise UserError("--max-timeouts must be >= 0 and --signal-lead >= 1")
+    source, text = read_spec_text(args.spec)
+    spec = parse_spec(source, text)
+    apply_overrides(spec, args.overrides)
+    bound = bind(spec)
+    store = _store(args)
+    reporter = Reporter(quiet=args.quiet)
+    options = SlurmOptions(wait=not args.no_wait, signal_lead=args.signal_lead,
+                           max_timeouts=args.max_timeouts)
+    sub, known = submit(store, spec, bound, text, args.overrides, force=args.force,
+                        only=args.only, downstream=args.downstream, options=options,
+                        reporter=reporter, argv=sys.argv[1:])
+    if args.no_wait:
+        if args.json:
+            print(json.dumps({"run_id": sub.run_id, "stages": {
+                n: {**(known[n].to_json() if n in known else
+                       {"status": "submitted", "artifact": None, "reason": r.get("reason", ""),
+                        "resumed_from_step": None}), "job_id": r.get("job_id")}
+                for n, r in sub.stages.items()}}, indent=2))
+        return _exit_code(known)
+    results = wait(store, sub, reporter)
+    if args.json:
+        print(json.dumps({"run_id": sub.run_id, "stages": {
+            n: {**r.to_json(), "job_id": sub.stages[n].get("job_id")} for n, r in results.items()}},
+            indent=2))
+    return _exit_code(results)
+
+
+def _spec_key(spec: str) -> str:
+    from pipeline.spec import read_spec_text
+    from pipeline.submission import spec_key
+
+    return spec_key(read_spec_text(spec)[0])
+
+
+def cmd_status(args) -> int:
+    from pipeline.submission import status
+
+    report = status(_store(args), _spec_key(args.spec))
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    print(f"run {report['run_id']}{' (cancelled)' if report['cancelled'] else ''}")
+    for name, s in report["stages"].items():
+        state = s["state"] or "-"
+        if s["slurm_reason"] and s["slurm_reason"] != "None":
+            state += f" ({s['slurm_reason']})"
+        requeues = f" requeued {s['requeues']}x" if s["requeues"] else ""
+        print(f"{name:<16} job {s['job_id'] or '-':<8} {state:<24} {s['status']:<8} "
+              f"{s['reason']}{requeues}")
+    return 0
+
+
+def cmd_cancel(args) -> int:
+    from pipeline.submission import cancel
+
+    cancelled = cancel(_store(args), _spec_key(args.spec))
+    if args.json:
+        print(json.dumps({"cancelled": cancelled}, indent=2))
+    elif cancelled:
+        for name, job in sorted(cancelled.items()):
+            print(f"cancelled {name} (job {job})")
+    else:
+        print("no jobs in flight")
+    return 0
 
 
 def _summary_row(m: dict) -> str:
@@ -223,7 +324,7 @@ def cmd_world(args) -> int:
 
     manifest = generate(args.out, logs=args.logs, seconds=args.seconds, seed=args.seed,
                         workers=args.workers)
-    print(f"wrote {len(manifest.get('logs', []))} logs to {args.out}")
+    print(f"wrote {len(manifest['logs'])} logs to {args.out} (log_set.json lists them)")
     return 0
 
 
@@ -241,7 +342,7 @@ def cmd_params(args) -> int:
 
 COMMANDS = {"run": cmd_run, "plan": cmd_plan, "artifacts": cmd_artifacts, "show": cmd_show,
             "lineage": cmd_lineage, "verify": cmd_verify, "gc": cmd_gc, "world": cmd_world,
-            "params": cmd_params}
+            "params": cmd_params, "status": cmd_status, "cancel": cmd_cancel}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -255,6 +356,9 @@ def main(argv: list[str] | None = None) -> int:
         return exc.exit_code
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `brainwam ... | head`
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":

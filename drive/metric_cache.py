@@ -1,0 +1,297 @@
+"""The metric cache: for each evaluation scene, what the PDM scorer needs, precomputed.
+
+Each scene becomes a `drive.pdm.SceneInputs` (map polygons near the ego, the route,
+agent boxes at 10 Hz, red lane connectors per step, the human trajectory and its past,
+and the PDM-Closed reference plan that normalises ego progress), saved as one
+safetensors file (header JSON in its metadata, no pickle), plus the current front JPEG
+for plots.  Layout of the artifact:
+
+    index.json                  format, version, scenes by token (file, log, split, time)
+    skipped.json                logs left out, with the reason
+    scenes/<token>.safetensors  SceneInputs.save()
+    scenes/<token>.front.jpg    the current front camera frame
+
+Ranks take disjoint logs (round-robin over the sorted names); rank 0 writes the index.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from artifacts.atomic import write_bytes, write_json
+from drive.scenes import Scene
+from pipeline.errors import CorruptArtifactError, UserError
+
+FORMAT = "brainwam-metric-cache"
+VERSION = 1
+INDEX = "index.json"
+SKIPPED = "skipped.json"
+SCENES = "scenes"
+EVAL_SPLITS = ("val", "test")
+PARTS = "metric-parts"
+
+
+# ---------------------------------------------------------------------------- conversion
+
+def _polygons(elements, kind: str):
+    from drive.pdm import Polygons
+
+    chosen = [e for e in elements if e.kind == kind]
+    return Polygons(tuple(e.id for e in chosen), tuple(np.asarray(e.polygon, float) for e in chosen))
+
+
+def _lanes(elements, kind: str, where: str):
+    from drive.pdm import Lanes
+
+    chosen = [e for e in elements if e.kind == kind]
+    for e in chosen:
+        if e.centerline is None or len(e.centerline) < 2:
+            raise UserError(f"{where}: map {kind} {e.id!r} has no centerline")
+    return Lanes(tuple(e.id for e in chosen), tuple(np.asarray(e.polygon, float) for e in chosen),
+                 tuple(np.asarray(e.centerline, float)[:, :2] for e in chosen))
+
+
+def _agents(scene: Scene, where: str):
+    from drive.pdm import Agents
+    from drive.pdm.inputs import CATEGORIES
+
+    boxes = np.asarray(scene.agents.boxes, float)          # [S, N, 8]
+    valid = np.asarray(scene.agents.valid, bool)           # [S, N]
+    n = len(scene.agents.track_ids)
+    for tid, cat in zip(scene.agents.track_ids, scene.agents.categories):
+        if cat not in CATEGORIES:
+            raise UserError(f"{where}: agent {tid!r} has category {cat!r}, not one of {list(CATEGORIES)}")
+    sizes = np.zeros((n, 3))
+    for i in range(n):
+        seen = np.flatnonzero(valid[:, i])
+        # Size from the first sighting (boxes do not change size); unseen tracks get a unit box.
+        sizes[i] = boxes[seen[0], i, 3:6] if len(seen) else (1.0, 1.0, 1.0)
+    poses = np.where(valid.T[..., None], boxes.transpose(1, 0, 2)[..., 0:3], 0.0)
+    vel = np.where(valid.T[..., None], boxes.transpose(1, 0, 2)[..., 6:8], 0.0)
+    return Agents(tuple(scene.agents.track_ids), tuple(scene.agents.categories), sizes, poses, vel, valid.T)
+
+
+def _past_states(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """Past ego states (t = -2.0 ... 0 s at 2 Hz) with speeds and accelerations from the poses."""
+    from drive.pdm.inputs import N_STATE
+
+    poses = np.asarray(scene.past_human_trajectory, float)      # [P, 3] global, last one is t0
+    p = len(poses)
+    times = 0.5 * (np.arange(p) - (p - 1))
+    states = np.zeros((p, N_STATE))
+    states[:, :3] = poses
+    step = np.diff(poses[:, :2], axis=0)
+    heading = poses[1:, 2]
+    forward = np.cos(heading) * step[:, 0] + np.sin(heading) * step[:, 1]
+    speed = np.concatenate([[forward[0] / 0.5], forward / 0.5]) if p > 1 else np.zeros(1)
+    states[:, 3] = speed
+    states[:, 5] = np.gradient(speed, 0.5) if p > 2 else 0.0
+    states[-1, 3:5] = scene.ego_velocity
+    states[-1, 5:7] = scene.ego_acceleration
+    return times, states
+
+
+def scene_inputs(scene: Scene, with_pdm_closed: bool = True, where: str = ""):
+    """A `drive.pdm.SceneInputs` from a scene (and its PDM-Closed reference plan)."""
+    from drive.pdm import (EgoHistory, EgoState, MapData, Route, SceneInputs, TrafficLights,
+                           VehicleParameters, pdm_closed)
+
+    where = where or f"scene {scene.token}"
+    v = scene.vehicle
+    x, y, heading = (float(a) for a in scene.ego_pose)
+    vx, vy = (float(a) for a in scene.ego_velocity)
+    ax, ay = (float(a) for a in scene.ego_acceleration)
+    yaw_rate = float(scene.ego_states_10hz[0, 6]) if scene.ego_states_10hz is not None else 0.0
+    steering = float(np.arctan(v.wheelbase * yaw_rate / vx)) if abs(vx) > 0.1 else 0.0
+    elements = scene.map_elements
+    connectors = _lanes(elements, "lane_connector", where)
+    known = set(connectors.ids)
+    steps = len(scene.agents.times_s)
+    # Lights of connectors outside the map radius cannot be entered within 4 s: dropped.
+    red = tuple(tuple(c for c in scene.traffic_lights.red_at(s) if c in known) for s in range(steps)) \
+        if scene.traffic_lights.lane_connector_ids else ()
+    times, states = _past_states(scene)
+    inputs = SceneInputs(
+        token=scene.token,
+        timestamp_s=scene.timestamp_ns / 1e9,
+        ego=EgoState(x, y, heading, vx, vy, ax, ay, steering_angle=steering, yaw_rate=yaw_rate),
+        map=MapData(_polygons(elements, "drivable_area"), _lanes(elements, "lane", where), connectors,
+                    _polygons(elements, "intersection")),
+        route=Route(tuple(scene.route_lane_ids), np.asarray(scene.route_centerline, float)[:, :2]),
+        agents=_agents(scene, where),
+        traffic_lights=TrafficLights(red),
+        vehicle=VehicleParameters(v.wheelbase, v.rear_axle_to_front, v.rear_axle_to_rear, v.width, v.height),
+        human_future=np.asarray(scene.target, float),
+        human_past=EgoHistory(times, states),
+    )
+    return inputs.with_pdm_closed(pdm_closed(inputs)) if with_pdm_closed else inputs
+
+
+# ------------------------------------------------------------------------------- build
+
+ReadScenes = Callable[[Path, int, int], Iterable[Scene]]
+
+
+def read_scenes(path: Path, split_seed: int, stride: int) -> Iterable[Scene]:
+    from drive.scenes import scenes_from_log
+
+    return scenes_from_log(path, split_seed=split_seed, stride=stride)
+
+
+@dataclass(frozen=True)
+class MetricCacheConfig:
+    split_seed: int = 0
+    splits: tuple[str, ...] = EVAL_SPLITS
+    stride: int = 1
+    on_bad_log: str = "skip"
+
+    def __post_init__(self) -> None:
+        if self.on_bad_log not in ("skip", "fail"):
+            raise UserError(f"metric_cache: on_bad_log {self.on_bad_log!r} is not one of ['skip', 'fail']")
+        bad = [s for s in self.splits if s not in ("train", "val", "test")]
+        if bad or not self.splits:
+            raise UserError(f"metric_cache: splits {list(self.splits)} must be a non-empty subset of train/val/test")
+        if self.stride < 1:
+            raise UserError(f"metric_cache: stride must be >= 1, got {self.stride}")
+
+
+def _log_scenes(path: Path, name: str, config: MetricCacheConfig, reader: ReadScenes) -> list[tuple[Scene, object]]:
+    """Every wanted scene of one log with its inputs; nothing is written until all succeed."""
+    out = []
+    for scene in reader(path, config.split_seed, config.stride):
+        if scene.split not in config.splits:
+            continue
+        if "front" not in scene.images:
+            raise UserError(f"{name}: scene {scene.token} at log time {scene.timestamp_ns} ns has no front camera")
+        out.append((scene, scene_inputs(scene, where=f"{name}: scene {scene.token} at log time {scene.timestamp_ns} ns")))
+    return out
+
+
+def build_metric_cache(logs: dict[str, Path], out_dir: Path, parts_dir: Path, config: MetricCacheConfig, *,
+                       rank: int = 0, world_size: int = 1, collective=None, reader: ReadScenes = read_scenes,
+                       echo: Callable[[str], None] | None = None) -> dict | None:
+    """Write this rank's scenes; after all ranks agree, rank 0 writes the index and returns a summary."""
+    from drive.cache.build import SingleProcess
+
+    collective = collective or SingleProcess()
+    echo = echo or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    if not logs:
+        raise UserError("metric_cache: the log set holds no .mcap logs")
+    names = sorted(logs)
+    entries: dict[str, dict] = {}
+    skipped: list[dict] = []
+    error: UserError | None = None
+    start = time.perf_counter()
+    try:
+        for name in names[rank::world_size]:
+            try:
+                scenes = _log_scenes(logs[name], name, config, reader)
+            except UserError as exc:
+                if config.on_bad_log == "fail":
+                    raise
+                reason = str(exc).splitlines()[0].replace(str(logs[name]), name)
+                skipped.append({"log": name, "reason": reason})
+                echo(f"metric_cache: skipped log {name}: {reason}")
+                continue
+            for scene, inputs in scenes:
+                inputs.save(out_dir / SCENES / f"{scene.token}.safetensors")
+                write_bytes(out_dir / SCENES / f"{scene.token}.front.jpg", scene.images["front"])
+                entries[scene.token] = {"file": f"{SCENES}/{scene.token}.safetensors",
+                                        "front": f"{SCENES}/{scene.token}.front.jpg",
+                                        "log": name, "split": scene.split, "timestamp_ns": int(scene.timestamp_ns)}
+            echo(f"metric_cache: rank {rank}: {name}: {len(scenes)} scenes")
+    except UserError as exc:
+        error = exc
+    if error is None:
+        write_json(parts_dir / f"rank-{rank}-of-{world_size}.json",
+                   {"scenes": entries, "skipped": skipped, "seconds": time.perf_counter() - start})
+    failed = collective.any_failed(error is not None)
+    if error is not None:
+        raise error
+    if failed:
+        raise UserError("metric_cache: another rank failed on bad input (see its error line)")
+    if rank != 0:
+        return None
+    all_scenes: dict[str, dict] = {}
+    all_skipped: list[dict] = []
+    busy = 0.0
+    for r in range(world_size):
+        part = json.loads((parts_dir / f"rank-{r}-of-{world_size}.json").read_text())
+        for token, entry in part["scenes"].items():
+            if token in all_scenes:
+                raise UserError(f"metric_cache: scene token {token} occurs in logs {all_scenes[token]['log']} "
+                                f"and {entry['log']}")
+            all_scenes[token] = entry
+        all_skipped += part["skipped"]
+        busy += part["seconds"]
+    splits: dict[str, int] = {}
+    for entry in all_scenes.values():
+        splits[entry["split"]] = splits.get(entry["split"], 0) + 1
+    from drive.pdm.inputs import FORMAT_VERSION
+
+    write_json(out_dir / SKIPPED, sorted(all_skipped, key=lambda s: s["log"]))
+    write_json(out_dir / INDEX, {
+        "format": FORMAT, "version": VERSION, "scene_inputs_format": FORMAT_VERSION,
+        "splits_included": list(config.splits), "split_seed": config.split_seed, "stride": config.stride,
+        "count": len(all_scenes), "splits": dict(sorted(splits.items())),
+        "scenes": dict(sorted(all_scenes.items())), "skipped": len(all_skipped),
+    })
+    return {"scenes": len(all_scenes), "splits": dict(sorted(splits.items())),
+            "skipped_logs": sorted(s["log"] for s in all_skipped), "logs": len(names),
+            "scenes_per_s": len(all_scenes) / busy if busy > 0 else 0.0, "world_size": world_size}
+
+
+# -------------------------------------------------------------------------------- read
+
+class MetricCache:
+    """An opened metric cache: scene tokens and their SceneInputs, loaded on demand."""
+
+    def __init__(self, path: Path | str) -> None:
+        self.path = Path(path)
+        try:
+            self.index = json.loads((self.path / INDEX).read_text())
+        except FileNotFoundError:
+            raise UserError(f"metric cache {self.path}: no {INDEX}") from None
+        except ValueError as exc:
+            raise CorruptArtifactError(f"metric cache {self.path}: {INDEX} is not JSON ({exc})") from None
+        if self.index.get("format") != FORMAT or self.index.get("version") != VERSION:
+            raise UserError(f"metric cache {self.path}: format {self.index.get('format')!r} "
+                            f"v{self.index.get('version')}, expected {FORMAT!r} v{VERSION}")
+
+    @property
+    def tokens(self) -> list[str]:
+        return list(self.index["scenes"])
+
+    def __len__(self) -> int:
+        return len(self.index["scenes"])
+
+    def tokens_of(self, split: str) -> list[str]:
+        return [t for t, e in self.index["scenes"].items() if e["split"] == split]
+
+    def entry(self, token: str) -> dict:
+        try:
+            return self.index["scenes"][token]
+        except KeyError:
+            raise UserError(f"metric cache {self.path}: no scene with token {token!r}") from None
+
+    def load(self, token: str):
+        from drive.pdm import SceneInputs
+
+        inputs = SceneInputs.load(self.path / self.entry(token)["file"])
+        if inputs.token != token:
+            raise CorruptArtifactError(f"metric cache {self.path}: file of {token} holds scene {inputs.token}")
+        return inputs
+
+    def front_jpeg(self, token: str) -> bytes:
+        return (self.path / self.entry(token)["front"]).read_bytes()
+
+    @property
+    def skipped(self) -> list[dict]:
+        return json.loads((self.path / SKIPPED).read_text())

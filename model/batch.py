@@ -1,0 +1,120 @@
+"""The training/inference batch: a dict of tensors with a leading batch dimension.
+
+| key            | dtype   | shape per sample     | meaning |
+|----------------|---------|----------------------|---------|
+| video_latents  | float32 | [48, T, h, w]        | normalised Wan2.2-VAE latents, frame 0 = current (clean) |
+| images         | uint8   | [V, 3, Hv, Wv]       | current camera views (front, left, right) for the VLM |
+| instruction    | uint8   | [64]                 | UTF-8 navigation instruction, zero padded |
+| ego_history    | float32 | [4, 3]               | past poses (x, y, heading) at -2.0 .. -0.5 s, rear-axle frame |
+| ego_status     | float32 | [8]                  | vx, vy, ax, ay, command one-hot (left, straight, right, unknown) |
+| target         | float32 | [8, 3]               | future poses at 0.5 .. 4.0 s (training only) |
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from pipeline.errors import UserError
+
+from .configs import ModelConfig
+
+INSTRUCTIONS = (
+    "turn left at the next intersection",
+    "go straight and keep the lane",
+    "turn right after the crosswalk",
+    "follow the road and stop at the red light",
+    "change to the left lane and continue",
+    "slow down and yield to the pedestrian",
+)
+
+
+def batch_spec(cfg: ModelConfig) -> dict[str, tuple[torch.dtype, tuple[int, ...]]]:
+    d = cfg.data
+    return {
+        "video_latents": (torch.float32, d.latent_shape),
+        "images": (torch.uint8, (d.views, 3, *d.image_hw)),
+        "instruction": (torch.uint8, (d.instruction_len,)),
+        "ego_history": (torch.float32, (d.history, d.pose_dim)),
+        "ego_status": (torch.float32, (d.status_dim,)),
+        "target": (torch.float32, (d.waypoints, d.pose_dim)),
+    }
+
+
+def validate_batch(batch: dict, cfg: ModelConfig, *, need_target: bool = True, where: str = "batch") -> int:
+    """Check keys, dtypes, shapes and finiteness; returns the batch size."""
+    if not isinstance(batch, dict):
+        raise UserError(f"{where}: expected a dict of tensors, got {type(batch).__name__}")
+    spec = batch_spec(cfg)
+    unknown = sorted(set(batch) - set(spec))
+    if unknown:
+        raise UserError(f"{where}: unknown key {unknown[0]!r} (expected {', '.join(spec)})")
+    size = None
+    for key, (dtype, shape) in spec.items():
+        if key not in batch:
+            if key == "target" and not need_target:
+                continue
+            raise UserError(f"{where}: missing key {key!r}")
+        x = batch[key]
+        if not isinstance(x, torch.Tensor):
+            raise UserError(f"{where}: key {key!r} is {type(x).__name__}, expected a tensor")
+        if x.dtype != dtype:
+            raise UserError(f"{where}: key {key!r} has dtype {x.dtype}, expected {dtype}")
+        if tuple(x.shape[1:]) != shape:
+            raise UserError(f"{where}: key {key!r} has shape {tuple(x.shape)}, expected [B, {', '.join(map(str, shape))}]")
+        if size is None:
+            size = x.shape[0]
+        elif x.shape[0] != size:
+            raise UserError(f"{where}: key {key!r} has batch size {x.shape[0]}, others have {size}")
+        if x.is_floating_point() and not torch.isfinite(x).all():
+            raise UserError(f"{where}: key {key!r} holds non-finite values")
+    if not size:
+        raise UserError(f"{where}: empty batch")
+    return size
+
+
+def encode_instruction(text: str, length: int = 64) -> torch.Tensor:
+    raw = text.encode("utf-8")[:length]
+    out = torch.zeros(length, dtype=torch.uint8)
+    out[: len(raw)] = torch.tensor(list(raw), dtype=torch.uint8)
+    return out
+
+
+def random_batch(cfg: ModelConfig, batch_size: int, generator: torch.Generator | None = None,
+                 with_target: bool = True) -> dict[str, torch.Tensor]:
+    """A valid batch with plausible driving values (straight-ish motion at 5-15 m/s)."""
+    g = generator if generator is not None else torch.Generator().manual_seed(0)
+    d = cfg.data
+    b = batch_size
+    speed = 5.0 + 10.0 * torch.rand(b, generator=g)
+    curv = 0.02 * torch.randn(b, generator=g)
+    t_fut = 0.5 * torch.arange(1, d.waypoints + 1, dtype=torch.float32)
+    t_past = -0.5 * torch.arange(d.history, 0, -1, dtype=torch.float32)
+
+    def poses(ts):
+        # Constant-curvature arc: x = sin(h)/k, y = (1 - cos h)/k with h = k s, written
+        # through sinc so that k -> 0 is exact.
+        s = speed[:, None] * ts[None]
+        h = curv[:, None] * s
+        x = s * torch.sinc(h / math.pi)
+        y = s * torch.sin(h / 2) * torch.sinc(h / (2 * math.pi))
+        return torch.stack([x, y, h], -1)
+
+    command = torch.randint(0, 4, (b,), generator=g)
+    status = torch.zeros(b, d.status_dim)
+    status[:, 0] = speed
+    status[:, 2] = 0.5 * torch.randn(b, generator=g)
+    status[torch.arange(b), 4 + command] = 1.0
+    instr = torch.stack([encode_instruction(INSTRUCTIONS[int(i)], d.instruction_len)
+                         for i in torch.randint(0, len(INSTRUCTIONS), (b,), generator=g)])
+    batch = {
+        "video_latents": torch.randn(b, *d.latent_shape, generator=g),
+        "images": torch.randint(0, 256, (b, d.views, 3, *d.image_hw), generator=g, dtype=torch.uint8),
+        "instruction": instr,
+        "ego_history": poses(t_past),
+        "ego_status": status,
+    }
+    if with_target:
+        batch["target"] = poses(t_fut)
+    return batch

@@ -1,0 +1,285 @@
+"""The BrainWAM network: WAM branch, VLA branch, CAB, fusion and decoder, per variant.
+
+Stage losses: `loss_wam` (stage 1: L_WAM = L_vid + lambda * L_pred), `loss_vla`
+(stage 2: L_sem, the VLA action flow loss), `loss_fuse` (stage 3: L_fuse through CAB,
+the fusion and D_fuse; for `tri-mot` it is that baseline's joint loss). `plan` samples
+trajectories (see model/sampler.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from pipeline.errors import UserError
+
+from .batch import validate_batch
+from .cab import CAB
+from .configs import ModelConfig, variant_name
+from .counters import LayerCounter
+from .expert import ActionExpert, ExpertGeometry
+from .flow import flow_sampler, interpolate, velocity_target
+from .fusion import FuseDecoder, build_fusion
+from .qwen_branch import PrefixInputs, PrefixKV, QwenBranch, QwenRun
+from .trimot import TriRun
+from .wan_branch import VideoKV, WanBranch, WanRun
+
+
+@dataclass
+class Encoded:
+    batch: dict
+    ego: torch.Tensor                 # [B, ego_dim]
+    x0_video: torch.Tensor | None     # [B, 48, T, h, w]
+    text: torch.Tensor | None         # [B, 64, text_dim] Wan text context
+    target: torch.Tensor | None       # [B, L, 3] normalised to [-1, 1]
+
+    @property
+    def size(self) -> int:
+        return self.ego.shape[0]
+
+
+def wam_geometry(cfg: ModelConfig) -> ExpertGeometry:
+    v, e, d = cfg.video, cfg.expert, cfg.data
+    return ExpertGeometry(width=e.width, depth=v.num_layers, ffn_dim=e.ffn_dim, q_heads=v.num_heads,
+                          kv_heads=v.num_heads, head_dim=v.head_dim, qk_norm="across", bias=True,
+                          horizon=d.waypoints, pose_dim=d.pose_dim, ego_dim=d.ego_dim, freq_dim=e.freq_dim,
+                          eps=v.eps)
+
+
+def vla_geometry(cfg: ModelConfig) -> ExpertGeometry:
+    q, e, d = cfg.vlm, cfg.expert, cfg.data
+    return ExpertGeometry(width=e.width, depth=q.num_layers, ffn_dim=e.ffn_dim, q_heads=q.num_heads,
+                          kv_heads=q.num_kv_heads, head_dim=q.head_dim, qk_norm="per_head", bias=False,
+                          horizon=d.waypoints, pose_dim=d.pose_dim, ego_dim=d.ego_dim, freq_dim=e.freq_dim,
+                          eps=q.rms_eps)
+
+
+class BrainWAM(nn.Module):
+    def __init__(self, cfg: ModelConfig, dit: nn.Module | None, vlm: nn.Module | None, tokenizer,
+                 seed: int = 0) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.variant = variant_name(cfg)
+        self.seed = seed
+        self.counter = LayerCounter()
+        tri = cfg.variant == "tri-mot"
+        self.video = None
+        self.vlm = None
+        if cfg.uses_video:
+            self.video = WanBranch(dit, None if tri else wam_geometry(cfg), cfg.video.text_dim, self.counter)
+        if cfg.uses_vlm:
+            self.vlm = QwenBranch(vlm, None if tri else vla_geometry(cfg), tokenizer, cfg.vlm.image_mean,
+                                  cfg.vlm.image_std, self.counter)
+        self.trimot_expert = None
+        if tri:
+            if cfg.video.head_dim != cfg.vlm.head_dim:
+                raise UserError(f"model config {cfg.name}: tri-mot needs equal video/VLM head_dim")
+            if cfg.mask != "prefix":
+                raise UserError(f"model config {cfg.name}: tri-mot supports mask='prefix' only")
+            self.trimot_expert = ActionExpert(wam_geometry(cfg))
+        self.cab = None
+        self.fusion = None
+        self.decoder = None
+        if cfg.variant == "brainwam":
+            w = cfg.expert.width
+            self.cab = nn.ModuleDict({str(i): CAB(w, w, cfg.cab_heads, cfg.cab_head_dim) for i in cfg.cab_layers})
+            self.fusion, zdim = build_fusion(cfg.fusion, w, w, cfg.fusion_dim, cfg.fusion_layers, cfg.fusion_heads,
+                                             cfg.fusion_ffn, cfg.expert.freq_dim)
+            self.decoder = FuseDecoder(zdim, cfg.data.pose_dim, cfg.expert.freq_dim)
+        lo = torch.tensor(cfg.action_low)
+        hi = torch.tensor(cfg.action_high)
+        self.register_buffer("action_low", lo, persistent=False)
+        self.register_buffer("action_high", hi, persistent=False)
+        self._frozen = False
+        self._gen = torch.Generator().manual_seed(seed)
+
+    # ----- stages --------------------------------------------------------------------
+    @property
+    def stages(self) -> tuple[str, ...]:
+        return {"brainwam": ("wam", "vla", "fuse"), "wam-only": ("wam",), "vla-only": ("vla",),
+                "tri-mot": ("fuse",)}[self.cfg.variant]
+
+    def _need(self, stage: str) -> None:
+        if stage not in self.stages:
+            raise UserError(f"model variant {self.variant} has no stage {stage!r} (stages: {', '.join(self.stages)})")
+
+    # ----- data ----------------------------------------------------------------------
+    def normalize_actions(self, poses: torch.Tensor) -> torch.Tensor:
+        return 2 * (poses - self.action_low) / (self.action_high - self.action_low) - 1
+
+    def denormalize_actions(self, x: torch.Tensor) -> torch.Tensor:
+        return (x + 1) / 2 * (self.action_high - self.action_low) + self.action_low
+
+    def encode(self, batch: dict, need_target: bool = True) -> Encoded:
+        validate_batch(batch, self.cfg, need_target=need_target)
+        dev = self.action_low.device
+        b = {k: v.to(dev) for k, v in batch.items()}
+        ego = torch.cat([b["ego_history"].flatten(1), b["ego_status"]], dim=1)
+        x0 = b["video_latents"] if self.video is not None else None
+        text = self.video.text_context(b["instruction"]) if self.video is not None else None
+        target = self.normalize_actions(b["target"]) if "target" in b else None
+        return Encoded(b, ego, x0, text, target)
+
+    def prefix_inputs(self, enc: Encoded) -> PrefixInputs:
+        return self.vlm.prefix_inputs(enc.batch["images"], enc.batch["instruction"])
+
+    def token_times(self, t_v: torch.Tensor, shape) -> torch.Tensor:
+        """Per-token Wan timesteps (0..1000): the clean first latent frame gets 0."""
+        p_t, p_h, p_w = self.cfg.video.patch_size
+        b, _, f, h, w = shape
+        per_frame = (h // p_h) * (w // p_w)
+        t = (t_v.float() * 1000.0)[:, None].expand(b, f // p_t).clone()
+        t[:, 0] = 0.0
+        return t.repeat_interleave(per_frame, dim=1)
+
+    def _gen_or_default(self, generator):
+        return generator if generator is not None else self._gen
+
+    # ----- one forward pass ----------------------------------------------------------
+    def forward_pass(self, enc: Encoded, x_a: torch.Tensor, t_a: torch.Tensor, *, x_v=None, t_v=None,
+                     video_cache: VideoKV | None = None, prefix_cache: PrefixKV | None = None,
+                     record_video: VideoKV | None = None, record_prefix: PrefixKV | None = None,
+                     streams: tuple[str, ...] = ("wam", "vla"), couple: bool = True,
+                     want_video: bool = False, keep_weights: bool = False) -> dict:
+        """Runs the requested streams layer by layer. Backbones run unless a cache is given."""
+        if self.cfg.variant == "tri-mot":
+            return self._trimot_pass(enc, x_a, t_a, x_v, t_v, video_cache, prefix_cache, record_video,
+                                     record_prefix, want_video, keep_weights)
+        runs: dict[str, object] = {}
+        if "wam" in streams:
+            vt = None
+            if video_cache is None:
+                vt = self.video.video_tokens(x_v, self.token_times(t_v, x_v.shape), enc.text)
+            a, temb, mods = self.video.expert.embed(x_a, enc.ego, t_a)
+            runs["wam"] = WanRun(self.video, vt, video_cache, a, temb, mods, self.cfg.mask, record_video)
+        if "vla" in streams:
+            prefix = None if prefix_cache is not None else self.prefix_inputs(enc)
+            a, temb, mods = self.vlm.expert.embed(x_a, enc.ego, t_a)
+            runs["vla"] = QwenRun(self.vlm, prefix, prefix_cache, a, temb, mods, self.cfg.mask, record_prefix)
+        coupled = couple and self.cab is not None and len(runs) == 2
+        depth = max(r.depth for r in runs.values())
+        for i in range(depth):
+            for r in runs.values():
+                if i < r.depth:
+                    r.layer(i)
+            if coupled and str(i) in self.cab:
+                rw, rv = runs["wam"], runs["vla"]
+                aw, av = self.cab[str(i)](rw.a[:, 1:], rv.a[:, 1:])
+                rw.a = torch.cat([rw.a[:, :1], aw], 1)
+                rv.a = torch.cat([rv.a[:, :1], av], 1)
+        out: dict = {}
+        if "wam" in runs:
+            out["wam_v"] = runs["wam"].action_velocity()
+            if want_video:
+                out["video_v"] = runs["wam"].video_velocity()
+        if "vla" in runs:
+            out["vla_v"] = runs["vla"].action_velocity()
+        if couple and self.fusion is not None and len(runs) == 2:
+            aw = self.video.expert.norm_out(runs["wam"].a[:, 1:])
+            av = self.vlm.expert.norm_out(runs["vla"].a[:, 1:])
+            out["fuse_v"] = self.decoder(self.fusion(aw, av, t_a), t_a)
+        return out
+
+    def _trimot_pass(self, enc, x_a, t_a, x_v, t_v, video_cache, prefix_cache, record_video, record_prefix,
+                     want_video, keep_weights) -> dict:
+        vt = None if video_cache is not None else self.video.video_tokens(x_v, self.token_times(t_v, x_v.shape), enc.text)
+        prefix = None if prefix_cache is not None else self.prefix_inputs(enc)
+        a, temb, mods = self.trimot_expert.embed(x_a, enc.ego, t_a)
+        run = TriRun(self.video, self.vlm, self.trimot_expert, vt, video_cache, prefix, prefix_cache, a, temb, mods,
+                     record_video, record_prefix, keep_weights)
+        for i in range(run.depth):
+            run.layer(i)
+        out = {"tri_v": run.action_velocity(), "run": run}
+        if want_video:
+            out["video_v"] = run.video_velocity()
+        return out
+
+    # ----- training losses -------------------------------------------------------------
+    def _noisy(self, enc: Encoded, g: torch.Generator):
+        b = enc.size
+        t_a = flow_sampler(self.cfg.flow, "action")(b, g).to(enc.ego.device)
+        eps_a = torch.randn(enc.target.shape, generator=g).to(enc.ego.device)
+        x_a = interpolate(enc.target, eps_a, t_a)
+        return x_a, t_a, velocity_target(enc.target, eps_a)
+
+    def _noisy_video(self, enc: Encoded, g: torch.Generator):
+        x0 = enc.x0_video
+        t_v = flow_sampler(self.cfg.flow, "video")(enc.size, g).to(x0.device)
+        eps = torch.randn(x0.shape, generator=g).to(x0.device)
+        x_t = interpolate(x0, eps, t_v)
+        x_t = torch.cat([x0[:, :, :1], x_t[:, :, 1:]], dim=2)  # the current frame stays clean
+        return x_t, t_v, velocity_target(x0, eps)
+
+    def loss_wam(self, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Stage 1: L_WAM = L_vid + lambda * L_pred (independent t_v and t_a)."""
+        self._need("wam")
+        g = self._gen_or_default(generator)
+        enc = self.encode(batch)
+        x_v, t_v, u_v = self._noisy_video(enc, g)
+        x_a, t_a, u_a = self._noisy(enc, g)
+        out = self.forward_pass(enc, x_a, t_a, x_v=x_v, t_v=t_v, streams=("wam",), couple=False, want_video=True)
+        l_vid = F.mse_loss(out["video_v"][:, :, 1:], u_v[:, :, 1:])
+        l_pred = F.mse_loss(out["wam_v"], u_a)
+        return {"loss": l_vid + self.cfg.flow.lambda_pred * l_pred, "vid": l_vid, "pred": l_pred}
+
+    def loss_vla(self, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Stage 2: L_sem, the VLA expert's flow loss."""
+        self._need("vla")
+        g = self._gen_or_default(generator)
+        enc = self.encode(batch)
+        x_a, t_a, u_a = self._noisy(enc, g)
+        out = self.forward_pass(enc, x_a, t_a, streams=("vla",), couple=False)
+        l_sem = F.mse_loss(out["vla_v"], u_a)
+        return {"loss": l_sem, "sem": l_sem}
+
+    def loss_fuse(self, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Stage 3: L_fuse (both experts see the same noisy actions and t_a); tri-mot: its joint loss."""
+        self._need("fuse")
+        g = self._gen_or_default(generator)
+        enc = self.encode(batch)
+        x_v, t_v, u_v = self._noisy_video(enc, g)
+        x_a, t_a, u_a = self._noisy(enc, g)
+        if self.cfg.variant == "tri-mot":
+            out = self.forward_pass(enc, x_a, t_a, x_v=x_v, t_v=t_v, want_video=True)
+            l_vid = F.mse_loss(out["video_v"][:, :, 1:], u_v[:, :, 1:])
+            l_pred = F.mse_loss(out["tri_v"], u_a)
+            return {"loss": l_vid + self.cfg.flow.lambda_pred * l_pred, "vid": l_vid, "pred": l_pred}
+        out = self.forward_pass(enc, x_a, t_a, x_v=x_v, t_v=t_v)
+        l_fuse = F.mse_loss(out["fuse_v"], u_a)
+        return {"loss": l_fuse, "fuse": l_fuse}
+
+    def loss(self, stage: str, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        fns = {"wam": self.loss_wam, "vla": self.loss_vla, "fuse": self.loss_fuse}
+        if stage not in fns:
+            raise UserError(f"model stage {stage!r} unknown (use wam, vla, fuse)")
+        return fns[stage](batch, generator)
+
+    def forward(self, batch: dict, stage: str = "fuse", generator: torch.Generator | None = None):
+        """`model(batch, stage=...)` is `model.loss(stage, batch)`, so DDP/FSDP wrappers see the call."""
+        return self.loss(stage, batch, generator)
+
+    # ----- inference -------------------------------------------------------------------
+    def plan(self, batch: dict, video_steps: int | None = None, action_steps: int | None = None,
+             cache: bool = True, generator: torch.Generator | None = None, schedule: str = "async") -> dict:
+        from .sampler import sample
+
+        return sample(self, batch, video_steps=video_steps, action_steps=action_steps, cache=cache,
+                      generator=generator, schedule=schedule)
+
+    def joint(self, batch: dict, steps: int = 10, cache: bool = True,
+              generator: torch.Generator | None = None) -> dict:
+        """Joint schedule: video and actions denoised together at every step."""
+        return self.plan(batch, action_steps=steps, cache=cache, generator=generator, schedule="joint")
+
+    # ----- stage-3 freezing keeps frozen parts in eval mode -------------------------------
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self._frozen:
+            from .freeze import branch_modules
+
+            for m in branch_modules(self):
+                m.eval()
+        return self

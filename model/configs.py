@@ -1,0 +1,287 @@
+"""Named model configurations (`tiny`, `small`, `paper`) and the variant switches.
+
+A config fixes both the networks' sizes and the shapes the data side must produce
+(`DataShape`), so the latent cache and the model agree on one contract.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from pipeline.errors import UserError
+
+VARIANTS = ("brainwam", "wam-only", "vla-only", "tri-mot", "cab-only", "cif-only")
+FUSIONS = ("cif", "mlp", "gated", "mean")
+MASKS = ("prefix", "bidirectional")
+SAMPLERS = ("uniform", "logit_normal", "beta")
+
+
+@dataclass(frozen=True)
+class VideoBackboneConfig:
+    """diffusers `WanTransformer3DModel` arguments (Wan2.2-TI2V-5B at paper size)."""
+
+    num_layers: int = 30
+    num_heads: int = 24
+    head_dim: int = 128
+    ffn_dim: int = 14336
+    text_dim: int = 4096
+    freq_dim: int = 256
+    in_channels: int = 48
+    patch_size: tuple[int, int, int] = (1, 2, 2)
+    rope_max_seq_len: int = 1024
+    eps: float = 1e-6
+
+    def diffusers_kwargs(self) -> dict:
+        return dict(
+            patch_size=tuple(self.patch_size), num_attention_heads=self.num_heads,
+            attention_head_dim=self.head_dim, in_channels=self.in_channels,
+            out_channels=self.in_channels, text_dim=self.text_dim, freq_dim=self.freq_dim,
+            ffn_dim=self.ffn_dim, num_layers=self.num_layers, cross_attn_norm=True,
+            qk_norm="rms_norm_across_heads", eps=self.eps, image_dim=None,
+            added_kv_proj_dim=None, rope_max_seq_len=self.rope_max_seq_len,
+        )
+
+
+@dataclass(frozen=True)
+class VLMBackboneConfig:
+    """transformers Qwen3-VL arguments (Qwen3-VL-4B at paper size)."""
+
+    hidden: int = 2560
+    num_layers: int = 36
+    num_heads: int = 32
+    num_kv_heads: int = 8
+    head_dim: int = 128
+    intermediate: int = 9728
+    vocab_size: int = 151936
+    rope_theta: float = 5e6
+    mrope_section: tuple[int, int, int] = (24, 20, 20)
+    max_positions: int = 262144
+    rms_eps: float = 1e-6
+    vision_depth: int = 24
+    vision_hidden: int = 1024
+    vision_intermediate: int = 4096
+    vision_heads: int = 16
+    patch_size: int = 16
+    temporal_patch_size: int = 2
+    spatial_merge_size: int = 2
+    vision_positions: int = 2304
+    deepstack_indexes: tuple[int, ...] = (5, 11, 17)
+    image_mean: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    image_std: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    bos_token_id: int = 151643
+    eos_token_id: int = 151645
+    pad_token_id: int = 151643
+    image_token_id: int = 151655
+    video_token_id: int = 151656
+    vision_start_token_id: int = 151652
+    vision_end_token_id: int = 151653
+    byte_token_offset: int = 16  # byte-level tokenizer (random-init configs): id = byte + offset
+
+    def hf_config(self):
+        from transformers import Qwen3VLConfig
+
+        text = dict(
+            hidden_size=self.hidden, intermediate_size=self.intermediate,
+            num_hidden_layers=self.num_layers, num_attention_heads=self.num_heads,
+            num_key_value_heads=self.num_kv_heads, head_dim=self.head_dim,
+            vocab_size=self.vocab_size, max_position_embeddings=self.max_positions,
+            rms_norm_eps=self.rms_eps, hidden_act="silu", attention_bias=False,
+            rope_parameters={"rope_type": "default", "mrope_section": list(self.mrope_section),
+                             "mrope_interleaved": True, "rope_theta": self.rope_theta},
+            bos_token_id=self.bos_token_id, eos_token_id=self.eos_token_id,
+            pad_token_id=self.pad_token_id, tie_word_embeddings=True,
+        )
+        vision = dict(
+            depth=self.vision_depth, hidden_size=self.vision_hidden,
+            intermediate_size=self.vision_intermediate, num_heads=self.vision_heads,
+            out_hidden_size=self.hidden, patch_size=self.patch_size,
+            spatial_merge_size=self.spatial_merge_size, temporal_patch_size=self.temporal_patch_size,
+            num_position_embeddings=self.vision_positions,
+            deepstack_visual_indexes=list(self.deepstack_indexes), hidden_act="gelu_pytorch_tanh",
+        )
+        return Qwen3VLConfig(
+            text_config=text, vision_config=vision, image_token_id=self.image_token_id,
+            video_token_id=self.video_token_id, vision_start_token_id=self.vision_start_token_id,
+            vision_end_token_id=self.vision_end_token_id, tie_word_embeddings=True,
+        )
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    width: int = 1024
+    ffn_dim: int = 4096
+    freq_dim: int = 256
+
+
+@dataclass(frozen=True)
+class DataShape:
+    """What one cached sample holds for this config (the data-side contract)."""
+
+    frame_hw: tuple[int, int] = (704, 1280)  # camera frames fed to the Wan VAE (H, W)
+    future_frames: int = 8                    # F future frames at 2 Hz after the current one
+    views: int = 3                            # VLM camera views: front, left, right
+    image_hw: tuple[int, int] = (384, 768)    # VLM image size per view (H, W)
+    instruction_len: int = 64                 # UTF-8 bytes, zero padded
+    history: int = 4                          # past poses at -2.0 ... -0.5 s
+    status_dim: int = 8                       # vx, vy, ax, ay, command one-hot (4)
+    waypoints: int = 8                        # future poses at 0.5 ... 4.0 s
+    pose_dim: int = 3                         # x, y, heading
+    latent_channels: int = 48
+
+    @property
+    def latent_frames(self) -> int:
+        return 1 + self.future_frames // 4
+
+    @property
+    def latent_shape(self) -> tuple[int, int, int, int]:
+        h, w = self.frame_hw
+        return (self.latent_channels, self.latent_frames, h // 16, w // 16)
+
+    @property
+    def ego_dim(self) -> int:
+        return self.history * self.pose_dim + self.status_dim
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    """Rectified flow: x_t = (1 - t) x0 + t eps, target eps - x0, noise at t = 1."""
+
+    video_sampler: str = "logit_normal"
+    action_sampler: str = "beta"
+    beta_alpha: float = 1.5
+    beta_beta: float = 1.0
+    logit_mean: float = 0.0
+    logit_std: float = 1.0
+    t_min: float = 0.001
+    lambda_pred: float = 1.0  # L_WAM = L_vid + lambda * L_pred
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    name: str
+    video: VideoBackboneConfig
+    vlm: VLMBackboneConfig
+    expert: ExpertConfig
+    data: DataShape
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    variant: str = "brainwam"           # brainwam | wam-only | vla-only | tri-mot
+    cab_layers: tuple[int, ...] = (9, 18)  # 0-based expert layer indices; CAB runs after them
+    cab_heads: int = 8
+    cab_head_dim: int = 128
+    fusion: str = "cif"                  # cif | mlp | gated | mean
+    fusion_dim: int = 1024
+    fusion_layers: int = 2
+    fusion_heads: int = 8
+    fusion_ffn: int = 4096
+    mask: str = "prefix"                 # prefix | bidirectional
+    action_steps: int = 3
+    video_steps: int = 2
+    # Per-dimension waypoint range (x, y, heading) mapped to [-1, 1] for the flow.
+    action_low: tuple[float, float, float] = (-1.57, -19.68, -1.67)
+    action_high: tuple[float, float, float] = (65.17, 22.32, 1.86)
+
+    def __post_init__(self) -> None:
+        if self.variant not in ("brainwam", "wam-only", "vla-only", "tri-mot"):
+            raise UserError(f"model config {self.name}: unknown variant {self.variant!r} (use {', '.join(VARIANTS)})")
+        if self.fusion not in FUSIONS:
+            raise UserError(f"model config {self.name}: unknown fusion {self.fusion!r} (use {', '.join(FUSIONS)})")
+        if self.mask not in MASKS:
+            raise UserError(f"model config {self.name}: unknown mask {self.mask!r} (use {', '.join(MASKS)})")
+        for key in ("video_sampler", "action_sampler"):
+            if getattr(self.flow, key) not in SAMPLERS:
+                raise UserError(f"model config {self.name}: flow.{key} must be one of {', '.join(SAMPLERS)}")
+        depth = min(self.video.num_layers, self.vlm.num_layers)
+        bad = [i for i in self.cab_layers if not 0 <= i < depth]
+        if bad:
+            raise UserError(f"model config {self.name}: cab_layers {bad} outside 0..{depth - 1}")
+        hw = 2 * (self.video.head_dim // 6)
+        if hw <= 0 or self.video.head_dim - 2 * hw <= 0 or self.video.head_dim % 2:
+            raise UserError(f"model config {self.name}: video head_dim {self.video.head_dim} has no t/h/w RoPE split")
+        if sum(self.vlm.mrope_section) * 2 != self.vlm.head_dim:
+            raise UserError(f"model config {self.name}: vlm mrope_section must sum to head_dim/2")
+
+    @property
+    def uses_video(self) -> bool:
+        return self.variant != "vla-only"
+
+    @property
+    def uses_vlm(self) -> bool:
+        return self.variant != "wam-only"
+
+    @property
+    def horizon(self) -> int:
+        return self.data.waypoints
+
+
+def with_variant(cfg: ModelConfig, variant: str) -> ModelConfig:
+    """Apply one of the paper's rows: `cab-only` and `cif-only` are brainwam with a switch off."""
+    if variant not in VARIANTS:
+        raise UserError(f"model variant {variant!r} unknown (use {', '.join(VARIANTS)})")
+    if variant == "cab-only":
+        return dataclasses.replace(cfg, variant="brainwam", fusion="mean")
+    if variant == "cif-only":
+        return dataclasses.replace(cfg, variant="brainwam", cab_layers=())
+    return dataclasses.replace(cfg, variant=variant)
+
+
+def variant_name(cfg: ModelConfig) -> str:
+    if cfg.variant != "brainwam":
+        return cfg.variant
+    if cfg.fusion == "mean" and cfg.cab_layers:
+        return "cab-only"
+    if not cfg.cab_layers and cfg.fusion != "mean":
+        return "cif-only"
+    return "brainwam"
+
+
+def _tiny() -> ModelConfig:
+    return ModelConfig(
+        name="tiny",
+        video=VideoBackboneConfig(num_layers=2, num_heads=2, head_dim=16, ffn_dim=64, text_dim=32,
+                                  freq_dim=32, rope_max_seq_len=64),
+        vlm=VLMBackboneConfig(hidden=32, num_layers=2, num_heads=4, num_kv_heads=2, head_dim=16,
+                              intermediate=64, vocab_size=320, rope_theta=10000.0,
+                              mrope_section=(4, 2, 2), max_positions=1024, vision_depth=2,
+                              vision_hidden=32, vision_intermediate=32, vision_heads=4,
+                              vision_positions=16, deepstack_indexes=(0, 1), bos_token_id=0,
+                              eos_token_id=1, pad_token_id=2, image_token_id=3, video_token_id=4,
+                              vision_start_token_id=5, vision_end_token_id=6),
+        expert=ExpertConfig(width=32, ffn_dim=64, freq_dim=32),
+        data=DataShape(frame_hw=(64, 128), views=1, image_hw=(64, 128)),
+        cab_layers=(0, 1), cab_heads=2, cab_head_dim=16,
+        fusion_dim=32, fusion_layers=2, fusion_heads=2, fusion_ffn=64,
+    )
+
+
+def _small() -> ModelConfig:
+    return ModelConfig(
+        name="small",
+        video=VideoBackboneConfig(num_layers=4, num_heads=4, head_dim=32, ffn_dim=256, text_dim=64,
+                                  freq_dim=64, rope_max_seq_len=128),
+        vlm=VLMBackboneConfig(hidden=128, num_layers=4, num_heads=4, num_kv_heads=2, head_dim=32,
+                              intermediate=256, vocab_size=320, rope_theta=10000.0,
+                              mrope_section=(8, 4, 4), max_positions=4096, vision_depth=2,
+                              vision_hidden=64, vision_intermediate=128, vision_heads=4,
+                              vision_positions=64, deepstack_indexes=(0, 1), bos_token_id=0,
+                              eos_token_id=1, pad_token_id=2, image_token_id=3, video_token_id=4,
+                              vision_start_token_id=5, vision_end_token_id=6),
+        expert=ExpertConfig(width=128, ffn_dim=256, freq_dim=64),
+        data=DataShape(frame_hw=(128, 256), views=3, image_hw=(128, 256)),
+        cab_layers=(1, 2), cab_heads=4, cab_head_dim=32,
+        fusion_dim=128, fusion_layers=2, fusion_heads=4, fusion_ffn=256,
+    )
+
+
+def _paper() -> ModelConfig:
+    return ModelConfig(name="paper", video=VideoBackboneConfig(), vlm=VLMBackboneConfig(),
+                       expert=ExpertConfig(), data=DataShape())
+
+
+CONFIGS = {"tiny": _tiny, "small": _small, "paper": _paper}
+
+
+def get_config(name: str) -> ModelConfig:
+    if name not in CONFIGS:
+        raise UserError(f"model config {name!r} unknown (use {', '.join(CONFIGS)})")
+    return CONFIGS[name]()

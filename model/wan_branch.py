@@ -1,0 +1,186 @@
+"""The WAM branch: Dual-MoT over diffusers' `WanTransformer3DModel`.
+
+Video tokens run through each `WanTransformerBlock`'s own submodules (norm1/2/3, attn1
+q/k/v/out with the across-heads RMSNorm, Wan's 3-D RoPE, attn2 text cross-attention,
+FFN, scale_shift_table modulation). The action expert's tokens share attn1: they attend
+to the video keys and their own; with the prefix mask the video never attends to them,
+so the video's per-layer keys/values can be cached exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn as nn
+
+from .attention import attend
+from .counters import LayerCounter
+from .expert import ActionExpert, ExpertGeometry
+
+
+def wan_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """Wan's interleaved (even/odd) rotary embedding; x [..., D], cos/sin broadcastable."""
+    x1, x2 = x.unflatten(-1, (-1, 2)).unbind(-1)
+    c, s = cos[..., 0::2], sin[..., 1::2]
+    return torch.stack([x1 * c - x2 * s, x1 * s + x2 * c], dim=-1).flatten(-2).type_as(x)
+
+
+@dataclass
+class VideoKV:
+    """Per-layer post-RoPE video keys/values [B, H, N, D] plus the latent grid they came from."""
+
+    keys: list[torch.Tensor] = field(default_factory=list)
+    values: list[torch.Tensor] = field(default_factory=list)
+    frames: int = 0
+
+
+@dataclass
+class VideoTokens:
+    h: torch.Tensor             # [B, N, inner]
+    tproj: torch.Tensor         # [B, N, 6, inner]
+    temb: torch.Tensor          # [B, N, inner]
+    rope: tuple[torch.Tensor, torch.Tensor]  # [1, 1, N, D] each
+    ctx: torch.Tensor           # [B, Lt, inner]
+    shape: tuple[int, ...]      # (B, C, T, H, W) of the latent input
+
+
+class WanBranch(nn.Module):
+    def __init__(self, dit: nn.Module, expert_geometry: ExpertGeometry | None, text_dim: int,
+                 counter: LayerCounter) -> None:
+        super().__init__()
+        self.dit = dit
+        # No expert when another module (the Tri-MoT expert) owns the action tokens.
+        self.expert = None if expert_geometry is None else ActionExpert(expert_geometry)
+        # The cache contract carries no UMT5 features: the instruction reaches the DiT's
+        # text cross-attention through a learned byte embedding in the text_dim space
+        # (byte 0 is padding and embeds to zero, as Wan zeroes padded text features).
+        self.text_embed = nn.Embedding(256, text_dim, padding_idx=0)
+        self.counter = counter
+
+    @property
+    def depth(self) -> int:
+        return len(self.dit.blocks)
+
+    @property
+    def heads(self) -> int:
+        return self.dit.config.num_attention_heads
+
+    def text_context(self, instruction: torch.Tensor) -> torch.Tensor:
+        valid = torch.cumprod((instruction != 0).long(), dim=1)
+        return self.text_embed(instruction.long() * valid)
+
+    def video_tokens(self, x_v: torch.Tensor, t_tokens: torch.Tensor, text: torch.Tensor) -> VideoTokens:
+        """x_v [B, C, T, H, W] latents, t_tokens [B, N] on Wan's 0..1000 scale, text [B, Lt, text_dim]."""
+        dit = self.dit
+        cos, sin = dit.rope(x_v)                                  # [1, N, 1, D]
+        h = dit.patch_embedding(x_v).flatten(2).transpose(1, 2).contiguous()
+        n = t_tokens.shape[1]
+        temb, tproj, ctx, _ = dit.condition_embedder(t_tokens.flatten(), text, None, timestep_seq_len=n)
+        tproj = tproj.unflatten(2, (6, -1))
+        return VideoTokens(h, tproj, temb, (cos.transpose(1, 2), sin.transpose(1, 2)), ctx, tuple(x_v.shape))
+
+    def action_rope(self, frames: int, length: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Suffix positions continue after the last latent frame on the time axis (h = w = 0)."""
+        rope = self.dit.rope
+        sizes = [rope.t_dim, rope.h_dim, rope.w_dim]
+        out = []
+        for table in (rope.freqs_cos, rope.freqs_sin):
+            t, hh, ww = table.split(sizes, dim=1)
+            rows = torch.cat([t[frames:frames + length], hh[:1].expand(length, -1), ww[:1].expand(length, -1)], dim=1)
+            out.append(rows[None, None].float())
+        return out[0], out[1]
+
+    def video_output(self, h: torch.Tensor, temb: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
+        dit = self.dit
+        b, _, f, hh, ww = shape
+        p_t, p_h, p_w = dit.config.patch_size
+        shift, scale = (dit.scale_shift_table.unsqueeze(0) + temb.unsqueeze(2)).chunk(2, dim=2)
+        h = (dit.norm_out(h.float()) * (1 + scale.squeeze(2)) + shift.squeeze(2)).type_as(h)
+        h = dit.proj_out(h)
+        h = h.reshape(b, f // p_t, hh // p_h, ww // p_w, p_t, p_h, p_w, -1)
+        h = h.permute(0, 7, 1, 4, 2, 5, 3, 6)
+        return h.flatten(6, 7).flatten(4, 5).flatten(2, 3)
+
+
+class WanRun:
+    """One forward pass of the WAM branch, advanced layer by layer (so CAB can interleave).
+
+    `video` set: the backbone runs this pass (optionally recording its keys/values into
+    `record`). `video` None: the layer keys/values come from `cache`.
+    `suffix` None: backbone only (the parity path).
+    """
+
+    def __init__(self, branch: WanBranch, video: VideoTokens | None, cache: VideoKV | None,
+                 suffix: torch.Tensor | None, temb_a: torch.Tensor | None, mods_a: torch.Tensor | None,
+                 mask: str = "prefix", record: VideoKV | None = None) -> None:
+        if video is None and cache is None:
+            raise ValueError("WanRun needs video tokens or a video cache")
+        self.b = branch
+        self.video = video
+        self.h = None if video is None else video.h
+        self.cache = cache
+        self.record = record
+        self.a = suffix
+        self.temb_a = temb_a
+        self.mods_a = mods_a
+        self.mask = mask
+        frames = video.shape[2] if video is not None else cache.frames
+        if record is not None:
+            record.frames = frames
+        self.rope_a = None if suffix is None else branch.action_rope(frames, suffix.shape[1])
+
+    @property
+    def depth(self) -> int:
+        return self.b.depth
+
+    def layer(self, i: int) -> None:
+        blk = self.b.dit.blocks[i]
+        attn1 = blk.attn1
+        if self.h is not None:
+            h = self.h
+            mods = (blk.scale_shift_table.unsqueeze(0) + self.video.tproj.float()).chunk(6, dim=2)
+            shift, scale, gate, c_shift, c_scale, c_gate = (m.squeeze(2) for m in mods)
+            nh = (blk.norm1(h.float()) * (1 + scale) + shift).type_as(h)
+            cos, sin = self.video.rope
+            q = wan_rope(attn1.norm_q(attn1.to_q(nh)).unflatten(2, (attn1.heads, -1)).transpose(1, 2), cos, sin)
+            k = wan_rope(attn1.norm_k(attn1.to_k(nh)).unflatten(2, (attn1.heads, -1)).transpose(1, 2), cos, sin)
+            v = attn1.to_v(nh).unflatten(2, (attn1.heads, -1)).transpose(1, 2)
+            if self.record is not None:
+                self.record.keys.append(k)
+                self.record.values.append(v)
+            self.b.counter["video_layer"] += 1
+        else:
+            k, v = self.cache.keys[i], self.cache.values[i]
+
+        if self.a is not None:
+            el = self.b.expert.layers[i]
+            qa, ka, va, saved = el.qkv(self.a, self.mods_a)
+            qa = wan_rope(qa, *self.rope_a)
+            ka = wan_rope(ka, *self.rope_a)
+            self.b.counter["wam_expert_layer"] += 1
+
+        if self.h is not None:
+            if self.a is not None and self.mask == "bidirectional":
+                out = attend(q, torch.cat([k, ka], 2), torch.cat([v, va], 2))
+            else:
+                out = attend(q, k, v)
+            out = out.transpose(1, 2).flatten(2, 3).type_as(q)
+            out = attn1.to_out[1](attn1.to_out[0](out))
+            h = (h.float() + out * gate).type_as(h)
+            nh = blk.norm2(h.float()).type_as(h)
+            h = h + blk.attn2(nh, self.video.ctx, None, None)
+            nh = (blk.norm3(h.float()) * (1 + c_scale) + c_shift).type_as(h)
+            self.h = (h.float() + blk.ffn(nh).float() * c_gate).type_as(h)
+
+        if self.a is not None:
+            out_a = attend(qa, torch.cat([k, ka], 2), torch.cat([v, va], 2))
+            self.a = el.post(self.a, out_a, saved)
+
+    def video_velocity(self) -> torch.Tensor | None:
+        if self.h is None:
+            return None
+        return self.b.video_output(self.h, self.video.temb, self.video.shape)
+
+    def action_velocity(self) -> torch.Tensor:
+        return self.b.expert.readout(self.a, self.temb_a)

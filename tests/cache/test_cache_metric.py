@@ -1,0 +1,114 @@
+"""The metric cache: evaluation scenes as PDM scorer inputs, round trip without pickle."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cache_scenes import SCENES_PER_LOG, FixtureReader, make_scene, write_logs
+from drive.metric_cache import MetricCache, MetricCacheConfig, build_metric_cache, scene_inputs
+from drive.pdm import SceneInputs, score_scene
+from drive.scenes import split_of
+from pipeline.errors import UserError
+
+# With split seed 0: log-000 is train, log-003 val, log-017 test, log-bad-val... see below.
+TRAIN, VAL, TEST = "log-000", "log-003", "log-017"
+
+
+def bad_eval_log() -> str:
+    name = next(f"log-bad-{i}" for i in range(1000) if split_of(f"log-bad-{i}", 0) == "val")
+    return name
+
+
+def build(tmp: Path, names: list[str], tag: str = "out", **kw) -> tuple[dict, Path]:
+    logs = write_logs(tmp / "logs", names)
+    summary = build_metric_cache(logs, tmp / tag, tmp / f"{tag}-parts", MetricCacheConfig(**kw),
+                                 reader=FixtureReader(), echo=lambda m: None)
+    return summary, tmp / tag
+
+
+def arrays_equal(a: SceneInputs, b: SceneInputs) -> None:
+    arr_a, head_a = a.to_arrays()
+    arr_b, head_b = b.to_arrays()
+    assert head_a == head_b
+    assert sorted(arr_a) == sorted(arr_b)
+    for key in arr_a:
+        np.testing.assert_array_equal(arr_a[key], arr_b[key], err_msg=key)
+
+
+def test_round_trip_of_every_evaluation_scene(tmp_path):
+    assert (split_of(TRAIN, 0), split_of(VAL, 0), split_of(TEST, 0)) == ("train", "val", "test")
+    summary, out = build(tmp_path, [TRAIN, VAL, TEST])
+    cache = MetricCache(out)
+    assert summary["scenes"] == len(cache) == 2 * SCENES_PER_LOG          # the train log is left out
+    assert summary["splits"] == {"test": SCENES_PER_LOG, "val": SCENES_PER_LOG}
+    assert {cache.entry(t)["log"] for t in cache.tokens} == {f"{VAL}.mcap", f"{TEST}.mcap"}
+    for k in range(SCENES_PER_LOG):
+        scene = make_scene(VAL, k)
+        loaded = cache.load(scene.token)
+        direct = scene_inputs(scene)
+        arrays_equal(loaded, direct)
+        assert loaded.pdm_closed_trajectory is not None and loaded.pdm_closed_trajectory.shape == (8, 3)
+        assert loaded.agents.num_steps == 41 and loaded.human_past.states.shape == (5, 11)
+        # The scorer gives the same answer on the stored inputs as on fresh ones.
+        assert score_scene(loaded, scene.target, version="v2") == pytest.approx(
+            score_scene(direct, scene.target, version="v2"), nan_ok=True)
+        assert cache.front_jpeg(scene.token) == scene.images["front"]
+    assert cache.tokens_of("test") == sorted(make_scene(TEST, k).token for k in range(SCENES_PER_LOG))
+
+
+def test_scene_inputs_carry_map_agents_lights_and_route(tmp_path):
+    scene = make_scene(VAL, 1)
+    inputs = scene_inputs(scene)
+    assert inputs.map.lanes.ids == ("lane-1",) and inputs.map.lane_connectors.ids == ("conn-1",)
+    assert inputs.map.intersections.ids == ("int-1",) and inputs.map.drivable_areas.ids == ("road-1",)
+    assert inputs.route.lane_ids == ("lane-1", "conn-1")
+    assert inputs.agents.track_ids == ("car-1", "cone-1")
+    assert inputs.agents.valid[1].sum() == 30                  # the cone vanishes after step 29
+    np.testing.assert_allclose(inputs.agents.sizes[0], (4.5, 1.9, 1.6))
+    assert inputs.traffic_lights.red_at(19) == () and inputs.traffic_lights.red_at(20) == ("conn-1",)
+    np.testing.assert_allclose(inputs.human_past.times_s, [-2.0, -1.5, -1.0, -0.5, 0.0])
+    np.testing.assert_allclose(inputs.human_past.states[:-1, 3], scene.ego_velocity[0], rtol=1e-6)
+    assert (inputs.ego.x, inputs.ego.y) == (scene.ego_pose[0], scene.ego_pose[1])
+
+
+def test_a_bad_log_is_skipped_with_its_reason_and_the_rest_is_complete(tmp_path):
+    bad = bad_eval_log()
+    summary, out = build(tmp_path, [VAL, bad, TEST])
+    cache = MetricCache(out)
+    assert summary["skipped_logs"] == [f"{bad}.mcap"]
+    assert cache.skipped[0]["log"] == f"{bad}.mcap" and "JPEG does not decode" in cache.skipped[0]["reason"]
+    assert len(cache) == 2 * SCENES_PER_LOG
+    assert not any(cache.entry(t)["log"] == f"{bad}.mcap" for t in cache.tokens)
+    with pytest.raises(UserError, match=f"{bad}.mcap: topic /cam_front"):
+        build(tmp_path / "fail", [VAL, bad], on_bad_log="fail")
+
+
+def test_same_logs_give_identical_bytes(tmp_path):
+    _, a = build(tmp_path / "a", [VAL, TEST])
+    _, b = build(tmp_path / "b", [VAL, TEST])
+
+    def digests(root: Path) -> dict[str, str]:
+        return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+                for p in sorted(root.rglob("*")) if p.is_file()}
+
+    assert digests(a) == digests(b) and len(digests(a)) == 2 + 4 * SCENES_PER_LOG
+
+
+def test_corrupt_or_unknown_scene_files_name_the_file(tmp_path):
+    _, out = build(tmp_path, [VAL])
+    cache = MetricCache(out)
+    token = cache.tokens[0]
+    path = out / cache.entry(token)["file"]
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(UserError, match=f"{path}: not a scene-inputs safetensors file"):
+        cache.load(token)
+    with pytest.raises(UserError, match="no scene with token 'nope'"):
+        cache.load("nope")
+    (out / "index.json").write_text(json.dumps({"format": "other", "version": 1}))
+    with pytest.raises(UserError, match="format 'other' v1, expected 'brainwam-metric-cache' v1"):
+        MetricCache(out)

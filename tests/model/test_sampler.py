@@ -1,0 +1,86 @@
+"""Asynchronous sampling with caching equals recomputation; counters prove what ran."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from model import build
+from pipeline.errors import UserError
+
+
+def _plan(model, batch, **kw):
+    model.counter.reset()
+    out = model.plan(batch, generator=torch.Generator().manual_seed(11), **kw)
+    return out, dict(model.counter)
+
+
+@pytest.mark.parametrize("variant", ["brainwam", "tri-mot", "wam-only", "vla-only"])
+def test_cached_async_equals_recompute_and_counts(variant, tiny_cfg, tiny_batch):
+    model = build("tiny", variant=variant, seed=0)
+    lv, lq, n = tiny_cfg.video.num_layers, tiny_cfg.vlm.num_layers, 3
+    for k in range(4):
+        cached, c_counts = _plan(model, tiny_batch, video_steps=k, action_steps=n, cache=True)
+        fresh, f_counts = _plan(model, tiny_batch, video_steps=k, action_steps=n, cache=False)
+        assert cached["trajectory"].shape == (2, 8, 3)
+        assert torch.isfinite(cached["trajectory"]).all()
+        assert (cached["trajectory"] - fresh["trajectory"]).abs().max().item() <= 1e-5
+        if model.video is not None:
+            # the video runs at steps 0..k (k = N: every step) and never after it stops
+            assert c_counts["video_layer"] == lv * min(k + 1, n)
+            assert f_counts["video_layer"] == lv * n
+            assert cached["video_t"] == pytest.approx(1.0 - k / n)
+        if model.vlm is not None:
+            assert c_counts["vlm_vision"] == 1 and c_counts["vlm_layer"] == lq  # once for the whole batch
+            assert f_counts["vlm_vision"] == n and f_counts["vlm_layer"] == lq * n
+
+
+def test_counter_per_step_no_video_after_stop(tiny_batch):
+    model = build("tiny", seed=0)
+    seen = []
+    orig = model.forward_pass
+
+    def spy(*a, **kw):
+        before = model.counter["video_layer"]
+        out = orig(*a, **kw)
+        seen.append(model.counter["video_layer"] - before)
+        return out
+
+    model.forward_pass = spy
+    model.plan(tiny_batch, video_steps=1, action_steps=4, cache=True)
+    assert seen == [2, 2, 0, 0]
+
+
+def test_bidirectional_cache_is_an_approximation(tiny_cfg, tiny_batch):
+    model = build(dataclasses.replace(tiny_cfg, mask="bidirectional"), seed=0)
+    cached, _ = _plan(model, tiny_batch, video_steps=0, cache=True)
+    fresh, _ = _plan(model, tiny_batch, video_steps=0, cache=False)
+    assert (cached["trajectory"] - fresh["trajectory"]).abs().max().item() > 1e-6
+
+
+def test_joint_schedule_runs_video_every_step(tiny_cfg, tiny_batch):
+    model = build("tiny", seed=0)
+    model.counter.reset()
+    out = model.joint(tiny_batch, steps=5, generator=torch.Generator().manual_seed(0))
+    assert model.counter["video_layer"] == tiny_cfg.video.num_layers * 5
+    assert model.counter["vlm_layer"] == tiny_cfg.vlm.num_layers
+    assert out["video_t"] == 0.0 and out["video_steps"] == 5
+    ref = model.plan(tiny_batch, video_steps=5, action_steps=5, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(out["trajectory"], ref["trajectory"])
+
+
+def test_plan_is_deterministic_and_needs_no_target(tiny_model, tiny_batch):
+    batch = {k: v for k, v in tiny_batch.items() if k != "target"}
+    a = tiny_model.plan(batch, generator=torch.Generator().manual_seed(1))["trajectory"]
+    b = tiny_model.plan(batch, generator=torch.Generator().manual_seed(1))["trajectory"]
+    c = tiny_model.plan(batch, generator=torch.Generator().manual_seed(2))["trajectory"]
+    assert torch.equal(a, b) and not torch.equal(a, c)
+
+
+def test_plan_argument_errors(tiny_model, tiny_batch):
+    with pytest.raises(UserError, match="video_steps"):
+        tiny_model.plan(tiny_batch, video_steps=4, action_steps=3)
+    with pytest.raises(UserError, match="schedule"):
+        tiny_model.plan(tiny_batch, schedule="sync")
+    with pytest.raises(UserError, match="action_steps"):
+        tiny_model.plan(tiny_batch, action_steps=0)
