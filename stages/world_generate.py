@@ -26,7 +26,7 @@ PROGRAM = Program(
 
 
 def main(ctx: StageContext) -> dict:
-    from drive.world.generate import generate
+    from drive.world.writer import generate
 
     p = ctx.params
     if not ctx.is_rank0:

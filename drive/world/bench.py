@@ -20,7 +20,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     from drive.scenes import scenes_from_log
-    from drive.world.generate import generate
+    from drive.world.writer import generate
 
     with tempfile.TemporaryDirectory() as tmp:
         for workers, views, (w, h) in ((1, 1, (128, 64)), (args.workers, 1, (128, 64)), (args.workers, 3, (256, 128))):
