@@ -33,7 +33,10 @@ class LocalExecutor(Executor):
         ]
 
     def run(self, job: StageJob, stop: threading.Event) -> int:
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", **job.env}
+        env = {**os.environ, "PYTHONUNBUFFERED": "1",
+               # A restarted worker group must not reuse the agent's store: in torch
+               # 2.13 it can read the dead workers' gloo addresses and hang or refuse.
+               "TORCH_DISABLE_SHARE_RDZV_TCP_STORE": "1", **job.env}
         job.log_path.parent.mkdir(parents=True, exist_ok=True)
         with open(job.log_path, "ab") as log:
             proc = subprocess.Popen(self.command(job), stdout=log, stderr=subprocess.STDOUT,

@@ -1,0 +1,420 @@
+"""Sharded, atomically committed training checkpoints (torch.distributed.checkpoint).
+
+On-disk contract (the engine watches `checkpoint_dir` and registers each complete
+checkpoint as an artifact):
+
+    checkpoint_dir/
+      step-000003000.partial/   being written; ignored and removed on the next start
+      step-000003000/           complete: renamed into place after COMMITTED.json
+        __0_0.distcp ...        one DCP shard file per rank
+        .metadata               DCP's index
+        state.json              rank 0: step, world size, scheduler, optimizer groups
+        COMMITTED.json          {"step", "world_size", "time"}; written last, atomically
+
+Only `step-{N:09d}` folders holding COMMITTED.json count.  The DCP payload holds
+tensors only (model, optimizer tensors, per-rank state under `rank{r}.` keys); every
+non-tensor value goes to state.json, so loading never unpickles a stored value.
+Retention deletes the oldest complete folders only after a newer one has committed,
+renaming each to `.deleting` first so a crash mid-delete never leaves a folder that
+looks complete but is missing files.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import re
+import shutil
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from artifacts.atomic import fsync_dir, fsync_tree, write_json
+from pipeline.errors import UserError
+
+COMMIT_FILE = "COMMITTED.json"
+STATE_FILE = "state.json"
+STEP_DIR_RE = re.compile(r"^step-(\d{9})$")
+LEFTOVER_SUFFIXES = (".partial", ".deleting")
+STATE_FORMAT = 1
+
+
+class CheckpointError(UserError):
+    """A checkpoint folder that cannot be read back as written."""
+
+
+def step_name(step: int) -> str:
+    return f"step-{step:09d}"
+
+
+def _dist():
+    """torch.distributed when a process group is up, else None (single process)."""
+    import torch.distributed as dist
+
+    return dist if dist.is_available() and dist.is_initialized() else None
+
+
+def _barrier() -> None:
+    dist = _dist()
+    if dist is not None:
+        dist.barrier()
+
+
+@contextlib.contextmanager
+def _quiet_single_process():
+    """DCP warns on every single-process call that it assumes one process; we mean it."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="torch.distributed is disabled")
+        yield
+
+
+def split_tensors(tree: Any, path: str = "") -> tuple[dict[str, Any], Any]:
+    """Separate a nested state into (tensor tree, JSON skeleton).
+
+    Tensors keep their nesting in the first result (DCP flattens it); in the skeleton
+    each tensor becomes {"__tensor__": dotted path}, everything else stays as is.
+    """
+    import torch
+
+    if isinstance(tree, torch.Tensor):
+        return tree, {"__tensor__": path}
+    if isinstance(tree, dict):
+        tensors: dict[str, Any] = {}
+        skeleton: dict[str, Any] = {}
+        for key, value in tree.items():
+            if not isinstance(key, str):
+                raise TypeError(f"state key {key!r} at {path or '<root>'} is not a string")
+            sub_t, sub_s = split_tensors(value, f"{path}.{key}" if path else key)
+            if isinstance(value, torch.Tensor) or (isinstance(sub_t, dict) and sub_t):
+                tensors[key] = sub_t
+            skeleton[key] = sub_s
+        return tensors, skeleton
+    if isinstance(tree, (list, tuple)):
+        items = []
+        for i, value in enumerate(tree):
+            if isinstance(value, torch.Tensor):
+                raise TypeError(f"tensor inside a list at {path}[{i}] cannot be checkpointed")
+            items.append(split_tensors(value, f"{path}[{i}]")[1])
+        return {}, {"__tuple__": items} if isinstance(tree, tuple) else items
+    if tree is None or isinstance(tree, (bool, int, float, str)):
+        return {}, tree
+    raise TypeError(f"value of type {type(tree).__name__} at {path} cannot be checkpointed")
+
+
+def join_tensors(skeleton: Any, tensors: dict[str, Any]) -> Any:
+    """Inverse of split_tensors: `tensors` maps dotted paths to loaded tensors."""
+    if isinstance(skeleton, dict):
+        if set(skeleton) == {"__tensor__"}:
+            return tensors[skeleton["__tensor__"]]
+        if set(skeleton) == {"__tuple__"}:
+            return tuple(join_tensors(v, tensors) for v in skeleton["__tuple__"])
+        return {k: join_tensors(v, tensors) for k, v in skeleton.items()}
+    if isinstance(skeleton, list):
+        return [join_tensors(v, tensors) for v in skeleton]
+    return skeleton
+
+
+def _flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        name = f"{prefix}.{key}" if prefix else key
+        if isinstance(value, dict):
+            out.update(_flatten(value, name))
+        else:
+            out[name] = value
+    return out
+
+
+@dataclass
+class Restored:
+    """What `CheckpointManager.load` brought back."""
+
+    step: int
+    saved_world_size: int
+    # Per-rank tensors of this rank, or None when the world size changed (the caller
+    # re-derives them; DCP has already resharded model and optimizer).
+    rank_state: dict[str, Any] | None
+    # The JSON `extra` given to save() (identical on all ranks).
+    extra: dict[str, Any]
+
+    @property
+    def resharded(self) -> bool:
+        return self.rank_state is None
+
+
+class CheckpointManager:
+    """Collective DCP saves every `save_every` steps with atomic commit and retention.
+
+    Every rank calls `prepare`, `save` and `load` together.  Without a process group
+    it works as a single rank.
+    """
+
+    def __init__(self, checkpoint_dir: Path | str, save_every: int = 3000, keep_last: int = 2):
+        if int(save_every) < 1:
+            raise UserError(f"checkpoint save_every must be >= 1, got {save_every}")
+        if int(keep_last) < 2:
+            # The newest folder may still be registering while the next save runs.
+            raise UserError(f"checkpoint keep_last must be >= 2, got {keep_last}")
+        self.dir = Path(checkpoint_dir)
+        self.save_every = int(save_every)
+        self.keep_last = int(keep_last)
+        dist = _dist()
+        self.rank = dist.get_rank() if dist else 0
+        self.world_size = dist.get_world_size() if dist else 1
+
+    # -- discovery ---------------------------------------------------------------
+
+    def step_dir(self, step: int) -> Path:
+        return self.dir / step_name(step)
+
+    def complete_steps(self) -> list[int]:
+        """Steps of every committed checkpoint, ascending."""
+        if not self.dir.is_dir():
+            return []
+        steps = []
+        for child in self.dir.iterdir():
+            match = STEP_DIR_RE.match(child.name)
+            if match and child.is_dir() and (child / COMMIT_FILE).is_file():
+                steps.append(int(match.group(1)))
+        return sorted(steps)
+
+    def latest_step(self) -> int | None:
+        steps = self.complete_steps()
+        return steps[-1] if steps else None
+
+    def due(self, step: int) -> bool:
+        return step > 0 and step % self.save_every == 0
+
+    def read_commit(self, step: int) -> dict[str, Any]:
+        return self._read_json(self.step_dir(step) / COMMIT_FILE, ("step", "world_size"))
+
+    def read_state(self, step: int) -> dict[str, Any]:
+        return self._read_json(
+            self.step_dir(step) / STATE_FILE, ("format", "step", "world_size", "skeleton", "extra")
+        )
+
+    @staticmethod
+    def _read_json(path: Path, keys: tuple[str, ...]) -> dict[str, Any]:
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CheckpointError(f"{path}: unreadable checkpoint record ({exc})") from None
+        if not isinstance(data, dict):
+            raise CheckpointError(f"{path}: expected a JSON object")
+        for key in keys:
+            if key not in data:
+                raise CheckpointError(f"{path}: missing key {key!r}")
+        return data
+
+    # -- housekeeping ------------------------------------------------------------
+
+    def prepare(self) -> list[Path]:
+        """Remove leftovers of interrupted saves and deletes (collective; rank 0 acts)."""
+        removed: list[Path] = []
+        if self.rank == 0 and self.dir.is_dir():
+            for child in sorted(self.dir.iterdir()):
+                if child.name.endswith(LEFTOVER_SUFFIXES) and child.name.startswith("step-"):
+                    shutil.rmtree(child, ignore_errors=True)
+                    removed.append(child)
+            if removed:
+                fsync_dir(self.dir)
+        _barrier()
+        return removed
+
+    def _retire(self) -> list[int]:
+        """Delete the oldest complete checkpoints beyond keep_last (rank 0)."""
+        steps = self.complete_steps()
+        retired = steps[: max(0, len(steps) - self.keep_last)]
+        for step in retired:
+            src = self.step_dir(step)
+            doomed = src.with_name(src.name + ".deleting")
+            src.rename(doomed)
+            shutil.rmtree(doomed, ignore_errors=True)
+        if retired:
+            fsync_dir(self.dir)
+        return retired
+
+    # -- save / load -------------------------------------------------------------
+
+    def save(
+        self,
+        step: int,
+        *,
+        model,
+        optimizer=None,
+        scheduler=None,
+        rank_state: dict[str, Any] | None = None,
+        extra: dict[str, Any] | None = None,
+    ) -> Path:
+        """Collectively write step `step`; returns the committed folder.
+
+        `rank_state` holds this rank's tensors (RNG, data position) and is stored under
+        `rank{r}.`; `extra` is JSON, taken from rank 0.
+        """
+        import torch
+        import torch.distributed.checkpoint as dcp
+        from torch.distributed.checkpoint.state_dict import (
+            get_model_state_dict,
+            get_optimizer_state_dict,
+        )
+
+        final = self.step_dir(step)
+        partial = final.with_name(final.name + ".partial")
+        if (final / COMMIT_FILE).is_file():
+            # Already committed (a rerun that ends exactly on a saved step).
+            return final
+        if self.rank == 0:
+            if final.exists():
+                shutil.rmtree(final)  # a folder without COMMITTED.json is not ours to keep
+            if partial.exists():
+                shutil.rmtree(partial)
+            partial.mkdir(parents=True, exist_ok=True)
+        _barrier()
+
+        payload: dict[str, Any] = {"model": get_model_state_dict(model)}
+        skeleton: dict[str, Any] = {}
+        if optimizer is not None:
+            osd = get_optimizer_state_dict(model, optimizer)
+            payload["optim"], skeleton["optim"] = split_tensors(osd, "optim")
+        for key, value in (rank_state or {}).items():
+            if not isinstance(value, torch.Tensor):
+                raise TypeError(f"rank state {key!r} must be a tensor")
+        payload[f"rank{self.rank}"] = dict(rank_state or {})
+        rank_keys = sorted(rank_state or {})
+
+        if self.rank == 0:
+            state = {
+                "format": STATE_FORMAT,
+                "step": step,
+                "world_size": self.world_size,
+                "skeleton": skeleton,
+                "scheduler": scheduler.state_dict() if scheduler is not None else None,
+                "rank_keys": rank_keys,
+                "extra": extra or {},
+            }
+            write_json(partial / STATE_FILE, state)
+        with _quiet_single_process():
+            dcp.save(payload, checkpoint_id=str(partial), no_dist=_dist() is None)
+        _barrier()
+        if self.rank == 0:
+            fsync_tree(partial)
+            write_json(
+                partial / COMMIT_FILE,
+                {"step": step, "world_size": self.world_size, "time": time.time()},
+            )
+            partial.rename(final)
+            fsync_dir(self.dir)
+            self._retire()
+        _barrier()
+        return final
+
+    def load(
+        self,
+        step: int,
+        *,
+        model,
+        optimizer=None,
+        scheduler=None,
+        rank_state: dict[str, Any] | None = None,
+    ) -> Restored:
+        """Restore step `step` into the live objects (collective).
+
+        `rank_state` is a template of this rank's tensors (same names and shapes as
+        saved); it is filled only when the world size matches the saved one.
+        """
+        import torch.distributed.checkpoint as dcp
+        from torch.distributed.checkpoint.state_dict import (
+            get_model_state_dict,
+            get_optimizer_state_dict,
+            set_model_state_dict,
+            set_optimizer_state_dict,
+        )
+
+        folder = self.step_dir(step)
+        if not (folder / COMMIT_FILE).is_file():
+            raise CheckpointError(f"{folder}: not a committed checkpoint")
+        state = self.read_state(step)
+        if state["format"] != STATE_FORMAT or state["step"] != step:
+            raise CheckpointError(
+                f"{folder / STATE_FILE}: format {state['format']} step {state['step']}, "
+                f"expected format {STATE_FORMAT} step {step}"
+            )
+        saved_ws = int(state["world_size"])
+        same_world = saved_ws == self.world_size
+
+        msd = get_model_state_dict(model)
+        payload: dict[str, Any] = {"model": msd}
+        optim_skeleton = state["skeleton"].get("optim")
+        if optimizer is not None:
+            if optim_skeleton is None:
+                raise CheckpointError(f"{folder}: holds no optimizer state")
+            live, _ = split_tensors(get_optimizer_state_dict(model, optimizer), "optim")
+            live_flat = _flatten(live, "optim")
+            wanted = _tensor_paths(optim_skeleton)
+            missing = [p for p in wanted if p not in live_flat]
+            if missing:
+                raise CheckpointError(
+                    f"{folder}: optimizer state {missing[0]!r} has no place in this model"
+                )
+            payload["optim"] = live
+        rank_key = f"rank{self.rank}"
+        if same_world and rank_state is not None:
+            saved_keys = state.get("rank_keys", [])
+            if sorted(rank_state) != sorted(saved_keys):
+                raise CheckpointError(
+                    f"{folder}: per-rank state keys {saved_keys} differ from {sorted(rank_state)}"
+                )
+            payload[rank_key] = dict(rank_state)
+        from torch.distributed.checkpoint.api import CheckpointException
+
+        try:
+            with _quiet_single_process():
+                dcp.load(payload, checkpoint_id=str(folder), no_dist=_dist() is None)
+        except (Exception, CheckpointException) as exc:
+            raise CheckpointError(f"{folder}: cannot load ({_root_cause(exc)})") from exc
+
+        set_model_state_dict(model, msd)
+        if optimizer is not None:
+            osd = join_tensors(optim_skeleton, _flatten(payload["optim"], "optim"))
+            set_optimizer_state_dict(model, optimizer, osd)
+        if scheduler is not None:
+            if state.get("scheduler") is None:
+                raise CheckpointError(f"{folder}: holds no scheduler state")
+            scheduler.load_state_dict(state["scheduler"])
+        restored_rank = payload.get(rank_key) if same_world and rank_state is not None else None
+        return Restored(step, saved_ws, restored_rank, state["extra"])
+
+
+def _root_cause(exc: BaseException) -> str:
+    """One line from DCP's per-rank failure report (it wraps each rank's exception)."""
+    failures = getattr(exc, "failures", None)
+    if failures:
+        exc = next(iter(failures.values()))[0]
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _tensor_paths(skeleton: Any) -> list[str]:
+    if isinstance(skeleton, dict):
+        if set(skeleton) == {"__tensor__"}:
+            return [skeleton["__tensor__"]]
+        return [p for v in skeleton.values() for p in _tensor_paths(v)]
+    if isinstance(skeleton, list):
+        return [p for v in skeleton for p in _tensor_paths(v)]
+    return []
+
+
+def export_safetensors(path: Path, tensors: dict[str, Any], metadata: dict[str, str] | None = None) -> None:
+    """Write tensors as safetensors with deterministic bytes, atomically.
+
+    DCP's own files are not byte-stable between identical runs (its .metadata carries a
+    fresh save id), so final artifacts are compared through this form instead.
+    """
+    from safetensors.torch import save
+
+    from artifacts.atomic import write_bytes
+
+    clean = {k: v.detach().to("cpu").contiguous() for k, v in sorted(tensors.items())}
+    write_bytes(Path(path), save(clean, metadata=metadata))

@@ -1,0 +1,149 @@
+"""smoke_train: a small MLP regression trained with the shared resumable loop.
+
+It exists to smoke-test a cluster setup and the engine end to end: torchrun, DDP over
+gloo/NCCL, checkpoints, resume, preemption and restarts.  Data is synthetic, drawn from
+the seed, unless a "dataset" artifact with `data.safetensors` (float tensors `x` [N, D]
+and `y` [N, K]) is given.  The knobs `sleep_per_step`, `fail_at_step` and
+`nan_at_step` make kill, restart and NaN behaviour reproducible in tests.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from typing import Any
+
+from pipeline.errors import UserError
+from pipeline.program import Input, Param, Program, StageContext
+
+PROGRAM = Program(
+    name="smoke_train",
+    output_kind="checkpoint",
+    inputs={"dataset": Input("dataset", "x/y regression pairs in data.safetensors", optional=True)},
+    params={
+        "steps": Param(int, 40, "optimizer steps"),
+        "batch_size": Param(int, 16, "global batch (all ranks together) per micro-batch"),
+        "lr": Param(float, 1e-2, "peak AdamW learning rate"),
+        "save_every": Param(int, 10, "checkpoint every N steps"),
+        "keep_last": Param(int, 2, "complete checkpoints kept (>= 2)"),
+        "hidden": Param(int, 32, "MLP hidden width"),
+        "samples": Param(int, 256, "synthetic samples (ignored with a dataset input)"),
+        "grad_accum": Param(int, 1, "micro-batches per optimizer step"),
+        "grad_clip": Param(float, 1.0, "max gradient norm (<= 0 disables)"),
+        "bf16": Param(bool, False, "bfloat16 autocast"),
+        "sleep_per_step": Param(float, 0.0, "seconds to sleep each step (kill tests)"),
+        "fail_at_step": Param(int, -1, "raise on the last rank at this step, first attempt only (-1 never)"),
+        "nan_at_step": Param(int, -1, "make the loss NaN at this step (-1 never)"),
+    },
+    doc="Tiny MLP regression for smoke-testing training, checkpoints and resume.",
+    resumable=True,
+)
+
+SYNTH_IN = 8
+SYNTH_OUT = 2
+
+
+def synthetic_data(seed: int, samples: int):
+    """A fixed nonlinear target with noise, drawn from a generator seeded by `seed`."""
+    import torch
+
+    from stages.trainer import derive_seed
+
+    gen = torch.Generator().manual_seed(derive_seed(seed, "smoke-data"))
+    x = torch.randn(samples, SYNTH_IN, generator=gen)
+    w1 = torch.randn(SYNTH_IN, 16, generator=gen) / SYNTH_IN**0.5
+    w2 = torch.randn(16, SYNTH_OUT, generator=gen) / 4.0
+    y = torch.tanh(x @ w1) @ w2 + 0.01 * torch.randn(samples, SYNTH_OUT, generator=gen)
+    return x, y
+
+
+def load_dataset(path) -> tuple[Any, Any]:
+    """x/y from a dataset artifact's data.safetensors, checked; UserError names the problem."""
+    import torch
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    if not path.is_file():
+        raise UserError(f"{path}: dataset file missing")
+    try:
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise UserError(f"{path}: not a readable safetensors file ({exc})") from None
+    for key in ("x", "y"):
+        if key not in tensors:
+            raise UserError(f"{path}: missing tensor {key!r} (has {sorted(tensors)})")
+        t = tensors[key]
+        if t.ndim != 2 or not t.is_floating_point():
+            raise UserError(f"{path}: tensor {key!r} must be a 2-D float tensor, got {t.dtype} {tuple(t.shape)}")
+        if not torch.isfinite(t).all():
+            raise UserError(f"{path}: tensor {key!r} holds NaN or inf")
+    x, y = tensors["x"].float(), tensors["y"].float()
+    if x.shape[0] != y.shape[0]:
+        raise UserError(f"{path}: x has {x.shape[0]} rows but y has {y.shape[0]}")
+    return x, y
+
+
+def build_task(ctx: StageContext):
+    import torch
+    from torch import nn
+
+    from stages.trainer import ShuffledSource, TrainTask
+
+    p = ctx.params
+    if "dataset" in ctx.inputs:
+        x, y = load_dataset(ctx.inputs["dataset"].file("data.safetensors"))
+    else:
+        x, y = synthetic_data(ctx.seed, p["samples"])
+    restart = int(os.environ.get("TORCHELASTIC_RESTART_COUNT", "0"))
+
+    def build_model(_gen):
+        return nn.Sequential(
+            nn.Linear(x.shape[1], p["hidden"]), nn.Tanh(),
+            nn.Linear(p["hidden"], p["hidden"]), nn.Tanh(),
+            nn.Linear(p["hidden"], y.shape[1]),
+        )
+
+    def build_optimizer(model, steps):
+        opt = torch.optim.AdamW(model.parameters(), lr=p["lr"], weight_decay=0.01)
+        warmup = max(1, steps // 10)
+
+        def shape(k: int) -> float:  # linear warmup then cosine to 10%
+            if k < warmup:
+                return (k + 1) / warmup
+            frac = (k - warmup) / max(1, steps - warmup)
+            return 0.1 + 0.45 * (1 + math.cos(math.pi * frac))
+
+        return opt, torch.optim.lr_scheduler.LambdaLR(opt, shape)
+
+    def build_data(spec):
+        return ShuffledSource(lambda idx: (x[idx], y[idx]), x.shape[0], p["batch_size"], spec,
+                              where=f"stage {ctx.stage}")
+
+    def step(model, batch, info):
+        if info.micro == 0:
+            if p["sleep_per_step"] > 0:
+                time.sleep(p["sleep_per_step"])
+            if info.step == p["fail_at_step"] and restart == 0 and info.rank == info.world_size - 1:
+                raise RuntimeError(f"fail_at_step={info.step}: deliberate failure on rank {info.rank}")
+        xb, yb = (t.to(info.device) for t in batch)
+        err = model(xb).float() - yb
+        mse = err.pow(2).mean()
+        if info.step == p["nan_at_step"]:
+            mse = mse * float("nan")
+        return {"loss": mse, "mae": err.abs().mean().detach()}
+
+    return TrainTask(build_model, build_optimizer, build_data, step, name=ctx.stage)
+
+
+def main(ctx: StageContext) -> dict:
+    from stages.trainer import TrainConfig, train
+
+    ctx.params = PROGRAM.resolve_params(ctx.params, f"stage {ctx.stage}.params")
+    p = ctx.params
+    cfg = TrainConfig(
+        steps=p["steps"], save_every=p["save_every"], keep_last=p["keep_last"],
+        grad_clip=p["grad_clip"], grad_accum=p["grad_accum"], bf16=p["bf16"],
+        progress_every_s=2.0,
+    )
+    return train(ctx, cfg, build_task(ctx))
