@@ -10,7 +10,6 @@ a folder with that name is complete by construction, and a killed run leaves onl
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -21,10 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from artifacts.atomic import fsync_dir, fsync_tree, write_json
+from artifacts.hashing import sha256_file
 from drive.cache.contract import SAMPLE_KEYS, CacheLayout
 
 SHARD_META = "shard.json"
-HASH_BLOCK = 1 << 20
 
 
 def shard_name(index: int) -> str:
@@ -40,14 +39,6 @@ def plan_shards(logs: list[str], logs_per_shard: int) -> list[list[str]]:
 def shards_of_rank(num_shards: int, rank: int, world_size: int) -> list[int]:
     """Round-robin: disjoint across ranks, together all shards."""
     return list(range(rank, num_shards, world_size))
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(HASH_BLOCK):
-            h.update(block)
-    return h.hexdigest()
 
 
 @dataclass
@@ -105,7 +96,7 @@ class ShardWriter:
         files = {}
         for key in SAMPLE_KEYS:
             path = self._tmp / f"{key}.bin"
-            files[key] = {"file": path.name, "sha256": file_sha256(path), "bytes": path.stat().st_size}
+            files[key] = {"file": path.name, "sha256": sha256_file(path), "bytes": path.stat().st_size}
         write_json(self._tmp / SHARD_META, {
             "shard": self.index,
             "fingerprint": self.fingerprint,
@@ -151,6 +142,6 @@ def complete_shard(root: Path, index: int, fingerprint: str, layout: CacheLayout
         row_bytes = int(np.prod(shape)) * np.dtype(str(dtype).removeprefix("torch.")).itemsize
         if info is None or not path.is_file() or path.stat().st_size != meta["count"] * row_bytes:
             return None
-        if file_sha256(path) != info["sha256"]:
+        if sha256_file(path) != info["sha256"]:
             return None
     return meta

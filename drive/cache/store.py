@@ -24,7 +24,8 @@ import torch
 
 from artifacts.atomic import fsync_dir, tmp_name, write_json
 from drive.cache.contract import SAMPLE_KEYS, CacheLayout, check_layout, check_values
-from drive.cache.shards import HASH_BLOCK, SHARD_META, shard_name
+from artifacts.hashing import CHUNK
+from drive.cache.shards import SHARD_META, shard_name
 from pipeline.errors import CorruptArtifactError, UserError
 
 FORMAT = "brainwam-latent-cache"
@@ -59,7 +60,7 @@ def merge_shards(shard_root: Path, metas: list[dict], out_dir: Path, layout: Cac
                 src_path = shard_root / shard_name(meta["shard"]) / f"{key}.bin"
                 part = hashlib.sha256()
                 with open(src_path, "rb") as src:
-                    while block := src.read(HASH_BLOCK):
+                    while block := src.read(CHUNK):
                         part.update(block)
                         whole.update(block)
                         dst.write(block)
