@@ -1,0 +1,328 @@
+"""Stage `eval_async`: plan every metric-cached scene with asynchronous denoising, score it.
+
+For each configured video-step count k (default 0, 1, 2, 3) the model plans with k video
+steps and `action_steps` action steps (the video stream stops at step k and its features
+are cached for the rest). Plans are scored with NAVSIM v1 (PDMS) and v2 (EPDMS) together
+with the reference planners on the same scenes: constant velocity, the logged human
+trajectory and PDM-Closed. The model inputs of a scene come from the latent cache, joined
+to the metric cache by scene token.
+
+Ranks: the scenes, sorted by (log, time), are cut into global batches of `batch_size`;
+rank r plans and scores batches r, r + W, ... Plans are summed across ranks (each scene
+is owned by one rank) so that EC can pair a scene with its predecessor on another rank;
+scores are summed the same way and rank 0 writes the report. The noise of a batch is
+drawn from (seed, batch index), the same for every k, so the rows compare paired plans
+and the result does not depend on the number of ranks.
+
+Artifact: report.json, tables.md, scenes.csv, scenes.json, plots/<token>.png.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from pipeline.program import Input, Param, Program, StageContext
+
+PROGRAM = Program(
+    name="eval_async",
+    output_kind="report",
+    inputs={
+        "model": Input(("checkpoint", "model"), "a model artifact: model.json + model.safetensors"),
+        "metric_cache": Input("metric-cache", "the PDM scorer's inputs per evaluation scene"),
+        "latent_cache": Input("latent-cache", "the model inputs of the same scenes, by token"),
+    },
+    params={
+        "video_steps": Param(list, [0, 1, 2, 3], "video denoising steps to evaluate (each 0..action_steps)"),
+        "action_steps": Param(int, 3, "action denoising steps"),
+        "split": Param(str, "all", "metric-cache split to evaluate", choices=("all", "train", "val", "test")),
+        "max_scenes": Param(int, 0, "evaluate the first N scenes in (log, time) order; 0: all"),
+        "batch_size": Param(int, 8, "scenes per planning batch"),
+        "cache": Param(bool, True, "reuse video and prefix features across action steps"),
+        "human_filter": Param(bool, True, "NAVSIM v2 human-penalty filter"),
+        "plots": Param(int, 4, "BEV plots of this many sample scenes"),
+        "device": Param(str, "auto", "auto (this rank's GPU if any), cpu or cuda", choices=("auto", "cpu", "cuda")),
+        "dtype": Param(str, "float32", "autocast dtype for planning", choices=("float32", "bfloat16")),
+    },
+    doc="Asynchronous-denoising evaluation: PDMS/EPDMS tables, per-scene scores, baselines, BEV plots.",
+)
+
+
+def _check_video_steps(values: list, action_steps: int) -> list[int]:
+    from pipeline.errors import UserError
+
+    if action_steps < 1:
+        raise UserError(f"eval_async.action_steps: must be >= 1, got {action_steps}")
+    if not values:
+        raise UserError("eval_async.video_steps: empty list")
+    out = []
+    for v in values:
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= action_steps:
+            raise UserError(f"eval_async.video_steps: {v!r} is not an integer in 0..{action_steps} (action_steps)")
+        if v in out:
+            raise UserError(f"eval_async.video_steps: {v} given twice")
+        out.append(v)
+    return sorted(out)
+
+
+def select_scenes(metric, latent, split: str, max_scenes: int):
+    """Evaluation scenes (linked to their predecessors) and their latent-cache rows."""
+    from drive.report.score import link_previous
+    from pipeline.errors import UserError
+
+    tokens = metric.tokens if split == "all" else metric.tokens_of(split)
+    if not tokens:
+        raise UserError(f"metric cache {metric.path}: no scenes in split {split!r}")
+    rows = {t: i for i, t in enumerate(latent.tokens)}
+    missing = [t for t in tokens if t not in rows]
+    if missing:
+        e = metric.entry(missing[0])
+        raise UserError(f"latent cache {latent.path}: no sample for scene {missing[0]} "
+                        f"(log {e['log']}, time {e['timestamp_ns']} ns) of metric cache {metric.path}"
+                        + (f", and {len(missing) - 1} more" if len(missing) > 1 else ""))
+    entries = [(t, metric.entry(t)["log"], metric.entry(t)["timestamp_ns"] / 1e9) for t in tokens]
+    scenes = link_previous(entries)
+    if max_scenes > 0:
+        scenes = scenes[:max_scenes]
+    kept = {s.token for s in scenes}
+    from dataclasses import replace
+
+    scenes = [s if s.previous in kept else replace(s, previous=None) for s in scenes]
+    return scenes, [rows[s.token] for s in scenes]
+
+
+def check_layout(latent, cfg) -> None:
+    """The latent cache's sample shapes must be the model config's."""
+    from model import batch_spec
+    from pipeline.errors import UserError
+
+    for key, (dtype, shape) in batch_spec(cfg).items():
+        arr = latent.arrays.get(key)
+        if arr is None:
+            raise UserError(f"latent cache {latent.path}: no key {key!r}")
+        if tuple(arr.shape[1:]) != shape or arr.dtype != dtype:
+            raise UserError(f"latent cache {latent.path}: key {key!r} is {arr.dtype} {list(arr.shape[1:])}, "
+                            f"model config {cfg.name} wants {dtype} {list(shape)}")
+
+
+def stream_seed(seed: int, *parts) -> int:
+    """A 63-bit generator seed for one named stream of the spec's seed."""
+    import hashlib
+
+    digest = hashlib.sha256(repr((int(seed),) + parts).encode()).digest()
+    return int.from_bytes(digest[:8], "little") & ((1 << 63) - 1)
+
+
+def batches(n: int, size: int) -> list[range]:
+    return [range(i, min(i + size, n)) for i in range(0, n, size)]
+
+
+class Collective:
+    """Sums and failure agreement across ranks (no-ops on one rank)."""
+
+    def __init__(self, world_size: int) -> None:
+        self.world = world_size
+
+    def any_failed(self, failed: bool) -> bool:
+        if self.world == 1:
+            return failed
+        from drive.cache.build import TorchDistributed
+
+        return TorchDistributed().any_failed(failed)
+
+    def sum(self, array):
+        if self.world == 1:
+            return array
+        import torch
+        import torch.distributed as dist
+
+        t = torch.from_numpy(array.copy())
+        dist.all_reduce(t, op=dist.ReduceOp.SUM)
+        return t.numpy()
+
+
+def plan_scenes(net, latent, rows: list[int], groups: list[range], mine: list[int], ks: list[int],
+                action_steps: int, cache: bool, seed: int, device, dtype: str):
+    """Plans [N, K, 8, 3] of this rank's batches (zeros elsewhere)."""
+    import numpy as np
+    import torch
+
+    from stages.model_io import autocast
+
+    keys = ("video_latents", "images", "instruction", "ego_history", "ego_status")
+    out = np.zeros((len(rows), len(ks), net.cfg.horizon, net.cfg.data.pose_dim))
+    for b in mine:
+        idx = list(groups[b])
+        batch = latent.gather(torch.tensor([rows[i] for i in idx]), keys)
+        batch = {k: v.to(device) for k, v in batch.items()}
+        for j, k in enumerate(ks):
+            gen = torch.Generator().manual_seed(stream_seed(seed, "eval_async", b))
+            with autocast(device, dtype):
+                traj = net.plan(batch, video_steps=k, action_steps=action_steps, cache=cache, generator=gen)
+            out[idx, j] = traj["trajectory"].float().cpu().numpy()
+    return out
+
+
+def score_scenes(metric, scenes, plans, ks: list[int], methods, positions: list[int], human_filter: bool):
+    """Scores [N, M, S] of the scenes at `positions` (zeros elsewhere)."""
+    import numpy as np
+
+    from drive.report.metrics import SCORE_KEYS
+    from drive.report.score import baseline_plans, score_scene_methods
+
+    index = {s.token: i for i, s in enumerate(scenes)}
+    out = np.zeros((len(scenes), len(methods), len(SCORE_KEYS)))
+    loaded: dict[str, object] = {}
+
+    def inputs_of(token: str):
+        if token not in loaded:
+            loaded[token] = metric.load(token)
+        return loaded[token]
+
+    def plans_of(token: str):
+        i = index[token]
+        own = {("brainwam", k): plans[i, j] for j, k in enumerate(ks)}
+        return {**own, **baseline_plans(inputs_of(token))}
+
+    for i in positions:
+        s = scenes[i]
+        prev_inputs = inputs_of(s.previous) if s.previous else None
+        prev_plans = plans_of(s.previous) if s.previous else None
+        rows = score_scene_methods(inputs_of(s.token), plans_of(s.token), previous=prev_inputs,
+                                   previous_plans=prev_plans, human_filter=human_filter)
+        for m, method in enumerate(methods):
+            if method not in rows:
+                out[i, m] = np.nan
+                continue
+            out[i, m] = [rows[method][k] for k in SCORE_KEYS]
+    return out
+
+
+def pick_plot_scenes(n: int, count: int) -> list[int]:
+    """`count` scene positions spread evenly over the evaluated scenes."""
+    if count <= 0 or n == 0:
+        return []
+    if count >= n:
+        return list(range(n))
+    return sorted({round(i * (n - 1) / (count - 1)) for i in range(count)}) if count > 1 else [0]
+
+
+def write_report(ctx: StageContext, metric, scenes, plans, scores, ks, methods, facts: dict) -> dict:
+    import math
+
+    from artifacts.atomic import write_json, write_text
+    from drive.report.bev import write_scene_plot
+    from drive.report.metrics import SCORE_KEYS
+    from drive.report.scenes import scene_records, write_scene_tables
+    from drive.report.score import baseline_plans, method_label
+    from drive.report.summary import REPORT_JSON, build_report
+    from drive.report.tables import paper_tables
+
+    out = ctx.out_dir
+    per_method: dict = {}
+    records = []
+    for m, method in enumerate(methods):
+        rows = []
+        for i, s in enumerate(scenes):
+            vals = scores[i, m]
+            if all(math.isnan(v) for v in vals):
+                continue                      # the method had no plan here (no human future)
+            row = dict(zip(SCORE_KEYS, map(float, vals)))
+            rows.append(row)
+            records.append({"token": s.token, "log": s.log, "timestamp_s": s.timestamp_s, "method": method[0],
+                            "video_steps": method[1], **row})
+        if rows:
+            per_method[method] = rows
+    report = build_report(per_method, len(scenes), facts)
+    write_json(out / REPORT_JSON, report)
+    tables = paper_tables(report)
+    write_text(out / "tables.md", tables)
+    write_scene_tables(out, scene_records(records))
+    plotted = []
+    for i in pick_plot_scenes(len(scenes), ctx.params["plots"]):
+        s = scenes[i]
+        inputs = metric.load(s.token)
+        base = baseline_plans(inputs)
+        shown = {name: base[(name, None)] for name in ("human", "constant_velocity") if (name, None) in base}
+        for j, k in enumerate(ks):
+            shown[method_label(("brainwam", k))] = plans[i, j]
+        try:
+            front = metric.front_jpeg(s.token)
+        except (OSError, KeyError):
+            front = None
+        b = methods.index(("brainwam", ks[-1]))
+        title = f"{s.token}  PDMS@{ks[-1]} {100 * scores[i, b, 0]:.1f}  EPDMS@{ks[-1]} {100 * scores[i, b, 1]:.1f}"
+        write_scene_plot(out / "plots" / f"{s.token}.png", inputs, shown, front, title)
+        plotted.append(s.token)
+    report["plots"] = plotted
+    write_json(out / REPORT_JSON, report)
+    print(tables, flush=True)
+    return report
+
+
+def main(ctx: StageContext) -> dict:
+    import torch
+
+    from drive.cache.store import LatentCache
+    from drive.metric_cache import MetricCache
+    from drive.report.score import BASELINES
+    from drive.report.summary import json_safe
+    from pipeline.errors import UserError
+    from stages.model_io import pick_device, read_model_json, load_model
+
+    p = ctx.params
+    ks = _check_video_steps(list(p["video_steps"]), p["action_steps"])
+    if p["batch_size"] < 1:
+        raise UserError(f"eval_async.batch_size: must be >= 1, got {p['batch_size']}")
+    coll = Collective(ctx.world_size)
+    error: UserError | None = None
+    t0 = time.perf_counter()
+    plans = None
+    try:
+        device = pick_device(p["device"], ctx.local_rank, "eval_async.device")
+        meta = read_model_json(ctx.inputs["model"].path)
+        net = load_model(ctx.inputs["model"].path, device=device)
+        metric = MetricCache(ctx.inputs["metric_cache"].path)
+        latent = LatentCache.open(ctx.inputs["latent_cache"].path)
+        check_layout(latent, net.cfg)
+        scenes, rows = select_scenes(metric, latent, p["split"], p["max_scenes"])
+        groups = batches(len(scenes), p["batch_size"])
+        mine = list(range(ctx.rank, len(groups), ctx.world_size))
+        plans = plan_scenes(net, latent, rows, groups, mine, ks, p["action_steps"], p["cache"], ctx.seed, device,
+                            p["dtype"])
+    except UserError as exc:
+        error = exc
+    if coll.any_failed(error is not None):
+        raise error or UserError("eval_async: another rank failed on bad input (see its error line)")
+    t_plan = time.perf_counter() - t0
+    plans = coll.sum(plans)
+    methods = [("brainwam", k) for k in ks] + [(b, None) for b in BASELINES]
+    positions = [i for b in mine for i in groups[b]]
+    t1 = time.perf_counter()
+    try:
+        scores = score_scenes(metric, scenes, plans, ks, methods, positions, p["human_filter"])
+    except UserError as exc:
+        error = exc
+    if coll.any_failed(error is not None):
+        raise error or UserError("eval_async: another rank failed on bad input (see its error line)")
+    scores = coll.sum(scores)
+    t_score = time.perf_counter() - t1
+    if not ctx.is_rank0:
+        return {}
+    facts = {
+        "config": meta["config"], "variant": meta["variant"], "action_steps": p["action_steps"],
+        "video_steps": ks, "cache": p["cache"], "split": p["split"], "human_filter": p["human_filter"],
+        "dtype": p["dtype"], "device": str(device), "world_size": ctx.world_size, "seed": ctx.seed,
+        "inputs": {k: {"id": a.id, "stage": a.stage, "kind": a.kind, "version": a.version}
+                   for k, a in ctx.inputs.items()},
+        "seconds": {"plan": t_plan, "score": t_score},
+        "torch_threads": torch.get_num_threads(),
+    }
+    report = write_report(ctx, metric, scenes, plans, scores, ks, methods, facts)
+    print(f"eval_async: {len(scenes)} scenes, plan {t_plan:.1f} s, score {t_score:.1f} s", file=sys.stderr, flush=True)
+    summary = {"scenes": len(scenes)}
+    for row in report["rows"]:
+        label = row["method"] if row["video_steps"] is None else f"{row['method']}@{row['video_steps']}"
+        summary[f"{label}/pdms"] = row["pdms"]
+        summary[f"{label}/epdms"] = row["epdms"]
+    return json_safe(summary)

@@ -1,0 +1,211 @@
+"""A model artifact on disk: `model.json` (how to rebuild it) + `model.safetensors` (weights).
+
+Every stage that hands a model to another (training stages write, eval and bench read)
+goes through `save_model` / `load_model`, so the two sides cannot drift apart.
+
+`model.json`:
+
+    {"format": 1, "config": "tiny", "variant": "brainwam",
+     "build": {"seed": 0, ...},            # the keyword arguments given to model.build
+     "model_config": {...},                # the full ModelConfig, field by field
+     "tensors": N, "parameters": P, "extra": {...}}
+
+The full config is recorded so that a model trained with overridden fields is rebuilt
+exactly; `config` and `variant` are its names, checked against the recorded fields.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from pathlib import Path
+from typing import Any
+
+from pipeline.errors import UserError
+
+MODEL_JSON = "model.json"
+MODEL_WEIGHTS = "model.safetensors"
+FORMAT = 1
+BUILD_KEYS = ("seed", "pretrained_video", "pretrained_vlm")
+
+
+def _plain(value: Any) -> Any:
+    """A dataclass tree as JSON-ready lists and dicts."""
+    if dataclasses.is_dataclass(value):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, (tuple, list)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _tupled(value: Any) -> Any:
+    return tuple(_tupled(v) for v in value) if isinstance(value, list) else value
+
+
+def config_from_dict(data: dict, cls: type, where: str):
+    """Rebuild a (nested, frozen) config dataclass from `_plain` output; unknown keys fail."""
+    if not isinstance(data, dict):
+        raise UserError(f"{where}: expected an object, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise UserError(f"{where}: unknown key {unknown[0]!r}")
+    kwargs = {}
+    for key, value in data.items():
+        hint = hints.get(key)
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+            kwargs[key] = config_from_dict(value, hint, f"{where}.{key}")
+        else:
+            kwargs[key] = _tupled(value)
+    try:
+        return cls(**kwargs)
+    except TypeError as e:
+        raise UserError(f"{where}: {e}") from None
+
+
+def save_model(out_dir: str | Path, model, config_name: str, variant: str, *,
+               extra: dict | None = None, **build_kwargs) -> Path:
+    """Write `model.safetensors` and `model.json` into `out_dir` (atomically); returns out_dir.
+
+    `build_kwargs` are the arguments `model.build` was called with besides config and
+    variant (seed, pretrained folders); they are recorded and reused by `load_model`.
+    """
+    from safetensors.torch import save
+
+    from artifacts.atomic import write_bytes, write_json
+    from model.configs import variant_name
+
+    bad = sorted(set(build_kwargs) - set(BUILD_KEYS))
+    if bad:
+        raise TypeError(f"save_model: unknown build argument {bad[0]!r} (use {', '.join(BUILD_KEYS)})")
+    if variant_name(model.cfg) != variant:
+        raise ValueError(f"save_model: variant {variant!r} given, the model is {variant_name(model.cfg)!r}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    # Clone so tied or strided tensors serialise as plain, independent storages.
+    state = {k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()}
+    build = {k: (str(v) if isinstance(v, Path) else v) for k, v in build_kwargs.items()}
+    build.setdefault("seed", int(getattr(model, "seed", 0)))
+    write_bytes(out / MODEL_WEIGHTS, save(state))
+    write_json(out / MODEL_JSON, {
+        "format": FORMAT,
+        "config": config_name,
+        "variant": variant,
+        "build": build,
+        "model_config": _plain(model.cfg),
+        "tensors": len(state),
+        "parameters": int(sum(p.numel() for p in model.parameters())),
+        "extra": dict(extra or {}),
+    })
+    return out
+
+
+def _root(artifact) -> Path:
+    return Path(getattr(artifact, "path", artifact))
+
+
+def read_model_json(artifact) -> dict:
+    """The validated `model.json` of a model artifact (a folder or an InputArtifact)."""
+    path = _root(artifact) / MODEL_JSON
+    if not path.is_file():
+        raise UserError(f"model artifact {path.parent}: no {MODEL_JSON}")
+    try:
+        meta = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise UserError(f"{path}: not valid JSON ({e.msg if hasattr(e, 'msg') else e})") from None
+    if not isinstance(meta, dict):
+        raise UserError(f"{path}: expected an object")
+    if meta.get("format") != FORMAT:
+        raise UserError(f"{path}: key 'format' is {meta.get('format')!r}, expected {FORMAT}")
+    for key, typ in (("config", str), ("variant", str), ("build", dict), ("model_config", dict)):
+        if not isinstance(meta.get(key), typ):
+            raise UserError(f"{path}: key {key!r} missing or not a {typ.__name__}")
+    bad = sorted(set(meta["build"]) - set(BUILD_KEYS))
+    if bad:
+        raise UserError(f"{path}: unknown key 'build.{bad[0]}' (use {', '.join(BUILD_KEYS)})")
+    return meta
+
+
+def model_config(artifact):
+    """The exact ModelConfig a model artifact was trained with."""
+    from model.configs import ModelConfig, variant_name
+
+    meta = read_model_json(artifact)
+    where = f"{_root(artifact) / MODEL_JSON}: model_config"
+    cfg = config_from_dict(meta["model_config"], ModelConfig, where)
+    if variant_name(cfg) != meta["variant"]:
+        raise UserError(f"{where}: fields make variant {variant_name(cfg)!r}, key 'variant' says {meta['variant']!r}")
+    if cfg.name != meta["config"]:
+        raise UserError(f"{where}: name is {cfg.name!r}, key 'config' says {meta['config']!r}")
+    return cfg
+
+
+def load_model(artifact, device=None):
+    """Rebuild the model recorded in an artifact folder and load its weights (eval mode)."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    import model as model_pkg
+
+    root = _root(artifact)
+    meta = read_model_json(root)
+    cfg = model_config(root)
+    build = dict(meta["build"])
+    for key in ("pretrained_video", "pretrained_vlm"):
+        folder = build.get(key)
+        if folder is not None and not Path(folder).is_dir():
+            raise UserError(f"{root / MODEL_JSON}: build.{key} folder {folder} does not exist")
+    weights = root / MODEL_WEIGHTS
+    if not weights.is_file():
+        raise UserError(f"model artifact {root}: no {MODEL_WEIGHTS}")
+    try:
+        state = load_file(str(weights))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise UserError(f"{weights}: unreadable safetensors ({str(e).splitlines()[0]})") from None
+    net = model_pkg.build(cfg, seed=int(build.get("seed", 0)), pretrained_video=build.get("pretrained_video"),
+                          pretrained_vlm=build.get("pretrained_vlm"))
+    want = net.state_dict()
+    missing = sorted(set(want) - set(state))
+    unexpected = sorted(set(state) - set(want))
+    if missing or unexpected:
+        kind, key = ("missing", missing[0]) if missing else ("unexpected", unexpected[0])
+        raise UserError(f"{weights}: {kind} tensor {key} ({len(missing)} missing, {len(unexpected)} unexpected)")
+    for key, value in state.items():
+        if tuple(value.shape) != tuple(want[key].shape):
+            raise UserError(f"{weights}: tensor {key} has shape {tuple(value.shape)}, "
+                            f"the model wants {tuple(want[key].shape)}")
+    net.load_state_dict(state, strict=True)
+    net.eval()
+    if device is not None:
+        net = net.to(device)
+    return net
+
+
+def pick_device(choice: str, local_rank: int = 0, where: str = "device"):
+    """`auto`: this rank's GPU when CUDA is available, else the CPU."""
+    import torch
+
+    if choice == "auto":
+        choice = "cuda" if torch.cuda.is_available() else "cpu"
+    if choice == "cuda":
+        if not torch.cuda.is_available():
+            raise UserError(f"{where}: 'cuda' asked for, but no CUDA device is available")
+        return torch.device("cuda", local_rank)
+    if choice != "cpu":
+        raise UserError(f"{where}: {choice!r} is not one of ['auto', 'cpu', 'cuda']")
+    return torch.device("cpu")
+
+
+def autocast(device, dtype: str):
+    """bf16 autocast on the device for `bfloat16`, nothing for `float32`."""
+    import contextlib
+
+    import torch
+
+    if dtype == "float32":
+        return contextlib.nullcontext()
+    if dtype == "bfloat16":
+        return torch.autocast(device_type=torch.device(device).type, dtype=torch.bfloat16)
+    raise UserError(f"dtype {dtype!r} is not one of ['float32', 'bfloat16']")
