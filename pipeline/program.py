@@ -103,6 +103,8 @@ class Program:
     doc: str = ""
     # True for programs that train with the checkpoint manager (resume applies).
     resumable: bool = False
+    # Payload files (text) printed at the end of `brainwam run`: a report's tables.
+    show: tuple[str, ...] = ()
 
     def resolve_params(self, given: dict[str, Any], where: str) -> dict[str, Any]:
         """Defaults overlaid with `given`, each checked; unknown keys suggest the closest."""

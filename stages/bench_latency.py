@@ -29,6 +29,7 @@ from pipeline.program import Input, Param, Program, StageContext
 
 PROGRAM = Program(
     name="bench_latency",
+    show=("latency.md",),
     output_kind="benchmark",
     inputs={
         "model": Input(("checkpoint", "model"), "a model artifact: model.json + model.safetensors"),

@@ -28,6 +28,7 @@ ROWS: dict[str, tuple[str, float | None]] = {
 
 PROGRAM = Program(
     name="compare_reports",
+    show=("comparison.md",),
     output_kind="comparison",
     inputs={name: Input("report", f"eval report of the {label or 'extra'} row", optional=True)
             for name, (label, _) in ROWS.items()},

@@ -26,6 +26,7 @@ from pipeline.program import Input, Param, Program, StageContext
 
 PROGRAM = Program(
     name="eval_async",
+    show=("tables.md",),
     output_kind="report",
     inputs={
         "model": Input(("checkpoint", "model"), "a model artifact: model.json + model.safetensors"),

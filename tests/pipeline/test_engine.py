@@ -138,7 +138,10 @@ def test_verify_and_corrupt_inputs(tmp_path, cli, plugins):
 
 def test_lineage_lists_every_upstream(tmp_path, cli, plugins):
     path = spec(tmp_path)
-    assert cli("run", path).rc == 0
+    res = cli("run", path)
+    assert res.rc == 0
+    # The report program declares report.txt as a file to show after the run.
+    assert "== r: report.txt ==" in res.err and '"square": 9' in res.err
     graph = cli("lineage", "r:latest", "--json").json()
     refs = {n["ref"]: n for n in graph["artifacts"].values()}
     assert set(refs) == {"r:v1", "b:v1", "a:v1"}
