@@ -151,12 +151,28 @@ def cmd_run(args) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR2):
         signal.signal(sig, on_signal)
     results = engine.run()
+    if not args.quiet:
+        _show_outputs(engine, results)
     if args.json:
         print(json.dumps({"stages": {k: r.to_json() for k, r in results.items()}}, indent=2))
     failed = [r for r in results.values() if r.status == "failed"]
     if not failed:
         return 0
     return 2 if all(r.bad_input for r in failed) else 1
+
+
+def _show_outputs(engine, results) -> None:
+    """Print the files each program declares in `show` (report tables), to stderr so
+    that `--json` output stays machine-readable."""
+    for name in engine.spec.topo_order():
+        result = results.get(name)
+        files = engine.bound[name].program.show
+        if not files or result is None or result.artifact is None:
+            continue
+        root = engine.store.path_of(result.artifact)
+        for rel in files:
+            if (root / rel).is_file():
+                print(f"\n== {name}: {rel} ==\n{(root / rel).read_text().rstrip()}", file=sys.stderr)
 
 
 def _exit_code(results) -> int:
