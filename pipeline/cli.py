@@ -152,7 +152,7 @@ def cmd_run(args) -> int:
         signal.signal(sig, on_signal)
     results = engine.run()
     if not args.quiet:
-        _show_outputs(engine, results)
+        _show_outputs(engine.store, engine.spec, engine.bound, results)
     if args.json:
         print(json.dumps({"stages": {k: r.to_json() for k, r in results.items()}}, indent=2))
     failed = [r for r in results.values() if r.status == "failed"]
@@ -161,15 +161,15 @@ def cmd_run(args) -> int:
     return 2 if all(r.bad_input for r in failed) else 1
 
 
-def _show_outputs(engine, results) -> None:
+def _show_outputs(store, spec, bound, results) -> None:
     """Print the files each program declares in `show` (report tables), to stderr so
     that `--json` output stays machine-readable."""
-    for name in engine.spec.topo_order():
+    for name in spec.topo_order():
         result = results.get(name)
-        files = engine.bound[name].program.show
+        files = bound[name].program.show
         if not files or result is None or result.artifact is None:
             continue
-        root = engine.store.path_of(result.artifact)
+        root = store.path_of(result.artifact)
         for rel in files:
             if (root / rel).is_file():
                 print(f"\n== {name}: {rel} ==\n{(root / rel).read_text().rstrip()}", file=sys.stderr)
@@ -210,6 +210,8 @@ def cmd_run_slurm(args) -> int:
                 for n, r in sub.stages.items()}}, indent=2))
         return _exit_code(known)
     results = wait(store, sub, reporter)
+    if not args.quiet:
+        _show_outputs(store, spec, bound, results)
     if args.json:
         print(json.dumps({"run_id": sub.run_id, "stages": {
             n: {**r.to_json(), "job_id": sub.stages[n].get("job_id")} for n, r in results.items()}},

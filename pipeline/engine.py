@@ -42,6 +42,7 @@ class StageResult:
     resumed_from_step: int | None = None
     bad_input: bool = False
     checkpoints: list[str] = field(default_factory=list)
+    exit_code: int | None = None       # the stage process's exit code when it failed
 
     def to_json(self) -> dict:
         return {"status": self.status, "artifact": self.artifact, "reason": self.reason,
@@ -51,12 +52,13 @@ class StageResult:
 class Engine:
     def __init__(self, store: Store, spec: PipelineSpec, bound: dict[str, BoundStage],
                  executor: Executor, *, force=(), only=(), downstream=(),
-                 reporter: Reporter | None = None, argv: list[str] | None = None):
+                 reporter: Reporter | None = None, argv: list[str] | None = None,
+                 run_id: str | None = None):
         self.store, self.spec, self.bound, self.executor = store, spec, bound, executor
         self.force, self.only, self.downstream = set(force), list(only), list(downstream)
         self.reporter = reporter or Reporter()
         self.stop = threading.Event()
-        self.run_id = time.strftime("%Y%m%d-%H%M%S") + f"-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+        self.run_id = run_id or time.strftime("%Y%m%d-%H%M%S") + f"-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
         self.argv = argv or []
 
     # -- the scheduling loop -------------------------------------------------------------
@@ -117,7 +119,7 @@ class Engine:
                     used += need
                     pending.remove(name)
                     self.reporter.started(name, d)
-                    running[pool.submit(self._execute, b, d)] = (name, need)
+                    running[pool.submit(self.execute, b, d)] = (name, need)
                 if not running:
                     if pending and not self.stop.is_set():
                         continue
@@ -137,7 +139,9 @@ class Engine:
         return results
 
     # -- one stage -------------------------------------------------------------------------
-    def _execute(self, b: BoundStage, d: Decision) -> StageResult:
+    def execute(self, b: BoundStage, d: Decision) -> StageResult:
+        """Run one decided stage under its lock and commit its artifact: what the
+        scheduling loop does for each stage, and what a Slurm job does for its own."""
         lock = self.store.stage_lock(b.name, d.fingerprint)
         lock.acquire(on_wait=lambda owner: self.reporter.note(
             b.name, f"waiting: another run (pid {owner.get('pid')} on {owner.get('host')}) "
@@ -177,7 +181,8 @@ class Engine:
         started = time.time()
         record = {"attempt": attempt, "executor": self.executor.name, "run_id": self.run_id,
                   "started": started, "ended": None, "exit_code": None,
-                  "log": str(job.log_path.relative_to(self.store.root))}
+                  "log": str(job.log_path.relative_to(self.store.root)),
+                  **self.executor.attempt_info()}
         _append_jsonl(work / "attempts.jsonl", record)  # a killed attempt leaves this much
         watcher = _CheckpointWatcher(self, b, d, ckpt, self.reporter)
         watcher.start()
@@ -194,7 +199,8 @@ class Engine:
         if rc != 0:
             return StageResult("failed", reason=_failure_reason(rc, job.log_path,
                                                                 work / "progress.json"),
-                               bad_input=rc == EXIT_BAD_INPUT, checkpoints=watcher.registered)
+                               bad_input=rc == EXIT_BAD_INPUT, checkpoints=watcher.registered,
+                               exit_code=rc)
         summary = _read_json(out / "run" / "summary.json")
         env_record = _read_json(out / "run" / "environment.json")
         attempts = _read_attempts(work / "attempts.jsonl")
@@ -339,5 +345,17 @@ def _failure_reason(rc: int, log_path: Path, progress_path: Path) -> str:
         return f"preempted: {message or 'saved a checkpoint'}; rerun to resume"
     if rc == EXIT_NONFINITE:
         return message or detail or "non-finite loss; last good checkpoint kept"
-    tail = detail or (lines[-1].strip() if lines else "")
+    tail = detail or _last_exception(lines) or (lines[-1].strip() if lines else "")
     return f"exit code {rc}: {tail} (log: {log_path})"
+
+
+_EXCEPTION_RE = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception|Interrupt): \S")
+
+
+def _last_exception(lines: list[str]) -> str:
+    """The worker's own exception line ("RuntimeError: ..."), not the launcher's
+    (torchrun's ChildFailedError, srun's step messages) printed after it."""
+    for line in reversed(lines):
+        if _EXCEPTION_RE.match(line) and "ChildFailedError" not in line:
+            return line.strip()
+    return ""

@@ -7,9 +7,13 @@ from pipeline.executors.local import LocalExecutor
 def make_executor(name: str) -> Executor:
     if name == "local":
         return LocalExecutor()
+    if name == "slurm":
+        from pipeline.executors.slurm import SrunExecutor
+
+        return SrunExecutor()
     from pipeline.errors import UserError
 
-    raise UserError(f"--executor {name!r}: unknown executor (known: local)")
+    raise UserError(f"--executor {name!r}: unknown executor (known: local, slurm)")
 
 
 __all__ = ["Executor", "StageJob", "LocalExecutor", "make_executor"]

@@ -42,6 +42,10 @@ class Executor(ABC):
         that a rerun resumes from that checkpoint.
         """
 
+    def attempt_info(self) -> dict:
+        """Extra fields for the attempt record (a Slurm job id, its restart count)."""
+        return {}
+
     def slots(self) -> int:
         """How many worker processes may run at once (stages are packed into these)."""
         return 1 << 30

@@ -1,0 +1,1 @@
+"""Slurm operations: the stage batch-script template and the local single-node Slurm."""

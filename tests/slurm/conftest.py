@@ -1,0 +1,90 @@
+"""Slurm tests need a running controller: without one they skip with the reason, unless
+BRAINWAM_REQUIRE_SLURM=1 (set by .ci/run), which turns the skip into a failure.
+
+`bash ops/slurm/local-slurm.sh start` brings up a single-node Slurm; its config is used
+when SLURM_CONF is not set."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import REPO, Result
+
+PLUGINS = Path(__file__).parent / "plugins"
+LOCAL_CONF = Path(os.environ.get("BRAINWAM_SLURM_DIR", "/tmp/brainwam-slurm")) / "slurm.conf"
+PLUGIN_ENV = {"PYTHONPATH": f"{PLUGINS}:{REPO}", "BRAINWAM_PROGRAMS": "t_gated_train=bwslurm.gated"}
+
+
+@pytest.fixture(scope="session")
+def slurm():
+    """A Slurm controller that answers, or a skip (a failure when it is required)."""
+    from pipeline.executors.slurm import slurm_unavailable
+
+    if "SLURM_CONF" not in os.environ and LOCAL_CONF.is_file():
+        os.environ["SLURM_CONF"] = str(LOCAL_CONF)
+    why = slurm_unavailable()
+    if why:
+        if os.environ.get("BRAINWAM_REQUIRE_SLURM") == "1":
+            pytest.fail(f"BRAINWAM_REQUIRE_SLURM=1 but {why}")
+        pytest.skip(f"{why} (start one: bash ops/slurm/local-slurm.sh start)")
+    return os.environ.get("SLURM_CONF")
+
+
+def brainwam(*args, timeout: float = 300, **popen) -> subprocess.Popen:
+    """`python -m pipeline.cli ARGS` as a real process (stdout/stderr piped)."""
+    return subprocess.Popen([sys.executable, "-m", "pipeline.cli", *map(str, args)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, **PLUGIN_ENV}, **popen)
+
+
+def finish(proc: subprocess.Popen, timeout: float = 300) -> Result:
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        raise AssertionError(f"timed out; stderr:\n{err}")
+    return Result(proc.returncode, out, err)
+
+
+def run(*args, timeout: float = 300) -> Result:
+    return finish(brainwam(*args), timeout)
+
+
+def show(store: Path, ref: str) -> dict:
+    res = run("show", ref, "--store", store, "--json")
+    assert res.rc == 0, res.err
+    return json.loads(res.out)
+
+
+def wait_for(what: str, predicate, timeout: float = 180, poll: float = 0.2, proc=None):
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"ended before {what}: {proc.communicate()}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(poll)
+
+
+def running_jobs() -> set[str]:
+    out = subprocess.run(["squeue", "-h", "-t", "RUNNING", "-o", "%j"], capture_output=True,
+                         text=True, timeout=30)
+    return set(out.stdout.split())
+
+
+def job_id_of(name: str) -> str | None:
+    out = subprocess.run(["squeue", "-h", "-n", name, "-o", "%i"], capture_output=True,
+                         text=True, timeout=30)
+    ids = out.stdout.split()
+    return ids[0] if ids else None

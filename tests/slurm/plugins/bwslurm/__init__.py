@@ -1,0 +1,1 @@
+"""Stage programs used only by the Slurm tests."""
