@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from cache_scenes import SCENES_PER_LOG, FixtureReader, make_scene, write_logs
+from tests.cache.cache_scenes import SCENES_PER_LOG, FixtureReader, make_scene, write_logs
 from drive.cache.build import BuildConfig, build_cache
 from drive.cache.contract import LAYOUTS, check_layout, decode_instruction
 from drive.cache.frames import decode_resized

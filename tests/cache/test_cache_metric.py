@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cache_scenes import SCENES_PER_LOG, FixtureReader, make_scene, write_logs
+from tests.cache.cache_scenes import SCENES_PER_LOG, FixtureReader, make_scene, write_logs
 from drive.metric_cache import MetricCache, MetricCacheConfig, build_metric_cache, scene_inputs
 from drive.pdm import SceneInputs, score_scene
 from drive.scenes import split_of

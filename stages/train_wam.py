@@ -1,0 +1,47 @@
+"""train_wam — stage 1: the world-action model (Wan2.2 DiT + WAM action expert).
+
+Loss L_WAM = L_vid + lambda * L_pred with independent video and action timesteps
+(`model.loss_wam`).  The network is the `wam-only` variant of the chosen model config:
+the stage-1 checkpoint is both the WAM branch that stage 3 loads and the WAM-only
+model of the paper's ablation.  Output (kind checkpoint): model.json +
+model.safetensors (stages.model_io), train_state.json, run/ (metrics.jsonl,
+val.jsonl, TensorBoard events); the DCP training state lives in the checkpoints.
+"""
+
+from __future__ import annotations
+
+from pipeline.program import Input, Param, Program, StageContext
+from stages.training_common import common_params
+
+PROGRAM = Program(
+    name="train_wam",
+    output_kind="checkpoint",
+    inputs={"cache": Input("latent-cache", "cached training samples (train and val splits)")},
+    params={
+        **common_params(),
+        "variant": Param(str, "wam-only", "the model this stage trains: the WAM branch alone "
+                         "(also the paper's wam-only row)", choices=("wam-only",)),
+        "pretrained_video": Param(str, "", "diffusers Wan2.2-TI2V-5B folder to start from; empty: random init"),
+    },
+    doc="Stage 1: train the WAM branch (L_vid + lambda * L_pred) on the latent cache.",
+    resumable=True,
+)
+
+VARIANT = "wam-only"
+
+
+def main(ctx: StageContext) -> dict:
+    import model
+    from stages.training_common import StagePlan, check_params, run_stage
+
+    ctx.params = PROGRAM.resolve_params(ctx.params, f"stage {ctx.stage}.params")
+    p = ctx.params
+    check_params(p, ctx.stage)
+    cfg = model.with_variant(model.get_config(p["model"]), VARIANT)
+    video = p["pretrained_video"] or None
+    plan = StagePlan(
+        stage="wam", config=cfg, config_name=p["model"], variant=VARIANT,
+        build_net=lambda: model.build(cfg, pretrained_video=video, seed=ctx.seed),
+        build_kwargs={"seed": ctx.seed, "pretrained_video": video},
+    )
+    return run_stage(ctx, plan, ctx.inputs["cache"])

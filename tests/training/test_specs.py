@@ -1,0 +1,58 @@
+"""The built-in `tiny` and `navsim` specs: they bind to the training programs with the
+intended recipe."""
+
+from __future__ import annotations
+
+import json
+
+from pipeline.spec import load_spec
+
+TRAINING = ("train_wam", "train_vla", "train_coord")
+
+LOGS_SPEC = """
+[pipeline]
+name = "navsim-logs"
+seed = 0
+
+[stages.navsim_logs]
+program = "world_generate"
+params = { logs = 1, seconds = 6.5, workers = 1 }
+"""
+
+
+def test_tiny_spec_runs_the_whole_pipeline_with_two_rank_training(cli):
+    spec = load_spec("tiny")
+    assert list(spec.stages) == ["world_generate", "cache_latents", "metric_cache", "train_wam", "train_vla",
+                                 "train_coord", "eval_async", "bench_latency"]
+    for name in TRAINING:
+        stage = spec.stages[name]
+        assert stage.program == name and stage.resources.nproc_per_node == 2
+        assert stage.params["model"] == "tiny"
+    assert spec.stages["train_coord"].inputs == {"cache": "cache_latents", "wam": "train_wam", "vla": "train_vla"}
+    assert spec.stages["eval_async"].inputs["model"] == "train_coord"
+    res = cli("plan", "tiny", "--json")
+    assert res.rc == 0, res.err
+
+
+def test_navsim_spec_validates_and_carries_the_paper_recipe(cli, tmp_path):
+    store = tmp_path / "store"
+    logs = tmp_path / "logs.toml"
+    logs.write_text(LOGS_SPEC)
+    assert cli("run", logs, store_dir=store).rc == 0  # stands in for the imported NAVSIM log set
+    res = cli("plan", "navsim", "--json", store_dir=store)
+    assert res.rc == 0, res.err
+    planned = json.dumps(res.json())
+    for name in TRAINING:
+        assert name in planned
+    spec = load_spec("navsim")
+    for name in TRAINING:
+        stage = spec.stages[name]
+        p = stage.params
+        assert (p["model"], p["steps"], p["save_every"], p["batch_size"]) == ("paper", 100_000, 3000, 48)
+        assert (p["lr"], p["weight_decay"], p["warmup"], p["bf16"], p["sharding"]) == (5e-5, 0.01, 200, True, "zero2")
+        assert p["activation_checkpointing"] is True
+        assert stage.resources.nproc_per_node == 8 and stage.resources.gpus_per_node == 8
+        assert p["batch_size"] // stage.resources.nproc_per_node == 6
+    assert spec.stages["train_wam"].params["pretrained_video"].startswith("/")
+    assert spec.stages["train_vla"].params["pretrained_vlm"].startswith("/")
+    assert spec.stages["train_coord"].params["mode"] == "frozen"

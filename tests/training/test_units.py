@@ -1,0 +1,117 @@
+"""In-process checks of the shared training pieces: schedule, data position, activation
+checkpointing, NaN stop, bad inputs."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from pipeline.errors import UserError
+from pipeline.program import EXIT_NONFINITE, InputArtifact, StageContext
+
+from .conftest import PARAMS
+
+
+def artifact(name: str, kind: str, path: Path) -> InputArtifact:
+    return InputArtifact(name, f"{name}-id", kind, name, 1, f"{name}-digest", Path(path), {})
+
+
+def test_lr_warms_up_linearly_then_decays_by_cosine_to_the_floor():
+    from stages.training_common import lr_factor
+
+    f = [lr_factor(k, steps=10, warmup=4, floor=0.1) for k in range(10)]
+    assert f[:4] == [0.25, 0.5, 0.75, 1.0]
+    assert f[4] == 1.0 and all(a > b for a, b in zip(f[4:], f[5:]))
+    assert math.isclose(lr_factor(10, 10, 4, 0.1), 0.1)
+
+
+def test_data_position_follows_the_sample_count_across_world_sizes(cache_dir):
+    from stages.training_common import CacheSource
+
+    two = [CacheSource(cache_dir, 4, seed=1, rank=r, world_size=2) for r in range(2)]
+    for _ in range(5):  # crosses an epoch boundary (3 global batches of 4 per epoch)
+        for s in two:
+            s.next_batch()
+    nxt = [s.next_batch()["target"] for s in two]
+    one = CacheSource(cache_dir, 4, seed=1, rank=0, world_size=1)
+    one.seek(5 * 4)
+    assert torch.equal(one.next_batch()["target"], torch.cat(nxt))
+    state = two[0].state_dict()
+    assert set(state) == {"epoch", "offset", "global_batch"} and all(isinstance(v, int) for v in state.values())
+    with pytest.raises(UserError, match="batch size 4"):
+        CacheSource(cache_dir, 8, seed=1, rank=0, world_size=1).load_state_dict(state)
+
+
+def test_activation_checkpointing_recomputes_ffns_with_the_same_loss_and_gradients():
+    import model
+    from stages.training_common import apply_activation_checkpointing, make_objective
+
+    cfg = model.get_config("tiny")
+    batch = model.random_batch(cfg, 2, torch.Generator().manual_seed(0))
+    results = []
+    for ac in (False, True):
+        obj = make_objective(model.build("tiny", seed=0), "fuse")
+        if ac:
+            # 2 layers each: Wan blocks, WAM expert, vision blocks, Qwen text layers, VLA expert
+            assert apply_activation_checkpointing(obj) == 5 * 2
+        loss = obj(batch, torch.Generator().manual_seed(1))["loss"]
+        loss.backward()
+        results.append((loss.detach(), {n: p.grad.clone() for n, p in obj.named_parameters() if p.grad is not None}))
+    assert torch.equal(results[0][0], results[1][0])
+    assert results[0][1].keys() == results[1][1].keys()
+    for name, grad in results[0][1].items():
+        torch.testing.assert_close(results[1][1][name], grad, rtol=0, atol=1e-7)
+
+
+def test_nan_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint(cache_dir, tmp_path, capsys):
+    import stages.train_wam as wam
+    from artifacts.checkpoint import CheckpointManager
+    from stages.trainer import TrainingStopped
+
+    params = {**PARAMS, "nan_at_step": 3}
+    ctx = StageContext("wam", "train_wam", params, 0, {"cache": artifact("cache", "latent-cache", cache_dir)},
+                       tmp_path, tmp_path / "out", tmp_path / "checkpoints")
+    with pytest.raises(TrainingStopped) as stop:
+        wam.main(ctx)
+    assert stop.value.code == EXIT_NONFINITE
+    assert "non-finite loss at step 3" in stop.value.message and "step-000000002 kept" in stop.value.message
+    assert CheckpointManager(tmp_path / "checkpoints").complete_steps() == [2]
+    assert not (tmp_path / "out" / "model.safetensors").exists()
+    progress = json.loads((tmp_path / "progress.json").read_text())
+    assert progress["state"] == "nonfinite" and progress["exit_code"] == EXIT_NONFINITE
+
+
+def test_stage_three_refuses_a_branch_of_the_wrong_kind(engine_run):
+    from stages.train_coord import load_branch
+
+    wam = engine_run.final("wam")
+    art = InputArtifact("vla", wam["id"], "checkpoint", "wam", wam["version"], wam["digest"], engine_run.path("wam"),
+                        wam)
+    with pytest.raises(UserError, match=r"model variant is 'wam-only', stage 3 needs 'vla-only'") as err:
+        load_branch(art, "vla", "vla-only", "tiny")
+    assert "\n" not in str(err.value)
+    with pytest.raises(UserError, match="model config is 'tiny', this stage trains 'small'"):
+        load_branch(art, "wam", "wam-only", "small")
+
+
+def test_a_cache_for_another_model_config_is_refused_in_one_line(cache_dir):
+    import model
+    from stages.training_common import open_cache
+
+    with pytest.raises(UserError, match="does not fit model config 'small'") as err:
+        open_cache(artifact("cache", "latent-cache", cache_dir), model.get_config("small"))
+    assert "\n" not in str(err.value)
+
+
+def test_bad_params_are_one_line_errors(cache_dir, tmp_path):
+    import stages.train_vla as vla
+
+    ctx = StageContext("vla", "train_vla", {**PARAMS, "warmup": -1}, 0,
+                       {"cache": artifact("cache", "latent-cache", cache_dir)}, tmp_path, tmp_path / "out",
+                       tmp_path / "checkpoints")
+    with pytest.raises(UserError, match=r"stage vla.params.warmup: must be >= 0, got -1"):
+        vla.main(ctx)
