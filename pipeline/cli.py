@@ -7,6 +7,7 @@ line saying what and where.  `--debug` shows tracebacks.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import signal
@@ -122,12 +123,19 @@ def cmd_plan(args) -> int:
     decisions = plan(_store(args), spec, bound, force=args.force, only=args.only,
                      downstream=args.downstream)
     if args.json:
-        print(json.dumps({"spec": spec.source, "stages": {k: d.to_json() for k, d in decisions.items()}},
-                         indent=2))
+        stages = {k: {**d.to_json(), "program": bound[k].program.name,
+                      "params": bound[k].params,
+                      "resources": dataclasses.asdict(bound[k].spec.resources)}
+                  for k, d in decisions.items()}
+        print(json.dumps({"spec": spec.source, "stages": stages}, indent=2))
         return 0
-    for name in spec.topo_order():
-        d = decisions[name]
+    for name in [n for n in spec.topo_order() if n in decisions]:
+        d, b = decisions[name], bound[name]
+        r = b.spec.resources
         print(f"{name:<16} {d.action:<7} {'; '.join(d.reasons)}")
+        gpus = f", {r.gpus_per_node} GPUs/node" if r.gpus_per_node else ""
+        print(f"{'':<16} {b.program.name}: {r.nodes} node(s) x {r.nproc_per_node} procs{gpus}, "
+              f"limit {r.time_limit}; " + ", ".join(f"{k}={v}" for k, v in b.params.items()))
     return 0
 
 

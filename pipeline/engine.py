@@ -23,7 +23,7 @@ from pipeline.bind import BoundStage
 from pipeline.checkpoints import complete_steps, step_dir
 from pipeline.errors import UserError
 from pipeline.executors.base import Executor, StageJob
-from pipeline.plan import Decision, decide, select, unselected_input
+from pipeline.plan import Decision, decide, observed_source, select, unselected_input
 from pipeline.program import (
     EXIT_BAD_INPUT, EXIT_NONFINITE, EXIT_PREEMPTED, InputArtifact, StageContext,
 )
@@ -230,6 +230,7 @@ class Engine:
                         "version": m["version"], "digest": m["digest"]}
                        for n, m in sorted(d.inputs.items())],
             "code": {**git_state(), "digest": d.code["digest"], "files": d.code["files"]},
+            "source": observed_source(b),
             "run_id": self.run_id,
         }
 

@@ -39,14 +39,25 @@ class Decision:
         }
 
 
+def observed_source(bound: BoundStage) -> str | None:
+    """Digest of what a program reads from outside the store, if it declares that."""
+    if bound.program.observe is None:
+        return None
+    return sha256_json(bound.program.observe(bound.params))
+
+
 def fingerprint(bound: BoundStage, seed: int, code: dict, inputs: dict[str, dict]) -> str:
-    return sha256_json({
+    record = {
         "program": bound.program.name,
         "code": code["digest"],
         "params": bound.params,
         "seed": seed,
         "inputs": {k: m["digest"] for k, m in sorted(inputs.items())},
-    })
+    }
+    source = observed_source(bound)
+    if source is not None:
+        record["source"] = source
+    return sha256_json(record)
 
 
 def resolve_pinned(store: Store, bound: BoundStage, source: str) -> dict[str, dict]:
@@ -88,6 +99,8 @@ def _diff_reasons(prev: dict, bound: BoundStage, seed: int, code: dict,
                    if old_inputs.get(n) != (inputs[n]["digest"] if n in inputs else None))
     if names:
         reasons.append("inputs changed: " + ", ".join(names))
+    if prev.get("source") != observed_source(bound):
+        reasons.append("source files changed")
     return reasons or ["fingerprint changed"]
 
 

@@ -35,6 +35,7 @@ BUILTIN_PROGRAMS: dict[str, str] = {
     "smoke_data": "stages.smoke_data",
     "smoke_train": "stages.smoke_train",
     "smoke_report": "stages.smoke_report",
+    "import_logs": "stages.import_logs",
     "world_generate": "stages.world_generate",
     "cache_latents": "stages.cache_latents",
     "metric_cache": "stages.metric_cache",
@@ -105,6 +106,10 @@ class Program:
     resumable: bool = False
     # Payload files (text) printed at the end of `brainwam run`: a report's tables.
     show: tuple[str, ...] = ()
+    # For programs that read from outside the store (an import): params -> a JSON-able
+    # version of what they would read (e.g. file names, sizes, mtimes).  It enters the
+    # fingerprint, so new or changed source files make the stage run again.
+    observe: Callable[[dict[str, Any]], Any] | None = None
 
     def resolve_params(self, given: dict[str, Any], where: str) -> dict[str, Any]:
         """Defaults overlaid with `given`, each checked; unknown keys suggest the closest."""

@@ -3,22 +3,9 @@ intended recipe."""
 
 from __future__ import annotations
 
-import json
-
 from pipeline.spec import load_spec
 
 TRAINING = ("train_wam", "train_vla", "train_coord")
-
-LOGS_SPEC = """
-[pipeline]
-name = "navsim-logs"
-seed = 0
-
-[stages.navsim_logs]
-program = "world_generate"
-params = { logs = 1, seconds = 6.5, workers = 1 }
-"""
-
 
 def test_tiny_spec_runs_the_whole_pipeline_with_two_rank_training(cli):
     spec = load_spec("tiny")
@@ -34,16 +21,13 @@ def test_tiny_spec_runs_the_whole_pipeline_with_two_rank_training(cli):
     assert res.rc == 0, res.err
 
 
-def test_navsim_spec_validates_and_carries_the_paper_recipe(cli, tmp_path):
-    store = tmp_path / "store"
-    logs = tmp_path / "logs.toml"
-    logs.write_text(LOGS_SPEC)
-    assert cli("run", logs, store_dir=store).rc == 0  # stands in for the imported NAVSIM log set
-    res = cli("plan", "navsim", "--json", store_dir=store)
+def test_navsim_spec_validates_and_carries_the_paper_recipe(cli):
+    res = cli("plan", "navsim", "--json")  # a fresh store: the logs are imported first
     assert res.rc == 0, res.err
-    planned = json.dumps(res.json())
+    planned = res.json()["stages"]
+    assert planned["navsim_logs"]["action"] == "run"
     for name in TRAINING:
-        assert name in planned
+        assert planned[name]["action"] == "wait"
     spec = load_spec("navsim")
     for name in TRAINING:
         stage = spec.stages[name]
