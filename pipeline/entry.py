@@ -31,12 +31,17 @@ def _init_distributed(world_size: int) -> None:
         dist.init_process_group("gloo")
 
 
-def _shutdown_distributed() -> None:
+def _shutdown_distributed(clean: bool) -> None:
+    """Leave the process group.  After a clean finish the ranks meet first: a rank that
+    tears down its gloo connections while a peer still uses them makes that peer abort
+    ("terminate called without an active exception")."""
     if "torch" not in sys.modules:
         return
     import torch.distributed as dist
 
     if dist.is_available() and dist.is_initialized():
+        if clean:
+            dist.barrier()
         dist.destroy_process_group()
 
 
@@ -59,13 +64,15 @@ def run(context_path: Path) -> int:
     ctx = StageContext.from_json(data)
     loaded = load_program(ctx.program, f"stage {ctx.stage}")
     _init_distributed(ctx.world_size)
+    clean = False
     try:
         summary = loaded.main(ctx) or {}
+        clean = True
     except UserError as exc:
         print(f"error: stage {ctx.stage}: {exc}", file=sys.stderr, flush=True)
         return EXIT_BAD_INPUT
     finally:
-        _shutdown_distributed()
+        _shutdown_distributed(clean)
     if ctx.is_rank0:
         from artifacts.atomic import write_json
 
