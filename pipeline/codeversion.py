@@ -45,12 +45,23 @@ def _package_of(module: str, is_package: bool) -> str:
     return module if is_package else module.rpartition(".")[0]
 
 
+def _statements(nodes):
+    """Every statement, nested ones included (imports are statements, so expressions
+    need not be visited: this is most of the speed of planning a cached run)."""
+    for node in nodes:
+        yield node
+        for name in ("body", "orelse", "finalbody", "handlers", "cases"):
+            children = getattr(node, name, None)
+            if isinstance(children, list):
+                yield from _statements(children)
+
+
 @lru_cache(maxsize=4096)
 def _imports_of(path: Path, mtime_ns: int, module: str) -> tuple[str, ...]:
     tree = ast.parse(path.read_bytes(), filename=str(path))
     package = _package_of(module, path.name == "__init__.py")
     found: set[str] = set()
-    for node in ast.walk(tree):
+    for node in _statements(tree.body):
         if isinstance(node, ast.Import):
             found.update(alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom):
