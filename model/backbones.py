@@ -9,6 +9,7 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
+import torch
 import torch.nn as nn
 
 from pipeline.errors import UserError
@@ -38,45 +39,27 @@ def _config_dir(path: str | Path, sub: str) -> Path:
     raise UserError(f"pretrained folder {root}: no config.json (nor {sub}/config.json)")
 
 
-def load_safetensors_folder(model: nn.Module, folder: Path, ignore: tuple[str, ...] = ()) -> None:
-    """Load every *.safetensors file of a diffusers folder (single file or shards) strictly.
-
-    Done by hand rather than with `from_pretrained`, which for Wan's fp32-kept modules
-    insists on the optional `accelerate` package; the result is the same weights.
-    """
-    from safetensors.torch import load_file
-
-    files = sorted(folder.glob("*.safetensors"))
-    if not files:
-        raise UserError(f"pretrained folder {folder}: no .safetensors weights")
-    state: dict = {}
-    for f in files:
-        try:
-            state.update(load_file(str(f)))
-        except Exception as e:  # a truncated or foreign file
-            raise UserError(f"pretrained weights {f}: unreadable safetensors ({type(e).__name__})") from None
-    state = {k: v for k, v in state.items() if not any(pat in k for pat in ignore)}
-    missing, unexpected = model.load_state_dict(state, strict=False)
-    if missing or unexpected:
-        key = (missing or unexpected)[0]
-        kind = "missing" if missing else "unexpected"
-        raise UserError(f"pretrained weights in {folder}: {kind} key {key} ({len(missing)} missing, {len(unexpected)} unexpected)")
-
-
 def build_video_backbone(cfg: VideoBackboneConfig, pretrained: str | Path | None = None) -> nn.Module:
     from diffusers import WanTransformer3DModel
 
     if pretrained is None:
         return WanTransformer3DModel(**cfg.diffusers_kwargs())
     folder = _config_dir(pretrained, "transformer")
-    model = WanTransformer3DModel.from_config(WanTransformer3DModel.load_config(str(folder)))
-    load_safetensors_folder(model, folder, ignore=tuple(WanTransformer3DModel._keys_to_ignore_on_load_unexpected))
     want = cfg.diffusers_kwargs()
+    config = WanTransformer3DModel.load_config(str(folder))
     for key in ("num_attention_heads", "attention_head_dim", "num_layers", "in_channels", "patch_size", "text_dim"):
-        got = model.config[key]
+        got = config.get(key)
         got = tuple(got) if isinstance(got, list) else got
         if got != want[key]:
             raise UserError(f"pretrained video backbone {folder}: config key {key} is {got}, the model config says {want[key]}")
+    if not any(folder.glob("*.safetensors")):
+        raise UserError(f"pretrained folder {folder}: no .safetensors weights")
+    try:
+        # diffusers' own loader (accelerate places the fp32-kept modules).
+        model = WanTransformer3DModel.from_pretrained(str(folder), torch_dtype=torch.float32)
+    except (OSError, ValueError, RuntimeError) as e:  # truncated, foreign or mismatched weights
+        raise UserError(f"pretrained video backbone {folder}: cannot load weights ({type(e).__name__}: "
+                        f"{str(e).splitlines()[0][:200]})") from None
     return model
 
 

@@ -87,3 +87,11 @@ def test_tokenizer_from_pretrained_folder(tmp_path, tiny_cfg, tiny_batch):
     assert ids[0, : len(text.split())].tolist() == [vocab[w] for w in text.split()]
     assert valid[0].sum().item() == len(text.split())
     assert torch.isfinite(model.loss_vla(tiny_batch)["loss"])
+
+
+def test_truncated_pretrained_video_weights_are_a_user_error(tmp_path, tiny_cfg):
+    build_video_backbone(tiny_cfg.video).save_pretrained(tmp_path / "wan")
+    weights = next((tmp_path / "wan").glob("*.safetensors"))
+    weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])
+    with pytest.raises(UserError, match="pretrained video backbone .* cannot load weights"):
+        build_video_backbone(tiny_cfg.video, tmp_path / "wan")
