@@ -313,15 +313,16 @@ def main(ctx: StageContext) -> dict:
     facts = {
         "config": meta["config"], "variant": meta["variant"], "action_steps": p["action_steps"],
         "video_steps": ks, "cache": p["cache"], "split": p["split"], "human_filter": p["human_filter"],
-        "dtype": p["dtype"], "device": str(device), "world_size": ctx.world_size, "seed": ctx.seed,
+        "dtype": p["dtype"], "device": str(device), "seed": ctx.seed,
         "inputs": {k: {"id": a.id, "stage": a.stage, "kind": a.kind, "version": a.version}
                    for k, a in ctx.inputs.items()},
-        "seconds": {"plan": t_plan, "score": t_score},
-        "torch_threads": torch.get_num_threads(),
     }
+    # Timings, ranks and threads are run records (run/summary.json), not results: the
+    # report's bytes — and so everything downstream — must not depend on them.
     report = write_report(ctx, metric, scenes, plans, scores, ks, methods, facts)
     print(f"eval_async: {len(scenes)} scenes, plan {t_plan:.1f} s, score {t_score:.1f} s", file=sys.stderr, flush=True)
-    summary = {"scenes": len(scenes)}
+    summary = {"scenes": len(scenes), "seconds": {"plan": t_plan, "score": t_score},
+               "world_size": ctx.world_size, "torch_threads": torch.get_num_threads()}
     for row in report["rows"]:
         label = row["method"] if row["video_steps"] is None else f"{row['method']}@{row['video_steps']}"
         summary[f"{label}/pdms"] = row["pdms"]

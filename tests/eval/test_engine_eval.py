@@ -64,7 +64,8 @@ def test_pipeline_runs_eval_on_two_ranks_with_lineage(eval_data, tmp_path, cli, 
     assert {k: v["status"] for k, v in stages.items()} == {k: "ran" for k in stages}
     path = {k: cli.store / "artifacts" / v["artifact"] for k, v in stages.items()}
     report = read_report(path["eval"])
-    assert report["world_size"] == 2 and report["scenes"] == 8
+    summary = json.loads((path["eval"] / "run" / "summary.json").read_text())
+    assert summary["world_size"] == 2 and report["scenes"] == 8 and "world_size" not in report
     assert report["inputs"]["model"]["id"] == stages["model"]["artifact"]
 
     lineage = json.dumps(cli("lineage", "eval:latest", "--json").json())
