@@ -1,0 +1,137 @@
+"""SIGKILL of a whole training-stage job (the `brainwam run` engine, its torchrun agent and
+both ranks) after the stage's first committed checkpoint; a rerun resumes from the newest
+complete checkpoint and ends bit-identical to an uninterrupted run of the same stage."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import REPO
+from tests.pipeline.test_resume import kill_everything_under
+
+from .conftest import PARAMS, engine_env, toml_table
+
+PROGRAMS = {"wam": "train_wam", "vla": "train_vla", "coord": "train_coord"}
+INPUTS = {"wam": ("cache",), "vla": ("cache",), "coord": ("cache", "wam", "vla")}
+# Sleep-free; enough steps after the first checkpoint (step SAVE_EVERY) that the kill,
+# polled every 50 ms, lands well before the last step. val_every = STEPS: validation at
+# step 0 and at the end only.
+STEPS, SAVE_EVERY = 16, 4
+KILL_PARAMS = {**PARAMS, "steps": STEPS, "save_every": SAVE_EVERY, "val_every": STEPS}
+
+SPEC = """
+[pipeline]
+name = "wholejobkill"
+seed = 3
+
+[stages.{stage}]
+program = "{program}"
+inputs = {inputs}
+params = {params}
+resources = {{ nproc_per_node = 2 }}
+"""
+
+
+def store_with_upstream(engine_run, stage: str, store: Path) -> dict[str, str]:
+    """A new store holding (copies of) the session run's artifacts that `stage` reads;
+    returns the input name -> pinned artifact id."""
+    pinned = {name: engine_run.result["stages"][name]["artifact"] for name in INPUTS[stage]}
+    for art in pinned.values():
+        shutil.copytree(engine_run.store / "artifacts" / art, store / "artifacts" / art)
+    return pinned
+
+
+def brainwam_run(spec: Path, store: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "pipeline.cli", "run", str(spec), "--store", str(store),
+                             "--json"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, **engine_env()})
+
+
+def finish(proc: subprocess.Popen, timeout: float = 180) -> dict:
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        raise AssertionError(f"brainwam run did not finish in {timeout} s: {err[-3000:]}") from None
+    assert proc.returncode == 0, err[-4000:]
+    return json.loads(out)
+
+
+def committed_steps(store: Path, stage: str) -> list[int]:
+    return sorted(int(p.parent.name.split("-")[1])
+                  for p in (store / "work" / stage).glob("*/checkpoints/step-*/COMMITTED.json"))
+
+
+def log_tail(store: Path, stage: str, proc: subprocess.Popen | None = None) -> str:
+    """The victim's stderr (once it has exited) and its attempt logs, for failure messages."""
+    text = ""
+    if proc is not None and proc.poll() is not None:
+        text += "brainwam run stderr:\n" + proc.communicate()[1][-3000:]
+    for log in sorted((store / "work" / stage).glob("*/logs/attempt-*.log")):
+        text += f"\n{log.name}:\n" + log.read_text(errors="replace")[-3000:]
+    return text
+
+
+def manifest(store: Path, artifact: str) -> dict:
+    return json.loads((store / "artifacts" / artifact / "MANIFEST.json").read_text())
+
+
+@pytest.mark.parametrize("stage", ["wam", "vla", "coord"])
+def test_sigkilled_whole_stage_job_reruns_from_its_checkpoint_bit_identical(stage, engine_run, tmp_path):
+    ref_store, store = tmp_path / "reference" / "store", tmp_path / "victim" / "store"
+    pinned = store_with_upstream(engine_run, stage, ref_store)
+    assert store_with_upstream(engine_run, stage, store) == pinned
+    spec = tmp_path / "spec.toml"
+    spec.write_text(SPEC.format(stage=stage, program=PROGRAMS[stage], inputs=toml_table(pinned),
+                                params=toml_table(KILL_PARAMS)))
+
+    victim = brainwam_run(spec, store)
+    try:
+        deadline = time.monotonic() + 150
+        while not committed_steps(store, stage):
+            assert victim.poll() is None, ("the run ended before its first checkpoint\n"
+                                           + log_tail(store, stage, victim))
+            assert time.monotonic() < deadline, "no committed checkpoint in time\n" + log_tail(store, stage)
+            time.sleep(0.05)
+        assert victim.poll() is None, "the run finished before the kill\n" + log_tail(store, stage, victim)
+        seen = committed_steps(store, stage)
+        assert seen[-1] < STEPS, f"the kill came too late: checkpoints {seen}"
+        assert kill_everything_under(store) >= 4  # engine, torchrun agent, two ranks
+        victim.communicate(timeout=30)
+        assert victim.returncode == -9, ("the run was not killed (it had finished or failed)\n"
+                                         + log_tail(store, stage))
+    finally:
+        if victim.poll() is None:
+            kill_everything_under(store)
+
+    # The uninterrupted reference and the rerun side by side.
+    reference, rerun = brainwam_run(spec, ref_store), brainwam_run(spec, store)
+    try:
+        ref = finish(reference)["stages"][stage]
+        result = finish(rerun)["stages"][stage]
+    finally:
+        for where, proc in ((ref_store, reference), (store, rerun)):
+            if proc.poll() is None:
+                kill_everything_under(where)
+    assert ref["status"] == "ran", ref
+    assert result["status"] == "resumed", result
+    assert SAVE_EVERY <= result["resumed_from_step"] < STEPS, result
+
+    a, b = manifest(ref_store, ref["artifact"]), manifest(store, result["artifact"])
+    assert a["fingerprint"] == b["fingerprint"]
+    assert b["files"]["model.safetensors"]["sha256"] == a["files"]["model.safetensors"]["sha256"]
+    assert b["digest"] == a["digest"]
+    assert b["metrics"]["world_size"] == 2 and b["metrics"]["step"] == STEPS
+    assert b["metrics"]["resumed_from_step"] == result["resumed_from_step"]
+    assert len(b["attempts"]) == 2, b["attempts"]
+    assert b["attempts"][0]["exit_code"] is None  # the attempt killed with the engine
+    assert b["resumed_from"]["step"] == result["resumed_from_step"] and b["resumed_from"]["checkpoint"]
