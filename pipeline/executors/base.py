@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import shlex
+import subprocess
 import threading
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -49,3 +52,36 @@ class Executor(ABC):
     def slots(self) -> int:
         """How many worker processes may run at once (stages are packed into these)."""
         return 1 << 30
+
+
+def worker_env(job: StageJob) -> dict[str, str]:
+    return {**os.environ, "PYTHONUNBUFFERED": "1",
+            # A restarted worker group must not reuse the agent's store: in torch 2.13
+            # it can read the dead workers' gloo addresses and hang or refuse.
+            "TORCH_DISABLE_SHARE_RDZV_TCP_STORE": "1", **job.env}
+
+
+def run_logged(cmd: list[str], job: StageJob, stop: threading.Event, stop_signal: int,
+               echo: bool = False) -> int:
+    """Run `cmd` in its own session with output appended to the attempt's log; when
+    `stop` is set, send `stop_signal` once (the launcher forwards it to the ranks, which
+    save at the next step boundary and exit "preempted")."""
+    job.log_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(job.log_path, "ab") as log:
+        if echo:
+            log.write(f"+ {shlex.join(cmd)}\n".encode())
+            log.flush()
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=worker_env(job),
+                                cwd=os.getcwd(), start_new_session=True)
+        if job.on_spawn:
+            job.on_spawn(proc.pid)
+        signalled = False
+        while True:
+            try:
+                return proc.wait(timeout=0.2)
+            except subprocess.TimeoutExpired:
+                pass
+            if stop.is_set() and not signalled:
+                proc.send_signal(stop_signal)
+                signalled = True
+

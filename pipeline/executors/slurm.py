@@ -24,7 +24,7 @@ from pathlib import Path
 from string import Template
 
 from pipeline.errors import RunError, UserError
-from pipeline.executors.base import FORWARDED_SIGNALS, Executor, StageJob
+from pipeline.executors.base import FORWARDED_SIGNALS, Executor, StageJob, run_logged
 from pipeline.spec import Resources
 
 # Job states in which a job may still start or is running (squeue's long names).
@@ -301,24 +301,5 @@ class SrunExecutor(Executor):
                 "nodes": os.environ.get("SLURM_JOB_NODELIST", "")}
 
     def run(self, job: StageJob, stop: threading.Event) -> int:
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", **job.env}
-        job.log_path.parent.mkdir(parents=True, exist_ok=True)
-        cmd = self.command(job)
-        with open(job.log_path, "ab") as log:
-            log.write(f"+ {shlex.join(cmd)}\n".encode())
-            log.flush()
-            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                    env=env, start_new_session=True)
-            if job.on_spawn:
-                job.on_spawn(proc.pid)
-            signalled = False
-            while True:
-                try:
-                    return proc.wait(timeout=0.2)
-                except subprocess.TimeoutExpired:
-                    pass
-                if stop.is_set() and not signalled:
-                    # srun forwards the signal to every torchrun agent, which forwards it
-                    # to its ranks: they save at the step boundary and exit "preempted".
-                    proc.send_signal(self.forward)
-                    signalled = True
+        # srun forwards the signal to every torchrun agent, which forwards it to its ranks.
+        return run_logged(self.command(job), job, stop, self.forward, echo=True)
