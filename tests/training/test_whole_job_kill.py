@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+from artifacts.checkpoint import CheckpointManager
 from tests.conftest import REPO
 from tests.pipeline.test_resume import kill_everything_under
 
@@ -67,8 +68,9 @@ def finish(proc: subprocess.Popen, timeout: float = 180) -> dict:
 
 
 def committed_steps(store: Path, stage: str) -> list[int]:
-    return sorted(int(p.parent.name.split("-")[1])
-                  for p in (store / "work" / stage).glob("*/checkpoints/step-*/COMMITTED.json"))
+    """Committed steps as the trainer sees them (a `.partial` directory being renamed is not one)."""
+    return sorted(step for ckpt in (store / "work" / stage).glob("*/checkpoints")
+                  for step in CheckpointManager(ckpt).complete_steps())
 
 
 def log_tail(store: Path, stage: str, proc: subprocess.Popen | None = None) -> str:
