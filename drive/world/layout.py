@@ -15,7 +15,8 @@ import numpy as np
 from drive.world.paths import Path, build, turn_between, wrap
 
 LANE_W = 3.5
-HALF_ROAD = 2 * LANE_W          # centre line to road edge
+HALF_ROAD = 2 * LANE_W          # centre line to road edge (the white edge line)
+SHOULDER = 1.0                  # paved strip beyond the edge line: drivable, not a lane
 JUNCTION_HALF = 13.0            # half size of the square junction box
 LANE_SPEED = 12.0               # m/s
 CONNECTOR_SPEED = 9.0
@@ -118,7 +119,8 @@ class WorldMap:
 
 
 def _road_polygon(ref: Path) -> np.ndarray:
-    left, right = ref.offset(HALF_ROAD).xy, ref.offset(-HALF_ROAD).xy
+    edge = HALF_ROAD + SHOULDER
+    left, right = ref.offset(edge).xy, ref.offset(-edge).xy
     return np.concatenate([left, right[::-1]])
 
 

@@ -111,3 +111,22 @@ def check_red_lights(path) -> int | None:
 def test_expert_never_enters_on_red(log_paths):
     crossings = [n for n in map(check_red_lights, log_paths) if n is not None]
     assert len(crossings) >= 2 and sum(crossings) >= 1
+
+
+def test_expert_scores_high_and_constant_velocity_clearly_less(log_paths):
+    """NAVSIM v1 over the generated scenes: the logged expert's mean PDMS is >= 0.95 and
+    constant velocity's clearly lower (every scene of every log, one every second)."""
+    from drive.metric_cache import scene_inputs
+    from drive.pdm import constant_velocity, score_scene
+
+    expert, cv = [], []
+    for path in log_paths:
+        for scene in scenes_from_log(path, split_seed=0, stride=2):
+            inputs = scene_inputs(scene)
+            expert.append(score_scene(inputs, inputs.human_future, "v1"))
+            cv.append(score_scene(inputs, constant_velocity(inputs), "v1"))
+    mean = {k: float(np.mean([r[k] for r in expert])) for k in ("pdms", "nc", "dac", "ep")}
+    cv_pdms = float(np.mean([r["pdms"] for r in cv]))
+    assert len(expert) >= 30
+    assert mean["pdms"] >= 0.95 and mean["nc"] == 1.0 and mean["dac"] == 1.0, mean
+    assert cv_pdms <= mean["pdms"] - 0.1, (cv_pdms, mean)
