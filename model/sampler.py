@@ -1,16 +1,21 @@
 """Asynchronous rectified-flow sampling with feature caching, and the joint schedule.
 
-Both action experts start from the same noise and follow the same action times
-t_s = 1 - s / N. The video stream is denoised along the same times for its first k
-steps and then stops at (x_v, t_k): at step k its per-layer keys/values are recorded,
-and every later action step reads them instead of running a video layer. The VLM
-prefix keys/values are recorded at step 0 and reused by every later step.
+Async: the video stream runs its k denoising steps first, along t_s = 1 - s / N, and
+stops at (x_v, t_k). Then both action experts, from the same noise, take their N steps
+along the same times: the first action step runs the video once at its frozen state and
+records its per-layer keys/values, and every later action step reads them instead of
+running a video layer. The VLM prefix keys/values are recorded by the first pass that
+runs the VLM and reused by every later one. So each video step costs one WAM backbone
+pass (k + 1 in all, the last one recording) and each action step after the first costs
+only the action experts.
 
 With the prefix mask the backbones never read the action tokens, so the cached result
 equals recomputing everything each step. With the bidirectional mask the cache holds
 features computed beside the actions of the recording step: an approximation.
-`cache=False` recomputes every backbone at every step (the reference).
-The joint schedule denoises video and actions together at every step (k = N).
+`cache=False` recomputes every backbone at every action step (the reference).
+
+Joint: video and actions are denoised together at every one of the N steps; only the
+VLM prefix is cached.
 """
 
 from __future__ import annotations
@@ -43,40 +48,80 @@ def sample(model, batch: dict, *, video_steps: int | None = None, action_steps: 
         raise UserError(f"plan: schedule {schedule!r} unknown (use async, joint)")
     g = generator if generator is not None else torch.Generator().manual_seed(model.seed)
     enc = model.encode(batch, need_target=False)
-    dev = enc.ego.device
-    b = enc.size
-    x_a = torch.randn(b, cfg.horizon, cfg.data.pose_dim, generator=g).to(dev)
-    has_video = model.video is not None
-    has_vlm = model.vlm is not None
-    x_v, t_v = None, 1.0
-    if has_video:
-        x0 = enc.x0_video
-        eps = torch.randn(x0.shape, generator=g).to(dev)
-        x_v = torch.cat([x0[:, :, :1], eps[:, :, 1:]], dim=2)
-    head = HEADS[cfg.variant]
-    streams = STREAMS[cfg.variant]
-    grid = time_grid(n)
-    video_cache: VideoKV | None = None
-    prefix_cache: PrefixKV | None = None
+    state = _State(model, enc, n, cache, g)
     with torch.no_grad():
-        for s in range(n):
-            t, t_next = grid[s], grid[s + 1]
-            rec_v = VideoKV() if cache and has_video and s == k else None
-            rec_p = PrefixKV() if cache and has_vlm and s == 0 else None
-            out = model.forward_pass(
-                enc, x_a, torch.full((b,), t, device=dev),
-                x_v=x_v, t_v=torch.full((b,), t_v, device=dev),
-                video_cache=video_cache if cache and s > k else None,
-                prefix_cache=prefix_cache if cache and s > 0 else None,
-                record_video=rec_v, record_prefix=rec_p, streams=streams,
-                want_video=has_video and s < k,
-            )
-            video_cache = rec_v if rec_v is not None else video_cache
-            prefix_cache = rec_p if rec_p is not None else prefix_cache
-            x_a = euler_step(x_a, out[head], t, t_next)
-            if has_video and s < k:
-                stepped = euler_step(x_v, out["video_v"], t, t_next)
-                x_v = torch.cat([x_v[:, :, :1], stepped[:, :, 1:]], dim=2)
-                t_v = t_next
-    return {"trajectory": model.denormalize_actions(x_a), "actions": x_a, "video_latents": x_v,
-            "video_t": t_v, "video_steps": k, "action_steps": n}
+        if schedule == "joint":
+            state.joint()
+        else:
+            state.lead_video(k)
+            state.actions()
+    return {"trajectory": model.denormalize_actions(state.x_a), "actions": state.x_a,
+            "video_latents": state.x_v, "video_t": state.t_v, "video_steps": k, "action_steps": n}
+
+
+class _State:
+    """The noisy actions and video of one sampling call, and its feature caches."""
+
+    def __init__(self, model, enc, n: int, cache: bool, g: torch.Generator) -> None:
+        cfg = model.cfg
+        self.model, self.enc, self.cache = model, enc, cache
+        self.dev, self.b = enc.ego.device, enc.size
+        self.grid = time_grid(n)
+        self.head, self.streams = HEADS[cfg.variant], STREAMS[cfg.variant]
+        self.x_a = torch.randn(self.b, cfg.horizon, cfg.data.pose_dim, generator=g).to(self.dev)
+        self.has_video, self.has_vlm = model.video is not None, model.vlm is not None
+        self.x_v, self.t_v = None, 1.0
+        if self.has_video:
+            x0 = enc.x0_video
+            eps = torch.randn(x0.shape, generator=g).to(self.dev)
+            self.x_v = torch.cat([x0[:, :, :1], eps[:, :, 1:]], dim=2)  # the current frame stays clean
+        self.video_kv: VideoKV | None = None
+        self.prefix_kv: PrefixKV | None = None
+
+    def _times(self, t: float) -> torch.Tensor:
+        return torch.full((self.b,), t, device=self.dev)
+
+    def _pass(self, t_a: float, *, streams, couple: bool = True, want_video: bool = False,
+              record_video: bool = False, read_video: bool = False) -> dict:
+        runs_vlm = self.has_vlm and ("vla" in streams or self.model.cfg.variant == "tri-mot")
+        rec_p = PrefixKV() if self.cache and runs_vlm and self.prefix_kv is None else None
+        rec_v = VideoKV() if self.cache and record_video else None
+        out = self.model.forward_pass(
+            self.enc, self.x_a, self._times(t_a), x_v=self.x_v, t_v=self._times(self.t_v),
+            video_cache=self.video_kv if read_video else None,
+            prefix_cache=self.prefix_kv if self.cache else None,
+            record_video=rec_v, record_prefix=rec_p, streams=streams, couple=couple, want_video=want_video)
+        self.prefix_kv = rec_p if rec_p is not None else self.prefix_kv
+        self.video_kv = rec_v if rec_v is not None else self.video_kv
+        return out
+
+    def _step_video(self, velocity: torch.Tensor, s: int) -> None:
+        stepped = euler_step(self.x_v, velocity, self.grid[s], self.grid[s + 1])
+        self.x_v = torch.cat([self.x_v[:, :, :1], stepped[:, :, 1:]], dim=2)
+        self.t_v = self.grid[s + 1]
+
+    def lead_video(self, k: int) -> None:
+        """The video's k denoising passes; the actions wait at their noise (t = 1)."""
+        if not self.has_video:
+            return
+        streams = self.streams if self.model.cfg.variant == "tri-mot" else ("wam",)
+        for s in range(k):
+            out = self._pass(1.0, streams=streams, couple=False, want_video=True)
+            self._step_video(out["video_v"], s)
+
+    def actions(self) -> None:
+        """N action steps against the frozen video: the first records its keys/values."""
+        for s in range(len(self.grid) - 1):
+            t, t_next = self.grid[s], self.grid[s + 1]
+            out = self._pass(t, streams=self.streams, record_video=self.has_video and s == 0,
+                             read_video=self.cache and s > 0)
+            self.x_a = euler_step(self.x_a, out[self.head], t, t_next)
+
+    def joint(self) -> None:
+        """Video and actions together at every step."""
+        for s in range(len(self.grid) - 1):
+            t, t_next = self.grid[s], self.grid[s + 1]
+            out = self._pass(t, streams=self.streams, want_video=self.has_video)
+            self.x_a = euler_step(self.x_a, out[self.head], t, t_next)
+            if self.has_video:
+                self._step_video(out["video_v"], s)

@@ -51,9 +51,9 @@ def test_caching_runs_one_video_pass_per_video_step_and_the_prefix_once(bench):
     rows = {(r["schedule"], r["video_steps"], r["cache"]): r for r in json.loads((out / "latency.json").read_text())["rows"]}
     for k in KS:
         cached, full = rows[("async", k, True)], rows[("async", k, False)]
-        # k denoising passes plus the recording pass at step k (none when k = all steps).
-        assert cached["video_backbone_passes"] == min(k + 1, 3) and cached["vlm_backbone_passes"] == 1
-        assert full["video_backbone_passes"] == 3 and full["vlm_backbone_passes"] == 3
+        # k denoising passes plus the recording pass of the first action step.
+        assert cached["video_backbone_passes"] == k + 1 and cached["vlm_backbone_passes"] == 1
+        assert full["video_backbone_passes"] == k + 3 and full["vlm_backbone_passes"] == 3
         assert cached["layer_counts"]["wam_expert_layer"] == full["layer_counts"]["wam_expert_layer"]
     # Joint: the video is denoised at every one of its 4 steps; only the prefix is cached.
     joint = rows[("joint", 4, True)]

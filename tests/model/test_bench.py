@@ -9,5 +9,5 @@ def test_benchmark_script_reports_every_row(capsys):
     rows = {(r["variant"], r["stage"]) for r in report["training"]}
     assert ("brainwam", "fuse") in rows and ("tri-mot", "fuse") in rows and len(rows) == 12
     async_rows = [r for r in report["sampling"] if r["schedule"] == "async" and r["cache"]]
-    assert [r["video_layers"] for r in async_rows] == [2 * min(k + 1, 3) for k in range(4)]
+    assert [r["video_layers"] for r in async_rows] == [2 * (k + 1) for k in range(4)]
     assert all(r["ms"] > 0 for r in report["training"] + report["sampling"])

@@ -26,13 +26,14 @@ def test_cached_async_equals_recompute_and_counts(variant, tiny_cfg, tiny_batch)
         assert torch.isfinite(cached["trajectory"]).all()
         assert (cached["trajectory"] - fresh["trajectory"]).abs().max().item() <= 1e-5
         if model.video is not None:
-            # the video runs at steps 0..k (k = N: every step) and never after it stops
-            assert c_counts["video_layer"] == lv * min(k + 1, n)
-            assert f_counts["video_layer"] == lv * n
+            # k video passes, one recording pass, then no video layer
+            assert c_counts["video_layer"] == lv * (k + 1)
+            assert f_counts["video_layer"] == lv * (k + n)
             assert cached["video_t"] == pytest.approx(1.0 - k / n)
         if model.vlm is not None:
             assert c_counts["vlm_vision"] == 1 and c_counts["vlm_layer"] == lq  # once for the whole batch
-            assert f_counts["vlm_vision"] == n and f_counts["vlm_layer"] == lq * n
+            vlm_passes = n + (k if variant == "tri-mot" and model.video is not None else 0)
+            assert f_counts["vlm_vision"] == vlm_passes and f_counts["vlm_layer"] == lq * vlm_passes
 
 
 def test_counter_per_step_no_video_after_stop(tiny_batch):
@@ -48,7 +49,14 @@ def test_counter_per_step_no_video_after_stop(tiny_batch):
 
     model.forward_pass = spy
     model.plan(tiny_batch, video_steps=1, action_steps=4, cache=True)
-    assert seen == [2, 2, 0, 0]
+    assert seen == [2, 2, 0, 0, 0]  # one video step, the recording action step, three action-only
+
+
+def test_each_video_step_changes_the_plan(tiny_batch):
+    """The actions read the video at its frozen state t_k, so no two k plan alike."""
+    model = build("tiny", seed=0)
+    plans = [_plan(model, tiny_batch, video_steps=k, action_steps=3)[0]["trajectory"] for k in range(4)]
+    assert all(not torch.equal(plans[i], plans[j]) for i in range(4) for j in range(i + 1, 4))
 
 
 def test_bidirectional_cache_is_an_approximation(tiny_cfg, tiny_batch):
@@ -65,8 +73,9 @@ def test_joint_schedule_runs_video_every_step(tiny_cfg, tiny_batch):
     assert model.counter["video_layer"] == tiny_cfg.video.num_layers * 5
     assert model.counter["vlm_layer"] == tiny_cfg.vlm.num_layers
     assert out["video_t"] == 0.0 and out["video_steps"] == 5
-    ref = model.plan(tiny_batch, video_steps=5, action_steps=5, generator=torch.Generator().manual_seed(0))
-    assert torch.equal(out["trajectory"], ref["trajectory"])
+    ref = model.joint(tiny_batch, steps=5, cache=False, generator=torch.Generator().manual_seed(0))
+    assert (out["trajectory"] - ref["trajectory"]).abs().max().item() <= 1e-5
+    assert model.counter["vlm_layer"] == tiny_cfg.vlm.num_layers * 6  # 1 cached + 5 recomputed
 
 
 def test_plan_is_deterministic_and_needs_no_target(tiny_model, tiny_batch):
