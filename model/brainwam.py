@@ -34,7 +34,7 @@ class Encoded:
     ego: torch.Tensor                 # [B, ego_dim]
     x0_video: torch.Tensor | None     # [B, 48, T, h, w]
     text: torch.Tensor | None         # [B, 64, text_dim] Wan text context
-    target: torch.Tensor | None       # [B, L, 3] normalised to [-1, 1]
+    target: torch.Tensor | None       # [B, L, 3] normalised (cfg.action_norm)
 
     @property
     def size(self) -> int:
@@ -89,10 +89,10 @@ class BrainWAM(nn.Module):
             self.fusion, zdim = build_fusion(cfg.fusion, w, w, cfg.fusion_dim, cfg.fusion_layers, cfg.fusion_heads,
                                              cfg.fusion_ffn, cfg.expert.freq_dim)
             self.decoder = FuseDecoder(zdim, cfg.data.pose_dim, cfg.expert.freq_dim)
-        lo = torch.tensor(cfg.action_low)
-        hi = torch.tensor(cfg.action_high)
-        self.register_buffer("action_low", lo, persistent=False)
-        self.register_buffer("action_high", hi, persistent=False)
+        self.register_buffer("action_offset", torch.zeros(cfg.horizon, cfg.data.pose_dim), persistent=False)
+        self.register_buffer("action_scale", torch.ones(cfg.horizon, cfg.data.pose_dim), persistent=False)
+        self.register_buffer("action_times", torch.zeros(cfg.horizon), persistent=False)
+        self._init_action_norm()
         self._frozen = False
         self._gen = torch.Generator().manual_seed(seed)
 
@@ -107,20 +107,39 @@ class BrainWAM(nn.Module):
             raise UserError(f"model variant {self.variant} has no stage {stage!r} (stages: {', '.join(self.stages)})")
 
     # ----- data ----------------------------------------------------------------------
-    def normalize_actions(self, poses: torch.Tensor) -> torch.Tensor:
-        return 2 * (poses - self.action_low) / (self.action_high - self.action_low) - 1
+    def _init_action_norm(self) -> None:
+        cfg = self.cfg
+        if cfg.action_norm == "global":
+            lo, hi = torch.tensor(cfg.action_low), torch.tensor(cfg.action_high)
+            self.action_offset.copy_(((lo + hi) / 2).expand_as(self.action_offset))
+            self.action_scale.copy_(((hi - lo) / 2).expand_as(self.action_scale))
+            return
+        frac = torch.arange(1, cfg.horizon + 1, dtype=torch.float32) / cfg.horizon
+        power = torch.tensor([2.0, 2.0, 1.0])[: cfg.data.pose_dim]
+        self.action_scale.copy_(torch.tensor(cfg.action_reach)[: cfg.data.pose_dim] * frac[:, None] ** power)
+        self.action_times.copy_(frac * cfg.horizon * cfg.data.waypoint_interval_s)
 
-    def denormalize_actions(self, x: torch.Tensor) -> torch.Tensor:
-        return (x + 1) / 2 * (self.action_high - self.action_low) + self.action_low
+    def _action_origin(self, ego_status: torch.Tensor) -> torch.Tensor:
+        """[B, L, 3]: where the actions are measured from (the constant-velocity rollout)."""
+        origin = self.action_offset.expand(ego_status.shape[0], -1, -1).clone()
+        if self.cfg.action_norm == "residual":
+            origin[..., 0] = ego_status[:, :1] * self.action_times
+        return origin
+
+    def normalize_actions(self, poses: torch.Tensor, ego_status: torch.Tensor) -> torch.Tensor:
+        return (poses - self._action_origin(ego_status)) / self.action_scale
+
+    def denormalize_actions(self, x: torch.Tensor, ego_status: torch.Tensor) -> torch.Tensor:
+        return x * self.action_scale + self._action_origin(ego_status)
 
     def encode(self, batch: dict, need_target: bool = True) -> Encoded:
         validate_batch(batch, self.cfg, need_target=need_target)
-        dev = self.action_low.device
+        dev = self.action_scale.device
         b = {k: v.to(dev) for k, v in batch.items()}
         ego = torch.cat([b["ego_history"].flatten(1), b["ego_status"]], dim=1)
         x0 = b["video_latents"] if self.video is not None else None
         text = self.video.text_context(b["instruction"]) if self.video is not None else None
-        target = self.normalize_actions(b["target"]) if "target" in b else None
+        target = self.normalize_actions(b["target"], b["ego_status"]) if "target" in b else None
         return Encoded(b, ego, x0, text, target)
 
     def prefix_inputs(self, enc: Encoded) -> PrefixInputs:

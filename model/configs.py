@@ -15,6 +15,7 @@ VARIANTS = ("brainwam", "wam-only", "vla-only", "tri-mot", "cab-only", "cif-only
 FUSIONS = ("cif", "mlp", "gated", "mean")
 MASKS = ("prefix", "bidirectional")
 SAMPLERS = ("uniform", "logit_normal", "beta")
+ACTION_NORMS = ("residual", "global")
 
 
 @dataclass(frozen=True)
@@ -126,6 +127,7 @@ class DataShape:
     history: int = 4                          # past poses at -2.0 ... -0.5 s
     status_dim: int = 8                       # vx, vy, ax, ay, command one-hot (4)
     waypoints: int = 8                        # future poses at 0.5 ... 4.0 s
+    waypoint_interval_s: float = 0.5
     pose_dim: int = 3                         # x, y, heading
     latent_channels: int = 48
 
@@ -177,7 +179,13 @@ class ModelConfig:
     mask: str = "prefix"                 # prefix | bidirectional
     action_steps: int = 3
     video_steps: int = 2
-    # Per-dimension waypoint range (x, y, heading) mapped to [-1, 1] for the flow.
+    # How waypoints (x, y, heading) become the flow's actions.
+    # "residual": the offset from the constant-velocity rollout of the current speed,
+    #   divided by action_reach scaled to each waypoint's time t (x, y by (t / T)^2, as
+    #   a bounded acceleration moves a car a t^2 / 2 off that rollout; heading by t / T).
+    # "global": every waypoint min-max mapped from [action_low, action_high] to [-1, 1].
+    action_norm: str = "residual"
+    action_reach: tuple[float, float, float] = (20.0, 20.0, 1.8)   # at the last waypoint
     action_low: tuple[float, float, float] = (-1.57, -19.68, -1.67)
     action_high: tuple[float, float, float] = (65.17, 22.32, 1.86)
 
@@ -186,6 +194,9 @@ class ModelConfig:
             raise UserError(f"model config {self.name}: unknown variant {self.variant!r} (use {', '.join(VARIANTS)})")
         if self.fusion not in FUSIONS:
             raise UserError(f"model config {self.name}: unknown fusion {self.fusion!r} (use {', '.join(FUSIONS)})")
+        if self.action_norm not in ACTION_NORMS:
+            raise UserError(f"model config {self.name}: unknown action_norm {self.action_norm!r} "
+                            f"(use {', '.join(ACTION_NORMS)})")
         if self.mask not in MASKS:
             raise UserError(f"model config {self.name}: unknown mask {self.mask!r} (use {', '.join(MASKS)})")
         for key in ("video_sampler", "action_sampler"):

@@ -55,7 +55,7 @@ def sample(model, batch: dict, *, video_steps: int | None = None, action_steps: 
         else:
             state.lead_video(k)
             state.actions()
-    return {"trajectory": model.denormalize_actions(state.x_a), "actions": state.x_a,
+    return {"trajectory": model.denormalize_actions(state.x_a, enc.batch["ego_status"]), "actions": state.x_a,
             "video_latents": state.x_v, "video_t": state.t_v, "video_steps": k, "action_steps": n}
 
 

@@ -43,7 +43,7 @@ class Driver:
     jerk: float | None = None   # jerk limit (expert only)
 
 
-EXPERT = Driver(a_max=1.5, b_comf=1.5, headway=1.5, s0=2.5, a_lat=2.5, yaw_rate=0.6,
+EXPERT = Driver(a_max=1.5, b_comf=1.5, headway=1.5, s0=2.5, a_lat=2.0, yaw_rate=0.5,
                 yaw_acc=0.5, b_curve=0.7, b_stop=1.8, reaction=0.8, a_min=-3.5, jerk=2.2)
 TRAFFIC = Driver(a_max=1.5, b_comf=2.0, headway=1.3, s0=2.5, a_lat=3.0, yaw_rate=0.8,
                  yaw_acc=1.5, b_curve=1.5, b_stop=3.0, reaction=0.3, a_min=-8.0)
