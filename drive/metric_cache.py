@@ -100,8 +100,7 @@ def _past_states(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
 
 def scene_inputs(scene: Scene, with_pdm_closed: bool = True, where: str = ""):
     """A `drive.pdm.SceneInputs` from a scene (and its PDM-Closed reference plan)."""
-    from drive.pdm import (EgoHistory, EgoState, MapData, Route, SceneInputs, TrafficLights,
-                           VehicleParameters, pdm_closed)
+    from drive.pdm import EgoHistory, EgoState, MapData, Route, SceneInputs, TrafficLights, pdm_closed
 
     where = where or f"scene {scene.token}"
     v = scene.vehicle
@@ -127,7 +126,7 @@ def scene_inputs(scene: Scene, with_pdm_closed: bool = True, where: str = ""):
         route=Route(tuple(scene.route_lane_ids), np.asarray(scene.route_centerline, float)[:, :2]),
         agents=_agents(scene, where),
         traffic_lights=TrafficLights(red),
-        vehicle=VehicleParameters(v.wheelbase, v.rear_axle_to_front, v.rear_axle_to_rear, v.width, v.height),
+        vehicle=v,
         human_future=np.asarray(scene.target, float),
         human_past=EgoHistory(times, states),
     )

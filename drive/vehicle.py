@@ -1,31 +1,45 @@
-"""Ego vehicle geometry (rear-axle reference), as NAVSIM's scorer assumes it."""
+"""Ego vehicle geometry about the rear axle (defaults: the nuPlan Chrysler Pacifica), as
+NAVSIM's scorer assumes it. One class for the world, the logs, the scenes and the scorer."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from pipeline.errors import UserError
+
 
 @dataclass(frozen=True)
 class VehicleParams:
-    length: float = 5.176
-    width: float = 2.297
-    height: float = 1.777
     wheelbase: float = 3.089
     rear_axle_to_front: float = 4.049
     rear_axle_to_rear: float = 1.127
+    width: float = 2.297
+    height: float = 1.777
+
+    def __post_init__(self) -> None:
+        for name, value in asdict(self).items():
+            v = float(value)
+            if not (math.isfinite(v) and v > 0):
+                raise UserError(f"vehicle.{name}: must be a positive number, got {value}")
+
+    @property
+    def length(self) -> float:
+        return self.rear_axle_to_front + self.rear_axle_to_rear
 
     @property
     def rear_axle_to_center(self) -> float:
-        # Centre of the box ahead of the rear axle.
+        # Box centre ahead of the rear axle (1.461 m for the Pacifica).
         return (self.rear_axle_to_front - self.rear_axle_to_rear) / 2.0
 
     def to_json(self) -> dict:
-        return asdict(self)
+        return {**asdict(self), "length": self.length}
 
     @classmethod
     def from_json(cls, data: dict) -> "VehicleParams":
+        """From a log's or a cache's JSON; `length` (derived) and unknown keys are ignored."""
         return cls(**{k: float(data[k]) for k in asdict(cls()) if k in data})
 
     def footprint(self, pose: np.ndarray) -> np.ndarray:

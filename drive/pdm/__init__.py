@@ -19,14 +19,14 @@ from drive.pdm.inputs import (
     SceneInputError,
     SceneInputs,
     TrafficLights,
-    VehicleParameters,
+    VehicleParams,
 )
 from drive.pdm.scene_geometry import SceneGeometry
 from drive.pdm.scorer import score_scene, simulate_plan
 
 __all__ = [
     "Agents", "EgoHistory", "EgoState", "Lanes", "MapData", "Polygons", "Route", "SceneGeometry",
-    "SceneInputError", "SceneInputs", "TrafficLights", "VehicleParameters", "aggregate", "combine",
+    "SceneInputError", "SceneInputs", "TrafficLights", "VehicleParams", "aggregate", "combine",
     "constant_velocity", "extended_comfort", "human_filter", "normalize_progress", "pdm_closed",
     "score_scene", "simulate_plan",
 ]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-from drive.pdm.inputs import VehicleParameters
+from drive.pdm.inputs import VehicleParams
 
 # Footprint point order (as nuPlan's box corners): front-left, rear-left, rear-right,
 # front-right, then the centre. Indices 0 and 3 span the front bumper.
@@ -45,7 +45,7 @@ def box_points(center: np.ndarray, length: np.ndarray | float, width: np.ndarray
     return np.stack(pts, axis=-2)
 
 
-def ego_points(states: np.ndarray, vehicle: VehicleParameters) -> np.ndarray:
+def ego_points(states: np.ndarray, vehicle: VehicleParams) -> np.ndarray:
     """(..., 11) rear-axle states -> (..., 5, 2) footprint corners and centre."""
     h = states[..., 2]
     off = vehicle.rear_axle_to_center

@@ -28,12 +28,13 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from drive.vehicle import VehicleParams
 from pipeline.errors import UserError
 
 STATE_FIELDS: tuple[str, ...] = (
@@ -130,32 +131,6 @@ class EgoHistory:
             raise SceneInputError("human_past.times_s: needs >= 2 strictly increasing times")
         object.__setattr__(self, "times_s", t)
         object.__setattr__(self, "states", s)
-
-
-@dataclass(frozen=True)
-class VehicleParameters:
-    """Ego footprint about the rear axle (defaults: the nuPlan Chrysler Pacifica)."""
-
-    wheelbase: float = 3.089
-    rear_axle_to_front: float = 4.049
-    rear_axle_to_rear: float = 1.127
-    width: float = 2.297
-    height: float = 1.777
-
-    @property
-    def length(self) -> float:
-        return self.rear_axle_to_front + self.rear_axle_to_rear
-
-    @property
-    def rear_axle_to_center(self) -> float:
-        # Box centre ahead of the rear axle (1.461 m for the Pacifica).
-        return (self.rear_axle_to_front - self.rear_axle_to_rear) / 2.0
-
-    def __post_init__(self) -> None:
-        for name in ("wheelbase", "rear_axle_to_front", "rear_axle_to_rear", "width", "height"):
-            v = float(getattr(self, name))
-            if not (math.isfinite(v) and v > 0):
-                raise SceneInputError(f"vehicle.{name}: must be a positive number, got {v}")
 
 
 @dataclass(frozen=True)
@@ -334,7 +309,7 @@ class SceneInputs:
     route: Route
     agents: Agents
     traffic_lights: TrafficLights = field(default_factory=lambda: TrafficLights(()))
-    vehicle: VehicleParameters = field(default_factory=VehicleParameters)
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
     human_future: np.ndarray | None = None  # (8, 3) rear-axle frame, 0.5 s apart
     human_past: EgoHistory | None = None
     pdm_closed_trajectory: np.ndarray | None = None  # (N, 3) rear-axle frame, 0.5 s apart
@@ -364,13 +339,7 @@ class SceneInputs:
             "token": self.token,
             "timestamp_s": float(self.timestamp_s),
             "plan_interval_s": float(self.plan_interval_s),
-            "vehicle": {
-                "wheelbase": self.vehicle.wheelbase,
-                "rear_axle_to_front": self.vehicle.rear_axle_to_front,
-                "rear_axle_to_rear": self.vehicle.rear_axle_to_rear,
-                "width": self.vehicle.width,
-                "height": self.vehicle.height,
-            },
+            "vehicle": asdict(self.vehicle),
             "state_fields": list(STATE_FIELDS),
         }
         for key, polys in (("map.drivable_areas", self.map.drivable_areas), ("map.intersections", self.map.intersections)):
@@ -435,7 +404,7 @@ class SceneInputs:
             token=str(header["token"]),
             timestamp_s=float(header["timestamp_s"]),
             ego=EgoState.from_array(arrays["ego.state"]),
-            vehicle=VehicleParameters(**{k: float(v) for k, v in dict(header["vehicle"]).items()}),
+            vehicle=VehicleParams.from_json(dict(header["vehicle"])),
             map=MapData(polys["map.drivable_areas"], lanes["map.lanes"], lanes["map.lane_connectors"], polys["map.intersections"]),
             route=Route(tuple(header["route.lane_ids"]), arrays["route.centerline"]),
             agents=Agents(

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from drive.pdm.inputs import SIM_DT_S, EgoState, VehicleParameters
+from drive.pdm.inputs import SIM_DT_S, EgoState, VehicleParams
 from drive.pdm.motion import BicycleConfig, propagate
 from drive.pdm.tracker import BatchLQRTracker, TrackerConfig
 
 
-def simulate(reference: np.ndarray, ego: EgoState, vehicle: VehicleParameters,
+def simulate(reference: np.ndarray, ego: EgoState, vehicle: VehicleParams,
              tracker: TrackerConfig = TrackerConfig(), bicycle: BicycleConfig = BicycleConfig()) -> np.ndarray:
     """reference (B, T, 11) global reference states -> (B, T, 11) simulated states."""
     reference = np.asarray(reference, dtype=np.float64)

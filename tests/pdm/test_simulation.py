@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from drive.pdm import EgoState, VehicleParameters
+from drive.pdm import EgoState, VehicleParams
 from drive.pdm.motion import propagate
 from drive.pdm.simulate import simulate
 from drive.pdm.tracker import TrackerConfig, fit_curvature_profile, fit_velocity_profile
@@ -46,7 +46,7 @@ def test_bad_trajectory(bad):
 def test_tracks_straight_constant_speed_exactly():
     ego = EgoState(0.0, 0.0, 0.0, 10.0)
     ref = reference_states(np.stack([10.0 * T, np.zeros(8), np.zeros(8)], 1), 0.5, ego)
-    sim = simulate(ref[None], ego, VehicleParameters())[0]
+    sim = simulate(ref[None], ego, VehicleParams())[0]
     np.testing.assert_allclose(sim[:, 0], ref[:, 0], atol=1e-6)
     np.testing.assert_allclose(sim[:, 1:3], 0.0, atol=1e-9)
     np.testing.assert_allclose(sim[:, 3], 10.0, atol=1e-6)
@@ -70,13 +70,13 @@ def test_follows_a_curve_and_brakes_to_rest():
     plan = np.stack([r * np.sin(th), r * (1 - np.cos(th)), th], 1)
     stop = np.stack([np.minimum(10.0 * T, 12.0), np.zeros(8), np.zeros(8)], 1)
     refs = np.stack([reference_states(plan, 0.5, ego), reference_states(stop, 0.5, ego)])
-    sim = simulate(refs, ego, VehicleParameters())
+    sim = simulate(refs, ego, VehicleParams())
     end_err = np.hypot(*(sim[0, -1, :2] - refs[0, -1, :2]))
     assert end_err < 1.5  # the tracker starts with a straight wheel and converges
     assert abs(sim[0, -1, 2] - th[-1]) < 0.05
     assert sim[1, -1, 3] < 0.5 and abs(sim[1, -1, 0] - 12.0) < 1.5
     # Deterministic: same inputs, bit-identical outputs.
-    np.testing.assert_array_equal(sim, simulate(refs, ego, VehicleParameters()))
+    np.testing.assert_array_equal(sim, simulate(refs, ego, VehicleParams()))
 
 
 def test_bicycle_lags_and_clips():
