@@ -60,7 +60,6 @@ def main(ctx: StageContext) -> dict:
     from pipeline.errors import UserError
     from stages.training_common import StagePlan, check_params, run_stage
 
-    ctx.params = PROGRAM.resolve_params(ctx.params, f"stage {ctx.stage}.params")
     p = ctx.params
     check_params(p, ctx.stage)
     cfg = model.with_variant(model.get_config(p["model"]), p["variant"])

@@ -26,21 +26,8 @@ PROGRAM = Program(
     resumable=True,
 )
 
-VARIANT = "vla-only"
-
 
 def main(ctx: StageContext) -> dict:
-    import model
-    from stages.training_common import StagePlan, check_params, run_stage
+    from stages.training_common import run_branch_stage
 
-    ctx.params = PROGRAM.resolve_params(ctx.params, f"stage {ctx.stage}.params")
-    p = ctx.params
-    check_params(p, ctx.stage)
-    cfg = model.with_variant(model.get_config(p["model"]), VARIANT)
-    vlm = p["pretrained_vlm"] or None
-    plan = StagePlan(
-        stage="vla", config=cfg, config_name=p["model"], variant=VARIANT,
-        build_net=lambda: model.build(cfg, pretrained_vlm=vlm, seed=ctx.seed),
-        build_kwargs={"seed": ctx.seed, "pretrained_vlm": vlm},
-    )
-    return run_stage(ctx, plan, ctx.inputs["cache"])
+    return run_branch_stage(ctx, stage="vla", variant="vla-only", pretrained_key="pretrained_vlm")

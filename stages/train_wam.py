@@ -27,21 +27,8 @@ PROGRAM = Program(
     resumable=True,
 )
 
-VARIANT = "wam-only"
-
 
 def main(ctx: StageContext) -> dict:
-    import model
-    from stages.training_common import StagePlan, check_params, run_stage
+    from stages.training_common import run_branch_stage
 
-    ctx.params = PROGRAM.resolve_params(ctx.params, f"stage {ctx.stage}.params")
-    p = ctx.params
-    check_params(p, ctx.stage)
-    cfg = model.with_variant(model.get_config(p["model"]), VARIANT)
-    video = p["pretrained_video"] or None
-    plan = StagePlan(
-        stage="wam", config=cfg, config_name=p["model"], variant=VARIANT,
-        build_net=lambda: model.build(cfg, pretrained_video=video, seed=ctx.seed),
-        build_kwargs={"seed": ctx.seed, "pretrained_video": video},
-    )
-    return run_stage(ctx, plan, ctx.inputs["cache"])
+    return run_branch_stage(ctx, stage="wam", variant="wam-only", pretrained_key="pretrained_video")

@@ -438,6 +438,20 @@ class StagePlan:
     build_replica: Callable[[], Any] | None = None      # a net to receive final weights (default build_net)
 
 
+def run_branch_stage(ctx: StageContext, *, stage: str, variant: str, pretrained_key: str) -> dict[str, Any]:
+    """Stage 1 or 2: one branch alone (`wam-only` or `vla-only`), from the pretrained folder
+    named by the `pretrained_key` param or from random init, on the latent cache."""
+    import model
+
+    p = ctx.params
+    check_params(p, ctx.stage)
+    cfg = model.with_variant(model.get_config(p["model"]), variant)
+    kwargs = {"seed": ctx.seed, pretrained_key: p[pretrained_key] or None}
+    plan = StagePlan(stage=stage, config=cfg, config_name=p["model"], variant=variant,
+                     build_net=lambda: model.build(cfg, **kwargs), build_kwargs=kwargs)
+    return run_stage(ctx, plan, ctx.inputs["cache"])
+
+
 def run_stage(ctx: StageContext, plan: StagePlan, cache_artifact) -> dict[str, Any]:
     """Train `plan` with the shared loop, then write model.json/model.safetensors + val record."""
     import torch

@@ -72,7 +72,7 @@ def test_nan_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint(cache_d
     from artifacts.checkpoint import CheckpointManager
     from stages.trainer import TrainingStopped
 
-    params = {**PARAMS, "nan_at_step": 3}
+    params = wam.PROGRAM.resolve_params({**PARAMS, "nan_at_step": 3}, "stage wam.params")
     ctx = StageContext("wam", "train_wam", params, 0, {"cache": artifact("cache", "latent-cache", cache_dir)},
                        tmp_path, tmp_path / "out", tmp_path / "checkpoints")
     with pytest.raises(TrainingStopped) as stop:
@@ -110,7 +110,8 @@ def test_a_cache_for_another_model_config_is_refused_in_one_line(cache_dir):
 def test_bad_params_are_one_line_errors(cache_dir, tmp_path):
     import stages.train_vla as vla
 
-    ctx = StageContext("vla", "train_vla", {**PARAMS, "warmup": -1}, 0,
+    params = vla.PROGRAM.resolve_params({**PARAMS, "warmup": -1}, "stage vla.params")
+    ctx = StageContext("vla", "train_vla", params, 0,
                        {"cache": artifact("cache", "latent-cache", cache_dir)}, tmp_path, tmp_path / "out",
                        tmp_path / "checkpoints")
     with pytest.raises(UserError, match=r"stage vla.params.warmup: must be >= 0, got -1"):
