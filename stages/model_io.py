@@ -134,7 +134,9 @@ def model_config(artifact):
 
     meta = read_model_json(artifact)
     where = f"{_root(artifact) / MODEL_JSON}: model_config"
-    cfg = config_from_dict(meta["model_config"], ModelConfig, where)
+    # Artifacts written before `action_norm` existed were trained with global min-max.
+    fields = {"action_norm": "global", **meta["model_config"]}
+    cfg = config_from_dict(fields, ModelConfig, where)
     if variant_name(cfg) != meta["variant"]:
         raise UserError(f"{where}: fields make variant {variant_name(cfg)!r}, key 'variant' says {meta['variant']!r}")
     if cfg.name != meta["config"]:

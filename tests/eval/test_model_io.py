@@ -42,6 +42,15 @@ def test_an_overridden_config_is_rebuilt_exactly(tmp_path):
     assert load_model(tmp_path).cfg == cfg
 
 
+def test_an_artifact_from_before_action_norm_loads_with_global_min_max(tmp_path):
+    save_model(tmp_path, model.build("tiny", seed=0), "tiny", "brainwam", seed=0)
+    meta = json.loads((tmp_path / MODEL_JSON).read_text())
+    assert meta["model_config"]["action_norm"] == "residual"
+    del meta["model_config"]["action_norm"]
+    (tmp_path / MODEL_JSON).write_text(json.dumps(meta))
+    assert model_config(tmp_path).action_norm == "global"
+
+
 def test_save_refuses_a_wrong_variant_name_or_build_key(tmp_path):
     net = model.build("tiny", variant="cif-only", seed=0)
     with pytest.raises(ValueError, match="cif-only"):
