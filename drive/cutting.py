@@ -1,7 +1,13 @@
-"""Cuts scenes out of an open log (drive.logs.LogReader); see drive/scenes.py."""
+"""Cuts scenes out of an open log (drive.logs.LogReader); see drive/scenes.py.
+
+Anchors are front-camera frames on a `scene_rate_hz` grid.  An anchor is dropped, and
+counted by reason, when its 6 s window (t0 - 2 s ... t0 + 4 s) is not covered by the
+log, crosses a time gap of a stream the scene reads, or lacks a frame it needs.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from typing import Iterator
 
 import numpy as np
@@ -12,7 +18,21 @@ from drive.scenes import (
     MapElement, Scene, TrafficLights, command_one_hot, scene_token, to_local,
 )
 
-MATCH_NS = 60_000_000      # a frame / message counts as "at" t within 60 ms
+MATCH_NS = L.MATCH_NS      # a frame / message counts as "at" t within 60 ms
+SEC = 1_000_000_000
+WINDOW_NS = (int(HISTORY_S[0] * SEC), int(FUTURE_S[-1] * SEC))   # -2 s, +4 s about t0
+
+# Drop reasons (keys of the `stats` dict besides "anchors" and "scenes").
+HISTORY_MISSING = "history before log start"
+FUTURE_MISSING = "future past log end"
+TIME_GAP = "time gap"
+FUTURE_FRAME_MISSING = "future front frame missing"
+NOT_IN_TOKENS = "not in tokens"
+STRIDE = "stride"
+
+
+def camera_missing(name: str) -> str:
+    return f"camera {name} frame missing"
 
 
 def _interp_poses(log: L.LogReader, t_ns: np.ndarray) -> np.ndarray:
@@ -39,6 +59,23 @@ def _latest(times: np.ndarray, t: int) -> int | None:
     return i if i >= 0 else None
 
 
+def _centerline(m: L.MapData, lane_ids: tuple[str, ...]) -> np.ndarray:
+    """The route's lane centrelines joined and resampled to <= 1 m: [M, 3] x, y, heading."""
+    route = [m.centerline(lid) for lid in lane_ids]
+    pts = [route[0]] + [r[1:] if np.allclose(r[0], prev[-1], atol=0.05) else r for prev, r in zip(route, route[1:])]
+    xy = np.concatenate(pts)
+    keep = np.r_[True, np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-6]
+    xy = xy[keep]
+    # densify to <= 1 m so consumers can project onto it directly
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    s = np.r_[0.0, np.cumsum(seg)]
+    q = np.linspace(0.0, s[-1], max(2, int(np.ceil(s[-1])) + 1))
+    xy = np.stack([np.interp(q, s, xy[:, 0]), np.interp(q, s, xy[:, 1])], 1)
+    d = np.diff(xy, axis=0)
+    h = np.arctan2(d[:, 1], d[:, 0])
+    return np.c_[xy, np.r_[h, h[-1:]]]
+
+
 class _LogIndex:
     """Per-log data computed once for all its scenes."""
 
@@ -47,32 +84,33 @@ class _LogIndex:
         m = log.map
         elems: list[MapElement] = []
         for lid, lane in m.lanes.items():
-            elems.append(MapElement(lid, "lane", m.lane_polygon(lid), lane["centerline"]))
+            elems.append(MapElement(lid, "lane", m.lane_polygon(lid), lane["centerline"],
+                                    roadblock_id=lane.get("roadblock_id")))
         for cid, c in m.lane_connectors.items():
             elems.append(MapElement(cid, "lane_connector", m.lane_polygon(cid), c["centerline"],
                                     incoming=(c["incoming_lane"],), outgoing=(c["outgoing_lane"],),
                                     intersection_id=c.get("intersection_id"),
-                                    has_traffic_light=bool(c.get("has_traffic_light", False))))
+                                    has_traffic_light=bool(c.get("has_traffic_light", False)),
+                                    roadblock_id=c.get("roadblock_id"),
+                                    stop_line_ids=tuple(c.get("stop_line_ids", ()))))
         for kind, table in (("intersection", m.intersections), ("drivable_area", m.drivable_areas),
-                            ("crosswalk", m.crosswalks)):
+                            ("crosswalk", m.crosswalks), ("roadblock_connector", m.roadblock_connectors),
+                            ("walkway", m.walkways)):
             for eid, poly in table.items():
-                elems.append(MapElement(eid, kind, poly))
+                elems.append(MapElement(eid, kind, poly, type=m.drivable_area_types.get(eid, "generic")
+                                        if kind == "drivable_area" else None))
+        for eid, line in m.stop_lines.items():
+            elems.append(MapElement(eid, "stop_line", line["polygon"], type=line["type"]))
         self.elements = elems
         self.bbox = np.array([[e.polygon[:, 0].min(), e.polygon[:, 1].min(),
                                e.polygon[:, 0].max(), e.polygon[:, 1].max()] for e in elems])
-        route = [m.centerline(lid) for lid in log.route_lane_ids]
-        pts = [route[0]] + [r[1:] if np.allclose(r[0], prev[-1], atol=0.05) else r for prev, r in zip(route, route[1:])]
-        xy = np.concatenate(pts)
-        keep = np.r_[True, np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-6]
-        xy = xy[keep]
-        # densify to <= 1 m so consumers can project onto it directly
-        seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-        s = np.r_[0.0, np.cumsum(seg)]
-        q = np.linspace(0.0, s[-1], max(2, int(np.ceil(s[-1])) + 1))
-        xy = np.stack([np.interp(q, s, xy[:, 0]), np.interp(q, s, xy[:, 1])], 1)
-        d = np.diff(xy, axis=0)
-        h = np.arctan2(d[:, 1], d[:, 0])
-        self.route_centerline = np.c_[xy, np.r_[h, h[-1:]]]
+        self.route_times = np.asarray([t for t, _ in log.routes], dtype=np.int64)
+        lines: dict[tuple[str, ...], np.ndarray] = {}     # routes with the same lanes share one
+        self.routes = []
+        for _, r in log.routes:
+            if r.lane_ids not in lines:
+                lines[r.lane_ids] = _centerline(m, r.lane_ids)
+            self.routes.append((self._route_lanes(r), lines[r.lane_ids]))
         ids = sorted({cid for states in log.lights for cid in states})
         self.light_ids = tuple(ids)
         code = {s: i for i, s in enumerate(LIGHT_STATES)}
@@ -86,6 +124,21 @@ class _LogIndex:
             self.calibrations[name] = CameraCalibration(name, c["frame_id"] or L.camera_frame(name), c["width"],
                                                         c["height"], c["K"], c["D"], c["distortion_model"],
                                                         np.asarray(trans), np.asarray(quat))
+
+    def _route_lanes(self, route: L.RouteData) -> tuple[str, ...]:
+        """NAVSIM's on-route set: with roadblocks, every lane and connector in them (driving
+        order lane ids first, then the rest sorted); else the lane ids."""
+        if not route.roadblock_ids:
+            return route.lane_ids
+        blocks = set(route.roadblock_ids)
+        m = self.log.map
+        inside = {k for table in (m.lanes, m.lane_connectors) for k, v in table.items() if v.get("roadblock_id") in blocks}
+        return tuple(dict.fromkeys(route.lane_ids)) + tuple(sorted(inside - set(route.lane_ids)))
+
+    def route_at(self, t0: int) -> tuple[tuple[str, ...], np.ndarray]:
+        """On-route ids and centreline of the latest route at or before t0 (the first before it)."""
+        i = _latest(self.route_times, t0)
+        return self.routes[0 if i is None else i]
 
     def near(self, xy: np.ndarray, radius: float) -> tuple[MapElement, ...]:
         b = self.bbox
@@ -126,34 +179,85 @@ class _LogIndex:
         return TrafficLights(self.light_ids, states)
 
 
-def cut_scenes(log: L.LogReader, split: str, *, stride: int = 1, map_radius: float = 100.0) -> Iterator[Scene]:
+def _grid(front: np.ndarray, rate_hz: float | None) -> list[int]:
+    """Front frames on a `rate_hz` grid: the first frame, then each first frame at least one
+    period (less the 60 ms match tolerance) after the last one taken."""
+    if rate_hz is None:
+        return list(range(len(front)))
+    step = int(round(SEC / rate_hz)) - MATCH_NS
+    out: list[int] = []
+    for i, t in enumerate(front):
+        if not out or int(t) - int(front[out[-1]]) >= step:
+            out.append(i)
+    return out
+
+
+def _gap_windows(log: L.LogReader) -> np.ndarray:
+    """[G, 2] start, end of the gaps a scene must not cross: the ego pose, the front camera,
+    dynamics and agents (other cameras are only needed at t0, frame by frame)."""
+    streams = {L.TF_TOPIC, L.image_topic("front"), L.DYNAMICS_TOPIC, L.AGENTS_TOPIC}
+    return np.array([(g.start_ns, g.end_ns) for g in log.gaps if g.topic in streams], dtype=np.int64).reshape(-1, 2)
+
+
+def cut_scenes(log: L.LogReader, split: str, *, stride: int = 1, map_radius: float = 100.0,
+               tokens: Collection[str] | None = None, stats: dict[str, int] | None = None,
+               scene_rate_hz: float | None = 2.0) -> Iterator[Scene]:
+    """Scenes of one log, labelled `split`.  `tokens`: keep only these scene tokens.
+    `stats`: counts added to it (anchors, scenes, and one key per drop reason)."""
     idx = _LogIndex(log)
     front = log.front_frames
-    sec = 1_000_000_000
-    first_pose, last_pose = int(log.pose_times[0]), int(log.pose_times[-1])
-    last_agents = max((int(tr.times[-1]) for tr in log.tracks.values()), default=last_pose)
+    gaps = _gap_windows(log)
+    # The model's views (CAMERA_ORDER) must be at every anchor; the others join when present.
+    required = [c for c in L.CAMERA_ORDER if c in log.cameras and c != "front"]
+    token_times = np.asarray(sorted(log.frame_tokens), dtype=np.int64)
+    # The window must be covered: poses over all of it, dynamics and agents from t0 on.
+    first_ok = max(int(log.pose_times[0]) - WINDOW_NS[0], int(log.dyn_times[0]), int(log.agent_times[0])) - MATCH_NS
+    last_ok = min(int(log.pose_times[-1]), int(log.dyn_times[-1]), int(log.agent_times[-1])) - WINDOW_NS[1] + MATCH_NS
+    counts: dict[str, int] = {"anchors": 0, "scenes": 0}
+
+    def drop(reason: str) -> None:
+        counts[reason] = counts.get(reason, 0) + 1
+
     anchors = []
-    for i, t in enumerate(front):
-        t = int(t)
-        if t + int(HISTORY_S[0] * sec) < first_pose - MATCH_NS or t + 4 * sec > last_pose + MATCH_NS:
+    for i in _grid(front, scene_rate_hz):
+        t = int(front[i])
+        counts["anchors"] += 1
+        if t < first_ok:
+            drop(HISTORY_MISSING)
             continue
-        if t + 4 * sec > max(last_agents, int(log.dyn_times[-1])) + MATCH_NS:
+        if t > last_ok:
+            drop(FUTURE_MISSING)
             continue
-        fut = [_nearest(front, t + int(s * sec)) for s in FUTURE_S]
+        if len(gaps) and np.any((gaps[:, 0] < t + WINDOW_NS[1]) & (gaps[:, 1] > t + WINDOW_NS[0])):
+            drop(TIME_GAP)
+            continue
+        fut = [_nearest(front, t + int(s * SEC)) for s in FUTURE_S]
         if any(f is None for f in fut):
+            drop(FUTURE_FRAME_MISSING)
             continue
-        anchors.append((i, t, fut))
-    for i, t, fut in anchors[::stride]:
+        missing = next((n for n in required if _nearest(log.cameras[n].times, t) is None), None)
+        if missing is not None:
+            drop(camera_missing(missing))
+            continue
+        k = _nearest(token_times, t)
+        token = log.frame_tokens[int(token_times[k])] if k is not None else scene_token(log.log_id, t)
+        if tokens is not None and token not in tokens:
+            drop(NOT_IN_TOKENS)
+            continue
+        anchors.append((t, fut, token))
+    kept = anchors[::stride]
+    if len(kept) < len(anchors):
+        counts[STRIDE] = len(anchors) - len(kept)
+    if stats is not None:
+        for k, n in counts.items():
+            stats[k] = stats.get(k, 0) + n
+    for t, fut, token in kept:
         origin = _interp_poses(log, np.array([t]))[0]
-        hist_g = _interp_poses(log, t + (np.array(HISTORY_S) * sec).astype(np.int64))
-        fut_g = _interp_poses(log, t + (np.array(FUTURE_S) * sec).astype(np.int64))
-        images = {}
-        for name in log.camera_names:
-            cam = log.cameras[name]
-            j = _nearest(cam.times, t)
-            if j is None:
-                raise log.error(L.image_topic(name), t, "no frame within 60 ms of the front camera frame")
-            images[name] = cam.jpegs[j]
+        hist_g = _interp_poses(log, t + (np.array(HISTORY_S) * SEC).astype(np.int64))
+        fut_g = _interp_poses(log, t + (np.array(FUTURE_S) * SEC).astype(np.int64))
+        views = {n: _nearest(log.cameras[n].times, t) for n in log.camera_names}
+        names = tuple(n for n in log.camera_names if views[n] is not None)
+        images = {n: log.cameras[n].jpegs[views[n]] for n in names}
         d = _nearest(log.dyn_times, t)
         if d is None:
             raise log.error(L.DYNAMICS_TOPIC, t, "no ego dynamics within 60 ms of the frame")
@@ -163,19 +267,22 @@ def cut_scenes(log: L.LogReader, split: str, *, stride: int = 1, map_radius: flo
         command = log.commands[c]
         vel, acc = log.velocity[d], log.acceleration[d]
         status = np.concatenate([vel, acc, command_one_hot(command)]).astype(np.float32)
-        steps = t + np.round(np.arange(HORIZON_STEPS) * STEP_S * sec).astype(np.int64)
+        steps = t + np.round(np.arange(HORIZON_STEPS) * STEP_S * SEC).astype(np.int64)
         poses10 = _interp_poses(log, steps)
         q = (steps - log.start_ns) / 1e9
         dt = (log.dyn_times - log.start_ns) / 1e9
         v10 = np.interp(q, dt, np.hypot(log.velocity[:, 0], log.velocity[:, 1]))
         a10 = np.interp(q, dt, log.acceleration[:, 0])
         w10 = np.interp(q, dt, log.yaw_rate)
+        route_ids, route_line = idx.route_at(t)
+        if stats is not None:
+            stats["scenes"] += 1
         yield Scene(
             log_id=log.log_id,
-            token=scene_token(log.log_id, t),
+            token=token,
             timestamp_ns=t,
             split=split,
-            camera_names=log.camera_names,
+            camera_names=names,
             images=images,
             future_front=tuple(front_jpeg for front_jpeg in (log.cameras["front"].jpegs[f] for f in fut)),
             calibrations=idx.calibrations,
@@ -189,8 +296,8 @@ def cut_scenes(log: L.LogReader, split: str, *, stride: int = 1, map_radius: flo
             ego_acceleration=np.asarray(acc, dtype=np.float64),
             vehicle=log.vehicle,
             map_elements=idx.near(origin[:2], map_radius),
-            route_lane_ids=log.route_lane_ids,
-            route_centerline=idx.route_centerline,
+            route_lane_ids=route_ids,
+            route_centerline=route_line,
             agents=idx.agents(t),
             traffic_lights=idx.lights(t),
             human_trajectory=fut_g,

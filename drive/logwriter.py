@@ -28,10 +28,12 @@ def _stamp(msg_stamp, t_ns: int) -> None:
 class LogWriter:
     """Raw mcap writer with schemas registered once per name."""
 
-    def __init__(self, chunk_size: int = 32 * 1024) -> None:
+    def __init__(self, chunk_size: int = 32 * 1024, stream=None) -> None:
+        """Into memory (`finish()` returns the bytes), or into `stream`, an open binary
+        file, for logs too large to hold (`finish()` then returns b"")."""
         from mcap.writer import CompressionType, Writer
 
-        self._buf = io.BytesIO()
+        self._buf = io.BytesIO() if stream is None else stream
         # zstd: most bytes in these logs are JSON and agent markers; small JPEGs barely grow.
         # Small chunks: a damaged file loses little, and a time window reads little.
         self._w = Writer(self._buf, chunk_size=chunk_size, compression=CompressionType.ZSTD)
@@ -58,6 +60,10 @@ class LogWriter:
         self._w.add_message(channel_id=self._channels[topic], log_time=int(t_ns),
                             publish_time=int(t_ns), data=msg.SerializeToString())
 
+    def frame_token(self, token: str, t_ns: int) -> None:
+        """The source dataset's id of the frame at t_ns (scenes anchored there take it)."""
+        self.json(L.FRAME_TOKEN_TOPIC, "brainwam.FrameToken", {"timestamp_ns": int(t_ns), "token": token}, t_ns)
+
     def json(self, topic: str, schema: str, obj: dict, t_ns: int) -> None:
         cid = self._channel(topic, schema, "jsonschema", schema_bytes(schema), "json")
         data = json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
@@ -68,7 +74,7 @@ class LogWriter:
 
     def finish(self) -> bytes:
         self._w.finish()
-        return self._buf.getvalue()
+        return self._buf.getvalue() if isinstance(self._buf, io.BytesIO) else b""
 
     # ------------------------------------------------------------- foxglove helpers
     def image(self, camera: str, jpeg: bytes, t_ns: int) -> None:
@@ -78,13 +84,14 @@ class LogWriter:
         _stamp(m.timestamp, t_ns)
         self.proto(L.image_topic(camera), m, t_ns)
 
-    def calibration(self, camera: str, width: int, height: int, K: np.ndarray, t_ns: int) -> None:
+    def calibration(self, camera: str, width: int, height: int, K: np.ndarray, t_ns: int, D=None) -> None:
         from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 
         P = np.zeros((3, 4))
         P[:, :3] = K
         m = CameraCalibration(frame_id=L.camera_frame(camera), width=int(width), height=int(height),
-                              distortion_model="plumb_bob", D=[0.0] * 5,
+                              distortion_model="plumb_bob",
+                              D=[float(v) for v in (np.zeros(5) if D is None else np.asarray(D).ravel())],
                               K=[float(v) for v in np.asarray(K).ravel()],
                               R=[float(v) for v in np.eye(3).ravel()],
                               P=[float(v) for v in P.ravel()])
@@ -100,8 +107,13 @@ class LogWriter:
         m.rotation.x, m.rotation.y, m.rotation.z, m.rotation.w = (float(v) for v in quat)
         self.proto(L.TF_TOPIC, m, t_ns)
 
-    def agents(self, entities: list[dict], deleted: list[str], t_ns: int) -> None:
-        """entities: dicts with id, category, x, y, z, heading, length, width, height, vx, vy, color."""
+    def agents(self, entities: list[dict], deleted: list[str], t_ns: int, lifetime_ns: int = 200_000_000,
+               frame_id: str = L.MAP_FRAME) -> None:
+        """entities: dicts with id, category (one of drive.logs.CATEGORIES), x, y, z, heading,
+        length, width, height, vx, vy, color; poses and velocities in `frame_id` (`map`, or
+        `base_link`: the ego rear axle at t_ns)."""
+        if frame_id not in L.ENTITY_FRAMES:
+            raise ValueError(f"agents: frame_id {frame_id!r} is not one of {list(L.ENTITY_FRAMES)}")
         from foxglove_schemas_protobuf.SceneEntityDeletion_pb2 import SceneEntityDeletion
         from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
@@ -114,15 +126,16 @@ class LogWriter:
         for a in entities:
             e = m.entities.add()
             _stamp(e.timestamp, t_ns)
-            e.frame_id = L.MAP_FRAME
+            e.frame_id = frame_id
             e.id = a["id"]
-            e.lifetime.FromNanoseconds(200_000_000)   # shown until the next refresh
+            e.lifetime.FromNanoseconds(lifetime_ns)   # shown until the next refresh
             for key in ("category", "vx", "vy"):
                 kv = e.metadata.add()
                 kv.key = key
                 kv.value = a[key] if key == "category" else f"{a[key]:.4f}"
             c = e.cubes.add()
-            c.pose.position.x, c.pose.position.y, c.pose.position.z = a["x"], a["y"], a["height"] / 2.0
+            c.pose.position.x, c.pose.position.y = a["x"], a["y"]
+            c.pose.position.z = a.get("z", a["height"] / 2.0)
             qx, qy, qz, qw = quat_from_yaw(a["heading"])
             c.pose.orientation.x, c.pose.orientation.y, c.pose.orientation.z, c.pose.orientation.w = qx, qy, qz, qw
             c.size.x, c.size.y, c.size.z = a["length"], a["width"], a["height"]

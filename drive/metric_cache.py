@@ -6,12 +6,16 @@ and the PDM-Closed reference plan that normalises ego progress), saved as one
 safetensors file (header JSON in its metadata, no pickle), plus the current front JPEG
 for plots.  Layout of the artifact:
 
-    index.json                  format, version, scenes by token (file, log, split, time)
+    index.json                  format, version, scenes by token (file, log, split, time),
+                                per-log records (split, scenes, dropped anchors, skip reason)
     skipped.json                logs left out, with the reason
     scenes/<token>.safetensors  SceneInputs.save()
     scenes/<token>.front.jpg    the current front camera frame
 
-Ranks take disjoint logs (round-robin over the sorted names); rank 0 writes the index.
+Every log, whatever its split, goes through the acceptance contract of drive/logset.py,
+the one the latent cache applies, so both caches skip exactly the same logs; a scene of
+an accepted log that cannot become scorer inputs is an error, never a skip.  Ranks take
+disjoint logs (round-robin over the sorted names); rank 0 writes the index.
 """
 
 from __future__ import annotations
@@ -21,12 +25,16 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable
 
 import numpy as np
 
 from artifacts.atomic import write_bytes, write_json
+from drive.logs import LogError
+from drive.logset import (CutLog, LogSet, accept_log, as_log_set, dropped_totals, log_record,
+                          require_scenes, require_splits)
 from drive.scenes import Scene
+from pipeline import skips
 from pipeline.errors import CorruptArtifactError, UserError
 
 FORMAT = "brainwam-metric-cache"
@@ -135,21 +143,14 @@ def scene_inputs(scene: Scene, with_pdm_closed: bool = True, where: str = ""):
 
 # ------------------------------------------------------------------------------- build
 
-ReadScenes = Callable[[Path, int, int], Iterable[Scene]]
-
-
-def read_scenes(path: Path, split_seed: int, stride: int) -> Iterable[Scene]:
-    from drive.scenes import scenes_from_log
-
-    return scenes_from_log(path, split_seed=split_seed, stride=stride)
-
-
 @dataclass(frozen=True)
 class MetricCacheConfig:
     split_seed: int = 0
     splits: tuple[str, ...] = EVAL_SPLITS
     stride: int = 1
     on_bad_log: str = "skip"
+    required_splits: tuple[str, ...] = ()   # splits that must come out non-empty (the stage: all of `splits`)
+    max_skipped: str = skips.ANY   # pipeline/skips.py: "any", a count or "P%"
 
     def __post_init__(self) -> None:
         if self.on_bad_log not in ("skip", "fail"):
@@ -159,12 +160,19 @@ class MetricCacheConfig:
             raise UserError(f"metric_cache: splits {list(self.splits)} must be a non-empty subset of train/val/test")
         if self.stride < 1:
             raise UserError(f"metric_cache: stride must be >= 1, got {self.stride}")
+        if not set(self.required_splits) <= set(self.splits):
+            raise UserError(f"metric_cache: required splits {list(self.required_splits)} are not all cached "
+                            f"({list(self.splits)})")
+        skips.parse_budget(self.max_skipped, "metric_cache.max_skipped")
 
 
-def _log_scenes(path: Path, name: str, config: MetricCacheConfig, reader: ReadScenes) -> list[tuple[Scene, object]]:
-    """Every wanted scene of one log with its inputs; nothing is written until all succeed."""
+def _log_scenes(log_set: LogSet, name: str, split: str, config: MetricCacheConfig, reader: CutLog | None,
+                stats: dict) -> list[tuple[Scene, object]]:
+    """Every wanted scene of one log with its inputs; nothing is written until all succeed.
+    A log of a split not cached here is still put through the contract, like in every cache."""
+    scenes = accept_log(log_set.entry(name), split, stride=config.stride, stats=stats, cut=reader)
     out = []
-    for scene in reader(path, config.split_seed, config.stride):
+    for scene in scenes:
         if scene.split not in config.splits:
             continue
         if "front" not in scene.images:
@@ -173,32 +181,41 @@ def _log_scenes(path: Path, name: str, config: MetricCacheConfig, reader: ReadSc
     return out
 
 
-def build_metric_cache(logs: dict[str, Path], out_dir: Path, parts_dir: Path, config: MetricCacheConfig, *,
-                       rank: int = 0, world_size: int = 1, collective=None, reader: ReadScenes = read_scenes,
+def build_metric_cache(logs: LogSet | dict[str, Path], out_dir: Path, parts_dir: Path, config: MetricCacheConfig, *,
+                       rank: int = 0, world_size: int = 1, collective=None, reader: CutLog | None = None,
                        echo: Callable[[str], None] | None = None) -> dict | None:
-    """Write this rank's scenes; after all ranks agree, rank 0 writes the index and returns a summary."""
+    """Write this rank's scenes; after all ranks agree (and every rank checked the skips and
+    splits), rank 0 writes the index and returns a summary.  `reader` replaces the contract's
+    log opener and scene cutter (tests)."""
     from drive.cache.build import SingleProcess
 
     collective = collective or SingleProcess()
     echo = echo or (lambda msg: print(msg, file=sys.stderr, flush=True))
-    if not logs:
+    log_set = as_log_set(logs)
+    if not log_set:
         raise UserError("metric_cache: the log set holds no .mcap logs")
-    names = sorted(logs)
+    assigned = log_set.splits(config.split_seed)
+    require_splits(assigned, config.required_splits, "metric_cache")
+    names = sorted(log_set)
     entries: dict[str, dict] = {}
     skipped: list[dict] = []
+    records: list[dict] = []
     error: UserError | None = None
     start = time.perf_counter()
     try:
         for name in names[rank::world_size]:
+            stats: dict = {}
             try:
-                scenes = _log_scenes(logs[name], name, config, reader)
-            except UserError as exc:
+                scenes = _log_scenes(log_set, name, assigned[name], config, reader, stats)
+            except LogError as exc:
                 if config.on_bad_log == "fail":
                     raise
-                reason = str(exc).splitlines()[0].replace(str(logs[name]), name)
+                reason = str(exc)          # one line naming the log (accept_log)
                 skipped.append({"log": name, "reason": reason})
+                records.append(log_record(log_set.entry(name), assigned[name], 0, stats, reason))
                 echo(f"metric_cache: skipped log {name}: {reason}")
                 continue
+            records.append(log_record(log_set.entry(name), assigned[name], len(scenes), stats))
             for scene, inputs in scenes:
                 inputs.save(out_dir / SCENES / f"{scene.token}.safetensors")
                 write_bytes(out_dir / SCENES / f"{scene.token}.front.jpg", scene.images["front"])
@@ -210,16 +227,17 @@ def build_metric_cache(logs: dict[str, Path], out_dir: Path, parts_dir: Path, co
         error = exc
     if error is None:
         write_json(parts_dir / f"rank-{rank}-of-{world_size}.json",
-                   {"scenes": entries, "skipped": skipped, "seconds": time.perf_counter() - start})
+                   {"scenes": entries, "skipped": skipped, "logs": records,
+                    "seconds": time.perf_counter() - start})
     failed = collective.any_failed(error is not None)
     if error is not None:
         raise error
     if failed:
         raise UserError("metric_cache: another rank failed on bad input (see its error line)")
-    if rank != 0:
-        return None
+    # Every rank reads every part, so all of them stop alike on a bad outcome.
     all_scenes: dict[str, dict] = {}
     all_skipped: list[dict] = []
+    all_records: list[dict] = []
     busy = 0.0
     for r in range(world_size):
         part = json.loads((parts_dir / f"rank-{r}-of-{world_size}.json").read_text())
@@ -229,10 +247,18 @@ def build_metric_cache(logs: dict[str, Path], out_dir: Path, parts_dir: Path, co
                                 f"and {entry['log']}")
             all_scenes[token] = entry
         all_skipped += part["skipped"]
+        all_records += part["logs"]
         busy += part["seconds"]
+    records_out = [skips.record(s["log"], s["reason"]) for s in sorted(all_skipped, key=lambda s: s["log"])]
+    skips.check(records_out, len(names), skips.parse_budget(config.max_skipped, "metric_cache.max_skipped"),
+                what="logs", where="metric_cache")
     splits: dict[str, int] = {}
     for entry in all_scenes.values():
         splits[entry["split"]] = splits.get(entry["split"], 0) + 1
+    require_scenes(splits, config.required_splits, all_records, "metric_cache")
+    if rank != 0:
+        return None
+    all_records.sort(key=lambda r: r["log"])
     from drive.pdm.inputs import FORMAT_VERSION
 
     write_json(out_dir / SKIPPED, sorted(all_skipped, key=lambda s: s["log"]))
@@ -241,9 +267,11 @@ def build_metric_cache(logs: dict[str, Path], out_dir: Path, parts_dir: Path, co
         "splits_included": list(config.splits), "split_seed": config.split_seed, "stride": config.stride,
         "count": len(all_scenes), "splits": dict(sorted(splits.items())),
         "scenes": dict(sorted(all_scenes.items())), "skipped": len(all_skipped),
+        "logs": all_records,
     })
     return {"scenes": len(all_scenes), "splits": dict(sorted(splits.items())),
-            "skipped_logs": sorted(s["log"] for s in all_skipped), "logs": len(names),
+            skips.METRICS_KEY: records_out, "anchors": sum(r["anchors"] for r in all_records),
+            "dropped": dropped_totals(all_records), "logs": len(names),
             "scenes_per_s": len(all_scenes) / busy if busy > 0 else 0.0, "world_size": world_size}
 
 

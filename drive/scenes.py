@@ -1,6 +1,6 @@
 """NAVSIM-style scenes cut from any log that follows the contract in docs/logs.md.
 
-A scene is anchored at one front-camera frame t0 (2 Hz): 4 history poses at
+A scene is anchored at one front-camera frame t0 (2 Hz grid): 4 history poses at
 t0 - 2.0 ... t0 - 0.5 s, the current frame, 8 future poses at t0 + 0.5 ... t0 + 4.0 s in
 the current rear-axle frame (x forward, y left, heading CCW), plus everything the metric
 cache needs (global ego pose, map elements near the ego, agent boxes at 10 Hz over the
@@ -11,6 +11,7 @@ trajectory and its past).  Nothing here knows whether a log was recorded or synt
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -54,13 +55,18 @@ class MapElement:
     """A map polygon in the global (map) frame."""
 
     id: str
-    kind: str                    # lane | lane_connector | intersection | drivable_area | crosswalk
+    # lane | lane_connector | intersection | drivable_area | crosswalk, and (carried, not
+    # scored) roadblock_connector | walkway | stop_line
+    kind: str
     polygon: np.ndarray          # [K, 2] exterior ring, not closed
     centerline: np.ndarray | None = None          # [M, 2] for lanes and lane connectors
     incoming: tuple[str, ...] = ()                # predecessor lane ids (connectors)
     outgoing: tuple[str, ...] = ()                # successor lane ids (connectors)
     intersection_id: str | None = None
     has_traffic_light: bool = False
+    roadblock_id: str | None = None               # lanes: roadblock; connectors: roadblock connector
+    stop_line_ids: tuple[str, ...] = ()           # connectors
+    type: str | None = None                       # drivable areas and stop lines: their type
 
 
 @dataclass(frozen=True)
@@ -91,11 +97,11 @@ class TrafficLights:
 @dataclass(frozen=True)
 class Scene:
     log_id: str
-    token: str                            # stable id: hash of log id and t0
+    token: str                            # the source's frame token at t0, else a hash of log id and t0
     timestamp_ns: int                     # log time of t0
     split: str                            # train | val | test, by log
     # --- sensors ---
-    camera_names: tuple[str, ...]         # view order: front, left, right (those present)
+    camera_names: tuple[str, ...]         # view order: front, left, right, then the rest sorted (those present)
     images: dict[str, bytes]              # current JPEG per camera
     future_front: tuple[bytes, ...]       # 8 front JPEGs at t0 + 0.5 ... 4.0 s
     calibrations: dict[str, CameraCalibration]
@@ -111,8 +117,8 @@ class Scene:
     ego_acceleration: np.ndarray          # [2] rear-axle frame
     vehicle: VehicleParams
     map_elements: tuple[MapElement, ...]  # within map_radius of the ego
-    route_lane_ids: tuple[str, ...]
-    route_centerline: np.ndarray          # [M, 3] x, y, heading along the route
+    route_lane_ids: tuple[str, ...]       # on-route lanes and connectors (a set; driving order first)
+    route_centerline: np.ndarray          # [M, 3] x, y, heading along the route's lane ids
     agents: AgentBoxes
     traffic_lights: TrafficLights
     human_trajectory: np.ndarray          # [8, 3] global poses at t0 + 0.5 ... 4.0 s
@@ -182,28 +188,44 @@ def scenes_from_log(
     split_seed: int = 0,
     stride: int = 1,
     map_radius: float = 100.0,
+    log_split: str | None = None,
+    tokens: Collection[str] | None = None,
+    stats: dict[str, int] | None = None,
+    scene_rate_hz: float | None = 2.0,
 ) -> Iterator[Scene]:
     """Yield every scene of a log (a path or an open `drive.logs.LogReader`).
 
-    Anchors are front-camera frames with full history and future; `stride` keeps every
-    n-th anchor.  When `split` is given, a log of another split yields nothing.  Raises
-    `drive.logs.LogError` (a UserError) naming file, topic and log time on bad input.
+    Anchors are front-camera frames on a `scene_rate_hz` grid (None: every frame) with
+    full history and future; `stride` keeps every n-th anchor.  The log's scenes are
+    labelled `log_split`, or `split_of(log_id, split_seed)` when it is None; when `split`
+    is given, a log of another split yields nothing.  `tokens` keeps only scenes whose
+    token is in it.  `stats`, when given, gets counts added: `anchors`, `scenes` and one
+    key per drop reason.  Raises `drive.logs.LogError` (a UserError) naming file, topic
+    and log time on bad input.
     """
     from drive.cutting import cut_scenes
+    from pipeline.errors import UserError
 
-    if split is not None and split not in SPLITS:
-        from pipeline.errors import UserError
-
-        raise UserError(f"scenes: unknown split {split!r}; expected one of {list(SPLITS)}")
+    for name, value in (("split", split), ("log_split", log_split)):
+        if value is not None and value not in SPLITS:
+            raise UserError(f"scenes: unknown {name} {value!r}; expected one of {list(SPLITS)}")
     if stride < 1:
-        from pipeline.errors import UserError
-
         raise UserError(f"scenes: stride must be >= 1, got {stride}")
+    if scene_rate_hz is not None and not (scene_rate_hz > 0 and np.isfinite(scene_rate_hz)):
+        raise UserError(f"scenes: scene_rate_hz must be a positive number or None, got {scene_rate_hz}")
+    if isinstance(tokens, str):
+        raise UserError("scenes: tokens must be a collection of tokens, not one string")
+    if stats is not None:
+        for key in ("anchors", "scenes"):
+            stats.setdefault(key, 0)
     if not hasattr(log, "front_frames"):
         from drive.logs import open_log
 
         log = open_log(Path(log))
-    log_split = split_of(log.log_id, split_seed)
-    if split is not None and split != log_split:
+    label = log_split if log_split is not None else split_of(log.log_id, split_seed)
+    if split is not None and split != label:
         return
-    yield from cut_scenes(log, log_split, stride=stride, map_radius=map_radius)
+    yield from cut_scenes(log, label, stride=stride, map_radius=map_radius,
+                          tokens=tokens if tokens is None or isinstance(tokens, (set, frozenset)) else frozenset(tokens),
+                          stats=stats,
+                          scene_rate_hz=scene_rate_hz)

@@ -66,13 +66,29 @@ TRAFFIC_LIGHTS = {
     },
 }
 
+# Value sets of the enum fields (docs/logs.md lists them; the reader and scenes use them).
+DRIVABLE_AREA_TYPES = ("roadblock", "car_park", "generic")
+STOP_LINE_TYPES = ("pedestrian_crossing", "stop_sign", "traffic_light", "turn_stop", "yield", "unknown")
+
 _LANE_COMMON = {
     "id": _ID,
     "centerline": _POLYLINE,
     "left_boundary": _POLYLINE,
     "right_boundary": _POLYLINE,
     "speed_limit": {"type": "number", "exclusiveMinimum": 0},
+    # When given, the lane's polygon as drawn in the source map (else the two boundaries).
+    "polygon": _POLYGON,
+    # The roadblock (for a connector: the roadblock connector) that contains it.
+    "roadblock_id": _ID,
 }
+
+
+def _polygons(required: tuple[str, ...] = (), **extra: dict) -> dict:
+    """A list of `{id, polygon, ...extra}` items."""
+    return {"type": "array",
+            "items": {"type": "object", "required": ["id", "polygon", *required],
+                      "properties": {"id": _ID, "polygon": _POLYGON, **extra}}}
+
 
 MAP = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
@@ -108,41 +124,47 @@ MAP = {
                     "intersection_id": _ID,
                     "has_traffic_light": {"type": "boolean"},
                     "turn": {"enum": ["left", "straight", "right"]},
+                    "stop_line_ids": {"type": "array", "items": _ID},
                 },
             },
         },
-        "intersections": {
-            "type": "array",
-            "items": {"type": "object", "required": ["id", "polygon"],
-                      "properties": {"id": _ID, "polygon": _POLYGON}},
-        },
-        "drivable_areas": {
-            "type": "array",
-            "items": {"type": "object", "required": ["id", "polygon"],
-                      "properties": {"id": _ID, "polygon": _POLYGON}},
-        },
-        "crosswalks": {
-            "type": "array",
-            "items": {"type": "object", "required": ["id", "polygon"],
-                      "properties": {"id": _ID, "polygon": _POLYGON}},
-        },
+        "intersections": _polygons(),
+        "drivable_areas": _polygons(type={"enum": list(DRIVABLE_AREA_TYPES)}),
+        "crosswalks": _polygons(),
+        "roadblock_connectors": _polygons(),
+        "walkways": _polygons(),
+        "stop_lines": _polygons(type={"enum": list(STOP_LINE_TYPES)}, required=("type",)),
     },
 }
 
 ROUTE = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": "brainwam.Route",
-    "description": "The ego's route: lane and lane-connector ids in driving order.",
+    "description": "The ego's route from this log time on: lane and lane-connector ids in driving order, "
+                   "and optionally the roadblocks and roadblock connectors it passes.",
     "type": "object",
     "required": ["timestamp_ns", "lane_ids"],
     "properties": {
         "timestamp_ns": _STAMP,
         "lane_ids": {"type": "array", "items": _ID, "minItems": 1},
+        "roadblock_ids": {"type": "array", "items": _ID, "minItems": 1},
+    },
+}
+
+FRAME_TOKEN = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "brainwam.FrameToken",
+    "description": "The source dataset's id of the frame at this log time (NAVSIM keys scenes by it).",
+    "type": "object",
+    "required": ["timestamp_ns", "token"],
+    "properties": {
+        "timestamp_ns": _STAMP,
+        "token": _ID,
     },
 }
 
 SCHEMAS: dict[str, dict] = {
-    s["title"]: s for s in (EGO_DYNAMICS, DRIVING_COMMAND, TRAFFIC_LIGHTS, MAP, ROUTE)
+    s["title"]: s for s in (EGO_DYNAMICS, DRIVING_COMMAND, TRAFFIC_LIGHTS, MAP, ROUTE, FRAME_TOKEN)
 }
 
 

@@ -29,6 +29,7 @@ from pipeline.program import (
 )
 from pipeline.provenance import environment, git_state
 from pipeline.report import Reporter
+from pipeline.skips import from_metrics as skipped_of
 from pipeline.spec import PipelineSpec
 
 CHECKPOINT_POLL_S = 0.5
@@ -43,10 +44,16 @@ class StageResult:
     bad_input: bool = False
     checkpoints: list[str] = field(default_factory=list)
     exit_code: int | None = None       # the stage process's exit code when it failed
+    # What the stage left out ({item, reason} records, see pipeline/skips.py); None for
+    # stages that do not report skips, so their JSON has no `skipped` key.
+    skipped: list[dict] | None = None
 
     def to_json(self) -> dict:
-        return {"status": self.status, "artifact": self.artifact, "reason": self.reason,
-                "resumed_from_step": self.resumed_from_step}
+        out = {"status": self.status, "artifact": self.artifact, "reason": self.reason,
+               "resumed_from_step": self.resumed_from_step}
+        if self.skipped is not None:
+            out["skipped"] = self.skipped
+        return out
 
 
 class Engine:
@@ -95,7 +102,8 @@ class Engine:
                             pending.remove(name)
                             continue
                         results[name] = StageResult("cached", latest["id"],
-                                                    "not selected: using its latest artifact")
+                                                    "not selected: using its latest artifact",
+                                                    skipped=skipped_of(latest.get("metrics")))
                         done[name] = latest
                         self.reporter.done(name, results[name])
                         pending.remove(name)
@@ -108,7 +116,8 @@ class Engine:
                         pending.remove(name)
                         continue
                     if d.action == "cached":
-                        results[name] = StageResult("cached", d.artifact["id"], "; ".join(d.reasons))
+                        results[name] = StageResult("cached", d.artifact["id"], "; ".join(d.reasons),
+                                                    skipped=skipped_of(d.artifact.get("metrics")))
                         done[name] = d.artifact
                         self.reporter.done(name, results[name])
                         pending.remove(name)
@@ -149,7 +158,8 @@ class Engine:
         try:
             existing = self.store.find(b.name, d.fingerprint)
             if existing is not None and b.name not in self.force and not self.store.check(existing):
-                return StageResult("cached", existing["id"], "committed by a concurrent run")
+                return StageResult("cached", existing["id"], "committed by a concurrent run",
+                                   skipped=skipped_of(existing.get("metrics")))
             for name, manifest in d.inputs.items():
                 problems = self.store.check(manifest)
                 if problems:
@@ -218,7 +228,8 @@ class Engine:
         })
         status = "resumed" if resumed_from else "ran"
         reason = f"from step {resumed_from}" if resumed_from else "; ".join(d.reasons)
-        return StageResult(status, manifest["id"], reason, resumed_from, checkpoints=watcher.registered)
+        return StageResult(status, manifest["id"], reason, resumed_from, checkpoints=watcher.registered,
+                           skipped=skipped_of(manifest.get("metrics")))
 
     def _lineage_record(self, b: BoundStage, d: Decision) -> dict:
         return {

@@ -33,6 +33,7 @@ from pipeline.executors import slurm
 from pipeline.plan import Decision, decide, unselected_input
 from pipeline.program import EXIT_PREEMPTED
 from pipeline.report import Reporter
+from pipeline.skips import from_metrics as skipped_of
 from pipeline.spec import PipelineSpec
 from pipeline.submission import Submission
 
@@ -152,7 +153,8 @@ def run(store_root: Path, run_dir: Path, stage: str) -> int:
         "work_dir": str(store.work_dir(stage, d.fingerprint)) if d.fingerprint else None,
         "job_id": executor.job_id, "restart": executor.restart, "time": time.time()})
     if d.action == "cached":
-        return finish(StageResult("cached", d.artifact["id"], "; ".join(d.reasons)), 0)
+        return finish(StageResult("cached", d.artifact["id"], "; ".join(d.reasons),
+                                  skipped=skipped_of(d.artifact.get("metrics"))), 0)
     if engine.stop.is_set():
         # Warned before anything ran: nothing to save, but the same way out (requeue).
         result = StageResult("failed", reason="preempted before the stage started",

@@ -36,6 +36,7 @@ BUILTIN_PROGRAMS: dict[str, str] = {
     "smoke_train": "stages.smoke_train",
     "smoke_report": "stages.smoke_report",
     "import_logs": "stages.import_logs",
+    "import_navsim": "stages.import_navsim",
     "world_generate": "stages.world_generate",
     "cache_latents": "stages.cache_latents",
     "metric_cache": "stages.metric_cache",

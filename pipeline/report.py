@@ -10,6 +10,9 @@ import time
 from pathlib import Path
 
 from rich.console import Console
+from rich.markup import escape
+
+from pipeline.skips import lines as skip_lines
 
 STATUS_STYLE = {"ran": "green", "resumed": "green", "cached": "cyan", "failed": "bold red",
                 "skipped": "yellow"}
@@ -51,6 +54,12 @@ class Reporter:
         art = f" → {result.artifact}" if result.artifact else ""
         reason = f" ({result.reason})" if result.reason else ""
         self._print(f"[{style}]● {stage}: {result.status}[/{style}]{art}{reason}")
+        skipped = getattr(result, "skipped", None)
+        if skipped:
+            # Every skipped item, also when the stage is cached: skipping is never silent.
+            self._print(f"  {stage}: skipped {len(skipped)}:")
+            for line in skip_lines(skipped):
+                self._print(f"    {escape(line)}")
 
     def watch(self, stage: str, progress_file: Path) -> None:
         with self._lock:

@@ -329,7 +329,7 @@ def outcome(sub: Submission, name: str, known: dict[str, StageResult],
     if res is not None:
         return StageResult(res["status"], res.get("artifact"), res.get("reason", ""),
                            res.get("resumed_from_step"), bad_input=res.get("bad_input", False),
-                           exit_code=res.get("exit_code"))
+                           exit_code=res.get("exit_code"), skipped=res.get("skipped"))
     bad_up = [u for u in rec.get("depends_on", [])
               if u in known and known[u].status in ("failed", "skipped")]
     if state is not None and state.live and not (bad_up and state.reason == DEPENDENCY_NEVER):

@@ -29,8 +29,12 @@ PROGRAM = Program(
         "device": Param(str, "auto", "where the VAE encodes: auto (this rank's GPU if any, else cpu), cpu, cuda"),
         "cpu_threads": Param(int, 1, "intra-op threads for CPU encoding; fixed so the cache bytes do not "
                              "depend on the machine"),
-        "on_bad_log": Param(str, "skip", "a log that fails to read: skip it (recorded) or fail the stage",
+        "on_bad_log": Param(str, "skip", "a log that fails the log contract: skip it (recorded) or fail the stage",
                             choices=("skip", "fail")),
+        "max_skipped": Param(str, "any", "most logs that may be skipped: a count ('0', '2'), a percentage "
+                             "of the logs ('25%') or 'any' (any number short of all)"),
+        "splits": Param(list, ["train", "val", "test"], "scene splits to cache (by log); each must come out "
+                        "non-empty"),
     },
     doc="Decode, resize and VAE-encode scenes of a log set into a memory-mapped latent cache.",
 )
@@ -38,34 +42,11 @@ PROGRAM = Program(
 SHARD_DIR = "latent-shards"
 
 
-LOG_SET_FILE = "log_set.json"
+def find_logs(folder: Path):
+    """The logs of a log set; lives in drive.logset now, forwarded for older callers."""
+    from drive.logset import find_logs as find
 
-
-def find_logs(folder: Path) -> dict[str, Path]:
-    """The logs of a log set, keyed by their path relative to it.
-
-    The set's `log_set.json` lists them when present (each listed file must exist);
-    otherwise every .mcap below the folder counts.
-    """
-    import json
-
-    from pipeline.errors import UserError
-
-    manifest = folder / LOG_SET_FILE
-    if not manifest.is_file():
-        return {p.relative_to(folder).as_posix(): p for p in sorted(folder.rglob("*.mcap")) if p.is_file()}
-    try:
-        entries = json.loads(manifest.read_text())["logs"]
-        names = [str(e["file"]) for e in entries]
-    except (ValueError, KeyError, TypeError) as exc:
-        raise UserError(f"{manifest}: not a log-set manifest (needs logs[].file): {exc}") from None
-    logs = {}
-    for name in sorted(names):
-        path = folder / name
-        if not path.is_file():
-            raise UserError(f"{manifest}: lists {name}, which is not in the log set")
-        logs[name] = path
-    return logs
+    return find(folder)
 
 
 def _device(choice: str) -> str:
@@ -88,6 +69,7 @@ def main(ctx: StageContext) -> dict:
     from drive.cache.build import BuildConfig, SingleProcess, TorchDistributed, build_cache
     from drive.cache.contract import layout_for
     from drive.cache.frames import configure_threads
+    from drive.logset import open_log_set
 
     configure_threads()
     p = ctx.params
@@ -100,10 +82,12 @@ def main(ctx: StageContext) -> dict:
     config = BuildConfig(layout, vae_path=p["vae_path"], split_seed=ctx.seed, stride=p["stride"],
                          logs_per_shard=p["logs_per_shard"], encode_batch=p["encode_batch"],
                          on_bad_log=p["on_bad_log"], device=_device(p["device"]),
-                         cpu_threads=p["cpu_threads"])
+                         cpu_threads=p["cpu_threads"], splits=tuple(str(s) for s in p["splits"]),
+                         required_splits=tuple(str(s) for s in p["splits"]), max_skipped=p["max_skipped"])
     logs_input = ctx.inputs["logs"]
+    log_set = open_log_set(logs_input.path)       # every rank: a bad set fails before any work
     collective = TorchDistributed() if ctx.world_size > 1 else SingleProcess()
-    summary = build_cache(find_logs(logs_input.path), ctx.out_dir, ctx.checkpoint_dir / SHARD_DIR, config,
+    summary = build_cache(log_set, ctx.out_dir, ctx.checkpoint_dir / SHARD_DIR, config,
                           input_digest=logs_input.digest, rank=ctx.rank, world_size=ctx.world_size,
                           collective=collective, local_rank=ctx.local_rank)
     return summary or {}

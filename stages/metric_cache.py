@@ -13,10 +13,13 @@ PROGRAM = Program(
     output_kind="metric-cache",
     inputs={"logs": Input("log-set", "a folder of MCAP driving logs with a manifest")},
     params={
-        "splits": Param(list, ["val", "test"], "scene splits to cache (by log, from the spec seed)"),
+        "splits": Param(list, ["val", "test"], "scene splits to cache (by log, from the spec seed); each must "
+                        "come out non-empty"),
         "stride": Param(int, 1, "keep every n-th scene anchor of a log"),
-        "on_bad_log": Param(str, "skip", "a log that fails to read: skip it (recorded) or fail the stage",
+        "on_bad_log": Param(str, "skip", "a log that fails the log contract: skip it (recorded) or fail the stage",
                             choices=("skip", "fail")),
+        "max_skipped": Param(str, "any", "most logs that may be skipped: a count ('0', '2'), a percentage "
+                             "of the logs ('25%') or 'any' (any number short of all)"),
     },
     doc="Precompute map, agents, lights, human and PDM-Closed trajectories per evaluation scene.",
 )
@@ -26,13 +29,15 @@ PARTS_DIR = "metric-parts"
 
 def main(ctx: StageContext) -> dict:
     from drive.cache.build import SingleProcess, TorchDistributed
+    from drive.logset import open_log_set
     from drive.metric_cache import MetricCacheConfig, build_metric_cache
-    from stages.cache_latents import find_logs
 
     p = ctx.params
-    config = MetricCacheConfig(split_seed=ctx.seed, splits=tuple(str(s) for s in p["splits"]),
-                               stride=p["stride"], on_bad_log=p["on_bad_log"])
+    splits = tuple(str(s) for s in p["splits"])
+    config = MetricCacheConfig(split_seed=ctx.seed, splits=splits, required_splits=splits, stride=p["stride"],
+                               on_bad_log=p["on_bad_log"], max_skipped=p["max_skipped"])
+    log_set = open_log_set(ctx.inputs["logs"].path)       # every rank: a bad set fails before any work
     collective = TorchDistributed() if ctx.world_size > 1 else SingleProcess()
-    summary = build_metric_cache(find_logs(ctx.inputs["logs"].path), ctx.out_dir, ctx.checkpoint_dir / PARTS_DIR,
+    summary = build_metric_cache(log_set, ctx.out_dir, ctx.checkpoint_dir / PARTS_DIR,
                                  config, rank=ctx.rank, world_size=ctx.world_size, collective=collective)
     return summary or {}

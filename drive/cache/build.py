@@ -6,9 +6,13 @@ builds the rest into the persistent shard folder, and reports what it reused and
 computed.  The ranks then agree that all succeeded (a collective that doubles as the
 barrier) and rank 0 concatenates the shards into the output folder with an index.
 
-Ingestion reads each log completely before any of it is written, so a log that fails
-half-way (corrupt JPEG at minute 3) leaves nothing behind: in "skip" mode it is recorded
-with its reason, in "fail" mode the build stops with that reason.
+Every log goes through the acceptance contract of drive/logset.py (the one the metric
+cache applies too) before any of it is written, so a log that fails half-way (corrupt
+JPEG at minute 3) leaves nothing behind: in "skip" mode it is recorded with its reason,
+in "fail" mode the build stops with that reason.  A log that passed the contract but
+that this cache cannot use (a camera the layout needs) is an error in either mode:
+skipping it here alone would make the two caches disagree.  Skips are bounded by
+`max_skipped` (pipeline/skips.py) and checked on every rank before the merge.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Protocol
+from typing import Callable, Protocol
 
 import numpy as np
 import torch
@@ -31,10 +35,16 @@ from drive.cache.shards import (LogSamples, ShardWriter, clean_partials, complet
                                 plan_shards, shard_name, shards_of_rank)
 from drive.cache.store import FORMAT, VERSION, merge_shards
 from drive.cache.vae import FrozenVae, load_vae
+from drive.logs import LogError
+from drive.logset import (CutLog, LogSet, accept_log, as_log_set, dropped_totals, log_record,
+                          require_scenes, require_splits)
+from drive.scenes import SPLITS
+from pipeline import skips
 from pipeline.errors import UserError
 
 ON_BAD_LOG = ("skip", "fail")
 REPORTS = "reports"
+LOGS_FILE = "logs.json"          # per-log records (split, scenes, drops, skip) in a shard and the cache
 
 
 @dataclass(frozen=True)
@@ -50,10 +60,20 @@ class BuildConfig:
     on_bad_log: str = "fail"
     device: str = "cpu"            # "cpu" or "cuda" (this rank's GPU): the bytes depend on it
     cpu_threads: int = 1           # intra-op threads for CPU encoding (so do they)
+    splits: tuple[str, ...] = SPLITS   # splits whose scenes are cached
+    required_splits: tuple[str, ...] = ()   # splits that must come out non-empty (the stage: all of `splits`)
+    max_skipped: str = skips.ANY   # pipeline/skips.py: "any", a count or "P%"
 
     def __post_init__(self) -> None:
         if self.on_bad_log not in ON_BAD_LOG:
             raise UserError(f"cache_latents: on_bad_log {self.on_bad_log!r} is not one of {list(ON_BAD_LOG)}")
+        bad = [s for s in self.splits if s not in SPLITS]
+        if bad or not self.splits or len(set(self.splits)) != len(self.splits):
+            raise UserError(f"cache_latents: splits {list(self.splits)} must be a non-empty subset of {list(SPLITS)}")
+        if not set(self.required_splits) <= set(self.splits):
+            raise UserError(f"cache_latents: required splits {list(self.required_splits)} are not all cached "
+                            f"({list(self.splits)})")
+        skips.parse_budget(self.max_skipped, "cache_latents.max_skipped")
         for name in ("stride", "logs_per_shard", "encode_batch", "cpu_threads"):
             if getattr(self, name) < 1:
                 raise UserError(f"cache_latents: {name} must be >= 1, got {getattr(self, name)}")
@@ -102,30 +122,24 @@ class TorchDistributed:
         return bool(flag.item())
 
 
-ReadScenes = Callable[[Path, int, int], Iterable]
-
-
-def read_scenes(path: Path, split_seed: int, stride: int) -> Iterable:
-    from drive.scenes import scenes_from_log
-
-    return scenes_from_log(path, split_seed=split_seed, stride=stride)
-
-
 def shard_fingerprint(config: BuildConfig, vae: FrozenVae, input_digest: str, logs: list[str],
-                      sizes: dict[str, int]) -> str:
+                      sizes: dict[str, int], log_set: LogSet, splits: dict[str, str]) -> str:
+    build = config.to_json()
+    del build["max_skipped"], build["required_splits"]   # whether to commit, never a shard's bytes
     payload = {
         "format": [FORMAT, VERSION],
-        "config": config.to_json(),
+        "config": build,
         "vae": vae.digest,
         "input": input_digest,
-        "logs": [[name, sizes[name]] for name in logs],
+        "logs": [[name, sizes[name], splits[name], sorted(log_set.entry(name).tokens or ())] for name in logs],
     }
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
 
-def encode_log(path: Path, name: str, vae: FrozenVae, config: BuildConfig, reader: ReadScenes,
-               timings: Timings) -> LogSamples:
-    """All samples of one log; raises the reader's (or decoder's) UserError unchanged."""
+def encode_log(log_set: LogSet, name: str, split: str, vae: FrozenVae, config: BuildConfig,
+               reader: CutLog | None, timings: Timings, stats: dict) -> LogSamples:
+    """All samples of one log.  A log failing the shared contract raises its LogError (skip
+    or fail); one this cache cannot decode raises a UserError (always a failure)."""
     layout = config.layout
     tokens, splits, stamps, latents = [], [], [], []
     columns: dict[str, list[np.ndarray]] = {k: [] for k in SAMPLE_KEYS if k != "video_latents"}
@@ -139,7 +153,10 @@ def encode_log(path: Path, name: str, vae: FrozenVae, config: BuildConfig, reade
             clips.clear()
 
     t = time.perf_counter()
-    for scene in reader(path, config.split_seed, config.stride):
+    scenes = accept_log(log_set.entry(name), split, stride=config.stride, stats=stats, cut=reader)
+    if split not in config.splits:
+        scenes = []              # accepted like in every cache, but not a split this one keeps
+    for scene in scenes:
         decoded = decode_scene(scene, layout, name)
         clips.append(decoded.clip)
         for key, value in decoded.arrays.items():
@@ -152,7 +169,7 @@ def encode_log(path: Path, name: str, vae: FrozenVae, config: BuildConfig, reade
         if len(clips) == config.encode_batch:
             flush()
         t = time.perf_counter()
-    timings.decode_s += time.perf_counter() - t     # reading the log's tail
+    timings.decode_s += time.perf_counter() - t     # the last scene's bookkeeping
     flush()
     arrays = {}
     for key, (shape, dtype) in layout.shapes().items():
@@ -165,33 +182,52 @@ def encode_log(path: Path, name: str, vae: FrozenVae, config: BuildConfig, reade
     return LogSamples(name, arrays, tokens, splits, stamps)
 
 
-def build_shard(index: int, logs: list[str], paths: dict[str, Path], root: Path, fingerprint: str,
-                vae: FrozenVae, config: BuildConfig, reader: ReadScenes, timings: Timings,
-                echo: Callable[[str], None]) -> None:
+def build_shard(index: int, logs: list[str], log_set: LogSet, splits: dict[str, str], root: Path,
+                fingerprint: str, vae: FrozenVae, config: BuildConfig, reader: CutLog | None,
+                timings: Timings, echo: Callable[[str], None]) -> None:
     clean_partials(root, index)
     writer = ShardWriter(root, index, config.layout, fingerprint, logs)
+    records = []
     try:
         for name in logs:
+            stats: dict = {}
+            entry = log_set.entry(name)
             try:
-                samples = encode_log(paths[name], name, vae, config, reader, timings)
-            except UserError as exc:
+                samples = encode_log(log_set, name, splits[name], vae, config, reader, timings, stats)
+            except LogError as exc:
                 if config.on_bad_log == "fail":
                     raise
-                reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-                # Name the log, not where this machine keeps it: same logs, same bytes.
-                reason = reason.replace(str(paths[name]), name)
+                reason = str(exc)          # one line naming the log (accept_log)
                 writer.skip(name, reason)
+                records.append(log_record(entry, splits[name], 0, stats, reason))
                 echo(f"cache_latents: skipped log {name}: {reason}")
                 continue
             t = time.perf_counter()
             writer.add(samples)
+            records.append(log_record(entry, splits[name], samples.count, stats))
             timings.write_s += time.perf_counter() - t
         t = time.perf_counter()
-        writer.commit()
+        final = writer.commit()
+        # Beside the committed shard; a shard without it (a crash in between) is rebuilt.
+        write_json(final / LOGS_FILE, {"fingerprint": fingerprint, "logs": records})
         timings.write_s += time.perf_counter() - t
     except BaseException:
         writer.abort()
         raise
+
+
+def _complete(root: Path, index: int, fingerprint: str, config: BuildConfig) -> tuple[dict, list[dict]] | None:
+    """A reusable shard's metadata and per-log records, or None."""
+    meta = complete_shard(root, index, fingerprint, config.layout)
+    if meta is None:
+        return None
+    try:
+        logs = json.loads((root / shard_name(index) / LOGS_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    if logs.get("fingerprint") != fingerprint or [r["log"] for r in logs.get("logs", [])] != meta["logs"]:
+        return None
+    return meta, logs["logs"]
 
 
 @dataclass
@@ -203,30 +239,37 @@ class RankReport:
     timings: Timings = field(default_factory=Timings)
 
 
-def build_cache(logs: dict[str, Path], out_dir: Path, shard_root: Path, config: BuildConfig, *,
+def build_cache(logs: LogSet | dict[str, Path], out_dir: Path, shard_root: Path, config: BuildConfig, *,
                 input_digest: str, rank: int = 0, world_size: int = 1,
-                collective: Collective | None = None, reader: ReadScenes = read_scenes,
+                collective: Collective | None = None, reader: CutLog | None = None,
                 echo: Callable[[str], None] | None = None, vae: FrozenVae | None = None,
                 local_rank: int = 0) -> dict | None:
-    """Build this rank's shards, agree, and (rank 0) merge; rank 0 returns the summary."""
+    """Build this rank's shards, agree, check the skips and splits (every rank), and
+    (rank 0) merge; rank 0 returns the summary.  `reader` replaces the log opener and
+    scene cutter of the contract (tests); a plain name -> path mapping is a set whose log
+    ids are the file stems."""
     collective = collective or SingleProcess()
     echo = echo or (lambda msg: print(msg, file=sys.stderr, flush=True))
-    if not logs:
+    log_set = as_log_set(logs)
+    if not log_set:
         raise UserError("cache_latents: the log set holds no .mcap logs")
+    splits = log_set.splits(config.split_seed)
+    require_splits(splits, config.required_splits, "cache_latents")
     device = f"cuda:{local_rank}" if config.device == "cuda" else "cpu"
     vae = vae or load_vae(config.vae_path or None, config.layout, device, config.cpu_threads)
-    shards = plan_shards(list(logs), config.logs_per_shard)
-    sizes = {name: path.stat().st_size for name, path in logs.items()}
-    prints = [shard_fingerprint(config, vae, input_digest, group, sizes) for group in shards]
+    shards = plan_shards(list(log_set), config.logs_per_shard)
+    sizes = {name: path.stat().st_size for name, path in log_set.items()}
+    prints = [shard_fingerprint(config, vae, input_digest, group, sizes, log_set, splits) for group in shards]
     report = RankReport(rank, world_size)
     error: UserError | None = None
     try:
         for i in shards_of_rank(len(shards), rank, world_size):
-            if complete_shard(shard_root, i, prints[i], config.layout) is not None:
+            if _complete(shard_root, i, prints[i], config) is not None:
                 report.reused.append(i)
                 echo(f"cache_latents: rank {rank}: {shard_name(i)} reused ({', '.join(shards[i])})")
                 continue
-            build_shard(i, shards[i], logs, shard_root, prints[i], vae, config, reader, report.timings, echo)
+            build_shard(i, shards[i], log_set, splits, shard_root, prints[i], vae, config, reader,
+                        report.timings, echo)
             report.computed.append(i)
             echo(f"cache_latents: rank {rank}: {shard_name(i)} computed ({', '.join(shards[i])})")
     except UserError as exc:
@@ -240,19 +283,29 @@ def build_cache(logs: dict[str, Path], out_dir: Path, shard_root: Path, config: 
         raise error
     if failed:
         raise UserError("cache_latents: another rank failed on bad input (see its error line)")
+    # Every rank reads every shard's records, so all of them stop alike on a bad outcome.
+    metas, records = [], []
+    for i in range(len(shards)):
+        done = _complete(shard_root, i, prints[i], config)
+        if done is None:
+            raise UserError(f"cache_latents: {shard_root / shard_name(i)} does not match this build")
+        metas.append(done[0])
+        records += done[1]
+    skipped = [skips.record(r["log"], r["skipped"]) for r in records if r["skipped"]]
+    skips.check(skipped, len(log_set), skips.parse_budget(config.max_skipped, "cache_latents.max_skipped"),
+                what="logs", where="cache_latents")
+    counts: dict[str, int] = {}
+    for meta in metas:
+        for row in meta["rows"]:
+            counts[row["split"]] = counts.get(row["split"], 0) + 1
+    require_scenes(counts, config.required_splits, records, "cache_latents")
     if rank != 0:
         return None
-    return _merge(shards, prints, shard_root, out_dir, config, vae, world_size)
+    return _merge(metas, records, skipped, shards, shard_root, out_dir, config, vae, world_size)
 
 
-def _merge(shards: list[list[str]], prints: list[str], shard_root: Path, out_dir: Path,
-           config: BuildConfig, vae: FrozenVae, world_size: int) -> dict:
-    metas = []
-    for i in range(len(shards)):
-        meta = json.loads((shard_root / shard_name(i) / "shard.json").read_text())
-        if meta["fingerprint"] != prints[i]:
-            raise UserError(f"cache_latents: {shard_root / shard_name(i)} does not match this build")
-        metas.append(meta)
+def _merge(metas: list[dict], records: list[dict], skipped: list[dict], shards: list[list[str]],
+           shard_root: Path, out_dir: Path, config: BuildConfig, vae: FrozenVae, world_size: int) -> dict:
     total = Timings()
     reused: list[int] = []
     computed: list[int] = []
@@ -264,10 +317,11 @@ def _merge(shards: list[list[str]], prints: list[str], shard_root: Path, out_dir
     t = time.perf_counter()
     build = config.to_json()
     del build["vae_path"]        # the VAE is identified by its digest, not where it lives
+    del build["max_skipped"], build["required_splits"]   # checks that let the build through change no byte
     header = {"vae": vae.describe(), "build": build}
     index = merge_shards(shard_root, metas, out_dir, config.layout, header)
+    write_json(out_dir / LOGS_FILE, sorted(records, key=lambda r: r["log"]))
     merge_s = time.perf_counter() - t
-    skipped = [s for m in metas for s in m["skipped"]]
     busy = total.decode_s + total.encode_s + total.write_s
     return {
         "samples": index["count"],
@@ -275,7 +329,10 @@ def _merge(shards: list[list[str]], prints: list[str], shard_root: Path, out_dir
         "shards": len(shards),
         "shards_reused": sorted(reused),
         "shards_computed": sorted(computed),
-        "skipped_logs": sorted(s["log"] for s in skipped),
+        "logs": len(records),
+        skips.METRICS_KEY: sorted(skipped, key=lambda r: r["item"]),
+        "anchors": sum(r["anchors"] for r in records),
+        "dropped": dropped_totals(records),
         "frames": total.frames,
         "frames_per_s": total.frames / busy if busy > 0 else 0.0,
         "decode_s": total.decode_s,

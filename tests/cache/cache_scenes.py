@@ -1,8 +1,10 @@
 """In-memory scenes for the cache tests: seeded JPEG frames and a plausible ego motion.
 
-A "log" here is a small file whose name picks the scenes; `FixtureReader` turns it into
-Scene objects the way `drive.scenes.scenes_from_log` turns an MCAP log into them, and
-raises the same kind of error (a UserError naming file and time) for a log marked bad.
+A "log" here is a small file whose name picks the scenes; `FixtureReader` stands in for
+the contract's log opener and scene cutter (`drive.logset.cut_log`): it turns the file
+into Scene objects the way `drive.scenes.scenes_from_log` turns an MCAP log into them,
+fills the same `stats`, and raises the same error (a LogError naming file and time) for
+a log marked bad.
 """
 
 from __future__ import annotations
@@ -14,10 +16,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from drive.logs import LogError
 from drive.scenes import (COMMANDS, AgentBoxes, MapElement, Scene, TrafficLights, command_one_hot,
-                          scene_token, split_of, to_global)
+                          scene_token, to_global)
 from drive.vehicle import VehicleParams
-from pipeline.errors import UserError
 
 SCENES_PER_LOG = 3
 VIEWS = ("front", "left", "right")
@@ -60,7 +62,7 @@ def _road(ego: np.ndarray) -> tuple[MapElement, ...]:
 
 
 def make_scene(log_id: str, k: int, views: tuple[str, ...] = ("front",),
-               hw: tuple[int, int] = (64, 128), split_seed: int = 0) -> Scene:
+               hw: tuple[int, int] = (64, 128), split: str = "train") -> Scene:
     rng = np.random.default_rng(_seed(log_id, k))
     ts = 1_000_000_000 * (10 + k)
     speed = float(rng.uniform(2.0, 12.0))
@@ -90,7 +92,7 @@ def make_scene(log_id: str, k: int, views: tuple[str, ...] = ("front",),
         log_id=log_id,
         token=scene_token(log_id, ts),
         timestamp_ns=ts,
-        split=split_of(log_id, split_seed),
+        split=split,
         camera_names=views,
         images={v: jpeg(rng, hw) for v in views},
         future_front=tuple(jpeg(rng, hw) for _ in range(8)),
@@ -127,7 +129,8 @@ def write_logs(folder: Path, names: list[str]) -> dict[str, Path]:
 
 
 class FixtureReader:
-    """scenes_from_log's stand-in: logs with "bad" in the name fail half-way, like a corrupt JPEG.
+    """cut_log's stand-in: logs with "bad" in the name fail half-way, like a corrupt JPEG;
+    logs with "empty" in the name have no usable anchor.
 
     `die_at` names a log at which the process is killed outright (os._exit), to model a
     run killed mid-shard.
@@ -138,13 +141,23 @@ class FixtureReader:
         self.views, self.hw, self.die_at, self.scenes = views, hw, die_at, scenes
         self.opened: list[str] = []
 
-    def __call__(self, path: Path, split_seed: int, stride: int):
+    def __call__(self, path: Path, *, log_split: str, tokens, stride: int, stats: dict):
         log_id = Path(path).stem
         self.opened.append(log_id)
         if log_id == self.die_at:
             os._exit(137)
-        for k in range(0, self.scenes, stride):
+        if "empty" in log_id:
+            stats.update(anchors=self.scenes, scenes=0, **{"future past log end": self.scenes})
+            return
+        ks = [k for k in range(self.scenes) if tokens is None or scene_token(log_id, 1_000_000_000 * (10 + k)) in tokens]
+        kept = ks[::stride]
+        stats.update(anchors=self.scenes, scenes=len(kept))
+        if tokens is not None and len(ks) < self.scenes:
+            stats["not in tokens"] = self.scenes - len(ks)
+        if len(kept) < len(ks):
+            stats["stride"] = len(ks) - len(kept)
+        for k in kept:
             if "bad" in log_id and k == 1:
-                raise UserError(f"{path}: topic /cam_front/image_rect_compressed at log time "
-                                f"{11_000_000_000} ns: JPEG does not decode")
-            yield make_scene(log_id, k, self.views, self.hw, split_seed)
+                raise LogError(f"{path}: topic /cam_front/image_rect_compressed at log time "
+                               f"{11_000_000_000} ns: JPEG does not decode")
+            yield make_scene(log_id, k, self.views, self.hw, log_split)

@@ -20,6 +20,7 @@ from drive.cache.frames import decode_resized
 from drive.cache.shards import shard_name
 from drive.cache.store import LatentCache
 from drive.cache.vae import load_vae
+from drive.logset import LogSet
 from pipeline.errors import UserError
 
 HERE = Path(__file__).resolve().parent
@@ -87,12 +88,15 @@ def test_small_layout_keeps_three_views_in_order(tmp_path):
     assert torch.equal(cache.arrays["images"][0, 1], torch.from_numpy(left).permute(2, 0, 1))
 
 
-def test_missing_view_is_a_bad_log_naming_the_camera(tmp_path, vae):
-    logs = write_logs(tmp_path / "logs", ["log-a"])
-    config = BuildConfig(LAYOUTS["small"], on_bad_log="fail")
+@pytest.mark.parametrize("mode", ["skip", "fail"])
+def test_missing_view_is_an_error_naming_the_camera_in_either_mode(tmp_path, vae, mode):
+    # The log passed the shared contract: skipping it here alone would make the caches disagree.
+    logs = write_logs(tmp_path / "logs", ["log-a", "log-b"])
+    config = BuildConfig(LAYOUTS["small"], on_bad_log=mode)
     with pytest.raises(UserError, match="log-a.mcap: scene .* has no left camera"):
         build_cache(logs, tmp_path / "out", tmp_path / "shards", config, input_digest="x", vae=vae,
                     echo=lambda m: None, reader=FixtureReader(hw=(128, 256)))
+    assert not (tmp_path / "out" / "index.json").exists()
 
 
 def test_contract_specs_catch_a_wrong_shape_and_bad_values(tmp_path, vae):
@@ -133,21 +137,77 @@ def test_same_inputs_give_identical_cache_bytes(tmp_path, vae):
     # A fresh VAE instance (same fixed seed) and a different folder: same bytes.
     _, second = build(tmp_path / "b", ["log-a", "bad-b", "log-c"], load_vae(None, TINY), reader=FixtureReader())
     assert digests(first) == digests(second)
-    assert len(digests(first)) == 8          # six arrays, index.json, skipped.json
+    assert len(digests(first)) == 9          # six arrays, index.json, skipped.json, logs.json
 
 
 def test_skip_mode_records_the_bad_log_and_completes_the_rest(tmp_path, vae):
     summary, out = build(tmp_path, ["log-a", "bad-b", "log-c"], vae, reader=FixtureReader())
     cache = LatentCache.open(out)
-    assert summary["skipped_logs"] == ["bad-b.mcap"]
     skipped = json.loads((out / "skipped.json").read_text())
     assert [s["log"] for s in skipped] == ["bad-b.mcap"]
-    assert "log time 11000000000 ns" in skipped[0]["reason"] and "JPEG does not decode" in skipped[0]["reason"]
-    assert str(tmp_path) not in skipped[0]["reason"]        # names the log, not this machine's path
+    assert summary["skipped"] == [{"item": "bad-b.mcap", "reason": skipped[0]["reason"]}]
+    assert skipped[0]["reason"] == ("bad-b.mcap: topic /cam_front/image_rect_compressed at log time "
+                                    "11000000000 ns: JPEG does not decode")   # the log's name, not a path
     # The bad log failed half-way; none of its scenes made it in, every other scene did.
     logs = [r["log"] for r in cache.index["rows"]]
     assert logs == ["log-a.mcap"] * SCENES_PER_LOG + ["log-c.mcap"] * SCENES_PER_LOG
     assert cache.index["skipped"] == 1
+    # Per-log records: split, scenes held, the cutter's anchors and drops, the skip reason.
+    records = {r["log"]: r for r in json.loads((out / "logs.json").read_text())}
+    assigned = LogSet.from_paths({n: tmp_path / n for n in records}).splits(0)
+    assert sorted(assigned.values()) == ["test", "train", "val"]      # three logs, one split each
+    assert [r["split"] for r in cache.index["rows"]] == [assigned["log-a.mcap"]] * 3 + [assigned["log-c.mcap"]] * 3
+    assert records["log-a.mcap"] == {"log": "log-a.mcap", "log_id": "log-a", "split": assigned["log-a.mcap"],
+                                     "scenes": SCENES_PER_LOG, "anchors": SCENES_PER_LOG, "dropped": {},
+                                     "skipped": None}
+    assert records["bad-b.mcap"]["scenes"] == 0 and records["bad-b.mcap"]["skipped"] == skipped[0]["reason"]
+
+
+def test_drop_counts_per_log_and_in_total(tmp_path, vae):
+    summary, out = build(tmp_path, ["log-a", "log-b"], vae, reader=FixtureReader(), config={"stride": 2})
+    records = json.loads((out / "logs.json").read_text())
+    assert [(r["scenes"], r["anchors"], r["dropped"]) for r in records] == [(2, 3, {"stride": 1})] * 2
+    assert summary["anchors"] == 6 and summary["dropped"] == {"stride": 2} and summary["samples"] == 4
+
+
+def test_a_log_without_usable_scenes_is_skipped_naming_the_drops(tmp_path, vae):
+    summary, out = build(tmp_path, ["log-a", "empty-b"], vae, reader=FixtureReader())
+    assert summary["skipped"] == [{"item": "empty-b.mcap", "reason":
+                                   "empty-b.mcap: no usable scene (3 anchors, dropped: future past log end 3)"}]
+    assert len(LatentCache.open(out)) == SCENES_PER_LOG
+
+
+def test_all_skipped_or_over_budget_fails_and_writes_no_cache(tmp_path, vae):
+    with pytest.raises(UserError, match=r"cache_latents: all 2 logs were skipped, nothing to commit "
+                                        r"\(first: bad-a.mcap: bad-a.mcap: topic"):
+        build(tmp_path / "all", ["bad-a", "empty-b"], vae, reader=FixtureReader())
+    assert not (tmp_path / "all" / "run").exists()
+    with pytest.raises(UserError, match=r"cache_latents: 1 of 2 logs skipped, over max_skipped = '0' \(at most 0\)"):
+        build(tmp_path / "zero", ["log-a", "bad-b"], vae, reader=FixtureReader(), config={"max_skipped": "0"})
+    with pytest.raises(UserError, match=r"2 of 4 logs skipped, over max_skipped = '25%' \(at most 1\)"):
+        build(tmp_path / "pct", ["log-a", "bad-b", "bad-c", "log-d"], vae, reader=FixtureReader(),
+              config={"max_skipped": "25%"})
+    summary, _ = build(tmp_path / "ok", ["log-a", "bad-b", "log-c", "log-d"], vae, reader=FixtureReader(),
+                       config={"max_skipped": "25%"})
+    assert [r["item"] for r in summary["skipped"]] == ["bad-b.mcap"]
+    with pytest.raises(UserError, match=r"cache_latents.max_skipped: 'some' is not a skip budget"):
+        BuildConfig(TINY, max_skipped="some")
+
+
+def test_a_required_split_that_comes_out_empty_names_the_split(tmp_path, vae):
+    every = {"required_splits": ("train", "val", "test")}
+    # Two logs cannot cover three splits: stopped before any work.
+    with pytest.raises(UserError, match=r"cache_latents: split 'val' gets no log: the 2 logs are assigned "
+                                        r"train 2, val 0, test 0"):
+        build(tmp_path / "two", ["log-a", "log-b"], vae, reader=FixtureReader(), config=every)
+    # Three logs get one split each; the bad one's split then holds no scene.
+    logs = write_logs(tmp_path / "three" / "logs", ["log-a", "bad-b", "log-c"])
+    split_of_bad = LogSet.from_paths(logs).splits(0)["bad-b.mcap"]
+    with pytest.raises(UserError, match=rf"cache_latents: split '{split_of_bad}' came out empty; "
+                                        r"its logs: bad-b.mcap \(skipped\)"):
+        build_cache(logs, tmp_path / "three" / "out", tmp_path / "three" / "shards", BuildConfig(TINY, on_bad_log="skip", **every),
+                    input_digest="x", vae=vae, echo=lambda m: None, reader=FixtureReader())
+    assert not (tmp_path / "three" / "out" / "index.json").exists()
 
 
 def test_fail_mode_stops_naming_the_log_and_time(tmp_path, vae):

@@ -10,22 +10,19 @@ import numpy as np
 import pytest
 
 from tests.cache.cache_scenes import SCENES_PER_LOG, FixtureReader, make_scene, write_logs
+from drive.logset import LogSet
 from drive.metric_cache import MetricCache, MetricCacheConfig, build_metric_cache, scene_inputs
 from drive.pdm import SceneInputs, score_scene
-from drive.scenes import split_of
 from pipeline.errors import UserError
 
-# With split seed 0: log-000 is train, log-003 val, log-017 test, log-bad-val... see below.
-TRAIN, VAL, TEST = "log-000", "log-003", "log-017"
-
-
-def bad_eval_log() -> str:
-    name = next(f"log-bad-{i}" for i in range(1000) if split_of(f"log-bad-{i}", 0) == "val")
-    return name
+# Fixed splits, as an importer writes them into log_set.json, give each log its role.
+TRAIN, VAL, TEST, BAD, BAD_TRAIN = "log-000", "log-003", "log-017", "log-bad-val", "log-bad-train"
+ROLES = {TRAIN: "train", VAL: "val", TEST: "test", BAD: "val", BAD_TRAIN: "train"}
 
 
 def build(tmp: Path, names: list[str], tag: str = "out", **kw) -> tuple[dict, Path]:
-    logs = write_logs(tmp / "logs", names)
+    paths = write_logs(tmp / "logs", names)
+    logs = LogSet.from_paths(paths, splits={f"{n}.mcap": ROLES[n] for n in names if n in ROLES})
     summary = build_metric_cache(logs, tmp / tag, tmp / f"{tag}-parts", MetricCacheConfig(**kw),
                                  reader=FixtureReader(), echo=lambda m: None)
     return summary, tmp / tag
@@ -41,7 +38,6 @@ def arrays_equal(a: SceneInputs, b: SceneInputs) -> None:
 
 
 def test_round_trip_of_every_evaluation_scene(tmp_path):
-    assert (split_of(TRAIN, 0), split_of(VAL, 0), split_of(TEST, 0)) == ("train", "val", "test")
     summary, out = build(tmp_path, [TRAIN, VAL, TEST])
     cache = MetricCache(out)
     assert summary["scenes"] == len(cache) == 2 * SCENES_PER_LOG          # the train log is left out
@@ -77,15 +73,37 @@ def test_scene_inputs_carry_map_agents_lights_and_route(tmp_path):
 
 
 def test_a_bad_log_is_skipped_with_its_reason_and_the_rest_is_complete(tmp_path):
-    bad = bad_eval_log()
+    bad = BAD
     summary, out = build(tmp_path, [VAL, bad, TEST])
     cache = MetricCache(out)
-    assert summary["skipped_logs"] == [f"{bad}.mcap"]
+    assert summary["skipped"] == [{"item": f"{bad}.mcap", "reason": cache.skipped[0]["reason"]}]
     assert cache.skipped[0]["log"] == f"{bad}.mcap" and "JPEG does not decode" in cache.skipped[0]["reason"]
     assert len(cache) == 2 * SCENES_PER_LOG
     assert not any(cache.entry(t)["log"] == f"{bad}.mcap" for t in cache.tokens)
+    # Per-log records in the index: split, scenes held, the cutter's counts, the skip reason.
+    records = {r["log"]: r for r in cache.index["logs"]}
+    assert records[f"{VAL}.mcap"] == {"log": f"{VAL}.mcap", "log_id": VAL, "split": "val",
+                                      "scenes": SCENES_PER_LOG, "anchors": SCENES_PER_LOG, "dropped": {},
+                                      "skipped": None}
+    assert records[f"{bad}.mcap"]["skipped"] == cache.skipped[0]["reason"]
     with pytest.raises(UserError, match=f"{bad}.mcap: topic /cam_front"):
         build(tmp_path / "fail", [VAL, bad], on_bad_log="fail")
+
+
+def test_splits_come_from_the_whole_set_and_a_train_log_is_checked_too(tmp_path):
+    names = ["log-a", "log-b", "log-c", "log-d", BAD_TRAIN]
+    summary, out = build(tmp_path, names, required_splits=("val", "test"))
+    paths = {f"{n}.mcap": tmp_path for n in names}
+    assigned = LogSet.from_paths(paths, splits={f"{BAD_TRAIN}.mcap": "train"}).splits(0)
+    assert sorted(assigned.values()) == ["test", "train", "train", "train", "val"]   # 5 logs: 3 / 1 / 1
+    cache = MetricCache(out)
+    assert {cache.entry(t)["log"] for t in cache.tokens} == {n for n, s in assigned.items() if s != "train"}
+    # A bad train log is put through the contract and skipped, as in the latent cache.
+    assert [r["item"] for r in summary["skipped"]] == [f"{BAD_TRAIN}.mcap"]
+    with pytest.raises(UserError, match=r"metric_cache: 1 of 5 logs skipped, over max_skipped = '0'"):
+        build(tmp_path / "zero", names, max_skipped="0")
+    with pytest.raises(UserError, match=r"metric_cache: split 'val' gets no log: the 2 logs are assigned train 2, val 0, test 0"):
+        build(tmp_path / "few", ["log-a", "log-b"], required_splits=("val", "test"))
 
 
 def test_same_logs_give_identical_bytes(tmp_path):

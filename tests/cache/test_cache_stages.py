@@ -14,22 +14,24 @@ import torch
 
 from drive.cache.store import LatentCache
 from drive.loader import CacheLoader
+from drive.logset import assign_splits
 from drive.metric_cache import MetricCache
-from drive.scenes import split_of
 from drive.world import generate
 from pipeline.errors import UserError
 from pipeline.program import InputArtifact, StageContext
 from stages import cache_latents, metric_cache
 
 REPO = Path(__file__).resolve().parents[2]
-SPLIT_SEED = 29        # with world seed 0, logs 0, 1, 2 fall in test, val, train
+SPLIT_SEED = 29        # with world seed 0, logs 0, 1 fall in test, val and logs 2, 3 in train
 
 
 @pytest.fixture(scope="module")
 def log_set(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("logset") / "logs"
-    manifest = generate(folder, 3, 8.0, 0, 1)
-    assert [split_of(e["log_id"], SPLIT_SEED) for e in manifest["logs"]] == ["test", "val", "train"]
+    manifest = generate(folder, 4, 8.0, 0, 1)
+    # Four logs: 2 / 1 / 1 by the fractions (largest remainder, one per split at least).
+    assert assign_splits([e["log_id"] for e in manifest["logs"]], SPLIT_SEED) == {
+        "synth-s0-00000": "test", "synth-s0-00001": "val", "synth-s0-00002": "train", "synth-s0-00003": "train"}
     return folder
 
 
@@ -52,7 +54,7 @@ def test_cache_latents_stage_builds_resumes_and_feeds_the_loader(tmp_path, log_s
     ctx = context(tmp_path, cache_latents, log_set, "cache")
     summary = cache_latents.main(ctx)
     cache = LatentCache.open(ctx.out_dir)
-    assert summary["samples"] == len(cache) > 0 and summary["shards_computed"] == [0, 1, 2]
+    assert summary["samples"] == len(cache) > 0 and summary["shards_computed"] == [0, 1, 2, 3]
     assert set(cache.index["splits"]) == {"train", "val", "test"}
     assert cache.arrays["video_latents"].shape[1:] == (48, 3, 4, 8)
     assert cache.index["vae"]["source"] == "random" and cache.index["vae"]["seed"] == 22_050
@@ -61,20 +63,25 @@ def test_cache_latents_stage_builds_resumes_and_feeds_the_loader(tmp_path, log_s
     again = context(tmp_path, cache_latents, log_set, "cache")
     again.out_dir = tmp_path / "cache-out-2"
     second = cache_latents.main(again)
-    assert second["shards_reused"] == [0, 1, 2] and second["shards_computed"] == []
+    assert second["shards_reused"] == [0, 1, 2, 3] and second["shards_computed"] == []
     assert digests(ctx.out_dir) == digests(again.out_dir)
     loader = CacheLoader(cache, 2, seed=1, split="train")
     batch = next(iter(loader))
     assert batch["video_latents"].shape == (2, 48, 3, 4, 8) and batch["images"].dtype == torch.uint8
     train_logs = {r["log"] for r in cache.index["rows"] if r["split"] == "train"}
-    assert train_logs == {"synth-s0-00002.mcap"}
+    assert train_logs == {"synth-s0-00002.mcap", "synth-s0-00003.mcap"}
+    assert summary["skipped"] == [] and summary["logs"] == 4
+    # The cutter's per-log counts: 8 s logs at 2 Hz have 17 anchors, 5 with the full 6 s window.
+    records = json.loads((ctx.out_dir / "logs.json").read_text())
+    assert [(r["anchors"], r["scenes"], sum(r["dropped"].values())) for r in records] == [(17, 5, 12)] * 4
+    assert summary["anchors"] == 68 and sum(summary["dropped"].values()) == 48
 
 
 def test_a_truncated_log_is_skipped_with_the_readers_reason(tmp_path, log_set):
     folder = tmp_path / "logs"
     folder.mkdir()
     manifest = json.loads((log_set / "log_set.json").read_text())
-    for entry in manifest["logs"][:2]:
+    for entry in manifest["logs"][:2] + manifest["logs"][3:]:
         (folder / entry["file"]).write_bytes((log_set / entry["file"]).read_bytes())
     data = (log_set / manifest["logs"][2]["file"]).read_bytes()
     (folder / manifest["logs"][2]["file"]).write_bytes(data[: len(data) // 2])
@@ -82,10 +89,11 @@ def test_a_truncated_log_is_skipped_with_the_readers_reason(tmp_path, log_set):
     ctx = context(tmp_path, cache_latents, folder, "cache")
     summary = cache_latents.main(ctx)
     cache = LatentCache.open(ctx.out_dir)
-    assert summary["skipped_logs"] == ["synth-s0-00002.mcap"]
     reason = cache.skipped[0]["reason"]
-    assert reason.startswith("synth-s0-00002.mcap") and str(folder) not in reason
-    assert {r["log"] for r in cache.index["rows"]} == {"synth-s0-00000.mcap", "synth-s0-00001.mcap"}
+    assert summary["skipped"] == [{"item": "synth-s0-00002.mcap", "reason": reason}]
+    assert reason.startswith("synth-s0-00002.mcap: truncated") and str(folder) not in reason
+    assert {r["log"] for r in cache.index["rows"]} == {"synth-s0-00000.mcap", "synth-s0-00001.mcap",
+                                                       "synth-s0-00003.mcap"}
     failing = context(tmp_path, cache_latents, folder, "strict", on_bad_log="fail")
     with pytest.raises(UserError, match="synth-s0-00002.mcap"):
         cache_latents.main(failing)
@@ -123,7 +131,7 @@ def test_two_torchrun_ranks_split_the_shards_and_merge_the_same_bytes(tmp_path, 
     manifest = json.loads((log_set / "log_set.json").read_text())
     for entry in manifest["logs"]:
         (folder / entry["file"]).write_bytes((log_set / entry["file"]).read_bytes())
-    bad = folder / manifest["logs"][1]["file"]
+    bad = folder / manifest["logs"][3]["file"]       # a train log: the other train log remains
     bad.write_bytes(bad.read_bytes()[:5000])
     (folder / "log_set.json").write_text(json.dumps(manifest))
     (folder / "MANIFEST.json").write_text("{}")
@@ -135,11 +143,12 @@ def test_two_torchrun_ranks_split_the_shards_and_merge_the_same_bytes(tmp_path, 
         capture_output=True, text=True, cwd=REPO, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((ctx.out_dir / "run" / "summary.json").read_text())
-    assert summary["world_size"] == 2 and summary["shards_computed"] == [0, 1, 2]
-    assert summary["skipped_logs"] == ["synth-s0-00001.mcap"]
-    # Round-robin: rank 0 built shards 0 and 2, rank 1 shard 1 (the bad log, skipped there).
+    assert summary["world_size"] == 2 and summary["shards_computed"] == [0, 1, 2, 3]
+    assert [r["item"] for r in summary["skipped"]] == ["synth-s0-00003.mcap"]
+    # Round-robin: rank 0 built shards 0 and 2, rank 1 shards 1 and 3 (the bad log, skipped there).
     assert "rank 0: shard-00000 computed" in proc.stderr and "rank 0: shard-00002 computed" in proc.stderr
-    assert "rank 1: shard-00001 computed" in proc.stderr and "rank 1: shard-00000" not in proc.stderr
+    assert "rank 1: shard-00001 computed" in proc.stderr and "rank 1: shard-00003 computed" in proc.stderr
+    assert "rank 1: shard-00000" not in proc.stderr
     single = context(tmp_path, cache_latents, folder, "single")
     cache_latents.main(single)
     assert digests(ctx.out_dir) == digests(single.out_dir)

@@ -65,3 +65,52 @@ def rewrite(src: Path, dst: Path, transform: Transform | None = None, *, chunk_s
                 channel_ids[topic] = w.register_channel(topic=topic, message_encoding=enc, schema_id=schema_ids[key])
             w.add_message(channel_id=channel_ids[topic], log_time=t, publish_time=t, data=data)
         w.finish()
+
+
+# (topic, schema name, schema encoding, schema data, message encoding, log time, data)
+Message = tuple[str, str, str, bytes, str, int, bytes]
+
+
+def read_messages(src: Path) -> tuple[list[Message], dict[str, dict]]:
+    """Every message of `src` in file order, and its metadata records by name."""
+    from mcap.reader import make_reader
+
+    with open(src, "rb") as f:
+        reader = make_reader(f)
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        msgs = [(c.topic, s.name, s.encoding, s.data, c.message_encoding, m.log_time, m.data)
+                for s, c, m in reader.iter_messages(log_time_order=False)]
+    return msgs, meta
+
+
+def write_messages(dst: Path, msgs: list[Message], meta: dict[str, dict]) -> None:
+    """A log of these messages: one channel per (topic, schema, message encoding), so a
+    topic written in two encodings ends up on two channels."""
+    from mcap.writer import CompressionType, Writer
+
+    schema_ids: dict[tuple[str, str, bytes], int] = {}
+    channel_ids: dict[tuple[str, str, str], int] = {}
+    with open(dst, "wb") as g:
+        w = Writer(g, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+        w.start(profile="", library="tests-write")
+        for name, values in meta.items():
+            w.add_metadata(name, values)
+        for topic, sname, senc, sdata, enc, t, data in msgs:
+            key = (sname, senc, sdata)
+            if key not in schema_ids:
+                schema_ids[key] = w.register_schema(name=sname, encoding=senc, data=sdata)
+            ckey = (topic, sname, enc)
+            if ckey not in channel_ids:
+                channel_ids[ckey] = w.register_channel(topic=topic, message_encoding=enc, schema_id=schema_ids[key])
+            w.add_message(channel_id=channel_ids[ckey], log_time=t, publish_time=t, data=data)
+        w.finish()
+
+
+def json_message(topic: str, schema: str, obj: dict, t: int) -> Message:
+    """A project JSON message carrying its schema from drive/schemas.py."""
+    import json
+
+    from drive.schemas import schema_bytes
+
+    return (topic, schema, "jsonschema", schema_bytes(schema), "json", t,
+            json.dumps(obj, sort_keys=True).encode())

@@ -99,22 +99,28 @@ def test_undecodable_protobuf(log_paths, tmp_path):
     assert "topic /markers/agents" in msg and "log time 2.000 s" in msg and "cannot decode" in msg
 
 
-def test_time_gap(log_paths, tmp_path):
-    bad = tmp_path / "gap.mcap"
+def test_repeated_timestamp_is_still_an_error(log_paths, tmp_path):
+    bad = tmp_path / "repeated.mcap"
 
-    def drop(topic, s, e, t, d):
-        if topic == "/tf" and T0 + 5 * SEC < t < T0 + 6 * SEC:
-            return None
+    def repeat(topic, s, e, t, d):
+        # the 5.1 s dynamics message is stamped 5.0 s: two messages at one log time
+        return topic, s, e, T0 + 5 * SEC if topic == "/ego/dynamics" and t == T0 + 51 * SEC // 10 else t, d
+
+    rewrite(log_paths[0], bad, repeat)
+    msg = _err(bad)
+    assert "topic /ego/dynamics" in msg and "log time 5.000 s" in msg and "repeated timestamp" in msg
+
+
+def test_unknown_light_connector_names_its_time(log_paths, tmp_path):
+    bad = tmp_path / "unknown_connector.mcap"
+
+    def rename(topic, s, e, t, d):
+        if topic == "/traffic_lights" and t == T0 + 3 * SEC:
+            obj = json.loads(d)
+            obj["states"] = [{"lane_connector_id": "conn_nowhere", "state": "red"}]
+            d = json.dumps(obj).encode()
         return topic, s, e, t, d
 
-    rewrite(log_paths[0], bad, drop)
+    rewrite(log_paths[0], bad, rename)
     msg = _err(bad)
-    assert "topic /tf" in msg and "time gap of 1.000 s" in msg and "log time 5.000 s" in msg
-
-
-def test_dropped_camera_frame_is_a_gap(log_paths, tmp_path):
-    bad = tmp_path / "frame_gap.mcap"
-    rewrite(log_paths[0], bad, lambda topic, s, e, t, d: None if (
-        topic == "/cam_front/image_rect_compressed" and t == T0 + 7 * SEC) else (topic, s, e, t, d))
-    msg = _err(bad)
-    assert "topic /cam_front/image_rect_compressed" in msg and "log time 6.500 s" in msg
+    assert "topic /traffic_lights" in msg and "log time 3.000 s" in msg and "'conn_nowhere'" in msg

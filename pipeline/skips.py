@@ -1,0 +1,112 @@
+"""Skipped inputs: how a stage reports them, and how many it may skip.
+
+A stage that leaves bad inputs out (a corrupt log, a scene it cannot read) records each
+one as `{"item": NAME, "reason": ONE LINE}` and returns the list under the metrics key
+`skipped` (`METRICS_KEY`).  `brainwam run` prints every record with its stage, live and
+when the stage is cached (from the artifact's manifest), and `--json` carries them as a
+`skipped` list per stage.
+
+The budget is the stage param `max_skipped`, a string:
+
+- `"any"` (the default): any number short of all;
+- `"N"`: at most N items, e.g. `"0"` or `"2"`;
+- `"P%"`: at most P percent of the stage's inputs, rounded down, e.g. `"25%"`.
+
+Whatever the budget, a stage whose every input was skipped fails: an empty artifact is
+never committed.  Nothing here knows what the items are.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from typing import Iterable
+
+from pipeline.errors import UserError
+
+METRICS_KEY = "skipped"
+ANY = "any"
+
+_COUNT = re.compile(r"\d+")
+_PERCENT = re.compile(r"(\d+(?:\.\d+)?)%")
+
+
+def record(item: str, reason: str | BaseException) -> dict:
+    """One skip record; the reason is cut to its first line."""
+    text = str(reason).strip()
+    line = text.splitlines()[0].strip() if text else ""
+    if not line:
+        line = type(reason).__name__ if isinstance(reason, BaseException) else "no reason given"
+    return {"item": str(item), "reason": line}
+
+
+@dataclass(frozen=True)
+class Budget:
+    """A parsed `max_skipped`: `count` items, or `percent` of the inputs, or any short of all."""
+
+    text: str
+    count: int | None = None
+    percent: float | None = None
+
+    def limit(self, total: int) -> int:
+        """The most items that may be skipped out of `total`."""
+        if self.count is not None:
+            return self.count
+        if self.percent is not None:
+            # A tiny epsilon so "10%" of 30 is 3, not 2 from 2.9999999.
+            return math.floor(total * self.percent / 100.0 + 1e-9)
+        return max(total - 1, 0)
+
+
+def parse_budget(text: str, where: str) -> Budget:
+    """`max_skipped` -> Budget; a UserError naming `where` for anything else."""
+    value = str(text).strip()
+    if value.lower() == ANY or value == "":
+        return Budget(ANY)
+    if _COUNT.fullmatch(value):
+        return Budget(value, count=int(value))
+    match = _PERCENT.fullmatch(value)
+    if match and float(match.group(1)) <= 100.0:
+        return Budget(value, percent=float(match.group(1)))
+    raise UserError(f"{where}: {text!r} is not a skip budget: give a count ('0', '2'), "
+                    f"a percentage of the inputs ('25%') or 'any'")
+
+
+def check(records: list[dict], total: int, budget: Budget, *, what: str, where: str) -> None:
+    """Fail (UserError, exit 2) when every one of `total` inputs was skipped, or more
+    than the budget allows.  `what` names the inputs ("logs"), `where` the stage."""
+    n = len(records)
+    if n == 0:
+        return
+    first = f"first: {records[0]['item']}: {records[0]['reason']}"
+    if n >= total:
+        raise UserError(f"{where}: all {total} {what} were skipped, nothing to commit ({first})")
+    limit = budget.limit(total)
+    if n > limit:
+        raise UserError(f"{where}: {n} of {total} {what} skipped, over max_skipped = {budget.text!r} "
+                        f"(at most {limit}) ({first})")
+
+
+def from_metrics(metrics: dict | None) -> list[dict] | None:
+    """The skip records a stage's metrics carry; None when the stage reports none at all
+    (it is not a stage that skips), [] when it skipped nothing."""
+    if not isinstance(metrics, dict) or METRICS_KEY not in metrics:
+        return None
+    value = metrics[METRICS_KEY]
+    if not isinstance(value, list):
+        return None
+    out = []
+    for rec in value:
+        if isinstance(rec, dict) and "item" in rec:
+            out.append(record(rec["item"], rec.get("reason", "")))
+    return out
+
+
+def lines(records: Iterable[dict]) -> list[str]:
+    """`item: reason` per record, without repeating the item when the reason starts with it."""
+    out = []
+    for rec in records:
+        item, reason = rec["item"], rec["reason"]
+        out.append(reason if reason.startswith(f"{item}:") else f"{item}: {reason}")
+    return out

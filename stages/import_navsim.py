@@ -1,0 +1,165 @@
+"""Bring a NAVSIM / OpenScene data split into the store as a `log-set` artifact.
+
+Each log pickle of `<root>/navsim_logs/<split>/` (those the scene filter names, at most
+`max_logs`) becomes `<log_name>.mcap` in the contract of docs/logs.md, with its camera
+JPEGs from `<root>/sensor_blobs/<split>/` and the map around its path from the nuPlan
+maps.  docs/navsim.md says what is converted and what is not.  Ranks take disjoint logs;
+rank 0 writes `log_set.json` once every rank has finished.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from pipeline.errors import UserError
+from pipeline.program import Param, Program, StageContext
+
+LOG_SET_FILE = "log_set.json"
+PARTS_DIR = "import-parts"
+SPLITS = ("train", "val", "test")
+
+
+def _maps_root(params: dict) -> Path:
+    return Path(params["maps_root"]) if params["maps_root"] else Path(params["root"]) / "maps"
+
+
+def observe(params: dict[str, Any]) -> dict:
+    """What the import reads, cheaply: the pickles, the scene filter, the map files (sensor
+    blobs are not listed: millions of files; a changed blob needs --force)."""
+    logs = Path(params["root"]) / "navsim_logs" / params["split"]
+    files = sorted(p for p in logs.iterdir() if p.is_file()) if logs.is_dir() else []
+    seen = {"logs": [[p.name, p.stat().st_size, p.stat().st_mtime_ns] for p in files]}
+    maps = _maps_root(params)
+    if maps.is_dir():
+        seen["maps"] = [[p.relative_to(maps).as_posix(), p.stat().st_size, p.stat().st_mtime_ns]
+                        for p in sorted(maps.rglob("*")) if p.is_file() and p.suffix in (".gpkg", ".json")]
+    if params["scene_filter"]:
+        f = Path(params["scene_filter"])
+        seen["scene_filter"] = [f.stat().st_size, f.stat().st_mtime_ns] if f.is_file() else "missing"
+    return seen
+
+
+PROGRAM = Program(
+    name="import_navsim",
+    output_kind="log-set",
+    params={
+        "root": Param(str, "", "dataset root holding navsim_logs/<split>/, sensor_blobs/<split>/ and maps/"),
+        "split": Param(str, "mini", "the data split folder: mini, trainval, test, ..."),
+        "maps_root": Param(str, "", "nuPlan maps root (default <root>/maps)"),
+        "scene_filter": Param(str, "", "optional NAVSIM scene-filter YAML (navtrain / navtest style)"),
+        "max_logs": Param(int, 0, "convert at most this many logs (0: all), for trials"),
+        "map_radius": Param(float, 120.0, "metres of map kept around each log's driven path (>= 100)"),
+        "assign_split": Param(str, "", "give every log this scene split (train, val or test); "
+                                       "empty: the caches assign splits by log"),
+        "on_bad_log": Param(str, "skip", "a log that cannot be converted: skip it (printed) or fail",
+                            choices=("skip", "fail")),
+        "max_skipped": Param(str, "any", "skipped logs allowed: a count ('2'), a share ('25%') or 'any' short of all"),
+    },
+    doc="Converts a NAVSIM / OpenScene split (log pickles, sensor blobs, nuPlan maps) into MCAP logs.",
+    observe=observe,
+)
+
+
+def _echo(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _check(ctx: StageContext) -> None:
+    p = ctx.params
+    if not p["root"] or not Path(p["root"]).is_dir():
+        raise UserError(f"stage {ctx.stage}: params.root: {p['root']!r} is not a folder")
+    if p["assign_split"] and p["assign_split"] not in SPLITS:
+        raise UserError(f"stage {ctx.stage}: params.assign_split: {p['assign_split']!r} is not one of {list(SPLITS)}")
+    if p["map_radius"] < 100.0:
+        raise UserError(f"stage {ctx.stage}: params.map_radius: {p['map_radius']} m is less than the 100 m "
+                        "that scenes and NAVSIM's metric cache use")
+    if p["max_logs"] < 0:
+        raise UserError(f"stage {ctx.stage}: params.max_logs: must be >= 0, got {p['max_logs']}")
+
+
+def main(ctx: StageContext) -> dict:
+    from artifacts.atomic import write_json
+    from drive.cache.build import SingleProcess, TorchDistributed
+    from drive.navsim.importer import Importer, Layout, plan_import
+    from pipeline import skips
+
+    _check(ctx)
+    p = ctx.params
+    budget = skips.parse_budget(p["max_skipped"], f"stage {ctx.stage}: params.max_skipped")
+    layout = Layout(Path(p["root"]), p["split"], _maps_root(p))
+    plan = plan_import(layout, p["scene_filter"], p["max_logs"])
+    importer = Importer(layout, ctx.out_dir, p["map_radius"])
+    collective = TorchDistributed() if ctx.world_size > 1 else SingleProcess()
+    parts = ctx.checkpoint_dir / PARTS_DIR
+    entries, stats, skipped, filtered = [], {}, [], []
+    error: UserError | None = None
+    start = time.perf_counter()
+    try:
+        for path in plan.pickles[ctx.rank::ctx.world_size]:
+            try:
+                entry, log_stats = importer.convert(path, plan.scene_filter)
+            except UserError as exc:
+                if p["on_bad_log"] == "fail":
+                    raise
+                skipped.append(skips.record(path.stem, exc))
+                _echo(f"{ctx.stage}: skipped log {path.stem}: {skipped[-1]['reason']}")
+                continue
+            if entry is None:
+                filtered.append(path.stem)
+                continue
+            if p["assign_split"]:
+                entry["split"] = p["assign_split"]
+            entries.append(entry)
+            stats[entry["log_id"]] = log_stats
+            _echo(f"{ctx.stage}: rank {ctx.rank}: {entry['log_id']}: {log_stats['frames']} frames, "
+                  f"{log_stats['images']} images")
+    except UserError as exc:
+        error = exc
+    if error is None:
+        write_json(parts / f"rank-{ctx.rank}-of-{ctx.world_size}.json",
+                   {"entries": entries, "stats": stats, "skipped": skipped, "filtered": filtered,
+                    "seconds": time.perf_counter() - start, "map_read_s": importer.map_read_s})
+    failed = collective.any_failed(error is not None)
+    if error is not None:
+        raise error
+    if failed:
+        raise UserError(f"{ctx.stage}: another rank failed on bad input (see its error line)")
+    if not ctx.is_rank0:
+        return {}
+    merged = [json.loads((parts / f"rank-{r}-of-{ctx.world_size}.json").read_text()) for r in range(ctx.world_size)]
+    all_entries = sorted((e for m in merged for e in m["entries"]), key=lambda e: e["log_id"])
+    all_stats = {k: v for m in merged for k, v in m["stats"].items()}
+    all_skipped = sorted((s for m in merged for s in m["skipped"]), key=lambda s: s["item"])
+    all_skipped += [skips.record(name, f"named by the scene filter but not in navsim_logs/{p['split']}")
+                    for name in plan.not_found]
+    skips.check(all_skipped, len(plan.pickles) + len(plan.not_found), budget, what="logs", where=ctx.stage)
+    if not all_entries:
+        raise UserError(f"{ctx.stage}: no log converted: the scene filter keeps no frame of the "
+                        f"{len(plan.pickles)} logs")
+    write_json(ctx.out_dir / LOG_SET_FILE, {
+        "format": "brainwam.log-set", "version": 1, "source": str(layout.root.resolve()),
+        "importer": "import_navsim", "split": p["split"], "logs": all_entries,
+    })
+    frames = sum(s["frames"] for s in all_stats.values())
+    busy = sum(m["seconds"] for m in merged)
+    totals = {k: round(sum(s[k] for s in all_stats.values()), 3)
+              for k in ("read_s", "map_s", "convert_s", "write_s")}
+    totals["map_read_s"] = round(sum(m["map_read_s"] for m in merged), 3)
+    missing: dict[str, int] = {}
+    for s in all_stats.values():
+        for reason, n in s["skipped_images"].items():
+            missing[reason] = missing.get(reason, 0) + n
+    return {
+        "logs": len(all_entries), "frames": frames, "images": sum(s["images"] for s in all_stats.values()),
+        "bytes": sum(e["bytes"] for e in all_entries),
+        skips.METRICS_KEY: all_skipped, "filtered_out_logs": sorted(n for m in merged for n in m["filtered"]),
+        "left_out_by_max_logs": plan.left_out,
+        "images_skipped": missing,
+        "dropped_source_frames": sum(s["dropped_source_frames"] for s in all_stats.values()),
+        "frames_per_s": round(frames / busy, 2) if busy > 0 else 0.0, "seconds": totals,
+        "world_size": ctx.world_size, "per_log": all_stats,
+    }
