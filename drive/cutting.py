@@ -132,7 +132,8 @@ class _LogIndex:
             return route.lane_ids
         blocks = set(route.roadblock_ids)
         m = self.log.map
-        inside = {k for table in (m.lanes, m.lane_connectors) for k, v in table.items() if v.get("roadblock_id") in blocks}
+        inside = {k for table in (m.lanes, m.lane_connectors) for k, v in table.items()
+                  if v.get("roadblock_id") in blocks}
         return tuple(dict.fromkeys(route.lane_ids)) + tuple(sorted(inside - set(route.lane_ids)))
 
     def route_at(self, t0: int) -> tuple[tuple[str, ...], np.ndarray]:

@@ -461,7 +461,8 @@ def _json_messages(path: Path, topic: str, raw: _Raw, t0: int) -> list[tuple[int
         try:
             obj = json.loads(data)
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise LogError(f"{_where(path, topic, (t - t0) / 1e9)}: invalid JSON ({exc.msg if hasattr(exc, 'msg') else exc})") from None
+            why = exc.msg if hasattr(exc, "msg") else exc
+            raise LogError(f"{_where(path, topic, (t - t0) / 1e9)}: invalid JSON ({why})") from None
         err = next(iter(v.iter_errors(obj)), None)
         if err is not None:
             loc = "/".join(str(p) for p in err.absolute_path) or "(root)"
@@ -569,15 +570,15 @@ class _EgoPoses:
 
     def __init__(self, times: np.ndarray, poses: np.ndarray) -> None:
         self.times, self.poses = times, poses
+        self.rel = (times - times[0]).astype(np.float64)      # ns from the first pose: exact in float64
         self.heading = np.unwrap(poses[:, 2])
 
     def at(self, t: int) -> np.ndarray | None:
         if not (self.times[0] - MATCH_NS <= t <= self.times[-1] + MATCH_NS):
             return None
-        q = float(t)
-        tt = self.times.astype(np.float64)
-        return np.array([np.interp(q, tt, self.poses[:, 0]), np.interp(q, tt, self.poses[:, 1]),
-                         np.interp(q, tt, self.heading)])
+        q = float(t - self.times[0])
+        return np.array([np.interp(q, self.rel, self.poses[:, 0]), np.interp(q, self.rel, self.poses[:, 1]),
+                         np.interp(q, self.rel, self.heading)])
 
 
 def _agent_row(where: str, eid: str, frame_id: str, meta: dict, pos, quat, size, ego: np.ndarray | None) -> list[float]:
@@ -587,8 +588,10 @@ def _agent_row(where: str, eid: str, frame_id: str, meta: dict, pos, quat, size,
     try:
         vx, vy = float(meta.get("vx", 0.0)), float(meta.get("vy", 0.0))
     except ValueError:
-        raise LogError(f"{where}: agent {eid!r} has a non-numeric vx/vy "
-                       f"({meta.get('vx')!r}, {meta.get('vy')!r})") from None
+        vx = vy = float("nan")
+    if not (np.isfinite(vx) and np.isfinite(vy)):
+        raise LogError(f"{where}: agent {eid!r} has vx, vy {meta.get('vx')!r}, {meta.get('vy')!r}, "
+                       f"expected finite numbers")
     x, y, heading = float(pos[0]), float(pos[1]), yaw_of(quat)
     if frame_id == EGO_FRAME:
         if ego is None:
@@ -682,7 +685,8 @@ def open_log(path: str | Path, *, validate_images: bool = True) -> LogReader:
         frame = calib["frame_id"] or camera_frame(cam)
         ext = extrinsics.get(frame)
         if ext is None:
-            raise LogError(f"{_where(path, TF_TOPIC, None)}: no {EGO_FRAME}->{frame} transform for camera {cam}")
+            raise LogError(f"{_where(path, ctopic, rel(t_c))}: camera {cam} is in frame {frame!r}, but {TF_TOPIC} "
+                           f"has no {EGO_FRAME}->{frame} transform")
         cameras[cam] = CameraStream(cam, times_a, jpegs, calib, ext)
 
     # --- ego dynamics

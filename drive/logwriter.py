@@ -28,15 +28,16 @@ def _stamp(msg_stamp, t_ns: int) -> None:
 class LogWriter:
     """Raw mcap writer with schemas registered once per name."""
 
-    def __init__(self, chunk_size: int = 32 * 1024, stream=None) -> None:
+    def __init__(self, chunk_size: int = 32 * 1024, stream=None, compress: bool = True) -> None:
         """Into memory (`finish()` returns the bytes), or into `stream`, an open binary
-        file, for logs too large to hold (`finish()` then returns b"")."""
+        file, for logs too large to hold (`finish()` then returns b"").  `compress=False`
+        writes plain chunks: for logs that are mostly JPEG bytes, zstd buys nothing."""
         from mcap.writer import CompressionType, Writer
 
         self._buf = io.BytesIO() if stream is None else stream
         # zstd: most bytes in these logs are JSON and agent markers; small JPEGs barely grow.
         # Small chunks: a damaged file loses little, and a time window reads little.
-        self._w = Writer(self._buf, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w = Writer(self._buf, chunk_size=chunk_size, compression=CompressionType.ZSTD if compress else CompressionType.NONE)
         self._w.start(profile="", library=LIBRARY)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}

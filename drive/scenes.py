@@ -225,7 +225,7 @@ def scenes_from_log(
     label = log_split if log_split is not None else split_of(log.log_id, split_seed)
     if split is not None and split != label:
         return
-    yield from cut_scenes(log, label, stride=stride, map_radius=map_radius,
-                          tokens=tokens if tokens is None or isinstance(tokens, (set, frozenset)) else frozenset(tokens),
-                          stats=stats,
+    if tokens is not None and not isinstance(tokens, (set, frozenset)):
+        tokens = frozenset(tokens)      # one hash lookup per anchor
+    yield from cut_scenes(log, label, stride=stride, map_radius=map_radius, tokens=tokens, stats=stats,
                           scene_rate_hz=scene_rate_hz)

@@ -31,7 +31,7 @@ import torch
 from artifacts.atomic import write_json
 from drive.cache.contract import SAMPLE_KEYS, CacheLayout
 from drive.cache.samples import decode_scene
-from drive.cache.shards import (LogSamples, ShardWriter, clean_partials, complete_shard,
+from drive.cache.shards import (SHARD_META, LogSamples, ShardWriter, clean_partials, complete_shard,
                                 plan_shards, shard_name, shards_of_rank)
 from drive.cache.store import FORMAT, VERSION, merge_shards
 from drive.cache.vae import FrozenVae, load_vae
@@ -216,18 +216,24 @@ def build_shard(index: int, logs: list[str], log_set: LogSet, splits: dict[str, 
         raise
 
 
-def _complete(root: Path, index: int, fingerprint: str, config: BuildConfig) -> tuple[dict, list[dict]] | None:
-    """A reusable shard's metadata and per-log records, or None."""
-    meta = complete_shard(root, index, fingerprint, config.layout)
-    if meta is None:
-        return None
+def _records(root: Path, index: int, fingerprint: str, meta: dict | None = None) -> tuple[dict, list[dict]] | None:
+    """A shard's metadata and per-log records when both are of this build (files unchecked)."""
+    folder = root / shard_name(index)
     try:
-        logs = json.loads((root / shard_name(index) / LOGS_FILE).read_text())
+        meta = meta or json.loads((folder / SHARD_META).read_text())
+        logs = json.loads((folder / LOGS_FILE).read_text())
     except (OSError, ValueError):
         return None
-    if logs.get("fingerprint") != fingerprint or [r["log"] for r in logs.get("logs", [])] != meta["logs"]:
+    if meta.get("fingerprint") != fingerprint or logs.get("fingerprint") != fingerprint \
+            or [r["log"] for r in logs.get("logs", [])] != meta["logs"]:
         return None
     return meta, logs["logs"]
+
+
+def _complete(root: Path, index: int, fingerprint: str, config: BuildConfig) -> tuple[dict, list[dict]] | None:
+    """A reusable shard (complete, of this build, every file verified) with its records, or None."""
+    meta = complete_shard(root, index, fingerprint, config.layout)
+    return None if meta is None else _records(root, index, fingerprint, meta)
 
 
 @dataclass
@@ -283,10 +289,11 @@ def build_cache(logs: LogSet | dict[str, Path], out_dir: Path, shard_root: Path,
         raise error
     if failed:
         raise UserError("cache_latents: another rank failed on bad input (see its error line)")
-    # Every rank reads every shard's records, so all of them stop alike on a bad outcome.
+    # Every rank reads every shard's records, so all of them stop alike on a bad outcome
+    # (the merge re-hashes the files; no rank needs to here).
     metas, records = [], []
     for i in range(len(shards)):
-        done = _complete(shard_root, i, prints[i], config)
+        done = _records(shard_root, i, prints[i])
         if done is None:
             raise UserError(f"cache_latents: {shard_root / shard_name(i)} does not match this build")
         metas.append(done[0])

@@ -53,9 +53,26 @@ def _quat_xyzw(rotation: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(rotation).as_quat()
 
 
+class _HashingFile:
+    """Forwards writes to a file and hashes them, so the digest of the log costs no re-read."""
+
+    def __init__(self, fh) -> None:
+        import hashlib
+
+        self.fh, self.sha = fh, hashlib.sha256()
+
+    def write(self, data) -> int:
+        self.sha.update(data)
+        return self.fh.write(data)
+
+    def tell(self) -> int:
+        return self.fh.tell()
+
+
 @dataclass
 class ConvertStats:
     frames: int = 0
+    sha256: str = ""             # of the MCAP bytes written
     images: int = 0
     boxes: int = 0
     routes: int = 0
@@ -149,7 +166,9 @@ def convert_log(frames: list[Frame], location: LocationMap, sensor_root: Path, o
     first = frames[0]
     try:
         with open(tmp, "wb") as fh:
-            w = LogWriter(chunk_size=256 * 1024, stream=fh)
+            # JPEGs are most of the bytes and do not compress: plain chunks (zstd cost ~20 %)
+            out = _HashingFile(fh)
+            w = LogWriter(chunk_size=1024 * 1024, stream=out, compress=False)
             tw = time.perf_counter()
             w.metadata(L.LOG_INFO_METADATA, {"log_id": first.log_name, "source": "navsim",
                                              "map_location": first.map_location, **source})
@@ -159,6 +178,7 @@ def convert_log(frames: list[Frame], location: LocationMap, sensor_root: Path, o
                 w.transform(L.EGO_FRAME, L.camera_frame(CAMERA_NAMES[cam]), info.translation,
                             _quat_xyzw(info.rotation), t_start)
             stats.write_s += time.perf_counter() - tw
+            calibrated: dict[str, tuple] = {}
             route_iter = iter(routes)
             next_route = next(route_iter, None)
             previous: set[str] = set()
@@ -197,7 +217,10 @@ def convert_log(frames: list[Frame], location: LocationMap, sensor_root: Path, o
                     name = CAMERA_NAMES[cam]
                     info = f.cameras[cam]
                     w.image(name, data, t)
-                    w.calibration(name, width, height, info.intrinsic, t, D=info.distortion)
+                    calib = (width, height, info.intrinsic.tobytes(), info.distortion.tobytes())
+                    if calibrated.get(name) != calib:    # camera_info again only when it changes
+                        w.calibration(name, width, height, info.intrinsic, t, D=info.distortion)
+                        calibrated[name] = calib
                     stats.images += 1
                 dyn = {"timestamp_ns": t, "frame_id": L.EGO_FRAME, "velocity": f.dynamic_state[:2].tolist(),
                        "acceleration": f.dynamic_state[2:].tolist()}
@@ -217,6 +240,7 @@ def convert_log(frames: list[Frame], location: LocationMap, sensor_root: Path, o
             w.finish()
             fh.flush()
             os.fsync(fh.fileno())
+            stats.sha256 = out.sha.hexdigest()
             stats.write_s += time.perf_counter() - tw
     except BaseException:
         tmp.unlink(missing_ok=True)   # a log that fails half-way leaves nothing behind

@@ -91,7 +91,7 @@ class Importer:
         stats = convert_log(frames, location, self.layout.sensor_dir, out, map_radius=self.map_radius,
                             source={"pickle": f"navsim_logs/{self.layout.split}/{pickle_path.name}",
                                     "pickle_sha256": source_digest, "data_split": self.layout.split})
-        entry = {"file": out.name, "log_id": name, "bytes": out.stat().st_size, "sha256": sha256_file(out)}
+        entry = {"file": out.name, "log_id": name, "bytes": out.stat().st_size, "sha256": stats.sha256}
         if tokens is not None:
             entry["tokens"] = tokens
         return entry, stats.to_json()

@@ -293,7 +293,8 @@ def _rich_map(obj: dict) -> dict:
                                   "type": "car_park"})
     obj["roadblock_connectors"] = [{"id": f"rbc_{a}_{b}", "polygon": junction} for a, b in sorted(pairs)]
     obj["walkways"] = [{"id": "walk_0", "polygon": [[-20, 20], [-14, 20], [-14, 40], [-20, 40]]}]
-    obj["stop_lines"] = [{"id": f"stop_{a}", "polygon": [[-9, 13], [-1, 13], [-1, 14], [-9, 14]], "type": "traffic_light"}
+    line = [[-9, 13], [-1, 13], [-1, 14], [-9, 14]]
+    obj["stop_lines"] = [{"id": f"stop_{a}", "polygon": line, "type": "traffic_light"}
                          for a in sorted({a for a, _ in pairs})]
     return obj
 
@@ -358,7 +359,8 @@ def test_map_layers_and_changing_routes(log_paths, tmp_path, originals):
     assert kinds == {"lane", "lane_connector", "intersection", "drivable_area", "crosswalk",
                      "roadblock_connector", "walkway", "stop_line"}
     by_id = {(e.kind, e.id): e for e in s.map_elements}
-    assert by_id["drivable_area", "park_0"].type == "car_park" and by_id["drivable_area", "junction_0"].type == "generic"
+    assert by_id["drivable_area", "park_0"].type == "car_park"
+    assert by_id["drivable_area", "junction_0"].type == "generic"
     assert by_id["stop_line", "stop_1"].type == "traffic_light"
     assert by_id["lane", "in_1_1"].roadblock_id == "road_1"
     assert np.array_equal(by_id["lane", "in_1_1"].polygon, np.array(SQUARE))
@@ -633,3 +635,26 @@ def test_docs_field_table_matches_the_schemas():
     # and every message schema is in the topics table
     for name in SCHEMAS:
         assert f"`{name}`" in text.split("## Topics", 1)[1].split("\n## ", 1)[0], name
+
+
+# ------------------------------------------------------------------- errors name a time
+def test_a_missing_camera_mount_names_the_calibration(log_paths, tmp_path):
+    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+
+    bad = tmp_path / "no_mount.mcap"
+    rewrite(log_paths[2], bad, lambda topic, s, e, t, d: None if (
+        topic == L.TF_TOPIC and FrameTransform.FromString(d).child_frame_id == "cam_front") else (topic, s, e, t, d))
+    msg = _err(bad)
+    assert "topic /cam_front/camera_info" in msg and "log time 10.000 s" in msg and "base_link->cam_front" in msg
+
+
+def test_agent_velocity_must_be_a_number(log_paths, tmp_path):
+    bad = tmp_path / "velocity.mcap"
+
+    def change(e):
+        next(kv for kv in e.metadata if kv.key == "vx").value = "fast"
+
+    rewrite(log_paths[2], bad, lambda topic, s, e, t, d: (
+        topic, s, e, t, _set_meta(d, t, T0 + 15 * SEC // 10, change) if topic == L.AGENTS_TOPIC else d))
+    msg = _err(bad)
+    assert "topic /markers/agents" in msg and "log time 1.500 s" in msg and "'fast'" in msg

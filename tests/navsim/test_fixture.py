@@ -284,18 +284,27 @@ def test_yaw_comes_from_the_full_quaternion(ds):
 
 
 def test_ego_drives_on_the_road_along_its_route(ds, utm):
+    assert ds.map_truth.drivable().symmetric_difference(_drivable(utm)).area < 1e-4
     drivable = _drivable(utm).buffer(1e-6)
     blocks = {**utm["lane_groups_polygons"].geometry.to_dict(), **utm["lane_group_connectors"].geometry.to_dict()}
     lanes = {**utm["lanes_polygons"].geometry.to_dict(),
              **dict(zip(utm["gen_lane_connectors_scaled_width_polygons"].lane_connector_fid,
                         utm["gen_lane_connectors_scaled_width_polygons"].geometry))}
     main_ix = utm["intersections"].geometry[utm["intersections"].intersection_type_fid == 1].iloc[0]
+    bps = utm["baseline_paths"]
+    path_of = {int(r.lane_fid if not math.isnan(r.lane_fid) else r.lane_connector_fid): r.geometry
+               for r in bps.itertuples()}
     for log in ds.logs.values():
         route = ds.map_truth.routes[log.maneuver]
         route_lanes = shapely.union_all([lanes[i] for i in route.lane_ids]).buffer(1e-6)
+        centreline = shapely.LineString(np.concatenate([np.asarray(path_of[i].coords) for i in route.lane_ids]))
         inside_ix = 0
         for (x, y, _), yaw, ids in zip(log.ego_xyz, log.ego_yaw, log.roadblock_ids):
             assert drivable.contains(Polygon(_footprint(x, y, yaw)))
+            # the baselines point the way the ego faces
+            d = centreline.project(Point(x, y))
+            a, b = centreline.interpolate(d - 0.25), centreline.interpolate(d + 0.25)
+            assert abs(fx._wrap(yaw - math.atan2(b.y - a.y, b.x - a.x))) < 0.1
             assert shapely.union_all([blocks[int(i)] for i in ids]).buffer(1e-6).contains(Point(x, y))
             assert route_lanes.contains(Point(x, y))
             inside_ix += main_ix.contains(Point(x, y))
@@ -469,6 +478,7 @@ def test_bad_input_helpers(ds, tmp_path):
             assert list(got.index) == before[layer] and pyogrio.read_info(small.map_truth.gpkg, layer=layer)[
                 "crs"] == "EPSG:4326"
     meta = gpd.read_file(small.map_truth.gpkg, layer="meta", engine="pyogrio")
+    assert list(meta.columns) == ["key", "value"]
     assert list(meta.key) == ["projectedCoordSystem", "geographicCoordSystem"]
 
     fs = fx.frames_of(small, name)
