@@ -149,7 +149,8 @@ class FixtureReader:
         if "empty" in log_id:
             stats.update(anchors=self.scenes, scenes=0, **{"future past log end": self.scenes})
             return
-        ks = [k for k in range(self.scenes) if tokens is None or scene_token(log_id, 1_000_000_000 * (10 + k)) in tokens]
+        ks = [k for k in range(self.scenes)
+              if tokens is None or scene_token(log_id, 1_000_000_000 * (10 + k)) in tokens]
         kept = ks[::stride]
         stats.update(anchors=self.scenes, scenes=len(kept))
         if tokens is not None and len(ks) < self.scenes:

@@ -205,7 +205,8 @@ def test_a_required_split_that_comes_out_empty_names_the_split(tmp_path, vae):
     split_of_bad = LogSet.from_paths(logs).splits(0)["bad-b.mcap"]
     with pytest.raises(UserError, match=rf"cache_latents: split '{split_of_bad}' came out empty; "
                                         r"its logs: bad-b.mcap \(skipped\)"):
-        build_cache(logs, tmp_path / "three" / "out", tmp_path / "three" / "shards", BuildConfig(TINY, on_bad_log="skip", **every),
+        build_cache(logs, tmp_path / "three" / "out", tmp_path / "three" / "shards",
+                    BuildConfig(TINY, on_bad_log="skip", **every),
                     input_digest="x", vae=vae, echo=lambda m: None, reader=FixtureReader())
     assert not (tmp_path / "three" / "out" / "index.json").exists()
 

@@ -102,7 +102,8 @@ def test_splits_come_from_the_whole_set_and_a_train_log_is_checked_too(tmp_path)
     assert [r["item"] for r in summary["skipped"]] == [f"{BAD_TRAIN}.mcap"]
     with pytest.raises(UserError, match=r"metric_cache: 1 of 5 logs skipped, over max_skipped = '0'"):
         build(tmp_path / "zero", names, max_skipped="0")
-    with pytest.raises(UserError, match=r"metric_cache: split 'val' gets no log: the 2 logs are assigned train 2, val 0, test 0"):
+    with pytest.raises(UserError, match=r"metric_cache: split 'val' gets no log: the 2 logs are assigned "
+                                        r"train 2, val 0, test 0"):
         build(tmp_path / "few", ["log-a", "log-b"], required_splits=("val", "test"))
 
 

@@ -230,7 +230,8 @@ def test_a_needed_split_left_empty_by_skips_fails_naming_it(tmp_path, broken_set
         (bad / e["file"]).symlink_to(folder / e["file"])
     logs[1]["split"], logs[4]["split"] = "train", "test"   # the truncated log is now the only test log
     _manifest(bad, logs)
-    with pytest.raises(UserError, match=rf"metric_cache: split 'test' came out empty; its logs: {files[4]} \(skipped\)"):
+    empty = rf"split 'test' came out empty; its logs: {files[4]} \(skipped\)"
+    with pytest.raises(UserError, match=f"metric_cache: {empty}"):
         metric_cache.main(context(tmp_path, metric_cache, bad, "metric"))
-    with pytest.raises(UserError, match=rf"cache_latents: split 'test' came out empty; its logs: {files[4]} \(skipped\)"):
+    with pytest.raises(UserError, match=f"cache_latents: {empty}"):
         cache_latents.main(context(tmp_path, cache_latents, bad, "latent"))
