@@ -79,7 +79,7 @@ def check(records: list[dict], total: int, budget: Budget, *, what: str, where: 
     n = len(records)
     if n == 0:
         return
-    first = f"first: {records[0]['item']}: {records[0]['reason']}"
+    first = f"first: {lines(records[:1])[0]}"
     if n >= total:
         raise UserError(f"{where}: all {total} {what} were skipped, nothing to commit ({first})")
     limit = budget.limit(total)

@@ -179,7 +179,7 @@ def test_a_log_without_usable_scenes_is_skipped_naming_the_drops(tmp_path, vae):
 
 def test_all_skipped_or_over_budget_fails_and_writes_no_cache(tmp_path, vae):
     with pytest.raises(UserError, match=r"cache_latents: all 2 logs were skipped, nothing to commit "
-                                        r"\(first: bad-a.mcap: bad-a.mcap: topic"):
+                                        r"\(first: bad-a.mcap: topic"):
         build(tmp_path / "all", ["bad-a", "empty-b"], vae, reader=FixtureReader())
     assert not (tmp_path / "all" / "run").exists()
     with pytest.raises(UserError, match=r"cache_latents: 1 of 2 logs skipped, over max_skipped = '0' \(at most 0\)"):

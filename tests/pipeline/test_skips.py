@@ -28,7 +28,7 @@ def test_check_fails_on_all_skipped_and_over_budget():
     skips.check([], 0, skips.parse_budget("0", "x"), what="logs", where="st")
     skips.check(recs, 3, skips.parse_budget("any", "x"), what="logs", where="st")
     with pytest.raises(UserError, match=r"^st: all 2 logs were skipped, nothing to commit "
-                                        r"\(first: a.mcap: a.mcap: truncated\)$"):
+                                        r"\(first: a.mcap: truncated\)$"):
         skips.check(recs, 2, skips.parse_budget("100%", "x"), what="logs", where="st")
     with pytest.raises(UserError, match=r"^st: 2 of 8 logs skipped, over max_skipped = '1' \(at most 1\)"):
         skips.check(recs, 8, skips.parse_budget("1", "x"), what="logs", where="st")
