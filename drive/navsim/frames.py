@@ -160,12 +160,12 @@ def _parse_frame(path: Path, index: int, frame) -> Frame:
         vel = c.array("gt_velocity_3d", (n, 3), anns, "anns.gt_velocity_3d") if n else np.zeros((0, 3))
         raw_names = c.has("gt_names", anns, "anns.gt_names")
         raw_tracks = c.has("track_tokens", anns, "anns.track_tokens")
-        c.has("instance_tokens", anns, "anns.instance_tokens")
+        instances = c.has("instance_tokens", anns, "anns.instance_tokens")
         names = tuple(str(x) for x in np.asarray(raw_names).reshape(-1)) if len(np.asarray(raw_names)) else ()
         tracks = tuple(raw_tracks)
-        if len(names) != n or len(tracks) != n or len(c.has("instance_tokens", anns)) != n:
+        if len(names) != n or len(tracks) != n or len(instances) != n:
             raise c.fail("anns", f"gt_boxes has {n} rows but gt_names {len(names)}, track_tokens {len(tracks)}, "
-                         f"instance_tokens {len(c.has('instance_tokens', anns))}")
+                         f"instance_tokens {len(instances)}")
         for name in names:
             if name not in CATEGORIES and name not in NOT_AN_AGENT:
                 raise c.fail("anns.gt_names", f"unknown category {name!r}; expected one of {sorted(CATEGORIES)}")

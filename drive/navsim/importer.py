@@ -10,7 +10,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from artifacts.hashing import sha256_file
 from drive.navsim.convert import convert_log
 from drive.navsim.frames import parse_log
 from drive.navsim.maps import LocationMap, load_location
@@ -78,8 +77,8 @@ class Importer:
 
     def convert(self, pickle_path: Path, scene_filter: SceneFilter | None) -> tuple[dict | None, dict]:
         """(log-set entry, stats); the entry is None when the scene filter keeps no frame."""
-        source_digest = sha256_file(pickle_path)
-        frames = parse_log(load_log_pickle(pickle_path), pickle_path)
+        obj, source_digest = load_log_pickle(pickle_path)
+        frames = parse_log(obj, pickle_path)
         name = frames[0].log_name
         tokens = None
         if scene_filter is not None and scene_filter.tokens is not None:

@@ -8,6 +8,8 @@ unpickler admits exactly the globals numpy itself writes (old `numpy.core` and n
 
 from __future__ import annotations
 
+import hashlib
+import io
 import pickle
 from pathlib import Path
 
@@ -66,11 +68,12 @@ class _Refused(pickle.UnpicklingError):
     pass
 
 
-def load_log_pickle(path: Path):
-    """The object in a NAVSIM log pickle, or NavsimError; nothing outside numpy runs."""
+def load_log_pickle(path: Path) -> tuple[object, str]:
+    """(the object in a NAVSIM log pickle, the file's sha256), the file read once, or
+    NavsimError; nothing outside numpy runs."""
     try:
-        with open(path, "rb") as fh:
-            return _RestrictedUnpickler(fh).load()
+        data = Path(path).read_bytes()
+        return _RestrictedUnpickler(io.BytesIO(data)).load(), hashlib.sha256(data).hexdigest()
     except _Refused as exc:
         raise NavsimError(f"{path}: pickle refers to {exc}, which a NAVSIM log never holds; "
                           "refused without running it") from None

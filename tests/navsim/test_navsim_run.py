@@ -8,6 +8,8 @@ import json
 
 import pytest
 
+from artifacts.hashing import sha256_file
+from drive.navsim.importer import Importer, Layout
 from drive.report.summary import read_report
 from tests.navsim import fixture as F
 
@@ -19,6 +21,7 @@ seed = 0
 [stages.navsim_logs]
 program = "import_navsim"
 params = {{ root = "{root}", split = "mini" }}
+resources = {{ nproc_per_node = 2 }}
 
 [stages.cache_latents]
 program = "cache_latents"
@@ -77,6 +80,11 @@ def test_navsim_spec_runs_to_a_report(dataset, tmp_path, cli):
     art = {k: cli.store / "artifacts" / v["artifact"] for k, v in stages.items()}
     log_set = json.loads((art["navsim_logs"] / "log_set.json").read_text())
     assert sorted(e["log_id"] for e in log_set["logs"]) == sorted(dataset.logs)
+    # two ranks took disjoint logs; each log's bytes equal a one-process conversion's
+    one = Importer(Layout(dataset.root, "mini", dataset.maps_root), tmp_path / "one", 120.0)
+    for entry in log_set["logs"]:
+        single, _ = one.convert(dataset.log_path(entry["log_id"]), None)
+        assert single["sha256"] == entry["sha256"] == sha256_file(art["navsim_logs"] / entry["file"])
     report = read_report(art["eval_async"])
     assert report["scenes"] > 0
     # report rows are keyed by NAVSIM's own current-frame tokens

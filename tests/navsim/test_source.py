@@ -3,6 +3,7 @@ before it is looked up, let alone run."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 import pickle
 
@@ -32,7 +33,8 @@ def _frame():
 def test_numpy_frames_load_at_every_protocol(tmp_path, protocol):
     path = tmp_path / "log.pkl"
     path.write_bytes(pickle.dumps([_frame()], protocol=protocol))
-    (got,) = load_log_pickle(path)
+    (got,), digest = load_log_pickle(path)
+    assert digest == hashlib.sha256(path.read_bytes()).hexdigest()
     want = _frame()
     assert got.keys() == want.keys()
     for key, value in want.items():

@@ -24,8 +24,8 @@ TRAINING = ("train_wam", "train_vla", "train_coord")
 TIMED = ("bench_latency",)                         # its payload is measured latencies
 
 # The same overrides for both runs: about a minute locally on 2 cores.  4 logs (not 2):
-# with seed 0 logs 0-2 fall in the train split and log 3 in val, which training's
-# validation needs (2 logs would both be train).  7.0 s is just above the world's
+# the log-set assignment gives each of train, val and test at least one log once there
+# are 3 or more (with 4: 2 / 1 / 1), and training's validation needs val.  7.0 s is just above the world's
 # minimum of 6.5 s.  4 steps with a checkpoint every 2 (2 per stage: keep_last=2 keeps
 # both, so each is registered); batch 4 splits over the 2 ranks.
 TRAIN = {"steps": 4, "save_every": 2, "val_every": 2, "val_samples": 4, "batch_size": 4,

@@ -81,11 +81,18 @@ def cache_dir(tmp_path_factory) -> Path:
     from drive.cache.build import BuildConfig, build_cache
     from drive.cache.contract import LAYOUTS
     from drive.world.writer import generate
+    from drive.logset import LogSet
     from stages.cache_latents import find_logs
 
     root = tmp_path_factory.mktemp("trainingdata")
     generate(root / "logs", logs=4, seconds=7.5, seed=0)
-    build_cache(find_logs(root / "logs"), root / "latent", root / "shards", BuildConfig(LAYOUTS["tiny"]),
+    found = find_logs(root / "logs")
+    # Three train logs and one val log, fixed: these tests need no test split, and their
+    # tolerances were set on this data.
+    names = sorted(found)
+    logs = LogSet.from_paths({n: found[n] for n in names},
+                             splits={n: ("val" if n == names[-1] else "train") for n in names})
+    build_cache(logs, root / "latent", root / "shards", BuildConfig(LAYOUTS["tiny"]),
                 input_digest="t", echo=lambda msg: None)
     return root / "latent"
 
