@@ -4,9 +4,10 @@ contract by which both caches accept or skip a log.
 A log set is a folder of MCAP logs with `log_set.json`:
 
     {"format": "brainwam.log-set", "version": 1, "source": ...,
-     "logs": [{"file", "log_id", "bytes", "sha256", "split"?, "tokens"?}, ...]}
+     "logs": [{"file", "log_id", "bytes", "sha256"?, "split"?, "tokens"?}, ...]}
 
-`split` (train / val / test) is a fixed assignment an importer makes (every navtest log
+`sha256` is there where the importer hashed the file anyway (`import_logs`); the
+artifact's manifest lists every file's digest.  `split` (train / val / test) is a fixed assignment an importer makes (every navtest log
 is `test`); `tokens` are the scene tokens to keep (a NAVSIM scene filter).  Every other
 log gets its split from `assign_splits`: by log, never by frame, deterministic in
 (seed, log id), and every split non-empty whenever there are at least as many logs as

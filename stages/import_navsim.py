@@ -84,10 +84,13 @@ def _check(ctx: StageContext) -> None:
 def main(ctx: StageContext) -> dict:
     from artifacts.atomic import write_json
     from drive.cache.build import SingleProcess, TorchDistributed
+    from drive.navsim.convert import TIMES
+    from drive.navsim.heap import keep_large_buffers_on_heap
     from drive.navsim.importer import Importer, Layout, plan_import
     from pipeline import skips
 
     _check(ctx)
+    keep_large_buffers_on_heap()
     p = ctx.params
     budget = skips.parse_budget(p["max_skipped"], f"stage {ctx.stage}: params.max_skipped")
     layout = Layout(Path(p["root"]), p["split"], _maps_root(p))
@@ -147,7 +150,7 @@ def main(ctx: StageContext) -> dict:
     frames = sum(s["frames"] for s in all_stats.values())
     busy = sum(m["seconds"] for m in merged)
     totals = {k: round(sum(s[k] for s in all_stats.values()), 3)
-              for k in ("read_s", "map_s", "convert_s", "write_s")}
+              for k in TIMES}
     totals["map_read_s"] = round(sum(m["map_read_s"] for m in merged), 3)
     missing: dict[str, int] = {}
     for s in all_stats.values():

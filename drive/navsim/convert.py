@@ -53,26 +53,35 @@ def _quat_xyzw(rotation: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(rotation).as_quat()
 
 
-class _HashingFile:
-    """Forwards writes to a file and hashes them, so the digest of the log costs no re-read."""
+class _TimedFile:
+    """Forwards writes to a file and times them (with fsync): the I/O no converter can
+    skip.  No digest here: the store's commit hashes every file of the artifact, once."""
 
     def __init__(self, fh) -> None:
-        import hashlib
-
-        self.fh, self.sha = fh, hashlib.sha256()
+        self.fh, self.io_s = fh, 0.0
 
     def write(self, data) -> int:
-        self.sha.update(data)
-        return self.fh.write(data)
+        t = time.perf_counter()
+        n = self.fh.write(data)
+        self.io_s += time.perf_counter() - t
+        return n
 
     def tell(self) -> int:
         return self.fh.tell()
+
+    def sync(self) -> None:
+        t = time.perf_counter()
+        self.fh.flush()
+        os.fsync(self.fh.fileno())
+        self.io_s += time.perf_counter() - t
+
+
+TIMES = ("parse_s", "map_s", "convert_s", "read_s", "serialise_s", "io_s")
 
 
 @dataclass
 class ConvertStats:
     frames: int = 0
-    sha256: str = ""             # of the MCAP bytes written
     images: int = 0
     boxes: int = 0
     routes: int = 0
@@ -83,10 +92,13 @@ class ConvertStats:
     examples: list = field(default_factory=list)           # first few skipped blobs, one line each
     frames_without_route: int = 0
     map_elements: dict = field(default_factory=dict)
-    read_s: float = 0.0          # sensor blobs read from disk
+    # seconds, by phase (TIMES); the location's map read is the importer's, once per process
+    parse_s: float = 0.0         # log pickle loaded and checked
     map_s: float = 0.0           # map crop and route
-    convert_s: float = 0.0       # frames -> messages
-    write_s: float = 0.0         # serialise, compress, write
+    convert_s: float = 0.0       # frames -> message fields
+    read_s: float = 0.0          # sensor blobs read from disk
+    serialise_s: float = 0.0     # protobuf, JSON and MCAP records
+    io_s: float = 0.0            # file writes and fsync
 
     def skip_image(self, reason: str, example: str) -> None:
         self.skipped_images[reason] = self.skipped_images.get(reason, 0) + 1
@@ -166,10 +178,12 @@ def convert_log(frames: list[Frame], location: LocationMap, sensor_root: Path, o
     first = frames[0]
     try:
         with open(tmp, "wb") as fh:
-            # JPEGs are most of the bytes and do not compress: plain chunks (zstd cost ~20 %)
-            out = _HashingFile(fh)
-            w = LogWriter(chunk_size=1024 * 1024, stream=out, compress=False)
-            tw = time.perf_counter()
+            # JPEGs are most of the bytes and do not compress: plain chunks (zstd cost ~20 %).
+            # 256 KiB chunks: the writer copies each message several times, and copies that
+            # stay in cache cost less than 1 MiB ones (ops/bench/bench_navsim_import.py).
+            out = _TimedFile(fh)
+            w = LogWriter(chunk_size=256 * 1024, stream=out, compress=False)
+            tw, write_s = time.perf_counter(), 0.0
             w.metadata(L.LOG_INFO_METADATA, {"log_id": first.log_name, "source": "navsim",
                                              "map_location": first.map_location, **source})
             t_start = first.timestamp_ns
@@ -177,7 +191,7 @@ def convert_log(frames: list[Frame], location: LocationMap, sensor_root: Path, o
             for cam, info in first.cameras.items():
                 w.transform(L.EGO_FRAME, L.camera_frame(CAMERA_NAMES[cam]), info.translation,
                             _quat_xyzw(info.rotation), t_start)
-            stats.write_s += time.perf_counter() - tw
+            write_s += time.perf_counter() - tw
             calibrated: dict[str, tuple] = {}
             route_iter = iter(routes)
             next_route = next(route_iter, None)
@@ -235,13 +249,13 @@ def convert_log(frames: list[Frame], location: LocationMap, sensor_root: Path, o
                 w.agents(agents, sorted(previous - ids), t, lifetime_ns=AGENT_LIFETIME_NS)
                 w.json(L.FRAME_TOKEN_TOPIC, "brainwam.FrameToken", {"timestamp_ns": t, "token": f.token}, t)
                 previous = ids
-                stats.write_s += time.perf_counter() - tw
+                write_s += time.perf_counter() - tw
             tw = time.perf_counter()
             w.finish()
-            fh.flush()
-            os.fsync(fh.fileno())
-            stats.sha256 = out.sha.hexdigest()
-            stats.write_s += time.perf_counter() - tw
+            out.sync()
+            write_s += time.perf_counter() - tw
+            stats.io_s = out.io_s
+            stats.serialise_s = write_s - out.io_s
     except BaseException:
         tmp.unlink(missing_ok=True)   # a log that fails half-way leaves nothing behind
         raise

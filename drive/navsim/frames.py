@@ -97,10 +97,11 @@ class _Check:
         if not isinstance(value, np.ndarray) or value.dtype.kind not in "fiub":
             raise self.fail(name or key, f"expected a numeric array of shape {shape}, got {type(value).__name__}"
                             + (f" of {value.dtype}" if isinstance(value, np.ndarray) else ""))
-        if len(value.shape) != len(shape) or any(s is not None and s != v for s, v in zip(shape, value.shape)):
-            raise self.fail(name or key, f"expected shape {shape}, got {tuple(value.shape)}")
-        out = value.astype(dtype)
-        if not np.all(np.isfinite(out)):
+        got = value.shape
+        if len(got) != len(shape) or not all(s is None or s == v for s, v in zip(shape, got)):
+            raise self.fail(name or key, f"expected shape {shape}, got {tuple(got)}")
+        out = np.asarray(value, dtype=dtype)
+        if not np.isfinite(out).all():
             raise self.fail(name or key, "holds a non-finite value")
         return out
 

@@ -7,6 +7,7 @@ are read once per location and process, then cropped per log.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -77,8 +78,10 @@ class Importer:
 
     def convert(self, pickle_path: Path, scene_filter: SceneFilter | None) -> tuple[dict | None, dict]:
         """(log-set entry, stats); the entry is None when the scene filter keeps no frame."""
+        start = time.perf_counter()
         obj, source_digest = load_log_pickle(pickle_path)
         frames = parse_log(obj, pickle_path)
+        parse_s = time.perf_counter() - start
         name = frames[0].log_name
         tokens = None
         if scene_filter is not None and scene_filter.tokens is not None:
@@ -90,7 +93,8 @@ class Importer:
         stats = convert_log(frames, location, self.layout.sensor_dir, out, map_radius=self.map_radius,
                             source={"pickle": f"navsim_logs/{self.layout.split}/{pickle_path.name}",
                                     "pickle_sha256": source_digest, "data_split": self.layout.split})
-        entry = {"file": out.name, "log_id": name, "bytes": out.stat().st_size, "sha256": stats.sha256}
+        stats.parse_s = parse_s
+        entry = {"file": out.name, "log_id": name, "bytes": out.stat().st_size}
         if tokens is not None:
             entry["tokens"] = tokens
         return entry, stats.to_json()

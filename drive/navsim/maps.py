@@ -64,24 +64,37 @@ class LocationMap:
     layers: dict
     read_s: float
     _by_lane: dict = field(default_factory=dict)
+    _rows: dict = field(default_factory=dict)
 
     def where(self, layer: str, fid: str | None = None) -> str:
         return f"{self.path}: layer {layer}" + (f": fid {fid}" if fid is not None else "")
 
     # --------------------------------------------------------------------- indexes
+    def row(self, layer: str, fid: str) -> dict:
+        """One feature as a plain dict (its columns and `geometry`): per-row pandas
+        look-ups cost ~100 us each, and a crop makes thousands."""
+        rows = self._rows.get(layer)
+        if rows is None:
+            df = self.layers[layer]
+            rows = self._rows[layer] = df.to_dict("index")
+        return rows[fid]
+
     def _index(self) -> None:
         if self._by_lane:
             return
         base_lane, base_conn = {}, {}
-        for fid, row in self.layers["baseline_paths"].iterrows():
+        for fid in self.layers["baseline_paths"].index:
+            row = self.row("baseline_paths", fid)
             for col, table in (("lane_fid", base_lane), ("lane_connector_fid", base_conn)):
                 key = _fid(row.get(col))
                 if key is not None:
                     if key in table:
                         raise NavsimError(f"{self.where('baseline_paths', fid)}: a second baseline for {col} {key}")
-                    table[key] = row.geometry
+                    table[key] = row["geometry"]
         polys = {}
-        for fid, row in self.layers["gen_lane_connectors_scaled_width_polygons"].iterrows():
+        layer = "gen_lane_connectors_scaled_width_polygons"
+        for fid in self.layers[layer].index:
+            row = self.row(layer, fid)
             key = _fid(row.get("lane_connector_fid"))
             if key is not None:
                 polys[key] = row
@@ -99,7 +112,7 @@ class LocationMap:
         table = self.layers["boundaries"]
         if fid is None or fid not in table.index:
             raise NavsimError(f"{self.where(layer, owner)}: boundary {fid} not in layer boundaries")
-        xy = _line(table.loc[fid].geometry)
+        xy = _line(self.row("boundaries", fid)["geometry"])
         if np.linalg.norm(xy[0] - centerline[0]) > np.linalg.norm(xy[-1] - centerline[0]):
             xy = xy[::-1]
         return np.round(xy, 4).tolist()
@@ -131,7 +144,7 @@ class LocationMap:
         if missing:
             raise NavsimError(f"{self.path}: traffic light lane connector {missing[0]} not in layer lane_connectors")
         for cid in conns:   # both ends of every connector are in the map
-            row = conns_df.loc[cid]
+            row = self.row("lane_connectors", cid)
             for col in ("exit_lane_fid", "entry_lane_fid"):
                 lane = _fid(row.get(col))
                 if lane is None or lane not in lanes_df.index:
@@ -143,7 +156,7 @@ class LocationMap:
         succ: dict[str, list[str]] = {}
         pred: dict[str, list[str]] = {}
         for cid in sorted(conns, key=int):
-            row = conns_df.loc[cid]
+            row = self.row("lane_connectors", cid)
             succ.setdefault(_fid(row["exit_lane_fid"]), []).append(cid)
             pred.setdefault(_fid(row["entry_lane_fid"]), []).append(cid)
         stop_lines = self._select("stop_polygons", region)
@@ -157,17 +170,18 @@ class LocationMap:
         for kind, layer, ids, prefix in (("roadblock", "lane_groups_polygons", rb, ""),
                                          ("car_park", "carpark_areas", self._select("carpark_areas", region), "carpark-")):
             for fid in sorted(ids, key=int):
-                for k, part in enumerate(_parts(L[layer].loc[fid].geometry)):
+                for k, part in enumerate(_parts(self.row(layer, fid)["geometry"])):
                     drivable.append({"id": f"{prefix}{fid}" + (f"#{k}" if k else ""), "polygon": _ring(part),
                                      "type": kind})
 
         def polygons(layer: str, ids) -> list[dict]:
-            return [{"id": fid, "polygon": _ring(_parts(L[layer].loc[fid].geometry)[0])} for fid in sorted(ids, key=int)]
+            return [{"id": fid, "polygon": _ring(_parts(self.row(layer, fid)["geometry"])[0])} for fid in sorted(ids, key=int)]
 
         stops = []
         for fid in sorted(stop_lines, key=int):
-            kind = _fid(L["stop_polygons"].loc[fid].get("stop_polygon_type_fid"))
-            stops.append({"id": fid, "polygon": _ring(_parts(L["stop_polygons"].loc[fid].geometry)[0]),
+            row = self.row("stop_polygons", fid)
+            kind = _fid(row.get("stop_polygon_type_fid"))
+            stops.append({"id": fid, "polygon": _ring(_parts(row["geometry"])[0]),
                           "type": STOP_LINE_TYPES[int(kind)] if kind is not None and 0 <= int(kind) < 6 else "unknown"})
         return {
             "map_id": map_id,
@@ -184,7 +198,7 @@ class LocationMap:
         }
 
     def _lane(self, fid: str, successors: list[str], predecessors: list[str]) -> dict:
-        row = self.layers["lanes_polygons"].loc[fid]
+        row = self.row("lanes_polygons", fid)
         base = self._by_lane["base_lane"].get(fid)
         if base is None:
             raise NavsimError(f"{self.where('baseline_paths')}: no baseline for lane {fid}")
@@ -194,7 +208,7 @@ class LocationMap:
             "centerline": np.round(center, 4).tolist(),
             "left_boundary": self._boundary(_fid(row.get("left_boundary_fid")), "lanes_polygons", fid, center),
             "right_boundary": self._boundary(_fid(row.get("right_boundary_fid")), "lanes_polygons", fid, center),
-            "polygon": _ring(_parts(row.geometry)[0]),
+            "polygon": _ring(_parts(row["geometry"])[0]),
             "roadblock_id": _fid(row.get("lane_group_fid")),
             "predecessors": predecessors,
             "successors": successors,
@@ -207,7 +221,7 @@ class LocationMap:
         return entry
 
     def _connector(self, cid: str) -> tuple[dict, list[str]]:
-        row = self.layers["lane_connectors"].loc[cid]
+        row = self.row("lane_connectors", cid)
         base = self._by_lane["base_conn"].get(cid)
         if base is None:
             raise NavsimError(f"{self.where('baseline_paths')}: no baseline for lane connector {cid}")
@@ -225,7 +239,7 @@ class LocationMap:
             "centerline": np.round(center, 4).tolist(),
             "left_boundary": self._boundary(_fid(poly.get("left_boundary_fid")), layer, cid, center),
             "right_boundary": self._boundary(_fid(poly.get("right_boundary_fid")), layer, cid, center),
-            "polygon": _ring(_parts(poly.geometry)[0]),
+            "polygon": _ring(_parts(poly["geometry"])[0]),
             "incoming_lane": _fid(row["exit_lane_fid"]),      # exit_lane_fid is the lane it leaves (upstream)
             "outgoing_lane": _fid(row["entry_lane_fid"]),
             "has_traffic_light": bool(stops),

@@ -1,13 +1,17 @@
-"""Benchmark: NAVSIM conversion throughput (frames/s per core, 8 cameras each) and where
-the time goes (map reading, map crop + route, frame conversion, blob reads, writing).
+"""Benchmark: NAVSIM conversion throughput (frames/s per core, 8 cameras each), where the
+time goes, and how far it is from the floor.
 
-    python -m ops.bench.bench_navsim_import [--logs 4] [--frames 60] [--width 1920 --height 1080]
+    python -m ops.bench.bench_navsim_import [--logs 4] [--frames 60] [--repeats 7]
 
 Writes a fixture in the exact NAVSIM format (tests/navsim/fixture.py: nuPlan GPKG map,
 log pickles, one JPEG per camera per frame), then converts it on one process, as one
-rank of `import_navsim` does.  The floor is a plain copy of the same JPEG bytes (read +
-write + fsync): conversion can not beat the I/O it must do.  Prints the machine and its
-load; figures depend on both.
+rank of `import_navsim` does.  The floor is the work no converter can skip, on the same
+JPEG bytes: read each blob, write it into one file per log and fsync.  The store's
+commit then digests every file once (sha256); that is printed on its own line.  Floor and conversion alternate (ABAB...) so drifting
+load hits both alike; the table gives medians over the pairs and the median of the
+per-pair ratios.  The location's map is read once per process (a real split has hundreds
+of logs per location), so the steady-state rate leaves that one read out; it is shown
+on its own.  Prints the machine and its load; figures depend on both.
 """
 
 from __future__ import annotations
@@ -16,25 +20,32 @@ import argparse
 import os
 import platform
 import shutil
+import statistics
 import tempfile
 import time
 from pathlib import Path
 
 
-def _copy_floor(sensor_root: Path, dst: Path) -> tuple[float, int]:
-    """Seconds to read every blob and write it into one file, with fsync: the I/O floor."""
+def _floor(logs: list[list[Path]], dst: Path) -> float:
+    """Seconds to read, write and fsync every blob, one output file per log."""
     t = time.perf_counter()
-    n = 0
-    with open(dst, "wb") as out:
-        for p in sorted(sensor_root.rglob("*.jpg")):
-            out.write(p.read_bytes())
-            n += 1
-        out.flush()
-        os.fsync(out.fileno())
-    return time.perf_counter() - t, n
+    for i, blobs in enumerate(logs):
+        with open(dst / f"floor-{i}.bin", "wb") as out:
+            for p in blobs:
+                out.write(p.read_bytes())
+            out.flush()
+            os.fsync(out.fileno())
+    return time.perf_counter() - t
+
+
+def _blobs_by_log(sensor_root: Path) -> list[list[Path]]:
+    return [sorted(d.rglob("*.jpg")) for d in sorted(p for p in sensor_root.iterdir() if p.is_dir())]
 
 
 def main() -> None:
+    from artifacts.hashing import sha256_file
+    from drive.navsim.convert import TIMES
+    from drive.navsim.heap import GLIBC_DEFAULT, RAISED, set_mmap_threshold
     from drive.navsim.importer import Importer, Layout, plan_import
     from tests.navsim.fixture import write_navsim_dataset
 
@@ -43,7 +54,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--width", type=int, default=1920)
     ap.add_argument("--height", type=int, default=1080)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=7)
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-navsim-"))
     try:
@@ -52,38 +63,86 @@ def main() -> None:
                                   image_size=(args.width, args.height), with_lidar=False)
         print(f"fixture: {args.logs} logs x {args.frames} frames x 8 cameras at {args.width}x{args.height} "
               f"written in {time.perf_counter() - t:.1f} s")
-        jpeg_bytes = sum(p.stat().st_size for p in ds.sensor_root.rglob("*.jpg"))
+        blobs = _blobs_by_log(ds.sensor_root)
+        jpeg_bytes = sum(p.stat().st_size for log in blobs for p in log)
         layout = Layout(ds.root, ds.split, ds.maps_root)
         plan = plan_import(layout)
-        rows = []
-        for r in range(args.repeats):
-            # ABAB: the copy floor and a conversion alternate so load drifts hit both alike
-            floor_s, n_blobs = _copy_floor(ds.sensor_root, tmp / "floor.bin")
-            out = tmp / f"out-{r}"
+        def convert(r: int, variant: str) -> dict:
+            out = tmp / f"out-{r}-{variant}"
             importer = Importer(layout, out, 120.0)
-            t = time.perf_counter()
-            totals = {"read_s": 0.0, "map_s": 0.0, "convert_s": 0.0, "write_s": 0.0}
+            phases = dict.fromkeys(TIMES, 0.0)
             frames = 0
+            t = time.perf_counter()
             for path in plan.pickles:
                 _, stats = importer.convert(path, None)
                 frames += stats["frames"]
-                for k in totals:
-                    totals[k] += stats[k]
+                for k in TIMES:
+                    phases[k] += stats[k]
             wall = time.perf_counter() - t
-            rows.append((wall, floor_s, frames, importer.map_read_s, totals))
+            t = time.perf_counter()
+            for f in sorted(out.glob("*.mcap")):     # what the store's commit re-reads
+                sha256_file(f)
+            commit_s = time.perf_counter() - t
             shutil.rmtree(out)
-        print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}, "
-              f"{platform.python_implementation()} {platform.python_version()}; JPEG bytes {jpeg_bytes / 1e6:.1f} MB")
-        print(f"{'run':>3} {'frames/s':>9} {'floor f/s':>9} {'wall/floor':>10} {'map read':>8} {'crop+route':>10} "
-              f"{'frames':>7} {'blob read':>9} {'write':>7} {'other':>7}")
-        for r, (wall, floor_s, frames, map_read, tot) in enumerate(rows):
-            other = wall - map_read - sum(tot.values())
-            share = {k: v / wall for k, v in tot.items()}
-            print(f"{r:>3} {frames / wall:>9.1f} {frames / floor_s:>9.1f} {wall / floor_s:>10.2f} "
-                  f"{map_read / wall:>8.1%} {share['map_s']:>10.1%} {share['convert_s']:>7.1%} "
-                  f"{share['read_s']:>9.1%} {share['write_s']:>7.1%} {other / wall:>7.1%}")
-        best = min(rows, key=lambda row: row[0])
-        print(f"best: {best[2] / best[0]:.1f} frames/s on one process (goal >= 100 frames/s per core)")
+            return {"wall": wall, "steady": wall - importer.map_read_s, "frames": frames,
+                    "map_read": importer.map_read_s, "commit": commit_s, **phases}
+
+        loads, rows = [], []
+        tuned = True
+        for r in range(args.repeats + 1):            # the first round warms caches and is not counted
+            floor_dir = tmp / f"floor-{r}"
+            floor_dir.mkdir()
+            row = {"floor": _floor(blobs, floor_dir)}
+            shutil.rmtree(floor_dir)
+            # the allocator variants alternate too: glibc's default threshold, then what
+            # import_navsim sets (drive/navsim/heap.py)
+            for variant, threshold in (("default", GLIBC_DEFAULT), ("raised", RAISED)):
+                tuned = set_mmap_threshold(threshold) and tuned
+                row[variant] = convert(r, variant)
+            loads.append(os.getloadavg()[0])
+            if r:
+                rows.append(row)
+        pairs = [{**row["raised"], "floor": row["floor"]} for row in rows]
+
+        def med(key: str, of=pairs) -> float:
+            return statistics.median(p[key] for p in of)
+
+        frames = pairs[0]["frames"]
+        cores = os.cpu_count() or 1
+        load = max(loads)
+        print(f"machine: {cores} cores, {platform.processor() or platform.machine()}, "
+              f"{platform.python_implementation()} {platform.python_version()}; load average up to {load:.2f}"
+              + ("  WARNING: load above the core count, figures are pessimistic" if load > cores else ""))
+        print(f"{len(rows)} interleaved rounds (floor, conversion with glibc's default mmap threshold, conversion "
+              f"as import_navsim runs it) after one warm-up; {frames} frames, {jpeg_bytes / 1e6:.1f} MB of JPEG "
+              f"per conversion; medians" + ("" if tuned else "; NOTE: not glibc, both variants are the same"))
+        print(f"{'phase (as import_navsim runs)':<34} {'ms/frame':>9} {'share':>6}")
+        names = {"parse_s": "pickle load + checks", "map_s": "map crop + route (per log)",
+                 "convert_s": "frames -> message fields", "read_s": "blob reads   (floor)",
+                 "serialise_s": "protobuf / JSON / MCAP records", "io_s": "write + fsync (floor)"}
+        wall = med("wall")
+        for k in TIMES:
+            print(f"{names[k]:<34} {med(k) / frames * 1e3:>9.2f} {med(k) / wall:>6.1%}")
+        other = statistics.median(p["steady"] - sum(p[k] for k in TIMES) for p in pairs)
+        print(f"{'other (loop, stats)':<34} {other / frames * 1e3:>9.2f} {other / wall:>6.1%}")
+        print(f"{'map read (once per location)':<34} {med('map_read') / frames * 1e3:>9.2f} "
+              f"{med('map_read') / wall:>6.1%}   {med('map_read'):.2f} s per location")
+
+        def spread(values: list[float]) -> str:
+            values = sorted(values)
+            return f"median {statistics.median(values):.2f} (range {values[0]:.2f}-{values[-1]:.2f})"
+
+        print(f"floor (read + write + fsync, timed alone): {frames / med('floor'):.1f} frames/s")
+        for variant, label in (("default", "glibc default mmap threshold"), ("raised", "as import_navsim runs")):
+            steady = [row[variant]["steady"] for row in rows]
+            print(f"conversion, steady state, {label:<28}: {frames / statistics.median(steady):6.1f} frames/s "
+                  f"per core; x floor {spread([s / row['floor'] for s, row in zip(steady, rows)])}")
+        print(f"per-round ratio default / raised (steady): "
+              f"{spread([row['default']['steady'] / row['raised']['steady'] for row in rows])}")
+        print(f"conversion including the one map read (as import_navsim runs): {frames / wall:.1f} frames/s per core")
+        print(f"then the store's commit digests each log once (sha256, in the engine): "
+              f"{med('commit') / frames * 1e3:.2f} ms/frame, {frames / med('commit'):.0f} frames/s")
+        print("goal: >= 100 frames/s per core, steady state")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -8,7 +8,6 @@ import copy
 import numpy as np
 import pytest
 
-from artifacts.hashing import sha256_file
 from drive.logs import open_log
 from drive.navsim.importer import Importer, Layout, plan_import
 from drive.navsim.source import NavsimError
@@ -55,7 +54,7 @@ def test_ego_commands_lights_and_tokens_round_trip(converted):
         assert [log.frame_tokens[int(t)] for t in stamps] == truth.tokens
         assert stats["frames"] == len(truth.tokens)
         entry = done[name][0]
-        assert entry["sha256"] == sha256_file(log.path) and entry["bytes"] == log.path.stat().st_size
+        assert entry["bytes"] == log.path.stat().st_size and "sha256" not in entry   # the manifest has it
 
 
 def test_agents_are_global_boxes_with_stable_track_tokens(converted):

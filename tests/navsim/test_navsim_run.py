@@ -82,9 +82,11 @@ def test_navsim_spec_runs_to_a_report(dataset, tmp_path, cli):
     assert sorted(e["log_id"] for e in log_set["logs"]) == sorted(dataset.logs)
     # two ranks took disjoint logs; each log's bytes equal a one-process conversion's
     one = Importer(Layout(dataset.root, "mini", dataset.maps_root), tmp_path / "one", 120.0)
+    manifest = json.loads((art["navsim_logs"] / "MANIFEST.json").read_text())
     for entry in log_set["logs"]:
         single, _ = one.convert(dataset.log_path(entry["log_id"]), None)
-        assert single["sha256"] == entry["sha256"] == sha256_file(art["navsim_logs"] / entry["file"])
+        assert sha256_file(tmp_path / "one" / single["file"]) == manifest["files"][entry["file"]]["sha256"] \
+            == sha256_file(art["navsim_logs"] / entry["file"])
     report = read_report(art["eval_async"])
     assert report["scenes"] > 0
     # report rows are keyed by NAVSIM's own current-frame tokens
