@@ -125,12 +125,14 @@ def scene_inputs(scene: Scene, with_pdm_closed: bool = True, where: str = ""):
     red = tuple(tuple(c for c in scene.traffic_lights.red_at(s) if c in known) for s in range(steps)) \
         if scene.traffic_lights.lane_connector_ids else ()
     times, states = _past_states(scene)
+    area_types = tuple(e.type or "generic" for e in elements if e.kind == "drivable_area")
     inputs = SceneInputs(
         token=scene.token,
         timestamp_s=scene.timestamp_ns / 1e9,
         ego=EgoState(x, y, heading, vx, vy, ax, ay, steering_angle=steering, yaw_rate=yaw_rate),
         map=MapData(_polygons(elements, "drivable_area"), _lanes(elements, "lane", where), connectors,
-                    _polygons(elements, "intersection")),
+                    _polygons(elements, "intersection"),
+                    drivable_area_types=area_types),
         route=Route(tuple(scene.route_lane_ids), np.asarray(scene.route_centerline, float)[:, :2]),
         agents=_agents(scene, where),
         traffic_lights=TrafficLights(red),

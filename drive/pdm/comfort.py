@@ -88,10 +88,14 @@ def comfort_v1(states: np.ndarray, dt: float = 0.1, bounds: ComfortBounds = Comf
 
 
 def history_states(past: EgoHistory, dt: float = 0.1) -> np.ndarray:
-    """Logged past resampled every dt from its first time, last sample dropped (14 for -1.5..0 s)."""
-    t0, t1 = float(past.times_s[0]), float(past.times_s[-1])
-    n = int(round((t1 - t0) / dt))
-    times = t0 + dt * np.arange(n)[:-1]
+    """Logged past resampled every dt from its first time, last sample dropped.
+
+    As NAVSIM's `_calculate_history_comfort`: `arange(start_us, end_us, dt_us)[:-1]` in
+    integer microseconds, i.e. ceil(span / dt) - 1 states: 14 for -1.5..0 s, but 15 for a
+    span of 1.500012 s.
+    """
+    start_us, end_us = (int(round(float(t) * 1e6)) for t in (past.times_s[0], past.times_s[-1]))
+    times = np.arange(start_us, end_us, int(round(dt * 1e6)), dtype=np.int64)[:-1] / 1e6
     out = np.empty((len(times), past.states.shape[1]))
     for j in range(past.states.shape[1]):
         col = np.unwrap(past.states[:, j]) if j == H else past.states[:, j]

@@ -120,7 +120,7 @@ def straight_road(
         token=token,
         timestamp_s=timestamp_s,
         ego=EgoState(0.0, ego_y, 0.0, ego_speed),
-        map=MapData(drivable, lane_set, conn_set, inters),
+        map=MapData(drivable, lane_set, conn_set, inters, drivable_area_types=("roadblock",) * len(drivable)),
         route=Route(route_ids, np.array([[x_min, 0.0], [x_max, 0.0]])),
         agents=agents_from_specs(agents or [], agent_steps),
         traffic_lights=TrafficLights(red),

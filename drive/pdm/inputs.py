@@ -57,6 +57,11 @@ AGENT_CATEGORIES: tuple[str, ...] = ("vehicle", "pedestrian", "bicycle")
 STATIC_CATEGORIES: tuple[str, ...] = ("static", "traffic_cone", "barrier", "czone_sign", "generic_object")
 CATEGORIES: tuple[str, ...] = AGENT_CATEGORIES + STATIC_CATEGORIES
 
+# Drivable-area types (as drive/schemas.py) and those NAVSIM's DAC counts as drivable
+# (ROADBLOCK, CARPARK_AREA; with INTERSECTION polygons, which are given separately).
+DRIVABLE_AREA_TYPES: tuple[str, ...] = ("roadblock", "car_park", "generic")
+DAC_DRIVABLE_TYPES: tuple[str, ...] = ("roadblock", "car_park")
+
 SIM_DT_S = 0.1
 SIM_STEPS = 41
 FORMAT_VERSION = 1
@@ -188,21 +193,44 @@ class Lanes:
 
 @dataclass(frozen=True)
 class MapData:
-    """Drivable areas (roadblocks, carparks, generic), lanes, connectors, intersections.
+    """Drivable areas (roadblocks, car parks, generic), lanes, connectors, intersections.
 
-    A footprint corner counts as drivable if it lies in a drivable-area or an
-    intersection polygon, so lanes must be covered by those.
+    DAC's drivable set is NAVSIM's (`PDMDrivableMap`): roadblock and car-park areas plus
+    intersections. A footprint corner counts as drivable if it lies strictly inside one
+    of those polygons (the boundary is outside), so lanes must be covered by them.
+    Generic drivable areas are carried but never drivable; roadblock connectors are not
+    map data here at all. `drivable_area_types` gives each area's type (one of
+    `DRIVABLE_AREA_TYPES`, aligned with `drivable_areas.ids`); None means the caller
+    already chose NAVSIM's set and every area given counts.
     """
 
     drivable_areas: Polygons
     lanes: Lanes
     lane_connectors: Lanes
     intersections: Polygons
+    drivable_area_types: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         clash = set(self.lanes.ids) & set(self.lane_connectors.ids)
         if clash:
             raise SceneInputError(f"map: id {sorted(clash)[0]!r} is both a lane and a lane connector")
+        if self.drivable_area_types is not None:
+            types = tuple(str(t) for t in self.drivable_area_types)
+            if len(types) != len(self.drivable_areas):
+                raise SceneInputError(f"map.drivable_area_types: {len(types)} types for "
+                                      f"{len(self.drivable_areas)} drivable areas")
+            for i, t in zip(self.drivable_areas.ids, types):
+                if t not in DRIVABLE_AREA_TYPES:
+                    raise SceneInputError(f"map.drivable_area_types: area {i!r} has unknown type {t!r}, "
+                                          f"expected one of {list(DRIVABLE_AREA_TYPES)}")
+            object.__setattr__(self, "drivable_area_types", types)
+
+    @property
+    def dac_drivable_mask(self) -> np.ndarray:
+        """(D,) bool: which drivable areas are in DAC's drivable set."""
+        if self.drivable_area_types is None:
+            return np.ones(len(self.drivable_areas), dtype=bool)
+        return np.array([t in DAC_DRIVABLE_TYPES for t in self.drivable_area_types], dtype=bool)
 
 
 @dataclass(frozen=True)
@@ -345,6 +373,8 @@ class SceneInputs:
         for key, polys in (("map.drivable_areas", self.map.drivable_areas), ("map.intersections", self.map.intersections)):
             _pack_rings(arrays, key, polys.rings)
             header[f"{key}.ids"] = list(polys.ids)
+        if self.map.drivable_area_types is not None:
+            header["map.drivable_areas.types"] = list(self.map.drivable_area_types)
         for key, lanes in (("map.lanes", self.map.lanes), ("map.lane_connectors", self.map.lane_connectors)):
             _pack_rings(arrays, f"{key}.polygons", lanes.polygons)
             _pack_rings(arrays, f"{key}.centerlines", lanes.centerlines)
@@ -405,7 +435,8 @@ class SceneInputs:
             timestamp_s=float(header["timestamp_s"]),
             ego=EgoState.from_array(arrays["ego.state"]),
             vehicle=VehicleParams.from_json(dict(header["vehicle"])),
-            map=MapData(polys["map.drivable_areas"], lanes["map.lanes"], lanes["map.lane_connectors"], polys["map.intersections"]),
+            map=MapData(polys["map.drivable_areas"], lanes["map.lanes"], lanes["map.lane_connectors"], polys["map.intersections"],
+                        drivable_area_types=_optional_strings(header.get("map.drivable_areas.types"))),
             route=Route(tuple(header["route.lane_ids"]), arrays["route.centerline"]),
             agents=Agents(
                 tuple(header["agents.track_ids"]),
@@ -449,6 +480,14 @@ class SceneInputs:
         except Exception as e:  # safetensors raises its own error types for corrupt files
             raise SceneInputError(f"{path}: not a scene-inputs safetensors file ({type(e).__name__})") from None
         return cls.from_arrays(arrays, header, where=str(path))
+
+
+def _optional_strings(values: Any) -> tuple[str, ...] | None:
+    if values is None:
+        return None
+    if not isinstance(values, list):
+        raise SceneInputError("map.drivable_areas.types: expected a list of strings")
+    return tuple(str(v) for v in values)
 
 
 def _pack_rings(arrays: dict[str, np.ndarray], key: str, rings: tuple[np.ndarray, ...]) -> None:

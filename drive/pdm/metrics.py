@@ -36,12 +36,15 @@ class EgoAreas:
     non_drivable: np.ndarray  # (P, T) bool
     multiple_lanes: np.ndarray
     oncoming: np.ndarray  # centre in no on-route lane or connector
-    in_intersection: np.ndarray  # centre in an intersection
+    in_intersection: np.ndarray  # centre in an intersection (DDC, LK)
+    rear_axle_in_intersection: np.ndarray  # rear-axle point in an intersection (TTC)
 
 
 def ego_areas(states: np.ndarray, geo: SceneGeometry) -> EgoAreas:
+    """Footprint areas per step; every point-in-polygon test treats the boundary as outside."""
     pts = ego_points(states, geo.inputs.vehicle)
     inside = geo.points_in_map(pts)  # (P, T, 5, G)
+    rear_axle = geo.points_in_map(states[..., :2])  # (P, T, G)
     corners = inside[:, :, :4]
     drivable_corners = corners[..., geo.is_drivable].any(-1).sum(-1)
     lane_corners = corners[..., geo.is_lane]  # (P, T, 4, L)
@@ -55,6 +58,7 @@ def ego_areas(states: np.ndarray, geo: SceneGeometry) -> EgoAreas:
         multiple_lanes=(lanes_touched > 1) & ~one_lane_holds_all,
         oncoming=~center[..., geo.is_route_lane].any(-1),
         in_intersection=center[..., geo.is_intersection].any(-1),
+        rear_axle_in_intersection=rear_axle[..., geo.is_intersection].any(-1),
     )
 
 
@@ -69,8 +73,13 @@ def _relative_angle(ego_xyh: np.ndarray, target_xy: np.ndarray) -> float:
 
 
 def no_at_fault_collisions(states: np.ndarray, areas: EgoAreas, geo: SceneGeometry,
-                           cfg: MetricConfig = MetricConfig()) -> tuple[np.ndarray, list[set[int]]]:
-    """NC per proposal (0, 0.5, 1) and the agents each hit without fault (ignored later)."""
+                           cfg: MetricConfig = MetricConfig()) -> np.ndarray:
+    """NC per proposal (0, 0.5, 1).
+
+    An agent hit without fault is ignored for the rest of NC only: TTC keeps its own
+    ignore list (NAVSIM copies `observation.collided_track_ids`, empty in the cache, for
+    each metric).
+    """
     p_n, t_n = states.shape[:2]
     t_obs = min(t_n, geo.num_obs_steps)
     scores = np.ones(p_n)
@@ -89,8 +98,8 @@ def no_at_fault_collisions(states: np.ndarray, areas: EgoAreas, geo: SceneGeomet
         at_fault: bool
         if np.hypot(s[3], s[4]) <= cfg.stopped_speed:
             at_fault = False  # stopped ego
-        elif not geo.agent_is_vehicle_like[a] or geo.agent_speed[a, t] <= cfg.stopped_speed:
-            at_fault = True  # stopped track or static object
+        elif not geo.agent_is_vehicle_like[a] or geo.agent_first_speed[a] <= cfg.stopped_speed:
+            at_fault = True  # static object, or a track at rest when first seen
         elif _relative_angle(s[:3], shapely.get_coordinates(obj.centroid)[0]) > behind:
             at_fault = False  # rear-ended by the object
         elif shapely.LineString(areas.points[p, t, [FRONT_LEFT, FRONT_RIGHT]]).intersects(obj):
@@ -101,7 +110,7 @@ def no_at_fault_collisions(states: np.ndarray, areas: EgoAreas, geo: SceneGeomet
             scores[p] = min(scores[p], 0.0 if geo.agent_is_vehicle_like[a] else 0.5)
         else:
             ignored[p].add(a)
-    return scores, ignored
+    return scores
 
 
 def drivable_area_compliance(areas: EgoAreas) -> np.ndarray:
@@ -149,9 +158,13 @@ def raw_progress(areas: EgoAreas, geo: SceneGeometry) -> np.ndarray:
     return np.maximum(s1 - s0, 0.0)
 
 
-def time_to_collision(states: np.ndarray, areas: EgoAreas, geo: SceneGeometry, ignored: list[set[int]],
-                      obs_steps: int, cfg: MetricConfig = MetricConfig()) -> np.ndarray:
-    """TTC per proposal: 0 if the footprint projected 0-0.9 s ahead meets a relevant object."""
+def time_to_collision(states: np.ndarray, areas: EgoAreas, geo: SceneGeometry, obs_steps: int,
+                      cfg: MetricConfig = MetricConfig()) -> np.ndarray:
+    """TTC per proposal: 0 if the footprint projected 0-0.9 s ahead meets a relevant object.
+
+    The ignore list starts empty (not from NC's not-at-fault agents): an object first met
+    in a harmless position (not ahead, ego not in a risky area) is ignored from then on.
+    """
     p_n, t_n = states.shape[:2]
     scores = np.ones(p_n)
     offsets = np.arange(0, int(round(cfg.ttc_horizon_s / cfg.dt)), cfg.ttc_stride)
@@ -172,14 +185,15 @@ def time_to_collision(states: np.ndarray, areas: EgoAreas, geo: SceneGeometry, i
     q, a = hits[:, 0], hits[:, 1]
     order = np.lexsort((a, k_f[q], t_f[q], p_f[q]))
     ahead, behind = np.deg2rad(cfg.ahead_angle_deg), np.deg2rad(cfg.behind_angle_deg)
-    ign = [set(s) for s in ignored]
+    ign: list[set[int]] = [set() for _ in range(p_n)]
     for i in order:
         p, t, obs_t, agent = int(p_f[q[i]]), int(t_f[q[i]]), int(t_f[q[i]] + offsets[k_f[q[i]]]), int(a[i])
         if scores[p] == 0.0 or agent in ign[p]:
             continue
         centroid = shapely.get_coordinates(geo.agent_polygons[agent, obs_t].centroid)[0]
         angle = _relative_angle(states[p, t, :3], centroid)
-        risky_area = areas.multiple_lanes[p, t] or areas.non_drivable[p, t] or areas.in_intersection[p, t]
+        # NAVSIM asks whether the rear axle (the state's point), not the centre, is in an intersection.
+        risky_area = areas.multiple_lanes[p, t] or areas.non_drivable[p, t] or areas.rear_axle_in_intersection[p, t]
         if angle < ahead or (risky_area and angle <= behind):
             scores[p] = 0.0
         else:

@@ -19,8 +19,8 @@ from drive.pdm.inputs import AGENT_CATEGORIES, SceneInputs
 class SceneGeometry:
     inputs: SceneInputs
     map_tree: shapely.STRtree
-    map_polygons: np.ndarray  # all map polygons: drivable areas, intersections, lanes, connectors
-    is_drivable: np.ndarray  # (G,) bool: drivable area or intersection
+    map_polygons: np.ndarray  # map polygons: DAC drivable areas, intersections, lanes, connectors
+    is_drivable: np.ndarray  # (G,) bool: roadblock / car-park area or intersection
     is_lane: np.ndarray  # (G,) bool: lane or lane connector
     is_route_lane: np.ndarray  # (G,) bool: lane or connector on the route
     is_intersection: np.ndarray  # (G,) bool
@@ -31,13 +31,16 @@ class SceneGeometry:
     agent_tree: shapely.STRtree  # over the valid (agent, step) boxes
     agent_flat: np.ndarray  # (K, 2) int: (agent index, step) of each tree entry
     agent_is_vehicle_like: np.ndarray  # (A,) bool: category in AGENT_CATEGORIES
-    agent_speed: np.ndarray  # (A, T_obs)
+    agent_first_speed: np.ndarray  # (A,) speed at the track's first valid step (NAVSIM's "stopped track")
 
     @classmethod
     def build(cls, inputs: SceneInputs) -> SceneGeometry:
         m = inputs.map
+        # DAC's drivable set: roadblocks and car parks (generic areas left out) + intersections.
+        dac = m.dac_drivable_mask
+        drivable = [(r, i) for r, i, keep in zip(m.drivable_areas.rings, m.drivable_areas.ids, dac) if keep]
         groups = [
-            (m.drivable_areas.rings, m.drivable_areas.ids, "drivable"),
+            ([r for r, _ in drivable], [i for _, i in drivable], "drivable"),
             (m.intersections.rings, m.intersections.ids, "intersection"),
             (m.lanes.polygons, m.lanes.ids, "lane"),
             (m.lane_connectors.polygons, m.lane_connectors.ids, "lane"),
@@ -78,7 +81,7 @@ class SceneGeometry:
             agent_tree=shapely.STRtree(agent_polys[flat[:, 0], flat[:, 1]] if len(flat) else np.empty(0, dtype=object)),
             agent_flat=flat.reshape(-1, 2),
             agent_is_vehicle_like=np.array([c in AGENT_CATEGORIES for c in ag.categories], dtype=bool),
-            agent_speed=np.linalg.norm(ag.velocities, axis=-1),
+            agent_first_speed=_first_speeds(ag.velocities, ag.valid),
         )
 
     @property
@@ -86,18 +89,39 @@ class SceneGeometry:
         return self.inputs.agents.num_steps
 
     def points_in_map(self, points: np.ndarray) -> np.ndarray:
-        """(..., 2) points -> (..., G) bool: point lies in (or on) map polygon g."""
+        """(..., 2) points -> (..., G) bool: point lies strictly inside map polygon g.
+
+        A point on a polygon's boundary is outside, as in NAVSIM, which tests footprint
+        points with `shapely.vectorized.contains` (`PDMDrivableMap.points_in_polygons`)
+        and single points with an STRtree query `within` (`is_in_layer`).
+        """
         flat = points.reshape(-1, 2)
         hit = np.zeros((len(flat), len(self.map_polygons)), dtype=bool)
         if len(self.map_polygons) and len(flat):
-            pairs = self.map_tree.query(shapely.points(flat), predicate="intersects")
+            pairs = self.map_tree.query(shapely.points(flat), predicate="within")
             hit[pairs[0], pairs[1]] = True
         return hit.reshape(points.shape[:-1] + (len(self.map_polygons),))
 
     def agent_hits(self, polygons: np.ndarray, steps: np.ndarray) -> np.ndarray:
-        """Ego polygons (N,) at observation steps (N,) -> (K, 2) pairs (query index, agent)."""
+        """Ego polygons (N,) at observation steps (N,) -> (K, 2) pairs (query index, agent).
+
+        Boxes that only touch count, as NAVSIM's occupancy-map query `intersects` does.
+        """
         if len(self.agent_flat) == 0 or len(polygons) == 0:
             return np.zeros((0, 2), dtype=np.int64)
         q, e = self.agent_tree.query(polygons, predicate="intersects")
         same = self.agent_flat[e, 1] == steps[q]
         return np.stack([q[same], self.agent_flat[e[same], 0]], axis=1)
+
+
+def _first_speeds(velocities: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(A, T, 2), (A, T) -> (A,): each track's speed when first observed.
+
+    NAVSIM classifies collisions with `observation.unique_objects[token]`, the first
+    occurrence of each track in the observation, so "stopped track" means stopped when
+    first seen, whatever the track does later. A never-valid track gets 0 (unused).
+    """
+    if velocities.shape[0] == 0:
+        return np.zeros(0)
+    first = np.argmax(valid, axis=1)
+    return np.linalg.norm(velocities[np.arange(len(first)), first], axis=-1) * valid.any(axis=1)

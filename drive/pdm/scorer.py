@@ -34,7 +34,7 @@ def score_states(states: np.ndarray, geo: SceneGeometry, version: str, past: Ego
     """Every sub-metric (before EP normalisation) of each proposal in (P, T, 11) states."""
     comb.check_version(version)
     areas = ego_areas(states, geo)
-    nc, ignored = no_at_fault_collisions(states, areas, geo, cfg)
+    nc = no_at_fault_collisions(states, areas, geo, cfg)
     # v1.1 observes to 5 s when the cache holds 51 steps; v2 stops at 4 s.
     obs = geo.num_obs_steps if version == "v1" else min(geo.num_obs_steps, SIM_STEPS)
     out = {
@@ -42,7 +42,7 @@ def score_states(states: np.ndarray, geo: SceneGeometry, version: str, past: Ego
         "dac": drivable_area_compliance(areas),
         "ddc": driving_direction_compliance(areas, exclude_intersections=version == "v2", cfg=cfg),
         "progress_m": raw_progress(areas, geo),
-        "ttc": time_to_collision(states, areas, geo, ignored, obs, cfg),
+        "ttc": time_to_collision(states, areas, geo, obs, cfg),
     }
     if version == "v1":
         out["c"] = comfort_v1(states, cfg.dt)

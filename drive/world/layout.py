@@ -113,7 +113,9 @@ class WorldMap:
             "lanes": lanes,
             "lane_connectors": conns,
             "intersections": [{"id": k, "polygon": pts(v, True)} for k, v in self.intersections.items()],
-            "drivable_areas": [{"id": k, "polygon": pts(v, True)} for k, v in self.drivable_areas.items()],
+            # Road surfaces are roadblocks (NAVSIM's DAC set); the junction box is its intersection.
+            "drivable_areas": [{"id": k, "polygon": pts(v, True), "type": "generic" if k in self.intersections else "roadblock"}
+                               for k, v in self.drivable_areas.items()],
             "crosswalks": [{"id": k, "polygon": pts(c.polygon, True)} for k, c in self.crosswalks.items()],
         }
 

@@ -56,7 +56,7 @@ def _road(ego: np.ndarray) -> tuple[MapElement, ...]:
                    centerline=np.array([base + 80 * forward, base + 90 * forward]),
                    incoming=("lane-1",), intersection_id="int-1", has_traffic_light=True),
         MapElement("int-1", "intersection", inter),
-        MapElement("road-1", "drivable_area", road),
+        MapElement("road-1", "drivable_area", road, type="roadblock"),
         MapElement("cross-1", "crosswalk", inter[:3]),
     )
 

@@ -370,6 +370,10 @@ def test_map_layers_and_changing_routes(log_paths, tmp_path, originals):
     # set puts on route B: with route B's lane ids alone, driving direction would fail.
     inputs = scene_inputs(s)
     assert set(inputs.route.lane_ids) == set(on_route_b)
+    # The scorer gets each area's type: the generic junction area is carried, not drivable.
+    types = dict(zip(inputs.map.drivable_areas.ids, inputs.map.drivable_area_types))
+    assert types["park_0"] == "car_park" and types["junction_0"] == "generic"
+    assert dict(zip(inputs.map.drivable_areas.ids, inputs.map.dac_drivable_mask))["junction_0"] == False  # noqa: E712
     assert score_scene(inputs, inputs.human_future, "v2")["ddc"] == 1.0
     lanes_only = scene_inputs(dataclasses.replace(s, route_lane_ids=tuple(ROUTE_B["lane_ids"])))
     assert score_scene(lanes_only, lanes_only.human_future, "v2")["ddc"] < 1.0

@@ -46,7 +46,9 @@ def test_static_object_costs_half():
 def test_rear_ended_and_stopped_ego_not_at_fault():
     sc = straight_road(ego_speed=5.0, agents=[AgentSpec("car", -20.0, 0.0, speed=15.0)])
     r = score_scene(sc, constant_velocity(sc), "v1")
-    assert r["nc"] == 1.0 and r["ttc"] == 1.0
+    # Not at fault for NC; TTC keeps its own ignore list and sees the car ahead of the
+    # rear axle 0.9 s later (test_navsim_rules.py, rule 1).
+    assert r["nc"] == 1.0 and r["ttc"] == 0.0
     sc = straight_road(ego_speed=0.0, agents=[AgentSpec("car", -10.0, 0.0, speed=10.0)])
     assert score_scene(sc, np.zeros((8, 3)), "v1")["nc"] == 1.0
 
