@@ -46,11 +46,22 @@ def observed_source(bound: BoundStage) -> str | None:
     return sha256_json(bound.program.observe(bound.params))
 
 
+def result_params(bound: BoundStage) -> dict:
+    """The params that can change the stage's output: the fingerprint's."""
+    return {k: v for k, v in bound.params.items() if bound.program.params[k].affects_result}
+
+
+def inert_changes(old_params: dict, bound: BoundStage) -> list[str]:
+    """'save_every 3000 -> 100' for each changed param that cannot change the result."""
+    return [f"{k} {old_params[k]!r} -> {v!r}" for k, v in sorted(bound.params.items())
+            if not bound.program.params[k].affects_result and k in old_params and old_params[k] != v]
+
+
 def fingerprint(bound: BoundStage, seed: int, code: dict, inputs: dict[str, dict]) -> str:
     record = {
         "program": bound.program.name,
         "code": code["digest"],
-        "params": bound.params,
+        "params": result_params(bound),
         "seed": seed,
         "inputs": {k: m["digest"] for k, m in sorted(inputs.items())},
     }
@@ -81,12 +92,14 @@ def _diff_reasons(prev: dict, bound: BoundStage, seed: int, code: dict,
     reasons = []
     if prev.get("program") != bound.program.name:
         reasons.append(f"program changed ({prev.get('program')} -> {bound.program.name})")
-    old_params = prev.get("params", {})
-    changed = sorted(k for k in set(old_params) | set(bound.params)
-                     if old_params.get(k) != bound.params.get(k))
+    old_params = {k: v for k, v in prev.get("params", {}).items()
+                  if k not in bound.program.params or bound.program.params[k].affects_result}
+    new_params = result_params(bound)
+    changed = sorted(k for k in set(old_params) | set(new_params)
+                     if old_params.get(k) != new_params.get(k))
     if changed:
         reasons.append("params changed: " + ", ".join(
-            f"{k} ({old_params.get(k)!r} -> {bound.params.get(k)!r})" for k in changed))
+            f"{k} ({old_params.get(k)!r} -> {new_params.get(k)!r})" for k in changed))
     if prev.get("seed") != seed:
         reasons.append(f"seed changed ({prev.get('seed')} -> {seed})")
     old_files = prev.get("code", {}).get("files", {})
@@ -134,6 +147,7 @@ def decide(store: Store, spec: PipelineSpec, bound: BoundStage, upstream_done: d
         else:
             decision.action, decision.artifact = "cached", existing
             decision.reasons.append(f"fingerprint matches {name}:v{existing['version']}")
+            decision.reasons.extend(_inert_note(inert_changes(existing.get("params", {}), bound)))
             return decision
     elif forced:
         decision.reasons.append("forced")
@@ -145,7 +159,22 @@ def decide(store: Store, spec: PipelineSpec, bound: BoundStage, upstream_done: d
     decision.resume_step = latest_complete_step(store, name, fp)
     if decision.resume_step is not None:
         decision.reasons.append(f"resumes from step {decision.resume_step}")
+        decision.reasons.extend(_inert_note(inert_changes(_attempt_params(store, name, fp), bound)))
     return decision
+
+
+def _inert_note(changes: list[str]) -> list[str]:
+    return [f"{', '.join(changes)}: does not change the result"] if changes else []
+
+
+def _attempt_params(store: Store, stage: str, fp: str) -> dict:
+    """The params of the last attempt in the stage's work directory (its context.json)."""
+    import json
+
+    try:
+        return json.loads((store.work_dir(stage, fp) / "context.json").read_text()).get("params", {})
+    except (OSError, ValueError):
+        return {}
 
 
 def latest_complete_step(store: Store, stage: str, fp: str) -> int | None:

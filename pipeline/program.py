@@ -60,12 +60,17 @@ EXIT_PREEMPTED = 75         # saved on a signal; rerun resumes (EX_TEMPFAIL)
 
 @dataclass(frozen=True)
 class Param:
-    """A typed stage parameter with its default."""
+    """A typed stage parameter with its default.
+
+    `affects_result=False` declares a param that cannot change the stage's output payload
+    (checkpoint, validation and log cadence, retention, progress): it is kept out of the
+    fingerprint, so changing it keeps a cached artifact and resumes an interrupted run."""
 
     type: type
     default: Any
     doc: str = ""
     choices: tuple | None = None
+    affects_result: bool = True
 
     def check(self, value: Any, where: str) -> Any:
         """Return `value` coerced to this param's type, or raise naming `where`."""

@@ -60,8 +60,8 @@ def common_params(**defaults: Any) -> dict[str, Param]:
         "warmup": Param(int, d["warmup"], "linear warmup steps before the cosine decay"),
         "min_lr_ratio": Param(float, d["min_lr_ratio"], "cosine floor as a fraction of the peak lr"),
         "weight_decay": Param(float, d["weight_decay"], "AdamW weight decay (matrices only)"),
-        "save_every": Param(int, d["save_every"], "DCP checkpoint every N steps"),
-        "keep_last": Param(int, d["keep_last"], "complete checkpoints kept (>= 2)"),
+        "save_every": Param(int, d["save_every"], "DCP checkpoint every N steps", affects_result=False),
+        "keep_last": Param(int, d["keep_last"], "complete checkpoints kept (>= 2)", affects_result=False),
         "grad_clip": Param(float, d["grad_clip"], "max global gradient norm (<= 0 disables)"),
         "grad_accum": Param(int, d["grad_accum"], "micro-batches per optimizer step"),
         "bf16": Param(bool, d["bf16"], "bfloat16 autocast of the forward pass"),
@@ -69,9 +69,9 @@ def common_params(**defaults: Any) -> dict[str, Param]:
                                           "recompute per-layer FFN activations in backward"),
         "sharding": Param(str, d["sharding"], "ddp (replicated), zero2 (FSDP2, reshard_after_forward=False); "
                           "auto: zero2 for the paper config, else ddp", choices=SHARDINGS),
-        "val_every": Param(int, d["val_every"], "validation loss every N steps (and at the start and end)"),
-        "val_samples": Param(int, d["val_samples"], "val-split samples per validation (0: all)"),
-        "log_every": Param(int, d["log_every"], "metrics.jsonl / TensorBoard every N steps"),
+        "val_every": Param(int, d["val_every"], "validation loss every N steps (and at the start and end)", affects_result=False),
+        "val_samples": Param(int, d["val_samples"], "val-split samples per validation (0: all)", affects_result=False),
+        "log_every": Param(int, d["log_every"], "metrics.jsonl / TensorBoard every N steps", affects_result=False),
         "sleep_per_step": Param(float, d["sleep_per_step"], "seconds to sleep per step (fault-injection tests)"),
         "nan_at_step": Param(int, d["nan_at_step"], "make the loss NaN at this step (fault-injection tests; -1 never)"),
     }

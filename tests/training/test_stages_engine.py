@@ -132,3 +132,39 @@ def test_zero2_sharding_of_stage_three_matches_replicated_training(engine_run, t
     assert ours.keys() == ref.keys()
     for key in ref:
         torch.testing.assert_close(ours[key], ref[key], rtol=1e-5, atol=1e-6)
+
+
+def test_stage_stopped_then_resumed_with_other_validation_and_checkpoint_cadence_ends_bit_identical(
+        engine_run, tmp_path):
+    """val_every, val_samples, save_every and log_every are declared not to change the
+    result: a run stopped after its first checkpoint and resumed with all four changed
+    ends with the engine run's bytes (that run used val_every 3, val_samples 4,
+    save_every 2, log_every 1)."""
+    from artifacts.checkpoint import CheckpointManager
+
+    root = tmp_path / "vla"
+    first = context_for(engine_run, "vla", root, {"val_every": 1, "val_samples": 2, "sleep_per_step": 0.25})
+    log = tmp_path / "torchrun.log"
+    with open(log, "wb") as fh:
+        proc = subprocess.Popen(torchrun_cmd(first, nproc=NPROC["vla"]), stdout=fh, stderr=subprocess.STDOUT,
+                                env=torchrun_env(), start_new_session=True)
+    manager = CheckpointManager(root / "checkpoints")
+    deadline = time.monotonic() + 120
+    while not manager.complete_steps():
+        assert proc.poll() is None, log.read_text()[-3000:]
+        assert time.monotonic() < deadline, "no checkpoint in time"
+        time.sleep(0.05)
+    for pid in [*descendants(proc.pid), proc.pid]:    # the ranks run in sessions of their own
+        os.kill(pid, signal.SIGKILL)
+    proc.wait(timeout=60)
+    stopped_at = manager.complete_steps()[-1]
+    assert stopped_at < 6
+    second = context_for(engine_run, "vla", root, {"val_every": 5, "val_samples": 0, "save_every": 5,
+                                                   "log_every": 2, "sleep_per_step": 0.25})
+    done = subprocess.run(torchrun_cmd(second, nproc=NPROC["vla"]), capture_output=True, text=True,
+                          env=torchrun_env(), timeout=240)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    summary = json.loads((root / "out" / "run" / "summary.json").read_text())
+    assert summary["resumed_from_step"] == stopped_at and summary["step"] == 6
+    got = (root / "out" / "model.safetensors").read_bytes()
+    assert got == (engine_run.path("vla") / "model.safetensors").read_bytes()
