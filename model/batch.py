@@ -5,6 +5,7 @@
 | video_latents  | float32 | [48, T, h, w]        | normalised Wan2.2-VAE latents, frame 0 = current (clean) |
 | images         | uint8   | [V, 3, Hv, Wv]       | current camera views (front, left, right) for the VLM |
 | instruction    | uint8   | [64]                 | UTF-8 navigation instruction, zero padded |
+| text_features  | float32 | [Lt, text_dim]       | umT5 features of the instruction (the DiT's cross-attention input), zero past its tokens |
 | ego_history    | float32 | [4, 3]               | past poses (x, y, heading) at -2.0 .. -0.5 s, rear-axle frame |
 | ego_status     | float32 | [8]                  | vx, vy, ax, ay, command one-hot (left, straight, right, unknown) |
 | target         | float32 | [8, 3]               | future poses at 0.5 .. 4.0 s (training only) |
@@ -36,6 +37,7 @@ def batch_spec(cfg: ModelConfig) -> dict[str, tuple[torch.dtype, tuple[int, ...]
         "video_latents": (torch.float32, d.latent_shape),
         "images": (torch.uint8, (d.views, 3, *d.image_hw)),
         "instruction": (torch.uint8, (d.instruction_len,)),
+        "text_features": (torch.float32, (d.text_len, cfg.video.text_dim)),
         "ego_history": (torch.float32, (d.history, d.pose_dim)),
         "ego_status": (torch.float32, (d.status_dim,)),
         "target": (torch.float32, (d.waypoints, d.pose_dim)),
@@ -83,7 +85,11 @@ def encode_instruction(text: str, length: int = 64) -> torch.Tensor:
 
 def random_batch(cfg: ModelConfig, batch_size: int, generator: torch.Generator | None = None,
                  with_target: bool = True) -> dict[str, torch.Tensor]:
-    """A valid batch with plausible driving values (straight-ish motion at 5-15 m/s)."""
+    """A valid batch with plausible driving values (straight-ish motion at 5-15 m/s).
+
+    Text features: one random entry per instruction text, zero past the text's tokens as
+    the byte-level umT5 stand-in counts them (UTF-8 bytes + `</s>`), shared by the rows
+    with that text as in a cache."""
     g = generator if generator is not None else torch.Generator().manual_seed(0)
     d = cfg.data
     b = batch_size
@@ -106,8 +112,8 @@ def random_batch(cfg: ModelConfig, batch_size: int, generator: torch.Generator |
     status[:, 0] = speed
     status[:, 2] = 0.5 * torch.randn(b, generator=g)
     status[torch.arange(b), 4 + command] = 1.0
-    instr = torch.stack([encode_instruction(INSTRUCTIONS[int(i)], d.instruction_len)
-                         for i in torch.randint(0, len(INSTRUCTIONS), (b,), generator=g)])
+    which = torch.randint(0, len(INSTRUCTIONS), (b,), generator=g)
+    instr = torch.stack([encode_instruction(INSTRUCTIONS[int(i)], d.instruction_len) for i in which])
     batch = {
         "video_latents": torch.randn(b, *d.latent_shape, generator=g),
         "images": torch.randint(0, 256, (b, d.views, 3, *d.image_hw), generator=g, dtype=torch.uint8),
@@ -117,4 +123,9 @@ def random_batch(cfg: ModelConfig, batch_size: int, generator: torch.Generator |
     }
     if with_target:
         batch["target"] = poses(t_fut)
+    # Drawn last, so the other keys are what they were before text features existed.
+    table = torch.randn(len(INSTRUCTIONS), d.text_len, cfg.video.text_dim, generator=g)
+    for k, text in enumerate(INSTRUCTIONS):
+        table[k, min(len(text.encode("utf-8")) + 1, d.text_len):] = 0.0
+    batch["text_features"] = table[which]
     return batch

@@ -33,7 +33,7 @@ class Encoded:
     batch: dict
     ego: torch.Tensor                 # [B, ego_dim]
     x0_video: torch.Tensor | None     # [B, 48, T, h, w]
-    text: torch.Tensor | None         # [B, 64, text_dim] Wan text context
+    text: torch.Tensor | None         # [B, Lt, text_dim] Wan text context: the cached umT5 features
     target: torch.Tensor | None       # [B, L, 3] normalised (cfg.action_norm)
 
     @property
@@ -41,12 +41,15 @@ class Encoded:
         return self.ego.shape[0]
 
 
-def wam_geometry(cfg: ModelConfig) -> ExpertGeometry:
+def wam_geometry(cfg: ModelConfig, ego_token: bool | None = None) -> ExpertGeometry:
+    """The WAM expert's geometry; it has the ego token E only with `cfg.ego_token == "both"`
+    (the paper puts E in the VLA branch alone) unless `ego_token` says otherwise."""
     v, e, d = cfg.video, cfg.expert, cfg.data
+    ego = cfg.ego_token == "both" if ego_token is None else ego_token
     return ExpertGeometry(width=e.width, depth=v.num_layers, ffn_dim=e.ffn_dim, q_heads=v.num_heads,
                           kv_heads=v.num_heads, head_dim=v.head_dim, qk_norm="across", bias=True,
                           horizon=d.waypoints, pose_dim=d.pose_dim, ego_dim=d.ego_dim, freq_dim=e.freq_dim,
-                          eps=v.eps)
+                          eps=v.eps, ego_token=ego)
 
 
 def vla_geometry(cfg: ModelConfig) -> ExpertGeometry:
@@ -54,7 +57,7 @@ def vla_geometry(cfg: ModelConfig) -> ExpertGeometry:
     return ExpertGeometry(width=e.width, depth=q.num_layers, ffn_dim=e.ffn_dim, q_heads=q.num_heads,
                           kv_heads=q.num_kv_heads, head_dim=q.head_dim, qk_norm="per_head", bias=False,
                           horizon=d.waypoints, pose_dim=d.pose_dim, ego_dim=d.ego_dim, freq_dim=e.freq_dim,
-                          eps=q.rms_eps)
+                          eps=q.rms_eps, ego_token=True)
 
 
 class BrainWAM(nn.Module):
@@ -79,7 +82,8 @@ class BrainWAM(nn.Module):
                 raise UserError(f"model config {cfg.name}: tri-mot needs equal video/VLM head_dim")
             if cfg.mask != "prefix":
                 raise UserError(f"model config {cfg.name}: tri-mot supports mask='prefix' only")
-            self.trimot_expert = ActionExpert(wam_geometry(cfg))
+            # The one Tri-MoT expert is the VLA's action expert too, so it keeps E.
+            self.trimot_expert = ActionExpert(wam_geometry(cfg, ego_token=True))
         self.cab = None
         self.fusion = None
         self.decoder = None
@@ -87,7 +91,7 @@ class BrainWAM(nn.Module):
             w = cfg.expert.width
             self.cab = nn.ModuleDict({str(i): CAB(w, w, cfg.cab_heads, cfg.cab_head_dim) for i in cfg.cab_layers})
             self.fusion, zdim = build_fusion(cfg.fusion, w, w, cfg.fusion_dim, cfg.fusion_layers, cfg.fusion_heads,
-                                             cfg.fusion_ffn, cfg.expert.freq_dim)
+                                             cfg.fusion_ffn, cfg.expert.freq_dim, cfg.cif_time)
             self.decoder = FuseDecoder(zdim, cfg.data.pose_dim, cfg.expert.freq_dim)
         self.register_buffer("action_offset", torch.zeros(cfg.horizon, cfg.data.pose_dim), persistent=False)
         self.register_buffer("action_scale", torch.ones(cfg.horizon, cfg.data.pose_dim), persistent=False)
@@ -138,7 +142,7 @@ class BrainWAM(nn.Module):
         b = {k: v.to(dev) for k, v in batch.items()}
         ego = torch.cat([b["ego_history"].flatten(1), b["ego_status"]], dim=1)
         x0 = b["video_latents"] if self.video is not None else None
-        text = self.video.text_context(b["instruction"]) if self.video is not None else None
+        text = self.video.text_context(b["text_features"]) if self.video is not None else None
         target = self.normalize_actions(b["target"], b["ego_status"]) if "target" in b else None
         return Encoded(b, ego, x0, text, target)
 
@@ -186,9 +190,10 @@ class BrainWAM(nn.Module):
                     r.layer(i)
             if coupled and str(i) in self.cab:
                 rw, rv = runs["wam"], runs["vla"]
-                aw, av = self.cab[str(i)](rw.a[:, 1:], rv.a[:, 1:])
-                rw.a = torch.cat([rw.a[:, :1], aw], 1)
-                rv.a = torch.cat([rv.a[:, :1], av], 1)
+                lw, lv = self.video.expert.lead, self.vlm.expert.lead  # CAB reads the action tokens only
+                aw, av = self.cab[str(i)](rw.a[:, lw:], rv.a[:, lv:])
+                rw.a = torch.cat([rw.a[:, :lw], aw], 1)
+                rv.a = torch.cat([rv.a[:, :lv], av], 1)
         out: dict = {}
         if "wam" in runs:
             out["wam_v"] = runs["wam"].action_velocity()
@@ -197,8 +202,8 @@ class BrainWAM(nn.Module):
         if "vla" in runs:
             out["vla_v"] = runs["vla"].action_velocity()
         if couple and self.fusion is not None and len(runs) == 2:
-            aw = self.video.expert.norm_out(runs["wam"].a[:, 1:])
-            av = self.vlm.expert.norm_out(runs["vla"].a[:, 1:])
+            aw = self.video.expert.norm_out(runs["wam"].a[:, self.video.expert.lead:])
+            av = self.vlm.expert.norm_out(runs["vla"].a[:, self.vlm.expert.lead:])
             out["fuse_v"] = self.decoder(self.fusion(aw, av, t_a), t_a)
         return out
 
@@ -282,11 +287,13 @@ class BrainWAM(nn.Module):
 
     # ----- inference -------------------------------------------------------------------
     def plan(self, batch: dict, video_steps: int | None = None, action_steps: int | None = None,
-             cache: bool = True, generator: torch.Generator | None = None, schedule: str = "async") -> dict:
+             cache: bool = True, generator: torch.Generator | None = None, schedule: str = "async",
+             warm_start=None) -> dict:
+        """`warm_start`: a `model.warm_start.WarmStart` (the previous frame's plans)."""
         from .sampler import sample
 
         return sample(self, batch, video_steps=video_steps, action_steps=action_steps, cache=cache,
-                      generator=generator, schedule=schedule)
+                      generator=generator, schedule=schedule, warm_start=warm_start)
 
     def joint(self, batch: dict, steps: int = 10, cache: bool = True,
               generator: torch.Generator | None = None) -> dict:

@@ -16,6 +16,8 @@ FUSIONS = ("cif", "mlp", "gated", "mean")
 MASKS = ("prefix", "bidirectional")
 SAMPLERS = ("uniform", "logit_normal", "beta")
 ACTION_NORMS = ("residual", "global")
+EGO_TOKENS = ("vla", "both")
+CIF_TIMES = ("linear", "mlp")
 
 
 @dataclass(frozen=True)
@@ -124,6 +126,7 @@ class DataShape:
     views: int = 3                            # VLM camera views: front, left, right
     image_hw: tuple[int, int] = (384, 768)    # VLM image size per view (H, W)
     instruction_len: int = 64                 # UTF-8 bytes, zero padded
+    text_len: int = 512                       # umT5 tokens of the cached text features (Wan pads to 512)
     history: int = 4                          # past poses at -2.0 ... -0.5 s
     status_dim: int = 8                       # vx, vy, ax, ay, command one-hot (4)
     waypoints: int = 8                        # future poses at 0.5 ... 4.0 s
@@ -157,6 +160,9 @@ class FlowConfig:
     logit_std: float = 1.0
     t_min: float = 0.001
     lambda_pred: float = 1.0  # L_WAM = L_vid + lambda * L_pred
+    # Wan's flow shift on the video times, t' = s t / (1 + (s - 1) t), in training and in
+    # sampling (Wan2.2-TI2V-5B samples with 5.0; 1.0 is no shift). Actions are not shifted.
+    video_shift: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -176,6 +182,13 @@ class ModelConfig:
     fusion_layers: int = 2
     fusion_heads: int = 8
     fusion_ffn: int = 4096
+    # CIF's action-time embedding. "linear": a sinusoid of width fusion_dim and one Linear
+    # (the layout that gives the paper's 49.3M); "mlp": the experts' freq_dim sinusoid and
+    # 2-layer MLP (what CIF had before this field existed).
+    cif_time: str = "linear"
+    # Which action experts carry the ego-state token E. "vla": the VLA expert only (the
+    # paper, Eq. 7); "both": the WAM expert too (what models before this field had).
+    ego_token: str = "vla"
     mask: str = "prefix"                 # prefix | bidirectional
     action_steps: int = 3
     video_steps: int = 2
@@ -197,6 +210,14 @@ class ModelConfig:
         if self.action_norm not in ACTION_NORMS:
             raise UserError(f"model config {self.name}: unknown action_norm {self.action_norm!r} "
                             f"(use {', '.join(ACTION_NORMS)})")
+        if self.ego_token not in EGO_TOKENS:
+            raise UserError(f"model config {self.name}: unknown ego_token {self.ego_token!r} "
+                            f"(use {', '.join(EGO_TOKENS)})")
+        if self.cif_time not in CIF_TIMES:
+            raise UserError(f"model config {self.name}: unknown cif_time {self.cif_time!r} "
+                            f"(use {', '.join(CIF_TIMES)})")
+        if not self.flow.video_shift > 0:
+            raise UserError(f"model config {self.name}: flow.video_shift must be > 0, got {self.flow.video_shift}")
         if self.mask not in MASKS:
             raise UserError(f"model config {self.name}: unknown mask {self.mask!r} (use {', '.join(MASKS)})")
         for key in ("video_sampler", "action_sampler"):
@@ -259,7 +280,7 @@ def _tiny() -> ModelConfig:
                               eos_token_id=1, pad_token_id=2, image_token_id=3, video_token_id=4,
                               vision_start_token_id=5, vision_end_token_id=6),
         expert=ExpertConfig(width=32, ffn_dim=64, freq_dim=32),
-        data=DataShape(frame_hw=(64, 128), views=1, image_hw=(64, 128)),
+        data=DataShape(frame_hw=(64, 128), views=1, image_hw=(64, 128), text_len=64),
         cab_layers=(0, 1), cab_heads=2, cab_head_dim=16,
         fusion_dim=32, fusion_layers=2, fusion_heads=2, fusion_ffn=64,
     )
@@ -278,7 +299,7 @@ def _small() -> ModelConfig:
                               eos_token_id=1, pad_token_id=2, image_token_id=3, video_token_id=4,
                               vision_start_token_id=5, vision_end_token_id=6),
         expert=ExpertConfig(width=128, ffn_dim=256, freq_dim=64),
-        data=DataShape(frame_hw=(128, 256), views=3, image_hw=(128, 256)),
+        data=DataShape(frame_hw=(128, 256), views=3, image_hw=(128, 256), text_len=64),
         cab_layers=(1, 2), cab_heads=4, cab_head_dim=32,
         fusion_dim=128, fusion_layers=2, fusion_heads=4, fusion_ffn=256,
     )
@@ -296,3 +317,20 @@ def get_config(name: str) -> ModelConfig:
     if name not in CONFIGS:
         raise UserError(f"model config {name!r} unknown (use {', '.join(CONFIGS)})")
     return CONFIGS[name]()
+
+
+# What a recorded `model_config` that predates a field was trained with: a model saved
+# before `ego_token`, `cif_time` or `flow.video_shift` existed has E in both experts, the
+# 2-layer-MLP CIF time embedding and an unshifted video schedule (and, before
+# `action_norm`, global min-max actions). Fill these in before building the config.
+LEGACY_FIELDS = {"action_norm": "global", "ego_token": "both", "cif_time": "mlp"}
+LEGACY_FLOW_FIELDS = {"video_shift": 1.0}
+
+
+def with_legacy_fields(data: dict) -> dict:
+    """A recorded model_config dict with every field it lacks set as it was trained."""
+    out = {**LEGACY_FIELDS, **data}
+    flow = out.get("flow", {})
+    if isinstance(flow, dict):
+        out["flow"] = {**LEGACY_FLOW_FIELDS, **flow}
+    return out

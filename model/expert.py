@@ -1,4 +1,5 @@
-"""Action experts: L action tokens (plus one ego-state token) with their own weights.
+"""Action experts: L action tokens (plus, where the geometry says so, one leading
+ego-state token E) with their own weights.
 
 Each expert layer has its own AdaLN-6 modulation from the action timestep, its own
 q/k/v/o projecting into the backbone's head geometry (so it can share the backbone's
@@ -30,6 +31,7 @@ class ExpertGeometry:
     ego_dim: int
     freq_dim: int
     eps: float = 1e-6
+    ego_token: bool = True  # a leading ego-state token E before the L action tokens
 
 
 class TimeEmbedding(nn.Module):
@@ -86,15 +88,16 @@ class ExpertLayer(nn.Module):
 
 
 class ActionExpert(nn.Module):
-    """Suffix tokens [ego, a_1 .. a_L] of width W, one layer per backbone layer."""
+    """Suffix tokens [E, a_1 .. a_L] (or [a_1 .. a_L] without the ego token) of width W,
+    one layer per backbone layer."""
 
     def __init__(self, g: ExpertGeometry) -> None:
         super().__init__()
         self.g = g
         w = g.width
         self.action_in = nn.Linear(g.pose_dim, w)
-        self.ego_in = nn.Linear(g.ego_dim, w)
-        self.pos_embed = nn.Parameter(torch.randn(1, 1 + g.horizon, w) * 0.02)
+        self.ego_in = nn.Linear(g.ego_dim, w) if g.ego_token else None
+        self.pos_embed = nn.Parameter(torch.randn(1, self.lead + g.horizon, w) * 0.02)
         self.time = TimeEmbedding(g.freq_dim, w)
         self.time_mod = nn.Sequential(nn.SiLU(), nn.Linear(w, 6 * w))
         self.layers = nn.ModuleList(ExpertLayer(g) for _ in range(g.depth))
@@ -103,16 +106,26 @@ class ActionExpert(nn.Module):
         self.head = nn.Linear(w, g.pose_dim)
 
     @property
+    def lead(self) -> int:
+        """Suffix tokens before the action tokens: 1 with the ego token, else 0."""
+        return int(self.g.ego_token)
+
+    @property
     def suffix_len(self) -> int:
-        return 1 + self.g.horizon
+        return self.lead + self.g.horizon
 
     def embed(self, x_a: torch.Tensor, ego: torch.Tensor, t_a: torch.Tensor):
-        """-> suffix [B, 1+L, W], temb [B, W], per-layer modulation [B, 6, W]."""
-        a = torch.cat([self.ego_in(ego)[:, None], self.action_in(x_a)], dim=1) + self.pos_embed
+        """-> suffix [B, lead+L, W], temb [B, W], per-layer modulation [B, 6, W].
+
+        `ego` is read only by an expert with the ego token."""
+        a = self.action_in(x_a)
+        if self.ego_in is not None:
+            a = torch.cat([self.ego_in(ego)[:, None], a], dim=1)
+        a = a + self.pos_embed
         temb = self.time(t_a)
         return a, temb, self.time_mod(temb).unflatten(1, (6, -1))
 
     def readout(self, a: torch.Tensor, temb: torch.Tensor) -> torch.Tensor:
         """Velocity of the L action tokens from the final suffix states."""
         shift, scale = (self.out_table + temb[:, None]).chunk(2, dim=1)
-        return self.head(self.norm_out(a[:, 1:]) * (1 + scale) + shift)
+        return self.head(self.norm_out(a[:, self.lead:]) * (1 + scale) + shift)

@@ -1,10 +1,12 @@
 """Cerebellar Intent Fusion, its ablation alternatives, and the fused-velocity decoder.
 
-CIF layout (paper config, 49.57M parameters): per-stream input projections to the
-shared width D (with bias), a learnable source embedding per stream, an action-timestep
-embedding (sinusoid + 2-layer MLP), `fusion_layers` Transformer layers each with an
-AdaLN-6 projection of the time embedding, biased q/k/v/o self-attention and a SwiGLU FFN
-(no bias), then a final LayerNorm; the 2L tokens are split back per stream and averaged.
+CIF layout (paper config, 49,308,672 parameters = the paper's 49.3M): per-stream input
+projections to the shared width D (with bias), a learnable source embedding per stream,
+an action-timestep embedding (a D-wide sinusoid and one Linear D -> D; `time="mlp"` is
+the older freq_dim sinusoid + 2-layer MLP), `fusion_layers` Transformer layers each with
+an AdaLN-6 projection (SiLU, Linear D -> 6D) of the time embedding, biased q/k/v/o
+self-attention and a SwiGLU FFN (no bias), then a parameter-free final LayerNorm; the 2L
+tokens are split back per stream and averaged. docs/model.md says why this layout.
 """
 
 from __future__ import annotations
@@ -12,9 +14,24 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from diffusers.models.embeddings import Timesteps
 
 from .attention import attend
 from .expert import TimeEmbedding
+
+
+class WidthTimeEmbedding(nn.Module):
+    """Sinusoid of t * 1000 at the full width D (as pi0 embeds its action time), then one
+    Linear D -> D; each AdaLN's SiLU + Linear makes the second layer of the time MLP."""
+
+    def __init__(self, width: int) -> None:
+        super().__init__()
+        self.proj = Timesteps(num_channels=width, flip_sin_to_cos=True, downscale_freq_shift=0)
+        self.linear = nn.Linear(width, width)
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        e = self.proj(t.float() * 1000.0)
+        return self.linear(e.to(self.linear.weight.dtype))
 
 
 class AdaLNBlock(nn.Module):
@@ -41,12 +58,14 @@ class AdaLNBlock(nn.Module):
 
 class CIF(nn.Module):
     def __init__(self, wam_dim: int, vla_dim: int, dim: int, layers: int, heads: int, ffn: int,
-                 freq_dim: int) -> None:
+                 freq_dim: int, time: str = "linear") -> None:
         super().__init__()
+        if time not in ("linear", "mlp"):
+            raise ValueError(f"CIF time embedding {time!r} unknown (use linear, mlp)")
         self.proj_wam = nn.Linear(wam_dim, dim)
         self.proj_vla = nn.Linear(vla_dim, dim)
         self.source = nn.Parameter(torch.randn(2, dim) * 0.02)
-        self.time = TimeEmbedding(freq_dim, dim)
+        self.time = WidthTimeEmbedding(dim) if time == "linear" else TimeEmbedding(freq_dim, dim)
         self.blocks = nn.ModuleList(AdaLNBlock(dim, heads, ffn) for _ in range(layers))
         self.norm = nn.LayerNorm(dim, eps=1e-6, elementwise_affine=False)
 
@@ -114,10 +133,10 @@ class FuseDecoder(nn.Module):
 
 
 def build_fusion(kind: str, wam_dim: int, vla_dim: int, dim: int, layers: int, heads: int, ffn: int,
-                 freq_dim: int) -> tuple[nn.Module, int]:
-    """-> (fusion module, width of Z)."""
+                 freq_dim: int, cif_time: str = "linear") -> tuple[nn.Module, int]:
+    """-> (fusion module, width of Z). `cif_time` is CIF's time embedding (`CIF(time=...)`)."""
     if kind == "cif":
-        return CIF(wam_dim, vla_dim, dim, layers, heads, ffn, freq_dim), dim
+        return CIF(wam_dim, vla_dim, dim, layers, heads, ffn, freq_dim, cif_time), dim
     if kind == "mlp":
         return MLPFusion(wam_dim, vla_dim, dim, layers), dim
     if kind == "gated":

@@ -35,7 +35,6 @@ def param_counts(config: str | ModelConfig, variant: str | None = "brainwam") ->
         "trimot_action_expert": _count(m.trimot_expert),
         "video_backbone": _count(m.video.dit) if m.video is not None else 0,
         "vlm_backbone": _count(m.vlm.vlm) if m.vlm is not None else 0,
-        "wam_text_embedding": _count(m.video.text_embed) if m.video is not None else 0,
     }
     counts["total"] = _count(m)
     return counts

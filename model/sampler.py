@@ -1,8 +1,9 @@
 """Asynchronous rectified-flow sampling with feature caching, and the joint schedule.
 
-Async: the video stream runs its k denoising steps first, along t_s = 1 - s / N, and
-stops at (x_v, t_k). Then both action experts, from the same noise, take their N steps
-along the same times: the first action step runs the video once at its frozen state and
+Async: the video stream runs its k denoising steps first, along the flow-shifted grid
+t_s = shift(1 - s / N) (Wan's shift, `cfg.flow.video_shift`), and stops at (x_v, t_k).
+Then both action experts, from the same noise, take their N steps along the unshifted
+times 1 - s / N: the first action step runs the video once at its frozen state and
 records its per-layer keys/values, and every later action step reads them instead of
 running a video layer. The VLM prefix keys/values are recorded by the first pass that
 runs the VLM and reused by every later one. So each video step costs one WAM backbone
@@ -14,8 +15,13 @@ equals recomputing everything each step. With the bidirectional mask the cache h
 features computed beside the actions of the recording step: an approximation.
 `cache=False` recomputes every backbone at every action step (the reference).
 
-Joint: video and actions are denoised together at every one of the N steps; only the
-VLM prefix is cached.
+Joint: video and actions are denoised together at every one of the N steps (the video
+on its shifted grid, the actions on theirs); only the VLM prefix is cached.
+
+Warm start (async only, `model/warm_start.py`): a row with a previous plan starts its
+actions at t_w = w / N as (1 - t_w) * plan + t_w * noise and takes only the last w of the
+N action steps; rows without one take all N.  A batch of warm rows only runs w action
+steps; in a mixed batch the warm rows wait (unchanged) until their first step.
 """
 
 from __future__ import annotations
@@ -27,17 +33,25 @@ from pipeline.errors import UserError
 from .flow import euler_step, time_grid
 from .qwen_branch import PrefixKV
 from .wan_branch import VideoKV
+from .warm_start import WarmStart
 
 HEADS = {"brainwam": "fuse_v", "wam-only": "wam_v", "vla-only": "vla_v", "tri-mot": "tri_v"}
 STREAMS = {"brainwam": ("wam", "vla"), "wam-only": ("wam",), "vla-only": ("vla",), "tri-mot": ()}
 
 
 def sample(model, batch: dict, *, video_steps: int | None = None, action_steps: int | None = None,
-           cache: bool = True, generator: torch.Generator | None = None, schedule: str = "async") -> dict:
+           cache: bool = True, generator: torch.Generator | None = None, schedule: str = "async",
+           warm_start: WarmStart | None = None) -> dict:
     cfg = model.cfg
     n = cfg.action_steps if action_steps is None else int(action_steps)
     if n < 1:
         raise UserError(f"plan: action_steps must be >= 1, got {n}")
+    if warm_start is not None:
+        if schedule != "async":
+            raise UserError(f"plan: warm starts need the async schedule, not {schedule!r}")
+        if not 1 <= warm_start.steps < n:
+            raise UserError(f"plan: warm-start steps must be in 1..{n - 1} (below action_steps), "
+                            f"got {warm_start.steps}")
     if schedule == "joint":
         k = n
     elif schedule == "async":
@@ -49,6 +63,8 @@ def sample(model, batch: dict, *, video_steps: int | None = None, action_steps: 
     g = generator if generator is not None else torch.Generator().manual_seed(model.seed)
     enc = model.encode(batch, need_target=False)
     state = _State(model, enc, n, cache, g)
+    if warm_start is not None:
+        state.warm(warm_start)
     with torch.no_grad():
         if schedule == "joint":
             state.joint()
@@ -66,7 +82,8 @@ class _State:
         cfg = model.cfg
         self.model, self.enc, self.cache = model, enc, cache
         self.dev, self.b = enc.ego.device, enc.size
-        self.grid = time_grid(n)
+        self.grid = time_grid(n)                              # the actions' times
+        self.video_grid = time_grid(n, cfg.flow.video_shift)  # the video's: flow-shifted
         self.head, self.streams = HEADS[cfg.variant], STREAMS[cfg.variant]
         self.x_a = torch.randn(self.b, cfg.horizon, cfg.data.pose_dim, generator=g).to(self.dev)
         self.has_video, self.has_vlm = model.video is not None, model.vlm is not None
@@ -77,6 +94,20 @@ class _State:
             self.x_v = torch.cat([x0[:, :, :1], eps[:, :, 1:]], dim=2)  # the current frame stays clean
         self.video_kv: VideoKV | None = None
         self.prefix_kv: PrefixKV | None = None
+        self.first = 0                             # the first action step the batch runs
+        self.warm_rows: torch.Tensor | None = None  # [B, 1, 1] bool, in a mixed batch
+        self.warm_from = 0                         # the step the warm rows start at
+
+    def warm(self, start: WarmStart) -> None:
+        self.warm_from = len(self.grid) - 1 - start.steps
+        t_w = self.grid[self.warm_from]
+        plan = self.model.normalize_actions(start.plan.to(self.dev, self.x_a.dtype), self.enc.batch["ego_status"])
+        rows = start.mask.to(self.dev).reshape(-1, 1, 1)
+        self.x_a = torch.where(rows, (1.0 - t_w) * plan + t_w * self.x_a, self.x_a)
+        if bool(start.mask.all()):
+            self.first = self.warm_from
+        elif bool(start.mask.any()):
+            self.warm_rows = rows
 
     def _times(self, t: float) -> torch.Tensor:
         return torch.full((self.b,), t, device=self.dev)
@@ -96,9 +127,9 @@ class _State:
         return out
 
     def _step_video(self, velocity: torch.Tensor, s: int) -> None:
-        stepped = euler_step(self.x_v, velocity, self.grid[s], self.grid[s + 1])
+        stepped = euler_step(self.x_v, velocity, self.video_grid[s], self.video_grid[s + 1])
         self.x_v = torch.cat([self.x_v[:, :, :1], stepped[:, :, 1:]], dim=2)
-        self.t_v = self.grid[s + 1]
+        self.t_v = self.video_grid[s + 1]
 
     def lead_video(self, k: int) -> None:
         """The video's k denoising passes; the actions wait at their noise (t = 1)."""
@@ -110,12 +141,16 @@ class _State:
             self._step_video(out["video_v"], s)
 
     def actions(self) -> None:
-        """N action steps against the frozen video: the first records its keys/values."""
-        for s in range(len(self.grid) - 1):
+        """The action steps against the frozen video: the first records its keys/values."""
+        n = len(self.grid) - 1
+        for s in range(self.first, n):
             t, t_next = self.grid[s], self.grid[s + 1]
-            out = self._pass(t, streams=self.streams, record_video=self.has_video and s == 0,
-                             read_video=self.cache and s > 0)
-            self.x_a = euler_step(self.x_a, out[self.head], t, t_next)
+            out = self._pass(t, streams=self.streams, record_video=self.has_video and s == self.first,
+                             read_video=self.cache and s > self.first)
+            stepped = euler_step(self.x_a, out[self.head], t, t_next)
+            if self.warm_rows is not None and s < self.warm_from:
+                stepped = torch.where(self.warm_rows, self.x_a, stepped)   # not started yet
+            self.x_a = stepped
 
     def joint(self) -> None:
         """Video and actions together at every step."""

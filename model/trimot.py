@@ -86,7 +86,8 @@ def attention_shares(weights: list[torch.Tensor], sizes: tuple[int, int, int]) -
     """Per layer, the share of the action tokens' attention on VLM, video and action keys.
 
     weights: per layer [B, H, S, P + N + S]; only the L action-token queries count (the
-    ego token is skipped), averaged over batch, heads and queries.
+    ego token, which the Tri-MoT expert has whatever `ego_token` says, is skipped),
+    averaged over batch, heads and queries.
     """
     p, n, s = sizes
     out = {"vlm": [], "video": [], "action": []}

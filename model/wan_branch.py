@@ -5,6 +5,10 @@ q/k/v/out with the across-heads RMSNorm, Wan's 3-D RoPE, attn2 text cross-attent
 FFN, scale_shift_table modulation). The action expert's tokens share attn1: they attend
 to the video keys and their own; with the prefix mask the video never attends to them,
 so the video's per-layer keys/values can be cached exactly.
+
+attn2 cross-attends to the instruction's umT5 features as Wan2.2 was trained: encoded
+once per distinct text by the latent cache (drive/cache/text.py), zero past the text's
+tokens, projected by the DiT's own `condition_embedder.text_embedder`.
 """
 
 from __future__ import annotations
@@ -52,10 +56,8 @@ class WanBranch(nn.Module):
         self.dit = dit
         # No expert when another module (the Tri-MoT expert) owns the action tokens.
         self.expert = None if expert_geometry is None else ActionExpert(expert_geometry)
-        # The cache contract carries no UMT5 features: the instruction reaches the DiT's
-        # text cross-attention through a learned byte embedding in the text_dim space
-        # (byte 0 is padding and embeds to zero, as Wan zeroes padded text features).
-        self.text_embed = nn.Embedding(256, text_dim, padding_idx=0)
+        # The text context is the cached umT5 features (batch key `text_features`).
+        self.text_dim = text_dim
         self.counter = counter
 
     @property
@@ -66,9 +68,11 @@ class WanBranch(nn.Module):
     def heads(self) -> int:
         return self.dit.config.num_attention_heads
 
-    def text_context(self, instruction: torch.Tensor) -> torch.Tensor:
-        valid = torch.cumprod((instruction != 0).long(), dim=1)
-        return self.text_embed(instruction.long() * valid)
+    def text_context(self, features: torch.Tensor) -> torch.Tensor:
+        """Cached umT5 features [B, Lt, text_dim] (zero past each text) -> the DiT's text input."""
+        if features.ndim != 3 or features.shape[-1] != self.text_dim:
+            raise ValueError(f"text features must be [B, Lt, {self.text_dim}], got {list(features.shape)}")
+        return features
 
     def video_tokens(self, x_v: torch.Tensor, t_tokens: torch.Tensor, text: torch.Tensor) -> VideoTokens:
         """x_v [B, C, T, H, W] latents, t_tokens [B, N] on Wan's 0..1000 scale, text [B, Lt, text_dim]."""

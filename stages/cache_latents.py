@@ -1,7 +1,9 @@
 """Stage `cache_latents`: a log set -> a latent cache (see docs/latent-cache.md).
 
 Each rank encodes a disjoint set of log shards into the persistent checkpoint folder;
-rank 0 merges them into the artifact.  A rerun after a kill reuses complete shards.
+rank 0 merges them into the artifact and encodes every distinct instruction once with
+the umT5 text encoder (the DiT's cross-attention features).  A rerun after a kill
+reuses complete shards.
 """
 
 from __future__ import annotations
@@ -23,6 +25,11 @@ PROGRAM = Program(
         "image_width": Param(int, 0, "VLM image width (0: the model config's)"),
         "views": Param(int, 0, "camera views stored for the VLM, 1..3 (0: the model config's)"),
         "vae_path": Param(str, "", "local pretrained AutoencoderKLWan folder; empty: seeded random Wan2.2-style VAE"),
+        "text_encoder_path": Param(str, "", "local pretrained umT5 folder (a diffusers Wan2.2 folder with "
+                                   "text_encoder/ and tokenizer/, or a text_encoder folder); empty: seeded "
+                                   "random umT5 with a byte-level tokenizer"),
+        "text_len": Param(int, 0, "umT5 tokens per instruction, padded with zero features (0: the model "
+                          "config's: 512 for paper, 64 for tiny and small)"),
         "stride": Param(int, 1, "keep every n-th scene anchor of a log"),
         "logs_per_shard": Param(int, 1, "logs per shard (the unit of resume and of rank work)"),
         "encode_batch": Param(int, 4, "clips per VAE forward"),
@@ -78,8 +85,10 @@ def main(ctx: StageContext) -> dict:
         frame_hw=(p["frame_height"], p["frame_width"]) if p["frame_height"] and p["frame_width"] else None,
         image_hw=(p["image_height"], p["image_width"]) if p["image_height"] and p["image_width"] else None,
         views=p["views"] or None,
+        text_len=p["text_len"] or None,
     )
-    config = BuildConfig(layout, vae_path=p["vae_path"], split_seed=ctx.seed, stride=p["stride"],
+    config = BuildConfig(layout, vae_path=p["vae_path"], text_encoder_path=p["text_encoder_path"],
+                         split_seed=ctx.seed, stride=p["stride"],
                          logs_per_shard=p["logs_per_shard"], encode_batch=p["encode_batch"],
                          on_bad_log=p["on_bad_log"], device=_device(p["device"]),
                          cpu_threads=p["cpu_threads"], splits=tuple(str(s) for s in p["splits"]),

@@ -23,6 +23,7 @@ ROWS: dict[str, tuple[str, float | None]] = {
     "cif_only": ("CIF-only", 88.5),
     "full_finetune": ("BrainWAM, stage 3 full fine-tuning", 88.8),
     "brainwam": ("BrainWAM (stage 3 frozen)", 89.5),
+    "ego_both": ("BrainWAM, ego token in both experts", None),
     "other_1": ("", None), "other_2": ("", None), "other_3": ("", None), "other_4": ("", None),
 }
 

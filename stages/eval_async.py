@@ -12,7 +12,10 @@ rank r plans and scores batches r, r + W, ... Plans are summed across ranks (eac
 is owned by one rank) so that EC can pair a scene with its predecessor on another rank;
 scores are summed the same way and rank 0 writes the report. The noise of a batch is
 drawn from (seed, batch index), the same for every k, so the rows compare paired plans
-and the result does not depend on the number of ranks.
+and the result does not depend on the number of ranks.  With `warm_start_steps`, a scene
+starts from its previous frame's plan, so scenes are planned in waves (every scene's
+previous frame in the wave before), batched within a wave, and plans are summed after
+each wave.
 
 Artifact: report.json, tables.md, scenes.csv, scenes.json, plots/<token>.png.
 """
@@ -40,6 +43,9 @@ PROGRAM = Program(
         "max_scenes": Param(int, 0, "evaluate the first N scenes in (log, time) order; 0: all"),
         "batch_size": Param(int, 8, "scenes per planning batch"),
         "cache": Param(bool, True, "reuse video and prefix features across action steps"),
+        "warm_start_steps": Param(int, 0, "action steps run from the previous frame's plan (moved 0.5 s on, "
+                                          "re-noised; model/warm_start.py) where that frame was evaluated; "
+                                          "0: every plan starts from noise"),
         "human_filter": Param(bool, True, "NAVSIM v2 human-penalty filter"),
         "plots": Param(int, 4, "BEV plots of this many sample scenes"),
         "device": Param(str, "auto", "auto (this rank's GPU if any), cpu or cuda", choices=("auto", "cpu", "cuda")),
@@ -142,26 +148,72 @@ class Collective:
         return t.numpy()
 
 
-def plan_scenes(net, latent, rows: list[int], groups: list[range], mine: list[int], ks: list[int],
-                action_steps: int, cache: bool, seed: int, device, dtype: str):
-    """Plans [N, K, 8, 3] of this rank's batches (zeros elsewhere)."""
+def waves(scenes) -> list[list[int]]:
+    """Scene positions by depth in their chain of predecessors: every scene's previous
+    frame is in the wave before its own, so a wave can be planned once the last is."""
+    depth: dict[str, int] = {}
+    out: list[list[int]] = []
+    for i, s in enumerate(scenes):
+        d = depth[s.previous] + 1 if s.previous in depth else 0
+        depth[s.token] = d
+        if d == len(out):
+            out.append([])
+        out[d].append(i)
+    return out
+
+
+def plan_batches(scenes, batch_size: int, warm: bool) -> list[list[list[int]]]:
+    """Batches of scene positions, in rounds planned one after the other: one round of
+    consecutive scenes without warm starts, else one round per wave.  The same for any
+    number of ranks."""
+    if not warm:
+        return [[list(r) for r in batches(len(scenes), batch_size)]]
+    return [[wave[i:i + batch_size] for i in range(0, len(wave), batch_size)] for wave in waves(scenes)]
+
+
+def plan_scenes(net, latent, scenes, rows: list[int], rounds: list[list[list[int]]], rank: int, coll, ks: list[int],
+                action_steps: int, cache: bool, seed: int, device, dtype: str, warm_steps: int = 0):
+    """Plans [N, K, 8, 3] of every scene, each batch planned by one rank.  Batches are
+    numbered across rounds; batch b's noise is drawn from (seed, b), the same for every k.
+    With warm starts, a scene whose previous frame was planned starts from that plan."""
     import numpy as np
     import torch
 
+    from model.warm_start import WarmStart, shift_plan
+    from pipeline.errors import UserError
     from stages.model_io import autocast
 
-    keys = ("video_latents", "images", "instruction", "ego_history", "ego_status")
-    out = np.zeros((len(rows), len(ks), net.cfg.horizon, net.cfg.data.pose_dim))
-    for b in mine:
-        idx = list(groups[b])
-        batch = latent.gather(torch.tensor([rows[i] for i in idx]), keys)
-        batch = {k: v.to(device) for k, v in batch.items()}
-        for j, k in enumerate(ks):
-            gen = torch.Generator().manual_seed(stream_seed(seed, "eval_async", b))
-            with autocast(device, dtype):
-                traj = net.plan(batch, video_steps=k, action_steps=action_steps, cache=cache, generator=gen)
-            out[idx, j] = traj["trajectory"].float().cpu().numpy()
-    return out
+    keys = ("video_latents", "images", "instruction", "text_features", "ego_history", "ego_status")
+    index = {s.token: i for i, s in enumerate(scenes)}
+    plans = np.zeros((len(rows), len(ks), net.cfg.horizon, net.cfg.data.pose_dim))
+    b = 0
+    for groups in rounds:
+        part, error = np.zeros_like(plans), None
+        try:
+            for g, idx in enumerate(groups):
+                if (b + g) % coll.world != rank:
+                    continue
+                batch = latent.gather(torch.tensor([rows[i] for i in idx]), keys)
+                batch = {k: v.to(device) for k, v in batch.items()}
+                prev = [index.get(scenes[i].previous, -1) for i in idx]
+                for j, k in enumerate(ks):
+                    start = None
+                    if warm_steps and any(p >= 0 for p in prev):
+                        before = torch.as_tensor(plans[[max(p, 0) for p in prev], j], dtype=torch.float32)
+                        start = WarmStart(shift_plan(before.to(device), batch["ego_history"][:, -1].float()),
+                                          torch.tensor([p >= 0 for p in prev], device=device), warm_steps)
+                    gen = torch.Generator().manual_seed(stream_seed(seed, "eval_async", b + g))
+                    with autocast(device, dtype):
+                        traj = net.plan(batch, video_steps=k, action_steps=action_steps, cache=cache, generator=gen,
+                                        warm_start=start)
+                    part[idx, j] = traj["trajectory"].float().cpu().numpy()
+        except UserError as exc:
+            error = exc
+        if coll.any_failed(error is not None):
+            raise error or UserError("eval_async: another rank failed on bad input (see its error line)")
+        plans += coll.sum(part)      # every rank holds every plan of this round before the next
+        b += len(groups)
+    return plans
 
 
 def score_scenes(metric, scenes, plans, ks: list[int], methods, positions: list[int], human_filter: bool):
@@ -275,6 +327,9 @@ def main(ctx: StageContext) -> dict:
     ks = _check_video_steps(list(p["video_steps"]), p["action_steps"])
     if p["batch_size"] < 1:
         raise UserError(f"eval_async.batch_size: must be >= 1, got {p['batch_size']}")
+    if not 0 <= p["warm_start_steps"] < p["action_steps"]:
+        raise UserError(f"eval_async.warm_start_steps: must be in 0..{p['action_steps'] - 1} "
+                        f"(below action_steps), got {p['warm_start_steps']}")
     coll = Collective(ctx.world_size)
     error: UserError | None = None
     t0 = time.perf_counter()
@@ -287,18 +342,17 @@ def main(ctx: StageContext) -> dict:
         latent = LatentCache.open(ctx.inputs["latent_cache"].path)
         check_layout(latent, net.cfg)
         scenes, rows = select_scenes(metric, latent, p["split"], p["max_scenes"])
-        groups = batches(len(scenes), p["batch_size"])
-        mine = list(range(ctx.rank, len(groups), ctx.world_size))
-        plans = plan_scenes(net, latent, rows, groups, mine, ks, p["action_steps"], p["cache"], ctx.seed, device,
-                            p["dtype"])
+        rounds = plan_batches(scenes, p["batch_size"], p["warm_start_steps"] > 0)
     except UserError as exc:
         error = exc
     if coll.any_failed(error is not None):
         raise error or UserError("eval_async: another rank failed on bad input (see its error line)")
+    plans = plan_scenes(net, latent, scenes, rows, rounds, ctx.rank, coll, ks, p["action_steps"], p["cache"],
+                        ctx.seed, device, p["dtype"], p["warm_start_steps"])
     t_plan = time.perf_counter() - t0
-    plans = coll.sum(plans)
     methods = [("brainwam", k) for k in ks] + [(b, None) for b in BASELINES]
-    positions = [i for b in mine for i in groups[b]]
+    flat = [idx for groups in rounds for idx in groups]
+    positions = [i for b, idx in enumerate(flat) if b % ctx.world_size == ctx.rank for i in idx]
     t1 = time.perf_counter()
     try:
         scores = score_scenes(metric, scenes, plans, ks, methods, positions, p["human_filter"])
@@ -312,7 +366,8 @@ def main(ctx: StageContext) -> dict:
         return {}
     facts = {
         "config": meta["config"], "variant": meta["variant"], "action_steps": p["action_steps"],
-        "video_steps": ks, "cache": p["cache"], "split": p["split"], "human_filter": p["human_filter"],
+        "video_steps": ks, "cache": p["cache"], "warm_start_steps": p["warm_start_steps"],
+        "split": p["split"], "human_filter": p["human_filter"],
         "dtype": p["dtype"], "device": str(device), "seed": ctx.seed,
         "inputs": {k: {"id": a.id, "stage": a.stage, "kind": a.kind, "version": a.version}
                    for k, a in ctx.inputs.items()},

@@ -130,12 +130,11 @@ def read_model_json(artifact) -> dict:
 
 def model_config(artifact):
     """The exact ModelConfig a model artifact was trained with."""
-    from model.configs import ModelConfig, variant_name
+    from model.configs import ModelConfig, variant_name, with_legacy_fields
 
     meta = read_model_json(artifact)
     where = f"{_root(artifact) / MODEL_JSON}: model_config"
-    # Artifacts written before `action_norm` existed were trained with global min-max.
-    fields = {"action_norm": "global", **meta["model_config"]}
+    fields = with_legacy_fields(meta["model_config"])  # the fields it predates, as it was trained
     cfg = config_from_dict(fields, ModelConfig, where)
     if variant_name(cfg) != meta["variant"]:
         raise UserError(f"{where}: fields make variant {variant_name(cfg)!r}, key 'variant' says {meta['variant']!r}")

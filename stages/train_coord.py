@@ -30,6 +30,8 @@ PROGRAM = Program(
         **common_params(),
         "variant": Param(str, "brainwam", "model variant trained in stage 3",
                          choices=("brainwam", "cab-only", "cif-only", "tri-mot")),
+        "ego_token": Param(str, "vla", "which action experts carry the ego-state token E: vla (the VLA "
+                           "expert only, the paper) or both (the WAM expert too)", choices=("vla", "both")),
         "mode": Param(str, "frozen", "frozen: only CAB, fusion and decoder train; full: everything",
                       choices=("frozen", "full")),
     },
@@ -54,7 +56,18 @@ def load_branch(artifact, name: str, want_variant: str, config_name: str):
     return meta, load_model(artifact)
 
 
+def check_ego_token(net, name: str, artifact, want: str) -> None:
+    """The WAM checkpoint's expert must carry the ego token the stage-3 model expects."""
+    from pipeline.errors import UserError
+
+    if name == "wam" and net.cfg.ego_token != want:
+        raise UserError(f"input wam ({artifact.stage}:v{artifact.version}, {artifact.path}): its WAM expert was "
+                        f"trained with ego_token {net.cfg.ego_token!r}, this stage builds {want!r}")
+
+
 def main(ctx: StageContext) -> dict:
+    import dataclasses
+
     import model
     from model.freeze import trainable_parameters
     from pipeline.errors import UserError
@@ -62,10 +75,13 @@ def main(ctx: StageContext) -> dict:
 
     p = ctx.params
     check_params(p, ctx.stage)
-    cfg = model.with_variant(model.get_config(p["model"]), p["variant"])
+    cfg = dataclasses.replace(model.with_variant(model.get_config(p["model"]), p["variant"]),
+                              ego_token=p["ego_token"])
     branches = {}
     for name, variant, attr in BRANCHES:
         meta, net = load_branch(ctx.inputs[name], name, variant, p["model"])
+        if p["variant"] != "tri-mot":
+            check_ego_token(net, name, ctx.inputs[name], p["ego_token"])
         branches[name] = (meta, getattr(net, attr).state_dict())
     video = branches["wam"][0]["build"].get("pretrained_video")
     vlm = branches["vla"][0]["build"].get("pretrained_vlm")

@@ -21,6 +21,8 @@ PROGRAM = Program(
         **common_params(),
         "variant": Param(str, "wam-only", "the model this stage trains: the WAM branch alone "
                          "(also the paper's wam-only row)", choices=("wam-only",)),
+        "ego_token": Param(str, "vla", "which action experts carry the ego-state token E: vla (the VLA "
+                           "expert only, the paper) or both (the WAM expert too)", choices=("vla", "both")),
         "pretrained_video": Param(str, "", "diffusers Wan2.2-TI2V-5B folder to start from; empty: random init"),
     },
     doc="Stage 1: train the WAM branch (L_vid + lambda * L_pred) on the latent cache.",

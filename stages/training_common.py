@@ -24,6 +24,7 @@ Pieces, each small:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -446,6 +447,8 @@ def run_branch_stage(ctx: StageContext, *, stage: str, variant: str, pretrained_
     p = ctx.params
     check_params(p, ctx.stage)
     cfg = model.with_variant(model.get_config(p["model"]), variant)
+    if "ego_token" in p:
+        cfg = dataclasses.replace(cfg, ego_token=p["ego_token"])
     kwargs = {"seed": ctx.seed, pretrained_key: p[pretrained_key] or None}
     plan = StagePlan(stage=stage, config=cfg, config_name=p["model"], variant=variant,
                      build_net=lambda: model.build(cfg, **kwargs), build_kwargs=kwargs)

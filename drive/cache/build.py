@@ -13,6 +13,10 @@ in "fail" mode the build stops with that reason.  A log that passed the contract
 that this cache cannot use (a camera the layout needs) is an error in either mode:
 skipping it here alone would make the two caches disagree.  Skips are bounded by
 `max_skipped` (pipeline/skips.py) and checked on every rank before the merge.
+
+The instructions' umT5 features are not part of a shard: rank 0 encodes every distinct
+text once while merging (drive/cache/text.py), so the shards and their fingerprints do
+not depend on the text encoder.
 """
 
 from __future__ import annotations
@@ -29,11 +33,12 @@ import numpy as np
 import torch
 
 from artifacts.atomic import write_json
-from drive.cache.contract import SAMPLE_KEYS, CacheLayout
+from drive.cache.contract import ROW_KEYS, CacheLayout
 from drive.cache.samples import decode_scene
 from drive.cache.shards import (SHARD_META, LogSamples, ShardWriter, clean_partials, complete_shard,
                                 plan_shards, shard_name, shards_of_rank)
 from drive.cache.store import FORMAT, VERSION, merge_shards
+from drive.cache.text import FrozenTextEncoder, check_text_encoder_path, load_text_encoder
 from drive.cache.vae import FrozenVae, load_vae
 from drive.logs import LogError
 from drive.logset import (CutLog, LogSet, accept_log, as_log_set, dropped_totals, log_record,
@@ -53,6 +58,7 @@ class BuildConfig:
 
     layout: CacheLayout
     vae_path: str = ""
+    text_encoder_path: str = ""    # local umT5 folder (diffusers Wan2.2 layout); "": the seeded random one
     split_seed: int = 0
     stride: int = 1
     logs_per_shard: int = 1
@@ -126,6 +132,8 @@ def shard_fingerprint(config: BuildConfig, vae: FrozenVae, input_digest: str, lo
                       sizes: dict[str, int], log_set: LogSet, splits: dict[str, str]) -> str:
     build = config.to_json()
     del build["max_skipped"], build["required_splits"]   # whether to commit, never a shard's bytes
+    # The text features are made at the merge: a shard's bytes never depend on them.
+    del build["text_encoder_path"], build["layout"]["text_dim"], build["layout"]["text_len"]
     payload = {
         "format": [FORMAT, VERSION],
         "config": build,
@@ -142,7 +150,7 @@ def encode_log(log_set: LogSet, name: str, split: str, vae: FrozenVae, config: B
     or fail); one this cache cannot decode raises a UserError (always a failure)."""
     layout = config.layout
     tokens, splits, stamps, latents = [], [], [], []
-    columns: dict[str, list[np.ndarray]] = {k: [] for k in SAMPLE_KEYS if k != "video_latents"}
+    columns: dict[str, list[np.ndarray]] = {k: [] for k in ROW_KEYS if k != "video_latents"}
     clips: list[np.ndarray] = []
 
     def flush() -> None:
@@ -172,7 +180,9 @@ def encode_log(log_set: LogSet, name: str, split: str, vae: FrozenVae, config: B
     timings.decode_s += time.perf_counter() - t     # the last scene's bookkeeping
     flush()
     arrays = {}
-    for key, (shape, dtype) in layout.shapes().items():
+    shapes = layout.shapes()
+    for key in ROW_KEYS:
+        shape, dtype = shapes[key]
         np_dtype = np.dtype(str(dtype).removeprefix("torch."))
         if key == "video_latents":
             arrays[key] = np.concatenate(latents) if latents else np.zeros((0, *shape), np_dtype)
@@ -249,11 +259,12 @@ def build_cache(logs: LogSet | dict[str, Path], out_dir: Path, shard_root: Path,
                 input_digest: str, rank: int = 0, world_size: int = 1,
                 collective: Collective | None = None, reader: CutLog | None = None,
                 echo: Callable[[str], None] | None = None, vae: FrozenVae | None = None,
-                local_rank: int = 0) -> dict | None:
+                local_rank: int = 0, text_encoder: FrozenTextEncoder | None = None) -> dict | None:
     """Build this rank's shards, agree, check the skips and splits (every rank), and
-    (rank 0) merge; rank 0 returns the summary.  `reader` replaces the log opener and
-    scene cutter of the contract (tests); a plain name -> path mapping is a set whose log
-    ids are the file stems."""
+    (rank 0) merge, encoding the distinct instructions once; rank 0 returns the summary.
+    `reader` replaces the log opener and scene cutter of the contract (tests); a plain
+    name -> path mapping is a set whose log ids are the file stems.  `vae` and
+    `text_encoder` replace the ones the config names (tests)."""
     collective = collective or SingleProcess()
     echo = echo or (lambda msg: print(msg, file=sys.stderr, flush=True))
     log_set = as_log_set(logs)
@@ -261,6 +272,8 @@ def build_cache(logs: LogSet | dict[str, Path], out_dir: Path, shard_root: Path,
         raise UserError("cache_latents: the log set holds no .mcap logs")
     splits = log_set.splits(config.split_seed)
     require_splits(splits, config.required_splits, "cache_latents")
+    if text_encoder is None and config.text_encoder_path:
+        check_text_encoder_path(config.text_encoder_path, config.layout)   # before hours of VAE work
     device = f"cuda:{local_rank}" if config.device == "cuda" else "cpu"
     vae = vae or load_vae(config.vae_path or None, config.layout, device, config.cpu_threads)
     shards = plan_shards(list(log_set), config.logs_per_shard)
@@ -308,11 +321,16 @@ def build_cache(logs: LogSet | dict[str, Path], out_dir: Path, shard_root: Path,
     require_scenes(counts, config.required_splits, records, "cache_latents")
     if rank != 0:
         return None
-    return _merge(metas, records, skipped, shards, shard_root, out_dir, config, vae, world_size)
+    if text_encoder is None:
+        text_encoder = load_text_encoder(config.text_encoder_path or None, config.layout, device, config.cpu_threads)
+        if not config.text_encoder_path:
+            echo("cache_latents: text features from the seeded random umT5 stand-in (no text_encoder_path)")
+    return _merge(metas, records, skipped, shards, shard_root, out_dir, config, vae, text_encoder, world_size)
 
 
 def _merge(metas: list[dict], records: list[dict], skipped: list[dict], shards: list[list[str]],
-           shard_root: Path, out_dir: Path, config: BuildConfig, vae: FrozenVae, world_size: int) -> dict:
+           shard_root: Path, out_dir: Path, config: BuildConfig, vae: FrozenVae,
+           text_encoder: FrozenTextEncoder, world_size: int) -> dict:
     total = Timings()
     reused: list[int] = []
     computed: list[int] = []
@@ -324,9 +342,10 @@ def _merge(metas: list[dict], records: list[dict], skipped: list[dict], shards: 
     t = time.perf_counter()
     build = config.to_json()
     del build["vae_path"]        # the VAE is identified by its digest, not where it lives
+    del build["text_encoder_path"]   # so is the text encoder (index "text.encoder")
     del build["max_skipped"], build["required_splits"]   # checks that let the build through change no byte
     header = {"vae": vae.describe(), "build": build}
-    index = merge_shards(shard_root, metas, out_dir, config.layout, header)
+    index = merge_shards(shard_root, metas, out_dir, config.layout, header, text_encoder)
     write_json(out_dir / LOGS_FILE, sorted(records, key=lambda r: r["log"]))
     merge_s = time.perf_counter() - t
     busy = total.decode_s + total.encode_s + total.write_s
@@ -346,5 +365,9 @@ def _merge(metas: list[dict], records: list[dict], skipped: list[dict], shards: 
         "encode_s": total.encode_s,
         "write_s": total.write_s,
         "merge_s": merge_s,
+        "texts": index["text"]["count"],
+        "text_features_sha256": index["text"]["features"]["sha256"],
+        "text_encoder": index["text"]["encoder"]["digest"],
+        "text_encode_s": index["text_encode_s"],
         "world_size": world_size,
     }

@@ -4,6 +4,10 @@ One sample is one NAVSIM-style scene.  The model reads exactly these keys; the t
 `Composite` spec built here is checked whenever a cache is opened, so a cache written
 for another layout (or damaged) fails with the offending key named instead of a shape
 error deep inside a training step.
+
+Six keys are stored per row (`ROW_KEYS`).  The seventh, `text_features` (the umT5
+features of the instruction, Wan's cross-attention input), is stored once per distinct
+text in a table; a row's value is the table entry its text index names (`TextRows`).
 """
 
 from __future__ import annotations
@@ -30,8 +34,43 @@ POSE_XY_MAX = 250.0            # m within 4 s at up to ~60 m/s
 SPEED_MAX = 80.0               # m/s
 ACCEL_MAX = 50.0               # m/s^2
 LATENT_ABS_MAX = 1.0e4         # normalised latents; finite and sane
+TEXT_ABS_MAX = 1.0e4           # umT5 features; finite and sane
 
-SAMPLE_KEYS = ("video_latents", "images", "instruction", "ego_history", "ego_status", "target")
+ROW_KEYS = ("video_latents", "images", "instruction", "ego_history", "ego_status", "target")
+TEXT_KEY = "text_features"
+SAMPLE_KEYS = ROW_KEYS + (TEXT_KEY,)
+
+
+class TextRows:
+    """The per-row view of the deduplicated text table: row i is `table[index[i]]`.
+
+    Indexing with rows gives fresh tensors, like indexing a memory-mapped row array.
+    """
+
+    def __init__(self, table: torch.Tensor, index: torch.Tensor) -> None:
+        self.table = table          # [K, text_len, text_dim] float32
+        self.index = index          # [N] int64 into the table
+
+    @property
+    def shape(self) -> torch.Size:
+        return torch.Size([self.index.shape[0], *self.table.shape[1:]])
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.table.dtype
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    def __len__(self) -> int:
+        return int(self.index.shape[0])
+
+    def __getitem__(self, rows) -> torch.Tensor:
+        return self.table[torch.as_tensor(self.index[rows])]
+
+    def element_size(self) -> int:
+        return self.table.element_size()
 
 
 @dataclass(frozen=True)
@@ -43,6 +82,8 @@ class CacheLayout:
     image_hw: tuple[int, int]          # VLM images (Hv, Wv)
     views: tuple[str, ...]             # camera views stored in `images`, in VIEW_ORDER
     future_frames: int = 8             # F future front frames at 2 Hz after the current one
+    text_dim: int = 4096               # umT5 feature width = the DiT's text_dim
+    text_len: int = 512                # umT5 tokens per text (Wan pads to 512)
 
     def __post_init__(self) -> None:
         h, w = self.frame_hw
@@ -58,6 +99,9 @@ class CacheLayout:
         unknown = [v for v in self.views if v not in VIEW_ORDER]
         if unknown or not self.views:
             raise UserError(f"cache layout {self.name!r}: views {list(self.views)} not a subset of {list(VIEW_ORDER)}")
+        if self.text_dim < 1 or self.text_len < 1:
+            raise UserError(f"cache layout {self.name!r}: text_dim {self.text_dim} and text_len {self.text_len} "
+                            "must be >= 1")
 
     @property
     def latent_frames(self) -> int:
@@ -80,6 +124,7 @@ class CacheLayout:
             "ego_history": ((HISTORY_STEPS, 3), torch.float32),
             "ego_status": ((EGO_STATUS_DIM,), torch.float32),
             "target": ((FUTURE_STEPS, 3), torch.float32),
+            TEXT_KEY: ((self.text_len, self.text_dim), torch.float32),
         }
 
     def to_json(self) -> dict:
@@ -89,6 +134,8 @@ class CacheLayout:
             "image_hw": list(self.image_hw),
             "views": list(self.views),
             "future_frames": self.future_frames,
+            "text_dim": self.text_dim,
+            "text_len": self.text_len,
         }
 
     @classmethod
@@ -99,12 +146,15 @@ class CacheLayout:
             image_hw=tuple(int(x) for x in data["image_hw"]),
             views=tuple(str(v) for v in data["views"]),
             future_frames=int(data["future_frames"]),
+            text_dim=int(data["text_dim"]),
+            text_len=int(data["text_len"]),
         )
 
 
 LAYOUTS: dict[str, CacheLayout] = {
-    "tiny": CacheLayout("tiny", (64, 128), (64, 128), ("front",)),
-    "small": CacheLayout("small", (128, 256), (128, 256), VIEW_ORDER),
+    # text_dim / text_len: the model config's video.text_dim and data.text_len.
+    "tiny": CacheLayout("tiny", (64, 128), (64, 128), ("front",), text_dim=32, text_len=64),
+    "small": CacheLayout("small", (128, 256), (128, 256), VIEW_ORDER, text_dim=64, text_len=64),
     # Wan2.2 TI2V's 704x1280 video; VLM views at 448x800 (multiples of Qwen3-VL's
     # 32-pixel merged patch).  Override with the stage params when the model says otherwise.
     "paper": CacheLayout("paper", (704, 1280), (448, 800), VIEW_ORDER),
@@ -112,7 +162,8 @@ LAYOUTS: dict[str, CacheLayout] = {
 
 
 def layout_for(config: str, frame_hw: tuple[int, int] | None = None,
-               image_hw: tuple[int, int] | None = None, views: int | None = None) -> CacheLayout:
+               image_hw: tuple[int, int] | None = None, views: int | None = None,
+               text_len: int | None = None) -> CacheLayout:
     """The layout of a model config, with optional size overrides."""
     base = LAYOUTS.get(config)
     if base is None:
@@ -125,6 +176,8 @@ def layout_for(config: str, frame_hw: tuple[int, int] | None = None,
         image_hw=tuple(image_hw) if image_hw else base.image_hw,
         views=VIEW_ORDER[:views] if views else base.views,
         future_frames=base.future_frames,
+        text_dim=base.text_dim,
+        text_len=text_len or base.text_len,
     )
 
 
@@ -150,6 +203,7 @@ def sample_spec(layout: CacheLayout):
         ego_history=Bounded(hist_lo, hist_hi, shape=shapes["ego_history"][0], dtype=torch.float32),
         ego_status=Bounded(status_low, status_high, shape=shapes["ego_status"][0], dtype=torch.float32),
         target=Bounded(tgt_lo, tgt_hi, shape=shapes["target"][0], dtype=torch.float32),
+        text_features=Bounded(-TEXT_ABS_MAX, TEXT_ABS_MAX, shape=shapes[TEXT_KEY][0], dtype=torch.float32),
     )
 
 
@@ -177,7 +231,11 @@ def check_values(arrays: dict[str, torch.Tensor], layout: CacheLayout, where: st
     """Values inside the spec's bounds (on `rows`, or all rows), plus one-hot commands."""
     spec = sample_spec(layout)
     for key in SAMPLE_KEYS:
-        value = arrays[key] if rows is None else arrays[key][rows]
+        source = arrays[key]
+        if isinstance(source, TextRows):
+            _check_text_table(source, spec[key], where, rows)
+            continue
+        value = source if rows is None else source[rows]
         if value.shape[0] == 0:
             continue
         item = spec[key].expand(value.shape[0], *spec[key].shape)
@@ -193,6 +251,15 @@ def check_values(arrays: dict[str, torch.Tensor], layout: CacheLayout, where: st
             bad = int(torch.nonzero(~ok)[0])
             row = int(rows[bad]) if rows is not None else bad
             raise UserError(f"{where}: key 'ego_status' row {row}: driving command is not one-hot")
+
+
+def _check_text_table(source: TextRows, spec, where: str, rows: torch.Tensor | None) -> None:
+    """The table entries the rows use (all of them for None), each checked once."""
+    entries = torch.arange(source.table.shape[0]) if rows is None else torch.unique(source.index[rows])
+    for k in entries.tolist():
+        if not bool(spec.is_in(source.table[k])):
+            raise UserError(f"{where}: key {TEXT_KEY!r} text entry {k} is outside the contract's bounds "
+                            "(or not finite)")
 
 
 def _first_bad_row(spec, value: torch.Tensor) -> int:

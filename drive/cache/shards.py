@@ -2,7 +2,7 @@
 
 A shard is a fixed group of logs (independent of the world size, so the same shard
 always holds the same bytes).  Its arrays are raw C-order little-endian files, one per
-sample key, plus `shard.json` (rows, per-file sha256, skipped logs, fingerprint).  The
+row key (the text features are encoded once per cache, at the merge), plus `shard.json` (rows, per-file sha256, skipped logs, fingerprint).  The
 shard is built in `shard-NNNNN.partial-XXXX/`, fsynced, then renamed to `shard-NNNNN/`:
 a folder with that name is complete by construction, and a killed run leaves only
 `.partial-*` leftovers, which the next run deletes.
@@ -21,7 +21,7 @@ import numpy as np
 
 from artifacts.atomic import fsync_dir, fsync_tree, write_json
 from artifacts.hashing import sha256_file
-from drive.cache.contract import SAMPLE_KEYS, CacheLayout
+from drive.cache.contract import ROW_KEYS, CacheLayout
 
 SHARD_META = "shard.json"
 
@@ -73,12 +73,12 @@ class ShardWriter:
         self.root.mkdir(parents=True, exist_ok=True)
         self._tmp = self.root / f"{shard_name(self.index)}.partial-{uuid.uuid4().hex[:8]}"
         self._tmp.mkdir()
-        for key in SAMPLE_KEYS:
+        for key in ROW_KEYS:
             (self._tmp / f"{key}.bin").touch()
 
     def add(self, samples: LogSamples) -> None:
         shapes = self.layout.shapes()
-        for key in SAMPLE_KEYS:
+        for key in ROW_KEYS:
             arr = samples.arrays[key]
             shape, dtype = shapes[key]
             want_dtype = np.dtype(str(dtype).removeprefix("torch."))
@@ -94,7 +94,7 @@ class ShardWriter:
 
     def commit(self) -> Path:
         files = {}
-        for key in SAMPLE_KEYS:
+        for key in ROW_KEYS:
             path = self._tmp / f"{key}.bin"
             files[key] = {"file": path.name, "sha256": sha256_file(path), "bytes": path.stat().st_size}
         write_json(self._tmp / SHARD_META, {
@@ -135,7 +135,7 @@ def complete_shard(root: Path, index: int, fingerprint: str, layout: CacheLayout
     if meta.get("fingerprint") != fingerprint or meta.get("shard") != index:
         return None
     shapes = layout.shapes()
-    for key in SAMPLE_KEYS:
+    for key in ROW_KEYS:
         info = meta.get("files", {}).get(key)
         path = folder / f"{key}.bin"
         shape, dtype = shapes[key]

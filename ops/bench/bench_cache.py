@@ -87,8 +87,9 @@ def bench_loader(cache_path: Path, batch_sizes: list[int], batches: int) -> list
     from drive.loader import CacheLoader
 
     cache = LatentCache.open(cache_path)
-    for value in cache.arrays.values():      # map every page once: figures are warm-cache copies
-        value.as_subclass(torch.Tensor).sum()
+    for key, value in cache.arrays.items():  # map every page once: figures are warm-cache copies
+        if isinstance(value, torch.Tensor):
+            value.as_subclass(torch.Tensor).sum()
     rows = []
     for bs in batch_sizes:
         for workers, mode in ((0, "thread"), (1, "thread"), (2, "process")):

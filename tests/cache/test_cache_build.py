@@ -137,7 +137,8 @@ def test_same_inputs_give_identical_cache_bytes(tmp_path, vae):
     # A fresh VAE instance (same fixed seed) and a different folder: same bytes.
     _, second = build(tmp_path / "b", ["log-a", "bad-b", "log-c"], load_vae(None, TINY), reader=FixtureReader())
     assert digests(first) == digests(second)
-    assert len(digests(first)) == 9          # six arrays, index.json, skipped.json, logs.json
+    # six row arrays, text_features.bin, text_index.bin, index.json, skipped.json, logs.json
+    assert len(digests(first)) == 11
 
 
 def test_skip_mode_records_the_bad_log_and_completes_the_rest(tmp_path, vae):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from drive.cache.contract import LAYOUTS, SAMPLE_KEYS
+from drive.cache.contract import LAYOUTS, ROW_KEYS, SAMPLE_KEYS
 from drive.cache.shards import LogSamples, ShardWriter
 from drive.cache.store import LatentCache, merge_shards
 from drive.loader import CacheLoader, epoch_seed
@@ -23,7 +23,8 @@ def write_cache(folder: Path, rows: int = ROWS) -> Path:
     shapes = TINY.shapes()
     rng = np.random.default_rng(0)
     arrays = {}
-    for key, (shape, dtype) in shapes.items():
+    for key in ROW_KEYS:            # the text features are made at the merge
+        shape, dtype = shapes[key]
         np_dtype = np.dtype(str(dtype).removeprefix("torch."))
         arrays[key] = (rng.standard_normal((rows, *shape)) * 0.1).astype(np_dtype) if np_dtype.kind == "f" \
             else rng.integers(0, 255, (rows, *shape)).astype(np_dtype)

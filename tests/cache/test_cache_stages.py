@@ -68,6 +68,10 @@ def test_cache_latents_stage_builds_resumes_and_feeds_the_loader(tmp_path, log_s
     loader = CacheLoader(cache, 2, seed=1, split="train")
     batch = next(iter(loader))
     assert batch["video_latents"].shape == (2, 48, 3, 4, 8) and batch["images"].dtype == torch.uint8
+    # The instructions' umT5 features: one table entry per distinct text, each row's in its batch.
+    assert batch["text_features"].shape == (2, 64, 32) and batch["text_features"].dtype == torch.float32
+    texts = {bytes(r.tolist()).rstrip(b"\0") for r in cache.arrays["instruction"]}
+    assert summary["texts"] == cache.index["text"]["count"] == len(texts) < len(cache)
     train_logs = {r["log"] for r in cache.index["rows"] if r["split"] == "train"}
     assert train_logs == {"synth-s0-00002.mcap", "synth-s0-00003.mcap"}
     assert summary["skipped"] == [] and summary["logs"] == 4

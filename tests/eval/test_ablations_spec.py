@@ -9,7 +9,7 @@ from pipeline.spec import load_spec
 from stages.compare_reports import ROWS
 
 ROW_VARIANTS = {"vla_only": "vla-only", "wam_only": "wam-only", "tri_mot": "tri-mot", "brainwam": "brainwam",
-                "cab_only": "cab-only", "cif_only": "cif-only", "full_finetune": "brainwam"}
+                "cab_only": "cab-only", "cif_only": "cif-only", "full_finetune": "brainwam", "ego_both": "brainwam"}
 
 
 @pytest.fixture(scope="module")
@@ -40,12 +40,27 @@ def test_every_variant_shares_one_of_each_upstream_artifact(spec):
     assert {upstream(spec, e, "metric_cache") for e in evals} == {"metric_cache"}
     assert {upstream(spec, e, "latent_cache") for e in evals} == {"latents"}
     coords = [n for n, s in spec.stages.items() if s.program == "train_coord"]
-    assert len(coords) == 5
+    assert len(coords) == 6
     for c in coords:
-        assert (upstream(spec, c, "wam"), upstream(spec, c, "vla"), upstream(spec, c, "cache")) == ("wam", "vla",
+        wam = "wam_ego_both" if c == "coord_ego_both" else "wam"
+        assert (upstream(spec, c, "wam"), upstream(spec, c, "vla"), upstream(spec, c, "cache")) == (wam, "vla",
                                                                                                   "latents")
-    assert [n for n, s in spec.stages.items() if s.program in ("train_wam", "train_vla")] == ["wam", "vla"]
+    assert [n for n, s in spec.stages.items() if s.program in ("train_wam", "train_vla")] == ["wam", "vla",
+                                                                                            "wam_ego_both"]
     assert [n for n, s in spec.stages.items() if s.program == "cache_latents"] == ["latents"]
+
+
+def test_the_ego_token_row_differs_from_brainwam_in_the_ego_token_alone(spec):
+    """One extra stage 1 (the WAM expert's inputs differ), one stage 3, one eval; the rest shared."""
+    ego, base = spec.stages["coord_ego_both"], spec.stages["coord_brainwam"]
+    wam_ego, wam = spec.stages["wam_ego_both"], spec.stages["wam"]
+    assert ego.params.pop("ego_token") == "both" and wam_ego.params.pop("ego_token") == "both"
+    assert ego.params == base.params and wam_ego.params == wam.params
+    assert wam_ego.inputs == wam.inputs and ego.inputs["vla"] == base.inputs["vla"] == "vla"
+    others = [s for n, s in spec.stages.items() if s.program in ("train_wam", "train_coord")
+              and n not in ("wam_ego_both", "coord_ego_both")]
+    assert all("ego_token" not in s.params for s in others)  # the paper's placement, the default
+    assert spec.stages["ablation_table"].inputs["ego_both"] == "eval_ego_both"
 
 
 def test_the_spec_binds_to_the_registered_programs(spec, monkeypatch):

@@ -38,6 +38,12 @@ inputs = {{ model = "model", metric_cache = "metric", latent_cache = "latents" }
 params = {{ video_steps = [0, 2], plots = 0, batch_size = 2 }}
 resources = {{ nproc_per_node = 2 }}
 
+[stages.eval_warm]
+program = "eval_async"
+inputs = {{ model = "model", metric_cache = "metric", latent_cache = "latents" }}
+params = {{ video_steps = [2], plots = 0, batch_size = 2, warm_start_steps = 1 }}
+resources = {{ nproc_per_node = 2 }}
+
 [stages.compare]
 program = "compare_reports"
 inputs = {{ brainwam = "eval" }}
@@ -85,9 +91,23 @@ def test_pipeline_runs_eval_on_two_ranks_with_lineage(eval_data, tmp_path, cli, 
         for key in ("pdms", "epdms", "nc", "v2_ec", "ep"):
             assert (math.isnan(a[key]) and math.isnan(b[key])) or a[key] == pytest.approx(b[key], abs=1e-6), key
 
+    # Warm starts plan in waves with a collective after each; 2 ranks equal 1 process.
+    warm = read_report(path["eval_warm"])
+    assert warm["warm_start_steps"] == 1 and report["warm_start_steps"] == 0
+    ev.main(make_ctx(ev.PROGRAM, {"video_steps": [2], "plots": 0, "batch_size": 2, "warm_start_steps": 1}, art,
+                     tmp_path / "single_warm"))
+    capsys.readouterr()
+    for a, b in zip(warm["rows"], read_report(tmp_path / "single_warm")["rows"]):
+        for key in ("pdms", "epdms", "v2_ec"):
+            assert (math.isnan(a[key]) and math.isnan(b[key])) or a[key] == pytest.approx(b[key], abs=1e-6), key
+    cold_plan = next(r for r in report["rows"] if r["method"] == "brainwam" and r["video_steps"] == 2)
+    warm_plan = next(r for r in warm["rows"] if r["method"] == "brainwam")
+    assert warm_plan["ep"] != cold_plan["ep"]            # the plans changed
+
     comp = json.loads((path["compare"] / "comparison.json").read_text())
     k2 = next(r for r in report["rows"] if r["method"] == "brainwam" and r["video_steps"] == 2)
     assert comp["rows"][0]["pdms"] == pytest.approx(k2["pdms"])
     # The tables are printed into the stage logs.
-    text = "".join(p.read_text() for s in ("eval", "compare") for p in (cli.store / "work" / s).rglob("attempt-*.log"))
+    text = "".join(p.read_text() for s in ("eval", "compare")
+                   for p in (cli.store / "work" / s).rglob("attempt-*.log"))
     assert "## NAVSIM v1 (PDMS)" in text and "| BrainWAM (stage 3 frozen) | 89.5 |" in text

@@ -133,3 +133,19 @@ def test_a_scene_missing_from_the_latent_cache_is_named(eval_data, tmp_path):
     inputs["metric_cache"] = inputs["metric_cache"].__class__(**{**inputs["metric_cache"].__dict__, "path": metric})
     with pytest.raises(UserError, match="no sample for scene feedfacefeedface"):
         ev.main(make_ctx(ev.PROGRAM, {}, inputs, tmp_path / "out"))
+
+
+def test_waves_put_every_scene_after_its_previous_frame():
+    from drive.report.score import EvalScene
+
+    scenes = [EvalScene("a0", "a", 0.0), EvalScene("a1", "a", 0.5, "a0"), EvalScene("a2", "a", 1.0, "a1"),
+              EvalScene("b0", "b", 0.0), EvalScene("b1", "b", 0.5, "b0"), EvalScene("b5", "b", 3.0)]
+    assert ev.waves(scenes) == [[0, 3, 5], [1, 4], [2]]
+    assert ev.plan_batches(scenes, 2, warm=True) == [[[0, 3], [5]], [[1, 4]], [[2]]]
+    assert ev.plan_batches(scenes, 4, warm=False) == [[[0, 1, 2, 3], [4, 5]]]
+
+
+def test_warm_start_steps_are_checked(eval_data, tmp_path):
+    with pytest.raises(UserError, match=r"warm_start_steps: must be in 0\.\.2"):
+        ev.main(make_ctx(ev.PROGRAM, {"action_steps": 3, "warm_start_steps": 3}, eval_inputs(eval_data),
+                         tmp_path / "w"))

@@ -1,3 +1,4 @@
+import pytest
 import torch
 import torch.nn as nn
 
@@ -58,6 +59,19 @@ def test_fusions_shapes_and_time_conditioning():
     assert len(CIF(16, 24, 32, 3, 2, 64, 32).blocks) == 3
     mod, width = build_fusion("mean", 16, 16, 32, 2, 2, 64, 32)
     assert width == 16 and torch.equal(mod(a_w, a_w, t), a_w)
+
+
+def test_cif_time_embeddings():
+    """`linear` (default): a D-wide sinusoid and one Linear D -> D; `mlp`: freq_dim sinusoid, 2-layer MLP."""
+    a_w, a_v = torch.randn(2, 8, 16), torch.randn(2, 8, 16)
+    t = torch.tensor([0.2, 0.9])
+    lin, mlp = CIF(16, 16, 32, 2, 2, 64, freq_dim=8), CIF(16, 16, 32, 2, 2, 64, freq_dim=8, time="mlp")
+    count = lambda m: sum(p.numel() for p in m.time.parameters())  # noqa: E731
+    assert count(lin) == 32 * 32 + 32 and count(mlp) == (8 * 32 + 32) + (32 * 32 + 32)
+    for cif in (lin, mlp):
+        assert not torch.allclose(cif(a_w, a_v, t.flip(0)), cif(a_w, a_v, t))
+    with pytest.raises(ValueError, match="time"):
+        CIF(16, 16, 32, 2, 2, 64, freq_dim=8, time="none")
 
 
 def test_fusion_alternatives_train(tiny_cfg, tiny_batch):

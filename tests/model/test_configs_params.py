@@ -3,8 +3,48 @@ import dataclasses
 import pytest
 
 from model import get_config, param_counts, with_variant
-from model.configs import variant_name
+from model.brainwam import vla_geometry, wam_geometry
+from model.configs import LEGACY_FIELDS, with_legacy_fields, variant_name
+from model.expert import ExpertGeometry
 from pipeline.errors import UserError
+
+
+def linear(n_in: int, n_out: int, bias: bool = True) -> int:
+    return n_in * n_out + (n_out if bias else 0)
+
+
+def time_mlp(freq: int, w: int) -> int:
+    return linear(freq, w) + linear(w, w)
+
+
+def expert_count(g: ExpertGeometry) -> int:
+    """An action expert's parameters from its geometry (model/expert.py, term by term)."""
+    w, hd = g.width, g.head_dim
+    qn, kn = (g.q_heads * hd, g.kv_heads * hd) if g.qk_norm == "across" else (hd, hd)
+    layer = (linear(w, g.q_heads * hd, g.bias) + 2 * linear(w, g.kv_heads * hd, g.bias)
+             + linear(g.q_heads * hd, w, g.bias) + qn + kn
+             + linear(w, g.ffn_dim) + linear(g.ffn_dim, w) + 6 * w)
+    ego = linear(g.ego_dim, w) if g.ego_token else 0
+    return (linear(g.pose_dim, w) + ego + (int(g.ego_token) + g.horizon) * w + time_mlp(g.freq_dim, w)
+            + linear(w, 6 * w) + g.depth * layer + 2 * w + linear(w, g.pose_dim))
+
+
+def cif_count(cfg) -> int:
+    """CIF with the paper's time embedding (cif_time="linear"): sinusoid of width D, one Linear."""
+    d, w, f = cfg.fusion_dim, cfg.expert.width, cfg.fusion_ffn
+    layer = linear(d, 6 * d) + linear(d, 3 * d) + linear(d, d) + 3 * d * f
+    return 2 * linear(w, d) + 2 * d + linear(d, d) + cfg.fusion_layers * layer
+
+
+def cab_count(cfg) -> int:
+    w, inner = cfg.expert.width, cfg.cab_heads * cfg.cab_head_dim
+    cross = 2 * (2 * w) + 3 * w * inner + inner * w   # two affine LayerNorms, q/k/v/o without bias
+    return len(cfg.cab_layers) * (2 * cross + 2 * w)  # both directions and their gates
+
+
+def decoder_count(cfg) -> int:
+    d = cfg.fusion_dim
+    return time_mlp(cfg.expert.freq_dim, d) + linear(d, 2 * d) + linear(d, d) + linear(d, cfg.data.pose_dim)
 
 
 def test_data_shapes_per_config():
@@ -16,14 +56,61 @@ def test_data_shapes_per_config():
 
 
 def test_paper_param_counts():
+    cfg = get_config("paper")
     c = param_counts("paper")
-    assert abs(c["cab"] - 16.8e6) <= 0.01 * 16.8e6
-    assert abs(c["cif"] - 49.3e6) <= 0.02 * 49.3e6
+    # the paper's figures as it rounds them: CIF 49.3M, CAB 16.8M (docs/model.md: the CIF layout)
+    assert c["cif"] == cif_count(cfg) == 49_308_672 and f"{c['cif'] / 1e6:.1f}M" == "49.3M"
+    assert c["cab"] == cab_count(cfg) == 16_797_696 and f"{c['cab'] / 1e6:.1f}M" == "16.8M"
+    assert c["decoder"] == decoder_count(cfg) == 4_464_643
+    # the WAM expert has no ego token by default (the paper's Eq. 7), the VLA expert has one
+    assert c["wam_action_expert"] == expert_count(wam_geometry(cfg)) == 637_602_819
+    assert c["vla_action_expert"] == expert_count(vla_geometry(cfg)) == 687_542_275
     assert 4.9e9 <= c["video_backbone"] <= 5.1e9       # Wan2.2-TI2V-5B transformer
     assert 4.2e9 <= c["vlm_backbone"] <= 4.6e9         # Qwen3-VL-4B (text + vision)
-    for key in ("decoder", "wam_action_expert", "vla_action_expert"):
-        assert c[key] > 0
     assert c["total"] == sum(v for k, v in c.items() if k != "total")
+
+
+@pytest.mark.parametrize("name", ["tiny", "small"])
+def test_embedded_config_param_counts_follow_the_formulas(name):
+    cfg = get_config(name)
+    c = param_counts(name)
+    assert c["cif"] == cif_count(cfg) and c["cab"] == cab_count(cfg) and c["decoder"] == decoder_count(cfg)
+    assert c["wam_action_expert"] == expert_count(wam_geometry(cfg))
+    assert c["vla_action_expert"] == expert_count(vla_geometry(cfg))
+    t = param_counts(name, "tri-mot")
+    assert t["trimot_action_expert"] == expert_count(wam_geometry(cfg, ego_token=True))
+
+
+def test_ego_token_placement():
+    paper = get_config("paper")
+    assert paper.ego_token == "vla" and all(get_config(n).ego_token == "vla" for n in ("tiny", "small"))
+    both = dataclasses.replace(paper, ego_token="both")
+    assert not wam_geometry(paper).ego_token and wam_geometry(both).ego_token and vla_geometry(paper).ego_token
+    c, cb = param_counts(paper), param_counts(both)
+    w, ego = paper.expert.width, paper.data.ego_dim
+    assert cb["wam_action_expert"] - c["wam_action_expert"] == ego * w + w + w   # ego_in and its position
+    assert cb["vla_action_expert"] == c["vla_action_expert"]
+    with pytest.raises(UserError, match="ego_token"):
+        dataclasses.replace(paper, ego_token="wam")
+
+
+def test_legacy_model_config_fills_what_older_artifacts_were_trained_with():
+    """A model_config recorded before ego_token / cif_time / flow.video_shift: E in both
+    experts, the 2-layer-MLP CIF time embedding, no video shift (the counts of that time)."""
+    from stages.model_io import _plain, config_from_dict
+
+    cfg = get_config("paper")
+    old = _plain(cfg)
+    for key in ("ego_token", "cif_time", "action_norm"):
+        del old[key]
+    del old["flow"]["video_shift"]
+    back = config_from_dict(with_legacy_fields(old), type(cfg), "model_config")
+    assert (back.ego_token, back.cif_time, back.action_norm, back.flow.video_shift) == ("both", "mlp", "global", 1.0)
+    assert set(LEGACY_FIELDS) == {"action_norm", "ego_token", "cif_time"}
+    c = param_counts(back)
+    assert (c["cif"], c["wam_action_expert"]) == (49_571_840, 637_625_347)
+    # a config that records its fields keeps them
+    assert config_from_dict(with_legacy_fields(_plain(cfg)), type(cfg), "model_config") == cfg
 
 
 def test_variant_rows_switch_modules():
@@ -49,3 +136,8 @@ def test_bad_config_values_are_user_errors():
         dataclasses.replace(get_config("tiny"), fusion="concat")
     with pytest.raises(UserError, match="mask"):
         dataclasses.replace(get_config("tiny"), mask="causal")
+    with pytest.raises(UserError, match="cif_time"):
+        dataclasses.replace(get_config("tiny"), cif_time="none")
+    with pytest.raises(UserError, match="video_shift"):
+        tiny = get_config("tiny")
+        dataclasses.replace(tiny, flow=dataclasses.replace(tiny.flow, video_shift=0.0))

@@ -1,7 +1,9 @@
 import pytest
 import torch
 
-from model.flow import euler_step, interpolate, sample_timesteps, time_grid, velocity_target
+from model.configs import FlowConfig
+from model.flow import (euler_step, flow_sampler, interpolate, sample_timesteps, shift_times, time_grid,
+                        velocity_target)
 from pipeline.errors import UserError
 
 
@@ -52,3 +54,49 @@ def test_unknown_sampler_is_user_error():
         sample_timesteps("cosine", 4, None)
     with pytest.raises(UserError):
         time_grid(0)
+
+
+def test_flow_shift_known_values():
+    # t' = s t / (1 + (s - 1) t): Wan2.2-TI2V-5B's s = 5 on a 3-step grid, and s = 3 (Wan at 480p)
+    assert time_grid(3, 5.0) == pytest.approx([1.0, 10 / 11, 5 / 7, 0.0], abs=1e-15)
+    assert time_grid(2, 3.0) == [1.0, 0.75, 0.0]
+    assert time_grid(3, 5.0)[0] == 1.0 and time_grid(3, 5.0)[-1] == 0.0
+    assert shift_times(0.5, 5.0) == pytest.approx(5 / 6)
+    t = torch.tensor([0.0, 0.1, 0.5, 0.9, 1.0])
+    assert torch.allclose(shift_times(t, 5.0), 5 * t / (1 + 4 * t))
+    # a shift above 1 moves every interior time towards the noise
+    assert all(a > b for a, b in zip(time_grid(10, 5.0)[1:-1], time_grid(10)[1:-1]))
+
+
+def test_flow_shift_matches_diffusers_flow_match_scheduler():
+    from diffusers import FlowMatchEulerDiscreteScheduler
+
+    grid = time_grid(10)
+    sched = FlowMatchEulerDiscreteScheduler(shift=5.0)
+    sched.set_timesteps(sigmas=grid[:-1])
+    ours = torch.tensor(time_grid(10, 5.0), dtype=torch.float32)
+    assert torch.allclose(sched.sigmas, ours, atol=1e-6)
+
+
+def test_flow_shift_one_reproduces_the_unshifted_schedule_exactly():
+    assert time_grid(7, 1.0) == [1.0 - i / 7 for i in range(8)] == time_grid(7)
+    for kind in ("uniform", "logit_normal", "beta"):
+        old = sample_timesteps(kind, 1000, torch.Generator().manual_seed(3))
+        assert torch.equal(sample_timesteps(kind, 1000, torch.Generator().manual_seed(3), shift=1.0), old)
+    flat = FlowConfig(video_shift=1.0)
+    old = sample_timesteps("logit_normal", 1000, torch.Generator().manual_seed(4))
+    assert torch.equal(flow_sampler(flat, "video")(1000, torch.Generator().manual_seed(4)), old)
+
+
+def test_training_video_times_are_shifted_actions_are_not():
+    cfg = FlowConfig()
+    assert cfg.video_shift == 5.0
+    g = lambda: torch.Generator().manual_seed(9)  # noqa: E731
+    raw = sample_timesteps("logit_normal", 4000, g(), t_min=0.0)
+    video = flow_sampler(cfg, "video")(4000, g())
+    assert torch.allclose(video, shift_times(raw, 5.0) * (1 - cfg.t_min) + cfg.t_min, atol=1e-6)
+    assert video.min() >= cfg.t_min and video.max() <= 1.0
+    # logit-normal median 0.5 -> 5/6 after the shift
+    assert abs(video.median().item() - 5 / 6) < 0.02
+    action = flow_sampler(cfg, "action")(4000, g())
+    assert torch.equal(action, sample_timesteps("beta", 4000, g()))

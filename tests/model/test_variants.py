@@ -11,7 +11,6 @@ def _groups(model):
     g = {}
     if model.video is not None:
         g["video_backbone"] = model.video.dit
-        g["wam_text"] = model.video.text_embed
         if model.video.expert is not None:
             g["wam_expert"] = model.video.expert
     if model.vlm is not None:
@@ -34,17 +33,17 @@ def _with_grad(model):
 
 
 EXPECTED = {
-    ("brainwam", "wam"): {"video_backbone", "wam_text", "wam_expert"},
+    ("brainwam", "wam"): {"video_backbone", "wam_expert"},
     ("brainwam", "vla"): {"vlm_backbone", "vlm_vision", "vla_expert"},
-    ("brainwam", "fuse"): {"video_backbone", "wam_text", "wam_expert", "vlm_backbone", "vlm_vision", "vla_expert",
+    ("brainwam", "fuse"): {"video_backbone", "wam_expert", "vlm_backbone", "vlm_vision", "vla_expert",
                            "cab", "fusion", "decoder"},
-    ("cab-only", "fuse"): {"video_backbone", "wam_text", "wam_expert", "vlm_backbone", "vlm_vision", "vla_expert",
+    ("cab-only", "fuse"): {"video_backbone", "wam_expert", "vlm_backbone", "vlm_vision", "vla_expert",
                            "cab", "decoder"},
-    ("cif-only", "fuse"): {"video_backbone", "wam_text", "wam_expert", "vlm_backbone", "vlm_vision", "vla_expert",
+    ("cif-only", "fuse"): {"video_backbone", "wam_expert", "vlm_backbone", "vlm_vision", "vla_expert",
                            "fusion", "decoder"},
-    ("wam-only", "wam"): {"video_backbone", "wam_text", "wam_expert"},
+    ("wam-only", "wam"): {"video_backbone", "wam_expert"},
     ("vla-only", "vla"): {"vlm_backbone", "vlm_vision", "vla_expert"},
-    ("tri-mot", "fuse"): {"video_backbone", "wam_text", "vlm_backbone", "vlm_vision", "trimot_expert"},
+    ("tri-mot", "fuse"): {"video_backbone", "vlm_backbone", "vlm_vision", "trimot_expert"},
 }
 
 
