@@ -1,13 +1,14 @@
 """Fingerprints and the decision for each stage: cached, or run and why.
 
 A stage's fingerprint hashes its program, the code version of the modules that program
-imports, its resolved params, the pipeline seed, and the payload digests of its input
-artifacts.  A stage is cached when an artifact with its fingerprint exists and its
+imports, its resolved params that can change its result (`Param.affects_result`), the
+pipeline seed, and the payload digests of its input artifacts.  A stage is cached when an artifact with its fingerprint exists and its
 files are intact; otherwise the reasons compare it with the stage's latest artifact.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 
 from artifacts.hashing import sha256_json
@@ -169,8 +170,6 @@ def _inert_note(changes: list[str]) -> list[str]:
 
 def _attempt_params(store: Store, stage: str, fp: str) -> dict:
     """The params of the last attempt in the stage's work directory (its context.json)."""
-    import json
-
     try:
         return json.loads((store.work_dir(stage, fp) / "context.json").read_text()).get("params", {})
     except (OSError, ValueError):
