@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from artifacts.atomic import fsync_dir, fsync_tree, write_json
-from pipeline.errors import UserError
+from base.errors import UserError
 
 COMMIT_FILE = "COMMITTED.json"
 STATE_FILE = "state.json"

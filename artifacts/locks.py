@@ -16,7 +16,7 @@ import time
 import uuid
 from pathlib import Path
 
-from pipeline.errors import RunError
+from base.errors import RunError
 
 HEARTBEAT_S = 10.0
 STALE_AFTER_S = 120.0

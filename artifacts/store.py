@@ -33,7 +33,7 @@ from artifacts.locks import FileLock
 from artifacts.manifest import (
     MANIFEST, SCHEMA_VERSION, artifact_id, check_files, hash_files, payload_digest,
 )
-from pipeline.errors import CorruptArtifactError, UserError
+from base.errors import CorruptArtifactError, UserError
 
 DEFAULT_STORE = "brainwam-store"
 REF_RE = re.compile(r"^(?P<stage>[A-Za-z0-9_.\-]+):(?P<alias>latest|v(?P<n>\d+))$")

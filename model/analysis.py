@@ -6,7 +6,7 @@ from pathlib import Path
 
 import torch
 
-from pipeline.errors import UserError
+from base.errors import UserError
 
 from .flow import interpolate
 from .trimot import attention_shares, plot_attention_shares

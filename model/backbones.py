@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from pipeline.errors import UserError
+from base.errors import UserError
 
 from .configs import VideoBackboneConfig, VLMBackboneConfig
 

@@ -17,7 +17,7 @@ import math
 
 import torch
 
-from pipeline.errors import UserError
+from base.errors import UserError
 
 from .configs import ModelConfig
 

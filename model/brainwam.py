@@ -14,7 +14,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from pipeline.errors import UserError
+from base.errors import UserError
 
 from .batch import validate_batch
 from .cab import CAB

@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from pipeline.errors import UserError
+from base.errors import UserError
 
 VARIANTS = ("brainwam", "wam-only", "vla-only", "tri-mot", "cab-only", "cif-only")
 FUSIONS = ("cif", "mlp", "gated", "mean")

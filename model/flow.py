@@ -14,7 +14,7 @@ import math
 
 import torch
 
-from pipeline.errors import UserError
+from base.errors import UserError
 
 
 def interpolate(x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch.nn as nn
 
-from pipeline.errors import UserError
+from base.errors import UserError
 
 
 def branch_modules(model) -> list[nn.Module]:

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import torch
 
-from pipeline.errors import UserError
+from base.errors import UserError
 
 from .flow import euler_step, time_grid
 from .qwen_branch import PrefixKV

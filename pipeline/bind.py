@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from pipeline.errors import SpecError
+from base.errors import SpecError
 from pipeline.program import Program, load_program
 from pipeline.spec import PipelineSpec, StageSpec, unknown_key_error
 

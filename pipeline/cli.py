@@ -14,7 +14,8 @@ import signal
 import sys
 from pathlib import Path
 
-from pipeline.errors import RunError, UserError
+from base.errors import RunError, UserError
+from pipeline import site
 
 
 class _Parser(argparse.ArgumentParser):
@@ -85,18 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("gc", parents=[common], help="drop abandoned work and old checkpoints")
     p.add_argument("--keep", type=int, default=2, help="checkpoints kept per run")
     p.add_argument("--dry-run", action="store_true")
-    p = sub.add_parser("world", parents=[common], help="the synthetic driving world")
-    wsub = p.add_subparsers(dest="world_command", required=True, parser_class=_Parser)
-    w = wsub.add_parser("generate", parents=[common], help="write synthetic MCAP logs")
-    w.add_argument("--out", type=Path, required=True)
-    w.add_argument("--logs", type=int, default=8)
-    w.add_argument("--seconds", type=float, default=20.0)
-    w.add_argument("--seed", type=int, default=0)
-    w.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                   help="processes generating logs in parallel (default: one per core)")
-    p = sub.add_parser("params", parents=[common], help="parameter counts per module")
-    p.add_argument("--model", default="paper", choices=["tiny", "small", "paper"])
-    p.add_argument("--json", action="store_true")
+    for name, command in site.commands().items():
+        command.add_arguments(sub.add_parser(name, parents=[common], help=command.help), common)
     return parser
 
 
@@ -345,36 +336,16 @@ def cmd_gc(args) -> int:
     return 0
 
 
-def cmd_world(args) -> int:
-    from drive.world import generate
-
-    manifest = generate(args.out, logs=args.logs, seconds=args.seconds, seed=args.seed,
-                        workers=args.workers)
-    print(f"wrote {len(manifest['logs'])} logs to {args.out} (log_set.json lists them)")
-    return 0
-
-
-def cmd_params(args) -> int:
-    from model.params import param_counts
-
-    counts = param_counts(args.model)
-    if args.json:
-        print(json.dumps(counts, indent=2))
-    else:
-        for name, n in counts.items():
-            print(f"{name:<22} {n:>15,d}  ({n / 1e6:,.1f}M)")
-    return 0
-
-
 COMMANDS = {"run": cmd_run, "plan": cmd_plan, "artifacts": cmd_artifacts, "show": cmd_show,
-            "lineage": cmd_lineage, "verify": cmd_verify, "gc": cmd_gc, "world": cmd_world,
-            "params": cmd_params, "status": cmd_status, "cancel": cmd_cancel}
+            "lineage": cmd_lineage, "verify": cmd_verify, "gc": cmd_gc,
+            "status": cmd_status, "cancel": cmd_cancel}
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return COMMANDS[args.command](args)
+        builtin = COMMANDS.get(args.command)
+        return builtin(args) if builtin else site.commands()[args.command].run(args)
     except (UserError, RunError) as exc:
         if getattr(args, "debug", False):
             raise

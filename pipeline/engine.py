@@ -21,7 +21,7 @@ from artifacts.atomic import write_json
 from artifacts.store import Store
 from pipeline.bind import BoundStage
 from pipeline.checkpoints import complete_steps, step_dir
-from pipeline.errors import UserError
+from base.errors import UserError
 from pipeline.executors.base import Executor, StageJob
 from pipeline.plan import Decision, decide, observed_source, select, unselected_input
 from pipeline.program import (

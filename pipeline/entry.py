@@ -14,7 +14,7 @@ import os
 import sys
 from pathlib import Path
 
-from pipeline.errors import UserError
+from base.errors import UserError
 from pipeline.program import EXIT_BAD_INPUT, StageContext, load_program
 
 

@@ -15,7 +15,7 @@ from artifacts.hashing import sha256_json
 from artifacts.store import Store
 from pipeline.bind import BoundStage
 from pipeline.codeversion import code_version
-from pipeline.errors import SpecError, UserError
+from base.errors import SpecError, UserError
 from pipeline.spec import PipelineSpec
 
 

@@ -27,27 +27,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from pipeline.errors import SpecError
+from base.errors import SpecError
+from pipeline import site
 
 # Name -> module of every built-in program.  Kept as strings so nothing is imported
 # until a spec actually names the program.
-BUILTIN_PROGRAMS: dict[str, str] = {
-    "smoke_data": "stages.smoke_data",
-    "smoke_train": "stages.smoke_train",
-    "smoke_report": "stages.smoke_report",
-    "import_logs": "stages.import_logs",
-    "import_navsim": "stages.import_navsim",
-    "world_generate": "stages.world_generate",
-    "cache_latents": "stages.cache_latents",
-    "metric_cache": "stages.metric_cache",
-    "train_wam": "stages.train_wam",
-    "train_vla": "stages.train_vla",
-    "train_coord": "stages.train_coord",
-    "eval_async": "stages.eval_async",
-    "bench_latency": "stages.bench_latency",
-    "compare_reports": "stages.compare_reports",
-}
-
 PARAM_TYPES = (int, float, str, bool, list)
 
 # Exit codes a stage process uses to tell the engine how it ended.
@@ -137,9 +121,9 @@ class LoadedProgram:
 
 
 def registered_programs() -> dict[str, str]:
-    """Built-in programs plus those named in $BRAINWAM_PROGRAMS ("name=module,...") —
-    how a site adds its own stage programs without editing this package."""
-    programs = dict(BUILTIN_PROGRAMS)
+    """The programs installed packages declare (pipeline.site) plus those named in
+    $BRAINWAM_PROGRAMS ("name=module,...") — how a site adds its own without installing."""
+    programs = dict(site.declared(site.PROGRAMS))
     for item in filter(None, os.environ.get("BRAINWAM_PROGRAMS", "").split(",")):
         name, sep, module = item.strip().partition("=")
         if not sep or not name or not module:

@@ -23,7 +23,7 @@ import re
 from dataclasses import dataclass
 from typing import Iterable
 
-from pipeline.errors import UserError
+from base.errors import UserError
 
 METRICS_KEY = "skipped"
 ANY = "any"

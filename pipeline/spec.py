@@ -24,9 +24,9 @@ from importlib import resources as importlib_resources
 from pathlib import Path
 from typing import Any
 
-from pipeline.errors import SpecError
+from base.errors import SpecError
+from pipeline import site
 
-BUILTIN_SPEC_PACKAGE = "pipeline.specs"
 PINNED_RE = re.compile(r"^[A-Za-z0-9_.\-]+:(latest|v\d+)$|^[0-9a-f]{16}$")
 STAGE_NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_\-]*$")
 TIME_RE = re.compile(r"^(\d+-)?\d{1,2}:\d{2}:\d{2}$")
@@ -154,9 +154,18 @@ PIPELINE_KEYS = {"name", "seed", "description"}
 STAGE_KEYS = {"program", "inputs", "params", "resources", "frozen", "description"}
 
 
+def _builtin_spec_files() -> dict:
+    """Spec name -> resource of every `SPEC.toml` in the packages the site declares."""
+    found = {}
+    for package in site.declared(site.SPECS).values():
+        for p in importlib_resources.files(package).iterdir():
+            if p.name.endswith(".toml"):
+                found.setdefault(p.name[:-5], p)
+    return found
+
+
 def builtin_specs() -> list[str]:
-    root = importlib_resources.files(BUILTIN_SPEC_PACKAGE)
-    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
+    return sorted(_builtin_spec_files())
 
 
 def read_spec_text(spec: str) -> tuple[str, str]:
@@ -169,7 +178,7 @@ def read_spec_text(spec: str) -> tuple[str, str]:
             raise SpecError(f"{spec}: no such spec file") from None
     names = builtin_specs()
     if spec in names:
-        text = importlib_resources.files(BUILTIN_SPEC_PACKAGE).joinpath(f"{spec}.toml").read_text()
+        text = _builtin_spec_files()[spec].read_text()
         return f"builtin:{spec}", text
     hint = closest(spec, names)
     raise SpecError(

@@ -36,7 +36,7 @@ from artifacts.atomic import write_json, write_text
 from artifacts.store import Store
 from pipeline.bind import BoundStage
 from pipeline.engine import StageResult
-from pipeline.errors import RunError, UserError
+from base.errors import RunError, UserError
 from pipeline.executors import slurm
 from pipeline.plan import decide, select, unselected_input
 from pipeline.report import Reporter

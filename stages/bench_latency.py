@@ -64,7 +64,7 @@ class BenchConfig:
     seed: int = 0
 
     def check(self) -> None:
-        from pipeline.errors import UserError
+        from base.errors import UserError
 
         if self.action_steps < 1:
             raise UserError(f"bench_latency.action_steps: must be >= 1, got {self.action_steps}")
@@ -207,7 +207,7 @@ def main(ctx: StageContext) -> dict:
                       p["warmup"], p["repeats"], p["dtype"], ctx.seed)
     cfg.check()
     if p["threads"] < 0:
-        from pipeline.errors import UserError
+        from base.errors import UserError
 
         raise UserError(f"bench_latency.threads: must be >= 0, got {p['threads']}")
     if p["threads"]:
@@ -257,7 +257,7 @@ def cli(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     from drive.report.summary import read_report
-    from pipeline.errors import UserError
+    from base.errors import UserError
 
     try:
         if args.threads:

@@ -50,8 +50,8 @@ SHARD_DIR = "latent-shards"
 
 
 def find_logs(folder: Path):
-    """The logs of a log set; lives in drive.logset now, forwarded for older callers."""
-    from drive.logset import find_logs as find
+    """The logs of a log set; lives in drive.logs.logset now, forwarded for older callers."""
+    from drive.logs.logset import find_logs as find
 
     return find(folder)
 
@@ -59,7 +59,7 @@ def find_logs(folder: Path):
 def _device(choice: str) -> str:
     import torch
 
-    from pipeline.errors import UserError
+    from base.errors import UserError
 
     if choice == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
@@ -73,10 +73,11 @@ def _device(choice: str) -> str:
 
 
 def main(ctx: StageContext) -> dict:
-    from drive.cache.build import BuildConfig, SingleProcess, TorchDistributed, build_cache
+    from base.ranks import Ranks
+    from drive.cache.build import BuildConfig, build_cache
     from drive.cache.contract import layout_for
     from drive.cache.frames import configure_threads
-    from drive.logset import open_log_set
+    from drive.logs.logset import open_log_set
 
     configure_threads()
     p = ctx.params
@@ -95,8 +96,7 @@ def main(ctx: StageContext) -> dict:
                          required_splits=tuple(str(s) for s in p["splits"]), max_skipped=p["max_skipped"])
     logs_input = ctx.inputs["logs"]
     log_set = open_log_set(logs_input.path)       # every rank: a bad set fails before any work
-    collective = TorchDistributed() if ctx.world_size > 1 else SingleProcess()
     summary = build_cache(log_set, ctx.out_dir, ctx.checkpoint_dir / SHARD_DIR, config,
                           input_digest=logs_input.digest, rank=ctx.rank, world_size=ctx.world_size,
-                          collective=collective, local_rank=ctx.local_rank)
+                          ranks=Ranks(ctx.world_size), local_rank=ctx.local_rank)
     return summary or {}

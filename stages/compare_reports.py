@@ -45,7 +45,7 @@ def compare(reports: dict[str, dict], video_steps: int, where: dict[str, str]) -
     """Rows of the comparison: one per report (in ROWS order), then the first report's baselines."""
     from drive.report.summary import find_row
     from drive.report.tables import VARIANT_NAMES
-    from pipeline.errors import UserError
+    from base.errors import UserError
 
     if not reports:
         raise UserError("compare_reports: no report inputs given (name at least one of "

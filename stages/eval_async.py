@@ -56,7 +56,7 @@ PROGRAM = Program(
 
 
 def _check_video_steps(values: list, action_steps: int) -> list[int]:
-    from pipeline.errors import UserError
+    from base.errors import UserError
 
     if action_steps < 1:
         raise UserError(f"eval_async.action_steps: must be >= 1, got {action_steps}")
@@ -75,7 +75,7 @@ def _check_video_steps(values: list, action_steps: int) -> list[int]:
 def select_scenes(metric, latent, split: str, max_scenes: int):
     """Evaluation scenes (linked to their predecessors) and their latent-cache rows."""
     from drive.report.score import link_previous
-    from pipeline.errors import UserError
+    from base.errors import UserError
 
     tokens = metric.tokens if split == "all" else metric.tokens_of(split)
     if not tokens:
@@ -101,7 +101,7 @@ def select_scenes(metric, latent, split: str, max_scenes: int):
 def check_layout(latent, cfg) -> None:
     """The latent cache's sample shapes must be the model config's."""
     from model import batch_spec
-    from pipeline.errors import UserError
+    from base.errors import UserError
 
     for key, (dtype, shape) in batch_spec(cfg).items():
         arr = latent.arrays.get(key)
@@ -122,30 +122,6 @@ def stream_seed(seed: int, *parts) -> int:
 
 def batches(n: int, size: int) -> list[range]:
     return [range(i, min(i + size, n)) for i in range(0, n, size)]
-
-
-class Collective:
-    """Sums and failure agreement across ranks (no-ops on one rank)."""
-
-    def __init__(self, world_size: int) -> None:
-        self.world = world_size
-
-    def any_failed(self, failed: bool) -> bool:
-        if self.world == 1:
-            return failed
-        from drive.cache.build import TorchDistributed
-
-        return TorchDistributed().any_failed(failed)
-
-    def sum(self, array):
-        if self.world == 1:
-            return array
-        import torch
-        import torch.distributed as dist
-
-        t = torch.from_numpy(array.copy())
-        dist.all_reduce(t, op=dist.ReduceOp.SUM)
-        return t.numpy()
 
 
 def waves(scenes) -> list[list[int]]:
@@ -171,7 +147,7 @@ def plan_batches(scenes, batch_size: int, warm: bool) -> list[list[list[int]]]:
     return [[wave[i:i + batch_size] for i in range(0, len(wave), batch_size)] for wave in waves(scenes)]
 
 
-def plan_scenes(net, latent, scenes, rows: list[int], rounds: list[list[list[int]]], rank: int, coll, ks: list[int],
+def plan_scenes(net, latent, scenes, rows: list[int], rounds: list[list[list[int]]], rank: int, ranks, ks: list[int],
                 action_steps: int, cache: bool, seed: int, device, dtype: str, warm_steps: int = 0):
     """Plans [N, K, 8, 3] of every scene, each batch planned by one rank.  Batches are
     numbered across rounds; batch b's noise is drawn from (seed, b), the same for every k.
@@ -180,7 +156,7 @@ def plan_scenes(net, latent, scenes, rows: list[int], rounds: list[list[list[int
     import torch
 
     from model.warm_start import WarmStart, shift_plan
-    from pipeline.errors import UserError
+    from base.errors import UserError
     from stages.model_io import autocast
 
     keys = ("video_latents", "images", "instruction", "text_features", "ego_history", "ego_status")
@@ -191,7 +167,7 @@ def plan_scenes(net, latent, scenes, rows: list[int], rounds: list[list[list[int
         part, error = np.zeros_like(plans), None
         try:
             for g, idx in enumerate(groups):
-                if (b + g) % coll.world != rank:
+                if (b + g) % ranks.world_size != rank:
                     continue
                 batch = latent.gather(torch.tensor([rows[i] for i in idx]), keys)
                 batch = {k: v.to(device) for k, v in batch.items()}
@@ -209,9 +185,8 @@ def plan_scenes(net, latent, scenes, rows: list[int], rounds: list[list[list[int
                     part[idx, j] = traj["trajectory"].float().cpu().numpy()
         except UserError as exc:
             error = exc
-        if coll.any_failed(error is not None):
-            raise error or UserError("eval_async: another rank failed on bad input (see its error line)")
-        plans += coll.sum(part)      # every rank holds every plan of this round before the next
+        ranks.raise_together(error, "eval_async")
+        plans += ranks.sum(part)      # every rank holds every plan of this round before the next
         b += len(groups)
     return plans
 
@@ -317,10 +292,11 @@ def main(ctx: StageContext) -> dict:
     import torch
 
     from drive.cache.store import LatentCache
-    from drive.metric_cache import MetricCache
+    from drive.pdm.metric_cache import MetricCache
     from drive.report.score import BASELINES
     from drive.report.summary import json_safe
-    from pipeline.errors import UserError
+    from base.errors import UserError
+    from base.ranks import Ranks
     from stages.model_io import pick_device, read_model_json, load_model
 
     p = ctx.params
@@ -330,7 +306,7 @@ def main(ctx: StageContext) -> dict:
     if not 0 <= p["warm_start_steps"] < p["action_steps"]:
         raise UserError(f"eval_async.warm_start_steps: must be in 0..{p['action_steps'] - 1} "
                         f"(below action_steps), got {p['warm_start_steps']}")
-    coll = Collective(ctx.world_size)
+    ranks = Ranks(ctx.world_size)
     error: UserError | None = None
     t0 = time.perf_counter()
     plans = None
@@ -345,9 +321,8 @@ def main(ctx: StageContext) -> dict:
         rounds = plan_batches(scenes, p["batch_size"], p["warm_start_steps"] > 0)
     except UserError as exc:
         error = exc
-    if coll.any_failed(error is not None):
-        raise error or UserError("eval_async: another rank failed on bad input (see its error line)")
-    plans = plan_scenes(net, latent, scenes, rows, rounds, ctx.rank, coll, ks, p["action_steps"], p["cache"],
+    ranks.raise_together(error, "eval_async")
+    plans = plan_scenes(net, latent, scenes, rows, rounds, ctx.rank, ranks, ks, p["action_steps"], p["cache"],
                         ctx.seed, device, p["dtype"], p["warm_start_steps"])
     t_plan = time.perf_counter() - t0
     methods = [("brainwam", k) for k in ks] + [(b, None) for b in BASELINES]
@@ -358,9 +333,8 @@ def main(ctx: StageContext) -> dict:
         scores = score_scenes(metric, scenes, plans, ks, methods, positions, p["human_filter"])
     except UserError as exc:
         error = exc
-    if coll.any_failed(error is not None):
-        raise error or UserError("eval_async: another rank failed on bad input (see its error line)")
-    scores = coll.sum(scores)
+    ranks.raise_together(error, "eval_async")
+    scores = ranks.sum(scores)
     t_score = time.perf_counter() - t1
     if not ctx.is_rank0:
         return {}

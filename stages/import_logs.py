@@ -6,7 +6,7 @@ rewriting a recording in place cannot change what the store holds - and listed i
 `log_set.json` with its log id, size and sha256.  Each file is hashed before the copy
 and again where it landed; a source that changes meanwhile is a one-line error.  The
 logs are not parsed here beyond their `log-info` metadata (the log id); the caches
-validate each one and skip bad ones with a reason (drive/logset.py).  The stage's
+validate each one and skip bad ones with a reason (drive/logs/logset.py).  The stage's
 fingerprint includes the names, sizes and mtimes of the source files, so adding or
 changing a log makes the import run again.
 """
@@ -17,15 +17,15 @@ import os
 from pathlib import Path
 from typing import Any
 
-from pipeline.errors import UserError
+from base.errors import UserError
 from pipeline.program import Param, Program, StageContext
 
-# The log-set manifest; drive/logset.py is its reader.  Kept free of drive imports so
+# The log-set manifest; drive/logs/logset.py is its reader.  Kept free of drive imports so
 # that edits to the log reader or the scene cutter do not make imports run again.
 LOG_SET_FILE = "log_set.json"
 LOG_SET_FORMAT = "brainwam.log-set"
 LOG_SET_VERSION = 1
-LOG_INFO_METADATA = "log-info"      # drive.logs.LOG_INFO_METADATA
+LOG_INFO_METADATA = "log-info"      # drive.logs.reader.LOG_INFO_METADATA
 COPY_CHUNK = 8 << 20
 
 

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from pipeline.errors import UserError
+from base.errors import UserError
 from pipeline.program import Param, Program, StageContext
 
 LOG_SET_FILE = "log_set.json"
@@ -83,7 +83,7 @@ def _check(ctx: StageContext) -> None:
 
 def main(ctx: StageContext) -> dict:
     from artifacts.atomic import write_json
-    from drive.cache.build import SingleProcess, TorchDistributed
+    from base.ranks import Ranks
     from drive.navsim.convert import TIMES
     from drive.navsim.heap import keep_large_buffers_on_heap
     from drive.navsim.importer import Importer, Layout, plan_import
@@ -96,7 +96,7 @@ def main(ctx: StageContext) -> dict:
     layout = Layout(Path(p["root"]), p["split"], _maps_root(p))
     plan = plan_import(layout, p["scene_filter"], p["max_logs"])
     importer = Importer(layout, ctx.out_dir, p["map_radius"])
-    collective = TorchDistributed() if ctx.world_size > 1 else SingleProcess()
+    ranks = Ranks(ctx.world_size)
     parts = ctx.checkpoint_dir / PARTS_DIR
     entries, stats, skipped, filtered = [], {}, [], []
     error: UserError | None = None
@@ -126,11 +126,7 @@ def main(ctx: StageContext) -> dict:
         write_json(parts / f"rank-{ctx.rank}-of-{ctx.world_size}.json",
                    {"entries": entries, "stats": stats, "skipped": skipped, "filtered": filtered,
                     "seconds": time.perf_counter() - start, "map_read_s": importer.map_read_s})
-    failed = collective.any_failed(error is not None)
-    if error is not None:
-        raise error
-    if failed:
-        raise UserError(f"{ctx.stage}: another rank failed on bad input (see its error line)")
+    ranks.raise_together(error, ctx.stage)
     if not ctx.is_rank0:
         return {}
     merged = [json.loads((parts / f"rank-{r}-of-{ctx.world_size}.json").read_text()) for r in range(ctx.world_size)]

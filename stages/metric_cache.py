@@ -1,6 +1,6 @@
 """Stage `metric_cache`: a log set -> the PDM scorer's inputs for every evaluation scene.
 
-See drive/metric_cache.py for the artifact's layout.  Ranks split the logs; rank 0
+See drive/pdm/metric_cache.py for the artifact's layout.  Ranks split the logs; rank 0
 writes the index by scene token.
 """
 
@@ -28,16 +28,15 @@ PARTS_DIR = "metric-parts"
 
 
 def main(ctx: StageContext) -> dict:
-    from drive.cache.build import SingleProcess, TorchDistributed
-    from drive.logset import open_log_set
-    from drive.metric_cache import MetricCacheConfig, build_metric_cache
+    from base.ranks import Ranks
+    from drive.logs.logset import open_log_set
+    from drive.pdm.metric_cache import MetricCacheConfig, build_metric_cache
 
     p = ctx.params
     splits = tuple(str(s) for s in p["splits"])
     config = MetricCacheConfig(split_seed=ctx.seed, splits=splits, required_splits=splits, stride=p["stride"],
                                on_bad_log=p["on_bad_log"], max_skipped=p["max_skipped"])
     log_set = open_log_set(ctx.inputs["logs"].path)       # every rank: a bad set fails before any work
-    collective = TorchDistributed() if ctx.world_size > 1 else SingleProcess()
     summary = build_metric_cache(log_set, ctx.out_dir, ctx.checkpoint_dir / PARTS_DIR,
-                                 config, rank=ctx.rank, world_size=ctx.world_size, collective=collective)
+                                 config, rank=ctx.rank, world_size=ctx.world_size, ranks=Ranks(ctx.world_size))
     return summary or {}

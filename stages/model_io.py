@@ -22,7 +22,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from pipeline.errors import UserError
+from base.errors import UserError
 
 MODEL_JSON = "model.json"
 MODEL_WEIGHTS = "model.safetensors"

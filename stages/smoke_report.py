@@ -17,7 +17,7 @@ def main(ctx: StageContext) -> dict:
     from safetensors.torch import load_file
 
     from artifacts.atomic import write_json
-    from pipeline.errors import UserError
+    from base.errors import UserError
 
     if not ctx.is_rank0:
         return {}

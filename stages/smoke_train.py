@@ -14,7 +14,7 @@ import os
 import time
 from typing import Any
 
-from pipeline.errors import UserError
+from base.errors import UserError
 from pipeline.program import Input, Param, Program, StageContext
 
 PROGRAM = Program(

@@ -44,7 +44,7 @@ BRANCHES = (("wam", "wam-only", "video"), ("vla", "vla-only", "vlm"))
 
 def load_branch(artifact, name: str, want_variant: str, config_name: str):
     """The branch model of an input artifact, checked against what stage 3 needs."""
-    from pipeline.errors import UserError
+    from base.errors import UserError
     from stages.model_io import load_model, read_model_json
 
     meta = read_model_json(artifact)
@@ -58,7 +58,7 @@ def load_branch(artifact, name: str, want_variant: str, config_name: str):
 
 def check_ego_token(net, name: str, artifact, want: str) -> None:
     """The WAM checkpoint's expert must carry the ego token the stage-3 model expects."""
-    from pipeline.errors import UserError
+    from base.errors import UserError
 
     if name == "wam" and net.cfg.ego_token != want:
         raise UserError(f"input wam ({artifact.stage}:v{artifact.version}, {artifact.path}): its WAM expert was "
@@ -70,7 +70,7 @@ def main(ctx: StageContext) -> dict:
 
     import model
     from model.freeze import trainable_parameters
-    from pipeline.errors import UserError
+    from base.errors import UserError
     from stages.training_common import StagePlan, check_params, run_stage
 
     p = ctx.params

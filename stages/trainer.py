@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any, Callable, Protocol
 
 from artifacts.atomic import write_json, write_text
-from pipeline.errors import UserError
+from base.errors import UserError
 from pipeline.program import EXIT_NONFINITE, EXIT_PREEMPTED, StageContext
 
 PREEMPT_SIGNALS = (signal.SIGTERM, signal.SIGUSR2)

@@ -8,7 +8,7 @@ final model through `stages.model_io` (so eval loads it) and the validation reco
 Pieces, each small:
 
 * `common_params` — the params every training stage declares (recipe, cadence, switches).
-* `CacheSource` — the trainer's `DataSource` over `drive.loader.CacheLoader` (train split);
+* `CacheSource` — the trainer's `DataSource` over `drive.cache.loader.CacheLoader` (train split);
   its position is (epoch, offset) and follows from the global sample count, so a run
   saved on 2 ranks resumes on 1.
 * `make_objective` — wraps the model so that one `forward(batch, generator)` computes the
@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from pipeline.errors import UserError
+from base.errors import UserError
 from pipeline.program import Param, StageContext
 
 VAL_FILE = "val.jsonl"       # in checkpoint_dir (kept across attempts) and in out/run/
@@ -141,7 +141,7 @@ class CacheSource:
 
     def __init__(self, cache, global_batch: int, seed: int, rank: int, world_size: int,
                  split: str = "train", where: str = "data"):
-        from drive.loader import CacheLoader
+        from drive.cache.loader import CacheLoader
 
         if global_batch < 1 or global_batch % world_size:
             raise UserError(f"{where}: batch_size {global_batch} is not a positive multiple of "

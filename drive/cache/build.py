@@ -6,7 +6,7 @@ builds the rest into the persistent shard folder, and reports what it reused and
 computed.  The ranks then agree that all succeeded (a collective that doubles as the
 barrier) and rank 0 concatenates the shards into the output folder with an index.
 
-Every log goes through the acceptance contract of drive/logset.py (the one the metric
+Every log goes through the acceptance contract of drive/logs/logset.py (the one the metric
 cache applies too) before any of it is written, so a log that fails half-way (corrupt
 JPEG at minute 3) leaves nothing behind: in "skip" mode it is recorded with its reason,
 in "fail" mode the build stops with that reason.  A log that passed the contract but
@@ -40,12 +40,13 @@ from drive.cache.shards import (SHARD_META, LogSamples, ShardWriter, clean_parti
 from drive.cache.store import FORMAT, VERSION, merge_shards
 from drive.cache.text import FrozenTextEncoder, check_text_encoder_path, load_text_encoder
 from drive.cache.vae import FrozenVae, load_vae
-from drive.logs import LogError
-from drive.logset import (CutLog, LogSet, accept_log, as_log_set, dropped_totals, log_record,
+from drive.logs.reader import LogError
+from drive.logs.logset import (CutLog, LogSet, accept_log, as_log_set, dropped_totals, log_record,
                           require_scenes, require_splits)
-from drive.scenes import SPLITS
+from drive.logs.scenes import SPLITS
 from pipeline import skips
-from pipeline.errors import UserError
+from base.errors import UserError
+from base.ranks import Ranks
 
 ON_BAD_LOG = ("skip", "fail")
 REPORTS = "reports"
@@ -103,29 +104,6 @@ class Timings:
     def add(self, other: "Timings") -> None:
         for k, v in asdict(other).items():
             setattr(self, k, getattr(self, k) + v)
-
-
-class Collective(Protocol):
-    def any_failed(self, failed: bool) -> bool:
-        """Every rank calls it; True when any rank failed.  Acts as a barrier."""
-
-
-class SingleProcess:
-    def any_failed(self, failed: bool) -> bool:
-        return failed
-
-
-class TorchDistributed:
-    """The agreement over an initialised torch.distributed group (gloo or NCCL)."""
-
-    def any_failed(self, failed: bool) -> bool:
-        import torch.distributed as dist
-
-        flag = torch.tensor([1 if failed else 0], dtype=torch.int64)
-        if dist.get_backend() == "nccl":
-            flag = flag.cuda()
-        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-        return bool(flag.item())
 
 
 def shard_fingerprint(config: BuildConfig, vae: FrozenVae, input_digest: str, logs: list[str],
@@ -257,7 +235,7 @@ class RankReport:
 
 def build_cache(logs: LogSet | dict[str, Path], out_dir: Path, shard_root: Path, config: BuildConfig, *,
                 input_digest: str, rank: int = 0, world_size: int = 1,
-                collective: Collective | None = None, reader: CutLog | None = None,
+                ranks: Ranks | None = None, reader: CutLog | None = None,
                 echo: Callable[[str], None] | None = None, vae: FrozenVae | None = None,
                 local_rank: int = 0, text_encoder: FrozenTextEncoder | None = None) -> dict | None:
     """Build this rank's shards, agree, check the skips and splits (every rank), and
@@ -265,7 +243,7 @@ def build_cache(logs: LogSet | dict[str, Path], out_dir: Path, shard_root: Path,
     `reader` replaces the log opener and scene cutter of the contract (tests); a plain
     name -> path mapping is a set whose log ids are the file stems.  `vae` and
     `text_encoder` replace the ones the config names (tests)."""
-    collective = collective or SingleProcess()
+    ranks = ranks or Ranks()
     echo = echo or (lambda msg: print(msg, file=sys.stderr, flush=True))
     log_set = as_log_set(logs)
     if not log_set:
@@ -297,11 +275,7 @@ def build_cache(logs: LogSet | dict[str, Path], out_dir: Path, shard_root: Path,
         write_json(shard_root / REPORTS / f"rank-{rank}-of-{world_size}.json", {
             "rank": rank, "reused": report.reused, "computed": report.computed,
             "timings": asdict(report.timings)})
-    failed = collective.any_failed(error is not None)
-    if error is not None:
-        raise error
-    if failed:
-        raise UserError("cache_latents: another rank failed on bad input (see its error line)")
+    ranks.raise_together(error, "cache_latents")
     # Every rank reads every shard's records, so all of them stop alike on a bad outcome
     # (the merge re-hashes the files; no rank needs to here).
     metas, records = [], []

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
-from pipeline.errors import UserError
+from base.errors import UserError
 
 LATENT_CHANNELS = 48
 SPATIAL_FACTOR = 16

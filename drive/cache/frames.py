@@ -12,7 +12,7 @@ import struct
 import cv2
 import numpy as np
 
-from pipeline.errors import UserError
+from base.errors import UserError
 
 _REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4),
             (2, cv2.IMREAD_REDUCED_COLOR_2))

@@ -13,8 +13,8 @@ import numpy as np
 
 from drive.cache.contract import FUTURE_STEPS, HISTORY_STEPS, CacheLayout
 from drive.cache.frames import decode_resized
-from drive.scenes import Scene
-from pipeline.errors import UserError
+from drive.logs.scenes import Scene
+from base.errors import UserError
 
 
 @dataclass

@@ -34,7 +34,7 @@ from drive.cache.contract import (ROW_KEYS, SAMPLE_KEYS, TEXT_KEY, CacheLayout, 
 from artifacts.hashing import CHUNK
 from drive.cache.shards import SHARD_META, shard_name
 from drive.cache.text import FrozenTextEncoder, clean_text, load_text_encoder, text_digest
-from pipeline.errors import CorruptArtifactError, UserError
+from base.errors import CorruptArtifactError, UserError
 
 FORMAT = "brainwam-latent-cache"
 VERSION = 2          # 2: umT5 text features (text_features.bin, text_index.bin, index "text")

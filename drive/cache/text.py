@@ -34,7 +34,7 @@ import torch
 from artifacts.hashing import sha256_file
 from drive.cache.contract import CacheLayout
 from drive.cache.threads import cpu_threads
-from pipeline.errors import UserError
+from base.errors import UserError
 
 RANDOM_TEXT_SEED = 51_200
 DEFAULT_CPU_THREADS = 1

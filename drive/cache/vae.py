@@ -22,7 +22,7 @@ import torch
 
 from drive.cache.contract import LATENT_CHANNELS, SPATIAL_FACTOR, TEMPORAL_FACTOR, CacheLayout
 from drive.cache.threads import cpu_threads
-from pipeline.errors import UserError
+from base.errors import UserError
 
 RANDOM_VAE_SEED = 22_050
 # CPU convolutions split their sums by thread count, so the bytes of a latent depend on

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from drive import logs as L
-from drive.logwriter import LogWriter
+from drive.logs import reader as L
+from drive.logs.writer import LogWriter
 from drive.navsim.frames import CAMERA_NAMES, NOT_AN_AGENT, Frame
 from drive.navsim.maps import LocationMap
 from drive.navsim.route import lane_path

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import UserError
+from base.errors import UserError
 
 
 class NavsimError(UserError):

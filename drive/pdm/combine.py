@@ -12,7 +12,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from pipeline.errors import UserError
+from base.errors import UserError
 
 V1_MULTIPLIERS = ("nc", "dac")
 V1_WEIGHTS = {"ttc": 5.0, "ep": 5.0, "c": 2.0}

@@ -34,8 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from drive.vehicle import VehicleParams
-from pipeline.errors import UserError
+from drive.logs.vehicle import VehicleParams
+from base.errors import UserError
 
 STATE_FIELDS: tuple[str, ...] = (
     "x",  # global rear-axle x [m]
@@ -57,7 +57,7 @@ AGENT_CATEGORIES: tuple[str, ...] = ("vehicle", "pedestrian", "bicycle")
 STATIC_CATEGORIES: tuple[str, ...] = ("static", "traffic_cone", "barrier", "czone_sign", "generic_object")
 CATEGORIES: tuple[str, ...] = AGENT_CATEGORIES + STATIC_CATEGORIES
 
-# Drivable-area types (as drive/schemas.py) and those NAVSIM's DAC counts as drivable
+# Drivable-area types (as drive/logs/schemas.py) and those NAVSIM's DAC counts as drivable
 # (ROADBLOCK, CARPARK_AREA; with INTERSECTION polygons, which are given separately).
 DRIVABLE_AREA_TYPES: tuple[str, ...] = ("roadblock", "car_park", "generic")
 DAC_DRIVABLE_TYPES: tuple[str, ...] = ("roadblock", "car_park")

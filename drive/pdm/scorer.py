@@ -10,65 +10,23 @@ from __future__ import annotations
 
 import numpy as np
 
-from drive.pdm import combine as comb
-from drive.pdm.comfort import comfort_v1, extended_comfort, history_comfort
-from drive.pdm.inputs import SIM_STEPS, EgoHistory, SceneInputs
-from drive.pdm.metrics import (
-    MetricConfig,
-    drivable_area_compliance,
-    driving_direction_compliance,
-    ego_areas,
-    lane_keeping,
-    no_at_fault_collisions,
-    raw_progress,
-    time_to_collision,
-    traffic_light_compliance,
-)
+from base.errors import UserError
+
+from drive.pdm.combine import check_version, combine
+from drive.pdm.combine import human_filter as apply_human_filter
+from drive.pdm.closed import pdm_closed
+from drive.pdm.comfort import extended_comfort
+from drive.pdm.inputs import SceneInputs
+from drive.pdm.rollouts import normalized_scores, score_states
 from drive.pdm.scene_geometry import SceneGeometry
 from drive.pdm.simulate import simulate
 from drive.pdm.trajectory import reference_states
 
 
-def score_states(states: np.ndarray, geo: SceneGeometry, version: str, past: EgoHistory | None,
-                 cfg: MetricConfig = MetricConfig()) -> dict[str, np.ndarray]:
-    """Every sub-metric (before EP normalisation) of each proposal in (P, T, 11) states."""
-    comb.check_version(version)
-    areas = ego_areas(states, geo)
-    nc = no_at_fault_collisions(states, areas, geo, cfg)
-    # v1.1 observes to 5 s when the cache holds 51 steps; v2 stops at 4 s.
-    obs = geo.num_obs_steps if version == "v1" else min(geo.num_obs_steps, SIM_STEPS)
-    out = {
-        "nc": nc,
-        "dac": drivable_area_compliance(areas),
-        "ddc": driving_direction_compliance(areas, exclude_intersections=version == "v2", cfg=cfg),
-        "progress_m": raw_progress(areas, geo),
-        "ttc": time_to_collision(states, areas, geo, obs, cfg),
-    }
-    if version == "v1":
-        out["c"] = comfort_v1(states, cfg.dt)
-    else:
-        out["tlc"] = traffic_light_compliance(areas, geo)
-        out["lk"] = lane_keeping(areas, geo, cfg)
-        out["hc"] = history_comfort(states, past, geo.inputs.vehicle.rear_axle_to_center, cfg.dt)
-    return out
-
-
-def normalized_scores(sub: dict[str, np.ndarray], version: str) -> list[dict[str, float]]:
-    """Per-proposal dicts with EP normalised over the proposals scored together."""
-    mult = np.prod([sub[k] for k in comb.multipliers(version)], axis=0)
-    ep = comb.normalize_progress(sub["progress_m"], mult, version)
-    rows = []
-    for i in range(len(ep)):
-        row = {k: float(v[i]) for k, v in sub.items()}
-        row["ep"] = float(ep[i])
-        rows.append(row)
-    return rows
-
-
 def _ordered(row: dict[str, float], version: str) -> dict[str, float]:
     keys = ("nc", "dac", "ddc", "ttc", "ep", "c") if version == "v1" else ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec")
     out = {k: row[k] for k in keys}
-    out["pdms" if version == "v1" else "epdms"] = comb.combine(out, version)
+    out["pdms" if version == "v1" else "epdms"] = combine(out, version)
     out["progress_m"] = row["progress_m"]
     return out
 
@@ -89,9 +47,7 @@ def score_scene(inputs: SceneInputs, trajectory: np.ndarray, version: str = "v1"
     EC; without it EC is NaN and carries no weight.
     human_filter (v2): default on when the scene holds the human future.
     """
-    from drive.pdm.closed import pdm_closed
-
-    comb.check_version(version)
+    check_version(version)
     geo = geometry if geometry is not None else SceneGeometry.build(inputs)
     ref_plan = inputs.pdm_closed_trajectory
     if ref_plan is None:
@@ -105,7 +61,7 @@ def score_scene(inputs: SceneInputs, trajectory: np.ndarray, version: str = "v1"
         use_filter = bool(human_filter)
     if use_filter:
         if inputs.human_future is None:
-            raise comb.UserError(f"scene {inputs.token}: human filter requested but the scene has no human_future")
+            raise UserError(f"scene {inputs.token}: human filter requested but the scene has no human_future")
         refs.append(reference_states(inputs.human_future, inputs.plan_interval_s, inputs.ego))
     states = simulate(np.stack(refs), inputs.ego, inputs.vehicle)
 
@@ -120,5 +76,5 @@ def score_scene(inputs: SceneInputs, trajectory: np.ndarray, version: str = "v1"
         if use_filter:
             # The human alone, without history: its EP (against itself) and HC are 1.
             human = normalized_scores(score_states(states[2:3], geo, version, None), version)[0]
-            agent = comb.human_filter(agent, human)
+            agent = apply_human_filter(agent, human)
     return _ordered(agent, version)

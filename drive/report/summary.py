@@ -18,7 +18,7 @@ from typing import Any
 
 from drive.report.metrics import SCORE_KEYS, V1_KEYS, V2_KEYS, mean_rows
 from drive.report.score import BASELINES, Method
-from pipeline.errors import UserError
+from base.errors import UserError
 
 FORMAT = "brainwam-eval-report"
 VERSION = 1

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drive.vehicle import EGO
+from drive.logs.vehicle import EGO
 from drive.world.layout import Crosswalk, WorldMap
 from drive.world.paths import Path, concat, wrap
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drive import logs as L
+from drive.logs import reader as L
 
 LOG_SET_FILE = "log_set.json"
 LOG_SET_FORMAT = "brainwam.log-set"
@@ -37,7 +37,7 @@ class WorldConfig:
     jpeg_quality: int = 90
 
     def check(self) -> None:
-        from pipeline.errors import UserError
+        from base.errors import UserError
 
         if not (6.5 <= self.seconds <= 600):
             raise UserError(f"world: seconds must be in [6.5, 600] (a scene needs 6 s), got {self.seconds}")
@@ -88,8 +88,8 @@ def generate_log(seed: int, index: int, cfg: WorldConfig) -> tuple[bytes, dict]:
     """Simulate, render and write one log; returns its bytes and its manifest entry."""
     import cv2
 
-    from drive.logwriter import LogWriter, quat_from_yaw
-    from drive.vehicle import EGO
+    from drive.logs.writer import LogWriter, quat_from_yaw
+    from drive.logs.vehicle import EGO
     from drive.world.layout import LAYOUTS, make_layout
     from drive.world.render import Box, Renderer, StaticScene, camera_rig, signal_boxes
     from drive.world.sim import DT, populate
@@ -206,7 +206,7 @@ def generate(out_dir: str | Path, logs: int, seconds: float, seed: int, workers:
              *, width: int = 128, height: int = 64, views: int = 1, jpeg_quality: int = 90) -> dict:
     """Write `logs` logs of `seconds` each into `out_dir`, plus log_set.json; returns it."""
     from artifacts.atomic import write_bytes, write_json
-    from pipeline.errors import UserError
+    from base.errors import UserError
 
     if logs < 1:
         raise UserError(f"world: logs must be >= 1, got {logs}")

@@ -84,7 +84,7 @@ def write_random_cache(root: Path, rows: int, model: str) -> Path:
 
 def bench_loader(cache_path: Path, batch_sizes: list[int], batches: int) -> list[dict]:
     from drive.cache.store import LatentCache
-    from drive.loader import CacheLoader
+    from drive.cache.loader import CacheLoader
 
     cache = LatentCache.open(cache_path)
     for key, value in cache.arrays.items():  # map every page once: figures are warm-cache copies

@@ -11,7 +11,7 @@ def make_executor(name: str) -> Executor:
         from pipeline.executors.slurm import SrunExecutor
 
         return SrunExecutor()
-    from pipeline.errors import UserError
+    from base.errors import UserError
 
     raise UserError(f"--executor {name!r}: unknown executor (known: local, slurm)")
 

@@ -1,7 +1,7 @@
 """Slurm: the batch script of a stage job, the Slurm commands, and the job-side executor.
 
 The submit side (`pipeline.submission`) renders one batch script per stage from
-`ops/slurm/stage.sbatch.tmpl` and submits it with `sbatch --dependency=afterok:...`.
+`pipeline/executors/stage.sbatch.tmpl` and submits it with `sbatch --dependency=afterok:...`.
 Inside the job, `pipeline.jobrun` runs the stage through `SrunExecutor`, which starts
 one torchrun agent per node with `srun` and a c10d rendezvous on the allocation's first
 node.  Plain sbatch/srun/scontrol/squeue/scancel are used, nothing else.
@@ -23,7 +23,7 @@ from importlib import resources as importlib_resources
 from pathlib import Path
 from string import Template
 
-from pipeline.errors import RunError, UserError
+from base.errors import RunError, UserError
 from pipeline.executors.base import FORWARDED_SIGNALS, Executor, StageJob, run_logged
 from pipeline.spec import Resources
 
@@ -113,13 +113,13 @@ def sbatch_directives(resources: Resources, *, job_name: str, output: Path, chdi
 
 
 def template_text() -> str:
-    return importlib_resources.files("ops.slurm").joinpath("stage.sbatch.tmpl").read_text()
+    return importlib_resources.files("pipeline.executors").joinpath("stage.sbatch.tmpl").read_text()
 
 
 def render_script(resources: Resources, *, job_name: str, output: Path, chdir: Path,
                   signal_lead: int, store: Path, run_dir: Path, stage: str,
                   python: str = sys.executable, setup: str = "") -> str:
-    """The batch script of one stage job (see ops/slurm/stage.sbatch.tmpl)."""
+    """The batch script of one stage job (see pipeline/executors/stage.sbatch.tmpl)."""
     directives = sbatch_directives(resources, job_name=job_name, output=output, chdir=chdir,
                                    signal_lead=signal_lead)
     return Template(template_text()).substitute(

@@ -17,7 +17,7 @@ from cache_scenes import FixtureReader  # noqa: E402
 from drive.cache.build import BuildConfig, build_cache  # noqa: E402
 from drive.cache.contract import LAYOUTS  # noqa: E402
 from drive.cache.frames import configure_threads  # noqa: E402
-from pipeline.errors import UserError  # noqa: E402
+from base.errors import UserError  # noqa: E402
 
 
 def main() -> int:

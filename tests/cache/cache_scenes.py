@@ -1,8 +1,8 @@
 """In-memory scenes for the cache tests: seeded JPEG frames and a plausible ego motion.
 
 A "log" here is a small file whose name picks the scenes; `FixtureReader` stands in for
-the contract's log opener and scene cutter (`drive.logset.cut_log`): it turns the file
-into Scene objects the way `drive.scenes.scenes_from_log` turns an MCAP log into them,
+the contract's log opener and scene cutter (`drive.logs.logset.cut_log`): it turns the file
+into Scene objects the way `drive.logs.cutting.scenes_from_log` turns an MCAP log into them,
 fills the same `stats`, and raises the same error (a LogError naming file and time) for
 a log marked bad.
 """
@@ -16,10 +16,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from drive.logs import LogError
-from drive.scenes import (COMMANDS, AgentBoxes, MapElement, Scene, TrafficLights, command_one_hot,
+from drive.logs.reader import LogError
+from drive.logs.scenes import (COMMANDS, AgentBoxes, MapElement, Scene, TrafficLights, command_one_hot,
                           scene_token, to_global)
-from drive.vehicle import VehicleParams
+from drive.logs.vehicle import VehicleParams
 
 SCENES_PER_LOG = 3
 VIEWS = ("front", "left", "right")

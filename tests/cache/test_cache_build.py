@@ -20,8 +20,8 @@ from drive.cache.frames import decode_resized
 from drive.cache.shards import shard_name
 from drive.cache.store import LatentCache
 from drive.cache.vae import load_vae
-from drive.logset import LogSet
-from pipeline.errors import UserError
+from drive.logs.logset import LogSet
+from base.errors import UserError
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent.parent

@@ -13,11 +13,11 @@ import pytest
 import torch
 
 from drive.cache.store import LatentCache
-from drive.loader import CacheLoader
-from drive.logset import assign_splits
-from drive.metric_cache import MetricCache
+from drive.cache.loader import CacheLoader
+from drive.logs.logset import assign_splits
+from drive.pdm.metric_cache import MetricCache
 from drive.world import generate
-from pipeline.errors import UserError
+from base.errors import UserError
 from pipeline.program import InputArtifact, StageContext
 from stages import cache_latents, metric_cache
 

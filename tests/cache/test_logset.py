@@ -1,4 +1,4 @@
-"""drive/logset.py: reading a log set, the split assignment, and the one acceptance
+"""drive/logs/logset.py: reading a log set, the split assignment, and the one acceptance
 contract both caches apply (fed real MCAP logs broken in several ways)."""
 
 from __future__ import annotations
@@ -11,10 +11,11 @@ from pathlib import Path
 
 import pytest
 
-from drive.logset import assign_splits, open_log_set, split_counts
-from drive.scenes import SPLITS, scenes_from_log
+from drive.logs.logset import assign_splits, open_log_set, split_counts
+from drive.logs.cutting import scenes_from_log
+from drive.logs.scenes import SPLITS
 from drive.world import generate
-from pipeline.errors import UserError
+from base.errors import UserError
 from tests.cache.test_cache_stages import context
 
 # ----------------------------------------------------------------------- split assignment
@@ -186,7 +187,7 @@ def broken_set(tmp_path_factory) -> tuple[Path, dict]:
 
 def test_both_caches_accept_and_skip_exactly_the_same_logs(tmp_path, broken_set):
     from drive.cache.store import LatentCache
-    from drive.metric_cache import MetricCache
+    from drive.pdm.metric_cache import MetricCache
     from stages import cache_latents, metric_cache
 
     folder, info = broken_set

@@ -107,10 +107,10 @@ def write_messages(dst: Path, msgs: list[Message], meta: dict[str, dict]) -> Non
 
 
 def json_message(topic: str, schema: str, obj: dict, t: int) -> Message:
-    """A project JSON message carrying its schema from drive/schemas.py."""
+    """A project JSON message carrying its schema from drive/logs/schemas.py."""
     import json
 
-    from drive.schemas import schema_bytes
+    from drive.logs.schemas import schema_bytes
 
     return (topic, schema, "jsonschema", schema_bytes(schema), "json", t,
             json.dumps(obj, sort_keys=True).encode())

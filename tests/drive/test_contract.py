@@ -24,7 +24,7 @@ def test_plain_reader_sees_documented_topics_and_schemas(log_paths):
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory
 
-    from drive.schemas import validator
+    from drive.logs.schemas import validator
 
     with open(log_paths[0], "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
@@ -79,7 +79,7 @@ def test_manifest_lists_every_log_with_digest(logset):
 
 
 def test_reader_decodes_streams(log_paths):
-    from drive.logs import open_log
+    from drive.logs.reader import open_log
 
     log = open_log(log_paths[2])
     assert log.camera_names == ("front",)

@@ -13,10 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drive import logs as L
-from drive.logs import Gap, LogError, open_log
-from drive.scenes import scene_token, scenes_from_log, split_of
-from pipeline.errors import UserError
+from drive.logs import reader as L
+from drive.logs.reader import Gap, LogError, open_log
+from drive.logs.cutting import scenes_from_log
+from drive.logs.scenes import scene_token, split_of
+from base.errors import UserError
 from tests.drive.conftest import json_message, read_messages, rewrite, write_messages
 
 T0 = 1_700_000_000 * 1_000_000_000
@@ -158,8 +159,8 @@ def _to_base_link(d: bytes, ego: tuple[float, float, float]) -> bytes:
     """The same SceneUpdate with every entity relative to the ego rear axle."""
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
-    from drive.logs import yaw_of
-    from drive.logwriter import quat_from_yaw
+    from drive.logs.reader import yaw_of
+    from drive.logs.writer import quat_from_yaw
 
     m = SceneUpdate.FromString(d)
     x0, y0, h0 = ego
@@ -321,7 +322,7 @@ def _with_map_and_routes(src: Path, dst: Path, change_map=_rich_map, route_b: di
 
 
 def test_map_layers_and_changing_routes(log_paths, tmp_path, originals):
-    from drive.metric_cache import scene_inputs
+    from drive.pdm.metric_cache import scene_inputs
     from drive.pdm import score_scene
 
     dst = tmp_path / "rich.mcap"
@@ -621,7 +622,7 @@ def _schema_rows(name: str, schema: dict, where: str = "(message)"):
 
 
 def test_docs_field_table_matches_the_schemas():
-    from drive.schemas import SCHEMAS
+    from drive.logs.schemas import SCHEMAS
 
     text = (Path(__file__).resolve().parents[2] / "docs" / "logs.md").read_text()
     section = text.split("### Message fields", 1)[1].split("\n#", 1)[0]

@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 
-from drive.scenes import scenes_from_log
+from drive.logs.cutting import scenes_from_log
 from tests.drive.conftest import rewrite
 
 FOXGLOVE = None
@@ -101,7 +101,7 @@ def test_log_with_json_encoded_foxglove_schemas(log_paths, tmp_path):
         return topic, sname, enc, t, data
 
     rewrite(log_paths[3], dst, to_json, compression="lz4")
-    from drive.logs import open_log
+    from drive.logs.reader import open_log
 
     log = open_log(dst)
     assert log.schemas["/tf"] == ("foxglove.FrameTransform", "json")

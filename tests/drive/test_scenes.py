@@ -5,10 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drive.scenes import (
-    COMMANDS, FUTURE_S, HORIZON_STEPS, instruction_bytes, scenes_from_log, split_of, to_global, to_local,
-)
-from pipeline.errors import UserError
+from drive.logs.cutting import scenes_from_log
+from drive.logs.scenes import COMMANDS, FUTURE_S, HORIZON_STEPS, instruction_bytes, split_of, to_global, to_local
+from base.errors import UserError
 
 
 @pytest.fixture(scope="module")
@@ -19,7 +18,7 @@ def scenes(log_paths):
 def test_scene_shapes_and_frames(scenes, log_paths):
     import cv2
 
-    from drive.logs import open_log
+    from drive.logs.reader import open_log
 
     sc = scenes[log_paths[2].stem]
     assert len(sc) == 21 - 4 - 8            # 10 s at 2 Hz: anchors with 2 s past and 4 s future

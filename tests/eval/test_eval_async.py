@@ -11,7 +11,7 @@ import pytest
 import stages.eval_async as ev
 from drive.report.metrics import SCORE_KEYS
 from drive.report.summary import read_report
-from pipeline.errors import UserError
+from base.errors import UserError
 from tests.eval.conftest import EVAL_KS as KS
 from tests.eval.conftest import LOGS, eval_inputs, make_ctx
 
@@ -22,7 +22,7 @@ def evaluated(eval_report):
 
 
 def test_report_json_has_every_method_and_sub_metric(evaluated, eval_data):
-    from drive.metric_cache import MetricCache
+    from drive.pdm.metric_cache import MetricCache
 
     out, summary = evaluated
     raw = json.loads((out / "report.json").read_text())

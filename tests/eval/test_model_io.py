@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import model
-from pipeline.errors import UserError
+from base.errors import UserError
 from stages.model_io import MODEL_JSON, MODEL_WEIGHTS, load_model, model_config, read_model_json, save_model
 
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from model import build
-from pipeline.errors import UserError
+from base.errors import UserError
 
 
 def _status(speeds):

@@ -3,7 +3,7 @@ import torch
 
 from model import batch_spec, random_batch, validate_batch
 from model.batch import encode_instruction
-from pipeline.errors import UserError
+from base.errors import UserError
 
 
 def test_random_batch_matches_spec(tiny_cfg):

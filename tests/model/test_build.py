@@ -7,7 +7,7 @@ import torch
 
 from model import build, get_config
 from model.backbones import build_video_backbone, build_vlm_backbone
-from pipeline.errors import UserError
+from base.errors import UserError
 
 
 def test_build_is_deterministic_and_leaves_global_rng(tiny_cfg):

@@ -4,7 +4,7 @@ import torch
 from model.configs import FlowConfig
 from model.flow import (euler_step, flow_sampler, interpolate, sample_timesteps, shift_times, time_grid,
                         velocity_target)
-from pipeline.errors import UserError
+from base.errors import UserError
 
 
 def test_interpolation_endpoints_and_target():

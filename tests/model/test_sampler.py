@@ -7,7 +7,7 @@ import torch
 
 from model import build
 from model.flow import time_grid
-from pipeline.errors import UserError
+from base.errors import UserError
 
 
 def _plan(model, batch, **kw):

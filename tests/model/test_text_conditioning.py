@@ -7,7 +7,7 @@ from drive.cache.contract import LAYOUTS
 from drive.cache.text import load_text_encoder
 from model import build, get_config, random_batch, validate_batch
 from model.batch import INSTRUCTIONS, encode_instruction
-from pipeline.errors import UserError
+from base.errors import UserError
 
 
 def _velocities(model, batch):

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from model import build, freeze_branches, trainable_parameters
-from pipeline.errors import UserError
+from base.errors import UserError
 
 
 def _groups(model):

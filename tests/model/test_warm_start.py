@@ -105,7 +105,7 @@ def test_warm_start_steps_are_checked(tiny_batch):
 
     from model import build
     from model.warm_start import WarmStart
-    from pipeline.errors import UserError
+    from base.errors import UserError
 
     model = build("tiny", seed=0)
     plan = torch.zeros(2, 8, 3)

@@ -7,7 +7,7 @@ import pytest
 
 from drive.pdm import Agents, SceneInputError, SceneInputs, TrafficLights, score_scene
 from drive.pdm.crafted import AgentSpec, straight_road
-from pipeline.errors import UserError
+from base.errors import UserError
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ import shutil
 
 import pytest
 
-from pipeline.errors import UserError
+from base.errors import UserError
 
 
 def _sha(path) -> str:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from pipeline import skips
-from pipeline.errors import UserError
+from base.errors import UserError
 
 
 def test_budget_parsing_and_limits():

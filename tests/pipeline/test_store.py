@@ -11,7 +11,7 @@ import pytest
 
 from artifacts.locks import FileLock, LockHeld
 from artifacts.store import Store
-from pipeline.errors import UserError
+from base.errors import UserError
 from tests.conftest import run_cli_process
 
 

@@ -16,7 +16,7 @@ from artifacts.checkpoint import (
     join_tensors,
     split_tensors,
 )
-from pipeline.errors import UserError
+from base.errors import UserError
 
 
 def make(seed: int = 0, steps: int = 3):

@@ -11,7 +11,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from pipeline.errors import UserError
+from base.errors import UserError
 from pipeline.program import EXIT_PREEMPTED, InputArtifact
 from stages import smoke_train
 from stages.trainer import DataSpec, ShuffledSource, TrainConfig, TrainingStopped, derive_seed, train

@@ -81,7 +81,7 @@ def cache_dir(tmp_path_factory) -> Path:
     from drive.cache.build import BuildConfig, build_cache
     from drive.cache.contract import LAYOUTS
     from drive.world.writer import generate
-    from drive.logset import LogSet
+    from drive.logs.logset import LogSet
     from stages.cache_latents import find_logs
 
     root = tmp_path_factory.mktemp("trainingdata")

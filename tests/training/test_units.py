@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from pipeline.errors import UserError
+from base.errors import UserError
 from pipeline.program import EXIT_NONFINITE, InputArtifact, StageContext
 
 from .conftest import PARAMS

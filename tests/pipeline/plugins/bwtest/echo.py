@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import time
 
-from pipeline.errors import UserError
+from base.errors import UserError
 from pipeline.program import Input, Param, Program, StageContext
 
 PROGRAM = Program(

@@ -1,4 +1,4 @@
-"""Scoring throughput on crafted scenes: `python -m drive.pdm.bench [--scenes N] [--agents A]`.
+"""Scoring throughput on crafted scenes: `python -m ops.bench.bench_scorer [--scenes N] [--agents A]`.
 
 Prints scenes/s for PDM-Closed alone and for score_scene (v1, v2) with the reference
 cached, on one process.

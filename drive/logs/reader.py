@@ -3,7 +3,7 @@
 Foxglove schemas (`foxglove.CompressedImage`, `foxglove.CameraCalibration`,
 `foxglove.FrameTransform`, `foxglove.SceneUpdate`) are accepted in protobuf or JSON
 message encoding, whoever wrote the file; the project's own messages are JSON with a
-jsonschema (drive/schemas.py).  `open_log` reads a file in one streaming pass, checks the
+jsonschema (drive/logs/schemas.py).  `open_log` reads a file in one streaming pass, checks the
 contract and raises `LogError` - one line naming file, topic and log time - on bad input.
 """
 
@@ -17,8 +17,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from drive.vehicle import EGO, VehicleParams
-from pipeline.errors import UserError
+from drive.logs.vehicle import EGO, VehicleParams
+from base.errors import UserError
 
 # ------------------------------------------------------------------------ the contract
 CAMERA_ORDER = ("front", "left", "right")
@@ -453,7 +453,7 @@ def _find_gaps(path: Path, topic: str, times: np.ndarray, t0: int, label: str | 
 
 
 def _json_messages(path: Path, topic: str, raw: _Raw, t0: int) -> list[tuple[int, dict]]:
-    from drive.schemas import validator
+    from drive.logs.schemas import validator
 
     v = validator(raw.schema)
     out = []

@@ -1,6 +1,6 @@
 """Benchmark: world generation and scene cutting on this machine.
 
-    python -m drive.world.bench [--logs 8] [--seconds 20] [--workers 2]
+    python -m ops.bench.bench_world [--logs 8] [--seconds 20] [--workers 2]
 
 Prints wall time per configuration; figures in docs/world.md come from this script.
 """
@@ -19,7 +19,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
-    from drive.scenes import scenes_from_log
+    from drive.logs.cutting import scenes_from_log
     from drive.world.writer import generate
 
     with tempfile.TemporaryDirectory() as tmp:

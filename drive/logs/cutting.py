@@ -1,4 +1,4 @@
-"""Cuts scenes out of an open log (drive.logs.LogReader); see drive/scenes.py.
+"""Cuts scenes out of an open log (drive.logs.reader.LogReader); see drive/logs/scenes.py.
 
 Anchors are front-camera frames on a `scene_rate_hz` grid.  An anchor is dropped, and
 counted by reason, when its 6 s window (t0 - 2 s ... t0 + 4 s) is not covered by the
@@ -8,14 +8,16 @@ log, crosses a time gap of a stream the scene reads, or lacks a frame it needs.
 from __future__ import annotations
 
 from collections.abc import Collection
+from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 
-from drive import logs as L
-from drive.scenes import (
+from base.errors import UserError
+from drive.logs import reader as L
+from drive.logs.scenes import (
     COMMANDS, FUTURE_S, HISTORY_S, HORIZON_STEPS, LIGHT_STATES, STEP_S, AgentBoxes, CameraCalibration,
-    MapElement, Scene, TrafficLights, command_one_hot, scene_token, to_local,
+    MapElement, Scene, SPLITS, TrafficLights, command_one_hot, scene_token, split_of, to_local,
 )
 
 MATCH_NS = L.MATCH_NS      # a frame / message counts as "at" t within 60 ms
@@ -305,3 +307,48 @@ def cut_scenes(log: L.LogReader, split: str, *, stride: int = 1, map_radius: flo
             past_human_trajectory=np.concatenate([hist_g, origin[None]], 0),
             ego_states_10hz=np.c_[(steps - t) / 1e9, poses10, v10, a10, w10],
         )
+
+
+def scenes_from_log(
+    log,
+    *,
+    split: str | None = None,
+    split_seed: int = 0,
+    stride: int = 1,
+    map_radius: float = 100.0,
+    log_split: str | None = None,
+    tokens: Collection[str] | None = None,
+    stats: dict[str, int] | None = None,
+    scene_rate_hz: float | None = 2.0,
+) -> Iterator[Scene]:
+    """Yield every scene of a log (a path or an open `drive.logs.reader.LogReader`).
+
+    Anchors are front-camera frames on a `scene_rate_hz` grid (None: every frame) with
+    full history and future; `stride` keeps every n-th anchor.  The log's scenes are
+    labelled `log_split`, or `split_of(log_id, split_seed)` when it is None; when `split`
+    is given, a log of another split yields nothing.  `tokens` keeps only scenes whose
+    token is in it.  `stats`, when given, gets counts added: `anchors`, `scenes` and one
+    key per drop reason.  Raises `drive.logs.reader.LogError` (a UserError) naming file, topic
+    and log time on bad input.
+    """
+    for name, value in (("split", split), ("log_split", log_split)):
+        if value is not None and value not in SPLITS:
+            raise UserError(f"scenes: unknown {name} {value!r}; expected one of {list(SPLITS)}")
+    if stride < 1:
+        raise UserError(f"scenes: stride must be >= 1, got {stride}")
+    if scene_rate_hz is not None and not (scene_rate_hz > 0 and np.isfinite(scene_rate_hz)):
+        raise UserError(f"scenes: scene_rate_hz must be a positive number or None, got {scene_rate_hz}")
+    if isinstance(tokens, str):
+        raise UserError("scenes: tokens must be a collection of tokens, not one string")
+    if stats is not None:
+        for key in ("anchors", "scenes"):
+            stats.setdefault(key, 0)
+    if not hasattr(log, "front_frames"):
+        log = L.open_log(Path(log))
+    label = log_split if log_split is not None else split_of(log.log_id, split_seed)
+    if split is not None and split != label:
+        return
+    if tokens is not None and not isinstance(tokens, (set, frozenset)):
+        tokens = frozenset(tokens)      # one hash lookup per anchor
+    yield from cut_scenes(log, label, stride=stride, map_radius=map_radius, tokens=tokens, stats=stats,
+                          scene_rate_hz=scene_rate_hz)

@@ -12,7 +12,7 @@ for plots.  Layout of the artifact:
     scenes/<token>.safetensors  SceneInputs.save()
     scenes/<token>.front.jpg    the current front camera frame
 
-Every log, whatever its split, goes through the acceptance contract of drive/logset.py,
+Every log, whatever its split, goes through the acceptance contract of drive/logs/logset.py,
 the one the latent cache applies, so both caches skip exactly the same logs; a scene of
 an accepted log that cannot become scorer inputs is an error, never a skip.  Ranks take
 disjoint logs (round-robin over the sorted names); rank 0 writes the index.
@@ -30,12 +30,16 @@ from typing import Callable
 import numpy as np
 
 from artifacts.atomic import write_bytes, write_json
-from drive.logs import LogError
-from drive.logset import (CutLog, LogSet, accept_log, as_log_set, dropped_totals, log_record,
+from base.errors import CorruptArtifactError, UserError
+from base.ranks import Ranks
+from drive.logs.reader import LogError
+from drive.logs.logset import (CutLog, LogSet, accept_log, as_log_set, dropped_totals, log_record,
                           require_scenes, require_splits)
-from drive.scenes import Scene
+from drive.logs.scenes import Scene
+from drive.pdm.closed import pdm_closed
+from drive.pdm.inputs import (CATEGORIES, FORMAT_VERSION, N_STATE, Agents, EgoHistory, EgoState, Lanes, MapData,
+                             Polygons, Route, SceneInputs, TrafficLights)
 from pipeline import skips
-from pipeline.errors import CorruptArtifactError, UserError
 
 FORMAT = "brainwam-metric-cache"
 VERSION = 1
@@ -49,14 +53,12 @@ PARTS = "metric-parts"
 # ---------------------------------------------------------------------------- conversion
 
 def _polygons(elements, kind: str):
-    from drive.pdm import Polygons
 
     chosen = [e for e in elements if e.kind == kind]
     return Polygons(tuple(e.id for e in chosen), tuple(np.asarray(e.polygon, float) for e in chosen))
 
 
 def _lanes(elements, kind: str, where: str):
-    from drive.pdm import Lanes
 
     chosen = [e for e in elements if e.kind == kind]
     for e in chosen:
@@ -67,8 +69,6 @@ def _lanes(elements, kind: str, where: str):
 
 
 def _agents(scene: Scene, where: str):
-    from drive.pdm import Agents
-    from drive.pdm.inputs import CATEGORIES
 
     boxes = np.asarray(scene.agents.boxes, float)          # [S, N, 8]
     valid = np.asarray(scene.agents.valid, bool)           # [S, N]
@@ -88,7 +88,6 @@ def _agents(scene: Scene, where: str):
 
 def _past_states(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     """Past ego states (t = -2.0 ... 0 s at 2 Hz) with speeds and accelerations from the poses."""
-    from drive.pdm.inputs import N_STATE
 
     poses = np.asarray(scene.past_human_trajectory, float)      # [P, 3] global, last one is t0
     p = len(poses)
@@ -108,7 +107,6 @@ def _past_states(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
 
 def scene_inputs(scene: Scene, with_pdm_closed: bool = True, where: str = ""):
     """A `drive.pdm.SceneInputs` from a scene (and its PDM-Closed reference plan)."""
-    from drive.pdm import EgoHistory, EgoState, MapData, Route, SceneInputs, TrafficLights, pdm_closed
 
     where = where or f"scene {scene.token}"
     v = scene.vehicle
@@ -184,14 +182,12 @@ def _log_scenes(log_set: LogSet, name: str, split: str, config: MetricCacheConfi
 
 
 def build_metric_cache(logs: LogSet | dict[str, Path], out_dir: Path, parts_dir: Path, config: MetricCacheConfig, *,
-                       rank: int = 0, world_size: int = 1, collective=None, reader: CutLog | None = None,
+                       rank: int = 0, world_size: int = 1, ranks: Ranks | None = None, reader: CutLog | None = None,
                        echo: Callable[[str], None] | None = None) -> dict | None:
     """Write this rank's scenes; after all ranks agree (and every rank checked the skips and
     splits), rank 0 writes the index and returns a summary.  `reader` replaces the contract's
     log opener and scene cutter (tests)."""
-    from drive.cache.build import SingleProcess
-
-    collective = collective or SingleProcess()
+    ranks = ranks or Ranks()
     echo = echo or (lambda msg: print(msg, file=sys.stderr, flush=True))
     log_set = as_log_set(logs)
     if not log_set:
@@ -231,11 +227,7 @@ def build_metric_cache(logs: LogSet | dict[str, Path], out_dir: Path, parts_dir:
         write_json(parts_dir / f"rank-{rank}-of-{world_size}.json",
                    {"scenes": entries, "skipped": skipped, "logs": records,
                     "seconds": time.perf_counter() - start})
-    failed = collective.any_failed(error is not None)
-    if error is not None:
-        raise error
-    if failed:
-        raise UserError("metric_cache: another rank failed on bad input (see its error line)")
+    ranks.raise_together(error, "metric_cache")
     # Every rank reads every part, so all of them stop alike on a bad outcome.
     all_scenes: dict[str, dict] = {}
     all_skipped: list[dict] = []
@@ -261,7 +253,6 @@ def build_metric_cache(logs: LogSet | dict[str, Path], out_dir: Path, parts_dir:
     if rank != 0:
         return None
     all_records.sort(key=lambda r: r["log"])
-    from drive.pdm.inputs import FORMAT_VERSION
 
     write_json(out_dir / SKIPPED, sorted(all_skipped, key=lambda s: s["log"]))
     write_json(out_dir / INDEX, {
@@ -311,7 +302,6 @@ class MetricCache:
             raise UserError(f"metric cache {self.path}: no scene with token {token!r}") from None
 
     def load(self, token: str):
-        from drive.pdm import SceneInputs
 
         inputs = SceneInputs.load(self.path / self.entry(token)["file"])
         if inputs.token != token:

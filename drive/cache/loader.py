@@ -29,7 +29,7 @@ import torch
 from drive.cache.contract import SAMPLE_KEYS
 from drive.cache.threads import cpu_threads
 from drive.cache.store import LatentCache
-from pipeline.errors import UserError
+from base.errors import UserError
 
 STATE_VERSION = 1
 

@@ -1,4 +1,4 @@
-"""Writes logs in the contract of drive/logs.py: Foxglove protobuf + project JSON.
+"""Writes logs in the contract of drive/logs/reader.py: Foxglove protobuf + project JSON.
 
 Everything is built in memory and returned as bytes so the caller can write it
 atomically; the bytes depend only on the messages (no wall-clock fields).
@@ -11,8 +11,8 @@ import json
 
 import numpy as np
 
-from drive import logs as L
-from drive.schemas import schema_bytes
+from drive.logs import reader as L
+from drive.logs.schemas import schema_bytes
 
 LIBRARY = "brainwam-drive/1"
 
@@ -110,7 +110,7 @@ class LogWriter:
 
     def agents(self, entities: list[dict], deleted: list[str], t_ns: int, lifetime_ns: int = 200_000_000,
                frame_id: str = L.MAP_FRAME) -> None:
-        """entities: dicts with id, category (one of drive.logs.CATEGORIES), x, y, z, heading,
+        """entities: dicts with id, category (one of drive.logs.reader.CATEGORIES), x, y, z, heading,
         length, width, height, vx, vy, color; poses and velocities in `frame_id` (`map`, or
         `base_link`: the ego rear axle at t_ns)."""
         if frame_id not in L.ENTITY_FRAMES:

@@ -28,14 +28,15 @@ from fractions import Fraction
 from pathlib import Path, PurePosixPath
 from typing import Callable
 
-from drive.logs import LogError
-from drive.scenes import SPLIT_FRACTIONS, SPLITS, Scene
-from pipeline.errors import UserError
+from drive.logs.cutting import scenes_from_log
+from drive.logs.reader import LogError, open_log
+from drive.logs.scenes import SPLIT_FRACTIONS, SPLITS, Scene
+from base.errors import UserError
 
 LOG_SET_FILE = "log_set.json"
 FORMAT = "brainwam.log-set"
 VERSION = 1
-# Keys of the cutter's `stats` that count, not drop reasons (drive/cutting.py).
+# Keys of the cutter's `stats` that count, not drop reasons (drive/logs/cutting.py).
 CUT_COUNTS = ("anchors", "scenes")
 
 
@@ -271,9 +272,6 @@ CutLog = Callable[..., Iterable[Scene]]
 def cut_log(path: Path, *, log_split: str, tokens: frozenset[str] | None, stride: int,
             stats: dict) -> Iterable[Scene]:
     """Open a log with its images validated and cut its scenes."""
-    from drive.logs import open_log
-    from drive.scenes import scenes_from_log
-
     log = open_log(path, validate_images=True)
     return scenes_from_log(log, log_split=log_split, tokens=tokens, stride=stride, stats=stats)
 

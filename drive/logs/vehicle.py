@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from pipeline.errors import UserError
+from base.errors import UserError
 
 
 @dataclass(frozen=True)

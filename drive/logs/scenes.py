@@ -11,14 +11,11 @@ trajectory and its past).  Nothing here knows whether a log was recorded or synt
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Collection
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
-from drive.vehicle import VehicleParams
+from drive.logs.vehicle import VehicleParams
 
 COMMANDS = ("left", "straight", "right", "unknown")   # NAVSIM's one-hot order
 SPLITS = ("train", "val", "test")
@@ -179,53 +176,3 @@ def split_of(log_id: str, seed: int, fractions: tuple[float, float, float] = SPL
 
 def scene_token(log_id: str, timestamp_ns: int) -> str:
     return hashlib.sha256(f"{log_id}:{int(timestamp_ns)}".encode()).hexdigest()[:16]
-
-
-def scenes_from_log(
-    log,
-    *,
-    split: str | None = None,
-    split_seed: int = 0,
-    stride: int = 1,
-    map_radius: float = 100.0,
-    log_split: str | None = None,
-    tokens: Collection[str] | None = None,
-    stats: dict[str, int] | None = None,
-    scene_rate_hz: float | None = 2.0,
-) -> Iterator[Scene]:
-    """Yield every scene of a log (a path or an open `drive.logs.LogReader`).
-
-    Anchors are front-camera frames on a `scene_rate_hz` grid (None: every frame) with
-    full history and future; `stride` keeps every n-th anchor.  The log's scenes are
-    labelled `log_split`, or `split_of(log_id, split_seed)` when it is None; when `split`
-    is given, a log of another split yields nothing.  `tokens` keeps only scenes whose
-    token is in it.  `stats`, when given, gets counts added: `anchors`, `scenes` and one
-    key per drop reason.  Raises `drive.logs.LogError` (a UserError) naming file, topic
-    and log time on bad input.
-    """
-    from drive.cutting import cut_scenes
-    from pipeline.errors import UserError
-
-    for name, value in (("split", split), ("log_split", log_split)):
-        if value is not None and value not in SPLITS:
-            raise UserError(f"scenes: unknown {name} {value!r}; expected one of {list(SPLITS)}")
-    if stride < 1:
-        raise UserError(f"scenes: stride must be >= 1, got {stride}")
-    if scene_rate_hz is not None and not (scene_rate_hz > 0 and np.isfinite(scene_rate_hz)):
-        raise UserError(f"scenes: scene_rate_hz must be a positive number or None, got {scene_rate_hz}")
-    if isinstance(tokens, str):
-        raise UserError("scenes: tokens must be a collection of tokens, not one string")
-    if stats is not None:
-        for key in ("anchors", "scenes"):
-            stats.setdefault(key, 0)
-    if not hasattr(log, "front_frames"):
-        from drive.logs import open_log
-
-        log = open_log(Path(log))
-    label = log_split if log_split is not None else split_of(log.log_id, split_seed)
-    if split is not None and split != label:
-        return
-    if tokens is not None and not isinstance(tokens, (set, frozenset)):
-        tokens = frozenset(tokens)      # one hash lookup per anchor
-    yield from cut_scenes(log, label, stride=stride, map_radius=map_radius, tokens=tokens, stats=stats,
-                          scene_rate_hz=scene_rate_hz)

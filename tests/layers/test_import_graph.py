@@ -1,0 +1,103 @@
+"""The layers of docs/architecture.md, checked on the source: every import (module level or
+inside a function) points down an allowed arrow, and no two modules import each other,
+however indirectly."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+PACKAGES = ("base", "artifacts", "pipeline", "model", "drive", "stages", "ops")
+
+# Each unit and the units it may import (besides itself).  Ground floor first.
+ALLOWED: dict[str, set[str]] = {
+    "base": set(),
+    "artifacts": {"base"},
+    "pipeline": {"base", "artifacts"},
+    "model": {"base", "artifacts"},                        # knows nothing of the pipeline
+    "drive.logs": {"base", "artifacts"},
+    "drive.world": {"base", "artifacts", "drive.logs"},
+    "drive.navsim": {"base", "artifacts", "pipeline", "drive.logs"},
+    "drive.cache": {"base", "artifacts", "pipeline", "drive.logs"},
+    "drive.pdm": {"base", "artifacts", "pipeline", "drive.logs"},
+    "drive.report": {"base", "artifacts", "drive.pdm"},
+    "drive": set(),
+}
+DOMAIN = {"model", "drive.logs", "drive.world", "drive.navsim", "drive.cache", "drive.pdm", "drive.report"}
+ALLOWED["stages"] = {"base", "artifacts", "pipeline", *DOMAIN}
+ALLOWED["ops"] = {"base", "artifacts", "pipeline", "stages", *DOMAIN}
+
+
+def unit(module: str) -> str:
+    parts = module.split(".")
+    return ".".join(parts[:2]) if parts[0] == "drive" and len(parts) > 1 else parts[0]
+
+
+def modules() -> dict[str, Path]:
+    out = {}
+    for package in PACKAGES:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            parts = path.relative_to(ROOT).with_suffix("").parts
+            out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return out
+
+
+def imports(path: Path, known: dict[str, Path]) -> list[tuple[str, int]]:
+    """(imported project module, line) for every import statement in the file."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            # `from pkg import sub` imports the submodule when there is one.
+            names = [f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in known else node.module
+                     for a in node.names]
+        else:
+            continue
+        found += [(n, node.lineno) for n in names if n.split(".")[0] in PACKAGES]
+    return found
+
+
+def graph() -> dict[str, dict[str, int]]:
+    known = modules()
+    return {m: {n: line for n, line in imports(p, known) if n in known and n != m} for m, p in known.items()}
+
+
+def test_every_import_points_down_an_allowed_arrow():
+    known = modules()
+    wrong = []
+    for module, path in known.items():
+        for target, line in imports(path, known):
+            a, b = unit(module), unit(target)
+            if a != b and b not in ALLOWED[a]:
+                wrong.append(f"{path.relative_to(ROOT)}:{line}: {a} imports {b} ({target})")
+    wrong = sorted(set(wrong))
+    assert not wrong, "upward or sideways imports:\n" + "\n".join(wrong)
+
+
+def test_no_import_cycle():
+    edges = graph()
+    state: dict[str, int] = {}
+    cycles = []
+
+    def visit(m: str, stack: list[str]) -> None:
+        state[m] = 1
+        for n in edges[m]:
+            if state.get(n) == 1:
+                cycles.append(" -> ".join(stack[stack.index(n):] + [m, n]) if n in stack else f"{m} -> {n}")
+            elif n not in state:
+                visit(n, stack + [m])
+        state[m] = 2
+
+    for m in sorted(edges):
+        if m not in state:
+            visit(m, [])
+    assert not cycles, "import cycles:\n" + "\n".join(cycles)
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_every_module_belongs_to_a_documented_unit(package):
+    assert all(unit(m) in ALLOWED for m in modules() if m.split(".")[0] == package)
