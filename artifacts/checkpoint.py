@@ -49,6 +49,25 @@ def step_name(step: int) -> str:
     return f"step-{step:09d}"
 
 
+def step_dir(checkpoint_dir: Path | str, step: int) -> Path:
+    return Path(checkpoint_dir) / step_name(step)
+
+
+def complete_steps(checkpoint_dir: Path | str) -> list[int]:
+    """Steps of every committed checkpoint in the folder, ascending (no torch needed: the
+    engine and the planner read the same layout the manager writes)."""
+    try:
+        children = list(Path(checkpoint_dir).iterdir())
+    except (FileNotFoundError, NotADirectoryError):
+        return []
+    steps = []
+    for child in children:
+        match = STEP_DIR_RE.match(child.name)
+        if match and child.is_dir() and (child / COMMIT_FILE).is_file():
+            steps.append(int(match.group(1)))
+    return sorted(steps)
+
+
 def _dist():
     """torch.distributed when a process group is up, else None (single process)."""
     import torch.distributed as dist
@@ -167,18 +186,10 @@ class CheckpointManager:
     # -- discovery ---------------------------------------------------------------
 
     def step_dir(self, step: int) -> Path:
-        return self.dir / step_name(step)
+        return step_dir(self.dir, step)
 
     def complete_steps(self) -> list[int]:
-        """Steps of every committed checkpoint, ascending."""
-        if not self.dir.is_dir():
-            return []
-        steps = []
-        for child in self.dir.iterdir():
-            match = STEP_DIR_RE.match(child.name)
-            if match and child.is_dir() and (child / COMMIT_FILE).is_file():
-                steps.append(int(match.group(1)))
-        return sorted(steps)
+        return complete_steps(self.dir)
 
     def latest_step(self) -> int | None:
         steps = self.complete_steps()
@@ -418,3 +429,19 @@ def export_safetensors(path: Path, tensors: dict[str, Any], metadata: dict[str, 
 
     clean = {k: v.detach().to("cpu").contiguous() for k, v in sorted(tensors.items())}
     write_bytes(Path(path), save(clean, metadata=metadata))
+
+
+def read_safetensors(path: Path | str, what: str = "safetensors file") -> dict[str, Any]:
+    """Every tensor of a safetensors file (on CPU), or a one-line UserError naming the path:
+    missing, unreadable or not safetensors.  Never unpickles."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: {what} missing")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as exc:
+        lines = str(exc).strip().splitlines()
+        raise UserError(f"{path}: unreadable {what} ({lines[0] if lines else type(exc).__name__})") from None

@@ -84,7 +84,7 @@ class FileLock:
             return
         os.unlink(aside)
 
-    def acquire(self, timeout: float | None = None, poll: float = 0.2, on_wait=None) -> "FileLock":
+    def acquire(self, timeout: float | None = None, poll: float = 0.2, on_wait=None) -> FileLock:
         """Take the lock, waiting up to `timeout` seconds (None: forever, 0: once)."""
         deadline = None if timeout is None else time.monotonic() + timeout
         told = False
@@ -136,7 +136,7 @@ class FileLock:
     def held_by_someone(self) -> bool:
         return self.path.exists() and not self._is_stale()
 
-    def __enter__(self) -> "FileLock":
+    def __enter__(self) -> FileLock:
         return self.acquire()
 
     def __exit__(self, *exc) -> None:

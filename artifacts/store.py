@@ -23,15 +23,20 @@ import re
 import shutil
 import sqlite3
 import uuid
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
 
 from artifacts.atomic import fsync_dir, fsync_tree, write_json
 from artifacts.hashing import DigestCache
 from artifacts.locks import FileLock
 from artifacts.manifest import (
-    MANIFEST, SCHEMA_VERSION, artifact_id, check_files, hash_files, payload_digest,
+    MANIFEST,
+    SCHEMA_VERSION,
+    artifact_id,
+    check_files,
+    hash_files,
+    payload_digest,
 )
 from base.errors import CorruptArtifactError, UserError
 

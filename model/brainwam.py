@@ -177,11 +177,11 @@ class BrainWAM(nn.Module):
             if video_cache is None:
                 vt = self.video.video_tokens(x_v, self.token_times(t_v, x_v.shape), enc.text)
             a, temb, mods = self.video.expert.embed(x_a, enc.ego, t_a)
-            runs["wam"] = WanRun(self.video, vt, video_cache, a, temb, mods, self.cfg.mask, record_video)
+            runs["wam"] = WanRun(self.video, vt, video_cache, (a, temb, mods), self.cfg.mask, record_video)
         if "vla" in streams:
             prefix = None if prefix_cache is not None else self.prefix_inputs(enc)
             a, temb, mods = self.vlm.expert.embed(x_a, enc.ego, t_a)
-            runs["vla"] = QwenRun(self.vlm, prefix, prefix_cache, a, temb, mods, self.cfg.mask, record_prefix)
+            runs["vla"] = QwenRun(self.vlm, prefix, prefix_cache, (a, temb, mods), self.cfg.mask, record_prefix)
         coupled = couple and self.cab is not None and len(runs) == 2
         depth = max(r.depth for r in runs.values())
         for i in range(depth):
@@ -189,7 +189,7 @@ class BrainWAM(nn.Module):
                 if i < r.depth:
                     r.layer(i)
             if coupled and str(i) in self.cab:
-                rw, rv = runs["wam"], runs["vla"]
+                rw, rv = runs["wam"].expert, runs["vla"].expert
                 lw, lv = self.video.expert.lead, self.vlm.expert.lead  # CAB reads the action tokens only
                 aw, av = self.cab[str(i)](rw.a[:, lw:], rv.a[:, lv:])
                 rw.a = torch.cat([rw.a[:, :lw], aw], 1)
@@ -202,8 +202,8 @@ class BrainWAM(nn.Module):
         if "vla" in runs:
             out["vla_v"] = runs["vla"].action_velocity()
         if couple and self.fusion is not None and len(runs) == 2:
-            aw = self.video.expert.norm_out(runs["wam"].a[:, self.video.expert.lead:])
-            av = self.vlm.expert.norm_out(runs["vla"].a[:, self.vlm.expert.lead:])
+            aw = self.video.expert.norm_out(runs["wam"].expert.a[:, self.video.expert.lead:])
+            av = self.vlm.expert.norm_out(runs["vla"].expert.a[:, self.vlm.expert.lead:])
             out["fuse_v"] = self.decoder(self.fusion(aw, av, t_a), t_a)
         return out
 
@@ -212,7 +212,7 @@ class BrainWAM(nn.Module):
         vt = None if video_cache is not None else self.video.video_tokens(x_v, self.token_times(t_v, x_v.shape), enc.text)
         prefix = None if prefix_cache is not None else self.prefix_inputs(enc)
         a, temb, mods = self.trimot_expert.embed(x_a, enc.ego, t_a)
-        run = TriRun(self.video, self.vlm, self.trimot_expert, vt, video_cache, prefix, prefix_cache, a, temb, mods,
+        run = TriRun(self.video, self.vlm, self.trimot_expert, vt, video_cache, prefix, prefix_cache, (a, temb, mods),
                      record_video, record_prefix, keep_weights)
         for i in range(run.depth):
             run.layer(i)

@@ -3,17 +3,20 @@ ego-state token E) with their own weights.
 
 Each expert layer has its own AdaLN-6 modulation from the action timestep, its own
 q/k/v/o projecting into the backbone's head geometry (so it can share the backbone's
-self-attention), its own q/k norms and its own FFN. Attention itself is done by the
-branch, which knows the backbone's keys and positions.
+self-attention), its own q/k norms and its own FFN. The branch joins the backbone's
+keys and positions to the suffix's (`ExpertStream`).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps
+
+from model.attention import attend, attend_with_weights
 
 
 @dataclass(frozen=True)
@@ -129,3 +132,39 @@ class ActionExpert(nn.Module):
         """Velocity of the L action tokens from the final suffix states."""
         shift, scale = (self.out_table + temb[:, None]).chunk(2, dim=1)
         return self.head(self.norm_out(a[:, self.lead:]) * (1 + scale) + shift)
+
+
+class ExpertStream:
+    """The action expert's side of one layer-by-layer pass (beside the Wan DiT, Qwen3-VL, or
+    both in tri-MoT): the suffix tokens `a` and their time modulation.  Each layer is split
+    in two around the backbone's own attention: `project` (the suffix's queries, keys and
+    values, which a bidirectional mask lets the backbone read) and `attend` (attention over
+    the keys the caller joins — the backbone's and the suffix's own — then the update)."""
+
+    def __init__(self, expert: ActionExpert, a: torch.Tensor, temb: torch.Tensor, mods: torch.Tensor,
+                 rope: Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]] | None = None) -> None:
+        self.expert, self.a, self.temb, self.mods, self.rope = expert, a, temb, mods, rope
+        self._pending = None
+
+    def project(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Layer i's suffix keys and values (queries kept for `attend`)."""
+        layer = self.expert.layers[i]
+        q, k, v, saved = layer.qkv(self.a, self.mods)
+        if self.rope is not None:
+            q, k = self.rope(q, k)
+        self._pending = (layer, q, saved)
+        return k, v
+
+    def attend(self, keys: torch.Tensor, values: torch.Tensor, allowed: torch.Tensor | None = None,
+               scale: float | None = None, keep_weights: list | None = None) -> None:
+        layer, q, saved = self._pending
+        self._pending = None
+        if keep_weights is not None:
+            out, w = attend_with_weights(q, keys, values, allowed, scale)
+            keep_weights.append(w.detach())
+        else:
+            out = attend(q, keys, values, allowed, scale)
+        self.a = layer.post(self.a, out, saved)
+
+    def velocity(self) -> torch.Tensor:
+        return self.expert.readout(self.a, self.temb)

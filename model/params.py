@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import torch
 
+from .backbones import build_video_backbone, build_vlm_backbone
 from .brainwam import BrainWAM
 from .build import resolve_config
-from .backbones import build_video_backbone, build_vlm_backbone
 from .configs import ModelConfig
 from .tokenizer import ByteTokenizer
 

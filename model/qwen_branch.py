@@ -19,7 +19,7 @@ from transformers.models.qwen3_vl.modeling_qwen3_vl import apply_rotary_pos_emb
 
 from .attention import attend, key_mask
 from .counters import LayerCounter
-from .expert import ActionExpert, ExpertGeometry
+from .expert import ActionExpert, ExpertGeometry, ExpertStream
 
 
 @dataclass
@@ -63,11 +63,13 @@ def prefix_positions(views: int, grid_h: int, grid_w: int, text_len: int) -> tup
     """M-RoPE ids [3, P] for [vs, image, ve] * views + text, as Qwen3-VL's get_rope_index."""
     parts, cur = [], 0
     for _ in range(views):
-        parts.append(torch.full((3, 1), cur)); cur += 1
+        parts.append(torch.full((3, 1), cur))
+        cur += 1
         hh, ww = torch.meshgrid(torch.arange(grid_h), torch.arange(grid_w), indexing="ij")
         parts.append(torch.stack([torch.zeros(grid_h * grid_w, dtype=torch.long), hh.flatten(), ww.flatten()]) + cur)
         cur += max(grid_h, grid_w)
-        parts.append(torch.full((3, 1), cur)); cur += 1
+        parts.append(torch.full((3, 1), cur))
+        cur += 1
     text_start = cur
     parts.append(torch.arange(text_len).view(1, -1).expand(3, -1) + cur)
     return torch.cat(parts, dim=1).long(), text_start
@@ -138,7 +140,7 @@ class QwenRun:
     """
 
     def __init__(self, branch: QwenBranch, prefix: PrefixInputs | None, cache: PrefixKV | None,
-                 suffix: torch.Tensor | None, temb_a: torch.Tensor | None, mods_a: torch.Tensor | None,
+                 suffix: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None,
                  mask: str = "prefix", record: PrefixKV | None = None) -> None:
         if prefix is None and cache is None:
             raise ValueError("QwenRun needs prefix inputs or a prefix cache")
@@ -147,10 +149,8 @@ class QwenRun:
         self.h = None if prefix is None else prefix.embeds
         self.cache = cache
         self.record = record
-        self.a = suffix
-        self.temb_a = temb_a
-        self.mods_a = mods_a
         self.mask = mask
+        self.expert = None
         lm = branch.lm
         src = prefix if prefix is not None else cache
         self.valid = src.valid
@@ -161,11 +161,13 @@ class QwenRun:
             p = prefix.embeds.shape[1]
             causal = torch.ones(p, p, dtype=torch.bool, device=self.h.device).tril()
             self.allowed_p = causal[None, None] & key_mask(self.valid)
-        if suffix is not None:
-            b, s = suffix.shape[:2]
-            pos_a = (src.suffix_start[:, None] + torch.arange(s, device=suffix.device)).expand(3, b, s)
-            self.rope_a = lm.rotary_emb(suffix, pos_a)
-            ones = torch.ones(b, 1, 1, s, dtype=torch.bool, device=suffix.device)
+        if suffix is not None:       # (tokens, time embedding, modulation) of the action expert
+            tokens = suffix[0]
+            b, s = tokens.shape[:2]
+            pos_a = (src.suffix_start[:, None] + torch.arange(s, device=tokens.device)).expand(3, b, s)
+            cos, sin = lm.rotary_emb(tokens, pos_a)
+            self.expert = ExpertStream(branch.expert, *suffix, rope=lambda q, k: apply_rotary_pos_emb(q, k, cos, sin))
+            ones = torch.ones(b, 1, 1, s, dtype=torch.bool, device=tokens.device)
             self.allowed_a = torch.cat([key_mask(self.valid), ones], dim=-1)
             if prefix is not None and mask == "bidirectional":
                 self.allowed_p = torch.cat([self.allowed_p.expand(b, 1, -1, -1), ones.expand(b, 1, p, s)], -1)
@@ -193,14 +195,12 @@ class QwenRun:
         else:
             k, v = self.cache.keys[i], self.cache.values[i]
 
-        if self.a is not None:
-            el = self.b.expert.layers[i]
-            qa, ka, va, saved = el.qkv(self.a, self.mods_a)
-            qa, ka = apply_rotary_pos_emb(qa, ka, *self.rope_a)
+        if self.expert is not None:
+            ka, va = self.expert.project(i)
             self.b.counter["vla_expert_layer"] += 1
 
         if self.h is not None:
-            if self.a is not None and self.mask == "bidirectional":
+            if self.expert is not None and self.mask == "bidirectional":
                 out = attend(q, torch.cat([k, ka], 2), torch.cat([v, va], 2), self.allowed_p, attn.scaling)
             else:
                 out = attend(q, k, v, self.allowed_p, attn.scaling)
@@ -212,13 +212,12 @@ class QwenRun:
                 h[m, :] = h[m, :] + self.p.deepstack[i].to(h.dtype)
             self.h = h
 
-        if self.a is not None:
-            out_a = attend(qa, torch.cat([k, ka], 2), torch.cat([v, va], 2), self.allowed_a, hd**-0.5)
-            self.a = el.post(self.a, out_a, saved)
+        if self.expert is not None:
+            self.expert.attend(torch.cat([k, ka], 2), torch.cat([v, va], 2), self.allowed_a, hd**-0.5)
 
     def prefix_hidden(self) -> torch.Tensor:
         """Final-normed semantic tokens (Qwen3-VL's last_hidden_state)."""
         return self.b.lm.norm(self.h)
 
     def action_velocity(self) -> torch.Tensor:
-        return self.b.expert.readout(self.a, self.temb_a)
+        return self.expert.velocity()

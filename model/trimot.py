@@ -15,7 +15,8 @@ from pathlib import Path
 
 import torch
 
-from .attention import attend, attend_with_weights, key_mask
+from .attention import key_mask
+from .expert import ExpertStream
 from .qwen_branch import PrefixInputs, PrefixKV, QwenBranch, QwenRun
 from .wan_branch import VideoKV, VideoTokens, WanBranch, WanRun
 
@@ -29,29 +30,29 @@ def vlm_layer_for(i: int, video_depth: int, vlm_depth: int) -> int:
 class TriRun:
     def __init__(self, video: WanBranch, vlm: QwenBranch, expert, video_tokens: VideoTokens | None,
                  video_cache: VideoKV | None, prefix: PrefixInputs | None, prefix_cache: PrefixKV | None,
-                 suffix: torch.Tensor, temb_a: torch.Tensor, mods_a: torch.Tensor,
+                 suffix: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
                  record_video: VideoKV | None = None, record_prefix: PrefixKV | None = None,
                  keep_weights: bool = False) -> None:
         self.video, self.vlm, self.expert = video, vlm, expert
         if prefix is not None:
             rec = record_prefix if record_prefix is not None else PrefixKV()
-            q = QwenRun(vlm, prefix, None, None, None, None, record=rec)
+            q = QwenRun(vlm, prefix, None, None, record=rec)
             for j in range(q.depth):
                 q.layer(j)
             self.pkv = rec
         else:
             self.pkv = prefix_cache
         self.vkv = video_cache if video_tokens is None else (record_video if record_video is not None else VideoKV())
-        self.vrun = WanRun(video, video_tokens, video_cache, None, None, None, record=None if video_tokens is None else self.vkv)
-        self.a, self.temb_a, self.mods_a = suffix, temb_a, mods_a
-        b, s = suffix.shape[:2]
+        self.vrun = WanRun(video, video_tokens, video_cache, None, record=None if video_tokens is None else self.vkv)
+        self.stream = ExpertStream(expert, *suffix)
+        b, s = suffix[0].shape[:2]
         n = self.vkv.keys[0].shape[2] if video_tokens is None else video_tokens.h.shape[1]
         self.sizes = (self.pkv.valid.shape[1], n, s)
-        ones = torch.ones(b, 1, 1, n + s, dtype=torch.bool, device=suffix.device)
+        ones = torch.ones(b, 1, 1, n + s, dtype=torch.bool, device=suffix[0].device)
         self.allowed = torch.cat([key_mask(self.pkv.valid), ones], dim=-1)
         hv = video.heads
         hk = self.pkv.keys[0].shape[1]
-        self.head_map = (torch.arange(hv, device=suffix.device) * hk) // hv
+        self.head_map = (torch.arange(hv, device=suffix[0].device) * hk) // hv
         self.keep_weights = keep_weights
         self.weights: list[torch.Tensor] = []
 
@@ -64,22 +65,16 @@ class TriRun:
         vk, vv = self.vkv.keys[i], self.vkv.values[i]
         j = vlm_layer_for(i, self.video.depth, self.vlm.depth)
         pk, pv = self.pkv.keys[j][:, self.head_map], self.pkv.values[j][:, self.head_map]
-        el = self.expert.layers[i]
-        qa, ka, va, saved = el.qkv(self.a, self.mods_a)
-        keys, vals = torch.cat([pk, vk, ka], 2), torch.cat([pv, vv, va], 2)
-        if self.keep_weights:
-            out, w = attend_with_weights(qa, keys, vals, self.allowed)
-            self.weights.append(w.detach())
-        else:
-            out = attend(qa, keys, vals, self.allowed)
-        self.a = el.post(self.a, out, saved)
+        ka, va = self.stream.project(i)
+        self.stream.attend(torch.cat([pk, vk, ka], 2), torch.cat([pv, vv, va], 2), self.allowed,
+                           keep_weights=self.weights if self.keep_weights else None)
         self.video.counter["trimot_expert_layer"] += 1
 
     def video_velocity(self):
         return self.vrun.video_velocity()
 
     def action_velocity(self) -> torch.Tensor:
-        return self.expert.readout(self.a, self.temb_a)
+        return self.stream.velocity()
 
 
 def attention_shares(weights: list[torch.Tensor], sizes: tuple[int, int, int]) -> dict[str, list[float]]:

@@ -20,7 +20,7 @@ import torch.nn as nn
 
 from .attention import attend
 from .counters import LayerCounter
-from .expert import ActionExpert, ExpertGeometry
+from .expert import ActionExpert, ExpertGeometry, ExpertStream
 
 
 def wan_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
@@ -112,11 +112,11 @@ class WanRun:
 
     `video` set: the backbone runs this pass (optionally recording its keys/values into
     `record`). `video` None: the layer keys/values come from `cache`.
-    `suffix` None: backbone only (the parity path).
+    `expert` None: backbone only (the parity path).
     """
 
     def __init__(self, branch: WanBranch, video: VideoTokens | None, cache: VideoKV | None,
-                 suffix: torch.Tensor | None, temb_a: torch.Tensor | None, mods_a: torch.Tensor | None,
+                 suffix: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None,
                  mask: str = "prefix", record: VideoKV | None = None) -> None:
         if video is None and cache is None:
             raise ValueError("WanRun needs video tokens or a video cache")
@@ -125,14 +125,15 @@ class WanRun:
         self.h = None if video is None else video.h
         self.cache = cache
         self.record = record
-        self.a = suffix
-        self.temb_a = temb_a
-        self.mods_a = mods_a
         self.mask = mask
         frames = video.shape[2] if video is not None else cache.frames
         if record is not None:
             record.frames = frames
-        self.rope_a = None if suffix is None else branch.action_rope(frames, suffix.shape[1])
+        self.expert = None
+        if suffix is not None:       # (tokens, time embedding, modulation) of the action expert
+            cos, sin = branch.action_rope(frames, suffix[0].shape[1])
+            self.expert = ExpertStream(branch.expert, *suffix,
+                                       rope=lambda q, k: (wan_rope(q, cos, sin), wan_rope(k, cos, sin)))
 
     @property
     def depth(self) -> int:
@@ -157,15 +158,12 @@ class WanRun:
         else:
             k, v = self.cache.keys[i], self.cache.values[i]
 
-        if self.a is not None:
-            el = self.b.expert.layers[i]
-            qa, ka, va, saved = el.qkv(self.a, self.mods_a)
-            qa = wan_rope(qa, *self.rope_a)
-            ka = wan_rope(ka, *self.rope_a)
+        if self.expert is not None:
+            ka, va = self.expert.project(i)
             self.b.counter["wam_expert_layer"] += 1
 
         if self.h is not None:
-            if self.a is not None and self.mask == "bidirectional":
+            if self.expert is not None and self.mask == "bidirectional":
                 out = attend(q, torch.cat([k, ka], 2), torch.cat([v, va], 2))
             else:
                 out = attend(q, k, v)
@@ -177,9 +175,8 @@ class WanRun:
             nh = (blk.norm3(h.float()) * (1 + c_scale) + c_shift).type_as(h)
             self.h = (h.float() + blk.ffn(nh).float() * c_gate).type_as(h)
 
-        if self.a is not None:
-            out_a = attend(qa, torch.cat([k, ka], 2), torch.cat([v, va], 2))
-            self.a = el.post(self.a, out_a, saved)
+        if self.expert is not None:
+            self.expert.attend(torch.cat([k, ka], 2), torch.cat([v, va], 2))
 
     def video_velocity(self) -> torch.Tensor | None:
         if self.h is None:
@@ -187,4 +184,4 @@ class WanRun:
         return self.b.video_output(self.h, self.video.temb, self.video.shape)
 
     def action_velocity(self) -> torch.Tensor:
-        return self.b.expert.readout(self.a, self.temb_a)
+        return self.expert.velocity()

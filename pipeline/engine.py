@@ -18,14 +18,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from artifacts.atomic import write_json
+from artifacts.checkpoint import complete_steps, step_dir
 from artifacts.store import Store
-from pipeline.bind import BoundStage
-from pipeline.checkpoints import complete_steps, step_dir
 from base.errors import UserError
+from pipeline.bind import BoundStage
 from pipeline.executors.base import Executor, StageJob
 from pipeline.plan import Decision, decide, observed_source, select, unselected_input
 from pipeline.program import (
-    EXIT_BAD_INPUT, EXIT_NONFINITE, EXIT_PREEMPTED, InputArtifact, StageContext,
+    EXIT_BAD_INPUT,
+    EXIT_NONFINITE,
+    EXIT_PREEMPTED,
+    InputArtifact,
+    StageContext,
 )
 from pipeline.provenance import environment, git_state
 from pipeline.report import Reporter

@@ -26,9 +26,9 @@ import time
 from pathlib import Path
 
 from artifacts.store import Store
+from base.errors import RunError, UserError
 from pipeline.bind import BoundStage, bind
 from pipeline.engine import Engine, StageResult
-from base.errors import RunError, UserError
 from pipeline.executors import slurm
 from pipeline.plan import Decision, decide, unselected_input
 from pipeline.program import EXIT_PREEMPTED

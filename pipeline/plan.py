@@ -11,11 +11,12 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 
+from artifacts.checkpoint import complete_steps
 from artifacts.hashing import sha256_json
 from artifacts.store import Store
+from base.errors import SpecError, UserError
 from pipeline.bind import BoundStage
 from pipeline.codeversion import code_version
-from base.errors import SpecError, UserError
 from pipeline.spec import PipelineSpec
 
 
@@ -177,8 +178,6 @@ def _attempt_params(store: Store, stage: str, fp: str) -> dict:
 
 
 def latest_complete_step(store: Store, stage: str, fp: str) -> int | None:
-    from pipeline.checkpoints import complete_steps
-
     steps = complete_steps(store.work_dir(stage, fp) / "checkpoints")
     return steps[-1] if steps else None
 

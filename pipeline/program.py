@@ -23,9 +23,10 @@ from __future__ import annotations
 import importlib
 import json
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from base.errors import SpecError
 from pipeline import site
@@ -117,7 +118,7 @@ class Program:
 class LoadedProgram:
     program: Program
     module: str
-    main: Callable[["StageContext"], dict | None]
+    main: Callable[[StageContext], dict | None]
 
 
 def registered_programs() -> dict[str, str]:
@@ -218,7 +219,7 @@ class StageContext:
         }
 
     @classmethod
-    def from_json(cls, data: dict) -> "StageContext":
+    def from_json(cls, data: dict) -> StageContext:
         inputs = {}
         for key, a in data["inputs"].items():
             path = Path(a["path"])

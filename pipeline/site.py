@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import argparse
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib.metadata import entry_points
-from typing import Callable
 
 PROGRAMS = "brainwam.programs"
 SPECS = "brainwam.specs"

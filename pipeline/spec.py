@@ -57,7 +57,7 @@ class Resources:
     qos: str = ""
 
     @classmethod
-    def parse(cls, raw: Any, where: str) -> "Resources":
+    def parse(cls, raw: Any, where: str) -> Resources:
         if not isinstance(raw, dict):
             raise SpecError(f"{where}: expected a table, got {type(raw).__name__}")
         known = {f.name: f for f in fields(cls)}

@@ -34,9 +34,9 @@ from pathlib import Path
 
 from artifacts.atomic import write_json, write_text
 from artifacts.store import Store
+from base.errors import RunError, UserError
 from pipeline.bind import BoundStage
 from pipeline.engine import StageResult
-from base.errors import RunError, UserError
 from pipeline.executors import slurm
 from pipeline.plan import decide, select, unselected_input
 from pipeline.report import Reporter
@@ -67,14 +67,14 @@ class Submission:
 
     # -- files ------------------------------------------------------------------------
     @classmethod
-    def create(cls, store: Store, record: dict) -> "Submission":
+    def create(cls, store: Store, record: dict) -> Submission:
         run_dir = store.root.resolve() / "slurm" / record["run_id"]
         for sub in ("scripts", "logs", "stages", "results", "requeues"):
             (run_dir / sub).mkdir(parents=True, exist_ok=True)
         return cls(run_dir, record)
 
     @classmethod
-    def load(cls, run_dir: Path) -> "Submission":
+    def load(cls, run_dir: Path) -> Submission:
         path = Path(run_dir) / "submission.json"
         try:
             return cls(Path(run_dir), json.loads(path.read_text()))
@@ -84,7 +84,7 @@ class Submission:
             raise UserError(f"{path}: not valid JSON ({exc})") from None
 
     @classmethod
-    def latest(cls, store: Store, key: str) -> "Submission | None":
+    def latest(cls, store: Store, key: str) -> Submission | None:
         """The newest submission of the spec `key` in this store."""
         best = None
         for path in sorted((store.root / "slurm").glob("*/submission.json")):
@@ -196,7 +196,7 @@ def _run_id() -> str:
 
 # -- submitting ----------------------------------------------------------------------------
 
-def in_flight(store: Store, key: str) -> tuple["Submission | None", dict[str, str]]:
+def in_flight(store: Store, key: str) -> tuple[Submission | None, dict[str, str]]:
     """The latest submission of this spec and its jobs that are still live."""
     sub = Submission.latest(store, key)
     if sub is None or not sub.job_ids():

@@ -141,7 +141,7 @@ def benchmark(net, cfg: BenchConfig, device) -> dict:
     net.eval()
     rows = []
     for schedule, k, cache in settings(cfg):
-        def run():
+        def run(schedule=schedule, k=k, cache=cache):
             gen = torch.Generator().manual_seed(cfg.seed)
             with torch.no_grad(), autocast(device, cfg.dtype):
                 if schedule == "joint":
@@ -256,8 +256,8 @@ def cli(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", help="folder for latency.json/.md/.png (default: a temporary one)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    from drive.report.summary import read_report
     from base.errors import UserError
+    from drive.report.summary import read_report
 
     try:
         if args.threads:

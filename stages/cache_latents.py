@@ -8,8 +8,6 @@ reuses complete shards.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from pipeline.program import Input, Param, Program, StageContext
 
 PROGRAM = Program(
@@ -49,35 +47,13 @@ PROGRAM = Program(
 SHARD_DIR = "latent-shards"
 
 
-def find_logs(folder: Path):
-    """The logs of a log set; lives in drive.logs.logset now, forwarded for older callers."""
-    from drive.logs.logset import find_logs as find
-
-    return find(folder)
-
-
-def _device(choice: str) -> str:
-    import torch
-
-    from base.errors import UserError
-
-    if choice == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if choice == "cuda":
-        if not torch.cuda.is_available():
-            raise UserError("cache_latents.device: 'cuda' asked for, but no CUDA device is available")
-        return "cuda"
-    if choice != "cpu":
-        raise UserError(f"cache_latents.device: {choice!r} is not one of ['auto', 'cpu', 'cuda']")
-    return "cpu"
-
-
 def main(ctx: StageContext) -> dict:
     from base.ranks import Ranks
     from drive.cache.build import BuildConfig, build_cache
     from drive.cache.contract import layout_for
     from drive.cache.frames import configure_threads
     from drive.logs.logset import open_log_set
+    from stages.model_io import pick_device
 
     configure_threads()
     p = ctx.params
@@ -91,7 +67,7 @@ def main(ctx: StageContext) -> dict:
     config = BuildConfig(layout, vae_path=p["vae_path"], text_encoder_path=p["text_encoder_path"],
                          split_seed=ctx.seed, stride=p["stride"],
                          logs_per_shard=p["logs_per_shard"], encode_batch=p["encode_batch"],
-                         on_bad_log=p["on_bad_log"], device=_device(p["device"]),
+                         on_bad_log=p["on_bad_log"], device=pick_device(p["device"], ctx.local_rank, "cache_latents.device").type,
                          cpu_threads=p["cpu_threads"], splits=tuple(str(s) for s in p["splits"]),
                          required_splits=tuple(str(s) for s in p["splits"]), max_skipped=p["max_skipped"])
     logs_input = ctx.inputs["logs"]

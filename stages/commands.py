@@ -23,7 +23,7 @@ def _world_arguments(p: argparse.ArgumentParser, common: argparse.ArgumentParser
 
 
 def _world(args: argparse.Namespace) -> int:
-    from drive.world import generate       # the world's imports wait until it is asked for
+    from drive.world import generate  # the world's imports wait until it is asked for
 
     manifest = generate(args.out, logs=args.logs, seconds=args.seconds, seed=args.seed, workers=args.workers)
     print(f"wrote {len(manifest['logs'])} logs to {args.out} (log_set.json lists them)")
@@ -36,7 +36,7 @@ def _params_arguments(p: argparse.ArgumentParser, _common: argparse.ArgumentPars
 
 
 def _params(args: argparse.Namespace) -> int:
-    from model.params import param_counts    # torch, only for this command
+    from model.params import param_counts  # torch, only for this command
 
     counts = param_counts(args.model)
     if args.json:

@@ -43,9 +43,9 @@ PROGRAM = Program(
 
 def compare(reports: dict[str, dict], video_steps: int, where: dict[str, str]) -> dict:
     """Rows of the comparison: one per report (in ROWS order), then the first report's baselines."""
+    from base.errors import UserError
     from drive.report.summary import find_row
     from drive.report.tables import VARIANT_NAMES
-    from base.errors import UserError
 
     if not reports:
         raise UserError("compare_reports: no report inputs given (name at least one of "

@@ -74,8 +74,8 @@ def _check_video_steps(values: list, action_steps: int) -> list[int]:
 
 def select_scenes(metric, latent, split: str, max_scenes: int):
     """Evaluation scenes (linked to their predecessors) and their latent-cache rows."""
-    from drive.report.score import link_previous
     from base.errors import UserError
+    from drive.report.score import link_previous
 
     tokens = metric.tokens if split == "all" else metric.tokens_of(split)
     if not tokens:
@@ -100,8 +100,8 @@ def select_scenes(metric, latent, split: str, max_scenes: int):
 
 def check_layout(latent, cfg) -> None:
     """The latent cache's sample shapes must be the model config's."""
-    from model import batch_spec
     from base.errors import UserError
+    from model import batch_spec
 
     for key, (dtype, shape) in batch_spec(cfg).items():
         arr = latent.arrays.get(key)
@@ -155,8 +155,8 @@ def plan_scenes(net, latent, scenes, rows: list[int], rounds: list[list[list[int
     import numpy as np
     import torch
 
-    from model.warm_start import WarmStart, shift_plan
     from base.errors import UserError
+    from model.warm_start import WarmStart, shift_plan
     from stages.model_io import autocast
 
     keys = ("video_latents", "images", "instruction", "text_features", "ego_history", "ego_status")
@@ -291,13 +291,13 @@ def write_report(ctx: StageContext, metric, scenes, plans, scores, ks, methods, 
 def main(ctx: StageContext) -> dict:
     import torch
 
+    from base.errors import UserError
+    from base.ranks import Ranks
     from drive.cache.store import LatentCache
     from drive.pdm.metric_cache import MetricCache
     from drive.report.score import BASELINES
     from drive.report.summary import json_safe
-    from base.errors import UserError
-    from base.ranks import Ranks
-    from stages.model_io import pick_device, read_model_json, load_model
+    from stages.model_io import load_model, pick_device, read_model_json
 
     p = ctx.params
     ks = _check_video_steps(list(p["video_steps"]), p["action_steps"])

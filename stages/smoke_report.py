@@ -14,18 +14,13 @@ PROGRAM = Program(
 
 
 def main(ctx: StageContext) -> dict:
-    from safetensors.torch import load_file
-
     from artifacts.atomic import write_json
-    from base.errors import UserError
+    from artifacts.checkpoint import read_safetensors
 
     if not ctx.is_rank0:
         return {}
-    data = load_file(ctx.inputs["data"].file("data.safetensors"))
-    weights_path = ctx.inputs["model"].file("model.safetensors")
-    if not weights_path.is_file():
-        raise UserError(f"{weights_path}: the model input has no model.safetensors")
-    weights = load_file(weights_path)
+    data = read_safetensors(ctx.inputs["data"].file("data.safetensors"), "dataset")
+    weights = read_safetensors(ctx.inputs["model"].file("model.safetensors"), "model weights")
     h = data["x"]
     layers = sorted({k.rsplit(".", 1)[0] for k in weights if k.endswith(".weight")})
     for i, name in enumerate(layers):

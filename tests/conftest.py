@@ -1,8 +1,14 @@
-"""Shared fixtures: the `brainwam` CLI in-process and as a real subprocess."""
+"""Shared fixtures: the `brainwam` CLI in-process and as a real subprocess; the markers.
+
+Every test is `unit` unless marked `process` (it starts processes: torchrun, the CLI,
+DataLoader workers, Slurm jobs).  `bash ops/test.sh -m unit` is the fast loop.  A unit
+test that starts a process fails at once, naming the marker it needs, so the split stays
+true as tests change."""
 
 from __future__ import annotations
 
 import json
+import multiprocessing.util
 import os
 import signal
 import subprocess
@@ -57,3 +63,22 @@ def run_cli_process(args: list[str], env: dict | None = None, timeout: float = 3
                           capture_output=True, text=True, timeout=timeout, cwd=REPO,
                           env={**os.environ, **(env or {})})
     return Result(proc.returncode, proc.stdout, proc.stderr)
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        if item.get_closest_marker("process") is None:
+            item.add_marker(pytest.mark.unit)
+
+
+@pytest.fixture(autouse=True)
+def _unit_tests_start_no_process(request, monkeypatch):
+    if request.node.get_closest_marker("unit") is None:
+        return
+
+    def refuse(*_args, **_kwargs):
+        pytest.fail(f"{request.node.nodeid} starts a process: mark it `process` (pytest.mark.process)")
+
+    monkeypatch.setattr(subprocess.Popen, "_execute_child", refuse)
+    monkeypatch.setattr(multiprocessing.util, "spawnv_passfds", refuse)
+    monkeypatch.setattr(os, "fork", refuse)

@@ -25,28 +25,43 @@ import hashlib
 import json
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Protocol
 
 import numpy as np
-import torch
 
 from artifacts.atomic import write_json
+from base.errors import UserError
+from base.ranks import Ranks
 from drive.cache.contract import ROW_KEYS, CacheLayout
 from drive.cache.samples import decode_scene
-from drive.cache.shards import (SHARD_META, LogSamples, ShardWriter, clean_partials, complete_shard,
-                                plan_shards, shard_name, shards_of_rank)
+from drive.cache.shards import (
+    SHARD_META,
+    LogSamples,
+    ShardWriter,
+    clean_partials,
+    complete_shard,
+    plan_shards,
+    shard_name,
+    shards_of_rank,
+)
 from drive.cache.store import FORMAT, VERSION, merge_shards
 from drive.cache.text import FrozenTextEncoder, check_text_encoder_path, load_text_encoder
 from drive.cache.vae import FrozenVae, load_vae
+from drive.logs.logset import (
+    CutLog,
+    LogSet,
+    accept_log,
+    as_log_set,
+    dropped_totals,
+    log_record,
+    require_scenes,
+    require_splits,
+)
 from drive.logs.reader import LogError
-from drive.logs.logset import (CutLog, LogSet, accept_log, as_log_set, dropped_totals, log_record,
-                          require_scenes, require_splits)
 from drive.logs.scenes import SPLITS
 from pipeline import skips
-from base.errors import UserError
-from base.ranks import Ranks
 
 ON_BAD_LOG = ("skip", "fail")
 REPORTS = "reports"
@@ -101,7 +116,7 @@ class Timings:
     frames: int = 0            # images decoded (clip frames and VLM views)
     samples: int = 0
 
-    def add(self, other: "Timings") -> None:
+    def add(self, other: Timings) -> None:
         for k, v in asdict(other).items():
             setattr(self, k, getattr(self, k) + v)
 

@@ -139,7 +139,7 @@ class CacheLayout:
         }
 
     @classmethod
-    def from_json(cls, data: dict) -> "CacheLayout":
+    def from_json(cls, data: dict) -> CacheLayout:
         return cls(
             name=str(data["name"]),
             frame_hw=tuple(int(x) for x in data["frame_hw"]),

@@ -20,16 +20,16 @@ import hashlib
 import queue
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import torch
 
-from drive.cache.contract import SAMPLE_KEYS
-from drive.cache.threads import cpu_threads
-from drive.cache.store import LatentCache
 from base.errors import UserError
+from drive.cache.contract import SAMPLE_KEYS
+from drive.cache.store import LatentCache
+from drive.cache.threads import cpu_threads
 
 STATE_VERSION = 1
 
@@ -168,7 +168,7 @@ class CacheLoader:
             for offset, rows in plan:
                 # One thread: a parallel copy of a batch loses to its own wake-up cost.
                 with cpu_threads(1):
-                    item = self._timed(lambda: (offset, self.cache.gather(rows, self.keys)))
+                    item = self._timed(lambda o=offset, r=rows: (o, self.cache.gather(r, self.keys)))
                 yield item
         elif self.worker_mode == "thread":
             yield from self._thread_batches(plan)

@@ -11,10 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from base.errors import UserError
 from drive.cache.contract import FUTURE_STEPS, HISTORY_STEPS, CacheLayout
 from drive.cache.frames import decode_resized
 from drive.logs.scenes import Scene
-from base.errors import UserError
 
 
 @dataclass

@@ -29,12 +29,20 @@ import numpy as np
 import torch
 
 from artifacts.atomic import fsync_dir, tmp_name, write_json
-from drive.cache.contract import (ROW_KEYS, SAMPLE_KEYS, TEXT_KEY, CacheLayout, TextRows, check_layout,
-                                  check_values, decode_instruction)
 from artifacts.hashing import CHUNK
+from base.errors import CorruptArtifactError, UserError
+from drive.cache.contract import (
+    ROW_KEYS,
+    SAMPLE_KEYS,
+    TEXT_KEY,
+    CacheLayout,
+    TextRows,
+    check_layout,
+    check_values,
+    decode_instruction,
+)
 from drive.cache.shards import SHARD_META, shard_name
 from drive.cache.text import FrozenTextEncoder, clean_text, load_text_encoder, text_digest
-from base.errors import CorruptArtifactError, UserError
 
 FORMAT = "brainwam-latent-cache"
 VERSION = 2          # 2: umT5 text features (text_features.bin, text_index.bin, index "text")
@@ -171,7 +179,7 @@ class LatentCache:
     arrays: dict[str, torch.Tensor]     # row keys: memory maps; `text_features`: a TextRows view
 
     @classmethod
-    def open(cls, path: Path | str, check_rows: int = VALUE_CHECK_ROWS) -> "LatentCache":
+    def open(cls, path: Path | str, check_rows: int = VALUE_CHECK_ROWS) -> LatentCache:
         """Map a cache and check it against the sample contract.
 
         Shapes and dtypes are checked for every key; values (bounds, one-hot command)

@@ -32,9 +32,9 @@ from pathlib import Path
 import torch
 
 from artifacts.hashing import sha256_file
+from base.errors import UserError
 from drive.cache.contract import CacheLayout
 from drive.cache.threads import cpu_threads
-from base.errors import UserError
 
 RANDOM_TEXT_SEED = 51_200
 DEFAULT_CPU_THREADS = 1

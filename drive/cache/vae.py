@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from base.errors import UserError
 from drive.cache.contract import LATENT_CHANNELS, SPATIAL_FACTOR, TEMPORAL_FACTOR, CacheLayout
 from drive.cache.threads import cpu_threads
-from base.errors import UserError
 
 RANDOM_VAE_SEED = 22_050
 # CPU convolutions split their sums by thread count, so the bytes of a latent depend on

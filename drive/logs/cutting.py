@@ -7,17 +7,30 @@ log, crosses a time gap of a stream the scene reads, or lacks a frame it needs.
 
 from __future__ import annotations
 
-from collections.abc import Collection
+from collections.abc import Collection, Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
 from base.errors import UserError
 from drive.logs import reader as L
 from drive.logs.scenes import (
-    COMMANDS, FUTURE_S, HISTORY_S, HORIZON_STEPS, LIGHT_STATES, STEP_S, AgentBoxes, CameraCalibration,
-    MapElement, Scene, SPLITS, TrafficLights, command_one_hot, scene_token, split_of, to_local,
+    COMMANDS,
+    FUTURE_S,
+    HISTORY_S,
+    HORIZON_STEPS,
+    LIGHT_STATES,
+    SPLITS,
+    STEP_S,
+    AgentBoxes,
+    CameraCalibration,
+    MapElement,
+    Scene,
+    TrafficLights,
+    command_one_hot,
+    scene_token,
+    split_of,
+    to_local,
 )
 
 MATCH_NS = L.MATCH_NS      # a frame / message counts as "at" t within 60 ms

@@ -22,16 +22,15 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path, PurePosixPath
-from typing import Callable
 
+from base.errors import UserError
 from drive.logs.cutting import scenes_from_log
 from drive.logs.reader import LogError, open_log
 from drive.logs.scenes import SPLIT_FRACTIONS, SPLITS, Scene
-from base.errors import UserError
 
 LOG_SET_FILE = "log_set.json"
 FORMAT = "brainwam.log-set"
@@ -74,7 +73,7 @@ class LogSet(Mapping):
 
     @classmethod
     def from_paths(cls, paths: Mapping[str, Path], *, splits: Mapping[str, str] | None = None,
-                   tokens: Mapping[str, Iterable[str]] | None = None, where: str = "logs") -> "LogSet":
+                   tokens: Mapping[str, Iterable[str]] | None = None, where: str = "logs") -> LogSet:
         """A set from name -> path (log id = the file's stem, as a log without log-info has),
         with optional fixed splits and token filters keyed by name."""
         splits, tokens = splits or {}, tokens or {}
@@ -105,7 +104,7 @@ class LogSet(Mapping):
         return {name: by_id[e.log_id] for name, e in self._entries.items()}
 
 
-def as_log_set(logs: "LogSet | Mapping[str, Path]") -> LogSet:
+def as_log_set(logs: LogSet | Mapping[str, Path]) -> LogSet:
     return logs if isinstance(logs, LogSet) else LogSet.from_paths(logs)
 
 

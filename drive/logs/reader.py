@@ -17,8 +17,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from drive.logs.vehicle import EGO, VehicleParams
 from base.errors import UserError
+from drive.logs.vehicle import EGO, VehicleParams
 
 # ------------------------------------------------------------------------ the contract
 CAMERA_ORDER = ("front", "left", "right")

@@ -8,7 +8,7 @@ held to the same contract.
 from __future__ import annotations
 
 import json
-from functools import lru_cache
+from functools import cache
 
 _XY = {"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 2}
 _POLYLINE = {"type": "array", "items": _XY, "minItems": 2}
@@ -172,7 +172,7 @@ def schema_bytes(name: str) -> bytes:
     return json.dumps(SCHEMAS[name], sort_keys=True, separators=(",", ":")).encode()
 
 
-@lru_cache(maxsize=None)
+@cache
 def validator(name: str):
     import jsonschema
 

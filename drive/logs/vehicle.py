@@ -38,7 +38,7 @@ class VehicleParams:
         return {**asdict(self), "length": self.length}
 
     @classmethod
-    def from_json(cls, data: dict) -> "VehicleParams":
+    def from_json(cls, data: dict) -> VehicleParams:
         """From a log's or a cache's JSON; `length` (derived) and unknown keys are ignored."""
         return cls(**{k: float(data[k]) for k in asdict(cls()) if k in data})
 

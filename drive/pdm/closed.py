@@ -16,8 +16,8 @@ import shapely
 from drive.pdm.combine import normalize_progress
 from drive.pdm.geometry import global_to_local, interpolate_polyline
 from drive.pdm.inputs import SIM_DT_S, SIM_STEPS, SceneInputs
-from drive.pdm.scene_geometry import SceneGeometry
 from drive.pdm.rollouts import score_states
+from drive.pdm.scene_geometry import SceneGeometry
 from drive.pdm.simulate import simulate
 from drive.pdm.trajectory import reference_states
 

@@ -13,7 +13,7 @@ import numpy as np
 from scipy.signal import savgol_filter
 
 from drive.pdm.inputs import EgoHistory, SceneInputError
-from drive.pdm.motion import AX, AY, H, YAW_ACC, YAW_RATE
+from drive.pdm.motion import AX, AY, YAW_ACC, YAW_RATE, H
 
 DECIMALS = 8
 

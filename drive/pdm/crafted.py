@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drive.pdm.inputs import (
+    N_STATE,
     SIM_DT_S,
     SIM_STEPS,
     Agents,
@@ -24,7 +25,6 @@ from drive.pdm.inputs import (
     Route,
     SceneInputs,
     TrafficLights,
-    N_STATE,
 )
 
 LANE_WIDTH = 3.5
@@ -101,7 +101,7 @@ def straight_road(
         inters = Polygons(("junction",), (_rect(x0, x1, y_e0, y_w1),))
         route_ids = ("east_in", "east_conn", "east_out")
     lanes = east + [west]
-    lane_set = Lanes(tuple(l[0] for l in lanes), tuple(l[1] for l in lanes), tuple(l[2] for l in lanes),
+    lane_set = Lanes(tuple(lane[0] for lane in lanes), tuple(lane[1] for lane in lanes), tuple(lane[2] for lane in lanes),
                      np.full(len(lanes), limit))
     conn_set = Lanes(tuple(c[0] for c in conns), tuple(c[1] for c in conns), tuple(c[2] for c in conns),
                      np.full(len(conns), limit))

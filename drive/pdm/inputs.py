@@ -34,8 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from drive.logs.vehicle import VehicleParams
 from base.errors import UserError
+from drive.logs.vehicle import VehicleParams
 
 STATE_FIELDS: tuple[str, ...] = (
     "x",  # global rear-axle x [m]

@@ -23,22 +23,42 @@ from __future__ import annotations
 import json
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from artifacts.atomic import write_bytes, write_json
 from base.errors import CorruptArtifactError, UserError
 from base.ranks import Ranks
+from drive.logs.logset import (
+    CutLog,
+    LogSet,
+    accept_log,
+    as_log_set,
+    dropped_totals,
+    log_record,
+    require_scenes,
+    require_splits,
+)
 from drive.logs.reader import LogError
-from drive.logs.logset import (CutLog, LogSet, accept_log, as_log_set, dropped_totals, log_record,
-                          require_scenes, require_splits)
 from drive.logs.scenes import Scene
 from drive.pdm.closed import pdm_closed
-from drive.pdm.inputs import (CATEGORIES, FORMAT_VERSION, N_STATE, Agents, EgoHistory, EgoState, Lanes, MapData,
-                             Polygons, Route, SceneInputs, TrafficLights)
+from drive.pdm.inputs import (
+    CATEGORIES,
+    FORMAT_VERSION,
+    N_STATE,
+    Agents,
+    EgoHistory,
+    EgoState,
+    Lanes,
+    MapData,
+    Polygons,
+    Route,
+    SceneInputs,
+    TrafficLights,
+)
 from pipeline import skips
 
 FORMAT = "brainwam-metric-cache"

@@ -11,10 +11,9 @@ from __future__ import annotations
 import numpy as np
 
 from base.errors import UserError
-
+from drive.pdm.closed import pdm_closed
 from drive.pdm.combine import check_version, combine
 from drive.pdm.combine import human_filter as apply_human_filter
-from drive.pdm.closed import pdm_closed
 from drive.pdm.comfort import extended_comfort
 from drive.pdm.inputs import SceneInputs
 from drive.pdm.rollouts import normalized_scores, score_states

@@ -16,9 +16,9 @@ import math
 from pathlib import Path
 from typing import Any
 
+from base.errors import UserError
 from drive.report.metrics import SCORE_KEYS, V1_KEYS, V2_KEYS, mean_rows
 from drive.report.score import BASELINES, Method
-from base.errors import UserError
 
 FORMAT = "brainwam-eval-report"
 VERSION = 1

@@ -22,7 +22,7 @@ class Path:
         object.__setattr__(self, "_uheading", np.unwrap(self.heading))
 
     @classmethod
-    def from_arrays(cls, xy: np.ndarray, heading: np.ndarray, kappa: np.ndarray) -> "Path":
+    def from_arrays(cls, xy: np.ndarray, heading: np.ndarray, kappa: np.ndarray) -> Path:
         d = np.linalg.norm(np.diff(xy, axis=0), axis=1)
         return cls(xy, heading, kappa, np.concatenate([[0.0], np.cumsum(d)]))
 
@@ -66,13 +66,13 @@ class Path:
         lat = np.sign(cross) * np.sqrt(d2[idx, k])
         return s, lat
 
-    def offset(self, o: float) -> "Path":
+    def offset(self, o: float) -> Path:
         """The parallel path `o` metres to the left."""
         n = np.stack([-np.sin(self.heading), np.cos(self.heading)], axis=1)
         kappa = self.kappa / np.maximum(1.0 - o * self.kappa, 1e-6)
         return Path.from_arrays(self.xy + o * n, self.heading.copy(), kappa)
 
-    def reversed(self) -> "Path":
+    def reversed(self) -> Path:
         return Path.from_arrays(self.xy[::-1].copy(), wrap(self.heading[::-1] + np.pi), -self.kappa[::-1])
 
     def resampled(self, ds: float) -> np.ndarray:

@@ -176,7 +176,7 @@ class Renderer:
             uv, z = self._project(P, R, t)
             if np.all(z > 0.05):
                 out.append(np.round(uv * 16).astype(np.int32))
-            for hole in g.interiors:
+            for _hole in g.interiors:
                 pass  # road/marking unions here have no holes worth drawing
         if out:
             cv2.fillPoly(img, out, color, lineType=cv2.LINE_8, shift=4)

@@ -59,7 +59,7 @@ class Route:
     limit: np.ndarray                              # [N] lane speed limit per path sample
 
     @classmethod
-    def through(cls, world: WorldMap, lane_ids: list[str]) -> "Route":
+    def through(cls, world: WorldMap, lane_ids: list[str]) -> Route:
         paths, spans, stops, limits = [], [], [], []
         s = 0.0
         for lid in lane_ids:
@@ -74,7 +74,7 @@ class Route:
         return cls(concat(paths), spans, stops, np.concatenate(limits))
 
     def lane_at(self, s: float) -> str:
-        for lid, a, b in self.lanes:
+        for lid, _a, b in self.lanes:
             if s < b:
                 return lid
         return self.lanes[-1][0]
@@ -465,7 +465,7 @@ def populate(world: WorldMap, rng: np.random.Generator, seconds: float, warmup: 
     # ---- the ego and its route
     junction = world.n_groups > 0
     if junction:
-        arms = sorted({l.arm for l in world.lanes.values() if l.direction == "in"})
+        arms = sorted({lane.arm for lane in world.lanes.values() if lane.direction == "in"})
         arm = arms[int(rng.integers(len(arms)))]
         turns = {}
         for k in (0, 1):
@@ -499,8 +499,8 @@ def populate(world: WorldMap, rng: np.random.Generator, seconds: float, warmup: 
 
     # ---- static objects on a lane the ego does not use, far from the junction
     if rng.random() < 0.6:
-        cands = [l for l in world.lanes.values() if l.kind == "lane" and l.id not in ego_lanes
-                 and l.direction in ("out", "fwd", "bwd")]
+        cands = [lane for lane in world.lanes.values() if lane.kind == "lane" and lane.id not in ego_lanes
+                 and lane.direction in ("out", "fwd", "bwd")]
         lane = cands[int(rng.integers(len(cands)))]
         s0 = float(rng.uniform(35.0, 60.0)) if lane.direction == "out" else float(rng.uniform(s_ego + 40, s_ego + 90))
         s0 = min(s0, lane.path.length - 10)
@@ -534,7 +534,7 @@ def populate(world: WorldMap, rng: np.random.Generator, seconds: float, warmup: 
             ego.v = min(ego.v, max(0.0, (gap - EXPERT.s0) / EXPERT.headway))
 
     # ---- other traffic
-    lanes = [l for l in world.lanes.values() if l.kind == "lane" and l.id not in banned]
+    lanes = [lane for lane in world.lanes.values() if lane.kind == "lane" and lane.id not in banned]
     for lane in lanes:
         if lane.direction == "out" or lane.id in ego_lanes[:1] and not junction:
             count = int(rng.integers(0, 2))

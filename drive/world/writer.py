@@ -88,8 +88,8 @@ def generate_log(seed: int, index: int, cfg: WorldConfig) -> tuple[bytes, dict]:
     """Simulate, render and write one log; returns its bytes and its manifest entry."""
     import cv2
 
-    from drive.logs.writer import LogWriter, quat_from_yaw
     from drive.logs.vehicle import EGO
+    from drive.logs.writer import LogWriter, quat_from_yaw
     from drive.world.layout import LAYOUTS, make_layout
     from drive.world.render import Box, Renderer, StaticScene, camera_rig, signal_boxes
     from drive.world.sim import DT, populate

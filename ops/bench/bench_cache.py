@@ -33,8 +33,8 @@ def bench_build(root: Path, logs: int, seconds: float, model: str, encode_batch:
     from drive.cache.build import BuildConfig, build_cache
     from drive.cache.contract import layout_for
     from drive.cache.frames import configure_threads
+    from drive.logs.logset import find_logs
     from drive.world import generate
-    from stages.cache_latents import find_logs
 
     configure_threads()
     layout = layout_for(model)
@@ -83,11 +83,11 @@ def write_random_cache(root: Path, rows: int, model: str) -> Path:
 
 
 def bench_loader(cache_path: Path, batch_sizes: list[int], batches: int) -> list[dict]:
-    from drive.cache.store import LatentCache
     from drive.cache.loader import CacheLoader
+    from drive.cache.store import LatentCache
 
     cache = LatentCache.open(cache_path)
-    for key, value in cache.arrays.items():  # map every page once: figures are warm-cache copies
+    for value in cache.arrays.values():  # map every page once: figures are warm-cache copies
         if isinstance(value, torch.Tensor):
             value.as_subclass(torch.Tensor).sum()
     rows = []

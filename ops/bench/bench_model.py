@@ -42,7 +42,7 @@ def bench_training(config: str, batch: dict, repeats: int) -> list[dict]:
         for stage in model.stages:
             gen = torch.Generator().manual_seed(0)
 
-            def step():
+            def step(opt=opt, model=model, stage=stage, gen=gen):
                 opt.zero_grad(set_to_none=True)
                 model.loss(stage, batch, gen)["loss"].backward()
                 opt.step()
@@ -57,14 +57,14 @@ def bench_sampling(config: str, batch: dict, repeats: int, action_steps: int, jo
     rows = []
     for cache in (True, False):
         for k in range(0, 4):
-            ms, best = _timed_ms(lambda: model.plan(batch, video_steps=k, action_steps=action_steps, cache=cache,
+            ms, best = _timed_ms(lambda k=k, cache=cache: model.plan(batch, video_steps=k, action_steps=action_steps, cache=cache,
                                                generator=torch.Generator().manual_seed(0)), repeats)
             model.counter.reset()
             model.plan(batch, video_steps=k, action_steps=action_steps, cache=cache)
             rows.append({"schedule": "async", "video_steps": k, "action_steps": action_steps, "cache": cache,
                          "ms": ms, "best_ms": best, "video_layers": model.counter["video_layer"],
                          "vlm_layers": model.counter["vlm_layer"]})
-        ms, best = _timed_ms(lambda: model.joint(batch, steps=joint_steps, cache=cache,
+        ms, best = _timed_ms(lambda cache=cache: model.joint(batch, steps=joint_steps, cache=cache,
                                             generator=torch.Generator().manual_seed(0)), repeats)
         model.counter.reset()
         model.joint(batch, steps=joint_steps, cache=cache)

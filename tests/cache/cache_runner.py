@@ -14,10 +14,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from cache_scenes import FixtureReader  # noqa: E402
 
+from base.errors import UserError  # noqa: E402
 from drive.cache.build import BuildConfig, build_cache  # noqa: E402
 from drive.cache.contract import LAYOUTS  # noqa: E402
 from drive.cache.frames import configure_threads  # noqa: E402
-from base.errors import UserError  # noqa: E402
 
 
 def main() -> int:

@@ -17,8 +17,16 @@ import cv2
 import numpy as np
 
 from drive.logs.reader import LogError
-from drive.logs.scenes import (COMMANDS, AgentBoxes, MapElement, Scene, TrafficLights, command_one_hot,
-                          scene_token, to_global)
+from drive.logs.scenes import (
+    COMMANDS,
+    AgentBoxes,
+    MapElement,
+    Scene,
+    TrafficLights,
+    command_one_hot,
+    scene_token,
+    to_global,
+)
 from drive.logs.vehicle import VehicleParams
 
 SCENES_PER_LOG = 3

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.cache.cache_scenes import SCENES_PER_LOG, FixtureReader, make_scene, write_logs
+from base.errors import UserError
 from drive.cache.build import BuildConfig, build_cache
 from drive.cache.contract import LAYOUTS, check_layout, decode_instruction
 from drive.cache.frames import decode_resized
@@ -21,7 +21,7 @@ from drive.cache.shards import shard_name
 from drive.cache.store import LatentCache
 from drive.cache.vae import load_vae
 from drive.logs.logset import LogSet
-from base.errors import UserError
+from tests.cache.cache_scenes import SCENES_PER_LOG, FixtureReader, make_scene, write_logs
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent.parent

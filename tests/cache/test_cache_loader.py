@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
+from base.errors import UserError
 from drive.cache.contract import LAYOUTS, ROW_KEYS, SAMPLE_KEYS
+from drive.cache.loader import CacheLoader, epoch_seed
 from drive.cache.shards import LogSamples, ShardWriter
 from drive.cache.store import LatentCache, merge_shards
-from drive.cache.loader import CacheLoader, epoch_seed
-from base.errors import UserError
 
 TINY = LAYOUTS["tiny"]
 ROWS = 24

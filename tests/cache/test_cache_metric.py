@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.cache.cache_scenes import SCENES_PER_LOG, FixtureReader, make_scene, write_logs
-from drive.logs.logset import LogSet
-from drive.pdm.metric_cache import MetricCache, MetricCacheConfig, build_metric_cache, scene_inputs
-from drive.pdm import SceneInputs, score_scene
 from base.errors import UserError
+from drive.logs.logset import LogSet
+from drive.pdm import SceneInputs, score_scene
+from drive.pdm.metric_cache import MetricCache, MetricCacheConfig, build_metric_cache, scene_inputs
+from tests.cache.cache_scenes import SCENES_PER_LOG, FixtureReader, make_scene, write_logs
 
 # Fixed splits, as an importer writes them into log_set.json, give each log its role.
 TRAIN, VAL, TEST, BAD, BAD_TRAIN = "log-000", "log-003", "log-017", "log-bad-val", "log-bad-train"

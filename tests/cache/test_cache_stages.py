@@ -12,12 +12,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from drive.cache.store import LatentCache
+from base.errors import UserError
 from drive.cache.loader import CacheLoader
+from drive.cache.store import LatentCache
 from drive.logs.logset import assign_splits
 from drive.pdm.metric_cache import MetricCache
 from drive.world import generate
-from base.errors import UserError
 from pipeline.program import InputArtifact, StageContext
 from stages import cache_latents, metric_cache
 

@@ -12,14 +12,20 @@ import numpy as np
 import pytest
 import torch
 
+from base.errors import UserError
 from drive.cache.build import BuildConfig, build_cache
 from drive.cache.contract import LAYOUTS, ROW_KEYS, TEXT_KEY
 from drive.cache.shards import LogSamples, ShardWriter
 from drive.cache.store import TEXT_FEATURES, TEXT_INDEX, LatentCache, merge_shards
-from drive.cache.text import (FrozenTextEncoder, check_text_encoder_path, clean_text, load_text_encoder,
-                              save_text_encoder, text_digest)
+from drive.cache.text import (
+    FrozenTextEncoder,
+    check_text_encoder_path,
+    clean_text,
+    load_text_encoder,
+    save_text_encoder,
+    text_digest,
+)
 from drive.logs.scenes import instruction_bytes
-from base.errors import UserError
 from tests.cache.cache_scenes import FixtureReader, write_logs
 
 TINY = LAYOUTS["tiny"]

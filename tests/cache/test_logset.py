@@ -11,11 +11,11 @@ from pathlib import Path
 
 import pytest
 
-from drive.logs.logset import assign_splits, open_log_set, split_counts
+from base.errors import UserError
 from drive.logs.cutting import scenes_from_log
+from drive.logs.logset import assign_splits, open_log_set, split_counts
 from drive.logs.scenes import SPLITS
 from drive.world import generate
-from base.errors import UserError
 from tests.cache.test_cache_stages import context
 
 # ----------------------------------------------------------------------- split assignment

@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from drive.logs.reader import LogError, open_log
 from base.errors import UserError
+from drive.logs.reader import LogError, open_log
 from tests.drive.conftest import rewrite
 
 T0 = 1_700_000_000 * 1_000_000_000

@@ -32,7 +32,7 @@ def test_plain_reader_sees_documented_topics_and_schemas(log_paths):
         seen = {ch.topic: (summary.schemas[ch.schema_id].name, ch.message_encoding)
                 for ch in summary.channels.values()}
         assert seen == DOCUMENTED
-        for sid, schema in summary.schemas.items():
+        for schema in summary.schemas.values():
             assert schema.encoding == ("protobuf" if schema.name.startswith("foxglove.") else "jsonschema")
         counts = summary.statistics.channel_message_counts
         by_topic = {summary.channels[c].topic: n for c, n in counts.items()}
@@ -40,7 +40,7 @@ def test_plain_reader_sees_documented_topics_and_schemas(log_paths):
         assert by_topic["/ego/dynamics"] == 101                         # 10 s at 10 Hz
         assert by_topic["/map"] == 1 and by_topic["/route"] == 1
         images = 0
-        for schema, channel, message, decoded in reader.iter_decoded_messages(
+        for schema, _channel, _message, decoded in reader.iter_decoded_messages(
                 topics=["/cam_front/image_rect_compressed", "/tf", "/markers/agents"]):
             if schema.name == "foxglove.CompressedImage":
                 img = cv2.imdecode(np.frombuffer(decoded.data, np.uint8), cv2.IMREAD_COLOR)

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drive.logs import reader as L
-from drive.logs.reader import Gap, LogError, open_log
-from drive.logs.cutting import scenes_from_log
-from drive.logs.scenes import scene_token, split_of
 from base.errors import UserError
+from drive.logs import reader as L
+from drive.logs.cutting import scenes_from_log
+from drive.logs.reader import Gap, LogError, open_log
+from drive.logs.scenes import scene_token, split_of
 from tests.drive.conftest import json_message, read_messages, rewrite, write_messages
 
 T0 = 1_700_000_000 * 1_000_000_000
@@ -322,8 +322,8 @@ def _with_map_and_routes(src: Path, dst: Path, change_map=_rich_map, route_b: di
 
 
 def test_map_layers_and_changing_routes(log_paths, tmp_path, originals):
-    from drive.pdm.metric_cache import scene_inputs
     from drive.pdm import score_scene
+    from drive.pdm.metric_cache import scene_inputs
 
     dst = tmp_path / "rich.mcap"
     _with_map_and_routes(log_paths[0], dst)

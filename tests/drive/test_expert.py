@@ -9,8 +9,8 @@ from scipy.signal import savgol_filter
 from shapely.geometry import Polygon
 from shapely.ops import unary_union
 
-from drive.logs.reader import open_log
 from drive.logs.cutting import scenes_from_log
+from drive.logs.reader import open_log
 
 DT = 0.1
 
@@ -116,8 +116,8 @@ def test_expert_never_enters_on_red(log_paths):
 def test_expert_scores_high_and_constant_velocity_clearly_less(log_paths):
     """NAVSIM v1 over the generated scenes: the logged expert's mean PDMS is >= 0.95 and
     constant velocity's clearly lower (every scene of every log, one every second)."""
-    from drive.pdm.metric_cache import scene_inputs
     from drive.pdm import constant_velocity, score_scene
+    from drive.pdm.metric_cache import scene_inputs
 
     expert, cv = [], []
     for path in log_paths:

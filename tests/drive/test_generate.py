@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from drive.world import generate
 from base.errors import UserError
+from drive.world import generate
 
 
 def test_same_seed_same_bytes_any_workers(tmp_path):
@@ -29,8 +29,8 @@ def test_bad_arguments(tmp_path):
 
 
 def test_stage_program_writes_a_log_set(tmp_path):
-    from drive.logs.reader import open_log
     from drive.logs.cutting import scenes_from_log
+    from drive.logs.reader import open_log
     from pipeline.program import StageContext
     from stages.world_generate import PROGRAM, main
 

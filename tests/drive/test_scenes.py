@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from base.errors import UserError
 from drive.logs.cutting import scenes_from_log
 from drive.logs.scenes import COMMANDS, FUTURE_S, HORIZON_STEPS, instruction_bytes, split_of, to_global, to_local
-from base.errors import UserError
 
 
 @pytest.fixture(scope="module")

@@ -42,9 +42,9 @@ def eval_data(tmp_path_factory) -> EvalData:
     import model
     from drive.cache.build import BuildConfig, build_cache
     from drive.cache.contract import LAYOUTS
+    from drive.logs.logset import find_logs
     from drive.pdm.metric_cache import MetricCacheConfig, build_metric_cache
     from drive.world.writer import generate
-    from stages.cache_latents import find_logs
     from stages.model_io import save_model
 
     root = tmp_path_factory.mktemp("evaldata")

@@ -7,9 +7,9 @@ import json
 import pytest
 
 import stages.bench_latency as bl
+from base.errors import UserError
 from drive.report.latency import table_lines
 from drive.report.summary import read_report
-from base.errors import UserError
 from tests.eval.conftest import artifact, make_ctx
 
 KS = [0, 1, 3]

@@ -9,11 +9,11 @@ import shutil
 import pytest
 
 import stages.compare_reports as cr
+from base.errors import UserError
 from drive.report.metrics import SCORE_KEYS, V1_KEYS, V2_KEYS, flat_row, mean_rows
 from drive.report.score import link_previous
 from drive.report.summary import build_report, json_safe, read_report
 from drive.report.tables import paper_tables, pct
-from base.errors import UserError
 from stages.eval_async import batches, pick_plot_scenes
 from tests.eval.conftest import artifact, make_ctx
 

@@ -9,9 +9,9 @@ import math
 import pytest
 
 import stages.eval_async as ev
+from base.errors import UserError
 from drive.report.metrics import SCORE_KEYS
 from drive.report.summary import read_report
-from base.errors import UserError
 from tests.eval.conftest import EVAL_KS as KS
 from tests.eval.conftest import LOGS, eval_inputs, make_ctx
 

@@ -88,8 +88,8 @@ def edit_json(path, fn):
     (lambda p: edit_json(p, lambda m: m["model_config"].update(fusion="bogus")), "unknown fusion 'bogus'"),
     (lambda p: edit_json(p, lambda m: m.update(variant="wam-only")), "says 'wam-only'"),
     (lambda p: edit_json(p, lambda m: m["build"].update(pretrained_vlm="/no/such/dir")), "does not exist"),
-    (lambda p: (p / MODEL_WEIGHTS).unlink(), "no model.safetensors"),
-    (lambda p: (p / MODEL_WEIGHTS).write_bytes((p / MODEL_WEIGHTS).read_bytes()[:1000]), "unreadable safetensors"),
+    (lambda p: (p / MODEL_WEIGHTS).unlink(), r"model.safetensors: model weights missing"),
+    (lambda p: (p / MODEL_WEIGHTS).write_bytes((p / MODEL_WEIGHTS).read_bytes()[:1000]), r"model.safetensors: unreadable model weights \("),
 ])
 def test_a_damaged_artifact_is_refused_in_one_line(saved, tmp_path, damage, message):
     d = copy_of(saved, tmp_path)

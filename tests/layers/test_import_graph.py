@@ -46,15 +46,19 @@ def modules() -> dict[str, Path]:
 
 
 def imports(path: Path, known: dict[str, Path]) -> list[tuple[str, int]]:
-    """(imported project module, line) for every import statement in the file."""
+    """(imported project module, line) for every import statement in the file, relative
+    imports resolved."""
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    package = parts[:-1]                  # the package a relative import starts from
     found = []
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
             names = [a.name for a in node.names]
-        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+        elif isinstance(node, ast.ImportFrom):
+            base = ".".join(package[:len(package) - node.level + 1]) if node.level else ""
+            source = ".".join(filter(None, [base, node.module]))
             # `from pkg import sub` imports the submodule when there is one.
-            names = [f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in known else node.module
-                     for a in node.names]
+            names = [f"{source}.{a.name}" if f"{source}.{a.name}" in known else source for a in node.names]
         else:
             continue
         found += [(n, node.lineno) for n in names if n.split(".")[0] in PACKAGES]

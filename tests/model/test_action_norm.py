@@ -5,8 +5,8 @@ import dataclasses
 import pytest
 import torch
 
-from model import build
 from base.errors import UserError
+from model import build
 
 
 def _status(speeds):

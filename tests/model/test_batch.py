@@ -1,9 +1,9 @@
 import pytest
 import torch
 
+from base.errors import UserError
 from model import batch_spec, random_batch, validate_batch
 from model.batch import encode_instruction
-from base.errors import UserError
 
 
 def test_random_batch_matches_spec(tiny_cfg):

@@ -5,9 +5,9 @@ import json
 import pytest
 import torch
 
+from base.errors import UserError
 from model import build, get_config
 from model.backbones import build_video_backbone, build_vlm_backbone
-from base.errors import UserError
 
 
 def test_build_is_deterministic_and_leaves_global_rng(tiny_cfg):

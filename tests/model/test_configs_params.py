@@ -2,11 +2,11 @@ import dataclasses
 
 import pytest
 
+from base.errors import UserError
 from model import get_config, param_counts, with_variant
 from model.brainwam import vla_geometry, wam_geometry
-from model.configs import LEGACY_FIELDS, with_legacy_fields, variant_name
+from model.configs import LEGACY_FIELDS, variant_name, with_legacy_fields
 from model.expert import ExpertGeometry
-from base.errors import UserError
 
 
 def linear(n_in: int, n_out: int, bias: bool = True) -> int:

@@ -15,9 +15,9 @@ def _video_out(model, enc, x_a, t_a, with_actions):
     vt = model.video.video_tokens(x_v, model.token_times(t_v, x_v.shape), enc.text)
     if with_actions:
         a, temb, mods = model.video.expert.embed(x_a, enc.ego, t_a)
-        run = WanRun(model.video, vt, None, a, temb, mods, model.cfg.mask)
+        run = WanRun(model.video, vt, None, (a, temb, mods), model.cfg.mask)
     else:
-        run = WanRun(model.video, vt, None, None, None, None)
+        run = WanRun(model.video, vt, None, None)
     for i in range(run.depth):
         run.layer(i)
     return run.video_velocity()
@@ -27,9 +27,9 @@ def _prefix_out(model, enc, x_a, t_a, with_actions):
     prefix = model.prefix_inputs(enc)
     if with_actions:
         a, temb, mods = model.vlm.expert.embed(x_a, enc.ego, t_a)
-        run = QwenRun(model.vlm, prefix, None, a, temb, mods, model.cfg.mask)
+        run = QwenRun(model.vlm, prefix, None, (a, temb, mods), model.cfg.mask)
     else:
-        run = QwenRun(model.vlm, prefix, None, None, None, None)
+        run = QwenRun(model.vlm, prefix, None, None)
     for i in range(run.depth):
         run.layer(i)
     return run.prefix_hidden()

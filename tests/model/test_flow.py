@@ -1,10 +1,9 @@
 import pytest
 import torch
 
-from model.configs import FlowConfig
-from model.flow import (euler_step, flow_sampler, interpolate, sample_timesteps, shift_times, time_grid,
-                        velocity_target)
 from base.errors import UserError
+from model.configs import FlowConfig
+from model.flow import euler_step, flow_sampler, interpolate, sample_timesteps, shift_times, time_grid, velocity_target
 
 
 def test_interpolation_endpoints_and_target():

@@ -6,7 +6,7 @@ from model.backbones import build_video_backbone, build_vlm_backbone
 from model.configs import get_config
 from model.counters import LayerCounter
 from model.expert import ExpertGeometry
-from model.qwen_branch import PrefixKV, QwenBranch, QwenRun, patchify
+from model.qwen_branch import QwenBranch, QwenRun, patchify
 from model.tokenizer import ByteTokenizer
 from model.wan_branch import WanBranch, WanRun
 
@@ -30,7 +30,7 @@ def test_wan_backbone_parity_with_diffusers():
     text = torch.randn(2, 16, cfg.video.text_dim, generator=g)
     with torch.no_grad():
         ref = dit(x, t, text, return_dict=False)[0]
-        run = WanRun(branch, branch.video_tokens(x, t, text), None, None, None, None)
+        run = WanRun(branch, branch.video_tokens(x, t, text), None, None)
         for i in range(run.depth):
             run.layer(i)
         ours = run.video_velocity()
@@ -71,7 +71,7 @@ def test_qwen_backbone_parity_with_transformers():
             ref = vlm(input_ids=torch.tensor([ids]), pixel_values=pixels, image_grid_thw=grid,
                       mm_token_type_ids=torch.tensor([types])).last_hidden_state
             prefix = branch.prefix_inputs(images, instruction)
-            run = QwenRun(branch, prefix, None, None, None, None)
+            run = QwenRun(branch, prefix, None, None)
             for i in range(run.depth):
                 run.layer(i)
             ours = run.prefix_hidden()

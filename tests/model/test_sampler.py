@@ -5,9 +5,9 @@ import dataclasses
 import pytest
 import torch
 
+from base.errors import UserError
 from model import build
 from model.flow import time_grid
-from base.errors import UserError
 
 
 def _plan(model, batch, **kw):

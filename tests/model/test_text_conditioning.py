@@ -3,11 +3,11 @@
 import pytest
 import torch
 
+from base.errors import UserError
 from drive.cache.contract import LAYOUTS
 from drive.cache.text import load_text_encoder
 from model import build, get_config, random_batch, validate_batch
 from model.batch import INSTRUCTIONS, encode_instruction
-from base.errors import UserError
 
 
 def _velocities(model, batch):

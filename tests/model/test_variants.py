@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from model import build, freeze_branches, trainable_parameters
 from base.errors import UserError
+from model import build, freeze_branches, trainable_parameters
 
 
 def _groups(model):

@@ -103,9 +103,9 @@ def test_warm_rows_start_from_the_renoised_previous_plan(tiny_batch):
 def test_warm_start_steps_are_checked(tiny_batch):
     import pytest
 
+    from base.errors import UserError
     from model import build
     from model.warm_start import WarmStart
-    from base.errors import UserError
 
     model = build("tiny", seed=0)
     plan = torch.zeros(2, 8, 3)

@@ -35,10 +35,10 @@ import json
 import math
 import os
 import pickle
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import geopandas as gpd
@@ -132,7 +132,7 @@ class Piece:
     def band(self, left: float, right: float, step: float) -> Polygon:
         return Polygon(np.concatenate([self.offset(left, step), self.offset(right, step)[::-1]]))
 
-    def shifted(self, dx: float, dy: float) -> "Piece":
+    def shifted(self, dx: float, dy: float) -> Piece:
         return Piece((self.start[0] + dx, self.start[1] + dy), self.heading, self.length, self.curvature)
 
     @property
@@ -439,7 +439,7 @@ def write_maps(maps_root: Path, location: str, seed: int = 0) -> MapTruth:
     maps_root.mkdir(parents=True, exist_ok=True)
     (maps_root / f"{MAPS_VERSION}.json").write_text(
         json.dumps({loc: {"version": v[0]} for loc, v in LOCATIONS.items()}, indent=2))
-    for other, (version, epsg, origin, _) in LOCATIONS.items():
+    for other, (_version, epsg, origin, _) in LOCATIONS.items():
         if other != location:
             row = {"fid": 1, "exit_lane_fid": 2, "entry_lane_fid": 3, "lane_group_connector_fid": 4,
                    "intersection_fid": 5, "speed_limit_mps": MPH20, "traffic_light_stop_line_fids": "",
@@ -652,7 +652,7 @@ def _tracks(truth: MapTruth, rng: np.random.Generator, seen: set[str], ego_lane:
 def _log_name(seed: int, index: int) -> tuple[str, int]:
     """An nuPlan-style log name and its start time in us since the epoch."""
     rng = np.random.default_rng([seed, index, 0x106])
-    start = datetime(2021, 5, 12, 22, 0, 38, tzinfo=timezone.utc) + timedelta(
+    start = datetime(2021, 5, 12, 22, 0, 38, tzinfo=UTC) + timedelta(
         days=3 * index + int(rng.integers(0, 3)), seconds=int(rng.integers(0, 36_000)))
     first = int(rng.integers(100, 9000))
     name = f"{start:%Y.%m.%d.%H.%M.%S}_veh-{int(rng.integers(10, 60)):02d}_{first:05d}_{first + 510:05d}"

@@ -8,10 +8,10 @@ import copy
 import numpy as np
 import pytest
 
+from drive.logs.cutting import scenes_from_log
 from drive.logs.reader import open_log
 from drive.navsim.importer import Importer, Layout, plan_import
 from drive.navsim.source import NavsimError
-from drive.logs.cutting import scenes_from_log
 from tests.navsim import fixture as F
 
 COMMAND = {"left": "left", "forward": "straight", "right": "right", "unknown": "unknown"}

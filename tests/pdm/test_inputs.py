@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
+from base.errors import UserError
 from drive.pdm import Agents, SceneInputError, SceneInputs, TrafficLights, score_scene
 from drive.pdm.crafted import AgentSpec, straight_road
-from base.errors import UserError
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ import shapely
 
 from drive.pdm import Agents, EgoHistory, MapData, Polygons, SceneGeometry, SceneInputs, score_scene
 from drive.pdm.comfort import history_states
-from drive.pdm.crafted import LANE_WIDTH, AgentSpec, _rect, agents_from_specs, straight_road
+from drive.pdm.crafted import LANE_WIDTH, AgentSpec, _rect, straight_road
 from drive.pdm.inputs import SIM_STEPS, SceneInputError, VehicleParams
 
 HALF_WIDTH = VehicleParams().width / 2

@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
+from base.errors import UserError
 from drive.pdm import EgoState, VehicleParams
 from drive.pdm.motion import propagate
 from drive.pdm.simulate import simulate
 from drive.pdm.tracker import TrackerConfig, fit_curvature_profile, fit_velocity_profile
 from drive.pdm.trajectory import reference_states
-from base.errors import UserError
 
 T = 0.5 * np.arange(1, 9)
 

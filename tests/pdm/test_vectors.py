@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from drive.pdm.comfort import extended_comfort
-from drive.pdm.combine import aggregate, combine, gaussian_weights, normalize_progress, two_stage_entry_score
-from drive.pdm.metrics import ddc_from_progress, lane_keeping_from_distances
 from base.errors import UserError
+from drive.pdm.combine import aggregate, combine, gaussian_weights, normalize_progress, two_stage_entry_score
+from drive.pdm.comfort import extended_comfort
+from drive.pdm.metrics import ddc_from_progress, lane_keeping_from_distances
 
 V2_ONES = dict(nc=1.0, dac=1.0, ddc=1.0, tlc=1.0, ep=1.0, ttc=1.0, lk=1.0, hc=1.0, ec=1.0)
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import pytest
 
-from pipeline import skips
 from base.errors import UserError
+from pipeline import skips
 
 
 def test_budget_parsing_and_limits():
