@@ -198,9 +198,6 @@ class CheckpointManager:
     def due(self, step: int) -> bool:
         return step > 0 and step % self.save_every == 0
 
-    def read_commit(self, step: int) -> dict[str, Any]:
-        return self._read_json(self.step_dir(step) / COMMIT_FILE, ("step", "world_size"))
-
     def read_state(self, step: int) -> dict[str, Any]:
         return self._read_json(
             self.step_dir(step) / STATE_FILE, ("format", "step", "world_size", "skeleton", "extra")

@@ -116,10 +116,6 @@ class Store:
         db.close()
         self._index_synced = True
 
-    def rebuild_index(self) -> None:
-        (self.root / "index.sqlite").unlink(missing_ok=True)
-        self._sync_index(force=True)
-
     def _query(self, sql: str, args: tuple = ()) -> list[tuple]:
         self._sync_index()
         db = self._db()
@@ -195,12 +191,6 @@ class Store:
             return bool(self.check(self._read_manifest(artifact_id)))
         except CorruptArtifactError:
             return True
-
-    def require_intact(self, manifest: dict, full: bool = False) -> None:
-        problems = self.check(manifest, full=full)
-        if problems:
-            ref = f"{manifest['stage']}:v{manifest['version']}"
-            raise CorruptArtifactError(f"artifact {ref} ({manifest['id']}) is corrupt: {problems[0]}")
 
     # -- writing -----------------------------------------------------------------------
     def commit(self, src: Path, *, kind: str, stage: str, fingerprint: str,

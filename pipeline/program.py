@@ -23,6 +23,7 @@ from __future__ import annotations
 import importlib
 import json
 import os
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -198,6 +199,13 @@ class StageContext:
     def run_dir(self) -> Path:
         """Run records (metrics, event files): kept in the artifact, outside its digest."""
         return self.out_dir / "run"
+
+    def log(self, message: str) -> None:
+        """The one path for a stage's own output lines: stderr, which the engine shows live
+        and keeps in the attempt's log file.  Lines name the stage (and the rank when
+        there are several)."""
+        who = f"{self.stage}: rank {self.rank}" if self.world_size > 1 else self.stage
+        print(f"{who}: {message}", file=sys.stderr, flush=True)
 
     def to_json(self) -> dict:
         return {

@@ -22,7 +22,6 @@ Artifact: report.json, tables.md, scenes.csv, scenes.json, plots/<token>.png.
 
 from __future__ import annotations
 
-import sys
 import time
 
 from pipeline.program import Input, Param, Program, StageContext
@@ -349,7 +348,7 @@ def main(ctx: StageContext) -> dict:
     # Timings, ranks and threads are run records (run/summary.json), not results: the
     # report's bytes — and so everything downstream — must not depend on them.
     report = write_report(ctx, metric, scenes, plans, scores, ks, methods, facts)
-    print(f"eval_async: {len(scenes)} scenes, plan {t_plan:.1f} s, score {t_score:.1f} s", file=sys.stderr, flush=True)
+    ctx.log(f"{len(scenes)} scenes, plan {t_plan:.1f} s, score {t_score:.1f} s")
     summary = {"scenes": len(scenes), "seconds": {"plan": t_plan, "score": t_score},
                "world_size": ctx.world_size, "torch_threads": torch.get_num_threads()}
     for row in report["rows"]:

@@ -10,7 +10,6 @@ rank 0 writes `log_set.json` once every rank has finished.
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -64,10 +63,6 @@ PROGRAM = Program(
 )
 
 
-def _echo(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
-
-
 def _check(ctx: StageContext) -> None:
     p = ctx.params
     if not p["root"] or not Path(p["root"]).is_dir():
@@ -109,7 +104,7 @@ def main(ctx: StageContext) -> dict:
                 if p["on_bad_log"] == "fail":
                     raise
                 skipped.append(skips.record(path.stem, exc))
-                _echo(f"{ctx.stage}: skipped log {path.stem}: {skipped[-1]['reason']}")
+                ctx.log(f"skipped log {path.stem}: {skipped[-1]['reason']}")
                 continue
             if entry is None:
                 filtered.append(path.stem)
@@ -118,7 +113,7 @@ def main(ctx: StageContext) -> dict:
                 entry["split"] = p["assign_split"]
             entries.append(entry)
             stats[entry["log_id"]] = log_stats
-            _echo(f"{ctx.stage}: rank {ctx.rank}: {entry['log_id']}: {log_stats['frames']} frames, "
+            ctx.log(f"{entry['log_id']}: {log_stats['frames']} frames, "
                   f"{log_stats['images']} images")
     except UserError as exc:
         error = exc

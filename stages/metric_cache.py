@@ -38,5 +38,6 @@ def main(ctx: StageContext) -> dict:
                                on_bad_log=p["on_bad_log"], max_skipped=p["max_skipped"])
     log_set = open_log_set(ctx.inputs["logs"].path)       # every rank: a bad set fails before any work
     summary = build_metric_cache(log_set, ctx.out_dir, ctx.checkpoint_dir / PARTS_DIR,
-                                 config, rank=ctx.rank, world_size=ctx.world_size, ranks=Ranks(ctx.world_size))
+                                 config, rank=ctx.rank, world_size=ctx.world_size, ranks=Ranks(ctx.world_size),
+                                 echo=ctx.log)
     return summary or {}

@@ -8,7 +8,7 @@ true as tests change."""
 from __future__ import annotations
 
 import json
-import multiprocessing.util
+import multiprocessing.process
 import os
 import signal
 import subprocess
@@ -79,6 +79,8 @@ def _unit_tests_start_no_process(request, monkeypatch):
     def refuse(*_args, **_kwargs):
         pytest.fail(f"{request.node.nodeid} starts a process: mark it `process` (pytest.mark.process)")
 
+    # Process starts, not multiprocessing's resource tracker (a helper that tqdm's lock
+    # may start, once per session, in whichever test comes first).
     monkeypatch.setattr(subprocess.Popen, "_execute_child", refuse)
-    monkeypatch.setattr(multiprocessing.util, "spawnv_passfds", refuse)
+    monkeypatch.setattr(multiprocessing.process.BaseProcess, "start", refuse)
     monkeypatch.setattr(os, "fork", refuse)

@@ -203,7 +203,7 @@ def build_shard(index: int, logs: list[str], log_set: LogSet, splits: dict[str, 
                 reason = str(exc)          # one line naming the log (accept_log)
                 writer.skip(name, reason)
                 records.append(log_record(entry, splits[name], 0, stats, reason))
-                echo(f"cache_latents: skipped log {name}: {reason}")
+                echo(f"skipped log {name}: {reason}")
                 continue
             t = time.perf_counter()
             writer.add(samples)
@@ -259,7 +259,7 @@ def build_cache(logs: LogSet | dict[str, Path], out_dir: Path, shard_root: Path,
     name -> path mapping is a set whose log ids are the file stems.  `vae` and
     `text_encoder` replace the ones the config names (tests)."""
     ranks = ranks or Ranks()
-    echo = echo or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    echo = echo or (lambda msg: print(f"cache_latents: rank {rank}: {msg}", file=sys.stderr, flush=True))
     log_set = as_log_set(logs)
     if not log_set:
         raise UserError("cache_latents: the log set holds no .mcap logs")
@@ -278,12 +278,12 @@ def build_cache(logs: LogSet | dict[str, Path], out_dir: Path, shard_root: Path,
         for i in shards_of_rank(len(shards), rank, world_size):
             if _complete(shard_root, i, prints[i], config) is not None:
                 report.reused.append(i)
-                echo(f"cache_latents: rank {rank}: {shard_name(i)} reused ({', '.join(shards[i])})")
+                echo(f"{shard_name(i)} reused ({', '.join(shards[i])})")
                 continue
             build_shard(i, shards[i], log_set, splits, shard_root, prints[i], vae, config, reader,
                         report.timings, echo)
             report.computed.append(i)
-            echo(f"cache_latents: rank {rank}: {shard_name(i)} computed ({', '.join(shards[i])})")
+            echo(f"{shard_name(i)} computed ({', '.join(shards[i])})")
     except UserError as exc:
         error = exc
     if error is None:
@@ -313,7 +313,7 @@ def build_cache(logs: LogSet | dict[str, Path], out_dir: Path, shard_root: Path,
     if text_encoder is None:
         text_encoder = load_text_encoder(config.text_encoder_path or None, config.layout, device, config.cpu_threads)
         if not config.text_encoder_path:
-            echo("cache_latents: text features from the seeded random umT5 stand-in (no text_encoder_path)")
+            echo("text features from the seeded random umT5 stand-in (no text_encoder_path)")
     return _merge(metas, records, skipped, shards, shard_root, out_dir, config, vae, text_encoder, world_size)
 
 

@@ -80,7 +80,6 @@ LENGTH_TOLERANCE_M = 1e-3
 # A stream whose consecutive messages are further apart than this many times its median
 # period has a gap (one dropped 2 Hz frame is already a gap).
 GAP_FACTOR = 1.5
-PERIODIC_TOPICS = (TF_TOPIC, DYNAMICS_TOPIC, AGENTS_TOPIC)
 # A message counts as "at" a time within this (a frame, an agents update, a token).
 MATCH_NS = 60_000_000
 
@@ -223,14 +222,6 @@ def _fox_classes():
         "foxglove.FrameTransform": FrameTransform,
         "foxglove.SceneUpdate": SceneUpdate,
     }
-
-
-def _json_stamp(d) -> int:
-    if d is None:
-        return 0
-    if isinstance(d, (int, float)):
-        return int(d)
-    return int(d.get("sec", 0)) * 1_000_000_000 + int(d.get("nsec", 0))
 
 
 def _vec(d, keys) -> np.ndarray:

@@ -58,13 +58,6 @@ def polygons_from_points(points: np.ndarray) -> np.ndarray:
     return shapely.polygons(points[..., :4, :])
 
 
-def polyline_headings(xy: np.ndarray) -> np.ndarray:
-    """Heading of each vertex of an (M, 2) polyline (the last repeats the final segment)."""
-    d = np.diff(xy, axis=0)
-    h = np.arctan2(d[:, 1], d[:, 0])
-    return np.concatenate([h, h[-1:]])
-
-
 def dedupe_polyline(xy: np.ndarray) -> np.ndarray:
     """Drop consecutive repeated vertices (they have no heading)."""
     keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-9])

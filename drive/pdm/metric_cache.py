@@ -208,7 +208,7 @@ def build_metric_cache(logs: LogSet | dict[str, Path], out_dir: Path, parts_dir:
     splits), rank 0 writes the index and returns a summary.  `reader` replaces the contract's
     log opener and scene cutter (tests)."""
     ranks = ranks or Ranks()
-    echo = echo or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    echo = echo or (lambda msg: print(f"metric_cache: rank {rank}: {msg}", file=sys.stderr, flush=True))
     log_set = as_log_set(logs)
     if not log_set:
         raise UserError("metric_cache: the log set holds no .mcap logs")
@@ -231,7 +231,7 @@ def build_metric_cache(logs: LogSet | dict[str, Path], out_dir: Path, parts_dir:
                 reason = str(exc)          # one line naming the log (accept_log)
                 skipped.append({"log": name, "reason": reason})
                 records.append(log_record(log_set.entry(name), assigned[name], 0, stats, reason))
-                echo(f"metric_cache: skipped log {name}: {reason}")
+                echo(f"skipped log {name}: {reason}")
                 continue
             records.append(log_record(log_set.entry(name), assigned[name], len(scenes), stats))
             for scene, inputs in scenes:
@@ -240,7 +240,7 @@ def build_metric_cache(logs: LogSet | dict[str, Path], out_dir: Path, parts_dir:
                 entries[scene.token] = {"file": f"{SCENES}/{scene.token}.safetensors",
                                         "front": f"{SCENES}/{scene.token}.front.jpg",
                                         "log": name, "split": scene.split, "timestamp_ns": int(scene.timestamp_ns)}
-            echo(f"metric_cache: rank {rank}: {name}: {len(scenes)} scenes")
+            echo(f"{name}: {len(scenes)} scenes")
     except UserError as exc:
         error = exc
     if error is None:

@@ -75,11 +75,6 @@ class Path:
     def reversed(self) -> Path:
         return Path.from_arrays(self.xy[::-1].copy(), wrap(self.heading[::-1] + np.pi), -self.kappa[::-1])
 
-    def resampled(self, ds: float) -> np.ndarray:
-        n = max(2, int(np.ceil(self.length / ds)) + 1)
-        return self.at(np.linspace(0.0, self.length, n))[:, :2]
-
-
 def concat(paths: list[Path]) -> Path:
     """Join paths end to start (each starts where the previous ends)."""
     xy, h, k = [paths[0].xy], [paths[0].heading], [paths[0].kappa]

@@ -73,13 +73,6 @@ class Route:
             s += lane.path.length
         return cls(concat(paths), spans, stops, np.concatenate(limits))
 
-    def lane_at(self, s: float) -> str:
-        for lid, _a, b in self.lanes:
-            if s < b:
-                return lid
-        return self.lanes[-1][0]
-
-
 def speed_profile(route: Route, d: Driver) -> np.ndarray:
     """Allowed speed per path sample: limits from curvature, then a backward braking curve."""
     p = route.path

@@ -225,6 +225,7 @@ def _runner(args: list[str]) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=env, timeout=240)
 
 
+@pytest.mark.process
 def test_killed_build_recomputes_only_unfinished_shards(tmp_path, vae):
     names = ["log-a", "log-b", "log-c", "log-d"]
     logs_dir = tmp_path / "logs"

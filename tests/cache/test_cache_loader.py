@@ -141,6 +141,7 @@ def test_thread_workers_give_the_same_batches_and_stop_cleanly(cache):
     assert got == plain
 
 
+@pytest.mark.process
 def test_spawned_process_workers_give_the_same_batches(cache):
     reference = CacheLoader(cache, 4, seed=9, split=None)
     plain = [rows_of(b) for b in reference]

@@ -129,6 +129,7 @@ def test_metric_cache_stage_covers_the_evaluation_scenes_of_the_latent_cache(tmp
     assert torch.allclose(torch.from_numpy(inputs.human_future).float(), cache.arrays["target"][row])
 
 
+@pytest.mark.process
 def test_two_torchrun_ranks_split_the_shards_and_merge_the_same_bytes(tmp_path, log_set):
     folder = tmp_path / "logs"
     folder.mkdir()

@@ -243,6 +243,7 @@ params = {{ text_encoder_path = "{text}", splits = ["train"] }}
 """
 
 
+@pytest.mark.process
 def test_text_features_are_in_the_artifacts_manifest_and_lineage(tmp_path, cli, encoder):
     src = tmp_path / "recorded"
     assert cli("world", "generate", "--out", src, "--logs", "1", "--seconds", "7").rc == 0

@@ -10,6 +10,7 @@ from base.errors import UserError
 from drive.world import generate
 
 
+@pytest.mark.process
 def test_same_seed_same_bytes_any_workers(tmp_path):
     a = generate(tmp_path / "a", logs=2, seconds=7.0, seed=11, workers=1)
     b = generate(tmp_path / "b", logs=2, seconds=7.0, seed=11, workers=2)

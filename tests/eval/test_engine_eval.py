@@ -15,6 +15,8 @@ import pytest
 
 from drive.report.summary import read_report
 
+pytestmark = pytest.mark.process      # every test here starts processes
+
 SPEC = """
 [pipeline]
 name = "evaltest"

@@ -70,6 +70,7 @@ def dataset(tmp_path_factory):
                                   image_size=(128, 72), missing_blobs=2, with_lidar=False)
 
 
+@pytest.mark.process
 def test_navsim_spec_runs_to_a_report(dataset, tmp_path, cli):
     spec = tmp_path / "spec.toml"
     spec.write_text(SPEC.format(root=dataset.root))
@@ -106,6 +107,7 @@ def _import_artifacts(cli) -> int:
     return sum(1 for a in rows if a.get("stage") == "navsim_logs")
 
 
+@pytest.mark.process
 def test_skipped_logs_are_printed_and_all_bad_exits_2(tmp_path, cli):
     ds = F.write_navsim_dataset(tmp_path / "data", n_logs=2, frames_per_log=16, image_size=(64, 36),
                                 with_lidar=False)

@@ -22,6 +22,7 @@ def _spec(tmp_path, src, name="imp.toml"):
     return spec
 
 
+@pytest.mark.process
 def test_import_copies_so_rewriting_a_source_in_place_leaves_the_artifact_intact(tmp_path, cli):
     src = tmp_path / "recorded"
     assert cli("world", "generate", "--out", src, "--logs", "2", "--seconds", "7",
@@ -67,6 +68,7 @@ def test_import_copies_so_rewriting_a_source_in_place_leaves_the_artifact_intact
     assert verify.rc == 0 and "verified 2 artifacts: 2 checked, 0 corrupt" in verify.out
 
 
+@pytest.mark.process
 def test_two_files_of_one_log_and_a_missing_folder_are_bad_input(tmp_path, cli):
     src = tmp_path / "recorded"
     assert cli("world", "generate", "--out", src, "--logs", "1", "--seconds", "7",

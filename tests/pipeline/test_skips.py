@@ -70,6 +70,7 @@ def _recordings(cli, folder, logs: int, bad: list[int]) -> list[str]:
     return names
 
 
+@pytest.mark.process
 def test_run_prints_skipped_logs_live_and_cached_and_enforces_the_budget(tmp_path, cli):
     src = tmp_path / "recorded"
     # Four logs: with seed 0, logs 0 and 1 are train, 2 val, 3 test; log 0 is cut.
@@ -105,6 +106,7 @@ def test_run_prints_skipped_logs_live_and_cached_and_enforces_the_budget(tmp_pat
     assert [a["id"] for a in arts] == [stages["cache_latents"]["artifact"]]
 
 
+@pytest.mark.process
 def test_a_log_set_of_only_bad_logs_fails_and_commits_nothing(tmp_path, cli):
     src = tmp_path / "recorded"
     _recordings(cli, src, 3, bad=[0, 1, 2])

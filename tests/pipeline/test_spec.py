@@ -87,6 +87,7 @@ def test_pinned_ref_kind_and_existence(tmp_path, cli, plugins):
     assert "stages.r.inputs.data" in line and "no artifact b:v7" in line
 
 
+@pytest.mark.process
 def test_set_overrides_are_typed(tmp_path, cli, plugins):
     path = spec_file(tmp_path, GOOD)
     assert cli("run", path, "--only", "a", "--set", "a.value=5", "--set", "a.scale=2",

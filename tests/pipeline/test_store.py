@@ -44,6 +44,7 @@ def test_commit_versions_aliases_and_idempotence(tmp_path):
         store.get("d@latest")
 
 
+@pytest.mark.process
 def test_a_crash_mid_commit_never_looks_complete(tmp_path):
     """Kill a process while it commits a large artifact; what is left is a .tmp dir
     that no listing shows and gc removes."""
@@ -76,6 +77,7 @@ Store({str(store_dir)!r}).commit(src, kind="dataset", stage="d", fingerprint="f"
     assert list((store_dir / "artifacts").iterdir()) == []
 
 
+@pytest.mark.process
 def test_lock_waits_refuses_and_breaks_stale(tmp_path):
     path = tmp_path / "x.lock"
     held = FileLock(path, what="stage x").acquire()
@@ -102,6 +104,7 @@ def test_lock_waits_refuses_and_breaks_stale(tmp_path):
     FileLock(path, stale_after=60).acquire(timeout=1).release()
 
 
+@pytest.mark.process
 def test_console_script_exit_codes(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[stages.a]\nprogram = "smoke_dta"\n')
