@@ -151,6 +151,7 @@ def cmd_run(args) -> int:
     results = engine.run()
     if not args.quiet:
         _show_outputs(engine.store, engine.spec, engine.bound, results)
+    engine.reporter.summary(engine.spec.topo_order(), results)
     if args.json:
         print(json.dumps({"stages": {k: r.to_json() for k, r in results.items()}}, indent=2))
     failed = [r for r in results.values() if r.status == "failed"]

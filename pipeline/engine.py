@@ -51,10 +51,11 @@ class StageResult:
     # What the stage left out ({item, reason} records, see pipeline/skips.py); None for
     # stages that do not report skips, so their JSON has no `skipped` key.
     skipped: list[dict] | None = None
+    wall_s: float | None = None         # seconds this run spent on it (None: not run)
 
     def to_json(self) -> dict:
         out = {"status": self.status, "artifact": self.artifact, "reason": self.reason,
-               "resumed_from_step": self.resumed_from_step}
+               "resumed_from_step": self.resumed_from_step, "wall_s": self.wall_s}
         if self.skipped is not None:
             out["skipped"] = self.skipped
         return out
@@ -80,6 +81,7 @@ class Engine:
         needed = self.spec.upstream_of(selected)
         pending = [n for n in self.spec.topo_order() if n in needed]
         running: dict[Future, tuple[str, int]] = {}
+        started: dict[str, float] = {}
         used = 0
         self._ledger(results, final=False)
         with ThreadPoolExecutor(max_workers=max(1, len(pending))) as pool:
@@ -132,6 +134,7 @@ class Engine:
                     used += need
                     pending.remove(name)
                     self.reporter.started(name, d)
+                    started[name] = time.monotonic()
                     running[pool.submit(self.execute, b, d)] = (name, need)
                 if not running:
                     if pending and not self.stop.is_set():
@@ -143,6 +146,7 @@ class Engine:
                     name, need = running.pop(fut)
                     used -= need
                     result = fut.result()
+                    result.wall_s = round(time.monotonic() - started[name], 3)
                     results[name] = result
                     if result.status in ("ran", "resumed", "cached"):
                         done[name] = self.store.get(result.artifact)

@@ -24,6 +24,7 @@ import importlib
 import json
 import os
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -190,6 +191,7 @@ class StageContext:
     world_size: int = 1
     local_rank: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
+    _progress: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)   # unit, start, last write
 
     @property
     def is_rank0(self) -> bool:
@@ -206,6 +208,26 @@ class StageContext:
         there are several)."""
         who = f"{self.stage}: rank {self.rank}" if self.world_size > 1 else self.stage
         print(f"{who}: {message}", file=sys.stderr, flush=True)
+
+    def progress(self, done: int, total: int, unit: str, *, every_s: float = 1.0) -> dict[str, float]:
+        """Rank 0's items done of its `total` (`unit`: "logs", "scenes"...), with the rate
+        and an ETA, in `progress.json` for the engine's progress lines (at most once per
+        `every_s`, and always at the end).  A new unit starts a new phase and its clock.
+        Returns the phase's rate and elapsed seconds, which belong in the metrics."""
+        now = time.monotonic()
+        if self._progress.get("unit") != unit:          # a new phase: its own clock
+            self._progress.update(unit=unit, start=now, last=float("-inf"))
+        elapsed = now - self._progress["start"]
+        rate = done / elapsed if done and elapsed > 0 else 0.0
+        if self.is_rank0 and (done >= total or now - self._progress["last"] >= every_s):
+            self._progress["last"] = now
+            eta = (total - done) / rate if rate > 0 else None
+            record = {"done": done, "total": total, "unit": unit, "rate": round(rate, 3),
+                      "eta_s": None if eta is None else round(eta, 1), "state": "running"}
+            tmp = self.work_dir / "progress.json.tmp"
+            tmp.write_text(json.dumps(record))
+            os.replace(tmp, self.work_dir / "progress.json")   # a reader never sees half a record
+        return {f"{unit}_per_s": round(rate, 3), "seconds": round(elapsed, 3)}
 
     def to_json(self) -> dict:
         return {

@@ -1,5 +1,7 @@
-"""DAG progress for people: one line per event on stderr, and the running stages'
-step, loss and ETA (read from the `progress.json` their rank 0 keeps up to date)."""
+"""DAG progress for people: one line per event on stderr; the running stages' progress
+(training: step, loss and ETA; other stages: items done of total, rate and ETA), read
+from the `progress.json` their rank 0 keeps up to date; and a summary table at the end.
+Rich prints plain lines when stderr is not a terminal."""
 
 from __future__ import annotations
 
@@ -9,8 +11,10 @@ import threading
 import time
 from pathlib import Path
 
+from rich import box
 from rich.console import Console
 from rich.markup import escape
+from rich.table import Table
 
 from pipeline.skips import lines as skip_lines
 
@@ -81,11 +85,33 @@ class Reporter:
                 p = json.loads(path.read_text())
             except (FileNotFoundError, ValueError):
                 continue
-            key = (p.get("step"), p.get("total"))
+            key = (p.get("step", p.get("done")), p.get("total"))
             if self._last.get(stage) == key:
                 continue
             self._last[stage] = key
+            if "done" in p:
+                rate = p.get("rate") or 0.0
+                self._print(f"  {stage}: {p['done']}/{p.get('total')} {p.get('unit', 'items')} "
+                            f"({rate:.3g}/s) eta {_fmt_eta(p.get('eta_s'))}")
+                continue
             loss = p.get("loss")
             loss_txt = f"loss {loss:.4g}" if isinstance(loss, (int, float)) else ""
             self._print(f"  {stage}: step {p.get('step')}/{p.get('total')} {loss_txt} "
                         f"eta {_fmt_eta(p.get('eta_s'))}")
+
+    def summary(self, order: list[str], results: dict) -> None:
+        """One row per stage of the run: status, wall time in this run, artifact."""
+        if self.quiet:
+            return
+        table = Table(title="run summary", title_justify="left", box=box.SIMPLE_HEAD)
+        for column, justify in (("stage", "left"), ("status", "left"), ("wall", "right"), ("artifact", "left")):
+            table.add_column(column, justify=justify)
+        for name in order:
+            r = results.get(name)
+            if r is None:
+                continue
+            style = STATUS_STYLE.get(r.status, "")
+            wall = f"{r.wall_s:.1f} s" if r.wall_s is not None else "-"
+            table.add_row(name, f"[{style}]{r.status}[/{style}]", wall, r.artifact or "-")
+        with self._lock:
+            self.console.print(table)

@@ -74,5 +74,6 @@ def main(ctx: StageContext) -> dict:
     log_set = open_log_set(logs_input.path)       # every rank: a bad set fails before any work
     summary = build_cache(log_set, ctx.out_dir, ctx.checkpoint_dir / SHARD_DIR, config,
                           input_digest=logs_input.digest, rank=ctx.rank, world_size=ctx.world_size,
-                          ranks=Ranks(ctx.world_size), echo=ctx.log, local_rank=ctx.local_rank)
+                          ranks=Ranks(ctx.world_size), echo=ctx.log,
+                          progress=lambda done, total: ctx.progress(done, total, "shards"), local_rank=ctx.local_rank)
     return summary or {}

@@ -147,7 +147,8 @@ def plan_batches(scenes, batch_size: int, warm: bool) -> list[list[list[int]]]:
 
 
 def plan_scenes(net, latent, scenes, rows: list[int], rounds: list[list[list[int]]], rank: int, ranks, ks: list[int],
-                action_steps: int, cache: bool, seed: int, device, dtype: str, warm_steps: int = 0):
+                action_steps: int, cache: bool, seed: int, device, dtype: str, warm_steps: int = 0,
+                progress=lambda done, total: None):
     """Plans [N, K, 8, 3] of every scene, each batch planned by one rank.  Batches are
     numbered across rounds; batch b's noise is drawn from (seed, b), the same for every k.
     With warm starts, a scene whose previous frame was planned starts from that plan."""
@@ -161,6 +162,8 @@ def plan_scenes(net, latent, scenes, rows: list[int], rounds: list[list[list[int
     keys = ("video_latents", "images", "instruction", "text_features", "ego_history", "ego_status")
     index = {s.token: i for i, s in enumerate(scenes)}
     plans = np.zeros((len(rows), len(ks), net.cfg.horizon, net.cfg.data.pose_dim))
+    mine = sum(1 for b in range(sum(len(groups) for groups in rounds)) if b % ranks.world_size == rank)
+    done = 0
     b = 0
     for groups in rounds:
         part, error = np.zeros_like(plans), None
@@ -182,6 +185,8 @@ def plan_scenes(net, latent, scenes, rows: list[int], rounds: list[list[list[int
                         traj = net.plan(batch, video_steps=k, action_steps=action_steps, cache=cache, generator=gen,
                                         warm_start=start)
                     part[idx, j] = traj["trajectory"].float().cpu().numpy()
+                done += 1
+                progress(done, mine)
         except UserError as exc:
             error = exc
         ranks.raise_together(error, "eval_async")
@@ -322,7 +327,8 @@ def main(ctx: StageContext) -> dict:
         error = exc
     ranks.raise_together(error, "eval_async")
     plans = plan_scenes(net, latent, scenes, rows, rounds, ctx.rank, ranks, ks, p["action_steps"], p["cache"],
-                        ctx.seed, device, p["dtype"], p["warm_start_steps"])
+                        ctx.seed, device, p["dtype"], p["warm_start_steps"],
+                        progress=lambda done, total: ctx.progress(done, total, "batches"))
     t_plan = time.perf_counter() - t0
     methods = [("brainwam", k) for k in ks] + [(b, None) for b in BASELINES]
     flat = [idx for groups in rounds for idx in groups]

@@ -96,8 +96,10 @@ def main(ctx: StageContext) -> dict:
     entries, stats, skipped, filtered = [], {}, [], []
     error: UserError | None = None
     start = time.perf_counter()
+    mine = plan.pickles[ctx.rank::ctx.world_size]
     try:
-        for path in plan.pickles[ctx.rank::ctx.world_size]:
+        for done, path in enumerate(mine):
+            ctx.progress(done, len(mine), "logs")
             try:
                 entry, log_stats = importer.convert(path, plan.scene_filter)
             except UserError as exc:
@@ -113,8 +115,8 @@ def main(ctx: StageContext) -> dict:
                 entry["split"] = p["assign_split"]
             entries.append(entry)
             stats[entry["log_id"]] = log_stats
-            ctx.log(f"{entry['log_id']}: {log_stats['frames']} frames, "
-                  f"{log_stats['images']} images")
+            ctx.log(f"{entry['log_id']}: {log_stats['frames']} frames, {log_stats['images']} images")
+        ctx.progress(len(mine), len(mine), "logs")
     except UserError as exc:
         error = exc
     if error is None:

@@ -39,5 +39,5 @@ def main(ctx: StageContext) -> dict:
     log_set = open_log_set(ctx.inputs["logs"].path)       # every rank: a bad set fails before any work
     summary = build_metric_cache(log_set, ctx.out_dir, ctx.checkpoint_dir / PARTS_DIR,
                                  config, rank=ctx.rank, world_size=ctx.world_size, ranks=Ranks(ctx.world_size),
-                                 echo=ctx.log)
+                                 echo=ctx.log, progress=lambda done, total: ctx.progress(done, total, "logs"))
     return summary or {}

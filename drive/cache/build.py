@@ -251,7 +251,8 @@ class RankReport:
 def build_cache(logs: LogSet | dict[str, Path], out_dir: Path, shard_root: Path, config: BuildConfig, *,
                 input_digest: str, rank: int = 0, world_size: int = 1,
                 ranks: Ranks | None = None, reader: CutLog | None = None,
-                echo: Callable[[str], None] | None = None, vae: FrozenVae | None = None,
+                echo: Callable[[str], None] | None = None, progress: Callable[[int, int], None] | None = None,
+                vae: FrozenVae | None = None,
                 local_rank: int = 0, text_encoder: FrozenTextEncoder | None = None) -> dict | None:
     """Build this rank's shards, agree, check the skips and splits (every rank), and
     (rank 0) merge, encoding the distinct instructions once; rank 0 returns the summary.
@@ -274,8 +275,11 @@ def build_cache(logs: LogSet | dict[str, Path], out_dir: Path, shard_root: Path,
     prints = [shard_fingerprint(config, vae, input_digest, group, sizes, log_set, splits) for group in shards]
     report = RankReport(rank, world_size)
     error: UserError | None = None
+    mine = shards_of_rank(len(shards), rank, world_size)
+    progress = progress or (lambda done, total: None)
     try:
-        for i in shards_of_rank(len(shards), rank, world_size):
+        for done, i in enumerate(mine):
+            progress(done, len(mine))
             if _complete(shard_root, i, prints[i], config) is not None:
                 report.reused.append(i)
                 echo(f"{shard_name(i)} reused ({', '.join(shards[i])})")
@@ -284,6 +288,7 @@ def build_cache(logs: LogSet | dict[str, Path], out_dir: Path, shard_root: Path,
                         report.timings, echo)
             report.computed.append(i)
             echo(f"{shard_name(i)} computed ({', '.join(shards[i])})")
+        progress(len(mine), len(mine))
     except UserError as exc:
         error = exc
     if error is None:

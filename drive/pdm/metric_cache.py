@@ -203,7 +203,8 @@ def _log_scenes(log_set: LogSet, name: str, split: str, config: MetricCacheConfi
 
 def build_metric_cache(logs: LogSet | dict[str, Path], out_dir: Path, parts_dir: Path, config: MetricCacheConfig, *,
                        rank: int = 0, world_size: int = 1, ranks: Ranks | None = None, reader: CutLog | None = None,
-                       echo: Callable[[str], None] | None = None) -> dict | None:
+                       echo: Callable[[str], None] | None = None,
+                       progress: Callable[[int, int], None] | None = None) -> dict | None:
     """Write this rank's scenes; after all ranks agree (and every rank checked the skips and
     splits), rank 0 writes the index and returns a summary.  `reader` replaces the contract's
     log opener and scene cutter (tests)."""
@@ -220,8 +221,11 @@ def build_metric_cache(logs: LogSet | dict[str, Path], out_dir: Path, parts_dir:
     records: list[dict] = []
     error: UserError | None = None
     start = time.perf_counter()
+    mine = names[rank::world_size]
+    progress = progress or (lambda done, total: None)
     try:
-        for name in names[rank::world_size]:
+        for done, name in enumerate(mine):
+            progress(done, len(mine))
             stats: dict = {}
             try:
                 scenes = _log_scenes(log_set, name, assigned[name], config, reader, stats)
@@ -241,6 +245,7 @@ def build_metric_cache(logs: LogSet | dict[str, Path], out_dir: Path, parts_dir:
                                         "front": f"{SCENES}/{scene.token}.front.jpg",
                                         "log": name, "split": scene.split, "timestamp_ns": int(scene.timestamp_ns)}
             echo(f"{name}: {len(scenes)} scenes")
+        progress(len(mine), len(mine))
     except UserError as exc:
         error = exc
     if error is None:
