@@ -224,6 +224,7 @@ class StageContext:
             eta = (total - done) / rate if rate > 0 else None
             record = {"done": done, "total": total, "unit": unit, "rate": round(rate, 3),
                       "eta_s": None if eta is None else round(eta, 1), "state": "running"}
+            self.work_dir.mkdir(parents=True, exist_ok=True)
             tmp = self.work_dir / "progress.json.tmp"
             tmp.write_text(json.dumps(record))
             os.replace(tmp, self.work_dir / "progress.json")   # a reader never sees half a record
