@@ -50,9 +50,10 @@ class DigestCache:
         except (FileNotFoundError, ValueError):
             self._entries = {}
 
-    def digest(self, path: Path) -> str:
-        key = str(Path(path).resolve())
-        stat = stat_key(path)
+    def digest(self, path: Path, st: os.stat_result | None = None) -> str:
+        key = os.path.abspath(path)
+        st = st or os.stat(path)
+        stat = [st.st_size, st.st_mtime_ns, st.st_ino]
         with self._lock:
             hit = self._entries.get(key)
         if hit is not None and hit[:3] == stat:
@@ -65,7 +66,7 @@ class DigestCache:
 
     def remember(self, path: Path, digest: str) -> None:
         with self._lock:
-            self._entries[str(Path(path).resolve())] = [*stat_key(path), digest]
+            self._entries[os.path.abspath(path)] = [*stat_key(path), digest]
             self._dirty = True
 
     def save(self) -> None:

@@ -9,6 +9,7 @@ same bytes at a different speed is recognised as the same result downstream.
 from __future__ import annotations
 
 import os
+import stat
 from pathlib import Path
 
 from artifacts.hashing import DigestCache, sha256_file, sha256_json
@@ -61,13 +62,17 @@ def check_files(root: Path, files: dict[str, dict], cache: DigestCache | None) -
     problems = []
     for rel, meta in sorted(files.items()):
         path = root / rel
-        if not path.is_file():
+        try:
+            st = os.stat(path)            # one stat per file: a cached check is all stats
+        except OSError:
+            st = None
+        if st is None or not stat.S_ISREG(st.st_mode):
             problems.append(f"{path}: missing")
             continue
-        if path.stat().st_size != meta["size"]:
-            problems.append(f"{path}: size {path.stat().st_size} != recorded {meta['size']}")
+        if st.st_size != meta["size"]:
+            problems.append(f"{path}: size {st.st_size} != recorded {meta['size']}")
             continue
-        digest = cache.digest(path) if cache else sha256_file(path)
+        digest = cache.digest(path, st) if cache else sha256_file(path)
         if digest != meta["sha256"]:
             problems.append(f"{path}: sha256 mismatch (content changed)")
     extra = set(list_files(root)) - set(files)

@@ -4,6 +4,11 @@ The closure is found statically (AST), following every `import` in the program's
 module and, transitively, in the project modules it reaches, including imports inside
 functions.  Only project packages count; `pipeline/` is the orchestrator and never
 part of a stage's code version, so editing the engine does not invalidate results.
+
+Parsing every file of every closure is most of what a fully cached rerun costs, so each
+file's imports and digest are remembered in a `CodeIndex` (a JSON file in the store)
+under its size and mtime, as git's index does: a file whose mtime is within `RACY_S` of
+the moment it was read is never remembered, since it could change again unseen.
 """
 
 from __future__ import annotations
@@ -11,11 +16,15 @@ from __future__ import annotations
 import ast
 import hashlib
 import importlib.util
-from functools import lru_cache
+import json
+import os
+import time
 from pathlib import Path
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
-PROJECT_PACKAGES = ("stages", "artifacts", "model", "drive", "ops")
+PROJECT_PACKAGES = ("stages", "artifacts", "model", "drive", "ops", "base")
+INDEX_FORMAT = 1
+RACY_S = 2.0
 
 
 def _root_of(package: str) -> Path | None:
@@ -33,11 +42,10 @@ def _module_file(module: str, roots: dict[str, Path]) -> Path | None:
     root = roots.get(parts[0])
     if root is None:
         return None
-    base = root.joinpath(*parts)
-    if (base / "__init__.py").is_file():
-        return base / "__init__.py"
-    if base.with_suffix(".py").is_file():
-        return base.with_suffix(".py")
+    base = os.path.join(root, *parts)
+    for candidate in (os.path.join(base, "__init__.py"), base + ".py"):
+        if os.path.isfile(candidate):
+            return Path(candidate)
     return None
 
 
@@ -56,9 +64,8 @@ def _statements(nodes):
                 yield from _statements(children)
 
 
-@lru_cache(maxsize=4096)
-def _imports_of(path: Path, mtime_ns: int, module: str) -> tuple[str, ...]:
-    tree = ast.parse(path.read_bytes(), filename=str(path))
+def _imports_in(source: bytes, path: Path, module: str) -> list[str]:
+    tree = ast.parse(source, filename=str(path))
     package = _package_of(module, path.name == "__init__.py")
     found: set[str] = set()
     for node in _statements(tree.body):
@@ -74,7 +81,49 @@ def _imports_of(path: Path, mtime_ns: int, module: str) -> tuple[str, ...]:
             found.add(prefix)
             # `from pkg import sub` may name a submodule.
             found.update(f"{prefix}.{alias.name}" for alias in node.names)
-    return tuple(sorted(found))
+    return sorted(found)
+
+
+class CodeIndex:
+    """Each source file's imports and sha256, keyed by path, module, size and mtime;
+    kept in `path` (a JSON file) when one is given, in memory otherwise."""
+
+    def __init__(self, path: Path | None = None) -> None:
+        self.path = path
+        self.entries: dict[str, dict] = {}
+        self.dirty = False
+        self.resolved: dict[tuple[str, str], Path | None] = {}    # (module, root) -> file, this process
+        if path is not None:
+            try:
+                data = json.loads(path.read_text())
+                if data.get("format") == INDEX_FORMAT:
+                    self.entries = data["files"]
+            except (OSError, ValueError, KeyError, AttributeError):
+                pass          # a missing or damaged index is rebuilt from the sources
+
+    def lookup(self, path: Path, module: str) -> dict:
+        st = path.stat()
+        key = str(path)
+        stamp = [module, st.st_size, st.st_mtime_ns]
+        entry = self.entries.get(key)
+        if entry is not None and entry["stamp"] == stamp:
+            return entry
+        source = path.read_bytes()
+        entry = {"stamp": stamp, "imports": _imports_in(source, path, module),
+                 "sha256": hashlib.sha256(source).hexdigest()}
+        if time.time() - st.st_mtime_ns / 1e9 > RACY_S:
+            self.entries[key] = entry
+            self.dirty = True
+        return entry
+
+    def save(self) -> None:
+        if self.path is None or not self.dirty:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(f"{self.path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({"format": INDEX_FORMAT, "files": self.entries}))
+        os.replace(tmp, self.path)      # concurrent runs: the last complete index wins
+        self.dirty = False
 
 
 def _with_parents(module: str) -> list[str]:
@@ -82,11 +131,8 @@ def _with_parents(module: str) -> list[str]:
     return [".".join(parts[: i + 1]) for i in range(len(parts))]
 
 
-def closure(module: str) -> list[Path]:
-    """Project source files `module` imports, transitively, itself included.
-
-    Followed packages: the project's own, plus the program's top-level package when it
-    is a plugin living outside the project."""
+def _closure(module: str, index: CodeIndex) -> dict[str, Path]:
+    """Module name -> source file of everything `module` imports, transitively."""
     roots = {p: PROJECT_ROOT for p in PROJECT_PACKAGES}
     top = module.split(".")[0]
     if top not in roots and top != "pipeline":
@@ -100,17 +146,23 @@ def closure(module: str) -> list[Path]:
         for candidate in _with_parents(name):
             if candidate in seen:
                 continue
-            path = _module_file(candidate, roots)
+            key = (candidate, str(roots.get(candidate.split(".")[0])))
+            if key not in index.resolved:
+                index.resolved[key] = _module_file(candidate, roots)
+            path = index.resolved[key]
             if path is None:
                 continue
             seen[candidate] = path
-            frontier.extend(_imports_of(path, path.stat().st_mtime_ns, candidate))
-    return sorted(set(seen.values()))
+            frontier.extend(index.lookup(path, candidate)["imports"])
+    return seen
 
 
-@lru_cache(maxsize=4096)
-def _file_digest(path: Path, mtime_ns: int, size: int) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+def closure(module: str, index: CodeIndex | None = None) -> list[Path]:
+    """Project source files `module` imports, transitively, itself included.
+
+    Followed packages: the project's own, plus the program's top-level package when it
+    is a plugin living outside the project."""
+    return sorted(set(_closure(module, index if index is not None else CodeIndex()).values()))
 
 
 def _label(path: Path) -> str:
@@ -124,12 +176,10 @@ def _label(path: Path) -> str:
         return str(path)
 
 
-def code_version(module: str) -> dict:
+def code_version(module: str, index: CodeIndex | None = None) -> dict:
     """{"digest": ..., "files": {relpath: sha256}} for the program module `module`."""
-    files = {}
-    for path in closure(module):
-        st = path.stat()
-        files[_label(path)] = _file_digest(path, st.st_mtime_ns, st.st_size)
+    index = index if index is not None else CodeIndex()
+    files = {_label(path): index.lookup(path, name)["sha256"] for name, path in _closure(module, index).items()}
     digest = hashlib.sha256(
         "".join(f"{k}\t{v}\n" for k, v in sorted(files.items())).encode()).hexdigest()
     return {"digest": digest, "files": files}

@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from artifacts.checkpoint import complete_steps
 from artifacts.hashing import sha256_json
 from artifacts.store import Store
 from base.errors import SpecError, UserError
 from pipeline.bind import BoundStage
-from pipeline.codeversion import code_version
+from pipeline.codeversion import CodeIndex, code_version
 from pipeline.spec import PipelineSpec
 
 
@@ -136,7 +137,9 @@ def decide(store: Store, spec: PipelineSpec, bound: BoundStage, upstream_done: d
                         latest["fingerprint"], latest)
     inputs = {k: upstream_done[up] for k, up in bound.upstream.items()}
     inputs.update(resolve_pinned(store, bound, spec.source))
-    code = code_version(bound.module)
+    index = code_index(store)
+    code = code_version(bound.module, index)
+    index.save()
     fp = fingerprint(bound, spec.seed, code, inputs)
     decision = Decision(name, "run", [], fp, None, inputs, code)
     existing = store.find(name, fp)
@@ -175,6 +178,17 @@ def _attempt_params(store: Store, stage: str, fp: str) -> dict:
         return json.loads((store.work_dir(stage, fp) / "context.json").read_text()).get("params", {})
     except (OSError, ValueError):
         return {}
+
+
+_CODE_INDEXES: dict[Path, CodeIndex] = {}
+
+
+def code_index(store: Store) -> CodeIndex:
+    """The store's index of source files (imports and digests), one per process."""
+    path = store.root / "cache" / "code-index.json"
+    if path not in _CODE_INDEXES:
+        _CODE_INDEXES[path] = CodeIndex(path)
+    return _CODE_INDEXES[path]
 
 
 def latest_complete_step(store: Store, stage: str, fp: str) -> int | None:

@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# The prepared GPU check (ops/bench/gpu_check.py): smoke on CUDA, tiny bf16 steps, a
+# paper-width slice (step time, peak memory, MFU) and async planning latency, as one
+# table. About 8 minutes on one GPU. `--dry-run` exercises it on the CPU at tiny sizes.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+bash ops/setup.sh >/dev/null
+exec timeout 480 .venv/bin/python -m ops.bench.gpu_check "$@"
