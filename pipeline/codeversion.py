@@ -114,6 +114,8 @@ class CodeIndex:
         if time.time() - st.st_mtime_ns / 1e9 > RACY_S:
             self.entries[key] = entry
             self.dirty = True
+        elif self.entries.pop(key, None) is not None:     # stale, and too fresh to replace
+            self.dirty = True
         return entry
 
     def save(self) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 from pipeline.codeversion import PROJECT_ROOT, closure, code_version
 
 
@@ -26,3 +28,42 @@ def test_stage_closures_of_the_real_programs():
 def test_code_version_is_stable_and_lists_files():
     a, b = code_version("stages.smoke_data"), code_version("stages.smoke_data")
     assert a == b and "stages/smoke_data.py" in a["files"] and len(a["digest"]) == 64
+
+
+def test_the_code_index_remembers_files_by_stat_and_sees_every_edit(tmp_path, monkeypatch):
+    import os
+
+    from pipeline import codeversion
+
+    pkg = tmp_path / "site" / "bwindex"
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "prog.py").write_text("from bwindex import helper\n")
+    (pkg / "helper.py").write_text("X = 1\n")
+    old = 1_000_000_000 * 1_600_000_000               # long before now: not racy
+    for f in pkg.iterdir():
+        os.utime(f, ns=(old, old))
+    monkeypatch.syspath_prepend(str(tmp_path / "site"))
+    index_file = tmp_path / "store" / "cache" / "code-index.json"
+
+    first = codeversion.CodeIndex(index_file)
+    a = code_version("bwindex.prog", first)
+    first.save()
+    assert set(a["files"]) == {"bwindex/__init__.py", "bwindex/prog.py", "bwindex/helper.py"}
+
+    def no_parsing(*_args):
+        raise AssertionError("a remembered file was parsed again")
+
+    monkeypatch.setattr(codeversion, "_imports_in", no_parsing)
+    assert code_version("bwindex.prog", codeversion.CodeIndex(index_file)) == a
+    monkeypatch.undo()
+    monkeypatch.syspath_prepend(str(tmp_path / "site"))
+
+    (pkg / "helper.py").write_text("X = 2\n")          # same size, new mtime (now: racy)
+    index = codeversion.CodeIndex(index_file)
+    b = code_version("bwindex.prog", index)
+    assert b["files"]["bwindex/helper.py"] != a["files"]["bwindex/helper.py"] and b["digest"] != a["digest"]
+    index.save()
+    remembered = json.loads(index_file.read_text())["files"]
+    assert str(pkg / "helper.py") not in remembered          # edited just now: not remembered yet
+    assert all(entry["stamp"][2] == old for path, entry in remembered.items() if path != str(pkg / "helper.py"))
