@@ -200,9 +200,10 @@ def score_scenes(metric, scenes, plans, ks: list[int], methods, positions: list[
     import numpy as np
 
     from drive.report.metrics import SCORE_KEYS
-    from drive.report.score import baseline_plans, score_scene_methods
+    from drive.report.score import RolloutCache, baseline_plans, score_scene_methods
 
     index = {s.token: i for i, s in enumerate(scenes)}
+    rollouts = RolloutCache()       # EC reuses the previous frame's simulated plans
     out = np.zeros((len(scenes), len(methods), len(SCORE_KEYS)))
     loaded: dict[str, object] = {}
 
@@ -221,7 +222,7 @@ def score_scenes(metric, scenes, plans, ks: list[int], methods, positions: list[
         prev_inputs = inputs_of(s.previous) if s.previous else None
         prev_plans = plans_of(s.previous) if s.previous else None
         rows = score_scene_methods(inputs_of(s.token), plans_of(s.token), previous=prev_inputs,
-                                   previous_plans=prev_plans, human_filter=human_filter)
+                                   previous_plans=prev_plans, human_filter=human_filter, rollouts=rollouts)
         for m, method in enumerate(methods):
             if method not in rows:
                 out[i, m] = np.nan

@@ -3,6 +3,8 @@
     from drive.pdm import SceneInputs, score_scene, aggregate, pdm_closed
     row = score_scene(inputs, plan, version="v2")   # every sub-metric + "epdms"
     summary = aggregate(rows)                        # per-key mean over scenes
+
+Many plans of one scene: `SceneScorer` (the references simulated and scored once).
 """
 
 from drive.pdm.closed import constant_velocity, pdm_closed
@@ -22,11 +24,11 @@ from drive.pdm.inputs import (
     VehicleParams,
 )
 from drive.pdm.scene_geometry import SceneGeometry
-from drive.pdm.scorer import score_scene, simulate_plan
+from drive.pdm.scorer import Rollout, SceneScorer, score_scene, simulate_plan, with_reference_states
 
 __all__ = [
-    "Agents", "EgoHistory", "EgoState", "Lanes", "MapData", "Polygons", "Route", "SceneGeometry",
-    "SceneInputError", "SceneInputs", "TrafficLights", "VehicleParams", "aggregate", "combine",
+    "Agents", "EgoHistory", "EgoState", "Lanes", "MapData", "Polygons", "Rollout", "Route", "SceneGeometry",
+    "SceneInputError", "SceneInputs", "SceneScorer", "TrafficLights", "VehicleParams", "aggregate", "combine",
     "constant_velocity", "extended_comfort", "human_filter", "normalize_progress", "pdm_closed",
-    "score_scene", "simulate_plan",
+    "score_scene", "simulate_plan", "with_reference_states",
 ]

@@ -79,8 +79,13 @@ def _within(lon_acc, lat_acc, jerk, lon_jerk, yaw_acc, yaw_rate, b: ComfortBound
 
 
 def comfort_v1(states: np.ndarray, dt: float = 0.1, bounds: ComfortBounds = ComfortBounds()) -> np.ndarray:
-    """C per proposal on (P, T, 11) simulated states: accelerations smoothed over the horizon."""
-    t = states.shape[1]
+    """C per proposal on (..., P, T, 11) simulated states: accelerations smoothed over the horizon.
+
+    The filters are matrix products over the P rows scored together; a single row takes
+    another BLAS path (a vector product) whose last bits can differ, so a plan scored
+    with PDM-Closed is filtered as the pair (2, T), as NAVSIM scores them.
+    """
+    t = states.shape[-2]
     ax, ay, h = states[..., AX], states[..., AY], states[..., H]
     mag = np.hypot(ax, ay)
     return _within(_acceleration(ax, t), _acceleration(ay, t), _jerk(mag, t, dt), _jerk(ax, t, dt),
@@ -105,11 +110,12 @@ def history_states(past: EgoHistory, dt: float = 0.1) -> np.ndarray:
 
 def history_comfort(states: np.ndarray, past: EgoHistory | None, rear_axle_to_center: float, dt: float = 0.1,
                     bounds: ComfortBounds = ComfortBounds()) -> np.ndarray:
-    """HC per proposal: comfort over the logged past followed by the simulated states."""
+    """HC per proposal of (..., P, T, 11) states: comfort over the logged past followed by
+    the simulated states."""
     if past is None:
-        return np.ones(len(states))
+        return np.ones(states.shape[:-2])
     hist = history_states(past, dt)
-    full = np.concatenate([np.broadcast_to(hist, (len(states),) + hist.shape), states], axis=1)
+    full = np.concatenate([np.broadcast_to(hist, states.shape[:-2] + hist.shape), states], axis=-2)
     ax, ay, h = full[..., AX], full[..., AY], full[..., H]
     # Longitudinal acceleration moved from the rear axle to the vehicle centre.
     ax_c = ax + rear_axle_to_center * (full[..., YAW_RATE] ** 2 + full[..., YAW_ACC])

@@ -64,7 +64,9 @@ DAC_DRIVABLE_TYPES: tuple[str, ...] = ("roadblock", "car_park")
 
 SIM_DT_S = 0.1
 SIM_STEPS = 41
-FORMAT_VERSION = 1
+# 2: the simulated states of PDM-Closed's and the human's plans (`pdm_closed_states`,
+# `human_states`), so that the scorer simulates neither again for every plan it scores.
+FORMAT_VERSION = 2
 
 
 class SceneInputError(UserError):
@@ -342,12 +344,26 @@ class SceneInputs:
     human_past: EgoHistory | None = None
     pdm_closed_trajectory: np.ndarray | None = None  # (N, 3) rear-axle frame, 0.5 s apart
     plan_interval_s: float = 0.5  # spacing of human_future and pdm_closed_trajectory
+    # The simulated states (41, 11) of pdm_closed_trajectory and of human_future (as
+    # drive.pdm.scorer.simulate_plan gives them), each only with its plan.
+    pdm_closed_states: np.ndarray | None = None
+    human_states: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.human_future is not None:
             object.__setattr__(self, "human_future", _plan(self.human_future, "human_future"))
         if self.pdm_closed_trajectory is not None:
             object.__setattr__(self, "pdm_closed_trajectory", _plan(self.pdm_closed_trajectory, "pdm_closed_trajectory"))
+        for name, plan in (("pdm_closed_states", "pdm_closed_trajectory"), ("human_states", "human_future")):
+            states = getattr(self, name)
+            if states is None:
+                continue
+            if getattr(self, plan) is None:
+                raise SceneInputError(f"{name}: given without {plan}")
+            states = _as_float(states, (SIM_STEPS, N_STATE), name)
+            if not np.array_equal(states[0], self.ego.to_array()):
+                raise SceneInputError(f"{name}: the first state is not the ego state")
+            object.__setattr__(self, name, states)
         if not (math.isfinite(self.plan_interval_s) and self.plan_interval_s > 0):
             raise SceneInputError(f"plan_interval_s: must be positive, got {self.plan_interval_s}")
         known = set(self.map.lane_connectors.ids)
@@ -356,8 +372,9 @@ class SceneInputs:
                 if i not in known:
                     raise SceneInputError(f"traffic_lights: step {step} names unknown lane connector {i!r}")
 
-    def with_pdm_closed(self, trajectory: np.ndarray) -> SceneInputs:
-        return replace(self, pdm_closed_trajectory=np.asarray(trajectory, dtype=np.float64))
+    def with_pdm_closed(self, trajectory: np.ndarray, states: np.ndarray | None = None) -> SceneInputs:
+        """A new PDM-Closed plan; its simulated states (if given) must be that plan's."""
+        return replace(self, pdm_closed_trajectory=np.asarray(trajectory, dtype=np.float64), pdm_closed_states=states)
 
     # ---- storage -------------------------------------------------------------------
     def to_arrays(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -396,6 +413,9 @@ class SceneInputs:
             arrays["human_past.states"] = self.human_past.states.copy()
         if self.pdm_closed_trajectory is not None:
             arrays["pdm_closed_trajectory"] = self.pdm_closed_trajectory.copy()
+        for name in ("pdm_closed_states", "human_states"):
+            if getattr(self, name) is not None:
+                arrays[name] = getattr(self, name).copy()
         return arrays, header
 
     @classmethod
@@ -413,7 +433,8 @@ class SceneInputs:
     @classmethod
     def _from_arrays(cls, arrays: dict[str, np.ndarray], header: dict[str, Any]) -> SceneInputs:
         if header.get("format") != FORMAT_VERSION:
-            raise SceneInputError(f"header.format: expected {FORMAT_VERSION}, got {header.get('format')!r}")
+            raise SceneInputError(f"header.format: scene inputs of format {header.get('format')!r}, this scorer reads "
+                                  f"format {FORMAT_VERSION}: rebuild the metric cache")
         if list(header.get("state_fields", [])) != list(STATE_FIELDS):
             raise SceneInputError("header.state_fields: does not match this scorer's state layout")
         polys = {}
@@ -451,6 +472,8 @@ class SceneInputs:
             human_past=past,
             pdm_closed_trajectory=arrays.get("pdm_closed_trajectory"),
             plan_interval_s=float(header["plan_interval_s"]),
+            pdm_closed_states=arrays.get("pdm_closed_states"),
+            human_states=arrays.get("human_states"),
         )
 
     def save(self, path: str | Path) -> None:

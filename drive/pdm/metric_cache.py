@@ -2,9 +2,10 @@
 
 Each scene becomes a `drive.pdm.SceneInputs` (map polygons near the ego, the route,
 agent boxes at 10 Hz, red lane connectors per step, the human trajectory and its past,
-and the PDM-Closed reference plan that normalises ego progress), saved as one
-safetensors file (header JSON in its metadata, no pickle), plus the current front JPEG
-for plots.  Layout of the artifact:
+and the PDM-Closed reference plan that normalises ego progress, with the simulated
+states of that plan and of the human's, so that scoring never simulates them again),
+saved as one safetensors file (header JSON in its metadata, no pickle), plus the current
+front JPEG for plots.  Layout of the artifact:
 
     index.json                  format, version, scenes by token (file, log, split, time),
                                 per-log records (split, scenes, dropped anchors, skip reason)
@@ -44,7 +45,6 @@ from drive.logs.logset import (
 )
 from drive.logs.reader import LogError
 from drive.logs.scenes import Scene
-from drive.pdm.closed import pdm_closed
 from drive.pdm.inputs import (
     CATEGORIES,
     FORMAT_VERSION,
@@ -59,10 +59,11 @@ from drive.pdm.inputs import (
     SceneInputs,
     TrafficLights,
 )
+from drive.pdm.scorer import with_reference_states
 from pipeline import skips
 
 FORMAT = "brainwam-metric-cache"
-VERSION = 1
+VERSION = 2   # 2: scenes hold the simulated states of PDM-Closed's and the human's plans
 INDEX = "index.json"
 SKIPPED = "skipped.json"
 SCENES = "scenes"
@@ -126,7 +127,8 @@ def _past_states(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
 
 
 def scene_inputs(scene: Scene, with_pdm_closed: bool = True, where: str = ""):
-    """A `drive.pdm.SceneInputs` from a scene (and its PDM-Closed reference plan)."""
+    """A `drive.pdm.SceneInputs` from a scene (with its PDM-Closed reference plan and the
+    simulated states of that plan and of the human's: `drive.pdm.scorer.with_reference_states`)."""
 
     where = where or f"scene {scene.token}"
     v = scene.vehicle
@@ -158,7 +160,7 @@ def scene_inputs(scene: Scene, with_pdm_closed: bool = True, where: str = ""):
         human_future=np.asarray(scene.target, float),
         human_past=EgoHistory(times, states),
     )
-    return inputs.with_pdm_closed(pdm_closed(inputs)) if with_pdm_closed else inputs
+    return with_reference_states(inputs) if with_pdm_closed else inputs
 
 
 # ------------------------------------------------------------------------------- build
@@ -307,8 +309,11 @@ class MetricCache:
         except ValueError as exc:
             raise CorruptArtifactError(f"metric cache {self.path}: {INDEX} is not JSON ({exc})") from None
         if self.index.get("format") != FORMAT or self.index.get("version") != VERSION:
+            old = self.index.get("format") == FORMAT and isinstance(self.index.get("version"), int) \
+                and self.index["version"] < VERSION
             raise UserError(f"metric cache {self.path}: format {self.index.get('format')!r} "
-                            f"v{self.index.get('version')}, expected {FORMAT!r} v{VERSION}")
+                            f"v{self.index.get('version')}, expected {FORMAT!r} v{VERSION}"
+                            + (" (an older cache: rebuild it, e.g. `brainwam run SPEC --force metric_cache`)" if old else ""))
 
     @property
     def tokens(self) -> list[str]:

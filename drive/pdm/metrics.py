@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import shapely
@@ -32,19 +33,28 @@ class EgoAreas:
     """Where each footprint is, per (proposal, step)."""
 
     points: np.ndarray  # (P, T, 5, 2)
-    polygons: np.ndarray  # (P, T) shapely polygons
     non_drivable: np.ndarray  # (P, T) bool
     multiple_lanes: np.ndarray
     oncoming: np.ndarray  # centre in no on-route lane or connector
     in_intersection: np.ndarray  # centre in an intersection (DDC, LK)
     rear_axle_in_intersection: np.ndarray  # rear-axle point in an intersection (TTC)
 
+    @cached_property
+    def polygons(self) -> np.ndarray:
+        """(P, T) shapely polygons of the footprints, made when first asked for."""
+        return polygons_from_points(self.points)
+
 
 def ego_areas(states: np.ndarray, geo: SceneGeometry) -> EgoAreas:
     """Footprint areas per step; every point-in-polygon test treats the boundary as outside."""
     pts = ego_points(states, geo.inputs.vehicle)
-    inside = geo.points_in_map(pts)  # (P, T, 5, G)
-    rear_axle = geo.points_in_map(states[..., :2])  # (P, T, G)
+    # The footprint points and the rear axle in one query, (P, T, 6, G), each point
+    # against the polygons read below: corners drivable areas and lanes, the centre
+    # route lanes and intersections, the rear axle intersections.
+    corner_wants = geo.is_drivable | geo.is_lane
+    wanted = np.stack([corner_wants] * 4 + [geo.is_route_lane | geo.is_intersection, geo.is_intersection])
+    both = geo.points_in_map(np.concatenate([pts, states[..., None, :2]], axis=-2), wanted)
+    inside, rear_axle = both[:, :, :5], both[:, :, 5]
     corners = inside[:, :, :4]
     drivable_corners = corners[..., geo.is_drivable].any(-1).sum(-1)
     lane_corners = corners[..., geo.is_lane]  # (P, T, 4, L)
@@ -53,7 +63,6 @@ def ego_areas(states: np.ndarray, geo: SceneGeometry) -> EgoAreas:
     center = inside[:, :, CENTER]
     return EgoAreas(
         points=pts,
-        polygons=polygons_from_points(pts),
         non_drivable=drivable_corners < 4,
         multiple_lanes=(lanes_touched > 1) & ~one_lane_holds_all,
         oncoming=~center[..., geo.is_route_lane].any(-1),
@@ -84,9 +93,8 @@ def no_at_fault_collisions(states: np.ndarray, areas: EgoAreas, geo: SceneGeomet
     t_obs = min(t_n, geo.num_obs_steps)
     scores = np.ones(p_n)
     ignored: list[set[int]] = [set() for _ in range(p_n)]
-    polys = areas.polygons[:, :t_obs].reshape(-1)
     steps = np.tile(np.arange(t_obs), p_n)
-    hits = geo.agent_hits(polys, steps)
+    hits = geo.box_hits(areas.points[:, :t_obs, :4].reshape(-1, 4, 2), steps)
     behind = np.deg2rad(cfg.behind_angle_deg)
     for q, a in hits[np.lexsort((hits[:, 1], hits[:, 0]))]:  # proposal-major, then time
         p, t = divmod(int(q), t_obs)
@@ -138,7 +146,7 @@ def ddc_from_progress(worst_m: np.ndarray, cfg: MetricConfig = MetricConfig()) -
 
 
 def traffic_light_compliance(areas: EgoAreas, geo: SceneGeometry) -> np.ndarray:
-    p_n, t_n = areas.polygons.shape
+    p_n, t_n = areas.points.shape[:2]
     scores = np.ones(p_n)
     route = set(geo.inputs.route.lane_ids)
     for t in range(t_n):
@@ -177,9 +185,8 @@ def time_to_collision(states: np.ndarray, areas: EgoAreas, geo: SceneGeometry, o
     corners = areas.points[:, :t_last, None, :4] + shift[:, :, None, None, :] * (offsets * cfg.dt)[None, None, :, None, None]
     p_idx, t_idx, k_idx = np.meshgrid(np.arange(p_n), np.arange(t_last), np.arange(len(offsets)), indexing="ij")
     keep = (speed[p_idx, t_idx] >= cfg.ttc_stopped_speed).reshape(-1)
-    polys = shapely.polygons(corners.reshape(-1, 4, 2)[keep])
     p_f, t_f, k_f = p_idx.reshape(-1)[keep], t_idx.reshape(-1)[keep], k_idx.reshape(-1)[keep]
-    hits = geo.agent_hits(polys, t_f + offsets[k_f])
+    hits = geo.box_hits(corners.reshape(-1, 4, 2)[keep], t_f + offsets[k_f])
     if len(hits) == 0:
         return scores
     q, a = hits[:, 0], hits[:, 1]

@@ -4,25 +4,34 @@ The plan and the PDM-Closed reference are simulated from the true ego state (LQR
 tracker + kinematic bicycle, 41 states at 10 Hz) and scored together: EP is normalised
 against the better of the two. v2 also applies the human-penalty filter and, given the
 scene 0.5 s earlier with its plan, extended comfort.
+
+`SceneScorer` does this for many plans of one scene without repeating what does not
+depend on the plan: the references' simulation (kept in the metric cache,
+`with_reference_states`), PDM-Closed's sub-scores and the human filter's row. Its rows
+are bit-identical to scoring each plan alone with the references re-simulated
+(drive/pdm/reference.py, tests/pdm/test_exactness.py).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from base.errors import UserError
 from drive.pdm.closed import pdm_closed
-from drive.pdm.combine import check_version, combine
+from drive.pdm.combine import HUMAN_FILTERED, check_version, combine
 from drive.pdm.combine import human_filter as apply_human_filter
 from drive.pdm.comfort import extended_comfort
-from drive.pdm.inputs import SceneInputs
-from drive.pdm.rollouts import normalized_scores, score_states
+from drive.pdm.inputs import N_STATE, SIM_STEPS, SceneInputs
+from drive.pdm.rollouts import normalized_with_reference, reference_part, score_rows
 from drive.pdm.scene_geometry import SceneGeometry
 from drive.pdm.simulate import simulate
 from drive.pdm.trajectory import reference_states
 
 
-def _ordered(row: dict[str, float], version: str) -> dict[str, float]:
+def ordered_row(row: dict[str, float], version: str) -> dict[str, float]:
+    """The row `score_scene` returns: sub-metrics in NAVSIM's order, the score, progress."""
     keys = ("nc", "dac", "ddc", "ttc", "ep", "c") if version == "v1" else ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec")
     out = {k: row[k] for k in keys}
     out["pdms" if version == "v1" else "epdms"] = combine(out, version)
@@ -36,44 +45,180 @@ def simulate_plan(inputs: SceneInputs, trajectory: np.ndarray, interval_s: float
     return simulate(ref[None], inputs.ego, inputs.vehicle)[0]
 
 
+def with_reference_states(inputs: SceneInputs, geometry: SceneGeometry | None = None) -> SceneInputs:
+    """The scene with PDM-Closed's plan (planned if missing) and the human's plan
+    simulated once and kept (`pdm_closed_states`, `human_states`): what the metric cache
+    stores, so that no scoring simulates them again."""
+    bare = replace(inputs, pdm_closed_states=None, human_states=None)
+    scorer = SceneScorer(bare, geometry)
+    return replace(bare, pdm_closed_trajectory=scorer.reference_plan(), pdm_closed_states=scorer.reference_states(),
+                   human_states=scorer.human_states() if bare.human_future is not None else None)
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """A plan simulated in its scene: the scene's log time and the (41, 11) states."""
+
+    timestamp_s: float
+    states: np.ndarray
+
+
+class SceneScorer:
+    """Scores any number of plans in one scene, as `score_scene` scores each.
+
+    PDM-Closed's plan and the human's are simulated at most once (not at all when the
+    scene holds their states, as the metric cache does); PDM-Closed's part of the EP
+    normalisation and the human filter's row are computed once per version; a plan equal
+    to one of the two is not simulated again.
+    """
+
+    def __init__(self, inputs: SceneInputs, geometry: SceneGeometry | None = None) -> None:
+        self.inputs = inputs
+        self._geometry = geometry
+        self._plan: np.ndarray | None = inputs.pdm_closed_trajectory
+        self._states: dict[str, np.ndarray] = {}
+        self._reference: dict[str, tuple[float, float]] = {}
+        self._human: dict[str, dict[str, float]] = {}
+
+    @property
+    def geometry(self) -> SceneGeometry:
+        """The scene's map and agent geometry (built when first needed: simulating does not)."""
+        if self._geometry is None:
+            self._geometry = SceneGeometry.build(self.inputs)
+        return self._geometry
+
+    # ---- the two reference plans -----------------------------------------------------
+    def reference_plan(self) -> np.ndarray:
+        """PDM-Closed's plan: the scene's, else planned here (once)."""
+        if self._plan is None:
+            self._plan = pdm_closed(self.inputs, geometry=self.geometry)
+        return self._plan
+
+    def reference_states(self) -> np.ndarray:
+        """(41, 11) simulated states of PDM-Closed's plan."""
+        if "pdm_closed" not in self._states:
+            cached = self.inputs.pdm_closed_states if self.inputs.pdm_closed_trajectory is not None else None
+            self._states["pdm_closed"] = cached if cached is not None else \
+                simulate_plan(self.inputs, self.reference_plan(), self.inputs.plan_interval_s)
+        return self._states["pdm_closed"]
+
+    def human_states(self) -> np.ndarray:
+        """(41, 11) simulated states of the human's plan."""
+        if "human" not in self._states:
+            if self.inputs.human_future is None:
+                raise UserError(f"scene {self.inputs.token}: the scene has no human_future")
+            cached = self.inputs.human_states
+            self._states["human"] = cached if cached is not None else \
+                simulate_plan(self.inputs, self.inputs.human_future, self.inputs.plan_interval_s)
+        return self._states["human"]
+
+    # ---- plans ------------------------------------------------------------------------
+    def simulate(self, plans: list[np.ndarray], interval_s: float = 0.5) -> np.ndarray:
+        """(P, 41, 11) simulated states of rear-axle-frame plans `interval_s` apart."""
+        out = np.empty((len(plans), SIM_STEPS, N_STATE))
+        todo: list[int] = []
+        refs: list[np.ndarray] = []
+        for i, plan in enumerate(plans):
+            known = self._known_states(plan, interval_s)
+            if known is not None:
+                out[i] = known
+            else:
+                todo.append(i)
+                refs.append(reference_states(plan, interval_s, self.inputs.ego))
+        if todo:
+            out[todo] = simulate(np.stack(refs), self.inputs.ego, self.inputs.vehicle)
+        return out
+
+    def _known_states(self, plan: np.ndarray, interval_s: float) -> np.ndarray | None:
+        if interval_s != self.inputs.plan_interval_s:
+            return None
+        plan = np.asarray(plan)
+        ref = self.inputs.pdm_closed_trajectory
+        if ref is not None and plan.shape == ref.shape and np.array_equal(plan, ref):
+            return self.reference_states()
+        human = self.inputs.human_future
+        if human is not None and plan.shape == human.shape and np.array_equal(plan, human):
+            return self.human_states()
+        return None
+
+    def score(self, states: np.ndarray, version: str = "v1", *, previous: list[Rollout | None] | None = None,
+              human_filter: bool | None = None) -> list[dict[str, float]]:
+        """One `score_scene` row per plan of (P, 41, 11) simulated states.
+
+        previous (v2): per plan, the same planner's plan in the scene 0.5 s earlier,
+        simulated there (EC), or None (EC NaN). human_filter (v2): default on when the
+        scene holds the human future.
+        """
+        return self.score_versions(states, (version,), previous=previous, human_filter=human_filter)[version]
+
+    def score_versions(self, states: np.ndarray, versions: tuple[str, ...] = ("v1", "v2"), *,
+                       previous: list[Rollout | None] | None = None,
+                       human_filter: bool | None = None) -> dict[str, list[dict[str, float]]]:
+        """`score` for each version, the footprints and what else does not depend on the
+        version computed once."""
+        states = np.asarray(states, dtype=np.float64)
+        filters = {v: self._use_filter(check_version(v), human_filter) for v in versions}
+        inputs, ref = self.inputs, self.reference_states()
+        # PDM-Closed's and the human's rows, while not known yet, are scored along with
+        # the plans (every sub-metric but C and HC is per row; those are the plans' only).
+        extra: list[str] = []
+        if any(v not in self._reference for v in versions):
+            extra.append("pdm_closed")
+        if any(filters[v] and v not in self._human for v in versions):
+            extra.append("human")
+        rows_in = np.concatenate([np.stack([ref if e == "pdm_closed" else self.human_states() for e in extra]), states]) \
+            if extra else states
+        k = len(extra)
+        subs = score_rows(rows_in, self.geometry, versions, inputs.human_past, comfort_from=k, scored_with=ref)
+        out: dict[str, list[dict[str, float]]] = {}
+        for v in versions:
+            sub = subs[v]
+            if "pdm_closed" in extra and v not in self._reference:
+                self._reference[v] = reference_part(sub, extra.index("pdm_closed"), v)
+            if "human" in extra and filters[v] and v not in self._human:
+                # The human alone, without history: the filter reads its per-row scores.
+                h = extra.index("human")
+                self._human[v] = {key: float(sub[key][h]) for key in HUMAN_FILTERED if key in sub}
+            rows = normalized_with_reference({key: val[k:] for key, val in sub.items()}, self._reference[v], v)
+            if v == "v2":
+                for i, row in enumerate(rows):
+                    row["ec"] = float("nan")
+                    prev = previous[i] if previous is not None else None
+                    if prev is not None:
+                        row["ec"], _ = extended_comfort(states[i], prev.states, inputs.timestamp_s - prev.timestamp_s)
+                if filters[v]:
+                    rows = [apply_human_filter(row, self._human[v]) for row in rows]
+            out[v] = [ordered_row(row, v) for row in rows]
+        return out
+
+    def _use_filter(self, version: str, human_filter: bool | None) -> bool:
+        if version == "v1":
+            return False
+        use = self.inputs.human_future is not None if human_filter is None else bool(human_filter)
+        if use and self.inputs.human_future is None:
+            raise UserError(f"scene {self.inputs.token}: human filter requested but the scene has no human_future")
+        return use
+
+
 def score_scene(inputs: SceneInputs, trajectory: np.ndarray, version: str = "v1", *, interval_s: float = 0.5,
                 previous: tuple[SceneInputs, np.ndarray] | None = None, human_filter: bool | None = None,
-                geometry: SceneGeometry | None = None) -> dict[str, float]:
+                geometry: SceneGeometry | None = None, previous_states: np.ndarray | None = None) -> dict[str, float]:
     """Every sub-metric and the scene's PDMS (v1) or EPDMS (v2).
 
     trajectory: (N, 3) poses in the t0 rear-axle frame, `interval_s` apart.
     previous (v2): (scene inputs 0.5 s earlier in the same log, the plan made there) for
-    EC; without it EC is NaN and carries no weight.
+    EC; without it EC is NaN and carries no weight. previous_states: that plan's (41, 11)
+    simulated states, when the caller has them (`simulate_plan` there); then the plan is
+    not simulated again.
     human_filter (v2): default on when the scene holds the human future.
     """
     check_version(version)
-    geo = geometry if geometry is not None else SceneGeometry.build(inputs)
-    ref_plan = inputs.pdm_closed_trajectory
-    if ref_plan is None:
-        ref_plan = pdm_closed(inputs, geometry=geo)
-    refs = [reference_states(ref_plan, inputs.plan_interval_s, inputs.ego), reference_states(trajectory, interval_s, inputs.ego)]
-    if version == "v1":
-        use_filter = False
-    elif human_filter is None:
-        use_filter = inputs.human_future is not None
-    else:
-        use_filter = bool(human_filter)
-    if use_filter:
-        if inputs.human_future is None:
-            raise UserError(f"scene {inputs.token}: human filter requested but the scene has no human_future")
-        refs.append(reference_states(inputs.human_future, inputs.plan_interval_s, inputs.ego))
-    states = simulate(np.stack(refs), inputs.ego, inputs.vehicle)
-
-    sub = score_states(states[:2], geo, version, inputs.human_past)
-    agent = normalized_scores(sub, version)[1]
-    if version == "v2":
-        agent["ec"] = float("nan")
-        if previous is not None:
-            prev_inputs, prev_plan = previous
-            prev_states = simulate_plan(prev_inputs, prev_plan, interval_s)
-            agent["ec"], _ = extended_comfort(states[1], prev_states, inputs.timestamp_s - prev_inputs.timestamp_s)
-        if use_filter:
-            # The human alone, without history: its EP (against itself) and HC are 1.
-            human = normalized_scores(score_states(states[2:3], geo, version, None), version)[0]
-            agent = apply_human_filter(agent, human)
-    return _ordered(agent, version)
+    scorer = SceneScorer(inputs, geometry)
+    states = scorer.simulate([trajectory], interval_s)
+    prev = None
+    if version == "v2" and previous is not None:
+        prev_inputs, prev_plan = previous
+        if previous_states is None:
+            previous_states = simulate_plan(prev_inputs, prev_plan, interval_s)
+        prev = Rollout(prev_inputs.timestamp_s, previous_states)
+    return scorer.score(states, version, previous=[prev], human_filter=human_filter)[0]

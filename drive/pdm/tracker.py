@@ -10,6 +10,7 @@ Below 0.2 m/s a proportional controller brings the vehicle to rest.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -36,9 +37,29 @@ def _profile(initial: np.ndarray, rates: np.ndarray, dt: float) -> np.ndarray:
     return initial[:, None] + np.concatenate([np.zeros((len(initial), 1)), np.cumsum(rates * dt, axis=1)], axis=1)
 
 
+@lru_cache(maxsize=16)
 def _lower_ones(m: int) -> np.ndarray:
     # L[k, j] = 1 for j < k: displacement k depends on rates 0..k-1.
-    return np.tril(np.ones((m, m - 1)), k=-1)
+    return _frozen(np.tril(np.ones((m, m - 1)), k=-1))
+
+
+@lru_cache(maxsize=16)
+def _velocity_regulariser(m: int, jerk_penalty: float) -> np.ndarray:
+    diff = np.eye(m - 1, k=1)[: m - 2] - np.eye(m - 1)[: m - 2]  # (M-2, M-1) first differences
+    reg = np.zeros((m, m))
+    reg[1:, 1:] = jerk_penalty * diff.T @ diff
+    return _frozen(reg)
+
+
+@lru_cache(maxsize=16)
+def _curvature_regulariser(m: int, initial_penalty: float, rate_penalty: float) -> np.ndarray:
+    return _frozen(np.diag(np.concatenate([[initial_penalty], np.full(m - 1, rate_penalty)])))
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    # The constant matrices are built once per size (and shared): read-only.
+    a.flags.writeable = False
+    return a
 
 
 def fit_velocity_profile(poses: np.ndarray, cfg: TrackerConfig) -> np.ndarray:
@@ -54,10 +75,7 @@ def fit_velocity_profile(poses: np.ndarray, cfg: TrackerConfig) -> np.ndarray:
     a[..., 1:] = hv[..., None] * (dt * dt) * low[None, :, None, :]
     a = a.reshape(b, 2 * m, m)
     y = disp.reshape(b, 2 * m)
-    diff = np.eye(m - 1, k=1)[: m - 2] - np.eye(m - 1)[: m - 2]  # (M-2, M-1) first differences
-    reg = np.zeros((m, m))
-    reg[1:, 1:] = cfg.jerk_penalty * diff.T @ diff
-    ata = np.einsum("bki,bkj->bij", a, a) + reg
+    ata = np.einsum("bki,bkj->bij", a, a) + _velocity_regulariser(m, cfg.jerk_penalty)
     aty = np.einsum("bki,bk->bi", a, y)
     x = np.linalg.solve(ata, aty[..., None])[..., 0]
     return _profile(x[:, 0], x[:, 1:], dt)
@@ -71,7 +89,7 @@ def fit_curvature_profile(poses: np.ndarray, velocity: np.ndarray, cfg: TrackerC
     a = np.empty((b, m, m))
     a[..., 0] = velocity * dt
     a[..., 1:] = velocity[..., None] * (dt * dt) * _lower_ones(m)[None]
-    reg = np.diag(np.concatenate([[cfg.initial_curvature_penalty], np.full(m - 1, cfg.curvature_rate_penalty)]))
+    reg = _curvature_regulariser(m, cfg.initial_curvature_penalty, cfg.curvature_rate_penalty)
     ata = np.einsum("bki,bkj->bij", a, a) + reg
     aty = np.einsum("bki,bk->bi", a, dh)
     x = np.linalg.solve(ata, aty[..., None])[..., 0]
@@ -88,8 +106,28 @@ class BatchLQRTracker:
         self.velocity = fit_velocity_profile(self.poses, cfg)
         self.curvature = fit_curvature_profile(self.poses, self.velocity, cfg)
 
+    def schedule(self) -> list[tuple]:
+        """Per rollout, what `command` needs at steps 0 .. T-2 that does not depend on the
+        state, computed for every rollout and step at once: reference x, y, heading, its
+        sine and cosine, the target speed, the curvature window over the horizon and the
+        stop test on the target speed (lists, for the step loop of drive/pdm/simulate.py)."""
+        cfg = self.cfg
+        steps = self.poses.shape[1] - 1
+        last = self.velocity.shape[1] - 1
+        k = np.arange(steps)
+        poses = self.poses[:, :steps]
+        v_ref = self.velocity[:, np.minimum(k + cfg.horizon, last)]
+        kappa = self.curvature[:, np.minimum(k[:, None] + np.arange(cfg.horizon)[None], last)]
+        sin, cos = np.sin(poses[..., 2]), np.cos(poses[..., 2])
+        stops = v_ref <= cfg.stopping_velocity
+        return list(zip(poses[..., 0].tolist(), poses[..., 1].tolist(), poses[..., 2].tolist(), sin.tolist(),
+                        cos.tolist(), v_ref.tolist(), kappa.tolist(), stops.tolist()))
+
     def command(self, step: int, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Acceleration and steering-rate commands (B,) for states (B, 11) at `step`."""
+        """Acceleration and steering-rate commands (B,) for states (B, 11) at `step`.
+
+        The batched numpy form of one step; drive/pdm/simulate.py runs the same operations
+        per rollout on floats (bit-identical, tests/pdm/test_exactness.py)."""
         cfg = self.cfg
         last = self.velocity.shape[1] - 1
         ref = self.poses[:, step]

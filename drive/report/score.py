@@ -7,6 +7,7 @@ same log, when that scene is evaluated too.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,20 +59,61 @@ def baseline_plans(inputs) -> dict[Method, np.ndarray]:
     return plans
 
 
+class RolloutCache:
+    """The simulated plans of the scenes scored last, by (scene token, method).
+
+    EC compares a plan with the same method's plan 0.5 s earlier; when that frame was
+    scored here just before, its plans' states are taken from here instead of being
+    simulated again. Only the `keep` latest scenes are held; an entry is used only for
+    the very plan it was made from.
+    """
+
+    def __init__(self, keep: int = 64) -> None:
+        self.keep = keep
+        self._scenes: OrderedDict[str, dict[Method, tuple[np.ndarray, np.ndarray]]] = OrderedDict()
+
+    def put(self, token: str, method: Method, plan: np.ndarray, states: np.ndarray) -> None:
+        self._scenes.setdefault(token, {})[method] = (np.array(plan, dtype=np.float64), states)
+        self._scenes.move_to_end(token)
+        while len(self._scenes) > self.keep:
+            self._scenes.popitem(last=False)
+
+    def get(self, token: str, method: Method, plan: np.ndarray) -> np.ndarray | None:
+        entry = self._scenes.get(token, {}).get(method)
+        if entry is None or entry[0].shape != np.shape(plan) or not np.array_equal(entry[0], plan):
+            return None
+        return entry[1]
+
+
 def score_scene_methods(inputs, plans: dict[Method, np.ndarray], *, previous=None,
                         previous_plans: dict[Method, np.ndarray] | None = None,
-                        human_filter: bool = True) -> dict[Method, dict[str, float]]:
-    """Flat v1+v2 rows of every method's plan on one scene (one map/agent index shared)."""
-    from drive.pdm import SceneGeometry, score_scene
+                        human_filter: bool = True, rollouts: RolloutCache | None = None) -> dict[Method, dict[str, float]]:
+    """Flat v1+v2 rows of every method's plan on one scene, each as `score_scene` gives it.
 
-    geo = SceneGeometry.build(inputs)
+    The plans are simulated together once (a plan equal to PDM-Closed's or the human's
+    takes the metric cache's states) and scored for both versions with one map/agent
+    geometry. `rollouts`, kept by the caller from scene to scene, supplies the previous
+    frame's simulated plans for EC and receives this scene's.
+    """
+    from drive.pdm.scorer import Rollout, SceneScorer
+
+    scorer = SceneScorer(inputs)
+    methods = list(plans)
+    states = scorer.simulate([plans[m] for m in methods])
+    if rollouts is not None:
+        for m, s in zip(methods, states):
+            rollouts.put(inputs.token, m, plans[m], s)
+    prev: list = [None] * len(methods)
+    if previous is not None and previous_plans is not None:
+        wanted = [i for i, m in enumerate(methods) if m in previous_plans]
+        known = {i: rollouts.get(previous.token, methods[i], previous_plans[methods[i]]) if rollouts else None
+                 for i in wanted}
+        missing = [i for i in wanted if known[i] is None]
+        if missing:
+            simulated = SceneScorer(previous).simulate([previous_plans[methods[i]] for i in missing])
+            known.update(zip(missing, simulated))
+        for i in wanted:
+            prev[i] = Rollout(previous.timestamp_s, known[i])
     use_filter = bool(human_filter) and inputs.human_future is not None
-    out: dict[Method, dict[str, float]] = {}
-    for method, plan in plans.items():
-        prev = None
-        if previous is not None and previous_plans is not None and method in previous_plans:
-            prev = (previous, previous_plans[method])
-        v1 = score_scene(inputs, plan, version="v1", geometry=geo)
-        v2 = score_scene(inputs, plan, version="v2", geometry=geo, previous=prev, human_filter=use_filter)
-        out[method] = flat_row(v1, v2)
-    return out
+    rows = scorer.score_versions(states, ("v1", "v2"), previous=prev, human_filter=use_filter)
+    return {m: flat_row(rows["v1"][i], rows["v2"][i]) for i, m in enumerate(methods)}

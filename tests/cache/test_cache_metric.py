@@ -11,7 +11,7 @@ import pytest
 
 from base.errors import UserError
 from drive.logs.logset import LogSet
-from drive.pdm import SceneInputs, score_scene
+from drive.pdm import SceneInputs, score_scene, simulate_plan
 from drive.pdm.metric_cache import MetricCache, MetricCacheConfig, build_metric_cache, scene_inputs
 from tests.cache.cache_scenes import SCENES_PER_LOG, FixtureReader, make_scene, write_logs
 
@@ -129,5 +129,40 @@ def test_corrupt_or_unknown_scene_files_name_the_file(tmp_path):
     with pytest.raises(UserError, match="no scene with token 'nope'"):
         cache.load("nope")
     (out / "index.json").write_text(json.dumps({"format": "other", "version": 1}))
-    with pytest.raises(UserError, match="format 'other' v1, expected 'brainwam-metric-cache' v1"):
+    with pytest.raises(UserError, match="format 'other' v1, expected 'brainwam-metric-cache' v2$"):
         MetricCache(out)
+
+
+def test_an_older_cache_is_refused_in_one_line(tmp_path):
+    # Version 1 held no simulated reference states: its index and its scene files are
+    # both refused, each with one line saying what to do.
+    _, out = build(tmp_path, [VAL])
+    cache = MetricCache(out)
+    token = cache.tokens[0]
+    path = out / cache.entry(token)["file"]
+    arrays, header = cache.load(token).to_arrays()
+    SceneInputs.from_arrays(arrays, header)
+    for key in ("pdm_closed_states", "human_states"):
+        del arrays[key]
+    with pytest.raises(UserError, match=r"^x\.safetensors: header\.format: scene inputs of format 1, this scorer "
+                                        r"reads format 2: rebuild the metric cache$") as err:
+        SceneInputs.from_arrays(arrays, {**header, "format": 1}, where="x.safetensors")
+    assert "\n" not in str(err.value)
+    index = json.loads((out / "index.json").read_text())
+    (out / "index.json").write_text(json.dumps({**index, "version": 1}))
+    with pytest.raises(UserError, match=r"v1, expected 'brainwam-metric-cache' v2 \(an older cache: rebuild it") as err:
+        MetricCache(out)
+    assert "\n" not in str(err.value) and path.exists()
+
+
+def test_scenes_hold_the_references_simulated_once(tmp_path):
+    # The stored states are exactly what simulating the stored plans gives, so scoring
+    # from them changes nothing.
+    _, out = build(tmp_path, [VAL])
+    cache = MetricCache(out)
+    for token in cache.tokens:
+        inputs = cache.load(token)
+        assert inputs.pdm_closed_states.shape == inputs.human_states.shape == (41, 11)
+        np.testing.assert_array_equal(inputs.pdm_closed_states,
+                                      simulate_plan(inputs, inputs.pdm_closed_trajectory, inputs.plan_interval_s))
+        np.testing.assert_array_equal(inputs.human_states, simulate_plan(inputs, inputs.human_future, inputs.plan_interval_s))
