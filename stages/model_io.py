@@ -145,10 +145,8 @@ def model_config(artifact):
 
 def load_model(artifact, device=None):
     """Rebuild the model recorded in an artifact folder and load its weights (eval mode)."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
     import model as model_pkg
+    from artifacts.checkpoint import read_safetensors
 
     root = _root(artifact)
     meta = read_model_json(root)
@@ -159,12 +157,7 @@ def load_model(artifact, device=None):
         if folder is not None and not Path(folder).is_dir():
             raise UserError(f"{root / MODEL_JSON}: build.{key} folder {folder} does not exist")
     weights = root / MODEL_WEIGHTS
-    if not weights.is_file():
-        raise UserError(f"model artifact {root}: no {MODEL_WEIGHTS}")
-    try:
-        state = load_file(str(weights))
-    except (SafetensorError, OSError, ValueError) as e:
-        raise UserError(f"{weights}: unreadable safetensors ({str(e).splitlines()[0]})") from None
+    state = read_safetensors(weights, "model weights")
     net = model_pkg.build(cfg, seed=int(build.get("seed", 0)), pretrained_video=build.get("pretrained_video"),
                           pretrained_vlm=build.get("pretrained_vlm"))
     want = net.state_dict()

@@ -3,15 +3,13 @@
 It exists to smoke-test a cluster setup and the engine end to end: torchrun, DDP over
 gloo/NCCL, checkpoints, resume, preemption and restarts.  Data is synthetic, drawn from
 the seed, unless a "dataset" artifact with `data.safetensors` (float tensors `x` [N, D]
-and `y` [N, K]) is given.  The knobs `sleep_per_step`, `fail_at_step` and
-`nan_at_step` make kill, restart and NaN behaviour reproducible in tests.
+and `y` [N, K]) is given.  Tests inject faults (hold at a step, fail, NaN) through a
+test plugin program that wraps this one (`main`'s `wrap_task`), never through params.
 """
 
 from __future__ import annotations
 
-import math
-import os
-import time
+from collections.abc import Callable
 from typing import Any
 
 from base.errors import UserError
@@ -32,9 +30,8 @@ PROGRAM = Program(
         "grad_accum": Param(int, 1, "micro-batches per optimizer step"),
         "grad_clip": Param(float, 1.0, "max gradient norm (<= 0 disables)"),
         "bf16": Param(bool, False, "bfloat16 autocast"),
-        "sleep_per_step": Param(float, 0.0, "seconds to sleep each step (kill tests)"),
-        "fail_at_step": Param(int, -1, "raise on the last rank at this step, first attempt only (-1 never)"),
-        "nan_at_step": Param(int, -1, "make the loss NaN at this step (-1 never)"),
+        "progress_every_s": Param(float, 2.0, "seconds between progress lines and progress.json updates",
+                                  affects_result=False),
     },
     doc="Tiny MLP regression for smoke-testing training, checkpoints and resume.",
     resumable=True,
@@ -85,7 +82,7 @@ def load_dataset(path) -> tuple[Any, Any]:
 
 
 def build_task(ctx: StageContext):
-    import torch
+    """The training hooks: an MLP on x -> y, batches shuffled per epoch, MSE."""
     from torch import nn
 
     from stages.trainer import ShuffledSource, TrainTask
@@ -95,7 +92,6 @@ def build_task(ctx: StageContext):
         x, y = load_dataset(ctx.inputs["dataset"].file("data.safetensors"))
     else:
         x, y = synthetic_data(ctx.seed, p["samples"])
-    restart = int(os.environ.get("TORCHELASTIC_RESTART_COUNT", "0"))
 
     def build_model(_gen):
         return nn.Sequential(
@@ -104,46 +100,37 @@ def build_task(ctx: StageContext):
             nn.Linear(p["hidden"], y.shape[1]),
         )
 
-    def build_optimizer(model, steps):
-        opt = torch.optim.AdamW(model.parameters(), lr=p["lr"], weight_decay=0.01)
-        warmup = max(1, steps // 10)
-
-        def shape(k: int) -> float:  # linear warmup then cosine to 10%
-            if k < warmup:
-                return (k + 1) / warmup
-            frac = (k - warmup) / max(1, steps - warmup)
-            return 0.1 + 0.45 * (1 + math.cos(math.pi * frac))
-
-        return opt, torch.optim.lr_scheduler.LambdaLR(opt, shape)
-
     def build_data(spec):
         return ShuffledSource(lambda idx: (x[idx], y[idx]), x.shape[0], p["batch_size"], spec,
                               where=f"stage {ctx.stage}")
 
     def step(model, batch, info):
-        if info.micro == 0:
-            if p["sleep_per_step"] > 0:
-                time.sleep(p["sleep_per_step"])
-            if info.step == p["fail_at_step"] and restart == 0 and info.rank == info.world_size - 1:
-                raise RuntimeError(f"fail_at_step={info.step}: deliberate failure on rank {info.rank}")
         xb, yb = (t.to(info.device) for t in batch)
         err = model(xb).float() - yb
-        mse = err.pow(2).mean()
-        if info.step == p["nan_at_step"]:
-            mse = mse * float("nan")
-        return {"loss": mse, "mae": err.abs().mean().detach()}
+        return {"loss": err.pow(2).mean(), "mae": err.abs().mean().detach()}
 
-    return TrainTask(build_model, build_optimizer, build_data, step, name=ctx.stage)
+    return TrainTask(build_model=build_model, build_data=build_data, step=step, name=ctx.stage)
 
 
-def main(ctx: StageContext) -> dict:
-    from stages.trainer import TrainConfig, train
+def train_config(p: dict[str, Any]):
+    """AdamW (weight decay 0.01), linear warmup over 10 % of the steps, cosine to 10 %."""
+    from stages.optim import AdamW, WarmupCosine
+    from stages.trainer import TrainConfig
+
+    return TrainConfig(
+        steps=p["steps"], optimizer=AdamW(lr=p["lr"], weight_decay=0.01),
+        schedule=WarmupCosine(warmup=max(1, p["steps"] // 10), min_lr_ratio=0.1),
+        save_every=p["save_every"], keep_last=p["keep_last"], grad_clip=p["grad_clip"],
+        grad_accum=p["grad_accum"], bf16=p["bf16"], progress_every_s=p["progress_every_s"],
+    )
+
+
+def main(ctx: StageContext, wrap_task: Callable[[Any], Any] | None = None) -> dict:
+    """Train; `wrap_task` (tests) receives the TrainTask and returns the one to train."""
+    from stages.trainer import train
 
     ctx.params = PROGRAM.resolve_params(ctx.params, f"stage {ctx.stage}.params")
-    p = ctx.params
-    cfg = TrainConfig(
-        steps=p["steps"], save_every=p["save_every"], keep_last=p["keep_last"],
-        grad_clip=p["grad_clip"], grad_accum=p["grad_accum"], bf16=p["bf16"],
-        progress_every_s=2.0,
-    )
-    return train(ctx, cfg, build_task(ctx))
+    task = build_task(ctx)
+    if wrap_task is not None:
+        task = wrap_task(task)
+    return train(ctx, train_config(ctx.params), task)

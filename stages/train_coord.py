@@ -16,7 +16,7 @@ Loss: L_fuse (`model.loss_fuse`).
 from __future__ import annotations
 
 from pipeline.program import Input, Param, Program, StageContext
-from stages.training_common import common_params
+from stages.training_common import WrapTask, common_params
 
 PROGRAM = Program(
     name="train_coord",
@@ -65,12 +65,12 @@ def check_ego_token(net, name: str, artifact, want: str) -> None:
                         f"trained with ego_token {net.cfg.ego_token!r}, this stage builds {want!r}")
 
 
-def main(ctx: StageContext) -> dict:
+def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
     import dataclasses
 
     import model
-    from model.freeze import trainable_parameters
     from base.errors import UserError
+    from model.freeze import trainable_parameters
     from stages.training_common import StagePlan, check_params, run_stage
 
     p = ctx.params
@@ -116,6 +116,6 @@ def main(ctx: StageContext) -> dict:
         build_net=build_net, build_kwargs=build_kwargs, prepare=prepare, build_replica=replica,
         extra={"mode": p["mode"], "branches": {n: ctx.inputs[n].digest for n, _, _ in BRANCHES}},
     )
-    summary = run_stage(ctx, plan, ctx.inputs["cache"])
+    summary = run_stage(ctx, plan, ctx.inputs["cache"], wrap_task)
     summary["mode"] = p["mode"]
     return summary

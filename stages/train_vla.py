@@ -9,7 +9,7 @@ in train_wam.
 from __future__ import annotations
 
 from pipeline.program import Input, Param, Program, StageContext
-from stages.training_common import common_params
+from stages.training_common import WrapTask, common_params
 
 PROGRAM = Program(
     name="train_vla",
@@ -27,7 +27,8 @@ PROGRAM = Program(
 )
 
 
-def main(ctx: StageContext) -> dict:
+def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
     from stages.training_common import run_branch_stage
 
-    return run_branch_stage(ctx, stage="vla", variant="vla-only", pretrained_key="pretrained_vlm")
+    return run_branch_stage(ctx, stage="vla", variant="vla-only", pretrained_key="pretrained_vlm",
+                            wrap_task=wrap_task)

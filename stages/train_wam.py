@@ -11,7 +11,7 @@ val.jsonl, TensorBoard events); the DCP training state lives in the checkpoints.
 from __future__ import annotations
 
 from pipeline.program import Input, Param, Program, StageContext
-from stages.training_common import common_params
+from stages.training_common import WrapTask, common_params
 
 PROGRAM = Program(
     name="train_wam",
@@ -30,7 +30,8 @@ PROGRAM = Program(
 )
 
 
-def main(ctx: StageContext) -> dict:
+def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
     from stages.training_common import run_branch_stage
 
-    return run_branch_stage(ctx, stage="wam", variant="wam-only", pretrained_key="pretrained_video")
+    return run_branch_stage(ctx, stage="wam", variant="wam-only", pretrained_key="pretrained_video",
+                            wrap_task=wrap_task)

@@ -1,14 +1,28 @@
-"""The resumable training loop shared by every training stage.
+"""The resumable training loop shared by every training program.
 
-A stage describes its training as a `TrainTask` (callbacks that build the model, the
-optimizer/scheduler and the data source, and a step function returning loss terms) and
-calls `train(ctx, config, task)`.  The loop owns what every stage needs alike:
+A program describes its training as a `TrainTask` of hooks and a `TrainConfig` and calls
+`train(ctx, config, task)`.  The hooks, in the order the loop calls them:
+
+    build_model(generator) -> model        once, under an RNG seeded from the run's seed
+    parallelize(model, placement) -> module   DDP / FSDP2 / activation checkpointing;
+                                           default: DDP when world_size > 1
+    build_data(DataSpec) -> DataSource     the batches, with an exactly restorable position
+    validate(model, k)                     the weights after k steps, for k % val_every == 0
+                                           and after the last step (all ranks; timed apart)
+    step(module, batch, StepInfo) -> terms one micro-batch's loss terms ("loss" is optimised)
+    export(model) -> dict                  once at the end: write the final weights (one
+                                           gather, one write); returns summary additions;
+                                           default: model.safetensors of the full state
+
+The optimizer and LR schedule are config objects in `TrainConfig` (`stages.optim`).  The
+loop owns what every program needs alike:
 
 * seeding: one seed; per-rank generators derived from (seed, step, rank);
-* DDP wrapping when world_size > 1, gradient accumulation (no_sync on the inner
-  micro-batches), gradient clipping, optional bf16 autocast;
+* gradient accumulation (DDP's no_sync on the inner micro-batches), gradient clipping,
+  optional bf16 autocast;
 * checkpoints through `CheckpointManager` every `save_every` steps and at the end,
-  resume from the newest committed one (`resumed_from_step` in the summary);
+  resume from the newest committed one (`resumed_from_step` in the summary), also on
+  another world size when the data source can `seek`;
 * preemption: SIGTERM/SIGUSR2 only set a flag; at the next step boundary all ranks
   agree through all_reduce(MAX), save together and exit with EXIT_PREEMPTED;
 * NaN/inf detection: stop with one line naming the step, exit EXIT_NONFINITE, save
@@ -16,9 +30,8 @@ calls `train(ctx, config, task)`.  The loop owns what every stage needs alike:
 * metrics (run/metrics.jsonl, TensorBoard under run/tb/), a progress line on rank 0
   and `progress.json` in the work directory for the engine.
 
-Final outputs in `ctx.out_dir`: `model.safetensors` (deterministic bytes) and
-`train_state.json`.  On CPU a killed-and-resumed run ends bit-identical to an
-uninterrupted one.
+Final outputs in `ctx.out_dir`: what `export` writes and `train_state.json`.  On CPU a
+killed-and-resumed run ends bit-identical to an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -31,13 +44,16 @@ import random
 import signal
 import sys
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 from artifacts.atomic import write_json, write_text
 from base.errors import UserError
 from pipeline.program import EXIT_NONFINITE, EXIT_PREEMPTED, StageContext
+from stages.model_io import pick_device
+from stages.optim import AdamW, Constant, Schedule, build_optimizer, build_schedule
 
 PREEMPT_SIGNALS = (signal.SIGTERM, signal.SIGUSR2)
 
@@ -59,18 +75,25 @@ class TrainingStopped(SystemExit):
 @dataclass
 class TrainConfig:
     steps: int
+    optimizer: AdamW = field(default_factory=AdamW)
+    schedule: Schedule = field(default_factory=Constant)
     save_every: int = 3000
     keep_last: int = 2
     grad_clip: float = 1.0          # max global grad norm; <= 0 disables clipping
     grad_accum: int = 1             # micro-batches per optimizer step
-    bf16: bool = False              # autocast the step function to bfloat16
+    bf16: bool = False              # autocast the step (and validation) to bfloat16
     log_every: int = 1              # metrics.jsonl / TensorBoard every N steps
+    val_every: int = 0              # validate after every N-th step (0: after the last only)
     progress_every_s: float = 5.0   # progress line and progress.json cadence
 
     def validate(self) -> None:
         for name in ("steps", "grad_accum", "log_every"):
             if getattr(self, name) < 1:
                 raise UserError(f"trainer {name} must be >= 1, got {getattr(self, name)}")
+        if self.val_every < 0:
+            raise UserError(f"trainer val_every must be >= 0, got {self.val_every}")
+        self.optimizer.check("trainer optimizer")
+        self.schedule.check("trainer schedule")
 
 
 class DataSource(Protocol):
@@ -97,6 +120,22 @@ class DataSpec:
     world_size: int
 
 
+@dataclass(frozen=True)
+class Placement:
+    """Where this process trains."""
+
+    rank: int
+    world_size: int
+    device: Any
+
+
+def placement(ctx: StageContext) -> Placement:
+    """This process's rank, the world size and its device (this rank's GPU, else the CPU)."""
+    dist = _dist()
+    rank, world = (dist.get_rank(), dist.get_world_size()) if dist else (0, 1)
+    return Placement(rank, world, pick_device("auto", ctx.local_rank))
+
+
 @dataclass
 class StepInfo:
     step: int          # 1-based index of the optimizer step being computed
@@ -107,32 +146,40 @@ class StepInfo:
     generator: Any     # this rank's torch.Generator (noise, timesteps, dropout masks)
 
 
+def replicate(model, where: Placement):
+    """The default `parallelize`: DDP across ranks, the model itself on one rank."""
+    if where.world_size == 1:
+        return model
+    from torch.nn.parallel import DistributedDataParallel
+
+    return DistributedDataParallel(model, device_ids=[where.device.index] if where.device.type == "cuda" else None)
+
+
 @dataclass
 class TrainTask:
+    """The hooks of one training program (see the module docstring for their order)."""
+
     build_model: Callable[[Any], Any]                        # (init generator) -> nn.Module
-    build_optimizer: Callable[[Any, int], tuple[Any, Any]]   # (model, steps) -> (optim, sched|None)
     build_data: Callable[[DataSpec], DataSource]
-    step: Callable[[Any, Any, StepInfo], dict[str, Any]]     # -> loss terms, "loss" is optimized
+    step: Callable[[Any, Any, StepInfo], dict[str, Any]]     # (module, batch, info) -> loss terms
+    parallelize: Callable[[Any, Placement], Any] = replicate
+    validate: Callable[[Any, int], None] | None = None       # (model, steps done)
+    export: Callable[[Any], dict[str, Any]] | None = None    # (model) -> summary additions
     name: str = "train"
 
 
-class ShuffledSource:
-    """Epoch-shuffled batches over `num_samples` indexed samples, split across ranks.
+class EpochSource:
+    """A DataSource over `num_samples` indexed samples, in epochs, split across ranks.
 
-    Each epoch's order is a permutation drawn from a generator seeded by
-    (seed, epoch), so the position is just (epoch, batch) and depends only on the
-    global number of samples consumed.  Rank r takes its slice of each global batch.
-    The ragged tail of an epoch is skipped so every global batch is whole.
+    `order(epoch)` is the epoch's permutation of the sample indices (every rank computes
+    the same one); global batch b of an epoch is its slice [b*G, (b+1)*G), of which rank
+    r takes the r-th 1/world part, handed to `fetch`.  The ragged tail of an epoch is
+    skipped so every global batch is whole.  The position (epoch, batch) depends only on
+    the global number of samples consumed, so `seek` can reposition for another world size.
     """
 
-    def __init__(
-        self,
-        fetch: Callable[[Any], Any],
-        num_samples: int,
-        global_batch: int,
-        spec: DataSpec,
-        where: str = "data",
-    ):
+    def __init__(self, order: Callable[[int], Any], fetch: Callable[[Any], Any], num_samples: int,
+                 global_batch: int, spec: DataSpec, where: str = "data"):
         if global_batch < 1 or global_batch % spec.world_size:
             raise UserError(
                 f"{where}: batch size {global_batch} is not a positive multiple of "
@@ -140,32 +187,28 @@ class ShuffledSource:
             )
         if num_samples < global_batch:
             raise UserError(f"{where}: {num_samples} samples < batch size {global_batch}")
+        self.order = order
         self.fetch = fetch
-        self.num_samples = num_samples
         self.global_batch = global_batch
         self.local_batch = global_batch // spec.world_size
         self.batches_per_epoch = num_samples // global_batch
-        self.seed = spec.seed
         self.rank = spec.rank
         self.epoch = 0
         self.batch = 0
         self._order: tuple[int, Any] | None = None
 
-    def _permutation(self):
-        import torch
-
+    def _epoch_order(self):
         if self._order is None or self._order[0] != self.epoch:
-            gen = torch.Generator().manual_seed(derive_seed(self.seed, "data-order", self.epoch))
-            self._order = (self.epoch, torch.randperm(self.num_samples, generator=gen))
+            self._order = (self.epoch, self.order(self.epoch))
         return self._order[1]
 
     def next_batch(self) -> Any:
         start = self.batch * self.global_batch + self.rank * self.local_batch
-        indices = self._permutation()[start : start + self.local_batch]
+        picked = self._epoch_order()[start : start + self.local_batch]
         self.batch += 1
         if self.batch == self.batches_per_epoch:
             self.epoch, self.batch = self.epoch + 1, 0
-        return self.fetch(indices)
+        return self.fetch(picked)
 
     def state_dict(self) -> dict[str, int]:
         return {"epoch": self.epoch, "batch": self.batch, "global_batch": self.global_batch}
@@ -185,6 +228,20 @@ class ShuffledSource:
                 f"batches of {self.global_batch}"
             )
         self.epoch, self.batch = divmod(samples_seen // self.global_batch, self.batches_per_epoch)
+
+
+class ShuffledSource(EpochSource):
+    """An EpochSource whose epoch order is a permutation drawn from (seed, epoch)."""
+
+    def __init__(self, fetch: Callable[[Any], Any], num_samples: int, global_batch: int, spec: DataSpec,
+                 where: str = "data"):
+        def order(epoch: int):
+            import torch
+
+            gen = torch.Generator().manual_seed(derive_seed(spec.seed, "data-order", epoch))
+            return torch.randperm(num_samples, generator=gen)
+
+        super().__init__(order, fetch, num_samples, global_batch, spec, where)
 
 
 # -- per-rank state ----------------------------------------------------------------
@@ -400,14 +457,6 @@ def _dist():
     return dist if dist.is_available() and dist.is_initialized() else None
 
 
-def _device(ctx: StageContext):
-    import torch
-
-    if torch.cuda.is_available():
-        return torch.device("cuda", ctx.local_rank)
-    return torch.device("cpu")
-
-
 def _build_model(task: TrainTask, seed: int):
     import torch
 
@@ -431,6 +480,18 @@ def _reduce_mean(values: list[float], device) -> list[float]:
     return (t / dist.get_world_size()).tolist()
 
 
+def export_weights(ctx: StageContext, model) -> dict[str, Any]:
+    """The default `export`: the full state dict as `model.safetensors` (deterministic bytes)."""
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict
+
+    from artifacts.checkpoint import export_safetensors
+
+    full = get_model_state_dict(model, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
+    if ctx.is_rank0:
+        export_safetensors(ctx.out_dir / "model.safetensors", full)
+    return {}
+
+
 def train(ctx: StageContext, cfg: TrainConfig, task: TrainTask) -> dict[str, Any]:
     """Run (or resume) training to `cfg.steps`; returns the stage summary.
 
@@ -444,189 +505,239 @@ def train(ctx: StageContext, cfg: TrainConfig, task: TrainTask) -> dict[str, Any
     flag = _PreemptFlag()
     flag.install()
     try:
-        return _train(ctx, cfg, task, flag, wall0)
+        run = _Run(ctx, cfg, task)
+        reporter = _Reporter(ctx, cfg, run.step, active=run.where.rank == 0)
+        try:
+            _loop(run, reporter, flag)
+            extra = run.finish()
+            reporter.progress(run.step, run.last_terms.get("loss"), state="done", force=True)
+        finally:
+            reporter.close()
     finally:
         flag.restore()
+    return {
+        "step": run.step,
+        "resumed_from_step": run.resumed_from,
+        "world_size": run.where.world_size,
+        "samples_seen": run.step * run.samples_per_step,
+        "final_loss": run.last_terms.get("loss"),
+        "final_terms": run.last_terms,
+        "checkpoints_saved": run.saved,
+        "validation_s": round(run.val_s, 3),
+        "wall_s": round(time.monotonic() - wall0, 3),
+        **extra,
+    }
 
 
-def _train(ctx: StageContext, cfg: TrainConfig, task: TrainTask, flag: _PreemptFlag,
-           wall0: float) -> dict[str, Any]:
-    import torch
-    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict
+def _loop(run: _Run, reporter: _Reporter, flag: _PreemptFlag) -> None:
+    cfg = run.cfg
+    reporter.progress(run.step, None, force=True)
+    while run.step < cfg.steps:
+        if cfg.val_every and run.step % cfg.val_every == 0:
+            run.validate()  # the weights after `step` steps (step 0: the start; again after a resume)
+        t0 = time.perf_counter()
+        sums, grad_norm, waited = run.forward_backward()
+        nonfinite, signum = run.agree(sums["loss"], grad_norm, flag)
+        if nonfinite:
+            raise run.stop_nonfinite(reporter, float(sums["loss"]), float(grad_norm))
+        lr = run.optimizer_step()
+        if run.step % cfg.log_every == 0 or run.step == cfg.steps:
+            reporter.record(run.record(sums, grad_norm, lr, time.perf_counter() - t0, waited))
+        loss = run.last_terms.get("loss", float(sums["loss"]))
+        if run.manager.due(run.step) or run.step == cfg.steps or signum:
+            run.save()
+        reporter.progress(run.step, loss)
+        if signum and run.step < cfg.steps:
+            raise run.stop_preempted(reporter, signum, loss)
 
-    from artifacts.checkpoint import CheckpointManager, export_safetensors, step_name
 
-    dist = _dist()
-    rank, world = (dist.get_rank(), dist.get_world_size()) if dist else (0, 1)
-    device = _device(ctx)
+class _Run:
+    """One attempt's training state: model, optimizer, data, RNG stream, checkpoints."""
 
-    _seed_globals(ctx.seed, rank, 0)
-    stream = torch.Generator(device=device)
-    stream.manual_seed(_stream_seed(ctx.seed, rank, 0))
-    model = _build_model(task, ctx.seed).to(device)
-    optimizer, scheduler = task.build_optimizer(model, cfg.steps)
-    data = task.build_data(DataSpec(ctx.seed, rank, world))
-    samples_per_step = data.global_batch * cfg.grad_accum
+    def __init__(self, ctx: StageContext, cfg: TrainConfig, task: TrainTask):
+        import torch
 
-    manager = CheckpointManager(ctx.checkpoint_dir, cfg.save_every, cfg.keep_last)
-    manager.prepare()
-    step, resumed_from = 0, None
-    latest = manager.latest_step()
-    if latest is not None:
-        folder = manager.step_dir(latest)
-        if latest > cfg.steps:
-            raise UserError(f"{folder}: checkpoint step {latest} is beyond steps={cfg.steps}")
-        restored = manager.load(
-            latest, model=model, optimizer=optimizer, scheduler=scheduler,
-            rank_state=capture_rank_state(stream, data),
+        from artifacts.checkpoint import CheckpointManager
+
+        self.ctx, self.cfg, self.task = ctx, cfg, task
+        self.where = where = placement(ctx)
+        _seed_globals(ctx.seed, where.rank, 0)
+        self.stream = torch.Generator(device=where.device)
+        self.stream.manual_seed(_stream_seed(ctx.seed, where.rank, 0))
+        self.model = _build_model(task, ctx.seed).to(where.device)
+        # The optimizer is built after parallelize: under FSDP2 it holds the sharded parameters.
+        self.module = task.parallelize(self.model, where)
+        self.optimizer = build_optimizer(self.model, cfg.optimizer)
+        self.scheduler = build_schedule(self.optimizer, cfg.schedule, cfg.steps)
+        self.data = task.build_data(DataSpec(ctx.seed, where.rank, where.world_size))
+        self.samples_per_step = self.data.global_batch * cfg.grad_accum
+        self.params = [p for p in self.model.parameters() if p.requires_grad]
+        self.manager = CheckpointManager(ctx.checkpoint_dir, cfg.save_every, cfg.keep_last)
+        self.manager.prepare()
+        self.saved: list[int] = []
+        self.last_terms: dict[str, float] = {}
+        self.val_s = 0.0
+        self.resumed_from = self._resume()
+        self.step = self.resumed_from or 0
+
+    def _resume(self) -> int | None:
+        latest = self.manager.latest_step()
+        if latest is None:
+            return None
+        ctx, where = self.ctx, self.where
+        folder = self.manager.step_dir(latest)
+        if latest > self.cfg.steps:
+            raise UserError(f"{folder}: checkpoint step {latest} is beyond steps={self.cfg.steps}")
+        restored = self.manager.load(
+            latest, model=self.model, optimizer=self.optimizer, scheduler=self.scheduler,
+            rank_state=capture_rank_state(self.stream, self.data),
         )
         saved_sps = restored.extra.get("samples_per_step")
-        if saved_sps != samples_per_step:
+        if saved_sps != self.samples_per_step:
             raise UserError(
                 f"{folder}: saved with {saved_sps} samples per step, this run takes "
-                f"{samples_per_step} (batch size or grad_accum changed)"
+                f"{self.samples_per_step} (batch size or grad_accum changed)"
             )
         if restored.rank_state is not None:
-            restore_rank_state(restored.rank_state, stream, data)
+            restore_rank_state(restored.rank_state, self.stream, self.data)
+            return latest
+        # Another world size: model/optimizer were resharded by DCP; the data position
+        # follows from the global sample count, RNG streams restart from (seed, step, rank).
+        seek = getattr(self.data, "seek", None)
+        if seek is None:
+            raise UserError(
+                f"{folder}: saved with {restored.saved_world_size} ranks; data source "
+                f"{type(self.data).__name__} cannot be repositioned for {where.world_size} ranks "
+                f"(rerun with {restored.saved_world_size})"
+            )
+        seek(latest * self.samples_per_step)
+        _seed_globals(ctx.seed, where.rank, latest)
+        self.stream.manual_seed(_stream_seed(ctx.seed, where.rank, latest))
+        if where.rank == 0:
+            print(
+                f"notice: {folder.name} was saved with {restored.saved_world_size} ranks, "
+                f"resuming on {where.world_size}: model/optimizer resharded, data position recomputed "
+                f"from {latest * self.samples_per_step} samples, per-rank RNG re-derived from "
+                f"(seed, step {latest}, rank)",
+                file=sys.stderr, flush=True,
+            )
+        return latest
+
+    def _autocast(self):
+        import torch
+
+        return torch.autocast(self.where.device.type, dtype=torch.bfloat16, enabled=self.cfg.bf16)
+
+    def forward_backward(self) -> tuple[dict[str, Any], Any, float]:
+        """One optimizer step's micro-batches: mean loss terms, global grad norm, data wait (s)."""
+        import torch
+
+        cfg, where = self.cfg, self.where
+        self.optimizer.zero_grad(set_to_none=True)
+        no_sync = getattr(self.module, "no_sync", None)  # DDP: reduce gradients once per step
+        sums: dict[str, Any] = {}
+        waited = 0.0
+        for micro in range(cfg.grad_accum):
+            t_wait = time.perf_counter()
+            batch = self.data.next_batch()
+            waited += time.perf_counter() - t_wait
+            info = StepInfo(self.step + 1, micro, where.rank, where.world_size, where.device, self.stream)
+            inner = no_sync is not None and micro < cfg.grad_accum - 1
+            with no_sync() if inner else contextlib.nullcontext():
+                with self._autocast():
+                    terms = self.task.step(self.module, batch, info)
+                if "loss" not in terms:
+                    raise KeyError(f"{self.task.name}: step function returned no 'loss' term")
+                (terms["loss"].float() / cfg.grad_accum).backward()
+            for key, value in terms.items():
+                v = value.detach().float() / cfg.grad_accum
+                sums[key] = sums[key] + v if key in sums else v
+        if cfg.grad_clip > 0:
+            grad_norm = torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
         else:
-            # Another world size: model/optimizer were resharded by DCP; the data position
-            # follows from the global sample count, RNG streams restart from (seed, step, rank).
-            seek = getattr(data, "seek", None)
-            if seek is None:
-                raise UserError(
-                    f"{folder}: saved with {restored.saved_world_size} ranks; data source "
-                    f"{type(data).__name__} cannot be repositioned for {world} ranks "
-                    f"(rerun with {restored.saved_world_size})"
-                )
-            seek(latest * samples_per_step)
-            _seed_globals(ctx.seed, rank, latest)
-            stream.manual_seed(_stream_seed(ctx.seed, rank, latest))
-            if rank == 0:
-                print(
-                    f"notice: {folder.name} was saved with {restored.saved_world_size} ranks, "
-                    f"resuming on {world}: model/optimizer resharded, data position recomputed "
-                    f"from {latest * samples_per_step} samples, per-rank RNG re-derived from "
-                    f"(seed, step {latest}, rank)",
-                    file=sys.stderr, flush=True,
-                )
-        step = resumed_from = latest
+            grad_norm = torch.nn.utils.get_total_norm([p.grad for p in self.params if p.grad is not None])
+        if hasattr(grad_norm, "full_tensor"):  # a DTensor under FSDP2
+            grad_norm = grad_norm.full_tensor()
+        return sums, grad_norm, waited
 
-    wrapped = model
-    if world > 1:
-        from torch.nn.parallel import DistributedDataParallel
+    def agree(self, loss, grad_norm, flag: _PreemptFlag) -> tuple[bool, int]:
+        """All ranks together: did any see a non-finite loss or norm, did any get a signal?"""
+        import torch
 
-        wrapped = DistributedDataParallel(
-            model, device_ids=[device.index] if device.type == "cuda" else None
+        bad = not (math.isfinite(float(loss)) and math.isfinite(float(grad_norm)))
+        flags = torch.tensor([float(bad), float(flag.signum)], device=self.where.device)
+        dist = _dist()
+        if dist is not None:
+            dist.all_reduce(flags, op=dist.ReduceOp.MAX)
+        return flags[0].item() > 0, int(flags[1].item())
+
+    def optimizer_step(self) -> float:
+        """Apply the step; returns the lr it used."""
+        lr = self.optimizer.param_groups[0]["lr"]
+        self.optimizer.step()
+        self.scheduler.step()
+        self.step += 1
+        return lr
+
+    def record(self, sums: dict[str, Any], grad_norm, lr: float, dt: float, waited: float) -> dict[str, Any]:
+        keys = sorted(sums)
+        self.last_terms = dict(zip(keys, _reduce_mean([float(sums[k]) for k in keys], self.where.device)))
+        record = {"step": self.step, "lr": lr, "grad_norm": float(grad_norm),
+                  "samples_per_s": self.samples_per_step / dt if dt > 0 else 0.0,
+                  "data_wait_frac": waited / dt if dt > 0 else 0.0}
+        record.update({f"loss.{k}" if k != "loss" else "loss": v for k, v in self.last_terms.items()})
+        return record
+
+    def save(self) -> None:
+        self.manager.save(
+            self.step, model=self.model, optimizer=self.optimizer, scheduler=self.scheduler,
+            rank_state=capture_rank_state(self.stream, self.data),
+            extra={"samples_seen": self.step * self.samples_per_step, "samples_per_step": self.samples_per_step,
+                   "seed": self.ctx.seed, "steps": self.cfg.steps},
         )
-    params = [p for p in model.parameters() if p.requires_grad]
+        self.saved.append(self.step)
 
-    def save(at: int) -> None:
-        manager.save(
-            at, model=model, optimizer=optimizer, scheduler=scheduler,
-            rank_state=capture_rank_state(stream, data),
-            extra={"samples_seen": at * samples_per_step, "samples_per_step": samples_per_step,
-                   "seed": ctx.seed, "steps": cfg.steps},
+    def validate(self) -> None:
+        if self.task.validate is None:
+            return
+        t0 = time.perf_counter()
+        with self._autocast():
+            self.task.validate(self.model, self.step)
+        self.val_s += time.perf_counter() - t0
+
+    def finish(self) -> dict[str, Any]:
+        """The final validation and export, and train_state.json; returns the export's additions."""
+        self.validate()
+        if self.where.rank == 0:
+            self.ctx.out_dir.mkdir(parents=True, exist_ok=True)
+        export = self.task.export or (lambda model: export_weights(self.ctx, model))
+        extra = export(self.model) or {}
+        if self.where.rank == 0:
+            write_json(self.ctx.out_dir / "train_state.json",
+                       {"step": self.step, "samples_seen": self.step * self.samples_per_step, "seed": self.ctx.seed})
+        return extra
+
+    def stop_nonfinite(self, reporter: _Reporter, loss: float, grad_norm: float) -> TrainingStopped:
+        from artifacts.checkpoint import step_name
+
+        last = self.saved[-1] if self.saved else self.manager.latest_step()
+        kept = step_name(last) if last is not None else "none"
+        message = (
+            f"non-finite loss at step {self.step + 1} (loss {loss}, grad norm {grad_norm} on rank "
+            f"{self.where.rank}); stopped without saving, last checkpoint {kept} kept"
         )
-        saved.append(at)
+        if self.where.rank == 0:
+            print(f"error: {self.ctx.stage}: {message}", file=sys.stderr, flush=True)
+        reporter.progress(self.step, None, state="nonfinite", force=True, exit_code=EXIT_NONFINITE,
+                          message=message)
+        return TrainingStopped(EXIT_NONFINITE, message)
 
-    saved: list[int] = []
-    reporter = _Reporter(ctx, cfg, step, active=rank == 0)
-    last_terms: dict[str, float] = {}
-    try:
-        reporter.progress(step, None, force=True)
-        while step < cfg.steps:
-            t_step = time.perf_counter()
-            waited = 0.0
-            current = step + 1
-            optimizer.zero_grad(set_to_none=True)
-            sums: dict[str, Any] = {}
-            for micro in range(cfg.grad_accum):
-                t_wait = time.perf_counter()
-                batch = data.next_batch()
-                waited += time.perf_counter() - t_wait
-                info = StepInfo(current, micro, rank, world, device, stream)
-                inner = world > 1 and micro < cfg.grad_accum - 1
-                with wrapped.no_sync() if inner else contextlib.nullcontext():
-                    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-                        terms = task.step(wrapped, batch, info)
-                    if "loss" not in terms:
-                        raise KeyError(f"{task.name}: step function returned no 'loss' term")
-                    (terms["loss"].float() / cfg.grad_accum).backward()
-                for key, value in terms.items():
-                    v = value.detach().float() / cfg.grad_accum
-                    sums[key] = sums[key] + v if key in sums else v
-            if cfg.grad_clip > 0:
-                grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-            else:
-                grad_norm = torch.nn.utils.get_total_norm([p.grad for p in params if p.grad is not None])
-            if hasattr(grad_norm, "full_tensor"):  # a DTensor under FSDP2
-                grad_norm = grad_norm.full_tensor()
-            loss_local = float(sums["loss"])
-            bad = not (math.isfinite(loss_local) and math.isfinite(float(grad_norm)))
-            flags = torch.tensor([float(bad), float(flag.signum)], device=device)
-            if dist is not None:
-                dist.all_reduce(flags, op=dist.ReduceOp.MAX)
-            if flags[0].item() > 0:
-                last = saved[-1] if saved else manager.latest_step()
-                kept = step_name(last) if last is not None else "none"
-                message = (
-                    f"non-finite loss at step {current} (loss {loss_local}, grad norm "
-                    f"{float(grad_norm)} on rank {rank}); stopped without saving, last "
-                    f"checkpoint {kept} kept"
-                )
-                if rank == 0:
-                    print(f"error: {ctx.stage}: {message}", file=sys.stderr, flush=True)
-                reporter.progress(step, None, state="nonfinite", force=True,
-                                  exit_code=EXIT_NONFINITE, message=message)
-                raise TrainingStopped(EXIT_NONFINITE, message)
-            lr = optimizer.param_groups[0]["lr"]
-            optimizer.step()
-            if scheduler is not None:
-                scheduler.step()
-            step = current
+    def stop_preempted(self, reporter: _Reporter, signum: int, loss: float | None) -> TrainingStopped:
+        from artifacts.checkpoint import step_name
 
-            if step % cfg.log_every == 0 or step == cfg.steps:
-                keys = sorted(sums)
-                means = _reduce_mean([float(sums[k]) for k in keys], device)
-                last_terms = dict(zip(keys, means))
-                dt = time.perf_counter() - t_step
-                record = {"step": step, "lr": lr, "grad_norm": float(grad_norm),
-                          "samples_per_s": samples_per_step / dt if dt > 0 else 0.0,
-                          "data_wait_frac": waited / dt if dt > 0 else 0.0}
-                record.update({f"loss.{k}" if k != "loss" else "loss": v for k, v in last_terms.items()})
-                reporter.record(record)
-            loss_now = last_terms.get("loss", loss_local)
-            preempt = flags[1].item() > 0
-            if manager.due(step) or step == cfg.steps or preempt:
-                save(step)
-            reporter.progress(step, loss_now)
-            if preempt and step < cfg.steps:
-                name = signal.Signals(int(flags[1].item())).name
-                message = f"preempted by {name} at step {step}; saved {step_name(step)}"
-                if rank == 0:
-                    print(f"{ctx.stage}: {message}", file=sys.stderr, flush=True)
-                reporter.progress(step, loss_now, state="preempted", force=True,
-                                  exit_code=EXIT_PREEMPTED, message=message)
-                raise TrainingStopped(EXIT_PREEMPTED, message)
-
-        # Final weights in a deterministic form; the last DCP checkpoint stays for resume.
-        full = get_model_state_dict(model, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
-        if rank == 0:
-            ctx.out_dir.mkdir(parents=True, exist_ok=True)
-            export_safetensors(ctx.out_dir / "model.safetensors", full)
-            write_json(ctx.out_dir / "train_state.json",
-                       {"step": step, "samples_seen": step * samples_per_step, "seed": ctx.seed})
-        reporter.progress(step, last_terms.get("loss"), state="done", force=True)
-    finally:
-        reporter.close()
-
-    return {
-        "step": step,
-        "resumed_from_step": resumed_from,
-        "world_size": world,
-        "samples_seen": step * samples_per_step,
-        "final_loss": last_terms.get("loss"),
-        "final_terms": last_terms,
-        "checkpoints_saved": saved,
-        "wall_s": round(time.monotonic() - wall0, 3),
-    }
+        message = f"preempted by {signal.Signals(signum).name} at step {self.step}; saved {step_name(self.step)}"
+        if self.where.rank == 0:
+            print(f"{self.ctx.stage}: {message}", file=sys.stderr, flush=True)
+        reporter.progress(self.step, loss, state="preempted", force=True, exit_code=EXIT_PREEMPTED,
+                          message=message)
+        return TrainingStopped(EXIT_PREEMPTED, message)

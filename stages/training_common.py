@@ -1,16 +1,19 @@
 """What the three BrainWAM training stages share: params, data, objective, validation, output.
 
 Each stage (`train_wam`, `train_vla`, `train_coord`) describes how to build its network
-and which loss it optimises as a `StagePlan`; `run_stage` turns that into a `TrainTask`
-for the shared trainer loop (`stages/trainer.py`) and, once training ends, writes the
-final model through `stages.model_io` (so eval loads it) and the validation record.
+and which loss it optimises as a `StagePlan`; `run_stage` turns that into the trainer's
+hooks (`stages/trainer.py`): `build_model` (objective, probe-frozen parameters),
+`parallelize` (activation checkpointing, then DDP or FSDP2 ZeRO-2), `validate` (the val
+loss, recorded in val.jsonl), `export` (one gather of the final weights, written through
+`stages.model_io` so eval loads them).
 
 Pieces, each small:
 
-* `common_params` — the params every training stage declares (recipe, cadence, switches).
-* `CacheSource` — the trainer's `DataSource` over `drive.cache.loader.CacheLoader` (train split);
-  its position is (epoch, offset) and follows from the global sample count, so a run
-  saved on 2 ranks resumes on 1.
+* `common_params` — the params every training stage declares (recipe, cadence, switches);
+  `train_config` turns them into the trainer's config (AdamW and schedule objects).
+* `CacheSource` — the trainer's `EpochSource` over the latent cache's train split, in
+  `drive.cache.loader.CacheLoader`'s order; its position follows from the global sample
+  count, so a run saved on 2 ranks resumes on 1.
 * `make_objective` — wraps the model so that one `forward(batch, generator)` computes the
   stage loss: DDP (and FSDP2) see a real module call.
 * `freeze_unreached` — a probe backward pass; parameters the stage loss never reaches get
@@ -26,14 +29,15 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
-import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from base.errors import UserError
 from pipeline.program import Param, StageContext
+from stages.optim import SCHEDULES, AdamW, schedule_named
+from stages.trainer import DataSpec, EpochSource, TrainConfig
 
 VAL_FILE = "val.jsonl"       # in checkpoint_dir (kept across attempts) and in out/run/
 SHARDINGS = ("auto", "ddp", "zero2")
@@ -42,11 +46,11 @@ SHARDINGS = ("auto", "ddp", "zero2")
 def common_params(**defaults: Any) -> dict[str, Param]:
     """The params of every training stage; `defaults` overrides a default per stage."""
     d = {
-        "model": "tiny", "steps": 100_000, "batch_size": 48, "lr": 5e-5, "warmup": 200,
-        "min_lr_ratio": 0.0, "weight_decay": 0.01, "save_every": 3000, "keep_last": 2,
-        "grad_clip": 1.0, "grad_accum": 1, "bf16": False, "activation_checkpointing": False,
-        "sharding": "auto", "val_every": 1000, "val_samples": 256, "log_every": 1,
-        "sleep_per_step": 0.0, "nan_at_step": -1,
+        "model": "tiny", "steps": 100_000, "batch_size": 48, "lr": 5e-5, "schedule": "warmup-cosine",
+        "warmup": 200, "min_lr_ratio": 0.0, "weight_decay": 0.01, "adam_beta1": 0.9, "adam_beta2": 0.999,
+        "adam_eps": 1e-8, "save_every": 3000, "keep_last": 2, "grad_clip": 1.0, "grad_accum": 1,
+        "bf16": False, "activation_checkpointing": False, "sharding": "auto", "val_every": 1000,
+        "val_samples": 256, "log_every": 1, "progress_every_s": 2.0,
     }
     unknown = set(defaults) - set(d)
     if unknown:
@@ -58,9 +62,14 @@ def common_params(**defaults: Any) -> dict[str, Param]:
         "batch_size": Param(int, d["batch_size"], "global batch per micro-batch, all ranks together "
                             "(per-rank batch = batch_size / world size)"),
         "lr": Param(float, d["lr"], "peak AdamW learning rate"),
-        "warmup": Param(int, d["warmup"], "linear warmup steps before the cosine decay"),
+        "schedule": Param(str, d["schedule"], "lr schedule after the warmup: cosine decay to "
+                          "min_lr_ratio, or constant", choices=SCHEDULES),
+        "warmup": Param(int, d["warmup"], "linear warmup steps before the schedule"),
         "min_lr_ratio": Param(float, d["min_lr_ratio"], "cosine floor as a fraction of the peak lr"),
         "weight_decay": Param(float, d["weight_decay"], "AdamW weight decay (matrices only)"),
+        "adam_beta1": Param(float, d["adam_beta1"], "AdamW beta1"),
+        "adam_beta2": Param(float, d["adam_beta2"], "AdamW beta2"),
+        "adam_eps": Param(float, d["adam_eps"], "AdamW epsilon"),
         "save_every": Param(int, d["save_every"], "DCP checkpoint every N steps", affects_result=False),
         "keep_last": Param(int, d["keep_last"], "complete checkpoints kept (>= 2)", affects_result=False),
         "grad_clip": Param(float, d["grad_clip"], "max global gradient norm (<= 0 disables)"),
@@ -73,8 +82,8 @@ def common_params(**defaults: Any) -> dict[str, Param]:
         "val_every": Param(int, d["val_every"], "validation loss every N steps (and at the start and end)", affects_result=False),
         "val_samples": Param(int, d["val_samples"], "val-split samples per validation (0: all)", affects_result=False),
         "log_every": Param(int, d["log_every"], "metrics.jsonl / TensorBoard every N steps", affects_result=False),
-        "sleep_per_step": Param(float, d["sleep_per_step"], "seconds to sleep per step (fault-injection tests)"),
-        "nan_at_step": Param(int, d["nan_at_step"], "make the loss NaN at this step (fault-injection tests; -1 never)"),
+        "progress_every_s": Param(float, d["progress_every_s"], "seconds between progress lines and "
+                                  "progress.json updates", affects_result=False),
     }
 
 
@@ -84,7 +93,7 @@ def check_params(p: dict[str, Any], stage: str) -> None:
     for key in ("steps", "batch_size", "grad_accum", "val_every", "log_every", "save_every"):
         if p[key] < 1:
             raise UserError(f"{where}.{key}: must be >= 1, got {p[key]}")
-    for key in ("warmup", "val_samples"):
+    for key in ("warmup", "val_samples", "progress_every_s"):
         if p[key] < 0:
             raise UserError(f"{where}.{key}: must be >= 0, got {p[key]}")
     if not p["lr"] > 0:
@@ -93,88 +102,58 @@ def check_params(p: dict[str, Any], stage: str) -> None:
         raise UserError(f"{where}.min_lr_ratio: must be in [0, 1], got {p['min_lr_ratio']}")
     if p["weight_decay"] < 0:
         raise UserError(f"{where}.weight_decay: must be >= 0, got {p['weight_decay']}")
+    for key in ("adam_beta1", "adam_beta2"):
+        if not 0.0 <= p[key] < 1.0:
+            raise UserError(f"{where}.{key}: must be in [0, 1), got {p[key]}")
+    if not p["adam_eps"] > 0:
+        raise UserError(f"{where}.adam_eps: must be > 0, got {p['adam_eps']}")
 
 
 def resolve_sharding(p: dict[str, Any]) -> str:
     return ("zero2" if p["model"] == "paper" else "ddp") if p["sharding"] == "auto" else p["sharding"]
 
 
-# -- learning-rate schedule ------------------------------------------------------------
-
-
-def lr_factor(k: int, steps: int, warmup: int, floor: float) -> float:
-    """Multiplier of the peak lr for optimizer step k (0-based): linear warmup, then cosine."""
-    if k < warmup:
-        return (k + 1) / warmup
-    frac = min(1.0, (k - warmup) / max(1, steps - warmup))
-    return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * frac))
-
-
-def build_adamw(model, steps: int, p: dict[str, Any]):
-    """AdamW over the parameters that require grad; decay on matrices, not on biases/norms."""
-    import torch
-
-    decay, no_decay = [], []
-    for param in model.parameters():
-        if param.requires_grad:
-            (decay if param.ndim >= 2 else no_decay).append(param)
-    if not decay and not no_decay:
-        raise UserError("optimizer: the model has no trainable parameters")
-    groups = [{"params": decay, "weight_decay": p["weight_decay"]},
-              {"params": no_decay, "weight_decay": 0.0}]
-    opt = torch.optim.AdamW([g for g in groups if g["params"]], lr=p["lr"], betas=(0.9, 0.999), eps=1e-8)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda k: lr_factor(k, steps, p["warmup"], p["min_lr_ratio"]))
-    return opt, sched
+def train_config(p: dict[str, Any]) -> TrainConfig:
+    """The trainer's config for a stage's params: AdamW, the lr schedule, cadence, switches."""
+    return TrainConfig(
+        steps=p["steps"],
+        optimizer=AdamW(lr=p["lr"], betas=(p["adam_beta1"], p["adam_beta2"]), eps=p["adam_eps"],
+                        weight_decay=p["weight_decay"]),
+        schedule=schedule_named(p["schedule"], p["warmup"], p["min_lr_ratio"]),
+        save_every=p["save_every"], keep_last=p["keep_last"], grad_clip=p["grad_clip"],
+        grad_accum=p["grad_accum"], bf16=p["bf16"], log_every=p["log_every"], val_every=p["val_every"],
+        progress_every_s=p["progress_every_s"],
+    )
 
 
 # -- data ----------------------------------------------------------------------------
 
 
-class CacheSource:
+class CacheSource(EpochSource):
     """The trainer's DataSource over the latent cache's train split.
 
-    `global_batch` samples per micro-batch across all ranks; rank r gets its slice.
-    The position is (epoch, offset) of the loader; `seek` recomputes it from the global
-    sample count, which is what a resume on another world size needs.
+    `global_batch` samples per micro-batch across all ranks; rank r gets its slice.  The
+    epoch order is `CacheLoader.order` (the one every loader of this split and seed uses).
     """
 
     def __init__(self, cache, global_batch: int, seed: int, rank: int, world_size: int,
                  split: str = "train", where: str = "data"):
         from drive.cache.loader import CacheLoader
+        from drive.cache.threads import cpu_threads
 
         if global_batch < 1 or global_batch % world_size:
-            raise UserError(f"{where}: batch_size {global_batch} is not a positive multiple of "
+            raise UserError(f"{where}: batch size {global_batch} is not a positive multiple of "
                             f"world size {world_size}")
-        self.global_batch = global_batch
-        self.loader = CacheLoader(cache, global_batch // world_size, seed=seed, split=split,
-                                  rank=rank, world_size=world_size, workers=0)
-        self._it = None
+        loader = CacheLoader(cache, global_batch // world_size, seed=seed, split=split,
+                             rank=rank, world_size=world_size, workers=0)
 
-    def next_batch(self) -> dict:
-        if self._it is None:
-            self._it = self.loader.forever()
-        return next(self._it)
+        def fetch(rows):
+            # One thread: a parallel copy of a small batch loses to its own wake-up cost.
+            with cpu_threads(1):
+                return loader.cache.gather(rows, loader.keys)
 
-    def state_dict(self) -> dict[str, int]:
-        return {"epoch": self.loader.epoch, "offset": self.loader.offset, "global_batch": self.global_batch}
-
-    def load_state_dict(self, state: dict[str, int]) -> None:
-        if int(state["global_batch"]) != self.global_batch:
-            raise UserError(f"data position was saved for batch size {state['global_batch']}, "
-                            f"this run uses {self.global_batch}")
-        full = self.loader.state_dict()
-        full.update(epoch=int(state["epoch"]), offset=int(state["offset"]))
-        self.loader.load_state_dict(full)
-        self._it = None  # the next batch is planned from the restored position
-
-    def seek(self, samples_seen: int) -> None:
-        if samples_seen % self.global_batch:
-            raise UserError(f"data position: {samples_seen} samples is not a whole number of "
-                            f"batches of {self.global_batch}")
-        per_epoch = len(self.loader) * self.global_batch
-        epoch, offset = divmod(samples_seen, per_epoch)
-        self.load_state_dict({"epoch": epoch, "offset": offset, "global_batch": self.global_batch})
+        super().__init__(loader.order, fetch, len(loader.rows), global_batch,
+                         DataSpec(seed, rank, world_size), where)
 
 
 def open_cache(artifact, cfg) -> Any:
@@ -195,14 +174,8 @@ def open_cache(artifact, cfg) -> Any:
 # -- the objective and its preparation -----------------------------------------------
 
 
-def make_objective(net, stage: str, anchor: bool = False):
-    """`forward(batch, generator)` = the stage's loss terms; an nn.Module for DDP / FSDP2.
-
-    `anchor` adds a zero scalar parameter that enters the loss with weight 0: the shared
-    trainer always wraps DDP, and with FSDP2 sharding every real parameter is hidden from
-    DDP, which refuses a module without any parameter of its own to synchronise.
-    """
-    import torch
+def make_objective(net, stage: str):
+    """`forward(batch, generator)` = the stage's loss terms; an nn.Module for DDP / FSDP2."""
     import torch.nn as nn
 
     class _Body(nn.Module):
@@ -219,17 +192,17 @@ def make_objective(net, stage: str, anchor: bool = False):
         def __init__(self) -> None:
             super().__init__()
             self.body = _Body()
-            self.anchor = nn.Parameter(torch.zeros(1)) if anchor else None
+            # What build_model found, for model.json: branches frozen by the stage,
+            # parameters the loss never reaches.
+            self.frozen_modules: list[str] = []
+            self.unreached: list[str] = []
 
         @property
         def net(self):
             return self.body.net
 
         def forward(self, batch: dict, generator) -> dict:
-            terms = self.body(batch, generator)
-            if self.anchor is not None:
-                terms["loss"] = terms["loss"] + 0.0 * self.anchor.sum()
-            return terms
+            return self.body(batch, generator)
 
     return _Objective()
 
@@ -262,22 +235,18 @@ def freeze_unreached(objective, cfg, stage: str, device) -> list[str]:
 
 def apply_activation_checkpointing(module) -> int:
     """Recompute every per-layer FFN (`…layers.N.mlp`, `…blocks.N.ffn`, expert FFNs) in
-    backward instead of storing its wide hidden activations.  Returns how many."""
-    import functools
+    backward instead of storing its wide hidden activations.  Returns how many.
 
-    import torch
-    from torch.utils.checkpoint import checkpoint
-
-    def wrapped(forward, *args, **kwargs):
-        if not torch.is_grad_enabled():
-            return forward(*args, **kwargs)
-        return checkpoint(forward, *args, use_reentrant=False, **kwargs)
+    torch's composable `checkpoint` (non-reentrant, RNG state preserved) hooks the FFN
+    module itself, so parameter names and state-dict keys stay as they are.
+    """
+    from torch.distributed._composable import checkpoint
 
     count = 0
     for name, sub in module.named_modules():
         parts = name.split(".")
         if len(parts) >= 2 and parts[-1] in ("ffn", "mlp") and parts[-2].isdigit():
-            sub.forward = functools.partial(wrapped, sub.forward)
+            checkpoint(sub)
             count += 1
     return count
 
@@ -299,11 +268,6 @@ def shard_zero2(objective) -> int:
             fully_shard(sub, reshard_after_forward=False)
             count += 1
     fully_shard(objective.body, reshard_after_forward=False)
-    # Everything FSDP2 owns is hidden from the trainer's DDP wrapper (only the anchor syncs).
-    objective._ddp_params_and_buffers_to_ignore = (
-        [n for n, _ in objective.named_parameters() if n != "anchor"]
-        + [n for n, _ in objective.named_buffers()]
-    )
     return count
 
 
@@ -439,7 +403,13 @@ class StagePlan:
     build_replica: Callable[[], Any] | None = None      # a net to receive final weights (default build_net)
 
 
-def run_branch_stage(ctx: StageContext, *, stage: str, variant: str, pretrained_key: str) -> dict[str, Any]:
+# Receives a stage's TrainTask and returns the one to train: the seam through which test
+# plugins wrap `step` to inject faults (a hold at a step, a failure, a NaN).
+WrapTask = Callable[[Any], Any]
+
+
+def run_branch_stage(ctx: StageContext, *, stage: str, variant: str, pretrained_key: str,
+                     wrap_task: WrapTask | None = None) -> dict[str, Any]:
     """Stage 1 or 2: one branch alone (`wam-only` or `vla-only`), from the pretrained folder
     named by the `pretrained_key` param or from random init, on the latent cache."""
     import model
@@ -452,103 +422,96 @@ def run_branch_stage(ctx: StageContext, *, stage: str, variant: str, pretrained_
     kwargs = {"seed": ctx.seed, pretrained_key: p[pretrained_key] or None}
     plan = StagePlan(stage=stage, config=cfg, config_name=p["model"], variant=variant,
                      build_net=lambda: model.build(cfg, **kwargs), build_kwargs=kwargs)
-    return run_stage(ctx, plan, ctx.inputs["cache"])
+    return run_stage(ctx, plan, ctx.inputs["cache"], wrap_task)
 
 
-def run_stage(ctx: StageContext, plan: StagePlan, cache_artifact) -> dict[str, Any]:
-    """Train `plan` with the shared loop, then write model.json/model.safetensors + val record."""
-    import torch
-
-    from stages.trainer import DataSpec, TrainConfig, TrainTask, train
+def run_stage(ctx: StageContext, plan: StagePlan, cache_artifact, wrap_task: WrapTask | None = None
+              ) -> dict[str, Any]:
+    """Train `plan` with the shared loop; the outputs are model.json/model.safetensors,
+    run/val.jsonl and the summary."""
+    from stages.trainer import placement, train
 
     p = ctx.params
-    sharding = resolve_sharding(p)
     cache = open_cache(cache_artifact, plan.config)
-    holder: dict[str, Any] = {}
+    where = placement(ctx)
+    validator = Validator(cache, ctx.seed, p["val_samples"], max(1, p["batch_size"] // where.world_size),
+                          where.rank, where.world_size)
     val_log = ValLog(ctx)
-
-    def device_of():
-        if torch.cuda.is_available():
-            return torch.device("cuda", ctx.local_rank)
-        return torch.device("cpu")
-
-    def build_model(_gen):
-        device = device_of()
-        net = plan.build_net()
-        frozen_branches = plan.prepare(net) if plan.prepare is not None else []
-        objective = make_objective(net, plan.stage, anchor=sharding == "zero2").to(device)
-        unreached = freeze_unreached(objective, plan.config, plan.stage, device)
-        if p["activation_checkpointing"]:
-            holder["checkpointed_ffns"] = apply_activation_checkpointing(objective)
-        if sharding == "zero2":
-            if not (torch.distributed.is_available() and torch.distributed.is_initialized()):
-                raise UserError(f"stage {ctx.stage}.params.sharding: zero2 needs torch.distributed "
-                                "(run with nproc_per_node >= 2)")
-            holder["sharded_units"] = shard_zero2(objective)
-        holder.update(objective=objective, unreached=unreached, frozen_branches=frozen_branches)
-        return objective
-
-    def build_optimizer(model, steps):
-        return build_adamw(model, steps, p)
-
-    def build_data(spec: DataSpec):
-        holder["validator"] = Validator(cache, spec.seed, p["val_samples"], p["batch_size"] // spec.world_size
-                                        or 1, spec.rank, spec.world_size)
-        return CacheSource(cache, p["batch_size"], spec.seed, spec.rank, spec.world_size,
-                           where=f"stage {ctx.stage}")
-
-    def step(model, batch, info):
-        if info.micro == 0:
-            if (info.step - 1) % p["val_every"] == 0:
-                # Weights after step-1 optimizer steps: the first record is the starting value.
-                val_log.add(info.step - 1, holder["validator"].evaluate(holder["objective"], info.device))
-            if p["sleep_per_step"] > 0:
-                time.sleep(p["sleep_per_step"])
-        batch = {k: v.to(info.device) for k, v in batch.items()}
-        terms = model(batch, info.generator)
-        if info.step == p["nan_at_step"]:
-            terms["loss"] = terms["loss"] * float("nan")
-        return terms
-
-    cfg = TrainConfig(steps=p["steps"], save_every=p["save_every"], keep_last=p["keep_last"],
-                      grad_clip=p["grad_clip"], grad_accum=p["grad_accum"], bf16=p["bf16"],
-                      log_every=p["log_every"], progress_every_s=2.0)
     try:
-        summary = train(ctx, cfg, TrainTask(build_model, build_optimizer, build_data, step, name=ctx.stage))
-        objective = holder["objective"]
-        device = device_of()
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=p["bf16"]):
-            final = holder["validator"].evaluate(objective, device)
+        task = stage_task(ctx, plan, cache, validator, val_log)
+        if wrap_task is not None:
+            task = wrap_task(task)
+        summary = train(ctx, train_config(p), task)
         history = val_log.history()
-        if not history or history[-1]["step"] != summary["step"]:
-            val_log.add(summary["step"], final)
-            history = val_log.history()
-        full = _full_state(objective, sharding)
         if ctx.is_rank0:
-            _write_outputs(ctx, plan, full, history, holder, sharding)
+            from artifacts.atomic import write_text
+
+            ctx.run_dir.mkdir(parents=True, exist_ok=True)
+            write_text(ctx.run_dir / VAL_FILE, "".join(json.dumps(r, sort_keys=True) + "\n" for r in history))
     finally:
         val_log.close()
     first, last = history[0], history[-1]
     summary.update(
-        stage_loss=plan.stage, model=plan.config_name, variant=plan.variant, sharding=sharding,
-        val_samples=holder["validator"].samples,
+        stage_loss=plan.stage, model=plan.config_name, variant=plan.variant, val_samples=validator.samples,
         val_loss_initial=first["val_loss"], val_loss_initial_step=first["step"],
         val_loss_final=last["val_loss"], val_loss_final_step=last["step"],
         val_loss_ratio=last["val_loss"] / first["val_loss"] if first["val_loss"] else None,
-        trainable_parameters=_count(objective, True), frozen_parameters=_count(objective, False),
-        unreached_parameters=len(holder["unreached"]),
     )
     return summary
 
 
+def stage_task(ctx: StageContext, plan: StagePlan, cache, validator: Validator, val_log: ValLog):
+    """The trainer's hooks for one stage."""
+    import torch
+
+    from stages.trainer import TrainTask, placement, replicate
+
+    p = ctx.params
+    sharding = resolve_sharding(p)
+    device = placement(ctx).device
+
+    def build_model(_gen):
+        net = plan.build_net()
+        frozen_modules = plan.prepare(net) if plan.prepare is not None else []
+        objective = make_objective(net, plan.stage).to(device)
+        objective.frozen_modules = frozen_modules
+        objective.unreached = freeze_unreached(objective, plan.config, plan.stage, device)
+        return objective
+
+    def parallelize(objective, where):
+        if p["activation_checkpointing"]:
+            apply_activation_checkpointing(objective)
+        if sharding != "zero2":
+            return replicate(objective, where)
+        if not (torch.distributed.is_available() and torch.distributed.is_initialized()):
+            raise UserError(f"stage {ctx.stage}.params.sharding: zero2 needs torch.distributed "
+                            "(run with nproc_per_node >= 2)")
+        shard_zero2(objective)
+        return objective
+
+    def build_data(spec):
+        return CacheSource(cache, p["batch_size"], spec.seed, spec.rank, spec.world_size,
+                           where=f"stage {ctx.stage}")
+
+    def step(module, batch, info):
+        return module({k: v.to(info.device) for k, v in batch.items()}, info.generator)
+
+    def validate(objective, steps_done: int):
+        val_log.add(steps_done, validator.evaluate(objective, device))
+
+    def export(objective) -> dict[str, Any]:
+        full = _full_state(objective, sharding)  # the one gather (collective under zero2)
+        if ctx.is_rank0:
+            _write_model(ctx, plan, full, objective, sharding)
+        return {"sharding": sharding, "trainable_parameters": _count(objective, True),
+                "frozen_parameters": _count(objective, False), "unreached_parameters": len(objective.unreached)}
+
+    return TrainTask(build_model=build_model, build_data=build_data, step=step, parallelize=parallelize,
+                     validate=validate, export=export, name=ctx.stage)
+
+
 def _count(module, trainable: bool) -> int:
-    total = 0
-    for name, param in module.named_parameters():
-        if name == "anchor":
-            continue
-        if param.requires_grad == trainable:
-            total += param.numel()
-    return total
+    return sum(param.numel() for param in module.parameters() if param.requires_grad == trainable)
 
 
 def _full_state(objective, sharding: str) -> dict[str, Any]:
@@ -563,18 +526,14 @@ def _full_state(objective, sharding: str) -> dict[str, Any]:
     return {k[len(prefix):]: v.detach().to("cpu") for k, v in state.items() if k.startswith(prefix)}
 
 
-def _write_outputs(ctx: StageContext, plan: StagePlan, full: dict, history: list[dict], holder: dict,
-                   sharding: str) -> None:
-    """Rank 0: model.json + model.safetensors through model_io, and run/val.jsonl."""
-    from artifacts.atomic import write_text
+def _write_model(ctx: StageContext, plan: StagePlan, full: dict, objective, sharding: str) -> None:
+    """Rank 0: model.json + model.safetensors through model_io (the one write)."""
     from stages.model_io import save_model
 
     # A plain replica carries the final weights (under FSDP2 the trained one holds DTensors).
     net = (plan.build_replica or plan.build_net)()
     net.load_state_dict(full, strict=True)
     extra = {"stage": ctx.stage, "stage_loss": plan.stage, "sharding": sharding,
-             "frozen_modules": holder["frozen_branches"], "unreached_parameters": holder["unreached"],
+             "frozen_modules": objective.frozen_modules, "unreached_parameters": objective.unreached,
              **plan.extra}
     save_model(ctx.out_dir, net, plan.config_name, plan.variant, extra=extra, **plan.build_kwargs)
-    ctx.run_dir.mkdir(parents=True, exist_ok=True)
-    write_text(ctx.run_dir / VAL_FILE, "".join(json.dumps(r, sort_keys=True) + "\n" for r in history))

@@ -46,7 +46,8 @@ def timed_steps(objective, optimizer, batches, steps: int, warmup: int = 3) -> d
 def build(config: str, stage: str, mode: str | None = None):
     import model
     from model.freeze import trainable_parameters
-    from stages.training_common import build_adamw, freeze_unreached, make_objective
+    from stages.optim import AdamW, build_optimizer
+    from stages.training_common import freeze_unreached, make_objective
 
     variant = {"wam": "wam-only", "vla": "vla-only", "fuse": "brainwam"}[stage]
     cfg = model.with_variant(model.get_config(config), variant)
@@ -55,8 +56,7 @@ def build(config: str, stage: str, mode: str | None = None):
         trainable_parameters(net, mode)
     objective = make_objective(net, stage)
     freeze_unreached(objective, cfg, stage, "cpu")
-    params = {"lr": 1e-4, "weight_decay": 0.01, "warmup": 0, "min_lr_ratio": 0.0}
-    optimizer, _ = build_adamw(objective, 1000, params)
+    optimizer = build_optimizer(objective, AdamW(lr=1e-4, weight_decay=0.01))
     trainable = sum(p.numel() for p in objective.parameters() if p.requires_grad)
     return cfg, objective, optimizer, trainable
 
@@ -64,8 +64,8 @@ def build(config: str, stage: str, mode: str | None = None):
 def make_cache(root: Path) -> Path:
     from drive.cache.build import BuildConfig, build_cache
     from drive.cache.contract import LAYOUTS
+    from drive.logs.logset import find_logs
     from drive.world.writer import generate
-    from stages.cache_latents import find_logs
 
     generate(root / "logs", logs=4, seconds=12.0, seed=0)
     build_cache(find_logs(root / "logs"), root / "latent", root / "shards", BuildConfig(LAYOUTS["tiny"]),

@@ -7,7 +7,9 @@ Needs a running Slurm (bash ops/slurm/local-slurm.sh start; SLURM_CONF set).  Pr
   job having decided its stage (dependency release, scheduling, interpreter start),
   and the stage's own run time;
 * a preemption: the gap from the requeue to the next attempt having decided its stage
-  (the requeue hold, `AuthInfo=cred_expire`, plus the start);
+  (the requeue hold, `AuthInfo=cred_expire`, plus the start).  The preempted run is the
+  `smoke` spec with its train stage run by the test plugin `t_fault_smoke`
+  (tests/plugins/bwfault), which holds both ranks in step 11 until the USR2 arrives;
 * a fully cached rerun with `--executor slurm` (no job submitted).
 
     .venv/bin/python ops/slurm/bench_overhead.py
@@ -18,6 +20,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 import tempfile
@@ -26,11 +29,14 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
 BRAINWAM = [sys.executable, "-m", "pipeline.cli"]
+# smoke_train with test-only fault knobs, for the preemption (see tests/plugins/bwfault).
+FAULT_ENV = {"BRAINWAM_PROGRAMS": "t_fault_smoke=tests.plugins.bwfault.smoke", "PYTHONPATH": str(REPO)}
+HOLD = 11  # checkpoint 10 committed, both ranks in step 11
 
 
 def brainwam(*args: str, wait: bool = True):
     proc = subprocess.Popen([*BRAINWAM, *args], cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, **FAULT_ENV})
     if not wait:
         return proc
     out, err = proc.communicate()
@@ -61,6 +67,20 @@ def stage_gaps(store: Path, run_id: str) -> dict[str, tuple[float, float]]:
     return out
 
 
+def held_smoke_spec(root: Path) -> tuple[Path, Path]:
+    """The `smoke` spec whose train stage holds at step HOLD; (spec, hold folder)."""
+    from pipeline.spec import read_spec_text
+
+    events = root / "events"
+    _, text = read_spec_text("smoke")
+    text = re.sub(r'(\[stages\.train\]\nprogram = )"smoke_train"', r'\1"t_fault_smoke"', text)
+    text = re.sub(r"(\[stages\.train\]\n(?:.*\n)*?params = \{ )",
+                  rf'\1hold_at_step = {HOLD}, hold_dir = "{events}", ', text)
+    spec = root / "smoke-held.toml"
+    spec.write_text(text)
+    return spec, events
+
+
 def main() -> None:
     from pipeline.executors.slurm import slurm_unavailable
 
@@ -79,12 +99,10 @@ def main() -> None:
         for name, (start, ran) in stage_gaps(slurm_store, res["run_id"]).items():
             print(f"  {name:<8} ready -> decided {start:5.1f} s, stage ran {ran:5.1f} s")
 
-        proc = brainwam("run", "smoke", "--executor", "slurm", "--store", str(slurm_store),
-                        "--json", "--quiet", "--set", "train.sleep_per_step=0.25", wait=False)
-        ckpts = slurm_store / "work" / "train"
-        first = {p.name for p in ckpts.iterdir()}
-        while not [p for p in ckpts.glob("*/checkpoints/step-000000010/COMMITTED.json")
-                   if p.parents[2].name not in first]:
+        spec, events = held_smoke_spec(root)
+        proc = brainwam("run", str(spec), "--executor", "slurm", "--store", str(slurm_store),
+                        "--json", "--quiet", wait=False)
+        while not all((events / f"held.train.step-{HOLD}.rank-{r}").exists() for r in range(2)):
             time.sleep(0.1)
             if proc.poll() is not None:
                 raise SystemExit(proc.communicate()[1])

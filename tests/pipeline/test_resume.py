@@ -1,5 +1,7 @@
-"""Kill a whole `brainwam run` (engine, torchrun agent, both ranks) with SIGKILL after
-its first committed checkpoint; the rerun resumes and ends bit-identical."""
+"""Kill a whole `brainwam run` (engine, torchrun agent, both ranks) with SIGKILL while
+its ranks hold just after the first committed checkpoint; the rerun resumes and ends
+bit-identical.  The stage runs smoke_train through its fault-injection wrapper
+(tests.plugins.bwfault), whose hold knobs do not enter the fingerprint."""
 
 from __future__ import annotations
 
@@ -8,10 +10,10 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 from tests.conftest import REPO
+from tests.plugins.bwfault import programs_env, release, wait_held
 
 SPEC = """
 [pipeline]
@@ -19,16 +21,22 @@ name = "resume"
 seed = 5
 
 [stages.train]
-program = "smoke_train"
-params = { steps = 24, save_every = 8, sleep_per_step = 0.15, batch_size = 16 }
-resources = { nproc_per_node = 2 }
+program = "t_fault_smoke"
+params = {{ steps = 24, save_every = 8, batch_size = 16{hold} }}
+resources = {{ nproc_per_node = 2 }}
 """
+HOLD = 9  # the first step after the checkpoint at step 8
+
+
+def hold(events: Path, step: int = HOLD) -> str:
+    """Spec params that hold both ranks at the start of `step` (see tests.plugins.bwfault)."""
+    return f', hold_at_step = {step}, hold_dir = "{events}"'
 
 
 def brainwam(*args, **kw):
     return subprocess.Popen([sys.executable, "-m", "pipeline.cli", *map(str, args)],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, **kw)
+                            text=True, env={**os.environ, **programs_env()}, **kw)
 
 
 def kill_everything_under(store: Path) -> int:
@@ -57,56 +65,65 @@ def final(store: Path) -> dict:
     return json.loads(out.stdout)
 
 
-def wait_for_checkpoint(store: Path, proc, step: int = 8) -> None:
-    deadline = time.monotonic() + 120
-    pattern = f"*/checkpoints/step-{step:09d}/COMMITTED.json"
-    while not list((store / "work" / "train").glob(pattern)):
-        assert time.monotonic() < deadline and proc.poll() is None, proc.communicate()
-        time.sleep(0.05)
+def wait_for_hold(events: Path, proc, step: int = HOLD, ranks: int = 2) -> None:
+    """Until every rank of stage `train` holds at `step` (the checkpoints before it committed)."""
+    wait_held(events, "train", step, ranks, proc=proc,
+              describe=lambda: str(proc.communicate()) if proc.poll() is not None else "")
+
+
+def plan_json(spec: Path, store: Path) -> dict:
+    out = subprocess.run([sys.executable, "-m", "pipeline.cli", "plan", str(spec), "--store", str(store), "--json"],
+                         capture_output=True, text=True, cwd=REPO, env={**os.environ, **programs_env()})
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)["stages"]["train"]
 
 
 def test_sigkill_whole_run_then_rerun_resumes_bit_identical(tmp_path):
-    spec = tmp_path / "resume.toml"
-    spec.write_text(SPEC)
+    spec, held = tmp_path / "resume.toml", tmp_path / "held.toml"
+    events, stop_events = tmp_path / "events", tmp_path / "stop-events"
+    spec.write_text(SPEC.format(hold=""))
+    held.write_text(SPEC.format(hold=hold(events)))
     clean, killed, stopped = tmp_path / "clean", tmp_path / "killed", tmp_path / "stopped"
 
     ref = brainwam("run", spec, "--store", clean, "--json")
-    victim = brainwam("run", spec, "--store", killed, "--json")
-    wait_for_checkpoint(killed, victim)
+    victim = brainwam("run", held, "--store", killed, "--json")
+    wait_for_hold(events, victim)
     assert kill_everything_under(killed) >= 3
     victim.wait()
     out, err = ref.communicate(timeout=240)
     assert ref.returncode == 0, err
     assert json.loads(out)["stages"]["train"]["status"] == "ran"
 
-    rerun = brainwam("run", spec, "--store", killed, "--json")
+    release(events)  # the rerun reaches the hold's step again
+    rerun = brainwam("run", held, "--store", killed, "--json")
     out, err = rerun.communicate(timeout=240)
     assert rerun.returncode == 0, err
     result = json.loads(out)["stages"]["train"]
-    assert result["status"] == "resumed" and result["resumed_from_step"] >= 8, result
+    assert result["status"] == "resumed" and result["resumed_from_step"] == 8, result
 
     a, b = final(clean), final(killed)
-    assert a["fingerprint"] == b["fingerprint"]
+    assert a["fingerprint"] == b["fingerprint"]  # the hold knobs do not enter it
     assert a["files"]["model.safetensors"]["sha256"] == b["files"]["model.safetensors"]["sha256"]
     assert a["digest"] == b["digest"]
     # The lineage records both attempts and the checkpoint the run resumed from.
     assert len(b["attempts"]) == 2 and b["resumed_from"]["checkpoint"]
     assert b["resumed_from"]["step"] == result["resumed_from_step"]
 
-    # SIGTERM to `brainwam run` (a local preemption): the stage saves at the next step
-    # boundary and stops "preempted"; plan says where a rerun resumes; it does.
-    polite = brainwam("run", spec, "--store", stopped, "--json")
-    wait_for_checkpoint(stopped, polite)
+    # SIGTERM to `brainwam run` (a local preemption) while the ranks hold in step 9: the
+    # stage saves at the end of that step and stops "preempted"; plan says where a rerun
+    # resumes; it does.
+    stop_spec = tmp_path / "stop.toml"
+    stop_spec.write_text(SPEC.format(hold=hold(stop_events)))
+    polite = brainwam("run", stop_spec, "--store", stopped, "--json")
+    wait_for_hold(stop_events, polite)
     polite.send_signal(signal.SIGTERM)
     out, err = polite.communicate(timeout=120)
     assert polite.returncode == 1, err
     stage = json.loads(out)["stages"]["train"]
     assert stage["status"] == "failed" and "preempted" in stage["reason"], stage
-    plan = subprocess.run([sys.executable, "-m", "pipeline.cli", "plan", str(spec), "--store",
-                           str(stopped), "--json"], capture_output=True, text=True, cwd=REPO)
-    step = json.loads(plan.stdout)["stages"]["train"]["resume_step"]
-    assert step is not None and step >= 8
-    rerun = brainwam("run", spec, "--store", stopped, "--json")
+    step = plan_json(stop_spec, stopped)["resume_step"]
+    assert step == HOLD
+    rerun = brainwam("run", stop_spec, "--store", stopped, "--json")
     out, err = rerun.communicate(timeout=240)
     result = json.loads(out)["stages"]["train"]
     assert result["status"] == "resumed" and result["resumed_from_step"] == step

@@ -6,13 +6,22 @@ only what is not cached."""
 from __future__ import annotations
 
 import json
+import re
+import shutil
 import threading
 from pathlib import Path
 
 import pytest
 
+from tests.plugins.bwfault import is_held, release
 from tests.slurm.conftest import (
-    brainwam, finish, job_id_of, run, running_jobs, show, wait_for,
+    brainwam,
+    finish,
+    job_id_of,
+    run,
+    running_jobs,
+    show,
+    wait_for,
 )
 
 
@@ -79,25 +88,38 @@ def test_smoke_through_slurm_matches_local(reference):
         {k: ("cached", None) for k in again}
 
 
-def test_preempted_job_requeues_and_resumes_bit_identical(reference):
+def held_smoke_spec(folder: Path, events: Path, step: int) -> Path:
+    """The built-in `smoke` spec with its train stage run by t_gated_train (smoke_train with
+    the fault knobs of tests.plugins.bwfault), both ranks holding at the start of `step`.
+    Another program, so the stage trains again; the trained bytes are the same."""
+    from pipeline.spec import read_spec_text
+
+    _, text = read_spec_text("smoke")
+    text, programs = re.subn(r'(\[stages\.train\]\nprogram = )"smoke_train"', r'\1"t_gated_train"', text)
+    text, holds = re.subn(r"(\[stages\.train\]\n(?:.*\n)*?params = \{ )",
+                          rf'\1hold_at_step = {step}, hold_dir = "{events}", ', text)
+    assert programs == holds == 1, text
+    path = folder / "smoke.toml"
+    path.write_text(text)
+    return path
+
+
+def test_preempted_job_requeues_and_resumes_bit_identical(reference, tmp_path):
     store = reference["slurm"]
     ref_train, ref_report = show(store, "train:latest"), show(store, "report:latest")
-    # Sleeping per step changes the fingerprint but not the trained bytes.
-    proc = brainwam("run", "smoke", "--executor", "slurm", "--store", store, "--json",
-                    "--set", "train.sleep_per_step=0.25")
-    work = store / "work" / "train"
-    wait_for("a committed checkpoint of the slow run", lambda: [
-        p for p in work.glob("*/checkpoints/step-000000010/COMMITTED.json")
-        if p.parts[-4] != ref_train["fingerprint"][:16]], proc=proc)
+    events = tmp_path / "events"
+    spec = held_smoke_spec(tmp_path, events, 11)  # checkpoint 10 committed, both ranks in step 11
+    proc = brainwam("run", spec, "--executor", "slurm", "--store", store, "--json")
+    wait_for("both ranks holding in step 11", lambda: is_held(events, "train", 11, 2), proc=proc)
     job = job_id_of("bw-smoke-train")
     assert job
-    assert run_cmd(["scancel", "--signal=USR2", job]) == 0
+    assert run_cmd(["scancel", "--signal=USR2", job]) == 0  # ends the hold: saved at the end of step 11
     res = finish(proc)
     assert res.rc == 0, res.err
     stages = res.json()["stages"]
     assert stages["data"]["status"] == "cached"
     assert stages["train"]["status"] == "resumed", stages["train"]
-    assert stages["train"]["resumed_from_step"] >= 10
+    assert stages["train"]["resumed_from_step"] == 11
     # Same weights, so the report's fingerprint is the reference's: it stays cached.
     assert (stages["report"]["status"], stages["report"]["artifact"]) == ("cached", ref_report["id"])
 
@@ -111,11 +133,11 @@ def test_preempted_job_requeues_and_resumes_bit_identical(reference):
     assert final["resumed_from"]["step"] == stages["train"]["resumed_from_step"]
     assert final["resumed_from"]["checkpoint"]
 
-    status = run("status", "smoke", "--store", store, "--json")
+    status = run("status", spec, "--store", store, "--json")
     assert status.rc == 0, status.err
     train = status.json()["stages"]["train"]
     assert (train["status"], train["requeues"], train["job_id"]) == ("resumed", 1, job)
-    text = run("status", "smoke", "--store", store)
+    text = run("status", spec, "--store", store)
     assert text.rc == 0 and "requeued 1x" in text.out
     log = Path(train["log"]).read_text()
     assert log.count("== job") == 2 and "requeued job" in log
@@ -132,15 +154,15 @@ params = {{ samples = 128 }}
 resources = {{ time_limit = "00:05:00" }}
 
 [stages.wam]
-program = "smoke_train"
+program = "t_gated_train"
 inputs = {{ dataset = "data" }}
-params = {{ steps = 16, save_every = 4, batch_size = 16, sleep_per_step = 0.3 }}
+params = {{ steps = 16, save_every = 4, batch_size = 16, hold_at_step = 9, hold_dir = "{events}" }}
 resources = {{ nproc_per_node = 1, cpus_per_task = 1, time_limit = "00:05:00" }}
 
 [stages.vla]
 program = "t_gated_train"
 inputs = {{ dataset = "data" }}
-params = {{ steps = 16, save_every = 4, batch_size = 16, sleep_per_step = 0.3, gate = "{gate}", gate_step = 10 }}
+params = {{ steps = 16, save_every = 4, batch_size = 16, hold_at_step = 9, hold_dir = "{events}", gate = "{gate}", gate_step = 10 }}
 resources = {{ nproc_per_node = 1, cpus_per_task = 1, time_limit = "00:05:00" }}
 
 [stages.report]
@@ -151,19 +173,23 @@ resources = {{ time_limit = "00:05:00" }}
 
 
 def test_parallel_stages_failure_cancel_and_resubmit(slurm, tmp_path):
-    gate = tmp_path / "gate"
+    gate, events = tmp_path / "gate", tmp_path / "events"
     gate.write_text("closed")
     spec = tmp_path / "par.toml"
-    spec.write_text(SPEC.format(gate=gate))
+    spec.write_text(SPEC.format(gate=gate, events=events))
     store = tmp_path / "store"
 
-    # 1: wam and vla run at the same time; vla fails at step 10, report never starts.
+    # 1: wam and vla run at the same time (both hold in step 9 until the watcher has seen
+    # them running together); vla fails at step 10, report never starts.
     seen: list[set[str]] = []
     stop = threading.Event()
 
     def watch():
         while not stop.wait(0.3):
             seen.append(running_jobs())
+            both_held = is_held(events, "wam", 9, 1) and is_held(events, "vla", 9, 1)
+            if {"bw-par-wam", "bw-par-vla"} <= seen[-1] and both_held:
+                release(events)
 
     watcher = threading.Thread(target=watch, daemon=True)
     watcher.start()
@@ -180,8 +206,10 @@ def test_parallel_stages_failure_cancel_and_resubmit(slurm, tmp_path):
     assert not (sub1 / "stages" / "report.json").exists()       # its job never started
     assert not (store / "work" / "report").exists()
 
-    # 2: gate still closed; resubmit without waiting, then cancel: only vla and report
-    # get jobs, the cancel leaves a consistent store and no requeue.
+    # 2: gate still closed; resubmit without waiting, then cancel while vla holds in step 9
+    # (resumed from 8): only vla and report get jobs, the cancel leaves a consistent store
+    # and no requeue.
+    shutil.rmtree(events)  # markers and release of part 1
     res = run("run", spec, "--executor", "slurm", "--store", store, "--json", "--no-wait")
     assert res.rc == 0, res.err
     second = res.json()
@@ -192,6 +220,7 @@ def test_parallel_stages_failure_cancel_and_resubmit(slurm, tmp_path):
     assert refused.rc == 1 and "already has jobs in flight" in refused.err
     sub2 = _submission(store, second["run_id"])
     wait_for("vla running", lambda: (sub2 / "stages" / "vla.json").exists())
+    wait_for("vla holding in step 9", lambda: is_held(events, "vla", 9, 1))
     res = run("cancel", spec, "--store", store, "--json")
     assert res.rc == 0, res.err
     assert set(res.json()["cancelled"]) == {"vla", "report"}
@@ -202,8 +231,9 @@ def test_parallel_stages_failure_cancel_and_resubmit(slurm, tmp_path):
     assert status["stages"]["vla"]["requeues"] == 0
     assert run("verify", "--store", store).rc == 0
 
-    # 3: gate open; the rerun resubmits vla (resuming) and report, nothing else.
+    # 3: gate open, hold released; the rerun resubmits vla (resuming) and report, nothing else.
     gate.unlink()
+    release(events)
     res = run("run", spec, "--executor", "slurm", "--store", store, "--json")
     assert res.rc == 0, res.err
     third = res.json()["stages"]

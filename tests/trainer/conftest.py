@@ -18,9 +18,10 @@ def reference(tmp_path_factory) -> Job:
 
 @pytest.fixture(scope="session")
 def killed(tmp_path_factory) -> Job:
-    """A 2-rank run of BASE SIGKILLed (whole process group) after its first checkpoint."""
+    """A 2-rank run of BASE SIGKILLed (whole process group) while both ranks hold at the
+    start of step 5: step 3 is committed, step 4 was computed and is lost."""
     job = Job(tmp_path_factory.mktemp("killed"))
-    job.start({"sleep_per_step": 0.15})
-    job.wait_for(lambda: bool(job.steps()))
+    job.start(job.hold(5))
+    job.wait_held(5)
     job.kill_group()
     return job

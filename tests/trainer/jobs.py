@@ -13,12 +13,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.program import StageContext
+from tests.plugins.bwfault import programs_env, wait_held
+from tests.plugins.bwfault.faults import FAULT_PARAMS
 
 SIGNALS = "SIGTERM,SIGINT,SIGHUP,SIGQUIT,SIGUSR2"
 SEED = 7
 
 # One parameter set for every run whose final weights are compared; the knobs that do
-# not change the numbers (sleep, save cadence, fail_at_step) vary per test.
+# not change the numbers (save cadence, a hold, fail_at_step) vary per test.
 BASE = {"steps": 12, "batch_size": 8, "samples": 64, "hidden": 16, "save_every": 3, "lr": 0.02}
 
 
@@ -41,9 +43,29 @@ class Job:
     def context(self) -> Path:
         return self.root / "context.json"
 
+    @property
+    def events(self) -> Path:
+        """The hold's marker and release files."""
+        return self.root / "events"
+
     def ctx(self, params: dict) -> StageContext:
-        return StageContext("smoke", "smoke_train", dict(params), SEED, {},
+        # smoke_train itself, or its fault-injection wrapper when a fault knob is given.
+        program = "t_fault_smoke" if set(params) & set(FAULT_PARAMS) else "smoke_train"
+        return StageContext("smoke", program, dict(params), SEED, {},
                             self.root, self.out, self.ckpt)
+
+    def hold(self, step: int) -> dict:
+        """Params that hold every rank at the start of `step` until released (or signalled)."""
+        return {"hold_at_step": step, "hold_dir": str(self.events)}
+
+    def wait_held(self, step: int, ranks: int = 2) -> None:
+        try:
+            wait_held(self.events, "smoke", step, ranks, proc=self.proc, timeout=60,
+                      describe=lambda: self.log_text()[-3000:])
+        except AssertionError:
+            if self.proc.poll() is None:
+                self.kill_group()
+            raise
 
     def write(self, params: dict) -> None:
         self.root.mkdir(parents=True, exist_ok=True)
@@ -61,7 +83,7 @@ class Job:
         # TORCH_DISABLE_SHARE_RDZV_TCP_STORE: with the agent's shared store, a restarted
         # group can read the dead workers' gloo addresses (keys are not prefixed per
         # round) and hang or fail to connect; a store per round avoids that.
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "TORCH_ELASTIC_SHUTDOWN_TIMEOUT": "20",
+        env = {**os.environ, **programs_env(), "PYTHONUNBUFFERED": "1", "TORCH_ELASTIC_SHUTDOWN_TIMEOUT": "20",
                "TORCH_DISABLE_SHARE_RDZV_TCP_STORE": "1"}
         with open(self.log, "wb") as log:
             self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
@@ -122,16 +144,6 @@ class Job:
 
         return CheckpointManager(self.ckpt).complete_steps()
 
-    def wait_for(self, predicate, timeout: float = 60, poll: float = 0.02) -> None:
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            if self.proc is not None and self.proc.poll() is not None:
-                raise AssertionError(f"job ended early (rc {self.proc.returncode}):\n{self.log_text()[-3000:]}")
-            if time.monotonic() > deadline:
-                self.kill_group()
-                raise AssertionError("timed out waiting")
-            time.sleep(poll)
-
     def summary(self) -> dict:
         return json.loads((self.out / "run" / "summary.json").read_text())
 
@@ -141,7 +153,7 @@ class Job:
     def model_bytes(self) -> bytes:
         return (self.out / "model.safetensors").read_bytes()
 
-    def clone(self, root: Path) -> "Job":
+    def clone(self, root: Path) -> Job:
         """A new stage folder holding a copy of this one's checkpoints."""
         shutil.copytree(self.ckpt, root / "checkpoints")
         return Job(root)

@@ -20,9 +20,8 @@ from .jobs import BASE, Job
 
 
 def config(params: dict) -> TrainConfig:
-    p = smoke_train.PROGRAM.resolve_params({**BASE, **params}, "test")
-    return TrainConfig(steps=p["steps"], save_every=p["save_every"], keep_last=p["keep_last"],
-                       grad_accum=p["grad_accum"], bf16=p["bf16"], progress_every_s=0.0)
+    return smoke_train.train_config(smoke_train.PROGRAM.resolve_params({**BASE, "progress_every_s": 0.0, **params},
+                                                                       "test"))
 
 
 def task_for(job: Job, params: dict):

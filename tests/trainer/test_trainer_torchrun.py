@@ -14,6 +14,7 @@ from safetensors.torch import load_file
 
 from artifacts.checkpoint import COMMIT_FILE
 from pipeline.program import EXIT_NONFINITE, EXIT_PREEMPTED
+from tests.plugins.bwfault import programs_env
 
 from .jobs import BASE, Job
 
@@ -39,10 +40,9 @@ def test_reference_run_checkpoints_and_outputs(reference: Job):
 
 def test_sigkill_after_checkpoint_then_rerun_is_bit_identical(reference: Job, killed: Job, tmp_path):
     job = killed.clone(tmp_path)
-    before = job.steps()
-    assert before and max(before) < BASE["steps"]
-    assert job.run({}) == 0, job.log_text()[-3000:]
-    assert job.summary()["resumed_from_step"] == max(before)
+    assert job.steps() == [3]
+    assert job.run({}) == 0, job.log_text()[-3000:]  # smoke_train itself, no fault knobs
+    assert job.summary()["resumed_from_step"] == 3
     assert job.model_bytes() == reference.model_bytes()
     # Steps run after the last checkpoint were recomputed; the metrics hold each once.
     ours, ref = (metrics(j) for j in (job, reference))
@@ -82,26 +82,26 @@ def test_sigkill_during_checkpoint_write_never_counts(tmp_path):
 
 def test_sigusr2_saves_at_step_boundary_and_resumes_bit_identical(reference: Job, tmp_path):
     job = Job(tmp_path)
-    job.start({"sleep_per_step": 0.25})
-    job.wait_for(lambda: bool(job.steps()))
+    job.start(job.hold(5))
+    job.wait_held(5)  # both ranks inside step 5: the signal is acted on at its end
     job.proc.send_signal(signal.SIGUSR2)  # to torchrun only; it forwards to the workers
     rc = job.wait()
     assert rc != 0  # torchrun itself exits 1 after forwarding a signal
     progress = job.progress()
     assert progress["state"] == "preempted" and progress["exit_code"] == EXIT_PREEMPTED
-    stopped = progress["step"]
-    assert 3 <= stopped < BASE["steps"]
-    assert f"preempted by SIGUSR2 at step {stopped}" in job.log_text()
-    assert max(job.steps()) == stopped
+    assert progress["step"] == 5
+    assert "preempted by SIGUSR2 at step 5" in job.log_text()
+    assert job.steps() == [3, 5]
     assert job.run({}) == 0, job.log_text()[-3000:]
-    assert job.summary()["resumed_from_step"] == stopped
+    assert job.summary()["resumed_from_step"] == 5
     assert job.model_bytes() == reference.model_bytes()
 
 
 def test_nan_exits_65_names_the_step_and_keeps_earlier_checkpoints(tmp_path):
     job = Job(tmp_path)
     job.write({"nan_at_step": 5, "save_every": 2})
-    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
+    env = {**{k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")},
+           **programs_env()}
     proc = subprocess.run([sys.executable, "-m", "pipeline.entry", "--context", str(job.context)],
                           capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == EXIT_NONFINITE, proc.stderr[-2000:]

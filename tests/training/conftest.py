@@ -11,9 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import REPO, run_cli_process
+from tests.conftest import run_cli_process
+from tests.plugins.bwfault import WRAPS, programs_env
 
-# One parameter set for every stage; the kill tests reuse it (plus sleep_per_step).
+# One parameter set for every stage; the kill tests reuse it (plus a hold at a step).
 PARAMS = {"model": "tiny", "steps": 6, "batch_size": 4, "lr": 1e-3, "warmup": 1, "save_every": 2,
           "val_every": 3, "val_samples": 4}
 PROGRAMS = "t_train_cache=tests.training.plugins"
@@ -55,7 +56,9 @@ def toml_table(params: dict) -> str:
 
 
 def engine_env() -> dict:
-    return {"BRAINWAM_PROGRAMS": PROGRAMS, "PYTHONPATH": str(REPO), "BRAINWAM_LOCAL_SLOTS": "2"}
+    """The training stages' programs, their fault-injection wrappers (tests.plugins.bwfault)
+    and the cache-committing test program."""
+    return {**programs_env(PROGRAMS), "BRAINWAM_LOCAL_SLOTS": "2"}
 
 
 @dataclass(frozen=True)
@@ -80,9 +83,8 @@ def cache_dir(tmp_path_factory) -> Path:
     """4 generated logs of 7.5 s (12 train and 4 val scenes) cached for the tiny model."""
     from drive.cache.build import BuildConfig, build_cache
     from drive.cache.contract import LAYOUTS
+    from drive.logs.logset import LogSet, find_logs
     from drive.world.writer import generate
-    from drive.logs.logset import LogSet
-    from stages.cache_latents import find_logs
 
     root = tmp_path_factory.mktemp("trainingdata")
     generate(root / "logs", logs=4, seconds=7.5, seed=0)
@@ -108,8 +110,9 @@ def engine_run(cache_dir, tmp_path_factory) -> EngineRun:
     return EngineRun(store, res.json())
 
 
-def context_for(run: EngineRun, stage: str, root: Path, params: dict) -> Path:
-    """A context.json that reruns `stage` of the engine run by hand in `root`."""
+def context_for(run: EngineRun, stage: str, root: Path, params: dict, faults: bool = False) -> Path:
+    """A context.json that reruns `stage` of the engine run by hand in `root`; with
+    `faults`, through the program's fault-injection wrapper (params may hold its knobs)."""
     from pipeline.program import InputArtifact, StageContext
 
     manifest = run.final(stage)
@@ -118,7 +121,8 @@ def context_for(run: EngineRun, stage: str, root: Path, params: dict) -> Path:
         path = run.store / "artifacts" / ref["id"]
         inputs[ref["name"]] = InputArtifact(ref["name"], ref["id"], ref["kind"], ref["stage"], ref["version"],
                                             ref["digest"], path, json.loads((path / "MANIFEST.json").read_text()))
-    ctx = StageContext(stage, manifest["program"], {**manifest["params"], **params}, manifest["seed"], inputs,
+    program = WRAPS[manifest["program"]] if faults else manifest["program"]
+    ctx = StageContext(stage, program, {**manifest["params"], **params}, manifest["seed"], inputs,
                        root, root / "out", root / "checkpoints")
     root.mkdir(parents=True, exist_ok=True)
     (root / "checkpoints").mkdir(exist_ok=True)
@@ -137,5 +141,5 @@ def torchrun_cmd(context: Path, nproc: int = 2, max_restarts: int = 0) -> list[s
 
 
 def torchrun_env() -> dict:
-    return {**os.environ, "PYTHONUNBUFFERED": "1", "TORCH_ELASTIC_SHUTDOWN_TIMEOUT": "20",
-            "TORCH_DISABLE_SHARE_RDZV_TCP_STORE": "1", "PYTHONPATH": str(REPO)}
+    return {**os.environ, **programs_env(), "PYTHONUNBUFFERED": "1", "TORCH_ELASTIC_SHUTDOWN_TIMEOUT": "20",
+            "TORCH_DISABLE_SHARE_RDZV_TCP_STORE": "1"}

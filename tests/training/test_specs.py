@@ -3,9 +3,30 @@ intended recipe."""
 
 from __future__ import annotations
 
+from pipeline.bind import bind
 from pipeline.spec import load_spec
+from tests.plugins.bwfault.faults import FAULT_PARAMS
 
 TRAINING = ("train_wam", "train_vla", "train_coord")
+# Fault injection lives in the test plugin tests.plugins.bwfault; the old production knobs too.
+TEST_KNOBS = {"sleep_per_step", "fail_at_step", *FAULT_PARAMS}
+
+
+def test_no_stage_of_the_tiny_spec_carries_a_test_knob():
+    """A manifest records its stage's bound params: the program's declared params, resolved."""
+    bound = bind(load_spec("tiny"))
+    assert set(TRAINING) <= set(bound)
+    for name, stage in bound.items():
+        assert not TEST_KNOBS & set(stage.program.params), name
+        assert not TEST_KNOBS & set(stage.params), name
+    assert {"sleep_per_step", "nan_at_step"}.isdisjoint(bound["train_wam"].params)
+
+
+def test_no_manifest_of_a_training_run_carries_a_test_knob(engine_run):
+    manifests = engine_run.manifests()
+    assert {m["program"] for m in manifests} >= set(TRAINING)
+    for m in manifests:
+        assert not TEST_KNOBS & set(m["params"]), m["stage"]
 
 def test_tiny_spec_runs_the_whole_pipeline_with_two_rank_training(cli):
     spec = load_spec("tiny")

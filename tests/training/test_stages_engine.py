@@ -7,10 +7,10 @@ import json
 import os
 import signal
 import subprocess
-import time
 
 import pytest
 
+from tests.plugins.bwfault import wait_held
 from tests.trainer.jobs import descendants
 
 from .conftest import NPROC, context_for, torchrun_cmd, torchrun_env
@@ -85,37 +85,35 @@ def test_stage_outputs_load_through_model_io(engine_run):
 
 @pytest.mark.parametrize("stage", ["wam", "vla", "coord"])
 def test_sigkilled_rank_is_restarted_and_the_stage_ends_bit_identical(stage, engine_run, tmp_path):
-    """SIGKILL one worker after the first checkpoint; torchrun --max-restarts 1 restarts the
-    group, which resumes from the newest complete checkpoint and finishes the same bytes."""
+    """SIGKILL one worker while the ranks hold at step 3 (step 2 committed); torchrun
+    --max-restarts 1 restarts the group (the hold is first-attempt only), which resumes
+    from step 2 and finishes the same bytes."""
     from artifacts.checkpoint import CheckpointManager
 
-    context = context_for(engine_run, stage, tmp_path / stage, {"sleep_per_step": 0.25})
+    events = tmp_path / "events"
+    context = context_for(engine_run, stage, tmp_path / stage, {"hold_at_step": 3, "hold_dir": str(events)},
+                          faults=True)
     log = tmp_path / "torchrun.log"
     with open(log, "wb") as fh:
         proc = subprocess.Popen(torchrun_cmd(context, nproc=NPROC[stage], max_restarts=1), stdout=fh,
                                 stderr=subprocess.STDOUT,
                                 env=torchrun_env(), start_new_session=True)
-    manager = CheckpointManager(tmp_path / stage / "checkpoints")
-    deadline = time.monotonic() + 120
-    while not manager.complete_steps():
-        assert proc.poll() is None, log.read_text()[-3000:]
-        assert time.monotonic() < deadline, "no checkpoint in time"
-        time.sleep(0.05)
-    killed_after = manager.complete_steps()[-1]
+    wait_held(events, stage, 3, NPROC[stage], proc=proc, describe=lambda: log.read_text()[-3000:])
+    assert CheckpointManager(tmp_path / stage / "checkpoints").complete_steps() == [2]
     workers = descendants(proc.pid)  # the agent's workers (rank processes)
     assert workers
     os.kill(workers[-1], signal.SIGKILL)
     rc = proc.wait(timeout=180)
     assert rc == 0, log.read_text()[-3000:]
     summary = json.loads((tmp_path / stage / "out" / "run" / "summary.json").read_text())
-    assert summary["resumed_from_step"] is not None and summary["resumed_from_step"] >= killed_after
+    assert summary["resumed_from_step"] == 2
     assert summary["step"] == 6
     got = (tmp_path / stage / "out" / "model.safetensors").read_bytes()
     assert got == (engine_run.path(stage) / "model.safetensors").read_bytes()
 
 
 def test_zero2_sharding_of_stage_three_matches_replicated_training(engine_run, tmp_path):
-    """FSDP2 (fully_shard, reshard_after_forward=False) on 2 ranks: same weights as DDP."""
+    """FSDP2 (fully_shard, reshard_after_forward=False) on 2 ranks: the weights of DDP."""
     import torch
     from safetensors.torch import load_file
 
@@ -130,37 +128,36 @@ def test_zero2_sharding_of_stage_three_matches_replicated_training(engine_run, t
     ours = load_file(str(tmp_path / "zero2" / "out" / "model.safetensors"))
     ref = load_file(str(engine_run.path("coord") / "model.safetensors"))
     assert ours.keys() == ref.keys()
+    # Equal up to float summation order: under FSDP2 the gradient norm (for clipping) is
+    # reduced over the shards, under DDP over whole tensors.
     for key in ref:
-        torch.testing.assert_close(ours[key], ref[key], rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(ours[key], ref[key], rtol=1e-4, atol=1e-5)
 
 
 def test_stage_stopped_then_resumed_with_other_validation_and_checkpoint_cadence_ends_bit_identical(
         engine_run, tmp_path):
     """val_every, val_samples, save_every and log_every are declared not to change the
-    result: a run stopped after its first checkpoint and resumed with all four changed
-    ends with the engine run's bytes (that run used val_every 3, val_samples 4,
-    save_every 2, log_every 1)."""
+    result: a run killed while it holds at step 3 (step 2 committed) and resumed with all
+    four changed ends with the engine run's bytes (that run used val_every 3,
+    val_samples 4, save_every 2, log_every 1)."""
     from artifacts.checkpoint import CheckpointManager
 
-    root = tmp_path / "vla"
-    first = context_for(engine_run, "vla", root, {"val_every": 1, "val_samples": 2, "sleep_per_step": 0.25})
+    root, events = tmp_path / "vla", tmp_path / "events"
+    first = context_for(engine_run, "vla", root, {"val_every": 1, "val_samples": 2, "hold_at_step": 3,
+                                                  "hold_dir": str(events)}, faults=True)
     log = tmp_path / "torchrun.log"
     with open(log, "wb") as fh:
         proc = subprocess.Popen(torchrun_cmd(first, nproc=NPROC["vla"]), stdout=fh, stderr=subprocess.STDOUT,
                                 env=torchrun_env(), start_new_session=True)
-    manager = CheckpointManager(root / "checkpoints")
-    deadline = time.monotonic() + 120
-    while not manager.complete_steps():
-        assert proc.poll() is None, log.read_text()[-3000:]
-        assert time.monotonic() < deadline, "no checkpoint in time"
-        time.sleep(0.05)
+    wait_held(events, "vla", 3, NPROC["vla"], proc=proc, describe=lambda: log.read_text()[-3000:])
     for pid in [*descendants(proc.pid), proc.pid]:    # the ranks run in sessions of their own
         os.kill(pid, signal.SIGKILL)
     proc.wait(timeout=60)
-    stopped_at = manager.complete_steps()[-1]
-    assert stopped_at < 6
+    stopped_at = CheckpointManager(root / "checkpoints").complete_steps()[-1]
+    assert stopped_at == 2
+    # The production program resumes what its fault-injection wrapper began.
     second = context_for(engine_run, "vla", root, {"val_every": 5, "val_samples": 0, "save_every": 5,
-                                                   "log_every": 2, "sleep_per_step": 0.25})
+                                                   "log_every": 2})
     done = subprocess.run(torchrun_cmd(second, nproc=NPROC["vla"]), capture_output=True, text=True,
                           env=torchrun_env(), timeout=240)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]

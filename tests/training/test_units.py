@@ -1,5 +1,5 @@
-"""In-process checks of the shared training pieces: schedule, data position, activation
-checkpointing, NaN stop, bad inputs."""
+"""In-process checks of the shared training pieces: schedule and optimizer config, data
+position, activation checkpointing, NaN stop, bad inputs."""
 
 from __future__ import annotations
 
@@ -21,12 +21,43 @@ def artifact(name: str, kind: str, path: Path) -> InputArtifact:
 
 
 def test_lr_warms_up_linearly_then_decays_by_cosine_to_the_floor():
-    from stages.training_common import lr_factor
+    from stages.optim import Constant, WarmupCosine
 
-    f = [lr_factor(k, steps=10, warmup=4, floor=0.1) for k in range(10)]
+    cosine = WarmupCosine(warmup=4, min_lr_ratio=0.1)
+    f = [cosine.factor(k, steps=10) for k in range(10)]
     assert f[:4] == [0.25, 0.5, 0.75, 1.0]
     assert f[4] == 1.0 and all(a > b for a, b in zip(f[4:], f[5:]))
-    assert math.isclose(lr_factor(10, 10, 4, 0.1), 0.1)
+    assert math.isclose(cosine.factor(10, 10), 0.1)
+    assert [Constant(warmup=2).factor(k, 10) for k in range(4)] == [0.5, 1.0, 1.0, 1.0]
+
+
+def test_stage_params_become_adamw_and_schedule_configs_with_no_decay_groups():
+    import stages.train_vla as vla
+    from stages.optim import AdamW, Constant, WarmupCosine, build_optimizer, build_schedule
+    from stages.training_common import train_config
+
+    p = vla.PROGRAM.resolve_params({**PARAMS, "weight_decay": 0.05, "adam_beta2": 0.95}, "t")
+    cfg = train_config(p)
+    assert cfg.optimizer == AdamW(lr=1e-3, betas=(0.9, 0.95), eps=1e-8, weight_decay=0.05)
+    assert cfg.schedule == WarmupCosine(warmup=1, min_lr_ratio=0.0)
+    assert cfg.val_every == 3 and cfg.progress_every_s == 2.0
+    assert train_config({**p, "schedule": "constant"}).schedule == Constant(warmup=1)
+
+    net = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.LayerNorm(4), torch.nn.Linear(4, 1))
+    net[2].bias.requires_grad_(False)
+    opt = build_optimizer(net, cfg.optimizer)
+    decay, no_decay = opt.param_groups
+    assert [tuple(q.shape) for q in decay["params"]] == [(4, 3), (1, 4)] and decay["weight_decay"] == 0.05
+    assert [tuple(q.shape) for q in no_decay["params"]] == [(4,), (4,), (4,)] and no_decay["weight_decay"] == 0.0
+    assert decay["betas"] == (0.9, 0.95) and decay["eps"] == 1e-8
+    sched = build_schedule(opt, WarmupCosine(warmup=2), steps=4)
+    lrs = []
+    for _ in range(4):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    assert lrs == pytest.approx([5e-4, 1e-3, 1e-3, 5e-4])  # warmup 2, then cosine over the other 2
+    json.dumps(sched.state_dict())  # the checkpoint stores it as JSON
 
 
 def test_data_position_follows_the_sample_count_across_world_sizes(cache_dir):
@@ -41,7 +72,7 @@ def test_data_position_follows_the_sample_count_across_world_sizes(cache_dir):
     one.seek(5 * 4)
     assert torch.equal(one.next_batch()["target"], torch.cat(nxt))
     state = two[0].state_dict()
-    assert set(state) == {"epoch", "offset", "global_batch"} and all(isinstance(v, int) for v in state.values())
+    assert set(state) == {"epoch", "batch", "global_batch"} and all(isinstance(v, int) for v in state.values())
     with pytest.raises(UserError, match="batch size 4"):
         CacheSource(cache_dir, 8, seed=1, rank=0, world_size=1).load_state_dict(state)
 
@@ -68,15 +99,15 @@ def test_activation_checkpointing_recomputes_ffns_with_the_same_loss_and_gradien
 
 
 def test_nan_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint(cache_dir, tmp_path, capsys):
-    import stages.train_wam as wam
     from artifacts.checkpoint import CheckpointManager
     from stages.trainer import TrainingStopped
+    from tests.plugins.bwfault import train_wam as faulty_wam  # train_wam with a NaN at step 3
 
-    params = wam.PROGRAM.resolve_params({**PARAMS, "nan_at_step": 3}, "stage wam.params")
-    ctx = StageContext("wam", "train_wam", params, 0, {"cache": artifact("cache", "latent-cache", cache_dir)},
+    params = faulty_wam.PROGRAM.resolve_params({**PARAMS, "nan_at_step": 3}, "stage wam.params")
+    ctx = StageContext("wam", "t_fault_wam", params, 0, {"cache": artifact("cache", "latent-cache", cache_dir)},
                        tmp_path, tmp_path / "out", tmp_path / "checkpoints")
     with pytest.raises(TrainingStopped) as stop:
-        wam.main(ctx)
+        faulty_wam.main(ctx)
     assert stop.value.code == EXIT_NONFINITE
     assert "non-finite loss at step 3" in stop.value.message and "step-000000002 kept" in stop.value.message
     assert CheckpointManager(tmp_path / "checkpoints").complete_steps() == [2]

@@ -1,6 +1,6 @@
 """SIGKILL of a whole training-stage job (the `brainwam run` engine, its torchrun agent and
-both ranks) after the stage's first committed checkpoint; a rerun resumes from the newest
-complete checkpoint and ends bit-identical to an uninterrupted run of the same stage."""
+both ranks) while both ranks hold just after the stage's first committed checkpoint; a
+rerun resumes from it and ends bit-identical to an uninterrupted run of the same stage."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ import os
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -17,16 +16,19 @@ import pytest
 from artifacts.checkpoint import CheckpointManager
 from tests.conftest import REPO
 from tests.pipeline.test_resume import kill_everything_under
+from tests.plugins.bwfault import WRAPS, release, wait_held
 
 from .conftest import PARAMS, engine_env, toml_table
 
-PROGRAMS = {"wam": "train_wam", "vla": "train_vla", "coord": "train_coord"}
+# The fault-injection wrappers of train_wam, train_vla, train_coord (tests.plugins.bwfault).
+PROGRAMS = {"wam": WRAPS["train_wam"], "vla": WRAPS["train_vla"], "coord": WRAPS["train_coord"]}
 INPUTS = {"wam": ("cache",), "vla": ("cache",), "coord": ("cache", "wam", "vla")}
-# Sleep-free; enough steps after the first checkpoint (step SAVE_EVERY) that the kill,
-# polled every 50 ms, lands well before the last step. val_every = STEPS: validation at
-# step 0 and at the end only.
-STEPS, SAVE_EVERY = 16, 4
-KILL_PARAMS = {**PARAMS, "steps": STEPS, "save_every": SAVE_EVERY, "val_every": STEPS}
+# The ranks hold at the start of step HOLD, right after the first checkpoint (step
+# SAVE_EVERY) is committed; the kill lands there. val_every = STEPS: validation at step 0
+# and at the end only.
+STEPS, SAVE_EVERY = 8, 4
+HOLD = SAVE_EVERY + 1
+KILL_PARAMS = {**PARAMS, "steps": STEPS, "save_every": SAVE_EVERY, "val_every": STEPS, "hold_at_step": HOLD}
 
 SPEC = """
 [pipeline]
@@ -92,21 +94,15 @@ def test_sigkilled_whole_stage_job_reruns_from_its_checkpoint_bit_identical(stag
     ref_store, store = tmp_path / "reference" / "store", tmp_path / "victim" / "store"
     pinned = store_with_upstream(engine_run, stage, ref_store)
     assert store_with_upstream(engine_run, stage, store) == pinned
+    events = tmp_path / "events"
     spec = tmp_path / "spec.toml"
     spec.write_text(SPEC.format(stage=stage, program=PROGRAMS[stage], inputs=toml_table(pinned),
-                                params=toml_table(KILL_PARAMS)))
+                                params=toml_table({**KILL_PARAMS, "hold_dir": str(events)})))
 
     victim = brainwam_run(spec, store)
     try:
-        deadline = time.monotonic() + 150
-        while not committed_steps(store, stage):
-            assert victim.poll() is None, ("the run ended before its first checkpoint\n"
-                                           + log_tail(store, stage, victim))
-            assert time.monotonic() < deadline, "no committed checkpoint in time\n" + log_tail(store, stage)
-            time.sleep(0.05)
-        assert victim.poll() is None, "the run finished before the kill\n" + log_tail(store, stage, victim)
-        seen = committed_steps(store, stage)
-        assert seen[-1] < STEPS, f"the kill came too late: checkpoints {seen}"
+        wait_held(events, stage, HOLD, 2, proc=victim, timeout=150, describe=lambda: log_tail(store, stage))
+        assert committed_steps(store, stage) == [SAVE_EVERY]
         assert kill_everything_under(store) >= 4  # engine, torchrun agent, two ranks
         victim.communicate(timeout=30)
         assert victim.returncode == -9, ("the run was not killed (it had finished or failed)\n"
@@ -115,7 +111,8 @@ def test_sigkilled_whole_stage_job_reruns_from_its_checkpoint_bit_identical(stag
         if victim.poll() is None:
             kill_everything_under(store)
 
-    # The uninterrupted reference and the rerun side by side.
+    # The uninterrupted reference and the rerun side by side (the hold released for both).
+    release(events)
     reference, rerun = brainwam_run(spec, ref_store), brainwam_run(spec, store)
     try:
         ref = finish(reference)["stages"][stage]
@@ -126,7 +123,7 @@ def test_sigkilled_whole_stage_job_reruns_from_its_checkpoint_bit_identical(stag
                 kill_everything_under(where)
     assert ref["status"] == "ran", ref
     assert result["status"] == "resumed", result
-    assert SAVE_EVERY <= result["resumed_from_step"] < STEPS, result
+    assert result["resumed_from_step"] == SAVE_EVERY, result
 
     a, b = manifest(ref_store, ref["artifact"]), manifest(store, result["artifact"])
     assert a["fingerprint"] == b["fingerprint"]

@@ -1,0 +1,119 @@
+"""Optimizer and learning-rate schedule as config objects, built in one place.
+
+Every training program (smoke_train and the three BrainWAM stages) describes its
+optimizer as an `AdamW` config and its schedule as a `WarmupCosine` or `Constant`
+config inside its `TrainConfig`; the trainer calls `build_optimizer` and
+`build_schedule` once, after the model is parallelized.
+
+Weight decay applies to matrices (tensors of rank >= 2) only: biases and norm weights
+(rank 0 and 1) form a second group with weight decay 0.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from base.errors import UserError
+
+SCHEDULES = ("warmup-cosine", "constant")
+
+
+@dataclass(frozen=True)
+class AdamW:
+    lr: float = 1e-3
+    betas: tuple[float, float] = (0.9, 0.999)
+    eps: float = 1e-8
+    weight_decay: float = 0.0
+
+    def check(self, where: str = "optimizer") -> None:
+        if not self.lr > 0:
+            raise UserError(f"{where}.lr: must be > 0, got {self.lr}")
+        if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
+            raise UserError(f"{where}.betas: must be two numbers in [0, 1), got {list(self.betas)}")
+        if not self.eps > 0:
+            raise UserError(f"{where}.eps: must be > 0, got {self.eps}")
+        if self.weight_decay < 0:
+            raise UserError(f"{where}.weight_decay: must be >= 0, got {self.weight_decay}")
+
+
+@dataclass(frozen=True)
+class WarmupCosine:
+    """Linear warmup over `warmup` steps, then cosine decay to `min_lr_ratio` x the peak."""
+
+    warmup: int = 0
+    min_lr_ratio: float = 0.0
+
+    def factor(self, k: int, steps: int) -> float:
+        """Multiplier of the peak lr for optimizer step k (0-based) of `steps`."""
+        if k < self.warmup:
+            return (k + 1) / self.warmup
+        frac = min(1.0, (k - self.warmup) / max(1, steps - self.warmup))
+        floor = self.min_lr_ratio
+        return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * frac))
+
+    def check(self, where: str = "schedule") -> None:
+        if self.warmup < 0:
+            raise UserError(f"{where}.warmup: must be >= 0, got {self.warmup}")
+        if not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise UserError(f"{where}.min_lr_ratio: must be in [0, 1], got {self.min_lr_ratio}")
+
+
+@dataclass(frozen=True)
+class Constant:
+    """Linear warmup over `warmup` steps, then the peak lr to the end."""
+
+    warmup: int = 0
+
+    def factor(self, k: int, steps: int) -> float:
+        return (k + 1) / self.warmup if k < self.warmup else 1.0
+
+    def check(self, where: str = "schedule") -> None:
+        if self.warmup < 0:
+            raise UserError(f"{where}.warmup: must be >= 0, got {self.warmup}")
+
+
+Schedule = WarmupCosine | Constant
+
+
+def schedule_named(name: str, warmup: int, min_lr_ratio: float = 0.0) -> Schedule:
+    """The schedule a stage param names (`warmup-cosine` or `constant`)."""
+    if name == "warmup-cosine":
+        return WarmupCosine(warmup, min_lr_ratio)
+    if name == "constant":
+        return Constant(warmup)
+    raise UserError(f"schedule {name!r} is not one of {list(SCHEDULES)}")
+
+
+def param_groups(model, weight_decay: float) -> list[dict]:
+    """The trainable parameters in model order: matrices decayed, the rest not."""
+    decay, no_decay = [], []
+    for param in model.parameters():
+        if param.requires_grad:
+            (decay if param.ndim >= 2 else no_decay).append(param)
+    if not decay and not no_decay:
+        raise UserError("optimizer: the model has no trainable parameters")
+    groups = [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    return [g for g in groups if g["params"]]
+
+
+def build_optimizer(model, cfg: AdamW):
+    import torch
+
+    cfg.check()
+    return torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas),
+                             eps=cfg.eps)
+
+
+def build_schedule(optimizer, schedule: Schedule, steps: int):
+    """A LambdaLR stepping once per optimizer step; its state (the step count) checkpoints."""
+    import torch
+
+    schedule.check()
+
+    # A plain function, not the config object: LambdaLR would put an object's fields
+    # into its state dict, which the checkpoint stores as JSON.
+    def factor(k: int) -> float:
+        return schedule.factor(k, steps)
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)

@@ -1,0 +1,1 @@
+"""Stage programs used only by tests, registered through $BRAINWAM_PROGRAMS."""
