@@ -96,7 +96,6 @@ class Program:
     params: dict[str, Param] = field(default_factory=dict)
     doc: str = ""
     # True for programs that train with the checkpoint manager (resume applies).
-    resumable: bool = False
     # Payload files (text) printed at the end of `brainwam run`: a report's tables.
     show: tuple[str, ...] = ()
     # For programs that read from outside the store (an import): params -> a JSON-able

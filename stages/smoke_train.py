@@ -34,7 +34,6 @@ PROGRAM = Program(
                                   affects_result=False),
     },
     doc="Tiny MLP regression for smoke-testing training, checkpoints and resume.",
-    resumable=True,
 )
 
 SYNTH_IN = 8
@@ -58,15 +57,10 @@ def synthetic_data(seed: int, samples: int):
 def load_dataset(path) -> tuple[Any, Any]:
     """x/y from a dataset artifact's data.safetensors, checked; UserError names the problem."""
     import torch
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
 
-    if not path.is_file():
-        raise UserError(f"{path}: dataset file missing")
-    try:
-        tensors = load_file(str(path))
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise UserError(f"{path}: not a readable safetensors file ({exc})") from None
+    from artifacts.checkpoint import read_safetensors
+
+    tensors = read_safetensors(path, "dataset file")
     for key in ("x", "y"):
         if key not in tensors:
             raise UserError(f"{path}: missing tensor {key!r} (has {sorted(tensors)})")

@@ -36,7 +36,6 @@ PROGRAM = Program(
                       choices=("frozen", "full")),
     },
     doc="Stage 3: load both branch checkpoints, freeze them, train CAB + CIF + decoder on L_fuse.",
-    resumable=True,
 )
 
 BRANCHES = (("wam", "wam-only", "video"), ("vla", "vla-only", "vlm"))

@@ -23,7 +23,6 @@ PROGRAM = Program(
                                 "tokenizer); empty: random init, byte tokenizer"),
     },
     doc="Stage 2: train the VLA branch (L_sem) on the latent cache.",
-    resumable=True,
 )
 
 

@@ -26,7 +26,6 @@ PROGRAM = Program(
         "pretrained_video": Param(str, "", "diffusers Wan2.2-TI2V-5B folder to start from; empty: random init"),
     },
     doc="Stage 1: train the WAM branch (L_vid + lambda * L_pred) on the latent cache.",
-    resumable=True,
 )
 
 

@@ -614,13 +614,10 @@ class _Run:
         _seed_globals(ctx.seed, where.rank, latest)
         self.stream.manual_seed(_stream_seed(ctx.seed, where.rank, latest))
         if where.rank == 0:
-            print(
-                f"notice: {folder.name} was saved with {restored.saved_world_size} ranks, "
-                f"resuming on {where.world_size}: model/optimizer resharded, data position recomputed "
-                f"from {latest * self.samples_per_step} samples, per-rank RNG re-derived from "
-                f"(seed, step {latest}, rank)",
-                file=sys.stderr, flush=True,
-            )
+            ctx.log(f"notice: {folder.name} was saved with {restored.saved_world_size} ranks, "
+                    f"resuming on {where.world_size}: model/optimizer resharded, data position recomputed "
+                    f"from {latest * self.samples_per_step} samples, per-rank RNG re-derived from "
+                    f"(seed, step {latest}, rank)")
         return latest
 
     def _autocast(self):
@@ -737,7 +734,7 @@ class _Run:
 
         message = f"preempted by {signal.Signals(signum).name} at step {self.step}; saved {step_name(self.step)}"
         if self.where.rank == 0:
-            print(f"{self.ctx.stage}: {message}", file=sys.stderr, flush=True)
+            self.ctx.log(message)
         reporter.progress(self.step, loss, state="preempted", force=True, exit_code=EXIT_PREEMPTED,
                           message=message)
         return TrainingStopped(EXIT_PREEMPTED, message)

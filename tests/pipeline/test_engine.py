@@ -8,7 +8,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from tests.conftest import REPO
+
+pytestmark = pytest.mark.process      # every test here starts processes
 
 SPEC = """
 [pipeline]
@@ -200,7 +204,7 @@ def test_frozen_stage_uses_its_recorded_artifact(tmp_path, cli, plugins):
     first = cli("show", "a:latest", "--json").json()["id"]
     res = cli("run", path, "--json", "--set", "a.frozen=true", "--set", "a.value=99")
     st = res.json()["stages"]
-    assert st["a"] == {"status": "cached", "artifact": first,
+    assert st["a"] == {"status": "cached", "artifact": first, "wall_s": None,
                        "reason": "frozen: using the recorded artifact", "resumed_from_step": None}
     assert st["b"]["status"] == "cached"
 

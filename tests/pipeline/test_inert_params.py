@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 import signal
 
+import pytest
+
 from pipeline.program import load_program
 from tests.pipeline.test_resume import HOLD, brainwam, final, hold, plan_json, wait_for_hold
 
@@ -32,6 +34,7 @@ def test_training_programs_declare_their_cadence_params_inert():
     assert {k for k, p in params.items() if not p.affects_result} == {"save_every", "keep_last", "progress_every_s"}
 
 
+@pytest.mark.process
 def test_preempted_run_resumes_after_save_every_changes(tmp_path):
     first, held, second = tmp_path / "first.toml", tmp_path / "held.toml", tmp_path / "second.toml"
     events = tmp_path / "events"

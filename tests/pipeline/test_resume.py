@@ -12,8 +12,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from tests.conftest import REPO
 from tests.plugins.bwfault import programs_env, release, wait_held
+
+pytestmark = pytest.mark.process      # every test here starts processes
 
 SPEC = """
 [pipeline]

@@ -50,7 +50,7 @@ def finish(proc: subprocess.Popen, timeout: float = 300) -> Result:
     except subprocess.TimeoutExpired:
         proc.kill()
         out, err = proc.communicate()
-        raise AssertionError(f"timed out; stderr:\n{err}")
+        raise AssertionError(f"timed out; stderr:\n{err}") from None
     return Result(proc.returncode, out, err)
 
 

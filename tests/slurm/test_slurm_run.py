@@ -24,6 +24,8 @@ from tests.slurm.conftest import (
     wait_for,
 )
 
+pytestmark = pytest.mark.process      # every test here starts processes
+
 
 @pytest.fixture(scope="module")
 def reference(slurm, tmp_path_factory):

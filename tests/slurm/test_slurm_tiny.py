@@ -18,6 +18,8 @@ import pytest
 
 from tests.slurm.conftest import brainwam, finish, run
 
+pytestmark = pytest.mark.process      # every test here starts processes
+
 STAGES = ("world_generate", "cache_latents", "metric_cache", "train_wam", "train_vla",
           "train_coord", "eval_async", "bench_latency")
 TRAINING = ("train_wam", "train_vla", "train_coord")

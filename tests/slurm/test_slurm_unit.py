@@ -41,6 +41,7 @@ def test_sbatch_directives_follow_resources(tmp_path):
     assert slurm.default_signal_lead(Resources(time_limit="00:20:00")) == 120
 
 
+@pytest.mark.process
 def test_rendered_script_is_valid_bash(tmp_path):
     store = tmp_path / "my store"
     text = slurm.render_script(GPU, job_name="bw-x-wam", output=tmp_path / "o.out",

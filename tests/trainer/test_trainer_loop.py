@@ -165,7 +165,7 @@ def test_bad_dataset_is_a_one_line_user_error(tmp_path, tensors, message):
 def test_unreadable_dataset_file(tmp_path):
     path = tmp_path / "data.safetensors"
     path.write_bytes(b"\x00garbage")
-    with pytest.raises(UserError, match="not a readable safetensors file"):
+    with pytest.raises(UserError, match="unreadable dataset file"):
         smoke_train.load_dataset(path)
 
 
@@ -207,12 +207,13 @@ def test_invalid_config_is_refused(tmp_path):
         job.run_here({"keep_last": 1})
 
 
+@pytest.mark.process
 def test_program_declaration_imports_without_torch():
     import subprocess
     import sys
 
     code = ("import sys, stages.smoke_train as m, stages.trainer, artifacts.checkpoint; "
             "assert 'torch' not in sys.modules, 'torch imported'; "
-            "assert m.PROGRAM.resumable and m.PROGRAM.inputs['dataset'].optional; "
+            "assert m.PROGRAM.inputs['dataset'].optional; "
             "assert m.PROGRAM.output_kind == 'checkpoint'")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

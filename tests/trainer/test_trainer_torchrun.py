@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import pytest
 import torch
 from safetensors.torch import load_file
 
@@ -38,6 +39,7 @@ def test_reference_run_checkpoints_and_outputs(reference: Job):
     assert [json.loads(x)["step"] for x in lines] == list(range(1, 13))
 
 
+@pytest.mark.process
 def test_sigkill_after_checkpoint_then_rerun_is_bit_identical(reference: Job, killed: Job, tmp_path):
     job = killed.clone(tmp_path)
     assert job.steps() == [3]
@@ -50,6 +52,7 @@ def test_sigkill_after_checkpoint_then_rerun_is_bit_identical(reference: Job, ki
     assert [r["loss"] for r in ours] == [r["loss"] for r in ref]
 
 
+@pytest.mark.process
 def test_sigkill_during_checkpoint_write_never_counts(tmp_path):
     job = Job(tmp_path)
     params = {"hidden": 256, "save_every": 1, "steps": 60, "keep_last": 3}
@@ -80,6 +83,7 @@ def test_sigkill_during_checkpoint_write_never_counts(tmp_path):
     assert not list(job.ckpt.glob("*.partial"))
 
 
+@pytest.mark.process
 def test_sigusr2_saves_at_step_boundary_and_resumes_bit_identical(reference: Job, tmp_path):
     job = Job(tmp_path)
     job.start(job.hold(5))
@@ -97,6 +101,7 @@ def test_sigusr2_saves_at_step_boundary_and_resumes_bit_identical(reference: Job
     assert job.model_bytes() == reference.model_bytes()
 
 
+@pytest.mark.process
 def test_nan_exits_65_names_the_step_and_keeps_earlier_checkpoints(tmp_path):
     job = Job(tmp_path)
     job.write({"nan_at_step": 5, "save_every": 2})
@@ -113,6 +118,7 @@ def test_nan_exits_65_names_the_step_and_keeps_earlier_checkpoints(tmp_path):
     assert not (job.out / "model.safetensors").exists()
 
 
+@pytest.mark.process
 def test_max_restarts_recovers_from_failure_within_the_run(reference: Job, tmp_path):
     job = Job(tmp_path)
     rc = job.run({"fail_at_step": 5}, max_restarts=1)

@@ -84,6 +84,7 @@ def test_stage_outputs_load_through_model_io(engine_run):
 
 
 @pytest.mark.parametrize("stage", ["wam", "vla", "coord"])
+@pytest.mark.process
 def test_sigkilled_rank_is_restarted_and_the_stage_ends_bit_identical(stage, engine_run, tmp_path):
     """SIGKILL one worker while the ranks hold at step 3 (step 2 committed); torchrun
     --max-restarts 1 restarts the group (the hold is first-attempt only), which resumes
@@ -112,6 +113,7 @@ def test_sigkilled_rank_is_restarted_and_the_stage_ends_bit_identical(stage, eng
     assert got == (engine_run.path(stage) / "model.safetensors").read_bytes()
 
 
+@pytest.mark.process
 def test_zero2_sharding_of_stage_three_matches_replicated_training(engine_run, tmp_path):
     """FSDP2 (fully_shard, reshard_after_forward=False) on 2 ranks: the weights of DDP."""
     import torch
@@ -134,6 +136,7 @@ def test_zero2_sharding_of_stage_three_matches_replicated_training(engine_run, t
         torch.testing.assert_close(ours[key], ref[key], rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.process
 def test_stage_stopped_then_resumed_with_other_validation_and_checkpoint_cadence_ends_bit_identical(
         engine_run, tmp_path):
     """val_every, val_samples, save_every and log_every are declared not to change the

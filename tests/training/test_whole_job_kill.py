@@ -20,6 +20,8 @@ from tests.plugins.bwfault import WRAPS, release, wait_held
 
 from .conftest import PARAMS, engine_env, toml_table
 
+pytestmark = pytest.mark.process      # every test here starts processes
+
 # The fault-injection wrappers of train_wam, train_vla, train_coord (tests.plugins.bwfault).
 PROGRAMS = {"wam": WRAPS["train_wam"], "vla": WRAPS["train_vla"], "coord": WRAPS["train_coord"]}
 INPUTS = {"wam": ("cache",), "vla": ("cache",), "coord": ("cache", "wam", "vla")}
