@@ -167,7 +167,11 @@ class BrainWAM(nn.Module):
                      record_video: VideoKV | None = None, record_prefix: PrefixKV | None = None,
                      streams: tuple[str, ...] = ("wam", "vla"), couple: bool = True,
                      want_video: bool = False, keep_weights: bool = False) -> dict:
-        """Runs the requested streams layer by layer. Backbones run unless a cache is given."""
+        """Runs the requested streams layer by layer. Backbones run unless a cache is given.
+
+        Outputs nothing reads are not computed: without `want_video` the video's last layer
+        stops at its keys/values, and so does the VLM prefix's (its final states are never
+        read); neither changes a value that is returned."""
         if self.cfg.variant == "tri-mot":
             return self._trimot_pass(enc, x_a, t_a, x_v, t_v, video_cache, prefix_cache, record_video,
                                      record_prefix, want_video, keep_weights)
@@ -177,11 +181,13 @@ class BrainWAM(nn.Module):
             if video_cache is None:
                 vt = self.video.video_tokens(x_v, self.token_times(t_v, x_v.shape), enc.text)
             a, temb, mods = self.video.expert.embed(x_a, enc.ego, t_a)
-            runs["wam"] = WanRun(self.video, vt, video_cache, (a, temb, mods), self.cfg.mask, record_video)
+            runs["wam"] = WanRun(self.video, vt, video_cache, (a, temb, mods), self.cfg.mask, record_video,
+                                 kv_only_last=not want_video)
         if "vla" in streams:
             prefix = None if prefix_cache is not None else self.prefix_inputs(enc)
             a, temb, mods = self.vlm.expert.embed(x_a, enc.ego, t_a)
-            runs["vla"] = QwenRun(self.vlm, prefix, prefix_cache, (a, temb, mods), self.cfg.mask, record_prefix)
+            runs["vla"] = QwenRun(self.vlm, prefix, prefix_cache, (a, temb, mods), self.cfg.mask, record_prefix,
+                                  kv_only_last=True)
         coupled = couple and self.cab is not None and len(runs) == 2
         depth = max(r.depth for r in runs.values())
         for i in range(depth):
@@ -206,6 +212,42 @@ class BrainWAM(nn.Module):
             av = self.vlm.expert.norm_out(runs["vla"].expert.a[:, self.vlm.expert.lead:])
             out["fuse_v"] = self.decoder(self.fusion(aw, av, t_a), t_a)
         return out
+
+    def video_pass(self, enc: Encoded, x_v: torch.Tensor, t_v: torch.Tensor, *,
+                   record: VideoKV | None = None, want_video: bool = True) -> torch.Tensor | None:
+        """The WAM backbone alone, without action tokens: the video velocity at (x_v, t_v).
+
+        With the prefix mask the video never reads the action tokens, so this equals the
+        video velocity of `forward_pass(..., want_video=True)` exactly; with the
+        bidirectional mask it does not (the video reads the expert's keys)."""
+        vt = self.video.video_tokens(x_v, self.token_times(t_v, x_v.shape), enc.text)
+        run = WanRun(self.video, vt, None, None, self.cfg.mask, record, kv_only_last=not want_video)
+        for i in range(run.depth):
+            run.layer(i)
+        return run.video_velocity() if want_video else None
+
+    def video_step(self, enc: Encoded, x_a: torch.Tensor, t_a: torch.Tensor, x_v: torch.Tensor,
+                   t_v: torch.Tensor) -> torch.Tensor:
+        """The video velocity of a video-only denoising step (the actions wait at x_a, t_a and
+        their velocity is discarded): the backbone alone where the mask keeps the video blind
+        to the action tokens (prefix; Tri-MoT always), else the backbone beside the WAM
+        expert's keys, with the expert's last update and readout skipped."""
+        if self.cfg.mask == "prefix" or self.cfg.variant == "tri-mot":
+            return self.video_pass(enc, x_v, t_v)
+        vt = self.video.video_tokens(x_v, self.token_times(t_v, x_v.shape), enc.text)
+        a, temb, mods = self.video.expert.embed(x_a, enc.ego, t_a)
+        run = WanRun(self.video, vt, None, (a, temb, mods), self.cfg.mask, expert_keys_only=True)
+        for i in range(run.depth):
+            run.layer(i)
+        return run.video_velocity()
+
+    def prefix_pass(self, enc: Encoded, record: PrefixKV | None = None) -> PrefixKV:
+        """The VLM prefix alone (vision tower, semantic tokens): records its keys/values."""
+        record = PrefixKV() if record is None else record
+        run = QwenRun(self.vlm, self.prefix_inputs(enc), None, None, self.cfg.mask, record, kv_only_last=True)
+        for i in range(run.depth):
+            run.layer(i)
+        return record
 
     def _trimot_pass(self, enc, x_a, t_a, x_v, t_v, video_cache, prefix_cache, record_video, record_prefix,
                      want_video, keep_weights) -> dict:

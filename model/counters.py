@@ -1,8 +1,12 @@
-"""Counts of executed layers, so tests and benchmarks can prove what a sampler ran."""
+"""Counts of executed layers, so tests and benchmarks can prove what a sampler ran, and
+of floating-point operations, so a benchmark can say how close a run comes to the
+hardware's peak."""
 
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable
+from typing import Any
 
 
 class LayerCounter(Counter):
@@ -10,3 +14,37 @@ class LayerCounter(Counter):
 
     def reset(self) -> None:
         self.clear()
+
+
+def attention_flops(query_shape, key_shape, value_shape) -> int:
+    """Multiply-adds x 2 of softmax(q k^T) v: 2 B H S T D for the scores, 2 B H S T Dv for
+    the weighted sum (the softmax and the mask are not counted, as for a matmul)."""
+    b, h, s, d = query_shape
+    t, dv = key_shape[-2], value_shape[-1]
+    return 2 * b * h * s * t * d + 2 * b * h * s * t * dv
+
+
+def _cpu_flash_attention_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+    return attention_flops(query_shape, key_shape, value_shape)
+
+
+def _attention_mapping() -> dict:
+    """FLOP formulas `FlopCounterMode` lacks: torch 2.13 has none for the CPU flash-attention
+    kernel that `scaled_dot_product_attention` dispatches to on the CPU, and drops its
+    FLOPs silently (15-19 % of a tiny or small plan's FLOPs)."""
+    import torch
+
+    op = getattr(torch.ops.aten, "_scaled_dot_product_flash_attention_for_cpu", None)
+    return {} if op is None else {op: _cpu_flash_attention_flops}
+
+
+def count_flops(fn: Callable[[], Any]) -> tuple[Any, int, dict[str, int]]:
+    """Run `fn` once under `torch.utils.flop_counter.FlopCounterMode` with the attention
+    formula added; returns (its result, total FLOPs, FLOPs per operator)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    mode = FlopCounterMode(display=False, custom_mapping=_attention_mapping())
+    with mode:
+        out = fn()
+    per_op = {str(op): int(n) for op, n in mode.get_flop_counts().get("Global", {}).items()}
+    return out, int(mode.get_total_flops()), per_op

@@ -9,11 +9,13 @@ keys and positions to the suffix's (`ExpertStream`).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps
 
 from model.attention import attend, attend_with_weights
@@ -37,6 +39,20 @@ class ExpertGeometry:
     ego_token: bool = True  # a leading ego-state token E before the L action tokens
 
 
+# Fuse an expert layer's q/k/v projections (planning only) up to this many weights in all:
+# where a matmul is small enough that launching it costs more than computing it.  Larger
+# layers keep their three matmuls and no second copy of the weights.
+FUSE_MAX_NUMEL = 1 << 20
+
+
+def _plain_linear(m: nn.Module) -> bool:
+    """An `nn.Linear` itself (not a subclass, e.g. FSDP2's), without module hooks, whose
+    weight is an ordinary tensor (not a DTensor shard): its forward is just F.linear."""
+    return (type(m) is nn.Linear and not m._forward_pre_hooks and not m._forward_hooks
+            and not hasattr(m.weight, "placements")
+            and not nn.modules.module._global_forward_pre_hooks and not nn.modules.module._global_forward_hooks)
+
+
 class TimeEmbedding(nn.Module):
     """Sinusoid of t * 1000 (Wan's 0..1000 scale) followed by an MLP."""
 
@@ -44,10 +60,28 @@ class TimeEmbedding(nn.Module):
         super().__init__()
         self.proj = Timesteps(num_channels=freq_dim, flip_sin_to_cos=True, downscale_freq_shift=0)
         self.mlp = TimestepEmbedding(in_channels=freq_dim, time_embed_dim=width)
+        self._freqs: dict = {}      # device -> the sinusoid's frequencies (constants)
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
-        e = self.proj(t.float() * 1000.0)
+        e = self.sinusoid(t.float() * 1000.0)
         return self.mlp(e.to(self.mlp.linear_1.weight.dtype))
+
+    def sinusoid(self, t: torch.Tensor) -> torch.Tensor:
+        """`self.proj(t)` (diffusers' get_timestep_embedding, cos then sin) bit for bit, with
+        its frequencies computed once per device instead of in five ops on every call."""
+        p = self.proj
+        n = p.num_channels
+        if n % 2 or not p.flip_sin_to_cos or p.scale != 1:
+            return p(t)
+        freqs = self._freqs.get(t.device)
+        if freqs is None:
+            half = n // 2
+            with torch.inference_mode(False), torch.no_grad():   # an ordinary tensor, usable in training
+                exponent = -math.log(10000) * torch.arange(start=0, end=half, dtype=torch.float32, device=t.device)
+                freqs = torch.exp(exponent / (half - p.downscale_freq_shift))
+            self._freqs[t.device] = freqs
+        emb = t[:, None].float() * freqs[None, :]
+        return torch.cat([torch.cos(emb), torch.sin(emb)], dim=-1)
 
 
 class ExpertLayer(nn.Module):
@@ -67,6 +101,29 @@ class ExpertLayer(nn.Module):
         self.norm2 = nn.LayerNorm(w, eps=g.eps, elementwise_affine=False)
         self.ffn = nn.Sequential(nn.Linear(w, g.ffn_dim), nn.GELU(approximate="tanh"), nn.Linear(g.ffn_dim, w))
         self.scale_shift_table = nn.Parameter(torch.randn(1, 6, w) / w**0.5)
+        self._fused = None   # (weights' identity and versions, W_qkv, b_qkv): see `project_qkv`
+
+    def project_qkv(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """to_q(x), to_k(x), to_v(x).  Without autograd (planning) and for small layers, one
+        matmul against the three weights concatenated: the same products (bit for bit on
+        MKL), one operator instead of three — at this size the per-operator overhead, not
+        the arithmetic, is the cost.  The concatenation is rebuilt whenever a weight is
+        replaced or updated in place (its tensor version moves).  Only plain `nn.Linear`s
+        with plain weights and no hooks are fused: a wrapper that works through the module
+        call (FSDP2 gathers a sharded weight in its pre-forward hook) keeps its three calls."""
+        mods = (self.to_q, self.to_k, self.to_v)
+        if (torch.is_grad_enabled() or sum(m.weight.numel() for m in mods) > FUSE_MAX_NUMEL
+                or not all(_plain_linear(m) for m in mods)):
+            return self.to_q(x), self.to_k(x), self.to_v(x)
+        params = [m.weight for m in mods] + ([m.bias for m in mods] if self.g.bias else [])
+        key = tuple((t.data_ptr(), t._version, t.device) for t in params)
+        if self._fused is None or self._fused[0] != key:
+            with torch.inference_mode(False), torch.no_grad():
+                w = torch.cat([m.weight for m in mods])
+                b = torch.cat([m.bias for m in mods]) if self.g.bias else None
+            self._fused = (key, w, b, [m.out_features for m in mods])
+        _, w, b, sizes = self._fused
+        return F.linear(x, w, b).split(sizes, dim=-1)
 
     def _heads(self, x: torch.Tensor, norm: nn.Module) -> torch.Tensor:
         hd = self.g.head_dim
@@ -78,9 +135,10 @@ class ExpertLayer(nn.Module):
         """a [B, S, W], mods [B, 6, W] -> q [B, Hq, S, D], k, v [B, Hk, S, D], saved modulation."""
         shift, scale, gate, c_shift, c_scale, c_gate = (self.scale_shift_table + mods).chunk(6, dim=1)
         x = self.norm1(a) * (1 + scale) + shift
-        q = self._heads(self.to_q(x), self.norm_q)
-        k = self._heads(self.to_k(x), self.norm_k)
-        v = self.to_v(x).unflatten(-1, (-1, self.g.head_dim)).transpose(1, 2)
+        q, k, v = self.project_qkv(x)
+        q = self._heads(q, self.norm_q)
+        k = self._heads(k, self.norm_k)
+        v = v.unflatten(-1, (-1, self.g.head_dim)).transpose(1, 2)
         return q, k, v, (gate, c_shift, c_scale, c_gate)
 
     def post(self, a: torch.Tensor, attn: torch.Tensor, saved) -> torch.Tensor:
@@ -166,5 +224,13 @@ class ExpertStream:
             out = attend(q, keys, values, allowed, scale)
         self.a = layer.post(self.a, out, saved)
 
+    def drop(self) -> None:
+        """End the stream after `project`: the last layer's keys were all that was needed
+        (nothing reads this stream's actions), so its update is not computed."""
+        self._pending = None
+        self.a = None
+
     def velocity(self) -> torch.Tensor:
+        if self.a is None:
+            raise RuntimeError("ExpertStream: dropped before its last update, it has no velocity")
         return self.expert.readout(self.a, self.temb)

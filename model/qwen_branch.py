@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import torch
 import torch.nn as nn
-from transformers.models.qwen3_vl.modeling_qwen3_vl import apply_rotary_pos_emb
+from transformers.models.qwen3_vl.modeling_qwen3_vl import apply_rotary_pos_emb, rotate_half
 
 from .attention import attend, key_mask
 from .counters import LayerCounter
@@ -38,6 +38,18 @@ class PrefixKV:
     values: list[torch.Tensor] = field(default_factory=list)
     valid: torch.Tensor | None = None
     suffix_start: torch.Tensor | None = None
+    # per (suffix length, dtype): the suffix's rotary tables (unsqueezed over heads) and
+    # the keys it may attend to; fixed by the prefix, so recorded once for every later step
+    suffix: dict = field(default_factory=dict)
+
+
+def rope_pair(q: torch.Tensor, k: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor):
+    """`apply_rotary_pos_emb(q, k, cos, sin)` (cos/sin already unsqueezed over heads) in one
+    set of elementwise ops over q and k joined on the head axis: the same values, bit for bit."""
+    hq = q.shape[1]
+    x = torch.cat([q, k], dim=1)
+    out = (x * cos) + (rotate_half(x) * sin)
+    return out[:, :hq], out[:, hq:]
 
 
 def patchify(images: torch.Tensor, patch: int, merge: int, temporal: int, mean, std):
@@ -137,16 +149,20 @@ class QwenRun:
 
     `prefix` set: the semantic tokens run this pass (optionally recording keys/values
     into `record`). `prefix` None: the keys/values come from `cache`.
+    `kv_only_last`: nothing reads the semantic tokens' final states (`prefix_hidden`), so
+    the last layer computes only its keys/values and skips their attention and MLP.
     """
 
     def __init__(self, branch: QwenBranch, prefix: PrefixInputs | None, cache: PrefixKV | None,
                  suffix: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None,
-                 mask: str = "prefix", record: PrefixKV | None = None) -> None:
+                 mask: str = "prefix", record: PrefixKV | None = None, kv_only_last: bool = False) -> None:
         if prefix is None and cache is None:
             raise ValueError("QwenRun needs prefix inputs or a prefix cache")
         self.b = branch
         self.p = prefix
         self.h = None if prefix is None else prefix.embeds
+        self.kv_only_last = kv_only_last
+        self.trimmed = False
         self.cache = cache
         self.record = record
         self.mask = mask
@@ -164,12 +180,19 @@ class QwenRun:
         if suffix is not None:       # (tokens, time embedding, modulation) of the action expert
             tokens = suffix[0]
             b, s = tokens.shape[:2]
-            pos_a = (src.suffix_start[:, None] + torch.arange(s, device=tokens.device)).expand(3, b, s)
-            cos, sin = lm.rotary_emb(tokens, pos_a)
-            self.expert = ExpertStream(branch.expert, *suffix, rope=lambda q, k: apply_rotary_pos_emb(q, k, cos, sin))
-            ones = torch.ones(b, 1, 1, s, dtype=torch.bool, device=tokens.device)
-            self.allowed_a = torch.cat([key_mask(self.valid), ones], dim=-1)
+            key = (s, tokens.dtype)
+            known = cache.suffix.get(key) if prefix is None else None
+            if known is None:
+                pos_a = (src.suffix_start[:, None] + torch.arange(s, device=tokens.device)).expand(3, b, s)
+                cos, sin = lm.rotary_emb(tokens, pos_a)
+                ones = torch.ones(b, 1, 1, s, dtype=torch.bool, device=tokens.device)
+                known = (cos.unsqueeze(1), sin.unsqueeze(1), torch.cat([key_mask(self.valid), ones], dim=-1))
+                if record is not None:
+                    record.suffix[key] = known
+            cos_u, sin_u, self.allowed_a = known
+            self.expert = ExpertStream(branch.expert, *suffix, rope=lambda q, k: rope_pair(q, k, cos_u, sin_u))
             if prefix is not None and mask == "bidirectional":
+                ones = torch.ones(b, 1, 1, s, dtype=torch.bool, device=tokens.device)
                 self.allowed_p = torch.cat([self.allowed_p.expand(b, 1, -1, -1), ones.expand(b, 1, p, s)], -1)
 
     @property
@@ -199,6 +222,8 @@ class QwenRun:
             ka, va = self.expert.project(i)
             self.b.counter["vla_expert_layer"] += 1
 
+        if self.h is not None and self.kv_only_last and i == self.depth - 1:
+            self.h, self.trimmed = None, True
         if self.h is not None:
             if self.expert is not None and self.mask == "bidirectional":
                 out = attend(q, torch.cat([k, ka], 2), torch.cat([v, va], 2), self.allowed_p, attn.scaling)
@@ -217,6 +242,8 @@ class QwenRun:
 
     def prefix_hidden(self) -> torch.Tensor:
         """Final-normed semantic tokens (Qwen3-VL's last_hidden_state)."""
+        if self.trimmed:
+            raise RuntimeError("QwenRun: this pass ran with kv_only_last and has no final states")
         return self.b.lm.norm(self.h)
 
     def action_velocity(self) -> torch.Tensor:

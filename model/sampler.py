@@ -10,6 +10,12 @@ runs the VLM and reused by every later one. So each video step costs one WAM bac
 pass (k + 1 in all, the last one recording) and each action step after the first costs
 only the action experts.
 
+A video-only step uses nothing but the video velocity: with the prefix mask (and in
+Tri-MoT) it runs the backbone alone, without the action expert whose output it would
+discard; with the bidirectional mask the video reads the expert's keys, so the expert
+runs up to its last layer's keys. Passes skip what nothing reads (`forward_pass`): the
+last video layer's update when no video velocity is wanted, the last VLM layer's.
+
 With the prefix mask the backbones never read the action tokens, so the cached result
 equals recomputing everything each step. With the bidirectional mask the cache holds
 features computed beside the actions of the recording step: an approximation.
@@ -65,14 +71,68 @@ def sample(model, batch: dict, *, video_steps: int | None = None, action_steps: 
     state = _State(model, enc, n, cache, g)
     if warm_start is not None:
         state.warm(warm_start)
-    with torch.no_grad():
+    # inference_mode, not just no_grad: no version counters or autograd metadata per op,
+    # which is a tenth of a small model's planning time on the CPU. What leaves it is
+    # copied out (outside it), so callers get ordinary tensors they may modify in place.
+    with torch.inference_mode():
         if schedule == "joint":
             state.joint()
         else:
             state.lead_video(k)
             state.actions()
-    return {"trajectory": model.denormalize_actions(state.x_a, enc.batch["ego_status"]), "actions": state.x_a,
-            "video_latents": state.x_v, "video_t": state.t_v, "video_steps": k, "action_steps": n}
+    x_a = state.x_a.clone()
+    x_v = None if state.x_v is None else state.x_v.clone()
+    return {"trajectory": model.denormalize_actions(x_a, enc.batch["ego_status"]), "actions": x_a,
+            "video_latents": x_v, "video_t": state.t_v, "video_steps": k, "action_steps": n}
+
+
+def plan_pieces(model, batch: dict, *, action_steps: int | None = None,
+                generator: torch.Generator | None = None) -> dict:
+    """The unavoidable pieces of a plan, each runnable alone, for a compute floor:
+
+    - `wam_pass`: one video-only denoising step (`BrainWAM.video_step`: the WAM backbone,
+      its video output; beside the expert's keys only under the bidirectional mask);
+    - `vlm_prefix`: the VLM prefix (vision tower and semantic tokens, recording the
+      keys/values the action steps read);
+    - `expert_step`: one action step against cached video and prefix features (the
+      action experts, CAB, fusion, decoder, the Euler update).
+
+    A schedule's floor is video passes x wam_pass + VLM passes x vlm_prefix + action steps
+    x expert_step, with the passes its layer counter reports ((k + 1, 1, N) for a cached
+    async plan with k video steps).  The caches the expert step reads are recorded here,
+    by one first action step; each piece runs under inference_mode, as `sample` does (call
+    them under the plans' autocast)."""
+    cfg = model.cfg
+    n = cfg.action_steps if action_steps is None else int(action_steps)
+    g = generator if generator is not None else torch.Generator().manual_seed(model.seed)
+    enc = model.encode(batch, need_target=False)
+    state = _State(model, enc, n, True, g)
+    with torch.inference_mode():
+        state._pass(state.grid[0], streams=state.streams, record_video=state.has_video)
+    s = 1 if n > 1 else 0                   # the second action step: the first that reads the caches
+    t, t_next = state.grid[s], state.grid[s + 1]
+    t_a, t_v = state._times(1.0), state._times(state.t_v)
+
+    def expert_step():
+        with torch.inference_mode():
+            out = state._pass(t, streams=state.streams, read_video=state.has_video)
+            return euler_step(state.x_a, out[state.head], t, t_next)
+
+    pieces = {}
+    if state.has_video:
+        def wam_pass():
+            with torch.inference_mode():
+                return model.video_step(enc, state.x_a, t_a, state.x_v, t_v)
+
+        pieces["wam_pass"] = wam_pass
+    if state.has_vlm:
+        def vlm_prefix():
+            with torch.inference_mode():
+                return model.prefix_pass(enc)
+
+        pieces["vlm_prefix"] = vlm_prefix
+    pieces["expert_step"] = expert_step
+    return pieces
 
 
 class _State:
@@ -132,13 +192,15 @@ class _State:
         self.t_v = self.video_grid[s + 1]
 
     def lead_video(self, k: int) -> None:
-        """The video's k denoising passes; the actions wait at their noise (t = 1)."""
+        """The video's k denoising passes; the actions wait at their noise (t = 1).
+
+        Only the video velocity is used, so these passes run no action expert where the
+        mask keeps the video blind to the action tokens (`BrainWAM.video_step`)."""
         if not self.has_video:
             return
-        streams = self.streams if self.model.cfg.variant == "tri-mot" else ("wam",)
         for s in range(k):
-            out = self._pass(1.0, streams=streams, couple=False, want_video=True)
-            self._step_video(out["video_v"], s)
+            v = self.model.video_step(self.enc, self.x_a, self._times(1.0), self.x_v, self._times(self.t_v))
+            self._step_video(v, s)
 
     def actions(self) -> None:
         """The action steps against the frozen video: the first records its keys/values."""

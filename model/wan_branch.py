@@ -30,6 +30,16 @@ def wan_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Ten
     return torch.stack([x1 * c - x2 * s, x1 * s + x2 * c], dim=-1).flatten(-2).type_as(x)
 
 
+def wan_rope_pair(q: torch.Tensor, k: torch.Tensor, c: torch.Tensor, s: torch.Tensor):
+    """`wan_rope` of q and of k [B, H, S, D] in one set of elementwise ops over both (the
+    same products, bit for bit); c = cos[..., 0::2], s = sin[..., 1::2] taken beforehand."""
+    hq = q.shape[1]
+    x = torch.cat([q, k], dim=1)
+    x1, x2 = x.unflatten(-1, (-1, 2)).unbind(-1)
+    out = torch.stack([x1 * c - x2 * s, x1 * s + x2 * c], dim=-1).flatten(-2).type_as(x)
+    return out[:, :hq], out[:, hq:]
+
+
 @dataclass
 class VideoKV:
     """Per-layer post-RoPE video keys/values [B, H, N, D] plus the latent grid they came from."""
@@ -37,6 +47,9 @@ class VideoKV:
     keys: list[torch.Tensor] = field(default_factory=list)
     values: list[torch.Tensor] = field(default_factory=list)
     frames: int = 0
+    # the action tokens' rotary tables (cos[..., 0::2], sin[..., 1::2]) per suffix length:
+    # fixed by the frames, so the recording pass computes them for every later step
+    suffix_rope: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -113,16 +126,26 @@ class WanRun:
     `video` set: the backbone runs this pass (optionally recording its keys/values into
     `record`). `video` None: the layer keys/values come from `cache`.
     `expert` None: backbone only (the parity path).
+    `kv_only_last`: the caller wants no video velocity from this pass, so the last layer
+    computes only its keys/values (what the suffix and a recording read) and skips the
+    video's own attention, cross-attention and FFN, whose output nothing reads.
+    `expert_keys_only`: the suffix runs only for the keys a bidirectional mask lets the
+    video read (a video-only step discards the actions' velocity): its last layer's
+    update and its readout are skipped.
     """
 
     def __init__(self, branch: WanBranch, video: VideoTokens | None, cache: VideoKV | None,
                  suffix: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None,
-                 mask: str = "prefix", record: VideoKV | None = None) -> None:
+                 mask: str = "prefix", record: VideoKV | None = None, kv_only_last: bool = False,
+                 expert_keys_only: bool = False) -> None:
         if video is None and cache is None:
             raise ValueError("WanRun needs video tokens or a video cache")
         self.b = branch
         self.video = video
         self.h = None if video is None else video.h
+        self.kv_only_last = kv_only_last
+        self.expert_keys_only = expert_keys_only
+        self.trimmed = False
         self.cache = cache
         self.record = record
         self.mask = mask
@@ -131,9 +154,15 @@ class WanRun:
             record.frames = frames
         self.expert = None
         if suffix is not None:       # (tokens, time embedding, modulation) of the action expert
-            cos, sin = branch.action_rope(frames, suffix[0].shape[1])
-            self.expert = ExpertStream(branch.expert, *suffix,
-                                       rope=lambda q, k: (wan_rope(q, cos, sin), wan_rope(k, cos, sin)))
+            length = suffix[0].shape[1]
+            tables = cache.suffix_rope.get(length) if video is None else None
+            if tables is None:
+                cos, sin = branch.action_rope(frames, length)
+                tables = (cos[..., 0::2], sin[..., 1::2])
+                if record is not None:
+                    record.suffix_rope[length] = tables
+            c, s = tables
+            self.expert = ExpertStream(branch.expert, *suffix, rope=lambda q, k: wan_rope_pair(q, k, c, s))
 
     @property
     def depth(self) -> int:
@@ -142,13 +171,15 @@ class WanRun:
     def layer(self, i: int) -> None:
         blk = self.b.dit.blocks[i]
         attn1 = blk.attn1
+        trim = self.h is not None and self.kv_only_last and i == self.depth - 1
         if self.h is not None:
             h = self.h
             mods = (blk.scale_shift_table.unsqueeze(0) + self.video.tproj.float()).chunk(6, dim=2)
             shift, scale, gate, c_shift, c_scale, c_gate = (m.squeeze(2) for m in mods)
             nh = (blk.norm1(h.float()) * (1 + scale) + shift).type_as(h)
             cos, sin = self.video.rope
-            q = wan_rope(attn1.norm_q(attn1.to_q(nh)).unflatten(2, (attn1.heads, -1)).transpose(1, 2), cos, sin)
+            if not trim:
+                q = wan_rope(attn1.norm_q(attn1.to_q(nh)).unflatten(2, (attn1.heads, -1)).transpose(1, 2), cos, sin)
             k = wan_rope(attn1.norm_k(attn1.to_k(nh)).unflatten(2, (attn1.heads, -1)).transpose(1, 2), cos, sin)
             v = attn1.to_v(nh).unflatten(2, (attn1.heads, -1)).transpose(1, 2)
             if self.record is not None:
@@ -162,6 +193,8 @@ class WanRun:
             ka, va = self.expert.project(i)
             self.b.counter["wam_expert_layer"] += 1
 
+        if trim:
+            self.h, self.trimmed = None, True
         if self.h is not None:
             if self.expert is not None and self.mask == "bidirectional":
                 out = attend(q, torch.cat([k, ka], 2), torch.cat([v, va], 2))
@@ -176,9 +209,14 @@ class WanRun:
             self.h = (h.float() + blk.ffn(nh).float() * c_gate).type_as(h)
 
         if self.expert is not None:
-            self.expert.attend(torch.cat([k, ka], 2), torch.cat([v, va], 2))
+            if self.expert_keys_only and i == self.depth - 1:
+                self.expert.drop()
+            else:
+                self.expert.attend(torch.cat([k, ka], 2), torch.cat([v, va], 2))
 
     def video_velocity(self) -> torch.Tensor | None:
+        if self.trimmed:
+            raise RuntimeError("WanRun: this pass ran with kv_only_last and has no video velocity")
         if self.h is None:
             return None
         return self.b.video_output(self.h, self.video.temb, self.video.shape)

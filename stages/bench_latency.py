@@ -2,12 +2,23 @@
 
 Timed: the async schedule for each video-step count (default 0..3) and the joint schedule
 (video and actions denoised together at every one of `joint_steps` steps), each with
-feature caching and with every backbone recomputed at every step. Each setting gets
-warm-up runs, then N timed runs: p50 / p90 / mean per sample. On a GPU the runs are timed with CUDA events between
-synchronisations, on the CPU with the wall clock. Also recorded: device, dtype, thread
-count, peak memory, and how many backbone passes each setting ran (from the model's
-layer counter), so the table can show that a cached video step costs one WAM backbone
-pass and an action-only step only the action experts.
+feature caching and with every backbone recomputed at every step; beside them, in the
+same run, the pieces no schedule can avoid, each alone (one WAM backbone pass, the VLM
+prefix, one action step against cached features: `model.sampler.plan_pieces`) and a
+1024^3 matmul (the peak the hardware gives at this thread count and dtype).
+
+Every call is timed paired and interleaved (`base/timing.py`): `warmup` untimed rounds,
+then `repeats` rounds that each run every call once, the order rotating, so a ratio
+is the median of per-round ratios with its spread, and a machine that gets busy halfway
+disturbs every setting alike. Per setting: p50 / p90 / mean / min per sample; the paired
+ratio cached / recomputed; the floor (video passes x WAM pass + VLM passes x prefix +
+action steps x expert step, with the passes its layer counter reports) and latency /
+floor, per round; FLOPs (`FlopCounterMode` with the CPU attention kernel counted,
+`model.counters.count_flops`), GFLOP/s and the fraction of the matmul peak, per round.
+Goals printed beside them: latency / floor <= 1.05 for each cached k; planning >= 30 %
+of the peak. Also recorded: device, dtype, thread count, peak memory, the load average
+before and after the rounds (a warning when it exceeds the usable cores) and each
+setting's backbone passes. On a GPU the clock is read after `torch.cuda.synchronize`.
 
 Only rank 0 measures (a latency is one process's figure). Artifact: latency.json,
 latency.md (the paper's "video steps / latency / PDMS / EPDMS" table when an eval report
@@ -21,11 +32,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from dataclasses import dataclass
 
+from base.timing import MIN_PAIRS
 from pipeline.program import Input, Param, Program, StageContext
+
+PEAK_N = 1024        # the matmul that measures the peak: PEAK_N^3 multiply-adds
+GOAL_FLOOR = 1.05    # latency / floor, every cached async k
+GOAL_PEAK = 0.30     # planning FLOP/s over the matmul peak
 
 PROGRAM = Program(
     name="bench_latency",
@@ -41,8 +56,9 @@ PROGRAM = Program(
         "joint": Param(bool, True, "also time the joint schedule"),
         "joint_steps": Param(int, 10, "steps of the joint schedule (video and actions denoised together)"),
         "batch_size": Param(int, 1, "samples per planning call (latency is reported per sample)"),
-        "warmup": Param(int, 2, "untimed runs before each setting"),
-        "repeats": Param(int, 10, "timed runs per setting"),
+        "warmup": Param(int, 3, "untimed interleaved rounds before the timed ones"),
+        "repeats": Param(int, 30, "timed interleaved rounds (pairs): each runs every setting once; "
+                                  ">= 30 for a ratio worth publishing"),
         "device": Param(str, "auto", "auto (GPU if any), cpu or cuda", choices=("auto", "cpu", "cuda")),
         "dtype": Param(str, "float32", "autocast dtype", choices=("float32", "bfloat16")),
         "threads": Param(int, 0, "torch intra-op threads on the CPU; 0: leave torch's default"),
@@ -58,8 +74,8 @@ class BenchConfig:
     joint: bool = True
     joint_steps: int = 10
     batch_size: int = 1
-    warmup: int = 2
-    repeats: int = 10
+    warmup: int = 3
+    repeats: int = 30
     dtype: str = "float32"
     seed: int = 0
 
@@ -82,30 +98,9 @@ class BenchConfig:
 
 def percentile(values: list[float], q: float) -> float:
     """Linear-interpolated percentile of a non-empty list."""
-    s = sorted(values)
-    pos = (len(s) - 1) * q / 100.0
-    lo = int(pos)
-    hi = min(lo + 1, len(s) - 1)
-    return s[lo] + (s[hi] - s[lo]) * (pos - lo)
+    from base.timing import quantile
 
-
-def time_call(fn, device) -> float:
-    """Milliseconds of one call: CUDA events between synchronisations on a GPU, wall clock otherwise."""
-    import time
-
-    import torch
-
-    if device.type == "cuda":
-        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        torch.cuda.synchronize(device)
-        start.record()
-        fn()
-        end.record()
-        torch.cuda.synchronize(device)
-        return float(start.elapsed_time(end))
-    t0 = time.perf_counter()
-    fn()
-    return (time.perf_counter() - t0) * 1000.0
+    return quantile(values, q / 100.0)
 
 
 def peak_memory_mb(device) -> tuple[str, float]:
@@ -126,57 +121,183 @@ def settings(cfg: BenchConfig) -> list[tuple[str, int, bool]]:
     return out
 
 
-def benchmark(net, cfg: BenchConfig, device) -> dict:
-    """Time every setting on one random batch of the model's shapes; returns the latency record."""
+def cpu_name() -> str:
+    """The CPU's model name from /proc/cpuinfo (no subprocess, unlike platform.processor()),
+    else the machine type."""
     import platform
+
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.machine()
+
+
+def setting_name(schedule: str, k: int, cache: bool) -> str:
+    return f"{schedule}@{k}/{'cached' if cache else 'recomputed'}"
+
+
+def _scaled(values: list[float], c: float) -> dict:
+    from base.timing import Spread
+
+    return Spread.of([v * c for v in values]).as_dict()
+
+
+def _against_floor(res, name: str, other: str, vp: float, pp: float, n: int, flops: int | None,
+                   mm_flops: int) -> dict:
+    """Per round: the floor (vp WAM passes + pp prefixes + n expert steps timed in that
+    round), latency / floor, the ratio to the other-cache twin, the fraction of the peak."""
+    t = res.times
+    zero = [0.0] * res.pairs
+    w, p, e = t.get("piece/wam_pass", zero), t.get("piece/vlm_prefix", zero), t["piece/expert_step"]
+    floors = [vp * a + pp * b + n * c for a, b, c in zip(w, p, e)]
+    return {
+        "floors": floors,
+        "vs_other_cache": res.ratio(name, other).as_dict(),
+        "latency_over_floor": res.ratio_to(name, lambda i: floors[i]).as_dict(),
+        "peak_fraction": None if flops is None else _scaled(res.ratios("peak/matmul", name), flops / mm_flops),
+    }
+
+
+def _cpu_figures(cpu, name: str, other: str, vp: float, pp: float, n: int, flops: int | None, mm_flops: int,
+                 per_sample: float) -> dict:
+    f = _against_floor(cpu, name, other, vp, pp, n, flops, mm_flops)
+    return {"p50_ms": cpu.median(name) * per_sample, "times_ms": [x * per_sample for x in cpu.times[name]],
+            "vs_other_cache": f["vs_other_cache"],
+            "latency_over_floor": f["latency_over_floor"], "peak_fraction": f["peak_fraction"]}
+
+
+def benchmark(net, cfg: BenchConfig, device) -> dict:
+    """Time every setting, the floor pieces and a matmul peak on one random batch of the
+    model's shapes, all in one paired, interleaved run; returns the latency record."""
+    import time
 
     import torch
 
+    from base.timing import paired, usable_cores
     from model import random_batch
+    from model.counters import count_flops
+    from model.sampler import plan_pieces
     from stages.model_io import autocast
 
     cfg.check()
     batch = random_batch(net.cfg, cfg.batch_size, torch.Generator().manual_seed(cfg.seed), with_target=False)
     batch = {k: v.to(device) for k, v in batch.items()}
     net.eval()
-    rows = []
-    for schedule, k, cache in settings(cfg):
-        def run(schedule=schedule, k=k, cache=cache):
-            gen = torch.Generator().manual_seed(cfg.seed)
-            with torch.no_grad(), autocast(device, cfg.dtype):
-                if schedule == "joint":
-                    return net.joint(batch, steps=cfg.joint_steps, cache=cache, generator=gen)
-                return net.plan(batch, video_steps=k, action_steps=cfg.action_steps, cache=cache, generator=gen)
 
-        for _ in range(cfg.warmup):
-            run()
+    def under(fn):
+        def run():
+            with torch.no_grad(), autocast(device, cfg.dtype):
+                return fn()
+        return run
+
+    calls = {}
+    for schedule, k, cache in settings(cfg):
+        def plan(schedule=schedule, k=k, cache=cache):
+            gen = torch.Generator().manual_seed(cfg.seed)
+            if schedule == "joint":
+                return net.joint(batch, steps=cfg.joint_steps, cache=cache, generator=gen)
+            return net.plan(batch, video_steps=k, action_steps=cfg.action_steps, cache=cache, generator=gen)
+
+        calls[setting_name(schedule, k, cache)] = under(plan)
+    pieces = under(lambda: plan_pieces(net, batch, action_steps=cfg.action_steps,
+                                       generator=torch.Generator().manual_seed(cfg.seed)))()
+    for name, fn in pieces.items():
+        calls[f"piece/{name}"] = under(fn)
+    mm_gen = torch.Generator().manual_seed(cfg.seed)
+    mm_a, mm_b = (torch.randn(PEAK_N, PEAK_N, generator=mm_gen).to(device) for _ in range(2))
+    calls["peak/matmul"] = under(lambda: torch.mm(mm_a, mm_b))
+
+    # Untimed, one call each: what it runs (layer counter, peak memory) and, for the cached
+    # settings, the pieces and the matmul (the figures the FLOP/s columns need), its FLOPs.
+    # FlopCounterMode's dispatch costs ~10x the call, so the recomputed ones go without.
+    facts = {}
+    for name, fn in calls.items():
         net.counter.reset()
-        run()
-        counts = dict(net.counter)
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
-        times = [time_call(run, device) / cfg.batch_size for _ in range(cfg.repeats)]
+        flops = None
+        if name.endswith("/recomputed"):
+            fn()
+        else:
+            _, flops, _ = count_flops(fn)
+        counts = dict(net.counter)
         mem_kind, mem = peak_memory_mb(device)
-        vcfg, qcfg = net.cfg.video, net.cfg.vlm
+        facts[name] = {"counts": counts, "flops": flops, "mem": mem, "mem_kind": mem_kind}
+
+    cuda = device.type == "cuda"
+    sync = (lambda: torch.cuda.synchronize(device)) if cuda else None
+    # On the CPU this process's CPU time is read beside the wall clock: it leaves out the
+    # time spent waiting for a core, so its ratios hold on a loaded machine (the latency
+    # itself is the wall clock). On a GPU it means nothing.
+    res = paired(calls, pairs=cfg.repeats, warmup=cfg.warmup, sync=sync,
+                 cpu_clock=None if cuda else time.process_time)
+    cpu = None if cuda else res.cpu()
+    per_sample = 1e3 / cfg.batch_size                       # seconds per call -> ms per sample
+    t = res.times
+    mm_flops = facts["peak/matmul"]["flops"]
+    vcfg, qcfg = net.cfg.video, net.cfg.vlm
+    rows = []
+    for schedule, k, cache in settings(cfg):
+        name = setting_name(schedule, k, cache)
+        f = facts[name]
+        times = [x * per_sample for x in t[name]]
+        vp = f["counts"].get("video_layer", 0) / vcfg.num_layers
+        pp = f["counts"].get("vlm_layer", 0) / qcfg.num_layers
+        n = k if schedule == "joint" else cfg.action_steps
+        other = setting_name(schedule, k, not cache)
+        wall = _against_floor(res, name, other, vp, pp, n, f["flops"], mm_flops)
         rows.append({
-            "schedule": schedule, "video_steps": k, "action_steps": k if schedule == "joint" else cfg.action_steps,
-            "cache": cache,
+            "schedule": schedule, "video_steps": k, "action_steps": n, "cache": cache,
             "p50_ms": percentile(times, 50), "p90_ms": percentile(times, 90), "mean_ms": sum(times) / len(times),
             "min_ms": min(times), "times_ms": times,
-            "video_backbone_passes": counts.get("video_layer", 0) / vcfg.num_layers,
-            "vlm_backbone_passes": counts.get("vlm_layer", 0) / qcfg.num_layers,
-            "layer_counts": counts, "peak_memory_mb": mem, "peak_memory_kind": mem_kind,
+            "video_backbone_passes": vp, "vlm_backbone_passes": pp,
+            "layer_counts": f["counts"], "peak_memory_mb": f["mem"], "peak_memory_kind": f["mem_kind"],
+            # paired: this setting over its cached / recomputed twin, round by round
+            "vs_other_cache": wall["vs_other_cache"],
+            "floor_ms": percentile([x * per_sample for x in wall["floors"]], 50),
+            "latency_over_floor": wall["latency_over_floor"],
+            "flops": f["flops"],
+            "gflop_per_s": None if f["flops"] is None else f["flops"] / res.median(name) / 1e9,
+            "peak_fraction": wall["peak_fraction"],
+            # the same ratios on CPU time (None on a GPU)
+            "cpu_time": None if cpu is None else _cpu_figures(cpu, name, other, vp, pp, n, f["flops"], mm_flops,
+                                                              per_sample),
         })
+    piece_rows = {name.split("/", 1)[1]: {
+        "p50_ms": res.median(name) * per_sample, "min_ms": res.min(name) * per_sample,
+        "times_ms": [x * per_sample for x in t[name]], "flops": facts[name]["flops"],
+        "layer_counts": facts[name]["counts"],
+        "cpu_p50_ms": None if cpu is None else cpu.median(name) * per_sample,
+        "cpu_times_ms": None if cpu is None else [x * per_sample for x in cpu.times[name]],
+    } for name in calls if name.startswith("piece/")}
+    load = res.load
     return {
-        "format": "brainwam-latency", "version": 1,
+        "format": "brainwam-latency", "version": 2,
         "config": net.cfg.name, "variant": net.variant,
         "device": str(device),
-        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({platform.processor() or platform.machine()})",
+        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({cpu_name()})",
         "dtype": cfg.dtype, "threads": torch.get_num_threads(), "torch": torch.__version__,
-        # Other processes on the machine disturb CPU timings: the 1-minute load says how much.
-        "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        # Other processes on the machine disturb CPU timings: the 1-minute load says how much
+        # (the higher of the readings before and after the timed rounds).
+        "load_avg_1min": load.load_1min, "cores": usable_cores(), "load_overloaded": load.overloaded,
         "batch_size": cfg.batch_size, "warmup": cfg.warmup, "repeats": cfg.repeats,
-        "action_steps": cfg.action_steps, "timer": "cuda_events" if device.type == "cuda" else "wall_clock",
+        "action_steps": cfg.action_steps,
+        "timer": "wall_clock+cuda_sync" if cuda else "wall_clock",
+        "cpu_clock": None if cuda else "process_time",      # read beside the timer: each row's `cpu_time`
+        "timing": {"method": "paired", "order": res.order, "pairs": res.pairs, "warmup": res.warmup,
+                   "variants": res.names, "load_before": res.load_before.as_dict(),
+                   "load_after": res.load_after.as_dict(), "min_pairs": MIN_PAIRS},
+        "pieces": piece_rows,
+        "peak": {"what": f"{PEAK_N}^3 matmul ({cfg.dtype}, {torch.get_num_threads()} threads)", "flops": mm_flops,
+                 "p50_ms": res.median("peak/matmul") * 1e3, "min_ms": res.min("peak/matmul") * 1e3,
+                 "gflop_per_s": mm_flops / res.median("peak/matmul") / 1e9,
+                 "best_gflop_per_s": mm_flops / res.min("peak/matmul") / 1e9,
+                 "cpu_gflop_per_s": None if cpu is None else mm_flops / cpu.median("peak/matmul") / 1e9},
+        "goals": {"latency_over_floor_max": GOAL_FLOOR, "peak_fraction_min": GOAL_PEAK},
         "rows": rows,
     }
 
@@ -225,8 +346,11 @@ def main(ctx: StageContext) -> dict:
     print(md, flush=True)
     summary = {}
     for row in bench["rows"]:
-        tag = f"{row['schedule']}@{row['video_steps']}/{'cached' if row['cache'] else 'recomputed'}"
+        tag = setting_name(row["schedule"], row["video_steps"], row["cache"])
         summary[f"{tag}/p50_ms"] = row["p50_ms"]
+        summary[f"{tag}/latency_over_floor"] = row["latency_over_floor"]["median"]
+        if row["cache"]:
+            summary[f"{tag}/over_recomputed"] = row["vs_other_cache"]["median"]
     return json_safe(summary)
 
 
@@ -247,8 +371,8 @@ def cli(argv: list[str] | None = None) -> int:
     ap.add_argument("--action-steps", type=int, default=3)
     ap.add_argument("--joint-steps", type=int, default=10)
     ap.add_argument("--batch-size", type=int, default=1)
-    ap.add_argument("--warmup", type=int, default=2)
-    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--warmup", type=int, default=3, help="untimed interleaved rounds")
+    ap.add_argument("--repeats", type=int, default=MIN_PAIRS, help="timed interleaved rounds (pairs)")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
     ap.add_argument("--threads", type=int, default=0)

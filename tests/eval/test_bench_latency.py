@@ -1,4 +1,5 @@
-"""bench_latency: timed settings, backbone pass counts, the joined table, the plot."""
+"""bench_latency: timed settings, backbone pass counts, paired ratios, floors, FLOPs, the
+joined table, the plot.  Nothing here asserts a duration: only how the figures are made."""
 
 from __future__ import annotations
 
@@ -42,6 +43,7 @@ def test_every_setting_is_timed_with_its_statistics(bench):
         assert len(r["times_ms"]) == 3 and r["min_ms"] <= r["p50_ms"] <= r["p90_ms"] <= max(r["times_ms"])
         assert r["mean_ms"] == pytest.approx(sum(r["times_ms"]) / 3) and r["peak_memory_mb"] > 0
     assert (data["device"], data["timer"], data["threads"], data["dtype"]) == ("cpu", "wall_clock", 1, "float32")
+    assert data["cpu_clock"] == "process_time"
     assert (data["warmup"], data["repeats"], data["batch_size"], data["report_model_matches"]) == (1, 3, 1, True)
     assert summary["async@1/cached/p50_ms"] == data["rows"][2]["p50_ms"]
 
@@ -73,8 +75,113 @@ def test_the_table_joins_eval_scores_and_the_plot_is_written(bench):
     assert row0[6].strip() == f"{100 * k0['pdms']:.1f}" and row0[7].strip() == f"{100 * k0['epdms']:.1f}"
     row1 = next(ln for ln in md.splitlines() if ln.startswith("| async | 1 |")).split("|")
     assert row1[6].strip() == "–"                     # the report has no 1-step row
-    assert lines[0]["speedup"] == pytest.approx(lines[0]["recomputed_p50_ms"] / lines[0]["cached_p50_ms"])
+    # the speed-up is paired: 1 / the median of the per-round ratios cached / recomputed
+    rows = {(r["schedule"], r["video_steps"], r["cache"]): r for r in data["rows"]}
+    c, r = rows[("async", 0, True)]["times_ms"], rows[("async", 0, False)]["times_ms"]
+    ratios = sorted(a / b for a, b in zip(c, r))
+    assert lines[0]["speedup"] == pytest.approx(1.0 / ratios[1])
+    assert lines[0]["cached_over_recomputed"]["median"] == pytest.approx(ratios[1])
     assert (out / "latency_vs_score.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_rounds_are_paired_and_the_load_is_recorded(bench):
+    out, _, _ = bench
+    data = json.loads((out / "latency.json").read_text())
+    timing = data["timing"]
+    assert (timing["method"], timing["order"], timing["pairs"], timing["warmup"]) == ("paired", "rotate", 3, 1)
+    # every setting, the three floor pieces and the matmul peak share the rounds
+    assert timing["variants"] == [bl.setting_name(r["schedule"], r["video_steps"], r["cache"]) for r in data["rows"]] \
+        + ["piece/wam_pass", "piece/vlm_prefix", "piece/expert_step", "peak/matmul"]
+    for key in ("load_before", "load_after"):
+        assert set(timing[key]) == {"load_avg_1min", "cores", "overloaded"}
+    assert data["cores"] >= 1 and data["load_overloaded"] == (data["load_avg_1min"] > data["cores"])
+    assert data["version"] == 2 and data["goals"] == {"latency_over_floor_max": 1.05, "peak_fraction_min": 0.30}
+
+
+def test_the_floor_is_the_passes_times_the_pieces_of_the_same_round(bench):
+    out, summary, _ = bench
+    data = json.loads((out / "latency.json").read_text())
+    pieces = data["pieces"]
+    assert set(pieces) == {"wam_pass", "vlm_prefix", "expert_step"}
+    assert pieces["wam_pass"]["layer_counts"] == {"video_layer": 2}               # the backbone alone
+    assert pieces["vlm_prefix"]["layer_counts"] == {"vlm_layer": 2, "vlm_vision": 1}
+    assert pieces["expert_step"]["layer_counts"] == {"wam_expert_layer": 2, "vla_expert_layer": 2}
+    w, p, e = (pieces[n]["times_ms"] for n in ("wam_pass", "vlm_prefix", "expert_step"))
+    for row in data["rows"]:
+        assert row["action_steps"] == (4 if row["schedule"] == "joint" else 3)
+        floors = [row["video_backbone_passes"] * a + row["vlm_backbone_passes"] * b + row["action_steps"] * c
+                  for a, b, c in zip(w, p, e)]
+        ratios = sorted(t / f for t, f in zip(row["times_ms"], floors))
+        assert row["latency_over_floor"]["median"] == pytest.approx(ratios[1])
+        assert (row["latency_over_floor"]["min"], row["latency_over_floor"]["max"]) == pytest.approx(
+            (ratios[0], ratios[-1]))
+        assert row["floor_ms"] == pytest.approx(sorted(floors)[1])
+        # the same on CPU time (read beside the wall clock in the same rounds)
+        cw, cp, ce = (pieces[n]["cpu_times_ms"] for n in ("wam_pass", "vlm_prefix", "expert_step"))
+        cpu = row["cpu_time"]
+        cpu_floors = [row["video_backbone_passes"] * a + row["vlm_backbone_passes"] * b + row["action_steps"] * c
+                      for a, b, c in zip(cw, cp, ce)]
+        assert len(cpu["times_ms"]) == 3 and cpu["p50_ms"] == pytest.approx(sorted(cpu["times_ms"])[1])
+        assert cpu["latency_over_floor"]["median"] == pytest.approx(
+            sorted(t / f for t, f in zip(cpu["times_ms"], cpu_floors))[1])
+        tag = bl.setting_name(row["schedule"], row["video_steps"], row["cache"])
+        assert summary[f"{tag}/latency_over_floor"] == row["latency_over_floor"]["median"]
+
+
+def test_flops_and_the_fraction_of_the_peak(bench):
+    out, _, _ = bench
+    data = json.loads((out / "latency.json").read_text())
+    peak = data["peak"]
+    assert peak["flops"] == 2 * 1024**3 and peak["best_gflop_per_s"] >= peak["gflop_per_s"] > 0
+    by_cache = {True: [], False: []}
+    for row in data["rows"]:
+        by_cache[row["cache"]].append(row)
+    for row in by_cache[False]:                       # not counted: FlopCounterMode costs ~10x a call
+        assert row["flops"] is None and row["gflop_per_s"] is None and row["peak_fraction"] is None
+    flops = {row["video_steps"]: row["flops"] for row in by_cache[True] if row["schedule"] == "async"}
+    assert flops[0] < flops[1] < flops[3]             # each video step adds a backbone pass
+    # each video step adds exactly one WAM pass's FLOPs (the piece the floor counts per pass)
+    assert flops[3] - flops[1] == 2 * data["pieces"]["wam_pass"]["flops"]
+    for row in by_cache[True]:
+        assert row["gflop_per_s"] == pytest.approx(row["flops"] / row["p50_ms"] / 1e6, rel=1e-6)
+        f = row["peak_fraction"]
+        assert 0 < f["min"] <= f["q1"] <= f["median"] <= f["q3"] <= f["max"]
+
+
+def test_the_markdown_prints_the_goals_beside_the_figures(bench):
+    out, _, _ = bench
+    md = (out / "latency.md").read_text()
+    assert "Latency / floor [IQR] (goal <= 1.05)" in md and "% of peak [IQR] (goal >= 30 %)" in md
+    assert "paired: 1 warm-up + 3 timed interleaved rounds" in md and "fewer than the 30 rounds" in md
+    goals = [ln for ln in md.splitlines() if ln.startswith("- ")]
+    assert goals[0].startswith("- cached <= recomputed for every k (paired median): wall clock: ")
+    assert goals[1].startswith("- goal latency / floor <= 1.05 for every k: wall clock: ")
+    assert goals[2].startswith("- goal planning >= 30 % of the matmul peak for every k: wall clock: ")
+    assert all("; CPU time: " in g for g in goals)
+    data = json.loads((out / "latency.json").read_text())
+    cached = [r for r in data["rows"] if r["schedule"] == "async" and r["cache"]]
+    for clock, get in (("wall clock", lambda r: r["latency_over_floor"]),
+                       ("CPU time", lambda r: r["cpu_time"]["latency_over_floor"])):
+        worst = max(cached, key=lambda r, get=get: get(r)["median"])
+        verdict = "met" if get(worst)["median"] <= 1.05 else "NOT met"
+        assert f"{clock}: {verdict} (highest {get(worst)['median']:.2f} at k = {worst['video_steps']})" in goals[1]
+    worst = min(cached, key=lambda r: r["peak_fraction"]["median"])
+    verdict = "met" if worst["peak_fraction"]["median"] >= 0.30 else "NOT met"
+    assert f"wall clock: {verdict} (lowest {100 * worst['peak_fraction']['median']:.1f} % at k = " in goals[2]
+
+
+def test_a_loaded_machine_is_flagged_and_version_1_records_still_render():
+    from drive.report.latency import latency_markdown
+
+    row = {"schedule": "async", "video_steps": 0, "cache": True, "p50_ms": 10.0, "min_ms": 9.0}
+    old = {"config": "tiny", "variant": "brainwam", "device_name": "CPU", "dtype": "float32", "threads": 1,
+           "batch_size": 1, "action_steps": 3, "warmup": 2, "repeats": 10, "load_avg_1min": 3.5,
+           "rows": [row, dict(row, cache=False, p50_ms=20.0)]}
+    md = latency_markdown(old, None)
+    assert "2 warm-up + 10 timed runs" in md and "Against the hardware" not in md
+    assert table_lines(old, None)[0]["speedup"] == 2.0             # unpaired: the ratio of the p50s
+    hot = dict(old, cores=2, load_overloaded=True)
+    assert "load average 3.50 on 2 cores — WARNING: load above the core count" in latency_markdown(hot, None)
 
 
 def test_bad_settings_are_refused(eval_data, tmp_path):

@@ -60,14 +60,14 @@ def test_warm_rows_take_only_their_steps_and_cold_rows_are_untouched(tiny_batch)
     both = WarmStart(previous, torch.tensor([True, True]), w)
     warm, warm_counts = _plan(model, tiny_batch, both, n=n)
     # k = 1 video step, then the recording action step; w action steps in all, not n (the
-    # WAM expert also runs in the video step)
+    # video step runs the backbone alone: no WAM expert)
     assert warm_counts["video_layer"] == cold_counts["video_layer"] == lv * 2
-    assert warm_counts["wam_expert_layer"] == lv * (1 + w) and cold_counts["wam_expert_layer"] == lv * (1 + n)
+    assert warm_counts["wam_expert_layer"] == lv * w and cold_counts["wam_expert_layer"] == lv * n
     assert (warm["trajectory"] - cold["trajectory"]).abs().max() > 0.1
     # A mixed batch: the cold row is the cold plan; the warm row is the all-warm batch's.
     mixed = WarmStart(previous, torch.tensor([False, True]), w)
     out, counts = _plan(model, tiny_batch, mixed, n=n)
-    assert counts["wam_expert_layer"] == lv * (1 + n)
+    assert counts["wam_expert_layer"] == lv * n
     assert torch.allclose(out["trajectory"][0], cold["trajectory"][0], atol=1e-6)
     assert torch.allclose(out["trajectory"][1], warm["trajectory"][1], atol=1e-6)
 
