@@ -199,9 +199,7 @@ class CheckpointManager:
         return step > 0 and step % self.save_every == 0
 
     def read_state(self, step: int) -> dict[str, Any]:
-        return self._read_json(
-            self.step_dir(step) / STATE_FILE, ("format", "step", "world_size", "skeleton", "extra")
-        )
+        return self._read_json(self.step_dir(step) / STATE_FILE, ("format", "step", "world_size", "skeleton", "extra"))
 
     @staticmethod
     def _read_json(path: Path, keys: tuple[str, ...]) -> dict[str, Any]:
@@ -363,17 +361,13 @@ class CheckpointManager:
             wanted = _tensor_paths(optim_skeleton)
             missing = [p for p in wanted if p not in live_flat]
             if missing:
-                raise CheckpointError(
-                    f"{folder}: optimizer state {missing[0]!r} has no place in this model"
-                )
+                raise CheckpointError(f"{folder}: optimizer state {missing[0]!r} has no place in this model")
             payload["optim"] = live
         rank_key = f"rank{self.rank}"
         if same_world and rank_state is not None:
             saved_keys = state.get("rank_keys", [])
             if sorted(rank_state) != sorted(saved_keys):
-                raise CheckpointError(
-                    f"{folder}: per-rank state keys {saved_keys} differ from {sorted(rank_state)}"
-                )
+                raise CheckpointError(f"{folder}: per-rank state keys {saved_keys} differ from {sorted(rank_state)}")
             payload[rank_key] = dict(rank_state)
         from torch.distributed.checkpoint.api import CheckpointException
 

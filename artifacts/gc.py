@@ -21,10 +21,16 @@ def collect(store: Store, keep: int = 2, dry_run: bool = False) -> list[str]:
             shutil.rmtree(tmp, ignore_errors=True)
     manifests = store.all()
     referenced = {i["id"] for m in manifests for i in m.get("inputs", [])}
-    referenced |= {m["resumed_from"]["checkpoint"] for m in manifests
-                   if m.get("resumed_from") and m["resumed_from"].get("checkpoint")}
-    finals = {(m["stage"], m["fingerprint"]) for m in manifests if m["kind"] != "checkpoint"
-              or not m["stage"].endswith(".ckpt")}
+    referenced |= {
+        m["resumed_from"]["checkpoint"]
+        for m in manifests
+        if m.get("resumed_from") and m["resumed_from"].get("checkpoint")
+    }
+    finals = {
+        (m["stage"], m["fingerprint"])
+        for m in manifests
+        if m["kind"] != "checkpoint" or not m["stage"].endswith(".ckpt")
+    }
     runs: dict[tuple, list[dict]] = defaultdict(list)
     for m in manifests:
         if m["stage"].endswith(".ckpt"):

@@ -18,22 +18,27 @@ def lineage(store: Store, ref: str) -> dict:
         if m["id"] in nodes:
             continue
         node = {
-            "id": m["id"], "ref": f"{m['stage']}:v{m['version']}", "kind": m["kind"],
-            "stage": m["stage"], "version": m["version"], "digest": m["digest"],
-            "fingerprint": m["fingerprint"], "program": m.get("program"),
-            "params": m.get("params", {}), "seed": m.get("seed"),
+            "id": m["id"],
+            "ref": f"{m['stage']}:v{m['version']}",
+            "kind": m["kind"],
+            "stage": m["stage"],
+            "version": m["version"],
+            "digest": m["digest"],
+            "fingerprint": m["fingerprint"],
+            "program": m.get("program"),
+            "params": m.get("params", {}),
+            "seed": m.get("seed"),
             "code": {k: m.get("code", {}).get(k) for k in ("commit", "dirty", "digest")},
-            "created": m.get("created"), "step": m.get("step"),
+            "created": m.get("created"),
+            "step": m.get("step"),
             "attempts": len(m.get("attempts", [])),
             "resumed_from": m.get("resumed_from"),
         }
         if m["kind"] in RAW_KINDS:
-            node["files"] = {rel: f["sha256"] for rel, f in m["files"].items()
-                             if not rel.startswith("run/")}
+            node["files"] = {rel: f["sha256"] for rel, f in m["files"].items() if not rel.startswith("run/")}
         nodes[m["id"]] = node
         for inp in m.get("inputs", []):
-            edges.append({"from": inp["id"], "to": m["id"], "input": inp["name"],
-                          "digest": inp["digest"]})
+            edges.append({"from": inp["id"], "to": m["id"], "input": inp["name"], "digest": inp["digest"]})
             frontier.append(store.get(inp["id"]))
     return {"root": root["id"], "artifacts": nodes, "edges": edges}
 

@@ -68,8 +68,13 @@ class FileLock:
             fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
         except FileExistsError:
             return False
-        record = {"host": socket.gethostname(), "pid": os.getpid(), "token": self.token,
-                  "since": time.time(), "what": self.what}
+        record = {
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+            "token": self.token,
+            "since": time.time(),
+            "what": self.what,
+        }
         with os.fdopen(fd, "w") as f:
             json.dump(record, f)
             f.flush()
@@ -94,9 +99,7 @@ class FileLock:
                 continue
             if deadline is not None and time.monotonic() >= deadline:
                 owner = self.owner() or {}
-                raise LockHeld(
-                    f"{self.what} is held by pid {owner.get('pid')} on {owner.get('host')} ({self.path})"
-                )
+                raise LockHeld(f"{self.what} is held by pid {owner.get('pid')} on {owner.get('host')} ({self.path})")
             if on_wait and not told:
                 on_wait(self.owner() or {})
                 told = True

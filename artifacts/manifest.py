@@ -63,7 +63,7 @@ def check_files(root: Path, files: dict[str, dict], cache: DigestCache | None) -
     for rel, meta in sorted(files.items()):
         path = root / rel
         try:
-            st = os.stat(path)            # one stat per file: a cached check is all stats
+            st = os.stat(path)  # one stat per file: a cached check is all stats
         except OSError:
             st = None
         if st is None or not stat.S_ISREG(st.st_mode):

@@ -74,8 +74,9 @@ class Store:
             lock.release()
 
     def stage_lock(self, stage: str, fingerprint: str) -> FileLock:
-        return FileLock(self.locks_dir / f"stage-{stage}-{fingerprint[:16]}.lock",
-                        what=f"stage {stage} ({fingerprint[:12]})")
+        return FileLock(
+            self.locks_dir / f"stage-{stage}-{fingerprint[:16]}.lock", what=f"stage {stage} ({fingerprint[:12]})"
+        )
 
     # -- index -----------------------------------------------------------------------
     def _db(self) -> sqlite3.Connection:
@@ -110,8 +111,7 @@ class Store:
                     continue
                 db.execute(
                     "INSERT OR REPLACE INTO artifacts VALUES (?,?,?,?,?,?,?)",
-                    (m["id"], m["stage"], m["version"], m["kind"], m["fingerprint"],
-                     m["digest"], m["created"]),
+                    (m["id"], m["stage"], m["version"], m["kind"], m["fingerprint"], m["digest"], m["created"]),
                 )
         db.close()
         self._index_synced = True
@@ -146,24 +146,21 @@ class Store:
             raise UserError(f"{ref!r} is not an artifact id, STAGE:latest or STAGE:vN")
         stage = m["stage"]
         if m["alias"] == "latest":
-            rows = self._query(
-                "SELECT id FROM artifacts WHERE stage = ? ORDER BY version DESC LIMIT 1", (stage,))
+            rows = self._query("SELECT id FROM artifacts WHERE stage = ? ORDER BY version DESC LIMIT 1", (stage,))
         else:
-            rows = self._query(
-                "SELECT id FROM artifacts WHERE stage = ? AND version = ?", (stage, int(m["n"])))
+            rows = self._query("SELECT id FROM artifacts WHERE stage = ? AND version = ?", (stage, int(m["n"])))
         if not rows:
             raise UserError(f"no artifact {ref} in store {self.root}")
         return self._read_manifest(rows[0][0])
 
     def find(self, stage: str, fingerprint: str) -> dict | None:
         rows = self._query(
-            "SELECT id FROM artifacts WHERE stage = ? AND fingerprint = ? ORDER BY version DESC",
-            (stage, fingerprint))
+            "SELECT id FROM artifacts WHERE stage = ? AND fingerprint = ? ORDER BY version DESC", (stage, fingerprint)
+        )
         return self._read_manifest(rows[0][0]) if rows else None
 
     def latest(self, stage: str) -> dict | None:
-        rows = self._query(
-            "SELECT id FROM artifacts WHERE stage = ? ORDER BY version DESC LIMIT 1", (stage,))
+        rows = self._query("SELECT id FROM artifacts WHERE stage = ? ORDER BY version DESC LIMIT 1", (stage,))
         return self._read_manifest(rows[0][0]) if rows else None
 
     def all(self) -> list[dict]:
@@ -180,8 +177,7 @@ class Store:
     # -- verification ------------------------------------------------------------------
     def check(self, manifest: dict, full: bool = False) -> list[str]:
         """Problems with an artifact's files; `full` re-reads every byte."""
-        problems = check_files(self.path_of(manifest["id"]), manifest["files"],
-                               None if full else self.digests)
+        problems = check_files(self.path_of(manifest["id"]), manifest["files"], None if full else self.digests)
         if not full:
             self.digests.save()
         return problems
@@ -193,8 +189,9 @@ class Store:
             return True
 
     # -- writing -----------------------------------------------------------------------
-    def commit(self, src: Path, *, kind: str, stage: str, fingerprint: str,
-               record: dict, link: bool = False) -> tuple[dict, bool]:
+    def commit(
+        self, src: Path, *, kind: str, stage: str, fingerprint: str, record: dict, link: bool = False
+    ) -> tuple[dict, bool]:
         """Make `src` an artifact.  Returns (manifest, created).
 
         `src` is moved into the store (or hard-linked, with `link`, for checkpoints the
@@ -224,9 +221,16 @@ class Store:
                 rows = self._query("SELECT MAX(version) FROM artifacts WHERE stage = ?", (stage,))
                 version = (rows[0][0] or 0) + 1
                 manifest = {
-                    "schema": SCHEMA_VERSION, "id": aid, "kind": kind, "stage": stage,
-                    "version": version, "fingerprint": fingerprint, "digest": digest,
-                    "created": _now(), **record, "files": files,
+                    "schema": SCHEMA_VERSION,
+                    "id": aid,
+                    "kind": kind,
+                    "stage": stage,
+                    "version": version,
+                    "fingerprint": fingerprint,
+                    "digest": digest,
+                    "created": _now(),
+                    **record,
+                    "files": files,
                 }
                 write_json(tmp / MANIFEST, manifest)
                 fsync_tree(tmp)
@@ -237,8 +241,10 @@ class Store:
                 self.digests.save()
                 db = self._db()
                 with db:
-                    db.execute("INSERT OR REPLACE INTO artifacts VALUES (?,?,?,?,?,?,?)",
-                               (aid, stage, version, kind, fingerprint, digest, manifest["created"]))
+                    db.execute(
+                        "INSERT OR REPLACE INTO artifacts VALUES (?,?,?,?,?,?,?)",
+                        (aid, stage, version, kind, fingerprint, digest, manifest["created"]),
+                    )
                 db.close()
                 return manifest, True
         finally:

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 from base.errors import UserError
 
-MIN_PAIRS = 30   # the fewest timed rounds a published ratio should rest on
+MIN_PAIRS = 30  # the fewest timed rounds a published ratio should rest on
 
 
 def quantile(values: Sequence[float], q: float) -> float:
@@ -59,14 +59,17 @@ class Spread:
 
     @classmethod
     def of(cls, values: Sequence[float]) -> Spread:
-        return cls(quantile(values, 0.5), quantile(values, 0.25), quantile(values, 0.75), min(values), max(values),
-                   len(values))
+        return cls(
+            quantile(values, 0.5), quantile(values, 0.25), quantile(values, 0.75), min(values), max(values), len(values)
+        )
 
     def text(self, digits: int = 2) -> str:
         """`0.95 (IQR 0.93-0.97, 0.90-1.01)`: median, interquartile range, min-max."""
         f = f"{{:.{digits}f}}"
-        return (f"{f.format(self.median)} (IQR {f.format(self.q1)}-{f.format(self.q3)}, "
-                f"{f.format(self.min)}-{f.format(self.max)})")
+        return (
+            f"{f.format(self.median)} (IQR {f.format(self.q1)}-{f.format(self.q3)}, "
+            f"{f.format(self.min)}-{f.format(self.max)})"
+        )
 
     def as_dict(self) -> dict:
         return {"median": self.median, "q1": self.q1, "q3": self.q3, "min": self.min, "max": self.max, "n": self.n}
@@ -124,7 +127,7 @@ class PairedResult:
     order: str
     load_before: LoadNote
     load_after: LoadNote
-    cpu_times: dict[str, list[float]] | None = None     # the same runs on the CPU-time clock
+    cpu_times: dict[str, list[float]] | None = None  # the same runs on the CPU-time clock
     _stats: dict = field(default_factory=dict, compare=False, repr=False)
 
     def cpu(self) -> PairedResult:
@@ -188,10 +191,15 @@ class PairedResult:
     def as_dict(self, scale: float = 1.0) -> dict:
         """Per variant: median, min, every time (times `scale`, e.g. 1e3 for ms)."""
         out = {
-            "pairs": self.pairs, "warmup": self.warmup, "order": self.order,
-            "load_before": self.load_before.as_dict(), "load_after": self.load_after.as_dict(),
-            "variants": {n: {"median": self.median(n) * scale, "min": self.min(n) * scale,
-                             "times": [t * scale for t in v]} for n, v in self.times.items()},
+            "pairs": self.pairs,
+            "warmup": self.warmup,
+            "order": self.order,
+            "load_before": self.load_before.as_dict(),
+            "load_after": self.load_after.as_dict(),
+            "variants": {
+                n: {"median": self.median(n) * scale, "min": self.min(n) * scale, "times": [t * scale for t in v]}
+                for n, v in self.times.items()
+            },
         }
         if self.cpu_times is not None:
             cpu = self.cpu()
@@ -200,11 +208,18 @@ class PairedResult:
         return out
 
 
-def paired(variants: Mapping[str, Callable[[], object]], pairs: int = MIN_PAIRS, warmup: int = 3, *,
-           order: str = "rotate", clock: Callable[[], float] = time.perf_counter,
-           cpu_clock: Callable[[], float] | None = time.process_time,
-           sync: Callable[[], object] | None = None, cores: int | None = None,
-           load: Callable[[], float | None] = read_load) -> PairedResult:
+def paired(
+    variants: Mapping[str, Callable[[], object]],
+    pairs: int = MIN_PAIRS,
+    warmup: int = 3,
+    *,
+    order: str = "rotate",
+    clock: Callable[[], float] = time.perf_counter,
+    cpu_clock: Callable[[], float] | None = time.process_time,
+    sync: Callable[[], object] | None = None,
+    cores: int | None = None,
+    load: Callable[[], float | None] = read_load,
+) -> PairedResult:
     """Time every variant `pairs` times, interleaved: round i runs each variant once.
 
     `warmup` untimed rounds first (same interleaving).  `order`: "rotate" shifts the order

@@ -6,5 +6,17 @@ from .configs import CONFIGS, VARIANTS, ModelConfig, get_config, with_variant
 from .freeze import freeze_branches, trainable_parameters
 from .params import param_counts
 
-__all__ = ["build", "get_config", "with_variant", "ModelConfig", "CONFIGS", "VARIANTS", "batch_spec",
-           "random_batch", "validate_batch", "freeze_branches", "trainable_parameters", "param_counts"]
+__all__ = [
+    "build",
+    "get_config",
+    "with_variant",
+    "ModelConfig",
+    "CONFIGS",
+    "VARIANTS",
+    "batch_spec",
+    "random_batch",
+    "validate_batch",
+    "freeze_branches",
+    "trainable_parameters",
+    "param_counts",
+]

@@ -12,8 +12,9 @@ from .flow import interpolate
 from .trimot import attention_shares, plot_attention_shares
 
 
-def trimot_attention_shares(model, batch: dict, t: float = 0.5,
-                            generator: torch.Generator | None = None) -> dict[str, list[float]]:
+def trimot_attention_shares(
+    model, batch: dict, t: float = 0.5, generator: torch.Generator | None = None
+) -> dict[str, list[float]]:
     """Shares of action-token attention on VLM / video / action keys for one noisy pass at time t."""
     if model.cfg.variant != "tri-mot":
         raise UserError(f"attention analysis needs the tri-mot variant, the model is {model.variant}")
@@ -32,8 +33,9 @@ def trimot_attention_shares(model, batch: dict, t: float = 0.5,
     return attention_shares(run.weights, run.sizes)
 
 
-def save_attention_figure(model, batch: dict, path: str | Path, t: float = 0.5,
-                          generator: torch.Generator | None = None) -> dict[str, list[float]]:
+def save_attention_figure(
+    model, batch: dict, path: str | Path, t: float = 0.5, generator: torch.Generator | None = None
+) -> dict[str, list[float]]:
     shares = trimot_attention_shares(model, batch, t, generator)
     plot_attention_shares(shares, path)
     return shares

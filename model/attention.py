@@ -14,8 +14,9 @@ def expand_kv(k: torch.Tensor, heads: int) -> torch.Tensor:
     return k.repeat_interleave(heads // kv, dim=1)
 
 
-def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, allowed: torch.Tensor | None = None,
-           scale: float | None = None) -> torch.Tensor:
+def attend(
+    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, allowed: torch.Tensor | None = None, scale: float | None = None
+) -> torch.Tensor:
     """q [B, H, S, D], k/v [B, Hk, T, D], allowed bool broadcastable to [B, H, S, T]."""
     k = expand_kv(k, q.shape[1])
     v = expand_kv(v, q.shape[1])

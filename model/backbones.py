@@ -51,15 +51,19 @@ def build_video_backbone(cfg: VideoBackboneConfig, pretrained: str | Path | None
         got = config.get(key)
         got = tuple(got) if isinstance(got, list) else got
         if got != want[key]:
-            raise UserError(f"pretrained video backbone {folder}: config key {key} is {got}, the model config says {want[key]}")
+            raise UserError(
+                f"pretrained video backbone {folder}: config key {key} is {got}, the model config says {want[key]}"
+            )
     if not any(folder.glob("*.safetensors")):
         raise UserError(f"pretrained folder {folder}: no .safetensors weights")
     try:
         # diffusers' own loader (accelerate places the fp32-kept modules).
         model = WanTransformer3DModel.from_pretrained(str(folder), torch_dtype=torch.float32)
     except (OSError, ValueError, RuntimeError) as e:  # truncated, foreign or mismatched weights
-        raise UserError(f"pretrained video backbone {folder}: cannot load weights ({type(e).__name__}: "
-                        f"{str(e).splitlines()[0][:200]})") from None
+        raise UserError(
+            f"pretrained video backbone {folder}: cannot load weights ({type(e).__name__}: "
+            f"{str(e).splitlines()[0][:200]})"
+        ) from None
     return model
 
 
@@ -71,12 +75,18 @@ def build_vlm_backbone(cfg: VLMBackboneConfig, pretrained: str | Path | None = N
         return Qwen3VLModel(cfg.hf_config())
     folder = _config_dir(pretrained, "vlm")
     tc = Qwen3VLConfig.from_pretrained(str(folder)).text_config
-    checks = {"hidden_size": cfg.hidden, "num_hidden_layers": cfg.num_layers,
-              "num_attention_heads": cfg.num_heads, "num_key_value_heads": cfg.num_kv_heads,
-              "head_dim": cfg.head_dim}
+    checks = {
+        "hidden_size": cfg.hidden,
+        "num_hidden_layers": cfg.num_layers,
+        "num_attention_heads": cfg.num_heads,
+        "num_key_value_heads": cfg.num_kv_heads,
+        "head_dim": cfg.head_dim,
+    }
     for key, want in checks.items():
         if getattr(tc, key) != want:
-            raise UserError(f"pretrained VLM {folder}: text_config.{key} is {getattr(tc, key)}, the model config says {want}")
+            raise UserError(
+                f"pretrained VLM {folder}: text_config.{key} is {getattr(tc, key)}, the model config says {want}"
+            )
     try:
         return Qwen3VLForConditionalGeneration.from_pretrained(str(folder), dtype="float32").model
     except OSError as e:

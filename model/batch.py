@@ -64,7 +64,9 @@ def validate_batch(batch: dict, cfg: ModelConfig, *, need_target: bool = True, w
         if x.dtype != dtype:
             raise UserError(f"{where}: key {key!r} has dtype {x.dtype}, expected {dtype}")
         if tuple(x.shape[1:]) != shape:
-            raise UserError(f"{where}: key {key!r} has shape {tuple(x.shape)}, expected [B, {', '.join(map(str, shape))}]")
+            raise UserError(
+                f"{where}: key {key!r} has shape {tuple(x.shape)}, expected [B, {', '.join(map(str, shape))}]"
+            )
         if size is None:
             size = x.shape[0]
         elif x.shape[0] != size:
@@ -83,8 +85,9 @@ def encode_instruction(text: str, length: int = 64) -> torch.Tensor:
     return out
 
 
-def random_batch(cfg: ModelConfig, batch_size: int, generator: torch.Generator | None = None,
-                 with_target: bool = True) -> dict[str, torch.Tensor]:
+def random_batch(
+    cfg: ModelConfig, batch_size: int, generator: torch.Generator | None = None, with_target: bool = True
+) -> dict[str, torch.Tensor]:
     """A valid batch with plausible driving values (straight-ish motion at 5-15 m/s).
 
     Text features: one random entry per instruction text, zero past the text's tokens as
@@ -126,6 +129,6 @@ def random_batch(cfg: ModelConfig, batch_size: int, generator: torch.Generator |
     # Drawn last, so the other keys are what they were before text features existed.
     table = torch.randn(len(INSTRUCTIONS), d.text_len, cfg.video.text_dim, generator=g)
     for k, text in enumerate(INSTRUCTIONS):
-        table[k, min(len(text.encode("utf-8")) + 1, d.text_len):] = 0.0
+        table[k, min(len(text.encode("utf-8")) + 1, d.text_len) :] = 0.0
     batch["text_features"] = table[which]
     return batch

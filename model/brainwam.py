@@ -31,10 +31,10 @@ from .wan_branch import VideoKV, WanBranch, WanRun
 @dataclass
 class Encoded:
     batch: dict
-    ego: torch.Tensor                 # [B, ego_dim]
-    x0_video: torch.Tensor | None     # [B, 48, T, h, w]
-    text: torch.Tensor | None         # [B, Lt, text_dim] Wan text context: the cached umT5 features
-    target: torch.Tensor | None       # [B, L, 3] normalised (cfg.action_norm)
+    ego: torch.Tensor  # [B, ego_dim]
+    x0_video: torch.Tensor | None  # [B, 48, T, h, w]
+    text: torch.Tensor | None  # [B, Lt, text_dim] Wan text context: the cached umT5 features
+    target: torch.Tensor | None  # [B, L, 3] normalised (cfg.action_norm)
 
     @property
     def size(self) -> int:
@@ -46,23 +46,48 @@ def wam_geometry(cfg: ModelConfig, ego_token: bool | None = None) -> ExpertGeome
     (the paper puts E in the VLA branch alone) unless `ego_token` says otherwise."""
     v, e, d = cfg.video, cfg.expert, cfg.data
     ego = cfg.ego_token == "both" if ego_token is None else ego_token
-    return ExpertGeometry(width=e.width, depth=v.num_layers, ffn_dim=e.ffn_dim, q_heads=v.num_heads,
-                          kv_heads=v.num_heads, head_dim=v.head_dim, qk_norm="across", bias=True,
-                          horizon=d.waypoints, pose_dim=d.pose_dim, ego_dim=d.ego_dim, freq_dim=e.freq_dim,
-                          eps=v.eps, ego_token=ego)
+    return ExpertGeometry(
+        width=e.width,
+        depth=v.num_layers,
+        ffn_dim=e.ffn_dim,
+        q_heads=v.num_heads,
+        kv_heads=v.num_heads,
+        head_dim=v.head_dim,
+        qk_norm="across",
+        bias=True,
+        horizon=d.waypoints,
+        pose_dim=d.pose_dim,
+        ego_dim=d.ego_dim,
+        freq_dim=e.freq_dim,
+        eps=v.eps,
+        ego_token=ego,
+    )
 
 
 def vla_geometry(cfg: ModelConfig) -> ExpertGeometry:
     q, e, d = cfg.vlm, cfg.expert, cfg.data
-    return ExpertGeometry(width=e.width, depth=q.num_layers, ffn_dim=e.ffn_dim, q_heads=q.num_heads,
-                          kv_heads=q.num_kv_heads, head_dim=q.head_dim, qk_norm="per_head", bias=False,
-                          horizon=d.waypoints, pose_dim=d.pose_dim, ego_dim=d.ego_dim, freq_dim=e.freq_dim,
-                          eps=q.rms_eps, ego_token=True)
+    return ExpertGeometry(
+        width=e.width,
+        depth=q.num_layers,
+        ffn_dim=e.ffn_dim,
+        q_heads=q.num_heads,
+        kv_heads=q.num_kv_heads,
+        head_dim=q.head_dim,
+        qk_norm="per_head",
+        bias=False,
+        horizon=d.waypoints,
+        pose_dim=d.pose_dim,
+        ego_dim=d.ego_dim,
+        freq_dim=e.freq_dim,
+        eps=q.rms_eps,
+        ego_token=True,
+    )
 
 
 class BrainWAM(nn.Module):
-    def __init__(self, cfg: ModelConfig, dit: nn.Module | None, vlm: nn.Module | None, tokenizer,
-                 seed: int = 0) -> None:
+    def __init__(
+        self, cfg: ModelConfig, dit: nn.Module | None, vlm: nn.Module | None, tokenizer, seed: int = 0
+    ) -> None:
         super().__init__()
         self.cfg = cfg
         self.variant = variant_name(cfg)
@@ -74,8 +99,9 @@ class BrainWAM(nn.Module):
         if cfg.uses_video:
             self.video = WanBranch(dit, None if tri else wam_geometry(cfg), cfg.video.text_dim, self.counter)
         if cfg.uses_vlm:
-            self.vlm = QwenBranch(vlm, None if tri else vla_geometry(cfg), tokenizer, cfg.vlm.image_mean,
-                                  cfg.vlm.image_std, self.counter)
+            self.vlm = QwenBranch(
+                vlm, None if tri else vla_geometry(cfg), tokenizer, cfg.vlm.image_mean, cfg.vlm.image_std, self.counter
+            )
         self.trimot_expert = None
         if tri:
             if cfg.video.head_dim != cfg.vlm.head_dim:
@@ -90,8 +116,17 @@ class BrainWAM(nn.Module):
         if cfg.variant == "brainwam":
             w = cfg.expert.width
             self.cab = nn.ModuleDict({str(i): CAB(w, w, cfg.cab_heads, cfg.cab_head_dim) for i in cfg.cab_layers})
-            self.fusion, zdim = build_fusion(cfg.fusion, w, w, cfg.fusion_dim, cfg.fusion_layers, cfg.fusion_heads,
-                                             cfg.fusion_ffn, cfg.expert.freq_dim, cfg.cif_time)
+            self.fusion, zdim = build_fusion(
+                cfg.fusion,
+                w,
+                w,
+                cfg.fusion_dim,
+                cfg.fusion_layers,
+                cfg.fusion_heads,
+                cfg.fusion_ffn,
+                cfg.expert.freq_dim,
+                cfg.cif_time,
+            )
             self.decoder = FuseDecoder(zdim, cfg.data.pose_dim, cfg.expert.freq_dim)
         self.register_buffer("action_offset", torch.zeros(cfg.horizon, cfg.data.pose_dim), persistent=False)
         self.register_buffer("action_scale", torch.ones(cfg.horizon, cfg.data.pose_dim), persistent=False)
@@ -103,8 +138,9 @@ class BrainWAM(nn.Module):
     # ----- stages --------------------------------------------------------------------
     @property
     def stages(self) -> tuple[str, ...]:
-        return {"brainwam": ("wam", "vla", "fuse"), "wam-only": ("wam",), "vla-only": ("vla",),
-                "tri-mot": ("fuse",)}[self.cfg.variant]
+        return {"brainwam": ("wam", "vla", "fuse"), "wam-only": ("wam",), "vla-only": ("vla",), "tri-mot": ("fuse",)}[
+            self.cfg.variant
+        ]
 
     def _need(self, stage: str) -> None:
         if stage not in self.stages:
@@ -162,32 +198,57 @@ class BrainWAM(nn.Module):
         return generator if generator is not None else self._gen
 
     # ----- one forward pass ----------------------------------------------------------
-    def forward_pass(self, enc: Encoded, x_a: torch.Tensor, t_a: torch.Tensor, *, x_v=None, t_v=None,
-                     video_cache: VideoKV | None = None, prefix_cache: PrefixKV | None = None,
-                     record_video: VideoKV | None = None, record_prefix: PrefixKV | None = None,
-                     streams: tuple[str, ...] = ("wam", "vla"), couple: bool = True,
-                     want_video: bool = False, keep_weights: bool = False) -> dict:
+    def forward_pass(
+        self,
+        enc: Encoded,
+        x_a: torch.Tensor,
+        t_a: torch.Tensor,
+        *,
+        x_v=None,
+        t_v=None,
+        video_cache: VideoKV | None = None,
+        prefix_cache: PrefixKV | None = None,
+        record_video: VideoKV | None = None,
+        record_prefix: PrefixKV | None = None,
+        streams: tuple[str, ...] = ("wam", "vla"),
+        couple: bool = True,
+        want_video: bool = False,
+        keep_weights: bool = False,
+    ) -> dict:
         """Runs the requested streams layer by layer. Backbones run unless a cache is given.
 
         Outputs nothing reads are not computed: without `want_video` the video's last layer
         stops at its keys/values, and so does the VLM prefix's (its final states are never
         read); neither changes a value that is returned."""
         if self.cfg.variant == "tri-mot":
-            return self._trimot_pass(enc, x_a, t_a, x_v, t_v, video_cache, prefix_cache, record_video,
-                                     record_prefix, want_video, keep_weights)
+            return self._trimot_pass(
+                enc,
+                x_a,
+                t_a,
+                x_v,
+                t_v,
+                video_cache,
+                prefix_cache,
+                record_video,
+                record_prefix,
+                want_video,
+                keep_weights,
+            )
         runs: dict[str, object] = {}
         if "wam" in streams:
             vt = None
             if video_cache is None:
                 vt = self.video.video_tokens(x_v, self.token_times(t_v, x_v.shape), enc.text)
             a, temb, mods = self.video.expert.embed(x_a, enc.ego, t_a)
-            runs["wam"] = WanRun(self.video, vt, video_cache, (a, temb, mods), self.cfg.mask, record_video,
-                                 kv_only_last=not want_video)
+            runs["wam"] = WanRun(
+                self.video, vt, video_cache, (a, temb, mods), self.cfg.mask, record_video, kv_only_last=not want_video
+            )
         if "vla" in streams:
             prefix = None if prefix_cache is not None else self.prefix_inputs(enc)
             a, temb, mods = self.vlm.expert.embed(x_a, enc.ego, t_a)
-            runs["vla"] = QwenRun(self.vlm, prefix, prefix_cache, (a, temb, mods), self.cfg.mask, record_prefix,
-                                  kv_only_last=True)
+            runs["vla"] = QwenRun(
+                self.vlm, prefix, prefix_cache, (a, temb, mods), self.cfg.mask, record_prefix, kv_only_last=True
+            )
         coupled = couple and self.cab is not None and len(runs) == 2
         depth = max(r.depth for r in runs.values())
         for i in range(depth):
@@ -208,13 +269,20 @@ class BrainWAM(nn.Module):
         if "vla" in runs:
             out["vla_v"] = runs["vla"].action_velocity()
         if couple and self.fusion is not None and len(runs) == 2:
-            aw = self.video.expert.norm_out(runs["wam"].expert.a[:, self.video.expert.lead:])
-            av = self.vlm.expert.norm_out(runs["vla"].expert.a[:, self.vlm.expert.lead:])
+            aw = self.video.expert.norm_out(runs["wam"].expert.a[:, self.video.expert.lead :])
+            av = self.vlm.expert.norm_out(runs["vla"].expert.a[:, self.vlm.expert.lead :])
             out["fuse_v"] = self.decoder(self.fusion(aw, av, t_a), t_a)
         return out
 
-    def video_pass(self, enc: Encoded, x_v: torch.Tensor, t_v: torch.Tensor, *,
-                   record: VideoKV | None = None, want_video: bool = True) -> torch.Tensor | None:
+    def video_pass(
+        self,
+        enc: Encoded,
+        x_v: torch.Tensor,
+        t_v: torch.Tensor,
+        *,
+        record: VideoKV | None = None,
+        want_video: bool = True,
+    ) -> torch.Tensor | None:
         """The WAM backbone alone, without action tokens: the video velocity at (x_v, t_v).
 
         With the prefix mask the video never reads the action tokens, so this equals the
@@ -226,8 +294,9 @@ class BrainWAM(nn.Module):
             run.layer(i)
         return run.video_velocity() if want_video else None
 
-    def video_step(self, enc: Encoded, x_a: torch.Tensor, t_a: torch.Tensor, x_v: torch.Tensor,
-                   t_v: torch.Tensor) -> torch.Tensor:
+    def video_step(
+        self, enc: Encoded, x_a: torch.Tensor, t_a: torch.Tensor, x_v: torch.Tensor, t_v: torch.Tensor
+    ) -> torch.Tensor:
         """The video velocity of a video-only denoising step (the actions wait at x_a, t_a and
         their velocity is discarded): the backbone alone where the mask keeps the video blind
         to the action tokens (prefix; Tri-MoT always), else the backbone beside the WAM
@@ -249,13 +318,29 @@ class BrainWAM(nn.Module):
             run.layer(i)
         return record
 
-    def _trimot_pass(self, enc, x_a, t_a, x_v, t_v, video_cache, prefix_cache, record_video, record_prefix,
-                     want_video, keep_weights) -> dict:
-        vt = None if video_cache is not None else self.video.video_tokens(x_v, self.token_times(t_v, x_v.shape), enc.text)
+    def _trimot_pass(
+        self, enc, x_a, t_a, x_v, t_v, video_cache, prefix_cache, record_video, record_prefix, want_video, keep_weights
+    ) -> dict:
+        vt = (
+            None
+            if video_cache is not None
+            else self.video.video_tokens(x_v, self.token_times(t_v, x_v.shape), enc.text)
+        )
         prefix = None if prefix_cache is not None else self.prefix_inputs(enc)
         a, temb, mods = self.trimot_expert.embed(x_a, enc.ego, t_a)
-        run = TriRun(self.video, self.vlm, self.trimot_expert, vt, video_cache, prefix, prefix_cache, (a, temb, mods),
-                     record_video, record_prefix, keep_weights)
+        run = TriRun(
+            self.video,
+            self.vlm,
+            self.trimot_expert,
+            vt,
+            video_cache,
+            prefix,
+            prefix_cache,
+            (a, temb, mods),
+            record_video,
+            record_prefix,
+            keep_weights,
+        )
         for i in range(run.depth):
             run.layer(i)
         out = {"tri_v": run.action_velocity(), "run": run}
@@ -328,17 +413,31 @@ class BrainWAM(nn.Module):
         return self.loss(stage, batch, generator)
 
     # ----- inference -------------------------------------------------------------------
-    def plan(self, batch: dict, video_steps: int | None = None, action_steps: int | None = None,
-             cache: bool = True, generator: torch.Generator | None = None, schedule: str = "async",
-             warm_start=None) -> dict:
+    def plan(
+        self,
+        batch: dict,
+        video_steps: int | None = None,
+        action_steps: int | None = None,
+        cache: bool = True,
+        generator: torch.Generator | None = None,
+        schedule: str = "async",
+        warm_start=None,
+    ) -> dict:
         """`warm_start`: a `model.warm_start.WarmStart` (the previous frame's plans)."""
         from .sampler import sample
 
-        return sample(self, batch, video_steps=video_steps, action_steps=action_steps, cache=cache,
-                      generator=generator, schedule=schedule, warm_start=warm_start)
+        return sample(
+            self,
+            batch,
+            video_steps=video_steps,
+            action_steps=action_steps,
+            cache=cache,
+            generator=generator,
+            schedule=schedule,
+            warm_start=warm_start,
+        )
 
-    def joint(self, batch: dict, steps: int = 10, cache: bool = True,
-              generator: torch.Generator | None = None) -> dict:
+    def joint(self, batch: dict, steps: int = 10, cache: bool = True, generator: torch.Generator | None = None) -> dict:
         """Joint schedule: video and actions denoised together at every step."""
         return self.plan(batch, action_steps=steps, cache=cache, generator=generator, schedule="joint")
 

@@ -17,9 +17,14 @@ def resolve_config(config: str | ModelConfig, variant: str | None = None) -> Mod
     return with_variant(cfg, variant) if variant is not None else cfg
 
 
-def build(config: str | ModelConfig = "tiny", variant: str | None = None,
-          pretrained_video: str | Path | None = None, pretrained_vlm: str | Path | None = None,
-          seed: int = 0, device: str | torch.device | None = None) -> BrainWAM:
+def build(
+    config: str | ModelConfig = "tiny",
+    variant: str | None = None,
+    pretrained_video: str | Path | None = None,
+    pretrained_vlm: str | Path | None = None,
+    seed: int = 0,
+    device: str | torch.device | None = None,
+) -> BrainWAM:
     """Build the model; random weights are drawn from `seed` without touching the global RNG."""
     check_versions()
     cfg = resolve_config(config, variant)

@@ -37,12 +37,21 @@ class VideoBackboneConfig:
 
     def diffusers_kwargs(self) -> dict:
         return dict(
-            patch_size=tuple(self.patch_size), num_attention_heads=self.num_heads,
-            attention_head_dim=self.head_dim, in_channels=self.in_channels,
-            out_channels=self.in_channels, text_dim=self.text_dim, freq_dim=self.freq_dim,
-            ffn_dim=self.ffn_dim, num_layers=self.num_layers, cross_attn_norm=True,
-            qk_norm="rms_norm_across_heads", eps=self.eps, image_dim=None,
-            added_kv_proj_dim=None, rope_max_seq_len=self.rope_max_seq_len,
+            patch_size=tuple(self.patch_size),
+            num_attention_heads=self.num_heads,
+            attention_head_dim=self.head_dim,
+            in_channels=self.in_channels,
+            out_channels=self.in_channels,
+            text_dim=self.text_dim,
+            freq_dim=self.freq_dim,
+            ffn_dim=self.ffn_dim,
+            num_layers=self.num_layers,
+            cross_attn_norm=True,
+            qk_norm="rms_norm_across_heads",
+            eps=self.eps,
+            image_dim=None,
+            added_kv_proj_dim=None,
+            rope_max_seq_len=self.rope_max_seq_len,
         )
 
 
@@ -85,28 +94,49 @@ class VLMBackboneConfig:
         from transformers import Qwen3VLConfig
 
         text = dict(
-            hidden_size=self.hidden, intermediate_size=self.intermediate,
-            num_hidden_layers=self.num_layers, num_attention_heads=self.num_heads,
-            num_key_value_heads=self.num_kv_heads, head_dim=self.head_dim,
-            vocab_size=self.vocab_size, max_position_embeddings=self.max_positions,
-            rms_norm_eps=self.rms_eps, hidden_act="silu", attention_bias=False,
-            rope_parameters={"rope_type": "default", "mrope_section": list(self.mrope_section),
-                             "mrope_interleaved": True, "rope_theta": self.rope_theta},
-            bos_token_id=self.bos_token_id, eos_token_id=self.eos_token_id,
-            pad_token_id=self.pad_token_id, tie_word_embeddings=True,
+            hidden_size=self.hidden,
+            intermediate_size=self.intermediate,
+            num_hidden_layers=self.num_layers,
+            num_attention_heads=self.num_heads,
+            num_key_value_heads=self.num_kv_heads,
+            head_dim=self.head_dim,
+            vocab_size=self.vocab_size,
+            max_position_embeddings=self.max_positions,
+            rms_norm_eps=self.rms_eps,
+            hidden_act="silu",
+            attention_bias=False,
+            rope_parameters={
+                "rope_type": "default",
+                "mrope_section": list(self.mrope_section),
+                "mrope_interleaved": True,
+                "rope_theta": self.rope_theta,
+            },
+            bos_token_id=self.bos_token_id,
+            eos_token_id=self.eos_token_id,
+            pad_token_id=self.pad_token_id,
+            tie_word_embeddings=True,
         )
         vision = dict(
-            depth=self.vision_depth, hidden_size=self.vision_hidden,
-            intermediate_size=self.vision_intermediate, num_heads=self.vision_heads,
-            out_hidden_size=self.hidden, patch_size=self.patch_size,
-            spatial_merge_size=self.spatial_merge_size, temporal_patch_size=self.temporal_patch_size,
+            depth=self.vision_depth,
+            hidden_size=self.vision_hidden,
+            intermediate_size=self.vision_intermediate,
+            num_heads=self.vision_heads,
+            out_hidden_size=self.hidden,
+            patch_size=self.patch_size,
+            spatial_merge_size=self.spatial_merge_size,
+            temporal_patch_size=self.temporal_patch_size,
             num_position_embeddings=self.vision_positions,
-            deepstack_visual_indexes=list(self.deepstack_indexes), hidden_act="gelu_pytorch_tanh",
+            deepstack_visual_indexes=list(self.deepstack_indexes),
+            hidden_act="gelu_pytorch_tanh",
         )
         return Qwen3VLConfig(
-            text_config=text, vision_config=vision, image_token_id=self.image_token_id,
-            video_token_id=self.video_token_id, vision_start_token_id=self.vision_start_token_id,
-            vision_end_token_id=self.vision_end_token_id, tie_word_embeddings=True,
+            text_config=text,
+            vision_config=vision,
+            image_token_id=self.image_token_id,
+            video_token_id=self.video_token_id,
+            vision_start_token_id=self.vision_start_token_id,
+            vision_end_token_id=self.vision_end_token_id,
+            tie_word_embeddings=True,
         )
 
 
@@ -122,16 +152,16 @@ class DataShape:
     """What one cached sample holds for this config (the data-side contract)."""
 
     frame_hw: tuple[int, int] = (704, 1280)  # camera frames fed to the Wan VAE (H, W)
-    future_frames: int = 8                    # F future frames at 2 Hz after the current one
-    views: int = 3                            # VLM camera views: front, left, right
-    image_hw: tuple[int, int] = (384, 768)    # VLM image size per view (H, W)
-    instruction_len: int = 64                 # UTF-8 bytes, zero padded
-    text_len: int = 512                       # umT5 tokens of the cached text features (Wan pads to 512)
-    history: int = 4                          # past poses at -2.0 ... -0.5 s
-    status_dim: int = 8                       # vx, vy, ax, ay, command one-hot (4)
-    waypoints: int = 8                        # future poses at 0.5 ... 4.0 s
+    future_frames: int = 8  # F future frames at 2 Hz after the current one
+    views: int = 3  # VLM camera views: front, left, right
+    image_hw: tuple[int, int] = (384, 768)  # VLM image size per view (H, W)
+    instruction_len: int = 64  # UTF-8 bytes, zero padded
+    text_len: int = 512  # umT5 tokens of the cached text features (Wan pads to 512)
+    history: int = 4  # past poses at -2.0 ... -0.5 s
+    status_dim: int = 8  # vx, vy, ax, ay, command one-hot (4)
+    waypoints: int = 8  # future poses at 0.5 ... 4.0 s
     waypoint_interval_s: float = 0.5
-    pose_dim: int = 3                         # x, y, heading
+    pose_dim: int = 3  # x, y, heading
     latent_channels: int = 48
 
     @property
@@ -173,11 +203,11 @@ class ModelConfig:
     expert: ExpertConfig
     data: DataShape
     flow: FlowConfig = field(default_factory=FlowConfig)
-    variant: str = "brainwam"           # brainwam | wam-only | vla-only | tri-mot
+    variant: str = "brainwam"  # brainwam | wam-only | vla-only | tri-mot
     cab_layers: tuple[int, ...] = (9, 18)  # 0-based expert layer indices; CAB runs after them
     cab_heads: int = 8
     cab_head_dim: int = 128
-    fusion: str = "cif"                  # cif | mlp | gated | mean
+    fusion: str = "cif"  # cif | mlp | gated | mean
     fusion_dim: int = 1024
     fusion_layers: int = 2
     fusion_heads: int = 8
@@ -189,7 +219,7 @@ class ModelConfig:
     # Which action experts carry the ego-state token E. "vla": the VLA expert only (the
     # paper, Eq. 7); "both": the WAM expert too (what models before this field had).
     ego_token: str = "vla"
-    mask: str = "prefix"                 # prefix | bidirectional
+    mask: str = "prefix"  # prefix | bidirectional
     action_steps: int = 3
     video_steps: int = 2
     # How waypoints (x, y, heading) become the flow's actions.
@@ -198,7 +228,7 @@ class ModelConfig:
     #   a bounded acceleration moves a car a t^2 / 2 off that rollout; heading by t / T).
     # "global": every waypoint min-max mapped from [action_low, action_high] to [-1, 1].
     action_norm: str = "residual"
-    action_reach: tuple[float, float, float] = (20.0, 20.0, 1.8)   # at the last waypoint
+    action_reach: tuple[float, float, float] = (20.0, 20.0, 1.8)  # at the last waypoint
     action_low: tuple[float, float, float] = (-1.57, -19.68, -1.67)
     action_high: tuple[float, float, float] = (65.17, 22.32, 1.86)
 
@@ -208,14 +238,17 @@ class ModelConfig:
         if self.fusion not in FUSIONS:
             raise UserError(f"model config {self.name}: unknown fusion {self.fusion!r} (use {', '.join(FUSIONS)})")
         if self.action_norm not in ACTION_NORMS:
-            raise UserError(f"model config {self.name}: unknown action_norm {self.action_norm!r} "
-                            f"(use {', '.join(ACTION_NORMS)})")
+            raise UserError(
+                f"model config {self.name}: unknown action_norm {self.action_norm!r} (use {', '.join(ACTION_NORMS)})"
+            )
         if self.ego_token not in EGO_TOKENS:
-            raise UserError(f"model config {self.name}: unknown ego_token {self.ego_token!r} "
-                            f"(use {', '.join(EGO_TOKENS)})")
+            raise UserError(
+                f"model config {self.name}: unknown ego_token {self.ego_token!r} (use {', '.join(EGO_TOKENS)})"
+            )
         if self.cif_time not in CIF_TIMES:
-            raise UserError(f"model config {self.name}: unknown cif_time {self.cif_time!r} "
-                            f"(use {', '.join(CIF_TIMES)})")
+            raise UserError(
+                f"model config {self.name}: unknown cif_time {self.cif_time!r} (use {', '.join(CIF_TIMES)})"
+            )
         if not self.flow.video_shift > 0:
             raise UserError(f"model config {self.name}: flow.video_shift must be > 0, got {self.flow.video_shift}")
         if self.mask not in MASKS:
@@ -270,44 +303,93 @@ def variant_name(cfg: ModelConfig) -> str:
 def _tiny() -> ModelConfig:
     return ModelConfig(
         name="tiny",
-        video=VideoBackboneConfig(num_layers=2, num_heads=2, head_dim=16, ffn_dim=64, text_dim=32,
-                                  freq_dim=32, rope_max_seq_len=64),
-        vlm=VLMBackboneConfig(hidden=32, num_layers=2, num_heads=4, num_kv_heads=2, head_dim=16,
-                              intermediate=64, vocab_size=320, rope_theta=10000.0,
-                              mrope_section=(4, 2, 2), max_positions=1024, vision_depth=2,
-                              vision_hidden=32, vision_intermediate=32, vision_heads=4,
-                              vision_positions=16, deepstack_indexes=(0, 1), bos_token_id=0,
-                              eos_token_id=1, pad_token_id=2, image_token_id=3, video_token_id=4,
-                              vision_start_token_id=5, vision_end_token_id=6),
+        video=VideoBackboneConfig(
+            num_layers=2, num_heads=2, head_dim=16, ffn_dim=64, text_dim=32, freq_dim=32, rope_max_seq_len=64
+        ),
+        vlm=VLMBackboneConfig(
+            hidden=32,
+            num_layers=2,
+            num_heads=4,
+            num_kv_heads=2,
+            head_dim=16,
+            intermediate=64,
+            vocab_size=320,
+            rope_theta=10000.0,
+            mrope_section=(4, 2, 2),
+            max_positions=1024,
+            vision_depth=2,
+            vision_hidden=32,
+            vision_intermediate=32,
+            vision_heads=4,
+            vision_positions=16,
+            deepstack_indexes=(0, 1),
+            bos_token_id=0,
+            eos_token_id=1,
+            pad_token_id=2,
+            image_token_id=3,
+            video_token_id=4,
+            vision_start_token_id=5,
+            vision_end_token_id=6,
+        ),
         expert=ExpertConfig(width=32, ffn_dim=64, freq_dim=32),
         data=DataShape(frame_hw=(64, 128), views=1, image_hw=(64, 128), text_len=64),
-        cab_layers=(0, 1), cab_heads=2, cab_head_dim=16,
-        fusion_dim=32, fusion_layers=2, fusion_heads=2, fusion_ffn=64,
+        cab_layers=(0, 1),
+        cab_heads=2,
+        cab_head_dim=16,
+        fusion_dim=32,
+        fusion_layers=2,
+        fusion_heads=2,
+        fusion_ffn=64,
     )
 
 
 def _small() -> ModelConfig:
     return ModelConfig(
         name="small",
-        video=VideoBackboneConfig(num_layers=4, num_heads=4, head_dim=32, ffn_dim=256, text_dim=64,
-                                  freq_dim=64, rope_max_seq_len=128),
-        vlm=VLMBackboneConfig(hidden=128, num_layers=4, num_heads=4, num_kv_heads=2, head_dim=32,
-                              intermediate=256, vocab_size=320, rope_theta=10000.0,
-                              mrope_section=(8, 4, 4), max_positions=4096, vision_depth=2,
-                              vision_hidden=64, vision_intermediate=128, vision_heads=4,
-                              vision_positions=64, deepstack_indexes=(0, 1), bos_token_id=0,
-                              eos_token_id=1, pad_token_id=2, image_token_id=3, video_token_id=4,
-                              vision_start_token_id=5, vision_end_token_id=6),
+        video=VideoBackboneConfig(
+            num_layers=4, num_heads=4, head_dim=32, ffn_dim=256, text_dim=64, freq_dim=64, rope_max_seq_len=128
+        ),
+        vlm=VLMBackboneConfig(
+            hidden=128,
+            num_layers=4,
+            num_heads=4,
+            num_kv_heads=2,
+            head_dim=32,
+            intermediate=256,
+            vocab_size=320,
+            rope_theta=10000.0,
+            mrope_section=(8, 4, 4),
+            max_positions=4096,
+            vision_depth=2,
+            vision_hidden=64,
+            vision_intermediate=128,
+            vision_heads=4,
+            vision_positions=64,
+            deepstack_indexes=(0, 1),
+            bos_token_id=0,
+            eos_token_id=1,
+            pad_token_id=2,
+            image_token_id=3,
+            video_token_id=4,
+            vision_start_token_id=5,
+            vision_end_token_id=6,
+        ),
         expert=ExpertConfig(width=128, ffn_dim=256, freq_dim=64),
         data=DataShape(frame_hw=(128, 256), views=3, image_hw=(128, 256), text_len=64),
-        cab_layers=(1, 2), cab_heads=4, cab_head_dim=32,
-        fusion_dim=128, fusion_layers=2, fusion_heads=4, fusion_ffn=256,
+        cab_layers=(1, 2),
+        cab_heads=4,
+        cab_head_dim=32,
+        fusion_dim=128,
+        fusion_layers=2,
+        fusion_heads=4,
+        fusion_ffn=256,
     )
 
 
 def _paper() -> ModelConfig:
-    return ModelConfig(name="paper", video=VideoBackboneConfig(), vlm=VLMBackboneConfig(),
-                       expert=ExpertConfig(), data=DataShape())
+    return ModelConfig(
+        name="paper", video=VideoBackboneConfig(), vlm=VLMBackboneConfig(), expert=ExpertConfig(), data=DataShape()
+    )
 
 
 CONFIGS = {"tiny": _tiny, "small": _small, "paper": _paper}

@@ -29,7 +29,7 @@ class ExpertGeometry:
     q_heads: int
     kv_heads: int
     head_dim: int
-    qk_norm: str        # "across" (Wan: one RMSNorm over all heads) or "per_head" (Qwen3)
+    qk_norm: str  # "across" (Wan: one RMSNorm over all heads) or "per_head" (Qwen3)
     bias: bool
     horizon: int
     pose_dim: int
@@ -48,9 +48,14 @@ FUSE_MAX_NUMEL = 1 << 20
 def _plain_linear(m: nn.Module) -> bool:
     """An `nn.Linear` itself (not a subclass, e.g. FSDP2's), without module hooks, whose
     weight is an ordinary tensor (not a DTensor shard): its forward is just F.linear."""
-    return (type(m) is nn.Linear and not m._forward_pre_hooks and not m._forward_hooks
-            and not hasattr(m.weight, "placements")
-            and not nn.modules.module._global_forward_pre_hooks and not nn.modules.module._global_forward_hooks)
+    return (
+        type(m) is nn.Linear
+        and not m._forward_pre_hooks
+        and not m._forward_hooks
+        and not hasattr(m.weight, "placements")
+        and not nn.modules.module._global_forward_pre_hooks
+        and not nn.modules.module._global_forward_hooks
+    )
 
 
 class TimeEmbedding(nn.Module):
@@ -60,7 +65,7 @@ class TimeEmbedding(nn.Module):
         super().__init__()
         self.proj = Timesteps(num_channels=freq_dim, flip_sin_to_cos=True, downscale_freq_shift=0)
         self.mlp = TimestepEmbedding(in_channels=freq_dim, time_embed_dim=width)
-        self._freqs: dict = {}      # device -> the sinusoid's frequencies (constants)
+        self._freqs: dict = {}  # device -> the sinusoid's frequencies (constants)
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
         e = self.sinusoid(t.float() * 1000.0)
@@ -76,7 +81,7 @@ class TimeEmbedding(nn.Module):
         freqs = self._freqs.get(t.device)
         if freqs is None:
             half = n // 2
-            with torch.inference_mode(False), torch.no_grad():   # an ordinary tensor, usable in training
+            with torch.inference_mode(False), torch.no_grad():  # an ordinary tensor, usable in training
                 exponent = -math.log(10000) * torch.arange(start=0, end=half, dtype=torch.float32, device=t.device)
                 freqs = torch.exp(exponent / (half - p.downscale_freq_shift))
             self._freqs[t.device] = freqs
@@ -101,7 +106,7 @@ class ExpertLayer(nn.Module):
         self.norm2 = nn.LayerNorm(w, eps=g.eps, elementwise_affine=False)
         self.ffn = nn.Sequential(nn.Linear(w, g.ffn_dim), nn.GELU(approximate="tanh"), nn.Linear(g.ffn_dim, w))
         self.scale_shift_table = nn.Parameter(torch.randn(1, 6, w) / w**0.5)
-        self._fused = None   # (weights' identity and versions, W_qkv, b_qkv): see `project_qkv`
+        self._fused = None  # (weights' identity and versions, W_qkv, b_qkv): see `project_qkv`
 
     def project_qkv(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """to_q(x), to_k(x), to_v(x).  Without autograd (planning) and for small layers, one
@@ -112,8 +117,11 @@ class ExpertLayer(nn.Module):
         with plain weights and no hooks are fused: a wrapper that works through the module
         call (FSDP2 gathers a sharded weight in its pre-forward hook) keeps its three calls."""
         mods = (self.to_q, self.to_k, self.to_v)
-        if (torch.is_grad_enabled() or sum(m.weight.numel() for m in mods) > FUSE_MAX_NUMEL
-                or not all(_plain_linear(m) for m in mods)):
+        if (
+            torch.is_grad_enabled()
+            or sum(m.weight.numel() for m in mods) > FUSE_MAX_NUMEL
+            or not all(_plain_linear(m) for m in mods)
+        ):
             return self.to_q(x), self.to_k(x), self.to_v(x)
         params = [m.weight for m in mods] + ([m.bias for m in mods] if self.g.bias else [])
         key = tuple((t.data_ptr(), t._version, t.device) for t in params)
@@ -189,7 +197,7 @@ class ActionExpert(nn.Module):
     def readout(self, a: torch.Tensor, temb: torch.Tensor) -> torch.Tensor:
         """Velocity of the L action tokens from the final suffix states."""
         shift, scale = (self.out_table + temb[:, None]).chunk(2, dim=1)
-        return self.head(self.norm_out(a[:, self.lead:]) * (1 + scale) + shift)
+        return self.head(self.norm_out(a[:, self.lead :]) * (1 + scale) + shift)
 
 
 class ExpertStream:
@@ -199,8 +207,14 @@ class ExpertStream:
     values, which a bidirectional mask lets the backbone read) and `attend` (attention over
     the keys the caller joins — the backbone's and the suffix's own — then the update)."""
 
-    def __init__(self, expert: ActionExpert, a: torch.Tensor, temb: torch.Tensor, mods: torch.Tensor,
-                 rope: Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]] | None = None) -> None:
+    def __init__(
+        self,
+        expert: ActionExpert,
+        a: torch.Tensor,
+        temb: torch.Tensor,
+        mods: torch.Tensor,
+        rope: Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]] | None = None,
+    ) -> None:
         self.expert, self.a, self.temb, self.mods, self.rope = expert, a, temb, mods, rope
         self._pending = None
 
@@ -213,8 +227,14 @@ class ExpertStream:
         self._pending = (layer, q, saved)
         return k, v
 
-    def attend(self, keys: torch.Tensor, values: torch.Tensor, allowed: torch.Tensor | None = None,
-               scale: float | None = None, keep_weights: list | None = None) -> None:
+    def attend(
+        self,
+        keys: torch.Tensor,
+        values: torch.Tensor,
+        allowed: torch.Tensor | None = None,
+        scale: float | None = None,
+        keep_weights: list | None = None,
+    ) -> None:
         layer, q, saved = self._pending
         self._pending = None
         if keep_weights is not None:

@@ -73,9 +73,18 @@ def sample_beta(alpha: float, beta: float, n: int, generator: torch.Generator | 
     return (a / (a + b)).float()
 
 
-def sample_timesteps(kind: str, n: int, generator: torch.Generator | None, *, t_min: float = 0.001,
-                     beta_alpha: float = 1.5, beta_beta: float = 1.0, logit_mean: float = 0.0,
-                     logit_std: float = 1.0, shift: float = 1.0) -> torch.Tensor:
+def sample_timesteps(
+    kind: str,
+    n: int,
+    generator: torch.Generator | None,
+    *,
+    t_min: float = 0.001,
+    beta_alpha: float = 1.5,
+    beta_beta: float = 1.0,
+    logit_mean: float = 0.0,
+    logit_std: float = 1.0,
+    shift: float = 1.0,
+) -> torch.Tensor:
     """Training times in [t_min, 1]. `beta` is pi0's Beta(1.5, 1), which favours the noisy end.
 
     `shift` warps the drawn time by the flow shift (`shift_times`) before it is mapped to
@@ -99,8 +108,16 @@ def flow_sampler(cfg, stream: str):
     shift = cfg.video_shift if stream == "video" else 1.0
 
     def draw(n: int, generator: torch.Generator | None) -> torch.Tensor:
-        return sample_timesteps(kind, n, generator, t_min=cfg.t_min, beta_alpha=cfg.beta_alpha,
-                                beta_beta=cfg.beta_beta, logit_mean=cfg.logit_mean,
-                                logit_std=cfg.logit_std, shift=shift)
+        return sample_timesteps(
+            kind,
+            n,
+            generator,
+            t_min=cfg.t_min,
+            beta_alpha=cfg.beta_alpha,
+            beta_beta=cfg.beta_beta,
+            logit_mean=cfg.logit_mean,
+            logit_std=cfg.logit_std,
+            shift=shift,
+        )
 
     return draw

@@ -57,8 +57,17 @@ class AdaLNBlock(nn.Module):
 
 
 class CIF(nn.Module):
-    def __init__(self, wam_dim: int, vla_dim: int, dim: int, layers: int, heads: int, ffn: int,
-                 freq_dim: int, time: str = "linear") -> None:
+    def __init__(
+        self,
+        wam_dim: int,
+        vla_dim: int,
+        dim: int,
+        layers: int,
+        heads: int,
+        ffn: int,
+        freq_dim: int,
+        time: str = "linear",
+    ) -> None:
         super().__init__()
         if time not in ("linear", "mlp"):
             raise ValueError(f"CIF time embedding {time!r} unknown (use linear, mlp)")
@@ -132,8 +141,17 @@ class FuseDecoder(nn.Module):
         return self.fc2(F.gelu(self.fc1(h), approximate="tanh"))
 
 
-def build_fusion(kind: str, wam_dim: int, vla_dim: int, dim: int, layers: int, heads: int, ffn: int,
-                 freq_dim: int, cif_time: str = "linear") -> tuple[nn.Module, int]:
+def build_fusion(
+    kind: str,
+    wam_dim: int,
+    vla_dim: int,
+    dim: int,
+    layers: int,
+    heads: int,
+    ffn: int,
+    freq_dim: int,
+    cif_time: str = "linear",
+) -> tuple[nn.Module, int]:
     """-> (fusion module, width of Z). `cif_time` is CIF's time embedding (`CIF(time=...)`)."""
     if kind == "cif":
         return CIF(wam_dim, vla_dim, dim, layers, heads, ffn, freq_dim, cif_time), dim

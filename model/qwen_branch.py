@@ -24,17 +24,17 @@ from .expert import ActionExpert, ExpertGeometry, ExpertStream
 
 @dataclass
 class PrefixInputs:
-    embeds: torch.Tensor          # [B, P, hidden]
-    valid: torch.Tensor           # [B, P] bool (False = instruction padding)
-    pos: torch.Tensor             # [3, B, P] M-RoPE position ids
-    visual_mask: torch.Tensor     # [B, P] bool, image tokens
+    embeds: torch.Tensor  # [B, P, hidden]
+    valid: torch.Tensor  # [B, P] bool (False = instruction padding)
+    pos: torch.Tensor  # [3, B, P] M-RoPE position ids
+    visual_mask: torch.Tensor  # [B, P] bool, image tokens
     deepstack: list[torch.Tensor]  # each [B * n_image_tokens, hidden]
-    suffix_start: torch.Tensor    # [B] first suffix position
+    suffix_start: torch.Tensor  # [B] first suffix position
 
 
 @dataclass
 class PrefixKV:
-    keys: list[torch.Tensor] = field(default_factory=list)    # [B, Hk, P, D] post-RoPE
+    keys: list[torch.Tensor] = field(default_factory=list)  # [B, Hk, P, D] post-RoPE
     values: list[torch.Tensor] = field(default_factory=list)
     valid: torch.Tensor | None = None
     suffix_start: torch.Tensor | None = None
@@ -88,10 +88,17 @@ def prefix_positions(views: int, grid_h: int, grid_w: int, text_len: int) -> tup
 
 
 class QwenBranch(nn.Module):
-    def __init__(self, vlm: nn.Module, expert_geometry: ExpertGeometry | None, tokenizer, image_mean, image_std,
-                 counter: LayerCounter) -> None:
+    def __init__(
+        self,
+        vlm: nn.Module,
+        expert_geometry: ExpertGeometry | None,
+        tokenizer,
+        image_mean,
+        image_std,
+        counter: LayerCounter,
+    ) -> None:
         super().__init__()
-        self.vlm = vlm                       # Qwen3VLModel (.visual, .language_model)
+        self.vlm = vlm  # Qwen3VLModel (.visual, .language_model)
         # No expert when another module (the Tri-MoT expert) owns the action tokens.
         self.expert = None if expert_geometry is None else ActionExpert(expert_geometry)
         self.tokenizer = tokenizer
@@ -110,16 +117,23 @@ class QwenBranch(nn.Module):
     def pixel_values(self, images: torch.Tensor):
         vc = self.vlm.config.vision_config
         b, v = images.shape[:2]
-        return patchify(images.reshape(b * v, *images.shape[2:]), vc.patch_size, vc.spatial_merge_size,
-                        vc.temporal_patch_size, self.image_mean, self.image_std)
+        return patchify(
+            images.reshape(b * v, *images.shape[2:]),
+            vc.patch_size,
+            vc.spatial_merge_size,
+            vc.temporal_patch_size,
+            self.image_mean,
+            self.image_std,
+        )
 
     def prefix_inputs(self, images: torch.Tensor, instruction: torch.Tensor) -> PrefixInputs:
         ids, text_valid = self.tokenizer(instruction)
         pixels, grid = self.pixel_values(images)
         return self.prefix_from(pixels, grid, images.shape[1], ids.to(images.device), text_valid.to(images.device))
 
-    def prefix_from(self, pixels: torch.Tensor, grid: torch.Tensor, views: int, ids: torch.Tensor,
-                    text_valid: torch.Tensor) -> PrefixInputs:
+    def prefix_from(
+        self, pixels: torch.Tensor, grid: torch.Tensor, views: int, ids: torch.Tensor, text_valid: torch.Tensor
+    ) -> PrefixInputs:
         cfg = self.vlm.config
         merge = cfg.vision_config.spatial_merge_size
         b = ids.shape[0]
@@ -153,9 +167,16 @@ class QwenRun:
     the last layer computes only its keys/values and skips their attention and MLP.
     """
 
-    def __init__(self, branch: QwenBranch, prefix: PrefixInputs | None, cache: PrefixKV | None,
-                 suffix: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None,
-                 mask: str = "prefix", record: PrefixKV | None = None, kv_only_last: bool = False) -> None:
+    def __init__(
+        self,
+        branch: QwenBranch,
+        prefix: PrefixInputs | None,
+        cache: PrefixKV | None,
+        suffix: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None,
+        mask: str = "prefix",
+        record: PrefixKV | None = None,
+        kv_only_last: bool = False,
+    ) -> None:
         if prefix is None and cache is None:
             raise ValueError("QwenRun needs prefix inputs or a prefix cache")
         self.b = branch
@@ -177,7 +198,7 @@ class QwenRun:
             p = prefix.embeds.shape[1]
             causal = torch.ones(p, p, dtype=torch.bool, device=self.h.device).tril()
             self.allowed_p = causal[None, None] & key_mask(self.valid)
-        if suffix is not None:       # (tokens, time embedding, modulation) of the action expert
+        if suffix is not None:  # (tokens, time embedding, modulation) of the action expert
             tokens = suffix[0]
             b, s = tokens.shape[:2]
             key = (s, tokens.dtype)

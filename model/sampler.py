@@ -45,9 +45,17 @@ HEADS = {"brainwam": "fuse_v", "wam-only": "wam_v", "vla-only": "vla_v", "tri-mo
 STREAMS = {"brainwam": ("wam", "vla"), "wam-only": ("wam",), "vla-only": ("vla",), "tri-mot": ()}
 
 
-def sample(model, batch: dict, *, video_steps: int | None = None, action_steps: int | None = None,
-           cache: bool = True, generator: torch.Generator | None = None, schedule: str = "async",
-           warm_start: WarmStart | None = None) -> dict:
+def sample(
+    model,
+    batch: dict,
+    *,
+    video_steps: int | None = None,
+    action_steps: int | None = None,
+    cache: bool = True,
+    generator: torch.Generator | None = None,
+    schedule: str = "async",
+    warm_start: WarmStart | None = None,
+) -> dict:
     cfg = model.cfg
     n = cfg.action_steps if action_steps is None else int(action_steps)
     if n < 1:
@@ -56,8 +64,9 @@ def sample(model, batch: dict, *, video_steps: int | None = None, action_steps: 
         if schedule != "async":
             raise UserError(f"plan: warm starts need the async schedule, not {schedule!r}")
         if not 1 <= warm_start.steps < n:
-            raise UserError(f"plan: warm-start steps must be in 1..{n - 1} (below action_steps), "
-                            f"got {warm_start.steps}")
+            raise UserError(
+                f"plan: warm-start steps must be in 1..{n - 1} (below action_steps), got {warm_start.steps}"
+            )
     if schedule == "joint":
         k = n
     elif schedule == "async":
@@ -82,12 +91,19 @@ def sample(model, batch: dict, *, video_steps: int | None = None, action_steps: 
             state.actions()
     x_a = state.x_a.clone()
     x_v = None if state.x_v is None else state.x_v.clone()
-    return {"trajectory": model.denormalize_actions(x_a, enc.batch["ego_status"]), "actions": x_a,
-            "video_latents": x_v, "video_t": state.t_v, "video_steps": k, "action_steps": n}
+    return {
+        "trajectory": model.denormalize_actions(x_a, enc.batch["ego_status"]),
+        "actions": x_a,
+        "video_latents": x_v,
+        "video_t": state.t_v,
+        "video_steps": k,
+        "action_steps": n,
+    }
 
 
-def plan_pieces(model, batch: dict, *, action_steps: int | None = None,
-                generator: torch.Generator | None = None) -> dict:
+def plan_pieces(
+    model, batch: dict, *, action_steps: int | None = None, generator: torch.Generator | None = None
+) -> dict:
     """The unavoidable pieces of a plan, each runnable alone, for a compute floor:
 
     - `wam_pass`: one video-only denoising step (`BrainWAM.video_step`: the WAM backbone,
@@ -109,7 +125,7 @@ def plan_pieces(model, batch: dict, *, action_steps: int | None = None,
     state = _State(model, enc, n, True, g)
     with torch.inference_mode():
         state._pass(state.grid[0], streams=state.streams, record_video=state.has_video)
-    s = 1 if n > 1 else 0                   # the second action step: the first that reads the caches
+    s = 1 if n > 1 else 0  # the second action step: the first that reads the caches
     t, t_next = state.grid[s], state.grid[s + 1]
     t_a, t_v = state._times(1.0), state._times(state.t_v)
 
@@ -120,12 +136,14 @@ def plan_pieces(model, batch: dict, *, action_steps: int | None = None,
 
     pieces = {}
     if state.has_video:
+
         def wam_pass():
             with torch.inference_mode():
                 return model.video_step(enc, state.x_a, t_a, state.x_v, t_v)
 
         pieces["wam_pass"] = wam_pass
     if state.has_vlm:
+
         def vlm_prefix():
             with torch.inference_mode():
                 return model.prefix_pass(enc)
@@ -142,7 +160,7 @@ class _State:
         cfg = model.cfg
         self.model, self.enc, self.cache = model, enc, cache
         self.dev, self.b = enc.ego.device, enc.size
-        self.grid = time_grid(n)                              # the actions' times
+        self.grid = time_grid(n)  # the actions' times
         self.video_grid = time_grid(n, cfg.flow.video_shift)  # the video's: flow-shifted
         self.head, self.streams = HEADS[cfg.variant], STREAMS[cfg.variant]
         self.x_a = torch.randn(self.b, cfg.horizon, cfg.data.pose_dim, generator=g).to(self.dev)
@@ -154,9 +172,9 @@ class _State:
             self.x_v = torch.cat([x0[:, :, :1], eps[:, :, 1:]], dim=2)  # the current frame stays clean
         self.video_kv: VideoKV | None = None
         self.prefix_kv: PrefixKV | None = None
-        self.first = 0                             # the first action step the batch runs
+        self.first = 0  # the first action step the batch runs
         self.warm_rows: torch.Tensor | None = None  # [B, 1, 1] bool, in a mixed batch
-        self.warm_from = 0                         # the step the warm rows start at
+        self.warm_from = 0  # the step the warm rows start at
 
     def warm(self, start: WarmStart) -> None:
         self.warm_from = len(self.grid) - 1 - start.steps
@@ -172,16 +190,33 @@ class _State:
     def _times(self, t: float) -> torch.Tensor:
         return torch.full((self.b,), t, device=self.dev)
 
-    def _pass(self, t_a: float, *, streams, couple: bool = True, want_video: bool = False,
-              record_video: bool = False, read_video: bool = False) -> dict:
+    def _pass(
+        self,
+        t_a: float,
+        *,
+        streams,
+        couple: bool = True,
+        want_video: bool = False,
+        record_video: bool = False,
+        read_video: bool = False,
+    ) -> dict:
         runs_vlm = self.has_vlm and ("vla" in streams or self.model.cfg.variant == "tri-mot")
         rec_p = PrefixKV() if self.cache and runs_vlm and self.prefix_kv is None else None
         rec_v = VideoKV() if self.cache and record_video else None
         out = self.model.forward_pass(
-            self.enc, self.x_a, self._times(t_a), x_v=self.x_v, t_v=self._times(self.t_v),
+            self.enc,
+            self.x_a,
+            self._times(t_a),
+            x_v=self.x_v,
+            t_v=self._times(self.t_v),
             video_cache=self.video_kv if read_video else None,
             prefix_cache=self.prefix_kv if self.cache else None,
-            record_video=rec_v, record_prefix=rec_p, streams=streams, couple=couple, want_video=want_video)
+            record_video=rec_v,
+            record_prefix=rec_p,
+            streams=streams,
+            couple=couple,
+            want_video=want_video,
+        )
         self.prefix_kv = rec_p if rec_p is not None else self.prefix_kv
         self.video_kv = rec_v if rec_v is not None else self.video_kv
         return out
@@ -207,11 +242,15 @@ class _State:
         n = len(self.grid) - 1
         for s in range(self.first, n):
             t, t_next = self.grid[s], self.grid[s + 1]
-            out = self._pass(t, streams=self.streams, record_video=self.has_video and s == self.first,
-                             read_video=self.cache and s > self.first)
+            out = self._pass(
+                t,
+                streams=self.streams,
+                record_video=self.has_video and s == self.first,
+                read_video=self.cache and s > self.first,
+            )
             stepped = euler_step(self.x_a, out[self.head], t, t_next)
             if self.warm_rows is not None and s < self.warm_from:
-                stepped = torch.where(self.warm_rows, self.x_a, stepped)   # not started yet
+                stepped = torch.where(self.warm_rows, self.x_a, stepped)  # not started yet
             self.x_a = stepped
 
     def joint(self) -> None:

@@ -28,11 +28,20 @@ def vlm_layer_for(i: int, video_depth: int, vlm_depth: int) -> int:
 
 
 class TriRun:
-    def __init__(self, video: WanBranch, vlm: QwenBranch, expert, video_tokens: VideoTokens | None,
-                 video_cache: VideoKV | None, prefix: PrefixInputs | None, prefix_cache: PrefixKV | None,
-                 suffix: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
-                 record_video: VideoKV | None = None, record_prefix: PrefixKV | None = None,
-                 keep_weights: bool = False) -> None:
+    def __init__(
+        self,
+        video: WanBranch,
+        vlm: QwenBranch,
+        expert,
+        video_tokens: VideoTokens | None,
+        video_cache: VideoKV | None,
+        prefix: PrefixInputs | None,
+        prefix_cache: PrefixKV | None,
+        suffix: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+        record_video: VideoKV | None = None,
+        record_prefix: PrefixKV | None = None,
+        keep_weights: bool = False,
+    ) -> None:
         self.video, self.vlm, self.expert = video, vlm, expert
         if prefix is not None:
             rec = record_prefix if record_prefix is not None else PrefixKV()
@@ -66,8 +75,12 @@ class TriRun:
         j = vlm_layer_for(i, self.video.depth, self.vlm.depth)
         pk, pv = self.pkv.keys[j][:, self.head_map], self.pkv.values[j][:, self.head_map]
         ka, va = self.stream.project(i)
-        self.stream.attend(torch.cat([pk, vk, ka], 2), torch.cat([pv, vv, va], 2), self.allowed,
-                           keep_weights=self.weights if self.keep_weights else None)
+        self.stream.attend(
+            torch.cat([pk, vk, ka], 2),
+            torch.cat([pv, vv, va], 2),
+            self.allowed,
+            keep_weights=self.weights if self.keep_weights else None,
+        )
         self.video.counter["trimot_expert_layer"] += 1
 
     def video_velocity(self):
@@ -89,8 +102,8 @@ def attention_shares(weights: list[torch.Tensor], sizes: tuple[int, int, int]) -
     for w in weights:
         w = w[:, :, 1:]
         out["vlm"].append(w[..., :p].sum(-1).mean().item())
-        out["video"].append(w[..., p:p + n].sum(-1).mean().item())
-        out["action"].append(w[..., p + n:].sum(-1).mean().item())
+        out["video"].append(w[..., p : p + n].sum(-1).mean().item())
+        out["action"].append(w[..., p + n :].sum(-1).mean().item())
     return out
 
 

@@ -54,17 +54,18 @@ class VideoKV:
 
 @dataclass
 class VideoTokens:
-    h: torch.Tensor             # [B, N, inner]
-    tproj: torch.Tensor         # [B, N, 6, inner]
-    temb: torch.Tensor          # [B, N, inner]
+    h: torch.Tensor  # [B, N, inner]
+    tproj: torch.Tensor  # [B, N, 6, inner]
+    temb: torch.Tensor  # [B, N, inner]
     rope: tuple[torch.Tensor, torch.Tensor]  # [1, 1, N, D] each
-    ctx: torch.Tensor           # [B, Lt, inner]
-    shape: tuple[int, ...]      # (B, C, T, H, W) of the latent input
+    ctx: torch.Tensor  # [B, Lt, inner]
+    shape: tuple[int, ...]  # (B, C, T, H, W) of the latent input
 
 
 class WanBranch(nn.Module):
-    def __init__(self, dit: nn.Module, expert_geometry: ExpertGeometry | None, text_dim: int,
-                 counter: LayerCounter) -> None:
+    def __init__(
+        self, dit: nn.Module, expert_geometry: ExpertGeometry | None, text_dim: int, counter: LayerCounter
+    ) -> None:
         super().__init__()
         self.dit = dit
         # No expert when another module (the Tri-MoT expert) owns the action tokens.
@@ -90,7 +91,7 @@ class WanBranch(nn.Module):
     def video_tokens(self, x_v: torch.Tensor, t_tokens: torch.Tensor, text: torch.Tensor) -> VideoTokens:
         """x_v [B, C, T, H, W] latents, t_tokens [B, N] on Wan's 0..1000 scale, text [B, Lt, text_dim]."""
         dit = self.dit
-        cos, sin = dit.rope(x_v)                                  # [1, N, 1, D]
+        cos, sin = dit.rope(x_v)  # [1, N, 1, D]
         h = dit.patch_embedding(x_v).flatten(2).transpose(1, 2).contiguous()
         n = t_tokens.shape[1]
         temb, tproj, ctx, _ = dit.condition_embedder(t_tokens.flatten(), text, None, timestep_seq_len=n)
@@ -104,7 +105,7 @@ class WanBranch(nn.Module):
         out = []
         for table in (rope.freqs_cos, rope.freqs_sin):
             t, hh, ww = table.split(sizes, dim=1)
-            rows = torch.cat([t[frames:frames + length], hh[:1].expand(length, -1), ww[:1].expand(length, -1)], dim=1)
+            rows = torch.cat([t[frames : frames + length], hh[:1].expand(length, -1), ww[:1].expand(length, -1)], dim=1)
             out.append(rows[None, None].float())
         return out[0], out[1]
 
@@ -134,10 +135,17 @@ class WanRun:
     update and its readout are skipped.
     """
 
-    def __init__(self, branch: WanBranch, video: VideoTokens | None, cache: VideoKV | None,
-                 suffix: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None,
-                 mask: str = "prefix", record: VideoKV | None = None, kv_only_last: bool = False,
-                 expert_keys_only: bool = False) -> None:
+    def __init__(
+        self,
+        branch: WanBranch,
+        video: VideoTokens | None,
+        cache: VideoKV | None,
+        suffix: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None,
+        mask: str = "prefix",
+        record: VideoKV | None = None,
+        kv_only_last: bool = False,
+        expert_keys_only: bool = False,
+    ) -> None:
         if video is None and cache is None:
             raise ValueError("WanRun needs video tokens or a video cache")
         self.b = branch
@@ -153,7 +161,7 @@ class WanRun:
         if record is not None:
             record.frames = frames
         self.expert = None
-        if suffix is not None:       # (tokens, time embedding, modulation) of the action expert
+        if suffix is not None:  # (tokens, time embedding, modulation) of the action expert
             length = suffix[0].shape[1]
             tables = cache.suffix_rope.get(length) if video is None else None
             if tables is None:

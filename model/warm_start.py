@@ -20,9 +20,9 @@ class WarmStart:
     rear-axle frame, or anything where `mask` is False) and how many of the action steps
     to run from it."""
 
-    plan: torch.Tensor          # [B, H, 3] x, y, heading
-    mask: torch.Tensor          # [B] bool: the row has a previous plan
-    steps: int                  # 1 .. action_steps - 1
+    plan: torch.Tensor  # [B, H, 3] x, y, heading
+    mask: torch.Tensor  # [B] bool: the row has a previous plan
+    steps: int  # 1 .. action_steps - 1
 
 
 def shift_plan(previous: torch.Tensor, previous_pose: torch.Tensor) -> torch.Tensor:

@@ -16,8 +16,8 @@ class BoundStage:
     program: Program
     module: str
     params: dict[str, Any]
-    upstream: dict[str, str]        # input name -> upstream stage
-    pinned: dict[str, str]          # input name -> pinned artifact ref
+    upstream: dict[str, str]  # input name -> upstream stage
+    pinned: dict[str, str]  # input name -> pinned artifact ref
 
     @property
     def name(self) -> str:
@@ -49,8 +49,10 @@ def bind(spec: PipelineSpec) -> dict[str, BoundStage]:
                 raise unknown_key_error(f"{where}.inputs", input_name, program.inputs)
         for input_name, decl in program.inputs.items():
             if input_name not in stage.inputs and not decl.optional:
-                raise SpecError(f"{where}.inputs: missing input {input_name!r} "
-                                f"(program {program.name} needs a {' or '.join(decl.kind_set)})")
+                raise SpecError(
+                    f"{where}.inputs: missing input {input_name!r} "
+                    f"(program {program.name} needs a {' or '.join(decl.kind_set)})"
+                )
         upstream = stage.upstream(spec.stages)
         for input_name, up in upstream.items():
             produced = bound[up].program.output_kind

@@ -25,10 +25,13 @@ class _Parser(argparse.ArgumentParser):
 def _common() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(add_help=False)
     # SUPPRESS: given before or after the command, the flag is not reset by the other.
-    p.add_argument("--store", type=Path, default=argparse.SUPPRESS,
-                   help="artifact store folder (default: $BRAINWAM_STORE or ./brainwam-store)")
-    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
-                   help="show tracebacks")
+    p.add_argument(
+        "--store",
+        type=Path,
+        default=argparse.SUPPRESS,
+        help="artifact store folder (default: $BRAINWAM_STORE or ./brainwam-store)",
+    )
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
     return p
 
 
@@ -39,33 +42,55 @@ def build_parser() -> argparse.ArgumentParser:
 
     def spec_args(p):
         p.add_argument("spec", help="a spec file, or a built-in spec name (tiny, navsim, ablations)")
-        p.add_argument("--set", dest="overrides", action="append", default=[],
-                       metavar="STAGE.KEY=VALUE", help="override a param, resources.X or frozen")
+        p.add_argument(
+            "--set",
+            dest="overrides",
+            action="append",
+            default=[],
+            metavar="STAGE.KEY=VALUE",
+            help="override a param, resources.X or frozen",
+        )
         p.add_argument("--force", action="append", default=[], metavar="STAGE")
-        p.add_argument("--downstream", action="append", default=[], metavar="STAGE",
-                       help="run STAGE and what depends on it; upstream taken as it is")
+        p.add_argument(
+            "--downstream",
+            action="append",
+            default=[],
+            metavar="STAGE",
+            help="run STAGE and what depends on it; upstream taken as it is",
+        )
         p.add_argument("--only", action="append", default=[], metavar="STAGE")
         p.add_argument("--json", action="store_true")
 
     p = sub.add_parser("run", parents=[common], help="run a pipeline")
     spec_args(p)
-    p.add_argument("--executor", default="local", choices=["local", "slurm"],
-                   help="local (default) or slurm (one job per stage)")
+    p.add_argument(
+        "--executor", default="local", choices=["local", "slurm"], help="local (default) or slurm (one job per stage)"
+    )
     p.add_argument("--dry-run", action="store_true", help="plan only")
     p.add_argument("--quiet", action="store_true")
-    p.add_argument("--no-wait", action="store_true",
-                   help="slurm: submit and return; follow with `brainwam status SPEC`")
-    p.add_argument("--signal-lead", type=int, default=None, metavar="S",
-                   help="slurm: warn a job S seconds before its time limit to save "
-                        "(default: a tenth of the limit, 10..300 s)")
-    p.add_argument("--max-timeouts", type=int, default=3, metavar="N",
-                   help="slurm: requeues after a time-limit save, per stage (default 3)")
-    p = sub.add_parser("status", parents=[common],
-                       help="each stage's Slurm job and state for the latest submission of SPEC")
+    p.add_argument(
+        "--no-wait", action="store_true", help="slurm: submit and return; follow with `brainwam status SPEC`"
+    )
+    p.add_argument(
+        "--signal-lead",
+        type=int,
+        default=None,
+        metavar="S",
+        help="slurm: warn a job S seconds before its time limit to save (default: a tenth of the limit, 10..300 s)",
+    )
+    p.add_argument(
+        "--max-timeouts",
+        type=int,
+        default=3,
+        metavar="N",
+        help="slurm: requeues after a time-limit save, per stage (default 3)",
+    )
+    p = sub.add_parser(
+        "status", parents=[common], help="each stage's Slurm job and state for the latest submission of SPEC"
+    )
     p.add_argument("spec")
     p.add_argument("--json", action="store_true")
-    p = sub.add_parser("cancel", parents=[common],
-                       help="cancel the Slurm jobs of the latest submission of SPEC")
+    p = sub.add_parser("cancel", parents=[common], help="cancel the Slurm jobs of the latest submission of SPEC")
     p.add_argument("spec")
     p.add_argument("--json", action="store_true")
     p = sub.add_parser("plan", parents=[common], help="what would run and why")
@@ -92,6 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 # -- commands --------------------------------------------------------------------------------
 
+
 def _store(args):
     from artifacts.store import Store
 
@@ -110,13 +136,17 @@ def cmd_plan(args) -> int:
     from pipeline.plan import plan
 
     spec, bound = _load(args)
-    decisions = plan(_store(args), spec, bound, force=args.force, only=args.only,
-                     downstream=args.downstream)
+    decisions = plan(_store(args), spec, bound, force=args.force, only=args.only, downstream=args.downstream)
     if args.json:
-        stages = {k: {**d.to_json(), "program": bound[k].program.name,
-                      "params": bound[k].params,
-                      "resources": dataclasses.asdict(bound[k].spec.resources)}
-                  for k, d in decisions.items()}
+        stages = {
+            k: {
+                **d.to_json(),
+                "program": bound[k].program.name,
+                "params": bound[k].params,
+                "resources": dataclasses.asdict(bound[k].spec.resources),
+            }
+            for k, d in decisions.items()
+        }
         print(json.dumps({"spec": spec.source, "stages": stages}, indent=2))
         return 0
     for name in [n for n in spec.topo_order() if n in decisions]:
@@ -124,8 +154,10 @@ def cmd_plan(args) -> int:
         r = b.spec.resources
         print(f"{name:<16} {d.action:<7} {'; '.join(d.reasons)}")
         gpus = f", {r.gpus_per_node} GPUs/node" if r.gpus_per_node else ""
-        print(f"{'':<16} {b.program.name}: {r.nodes} node(s) x {r.nproc_per_node} procs{gpus}, "
-              f"limit {r.time_limit}; " + ", ".join(f"{k}={v}" for k, v in b.params.items()))
+        print(
+            f"{'':<16} {b.program.name}: {r.nodes} node(s) x {r.nproc_per_node} procs{gpus}, "
+            f"limit {r.time_limit}; " + ", ".join(f"{k}={v}" for k, v in b.params.items())
+        )
     return 0
 
 
@@ -139,9 +171,17 @@ def cmd_run(args) -> int:
     if args.executor == "slurm":
         return cmd_run_slurm(args)
     spec, bound = _load(args)
-    engine = Engine(_store(args), spec, bound, make_executor(args.executor), force=args.force,
-                    only=args.only, downstream=args.downstream,
-                    reporter=Reporter(quiet=args.quiet), argv=sys.argv[1:])
+    engine = Engine(
+        _store(args),
+        spec,
+        bound,
+        make_executor(args.executor),
+        force=args.force,
+        only=args.only,
+        downstream=args.downstream,
+        reporter=Reporter(quiet=args.quiet),
+        argv=sys.argv[1:],
+    )
 
     def on_signal(signum, _frame):
         engine.stop.set()
@@ -195,26 +235,60 @@ def cmd_run_slurm(args) -> int:
     bound = bind(spec)
     store = _store(args)
     reporter = Reporter(quiet=args.quiet)
-    options = SlurmOptions(wait=not args.no_wait, signal_lead=args.signal_lead,
-                           max_timeouts=args.max_timeouts)
-    sub, known = submit(store, spec, bound, text, args.overrides, force=args.force,
-                        only=args.only, downstream=args.downstream, options=options,
-                        reporter=reporter, argv=sys.argv[1:])
+    options = SlurmOptions(wait=not args.no_wait, signal_lead=args.signal_lead, max_timeouts=args.max_timeouts)
+    sub, known = submit(
+        store,
+        spec,
+        bound,
+        text,
+        args.overrides,
+        force=args.force,
+        only=args.only,
+        downstream=args.downstream,
+        options=options,
+        reporter=reporter,
+        argv=sys.argv[1:],
+    )
     if args.no_wait:
         if args.json:
-            print(json.dumps({"run_id": sub.run_id, "stages": {
-                n: {**(known[n].to_json() if n in known else
-                       {"status": "submitted", "artifact": None, "reason": r.get("reason", ""),
-                        "resumed_from_step": None}), "job_id": r.get("job_id")}
-                for n, r in sub.stages.items()}}, indent=2))
+            print(
+                json.dumps(
+                    {
+                        "run_id": sub.run_id,
+                        "stages": {
+                            n: {
+                                **(
+                                    known[n].to_json()
+                                    if n in known
+                                    else {
+                                        "status": "submitted",
+                                        "artifact": None,
+                                        "reason": r.get("reason", ""),
+                                        "resumed_from_step": None,
+                                    }
+                                ),
+                                "job_id": r.get("job_id"),
+                            }
+                            for n, r in sub.stages.items()
+                        },
+                    },
+                    indent=2,
+                )
+            )
         return _exit_code(known)
     results = wait(store, sub, reporter)
     if not args.quiet:
         _show_outputs(store, spec, bound, results)
     if args.json:
-        print(json.dumps({"run_id": sub.run_id, "stages": {
-            n: {**r.to_json(), "job_id": sub.stages[n].get("job_id")} for n, r in results.items()}},
-            indent=2))
+        print(
+            json.dumps(
+                {
+                    "run_id": sub.run_id,
+                    "stages": {n: {**r.to_json(), "job_id": sub.stages[n].get("job_id")} for n, r in results.items()},
+                },
+                indent=2,
+            )
+        )
     return _exit_code(results)
 
 
@@ -238,8 +312,7 @@ def cmd_status(args) -> int:
         if s["slurm_reason"] and s["slurm_reason"] != "None":
             state += f" ({s['slurm_reason']})"
         requeues = f" requeued {s['requeues']}x" if s["requeues"] else ""
-        print(f"{name:<16} job {s['job_id'] or '-':<8} {state:<24} {s['status']:<8} "
-              f"{s['reason']}{requeues}")
+        print(f"{name:<16} job {s['job_id'] or '-':<8} {state:<24} {s['status']:<8} {s['reason']}{requeues}")
     return 0
 
 
@@ -260,16 +333,24 @@ def cmd_cancel(args) -> int:
 def _summary_row(m: dict) -> str:
     size = sum(f["size"] for f in m["files"].values())
     extra = f" step {m['step']}" if "step" in m else ""
-    return (f"{m['id']}  {m['stage'] + ':v' + str(m['version']):<22} {m['kind']:<13} "
-            f"{size / 1e6:9.2f} MB  {m['digest'][:12]}{extra}")
+    return (
+        f"{m['id']}  {m['stage'] + ':v' + str(m['version']):<22} {m['kind']:<13} "
+        f"{size / 1e6:9.2f} MB  {m['digest'][:12]}{extra}"
+    )
 
 
 def cmd_artifacts(args) -> int:
     manifests = _store(args).all()
     if args.json:
-        print(json.dumps([{k: m[k] for k in ("id", "stage", "version", "kind", "digest",
-                                             "fingerprint", "created")} for m in manifests],
-                         indent=2))
+        print(
+            json.dumps(
+                [
+                    {k: m[k] for k in ("id", "stage", "version", "kind", "digest", "fingerprint", "created")}
+                    for m in manifests
+                ],
+                indent=2,
+            )
+        )
     else:
         for m in manifests:
             print(_summary_row(m))
@@ -282,8 +363,7 @@ def cmd_show(args) -> int:
         print(json.dumps(m, indent=2, sort_keys=True))
         return 0
     print(_summary_row(m))
-    for key in ("program", "fingerprint", "params", "seed", "code", "environment", "metrics",
-                "resumed_from"):
+    for key in ("program", "fingerprint", "params", "seed", "code", "environment", "metrics", "resumed_from"):
         if m.get(key) is not None:
             value = m[key]
             if key == "code":
@@ -336,9 +416,17 @@ def cmd_gc(args) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "plan": cmd_plan, "artifacts": cmd_artifacts, "show": cmd_show,
-            "lineage": cmd_lineage, "verify": cmd_verify, "gc": cmd_gc,
-            "status": cmd_status, "cancel": cmd_cancel}
+COMMANDS = {
+    "run": cmd_run,
+    "plan": cmd_plan,
+    "artifacts": cmd_artifacts,
+    "show": cmd_show,
+    "lineage": cmd_lineage,
+    "verify": cmd_verify,
+    "gc": cmd_gc,
+    "status": cmd_status,
+    "cancel": cmd_cancel,
+}
 
 
 def main(argv: list[str] | None = None) -> int:

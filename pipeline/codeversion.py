@@ -92,14 +92,14 @@ class CodeIndex:
         self.path = path
         self.entries: dict[str, dict] = {}
         self.dirty = False
-        self.resolved: dict[tuple[str, str], Path | None] = {}    # (module, root) -> file, this process
+        self.resolved: dict[tuple[str, str], Path | None] = {}  # (module, root) -> file, this process
         if path is not None:
             try:
                 data = json.loads(path.read_text())
                 if data.get("format") == INDEX_FORMAT:
                     self.entries = data["files"]
             except (OSError, ValueError, KeyError, AttributeError):
-                pass          # a missing or damaged index is rebuilt from the sources
+                pass  # a missing or damaged index is rebuilt from the sources
 
     def lookup(self, path: Path, module: str) -> dict:
         st = path.stat()
@@ -109,12 +109,15 @@ class CodeIndex:
         if entry is not None and entry["stamp"] == stamp:
             return entry
         source = path.read_bytes()
-        entry = {"stamp": stamp, "imports": _imports_in(source, path, module),
-                 "sha256": hashlib.sha256(source).hexdigest()}
+        entry = {
+            "stamp": stamp,
+            "imports": _imports_in(source, path, module),
+            "sha256": hashlib.sha256(source).hexdigest(),
+        }
         if time.time() - st.st_mtime_ns / 1e9 > RACY_S:
             self.entries[key] = entry
             self.dirty = True
-        elif self.entries.pop(key, None) is not None:     # stale, and too fresh to replace
+        elif self.entries.pop(key, None) is not None:  # stale, and too fresh to replace
             self.dirty = True
         return entry
 
@@ -124,7 +127,7 @@ class CodeIndex:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(f"{self.path.name}.{os.getpid()}.tmp")
         tmp.write_text(json.dumps({"format": INDEX_FORMAT, "files": self.entries}))
-        os.replace(tmp, self.path)      # concurrent runs: the last complete index wins
+        os.replace(tmp, self.path)  # concurrent runs: the last complete index wins
         self.dirty = False
 
 
@@ -182,6 +185,5 @@ def code_version(module: str, index: CodeIndex | None = None) -> dict:
     """{"digest": ..., "files": {relpath: sha256}} for the program module `module`."""
     index = index if index is not None else CodeIndex()
     files = {_label(path): index.lookup(path, name)["sha256"] for name, path in _closure(module, index).items()}
-    digest = hashlib.sha256(
-        "".join(f"{k}\t{v}\n" for k, v in sorted(files.items())).encode()).hexdigest()
+    digest = hashlib.sha256("".join(f"{k}\t{v}\n" for k, v in sorted(files.items())).encode()).hexdigest()
     return {"digest": digest, "files": files}

@@ -41,36 +41,53 @@ CHECKPOINT_POLL_S = 0.5
 
 @dataclass
 class StageResult:
-    status: str                    # ran | cached | resumed | failed | skipped
+    status: str  # ran | cached | resumed | failed | skipped
     artifact: str | None = None
     reason: str = ""
     resumed_from_step: int | None = None
     bad_input: bool = False
     checkpoints: list[str] = field(default_factory=list)
-    exit_code: int | None = None       # the stage process's exit code when it failed
+    exit_code: int | None = None  # the stage process's exit code when it failed
     # What the stage left out ({item, reason} records, see pipeline/skips.py); None for
     # stages that do not report skips, so their JSON has no `skipped` key.
     skipped: list[dict] | None = None
-    wall_s: float | None = None         # seconds this run spent on it (None: not run)
+    wall_s: float | None = None  # seconds this run spent on it (None: not run)
 
     def to_json(self) -> dict:
-        out = {"status": self.status, "artifact": self.artifact, "reason": self.reason,
-               "resumed_from_step": self.resumed_from_step, "wall_s": self.wall_s}
+        out = {
+            "status": self.status,
+            "artifact": self.artifact,
+            "reason": self.reason,
+            "resumed_from_step": self.resumed_from_step,
+            "wall_s": self.wall_s,
+        }
         if self.skipped is not None:
             out["skipped"] = self.skipped
         return out
 
 
 class Engine:
-    def __init__(self, store: Store, spec: PipelineSpec, bound: dict[str, BoundStage],
-                 executor: Executor, *, force=(), only=(), downstream=(),
-                 reporter: Reporter | None = None, argv: list[str] | None = None,
-                 run_id: str | None = None):
+    def __init__(
+        self,
+        store: Store,
+        spec: PipelineSpec,
+        bound: dict[str, BoundStage],
+        executor: Executor,
+        *,
+        force=(),
+        only=(),
+        downstream=(),
+        reporter: Reporter | None = None,
+        argv: list[str] | None = None,
+        run_id: str | None = None,
+    ):
         self.store, self.spec, self.bound, self.executor = store, spec, bound, executor
         self.force, self.only, self.downstream = set(force), list(only), list(downstream)
         self.reporter = reporter or Reporter()
         self.stop = threading.Event()
-        self.run_id = run_id or time.strftime("%Y%m%d-%H%M%S") + f"-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+        self.run_id = (
+            run_id or time.strftime("%Y%m%d-%H%M%S") + f"-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+        )
         self.argv = argv or []
 
     # -- the scheduling loop -------------------------------------------------------------
@@ -88,11 +105,15 @@ class Engine:
             while pending or running:
                 for name in list(pending):
                     b = self.bound[name]
-                    failed_up = [u for u in b.upstream.values()
-                                 if u in results and results[u].status in ("failed", "skipped")]
+                    failed_up = [
+                        u for u in b.upstream.values() if u in results and results[u].status in ("failed", "skipped")
+                    ]
                     if failed_up or (self.stop.is_set() and name in selected):
-                        why = f"upstream {failed_up[0]} {results[failed_up[0]].status}" \
-                            if failed_up else "run interrupted"
+                        why = (
+                            f"upstream {failed_up[0]} {results[failed_up[0]].status}"
+                            if failed_up
+                            else "run interrupted"
+                        )
                         results[name] = StageResult("skipped", reason=why)
                         self.reporter.done(name, results[name])
                         pending.remove(name)
@@ -107,9 +128,12 @@ class Engine:
                             self.reporter.done(name, results[name])
                             pending.remove(name)
                             continue
-                        results[name] = StageResult("cached", latest["id"],
-                                                    "not selected: using its latest artifact",
-                                                    skipped=skipped_of(latest.get("metrics")))
+                        results[name] = StageResult(
+                            "cached",
+                            latest["id"],
+                            "not selected: using its latest artifact",
+                            skipped=skipped_of(latest.get("metrics")),
+                        )
                         done[name] = latest
                         self.reporter.done(name, results[name])
                         pending.remove(name)
@@ -122,8 +146,12 @@ class Engine:
                         pending.remove(name)
                         continue
                     if d.action == "cached":
-                        results[name] = StageResult("cached", d.artifact["id"], "; ".join(d.reasons),
-                                                    skipped=skipped_of(d.artifact.get("metrics")))
+                        results[name] = StageResult(
+                            "cached",
+                            d.artifact["id"],
+                            "; ".join(d.reasons),
+                            skipped=skipped_of(d.artifact.get("metrics")),
+                        )
                         done[name] = d.artifact
                         self.reporter.done(name, results[name])
                         pending.remove(name)
@@ -160,19 +188,24 @@ class Engine:
         """Run one decided stage under its lock and commit its artifact: what the
         scheduling loop does for each stage, and what a Slurm job does for its own."""
         lock = self.store.stage_lock(b.name, d.fingerprint)
-        lock.acquire(on_wait=lambda owner: self.reporter.note(
-            b.name, f"waiting: another run (pid {owner.get('pid')} on {owner.get('host')}) "
-                    f"holds this stage"))
+        lock.acquire(
+            on_wait=lambda owner: self.reporter.note(
+                b.name, f"waiting: another run (pid {owner.get('pid')} on {owner.get('host')}) holds this stage"
+            )
+        )
         try:
             existing = self.store.find(b.name, d.fingerprint)
             if existing is not None and b.name not in self.force and not self.store.check(existing):
-                return StageResult("cached", existing["id"], "committed by a concurrent run",
-                                   skipped=skipped_of(existing.get("metrics")))
+                return StageResult(
+                    "cached",
+                    existing["id"],
+                    "committed by a concurrent run",
+                    skipped=skipped_of(existing.get("metrics")),
+                )
             for name, manifest in d.inputs.items():
                 problems = self.store.check(manifest)
                 if problems:
-                    return StageResult("failed", reason=f"input {name} is corrupt: {problems[0]}",
-                                       bad_input=True)
+                    return StageResult("failed", reason=f"input {name} is corrupt: {problems[0]}", bad_input=True)
             return self._attempt(b, d, lock)
         finally:
             lock.release()
@@ -184,23 +217,46 @@ class Engine:
         for p in (out, ckpt, logs):
             p.mkdir(parents=True, exist_ok=True)
         inputs = {
-            name: InputArtifact(name, m["id"], m["kind"], m["stage"], m["version"], m["digest"],
-                                self.store.path_of(m["id"]), m)
+            name: InputArtifact(
+                name, m["id"], m["kind"], m["stage"], m["version"], m["digest"], self.store.path_of(m["id"]), m
+            )
             for name, m in d.inputs.items()
         }
-        ctx = StageContext(b.name, b.program.name, b.params, self.spec.seed, inputs, work, out, ckpt,
-                           extra={"run_id": self.run_id, "fingerprint": d.fingerprint})
+        ctx = StageContext(
+            b.name,
+            b.program.name,
+            b.params,
+            self.spec.seed,
+            inputs,
+            work,
+            out,
+            ckpt,
+            extra={"run_id": self.run_id, "fingerprint": d.fingerprint},
+        )
         write_json(work / "context.json", ctx.to_json())
         attempt = len(list(logs.glob("attempt-*.log"))) + 1
-        job = StageJob(b.name, d.fingerprint, work, work / "context.json",
-                       logs / f"attempt-{attempt}.log", b.spec.resources, attempt,
-                       on_spawn=lock.add_worker)
+        job = StageJob(
+            b.name,
+            d.fingerprint,
+            work,
+            work / "context.json",
+            logs / f"attempt-{attempt}.log",
+            b.spec.resources,
+            attempt,
+            on_spawn=lock.add_worker,
+        )
         (work / "progress.json").unlink(missing_ok=True)  # it speaks for this attempt only
         started = time.time()
-        record = {"attempt": attempt, "executor": self.executor.name, "run_id": self.run_id,
-                  "started": started, "ended": None, "exit_code": None,
-                  "log": str(job.log_path.relative_to(self.store.root)),
-                  **self.executor.attempt_info()}
+        record = {
+            "attempt": attempt,
+            "executor": self.executor.name,
+            "run_id": self.run_id,
+            "started": started,
+            "ended": None,
+            "exit_code": None,
+            "log": str(job.log_path.relative_to(self.store.root)),
+            **self.executor.attempt_info(),
+        }
         _append_jsonl(work / "attempts.jsonl", record)  # a killed attempt leaves this much
         watcher = _CheckpointWatcher(self, b, d, ckpt, self.reporter)
         watcher.start()
@@ -215,29 +271,49 @@ class Engine:
             rc = _worker_exit_code(job.log_path, work / "progress.json", rc)
         _append_jsonl(work / "attempts.jsonl", {**record, "ended": ended, "exit_code": rc})
         if rc != 0:
-            return StageResult("failed", reason=_failure_reason(rc, job.log_path,
-                                                                work / "progress.json"),
-                               bad_input=rc == EXIT_BAD_INPUT, checkpoints=watcher.registered,
-                               exit_code=rc)
+            return StageResult(
+                "failed",
+                reason=_failure_reason(rc, job.log_path, work / "progress.json"),
+                bad_input=rc == EXIT_BAD_INPUT,
+                checkpoints=watcher.registered,
+                exit_code=rc,
+            )
         summary = _read_json(out / "run" / "summary.json")
         env_record = _read_json(out / "run" / "environment.json")
         attempts = _read_attempts(work / "attempts.jsonl")
         resumed_from = summary.get("resumed_from_step")
-        manifest, _ = self.store.commit(out, kind=b.program.output_kind, stage=b.name,
-                                        fingerprint=d.fingerprint, record={
-            **self._lineage_record(b, d),
-            "environment": {**environment(), **env_record,
-                            "world_size": b.spec.resources.world_size,
-                            "nodes": b.spec.resources.nodes, "executor": self.executor.name},
-            "started": attempts[0]["started"], "ended": ended,
-            "metrics": summary, "attempts": attempts,
-            "resumed_from": watcher.checkpoint_for(resumed_from) if resumed_from else None,
-            "checkpoints": watcher.registered,
-        })
+        manifest, _ = self.store.commit(
+            out,
+            kind=b.program.output_kind,
+            stage=b.name,
+            fingerprint=d.fingerprint,
+            record={
+                **self._lineage_record(b, d),
+                "environment": {
+                    **environment(),
+                    **env_record,
+                    "world_size": b.spec.resources.world_size,
+                    "nodes": b.spec.resources.nodes,
+                    "executor": self.executor.name,
+                },
+                "started": attempts[0]["started"],
+                "ended": ended,
+                "metrics": summary,
+                "attempts": attempts,
+                "resumed_from": watcher.checkpoint_for(resumed_from) if resumed_from else None,
+                "checkpoints": watcher.registered,
+            },
+        )
         status = "resumed" if resumed_from else "ran"
         reason = f"from step {resumed_from}" if resumed_from else "; ".join(d.reasons)
-        return StageResult(status, manifest["id"], reason, resumed_from, checkpoints=watcher.registered,
-                           skipped=skipped_of(manifest.get("metrics")))
+        return StageResult(
+            status,
+            manifest["id"],
+            reason,
+            resumed_from,
+            checkpoints=watcher.registered,
+            skipped=skipped_of(manifest.get("metrics")),
+        )
 
     def _lineage_record(self, b: BoundStage, d: Decision) -> dict:
         return {
@@ -245,21 +321,37 @@ class Engine:
             "params": b.params,
             "seed": self.spec.seed,
             "spec": {"source": self.spec.source, "name": self.spec.name},
-            "inputs": [{"name": n, "id": m["id"], "kind": m["kind"], "stage": m["stage"],
-                        "version": m["version"], "digest": m["digest"]}
-                       for n, m in sorted(d.inputs.items())],
+            "inputs": [
+                {
+                    "name": n,
+                    "id": m["id"],
+                    "kind": m["kind"],
+                    "stage": m["stage"],
+                    "version": m["version"],
+                    "digest": m["digest"],
+                }
+                for n, m in sorted(d.inputs.items())
+            ],
             "code": {**git_state(), "digest": d.code["digest"], "files": d.code["files"]},
             "source": observed_source(b),
             "run_id": self.run_id,
         }
 
     def _ledger(self, results: dict[str, StageResult], final: bool) -> None:
-        write_json(self.store.runs_dir / f"{self.run_id}.json", {
-            "run_id": self.run_id, "spec": self.spec.source, "argv": self.argv,
-            "executor": self.executor.name, "host": socket.gethostname(), "pid": os.getpid(),
-            "finished": final, "time": time.time(),
-            "stages": {k: v.to_json() for k, v in results.items()},
-        })
+        write_json(
+            self.store.runs_dir / f"{self.run_id}.json",
+            {
+                "run_id": self.run_id,
+                "spec": self.spec.source,
+                "argv": self.argv,
+                "executor": self.executor.name,
+                "host": socket.gethostname(),
+                "pid": os.getpid(),
+                "finished": final,
+                "time": time.time(),
+                "stages": {k: v.to_json() for k, v in results.items()},
+            },
+        )
 
 
 class _CheckpointWatcher:
@@ -275,8 +367,11 @@ class _CheckpointWatcher:
             self._by_step[manifest["step"]] = manifest["id"]
 
     def _known(self) -> list[dict]:
-        return [m for m in self.engine.store.all()
-                if m["stage"] == f"{self.b.name}.ckpt" and m["fingerprint"] == self.d.fingerprint]
+        return [
+            m
+            for m in self.engine.store.all()
+            if m["stage"] == f"{self.b.name}.ckpt" and m["fingerprint"] == self.d.fingerprint
+        ]
 
     def start(self) -> None:
         self._thread.start()
@@ -299,16 +394,18 @@ class _CheckpointWatcher:
                 continue
             try:
                 manifest, _ = self.engine.store.commit(
-                    step_dir(self.ckpt, step), kind="checkpoint", stage=f"{self.b.name}.ckpt",
-                    fingerprint=self.d.fingerprint, link=True,
-                    record={**self.engine._lineage_record(self.b, self.d), "step": step,
-                            "environment": environment()})
+                    step_dir(self.ckpt, step),
+                    kind="checkpoint",
+                    stage=f"{self.b.name}.ckpt",
+                    fingerprint=self.d.fingerprint,
+                    link=True,
+                    record={**self.engine._lineage_record(self.b, self.d), "step": step, "environment": environment()},
+                )
             except FileNotFoundError:
                 continue  # removed by retention while we looked; a newer one exists
             self._by_step[step] = manifest["id"]
             self.registered.append(manifest["id"])
-            self.reporter.note(self.b.name, f"checkpoint step {step} -> "
-                                            f"{self.b.name}.ckpt:v{manifest['version']}")
+            self.reporter.note(self.b.name, f"checkpoint step {step} -> {self.b.name}.ckpt:v{manifest['version']}")
 
 
 def _read_json(path: Path) -> dict:
@@ -359,7 +456,7 @@ def _failure_reason(rc: int, log_path: Path, progress_path: Path) -> str:
     except FileNotFoundError:
         lines = []
     errors = [ln for ln in lines if ln.startswith("error:")]
-    detail = errors[-1][len("error:"):].strip() if errors else ""
+    detail = errors[-1][len("error:") :].strip() if errors else ""
     message = _read_json(progress_path).get("message")
     if rc == EXIT_PREEMPTED:
         return f"preempted: {message or 'saved a checkpoint'}; rerun to resume"

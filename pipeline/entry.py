@@ -48,14 +48,16 @@ def _shutdown_distributed(clean: bool) -> None:
 def _environment(world_size: int) -> dict:
     """What only the stage process can see: torch build, device, threads.  A program
     that never imported torch is not made to pay for importing it here."""
-    record = {"world_size": world_size,
-              "restart_count": int(os.environ.get("TORCHELASTIC_RESTART_COUNT", 0))}
+    record = {"world_size": world_size, "restart_count": int(os.environ.get("TORCHELASTIC_RESTART_COUNT", 0))}
     torch = sys.modules.get("torch")
     if torch is not None:
         cuda = torch.cuda.is_available()
-        record.update(torch=torch.__version__, cuda=torch.version.cuda,
-                      device=torch.cuda.get_device_name(0) if cuda else "cpu",
-                      threads=torch.get_num_threads())
+        record.update(
+            torch=torch.__version__,
+            cuda=torch.version.cuda,
+            device=torch.cuda.get_device_name(0) if cuda else "cpu",
+            threads=torch.get_num_threads(),
+        )
     return record
 
 

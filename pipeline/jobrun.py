@@ -42,8 +42,9 @@ TIMEOUT_MARGIN_S = 30
 REQUEUE_WAIT_S = 120
 
 
-def resolve_inputs(store: Store, spec: PipelineSpec, bound: dict[str, BoundStage],
-                   stage: str, selected: set[str]) -> dict[str, dict]:
+def resolve_inputs(
+    store: Store, spec: PipelineSpec, bound: dict[str, BoundStage], stage: str, selected: set[str]
+) -> dict[str, dict]:
     """The output manifest of every stage `stage` depends on, decided afresh."""
     done: dict[str, dict] = {}
     ups = spec.upstream_of({stage}) - {stage}
@@ -53,32 +54,31 @@ def resolve_inputs(store: Store, spec: PipelineSpec, bound: dict[str, BoundStage
             continue
         d = decide(store, spec, bound[name], done)
         if d.action != "cached":
-            raise RunError(f"upstream stage {name} has no intact artifact for fingerprint "
-                           f"{d.fingerprint[:12]} ({'; '.join(d.reasons)})")
+            raise RunError(
+                f"upstream stage {name} has no intact artifact for fingerprint "
+                f"{d.fingerprint[:12]} ({'; '.join(d.reasons)})"
+            )
         done[name] = d.artifact
     return done
 
 
-def decide_own(store: Store, sub: Submission, spec: PipelineSpec, b: BoundStage,
-               inputs: dict[str, dict]) -> Decision:
+def decide_own(store: Store, sub: Submission, spec: PipelineSpec, b: BoundStage, inputs: dict[str, dict]) -> Decision:
     d = decide(store, spec, b, inputs)
     # --force means "once per submission": an artifact this submission already
     # committed (before a requeue, or by a concurrent job) is not recomputed.
-    if (d.action == "cached" and b.name in sub.data["force"]
-            and d.artifact["created"] < sub.data["created"]):
+    if d.action == "cached" and b.name in sub.data["force"] and d.artifact["created"] < sub.data["created"]:
         d = decide(store, spec, b, inputs, forced=True)
     return d
 
 
 def classify(sub: Submission, stage: str, job_id: str) -> str:
-    """"timeout" when the warning came at the end of the time limit, else "preempt"."""
+    """ "timeout" when the warning came at the end of the time limit, else "preempt"."""
     left = slurm.time_left_s(job_id) if job_id else None
     lead = sub.stages[stage].get("signal_lead", 0)
     return "timeout" if left is not None and left <= lead + TIMEOUT_MARGIN_S else "preempt"
 
 
-def try_requeue(sub: Submission, stage: str, result: StageResult, executor,
-                note=lambda text: None) -> str | None:
+def try_requeue(sub: Submission, stage: str, result: StageResult, executor, note=lambda text: None) -> str | None:
     """Requeue this job to resume; returns why not, or None once requeued."""
     if sub.cancelled:
         return "cancelled (brainwam cancel): not requeued"
@@ -90,8 +90,10 @@ def try_requeue(sub: Submission, stage: str, result: StageResult, executor,
     limit = sub.data["options"]["max_timeouts" if kind == "timeout" else "max_preemptions"]
     if len(past) >= limit:
         return f"{len(past)} requeues after a {kind} already (limit {limit}): not requeued"
-    sub.add_requeue(stage, {"kind": kind, "job_id": job_id, "restart": executor.restart,
-                            "time": time.time(), "reason": result.reason})
+    sub.add_requeue(
+        stage,
+        {"kind": kind, "job_id": job_id, "restart": executor.restart, "time": time.time(), "reason": result.reason},
+    )
     # Slurm answers the requeue with SIGTERM to this very process, possibly before
     # `scontrol` returns: die of it at once, since the requeue hold only starts once
     # the batch step is gone (handled, it would linger until KillWait's SIGKILL).
@@ -114,9 +116,18 @@ def run(store_root: Path, run_dir: Path, stage: str) -> int:
     spec = sub.load_spec()
     bound = bind(spec)
     executor = slurm.SrunExecutor()
-    engine = Engine(store, spec, bound, executor, force=sub.data["force"],
-                    only=sub.data["only"], downstream=sub.data["downstream"],
-                    reporter=reporter, argv=sub.data["argv"], run_id=sub.run_id)
+    engine = Engine(
+        store,
+        spec,
+        bound,
+        executor,
+        force=sub.data["force"],
+        only=sub.data["only"],
+        downstream=sub.data["downstream"],
+        reporter=reporter,
+        argv=sub.data["argv"],
+        run_id=sub.run_id,
+    )
 
     def on_signal(signum, _frame):
         # Time limit, scancel or a preemption warning sent to the batch step: pass the
@@ -133,8 +144,9 @@ def run(store_root: Path, run_dir: Path, stage: str) -> int:
         if result.status == "failed":
             downstream = sub.downstream_jobs(stage)
             if downstream:
-                reporter.note(stage, "cancelling downstream jobs " +
-                              ", ".join(f"{n}={j}" for n, j in sorted(downstream.items())))
+                reporter.note(
+                    stage, "cancelling downstream jobs " + ", ".join(f"{n}={j}" for n, j in sorted(downstream.items()))
+                )
                 slurm.scancel(list(downstream.values()))
         return rc
 
@@ -148,25 +160,35 @@ def run(store_root: Path, run_dir: Path, stage: str) -> int:
         return finish(StageResult("failed", reason=str(exc), bad_input=True), 2)
     except RunError as exc:
         return finish(StageResult("failed", reason=str(exc)), 1)
-    sub.write_stage_state(stage, {
-        "fingerprint": d.fingerprint, "action": d.action, "reasons": d.reasons,
-        "work_dir": str(store.work_dir(stage, d.fingerprint)) if d.fingerprint else None,
-        "job_id": executor.job_id, "restart": executor.restart, "time": time.time()})
+    sub.write_stage_state(
+        stage,
+        {
+            "fingerprint": d.fingerprint,
+            "action": d.action,
+            "reasons": d.reasons,
+            "work_dir": str(store.work_dir(stage, d.fingerprint)) if d.fingerprint else None,
+            "job_id": executor.job_id,
+            "restart": executor.restart,
+            "time": time.time(),
+        },
+    )
     if d.action == "cached":
-        return finish(StageResult("cached", d.artifact["id"], "; ".join(d.reasons),
-                                  skipped=skipped_of(d.artifact.get("metrics"))), 0)
+        return finish(
+            StageResult(
+                "cached", d.artifact["id"], "; ".join(d.reasons), skipped=skipped_of(d.artifact.get("metrics"))
+            ),
+            0,
+        )
     if engine.stop.is_set():
         # Warned before anything ran: nothing to save, but the same way out (requeue).
-        result = StageResult("failed", reason="preempted before the stage started",
-                             exit_code=EXIT_PREEMPTED)
+        result = StageResult("failed", reason="preempted before the stage started", exit_code=EXIT_PREEMPTED)
     else:
         reporter.started(stage, d)
         result = engine.execute(b, d)
     if result.status != "failed":
         return finish(result, 0)
     if result.exit_code == EXIT_PREEMPTED:
-        why_not = try_requeue(sub, stage, result, executor,
-                              note=lambda text: reporter.note(stage, text))
+        why_not = try_requeue(sub, stage, result, executor, note=lambda text: reporter.note(stage, text))
         if why_not is None:
             # `scontrol requeue` ends this job: wait for its SIGTERM rather than exit first.
             time.sleep(REQUEUE_WAIT_S)

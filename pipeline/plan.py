@@ -24,11 +24,11 @@ from pipeline.spec import PipelineSpec
 @dataclass
 class Decision:
     stage: str
-    action: str                          # "cached" | "run" | "wait" (on an upstream that runs)
+    action: str  # "cached" | "run" | "wait" (on an upstream that runs)
     reasons: list[str] = field(default_factory=list)
     fingerprint: str | None = None
-    artifact: dict | None = None         # the cached (or frozen) artifact's manifest
-    inputs: dict[str, dict] = field(default_factory=dict)   # input name -> manifest
+    artifact: dict | None = None  # the cached (or frozen) artifact's manifest
+    inputs: dict[str, dict] = field(default_factory=dict)  # input name -> manifest
     code: dict | None = None
     resume_step: int | None = None
 
@@ -56,8 +56,11 @@ def result_params(bound: BoundStage) -> dict:
 
 def inert_changes(old_params: dict, bound: BoundStage) -> list[str]:
     """'save_every 3000 -> 100' for each changed param that cannot change the result."""
-    return [f"{k} {old_params[k]!r} -> {v!r}" for k, v in sorted(bound.params.items())
-            if not bound.program.params[k].affects_result and k in old_params and old_params[k] != v]
+    return [
+        f"{k} {old_params[k]!r} -> {v!r}"
+        for k, v in sorted(bound.params.items())
+        if not bound.program.params[k].affects_result and k in old_params and old_params[k] != v
+    ]
 
 
 def fingerprint(bound: BoundStage, seed: int, code: dict, inputs: dict[str, dict]) -> str:
@@ -84,35 +87,38 @@ def resolve_pinned(store: Store, bound: BoundStage, source: str) -> dict[str, di
             raise SpecError(f"{where}: {exc}") from None
         wanted = bound.program.inputs[name].kind_set
         if manifest["kind"] not in wanted:
-            raise SpecError(f"{where}: {ref} is a {manifest['kind']}, but "
-                            f"{bound.program.name} expects a {' or '.join(wanted)}")
+            raise SpecError(
+                f"{where}: {ref} is a {manifest['kind']}, but {bound.program.name} expects a {' or '.join(wanted)}"
+            )
         out[name] = manifest
     return out
 
 
-def _diff_reasons(prev: dict, bound: BoundStage, seed: int, code: dict,
-                  inputs: dict[str, dict]) -> list[str]:
+def _diff_reasons(prev: dict, bound: BoundStage, seed: int, code: dict, inputs: dict[str, dict]) -> list[str]:
     reasons = []
     if prev.get("program") != bound.program.name:
         reasons.append(f"program changed ({prev.get('program')} -> {bound.program.name})")
-    old_params = {k: v for k, v in prev.get("params", {}).items()
-                  if k not in bound.program.params or bound.program.params[k].affects_result}
+    old_params = {
+        k: v
+        for k, v in prev.get("params", {}).items()
+        if k not in bound.program.params or bound.program.params[k].affects_result
+    }
     new_params = result_params(bound)
-    changed = sorted(k for k in set(old_params) | set(new_params)
-                     if old_params.get(k) != new_params.get(k))
+    changed = sorted(k for k in set(old_params) | set(new_params) if old_params.get(k) != new_params.get(k))
     if changed:
-        reasons.append("params changed: " + ", ".join(
-            f"{k} ({old_params.get(k)!r} -> {new_params.get(k)!r})" for k in changed))
+        reasons.append(
+            "params changed: " + ", ".join(f"{k} ({old_params.get(k)!r} -> {new_params.get(k)!r})" for k in changed)
+        )
     if prev.get("seed") != seed:
         reasons.append(f"seed changed ({prev.get('seed')} -> {seed})")
     old_files = prev.get("code", {}).get("files", {})
-    files = sorted(f for f in set(old_files) | set(code["files"])
-                   if old_files.get(f) != code["files"].get(f))
+    files = sorted(f for f in set(old_files) | set(code["files"]) if old_files.get(f) != code["files"].get(f))
     if files:
         reasons.append("code changed: " + ", ".join(files))
     old_inputs = {i["name"]: i["digest"] for i in prev.get("inputs", [])}
-    names = sorted(n for n in set(old_inputs) | set(inputs)
-                   if old_inputs.get(n) != (inputs[n]["digest"] if n in inputs else None))
+    names = sorted(
+        n for n in set(old_inputs) | set(inputs) if old_inputs.get(n) != (inputs[n]["digest"] if n in inputs else None)
+    )
     if names:
         reasons.append("inputs changed: " + ", ".join(names))
     if prev.get("source") != observed_source(bound):
@@ -120,21 +126,22 @@ def _diff_reasons(prev: dict, bound: BoundStage, seed: int, code: dict,
     return reasons or ["fingerprint changed"]
 
 
-def decide(store: Store, spec: PipelineSpec, bound: BoundStage, upstream_done: dict[str, dict],
-           *, forced: bool = False) -> Decision:
+def decide(
+    store: Store, spec: PipelineSpec, bound: BoundStage, upstream_done: dict[str, dict], *, forced: bool = False
+) -> Decision:
     """Decide one stage whose upstream stages are all resolved in `upstream_done`
     (stage -> manifest of its output)."""
     name = bound.name
     if bound.spec.frozen:
         latest = store.latest(name)
         if latest is None:
-            raise SpecError(f"{spec.source}: stages.{name}: frozen, but the store has no "
-                            f"artifact for it yet (run it once unfrozen)")
+            raise SpecError(
+                f"{spec.source}: stages.{name}: frozen, but the store has no artifact for it yet (run it once unfrozen)"
+            )
         problems = store.check(latest)
         if problems:
             raise UserError(f"frozen stage {name}: {problems[0]}")
-        return Decision(name, "cached", ["frozen: using the recorded artifact"],
-                        latest["fingerprint"], latest)
+        return Decision(name, "cached", ["frozen: using the recorded artifact"], latest["fingerprint"], latest)
     inputs = {k: upstream_done[up] for k, up in bound.upstream.items()}
     inputs.update(resolve_pinned(store, bound, spec.source))
     index = code_index(store)
@@ -159,8 +166,10 @@ def decide(store: Store, spec: PipelineSpec, bound: BoundStage, upstream_done: d
     if existing is None:
         prev = store.latest(name)
         decision.reasons.extend(
-            ["new: no artifact for this stage yet"] if prev is None
-            else _diff_reasons(prev, bound, spec.seed, code, inputs))
+            ["new: no artifact for this stage yet"]
+            if prev is None
+            else _diff_reasons(prev, bound, spec.seed, code, inputs)
+        )
     decision.resume_step = latest_complete_step(store, name, fp)
     if decision.resume_step is not None:
         decision.reasons.append(f"resumes from step {decision.resume_step}")
@@ -200,8 +209,9 @@ def unselected_input(store: Store, name: str) -> dict:
     """The artifact a stage outside the selection contributes: its latest one."""
     latest = store.latest(name)
     if latest is None:
-        raise SpecError(f"stage {name} is needed as an input but is outside the selection "
-                        f"and has no artifact yet; run it first")
+        raise SpecError(
+            f"stage {name} is needed as an input but is outside the selection and has no artifact yet; run it first"
+        )
     return latest
 
 
@@ -220,8 +230,15 @@ def select(spec: PipelineSpec, only: list[str], downstream: list[str]) -> set[st
     return set(spec.stages)
 
 
-def plan(store: Store, spec: PipelineSpec, bound: dict[str, BoundStage], *,
-         force: list[str] = (), only: list[str] = (), downstream: list[str] = ()) -> dict[str, Decision]:
+def plan(
+    store: Store,
+    spec: PipelineSpec,
+    bound: dict[str, BoundStage],
+    *,
+    force: list[str] = (),
+    only: list[str] = (),
+    downstream: list[str] = (),
+) -> dict[str, Decision]:
     """What a run would do, without side effects.
 
     A stage below one that runs cannot know its input digests yet: it is reported as
@@ -238,14 +255,16 @@ def plan(store: Store, spec: PipelineSpec, bound: dict[str, BoundStage], *,
         b = bound[name]
         if name not in selected:
             latest = unselected_input(store, name)
-            decisions[name] = Decision(name, "cached", ["not selected: using its latest artifact"],
-                                       latest["fingerprint"], latest)
+            decisions[name] = Decision(
+                name, "cached", ["not selected: using its latest artifact"], latest["fingerprint"], latest
+            )
             done[name] = latest
             continue
         pending = [up for up in b.upstream.values() if up not in done]
         if pending:
-            decisions[name] = Decision(name, "wait", [
-                f"waits for {', '.join(pending)}; reruns only if their output changes"])
+            decisions[name] = Decision(
+                name, "wait", [f"waits for {', '.join(pending)}; reruns only if their output changes"]
+            )
             continue
         d = decide(store, spec, b, done, forced=name in force)
         decisions[name] = d

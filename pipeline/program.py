@@ -40,9 +40,9 @@ PARAM_TYPES = (int, float, str, bool, list)
 # Exit codes a stage process uses to tell the engine how it ended.
 EXIT_OK = 0
 EXIT_FAILED = 1
-EXIT_BAD_INPUT = 2          # a UserError inside the stage (corrupt input, bad data)
-EXIT_NONFINITE = 65         # NaN/inf loss: stopped, last good checkpoint kept
-EXIT_PREEMPTED = 75         # saved on a signal; rerun resumes (EX_TEMPFAIL)
+EXIT_BAD_INPUT = 2  # a UserError inside the stage (corrupt input, bad data)
+EXIT_NONFINITE = 65  # NaN/inf loss: stopped, last good checkpoint kept
+EXIT_PREEMPTED = 75  # saved on a signal; rerun resumes (EX_TEMPFAIL)
 
 
 @dataclass(frozen=True)
@@ -63,13 +63,9 @@ class Param:
         """Return `value` coerced to this param's type, or raise naming `where`."""
         if self.type is float and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
-        ok = isinstance(value, self.type) and not (
-            self.type in (int, float) and isinstance(value, bool)
-        )
+        ok = isinstance(value, self.type) and not (self.type in (int, float) and isinstance(value, bool))
         if not ok:
-            raise SpecError(
-                f"{where}: expected {self.type.__name__}, got {type(value).__name__} {value!r}"
-            )
+            raise SpecError(f"{where}: expected {self.type.__name__}, got {type(value).__name__} {value!r}")
         if self.choices is not None and value not in self.choices:
             raise SpecError(f"{where}: {value!r} is not one of {list(self.choices)}")
         return value
@@ -190,7 +186,7 @@ class StageContext:
     world_size: int = 1
     local_rank: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
-    _progress: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)   # unit, start, last write
+    _progress: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)  # unit, start, last write
 
     @property
     def is_rank0(self) -> bool:
@@ -214,19 +210,25 @@ class StageContext:
         `every_s`, and always at the end).  A new unit starts a new phase and its clock.
         Returns the phase's rate and elapsed seconds, which belong in the metrics."""
         now = time.monotonic()
-        if self._progress.get("unit") != unit:          # a new phase: its own clock
+        if self._progress.get("unit") != unit:  # a new phase: its own clock
             self._progress.update(unit=unit, start=now, last=float("-inf"))
         elapsed = now - self._progress["start"]
         rate = done / elapsed if done and elapsed > 0 else 0.0
         if self.is_rank0 and (done >= total or now - self._progress["last"] >= every_s):
             self._progress["last"] = now
             eta = (total - done) / rate if rate > 0 else None
-            record = {"done": done, "total": total, "unit": unit, "rate": round(rate, 3),
-                      "eta_s": None if eta is None else round(eta, 1), "state": "running"}
+            record = {
+                "done": done,
+                "total": total,
+                "unit": unit,
+                "rate": round(rate, 3),
+                "eta_s": None if eta is None else round(eta, 1),
+                "state": "running",
+            }
             self.work_dir.mkdir(parents=True, exist_ok=True)
             tmp = self.work_dir / "progress.json.tmp"
             tmp.write_text(json.dumps(record))
-            os.replace(tmp, self.work_dir / "progress.json")   # a reader never sees half a record
+            os.replace(tmp, self.work_dir / "progress.json")  # a reader never sees half a record
         return {f"{unit}_per_s": round(rate, 3), "seconds": round(elapsed, 3)}
 
     def to_json(self) -> dict:
@@ -237,8 +239,13 @@ class StageContext:
             "seed": self.seed,
             "inputs": {
                 k: {
-                    "name": a.name, "id": a.id, "kind": a.kind, "stage": a.stage,
-                    "version": a.version, "digest": a.digest, "path": str(a.path),
+                    "name": a.name,
+                    "id": a.id,
+                    "kind": a.kind,
+                    "stage": a.stage,
+                    "version": a.version,
+                    "digest": a.digest,
+                    "path": str(a.path),
                 }
                 for k, a in self.inputs.items()
             },

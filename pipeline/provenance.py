@@ -14,8 +14,7 @@ from pipeline.codeversion import PROJECT_ROOT
 
 def _git(*args: str) -> str | None:
     try:
-        out = subprocess.run(["git", "-C", str(PROJECT_ROOT), *args], capture_output=True,
-                             text=True, timeout=10)
+        out = subprocess.run(["git", "-C", str(PROJECT_ROOT), *args], capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.TimeoutExpired):
         return None
     return out.stdout.strip() if out.returncode == 0 else None

@@ -18,8 +18,7 @@ from rich.table import Table
 
 from pipeline.skips import lines as skip_lines
 
-STATUS_STYLE = {"ran": "green", "resumed": "green", "cached": "cyan", "failed": "bold red",
-                "skipped": "yellow"}
+STATUS_STYLE = {"ran": "green", "resumed": "green", "cached": "cyan", "failed": "bold red", "skipped": "yellow"}
 PROGRESS_EVERY_S = 5.0
 
 
@@ -27,14 +26,14 @@ def _fmt_eta(seconds) -> str:
     if seconds is None:
         return "?"
     seconds = int(seconds)
-    return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else \
-        f"{seconds // 60}m{seconds % 60:02d}s"
+    return (
+        f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
+    )
 
 
 class Reporter:
     def __init__(self, quiet: bool = False, stream=None):
-        self.console = Console(file=stream or sys.stderr, highlight=False,
-                               force_terminal=None, soft_wrap=True)
+        self.console = Console(file=stream or sys.stderr, highlight=False, force_terminal=None, soft_wrap=True)
         self.quiet = quiet
         self._watched: dict[str, Path] = {}
         self._last: dict[str, tuple] = {}
@@ -91,13 +90,14 @@ class Reporter:
             self._last[stage] = key
             if "done" in p:
                 rate = p.get("rate") or 0.0
-                self._print(f"  {stage}: {p['done']}/{p.get('total')} {p.get('unit', 'items')} "
-                            f"({rate:.3g}/s) eta {_fmt_eta(p.get('eta_s'))}")
+                self._print(
+                    f"  {stage}: {p['done']}/{p.get('total')} {p.get('unit', 'items')} "
+                    f"({rate:.3g}/s) eta {_fmt_eta(p.get('eta_s'))}"
+                )
                 continue
             loss = p.get("loss")
             loss_txt = f"loss {loss:.4g}" if isinstance(loss, (int, float)) else ""
-            self._print(f"  {stage}: step {p.get('step')}/{p.get('total')} {loss_txt} "
-                        f"eta {_fmt_eta(p.get('eta_s'))}")
+            self._print(f"  {stage}: step {p.get('step')}/{p.get('total')} {loss_txt} eta {_fmt_eta(p.get('eta_s'))}")
 
     def summary(self, order: list[str], results: dict) -> None:
         """One row per stage of the run: status, wall time in this run, artifact."""

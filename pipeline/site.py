@@ -29,7 +29,7 @@ class Command:
     """A subcommand of `brainwam`: its one-line help, its flags, and what it does (an exit code)."""
 
     help: str
-    add_arguments: Callable[[argparse.ArgumentParser, argparse.ArgumentParser], None]   # (parser, common flags)
+    add_arguments: Callable[[argparse.ArgumentParser, argparse.ArgumentParser], None]  # (parser, common flags)
     run: Callable[[argparse.Namespace], int]
 
 

@@ -69,8 +69,9 @@ def parse_budget(text: str, where: str) -> Budget:
     match = _PERCENT.fullmatch(value)
     if match and float(match.group(1)) <= 100.0:
         return Budget(value, percent=float(match.group(1)))
-    raise UserError(f"{where}: {text!r} is not a skip budget: give a count ('0', '2'), "
-                    f"a percentage of the inputs ('25%') or 'any'")
+    raise UserError(
+        f"{where}: {text!r} is not a skip budget: give a count ('0', '2'), a percentage of the inputs ('25%') or 'any'"
+    )
 
 
 def check(records: list[dict], total: int, budget: Budget, *, what: str, where: str) -> None:
@@ -84,8 +85,9 @@ def check(records: list[dict], total: int, budget: Budget, *, what: str, where: 
         raise UserError(f"{where}: all {total} {what} were skipped, nothing to commit ({first})")
     limit = budget.limit(total)
     if n > limit:
-        raise UserError(f"{where}: {n} of {total} {what} skipped, over max_skipped = {budget.text!r} "
-                        f"(at most {limit}) ({first})")
+        raise UserError(
+            f"{where}: {n} of {total} {what} skipped, over max_skipped = {budget.text!r} (at most {limit}) ({first})"
+        )
 
 
 def from_metrics(metrics: dict | None) -> list[dict] | None:

@@ -48,9 +48,9 @@ class Resources:
     nproc_per_node: int = 1
     nodes: int = 1
     gpus_per_node: int = 0
-    cpus_per_task: int = 0          # 0: let the executor decide
-    mem: str = ""                   # Slurm syntax, e.g. "64G"; "" = cluster default
-    time_limit: str = "01:00:00"    # [D-]HH:MM:SS
+    cpus_per_task: int = 0  # 0: let the executor decide
+    mem: str = ""  # Slurm syntax, e.g. "64G"; "" = cluster default
+    time_limit: str = "01:00:00"  # [D-]HH:MM:SS
     max_restarts: int = 0
     partition: str = ""
     account: str = ""
@@ -92,7 +92,7 @@ class StageSpec:
     name: str
     program: str
     inputs: dict[str, str] = field(default_factory=dict)
-    params: dict[str, Any] = field(default_factory=dict)      # as given (not yet resolved)
+    params: dict[str, Any] = field(default_factory=dict)  # as given (not yet resolved)
     resources: Resources = field(default_factory=Resources)
     frozen: bool = False
     description: str = ""
@@ -105,7 +105,7 @@ class StageSpec:
 @dataclass
 class PipelineSpec:
     name: str
-    source: str                        # file path, or "builtin:<name>"
+    source: str  # file path, or "builtin:<name>"
     seed: int
     description: str
     stages: dict[str, StageSpec]
@@ -117,7 +117,7 @@ class PipelineSpec:
             if state.get(name) == "done":
                 return
             if state.get(name) == "visiting":
-                cycle = path[path.index(name):] + [name]
+                cycle = path[path.index(name) :] + [name]
                 raise SpecError(f"{self.source}: stages form a cycle: {' -> '.join(cycle)}")
             state[name] = "visiting"
             for up in self.stages[name].upstream(self.stages).values():
@@ -182,8 +182,7 @@ def read_spec_text(spec: str) -> tuple[str, str]:
         return f"builtin:{spec}", text
     hint = closest(spec, names)
     raise SpecError(
-        f"{spec}: not a spec file or built-in spec"
-        + (f" (did you mean {hint!r}?)" if hint else f"; built-in: {names}")
+        f"{spec}: not a spec file or built-in spec" + (f" (did you mean {hint!r}?)" if hint else f"; built-in: {names}")
     )
 
 
@@ -230,12 +229,17 @@ def parse_spec(source: str, text: str) -> PipelineSpec:
         if not isinstance(frozen, bool):
             raise SpecError(f"{where}.frozen: expected true or false")
         stages[name] = StageSpec(
-            name=name, program=program, inputs=dict(inputs), params=dict(params),
+            name=name,
+            program=program,
+            inputs=dict(inputs),
+            params=dict(params),
             resources=Resources.parse(body.get("resources", {}), f"{where}.resources"),
-            frozen=frozen, description=str(body.get("description", "")),
+            frozen=frozen,
+            description=str(body.get("description", "")),
         )
-    spec = PipelineSpec(str(head.get("name", Path(source).stem)), source, seed,
-                        str(head.get("description", "")), stages)
+    spec = PipelineSpec(
+        str(head.get("name", Path(source).stem)), source, seed, str(head.get("description", "")), stages
+    )
     for stage in stages.values():
         for input_name, ref in stage.inputs.items():
             if ref not in stages and not PINNED_RE.match(ref):
@@ -266,8 +270,10 @@ def apply_overrides(spec: PipelineSpec, overrides: list[str]) -> None:
             raise SpecError(f"--set {item!r}: expected STAGE.KEY=VALUE")
         if stage_name not in spec.stages:
             hint = closest(stage_name, spec.stages)
-            raise SpecError(f"--set {item!r}: no stage {stage_name!r} in {spec.source}"
-                            + (f" (did you mean {hint!r}?)" if hint else ""))
+            raise SpecError(
+                f"--set {item!r}: no stage {stage_name!r} in {spec.source}"
+                + (f" (did you mean {hint!r}?)" if hint else "")
+            )
         stage = spec.stages[stage_name]
         parsed = parse_value(value)
         if key == "frozen":

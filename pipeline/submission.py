@@ -49,9 +49,9 @@ DEPENDENCY_NEVER = "DependencyNeverSatisfied"
 @dataclass
 class SlurmOptions:
     wait: bool = True
-    signal_lead: int | None = None     # None: a tenth of each stage's time limit (10..300 s)
-    max_timeouts: int = 3              # requeues after a time-limit warning, per stage
-    max_preemptions: int = 20          # requeues after any other USR2 (preemption), per stage
+    signal_lead: int | None = None  # None: a tenth of each stage's time limit (10..300 s)
+    max_timeouts: int = 3  # requeues after a time-limit warning, per stage
+    max_preemptions: int = 20  # requeues after any other USR2 (preemption), per stage
 
 
 def spec_key(source: str) -> str:
@@ -92,8 +92,7 @@ class Submission:
                 data = json.loads(path.read_text())
             except (OSError, ValueError):
                 continue
-            if data.get("spec", {}).get("key") == key and (
-                    best is None or data["created"] > best.data["created"]):
+            if data.get("spec", {}).get("key") == key and (best is None or data["created"] > best.data["created"]):
                 best = cls(path.parent, data)
         return best
 
@@ -122,9 +121,16 @@ class Submission:
         return self.dir / "logs" / f"{stage}.out"
 
     def write_result(self, stage: str, result: StageResult, **extra) -> None:
-        write_json(self.dir / "results" / f"{stage}.json",
-                   {**result.to_json(), "bad_input": result.bad_input,
-                    "exit_code": result.exit_code, "time": time.time(), **extra})
+        write_json(
+            self.dir / "results" / f"{stage}.json",
+            {
+                **result.to_json(),
+                "bad_input": result.bad_input,
+                "exit_code": result.exit_code,
+                "time": time.time(),
+                **extra,
+            },
+        )
 
     def result(self, stage: str) -> dict | None:
         return _read_json(self.dir / "results" / f"{stage}.json")
@@ -190,11 +196,11 @@ def _read_json(path: Path) -> dict | None:
 
 
 def _run_id() -> str:
-    return (time.strftime("%Y%m%d-%H%M%S") +
-            f"-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}")
+    return time.strftime("%Y%m%d-%H%M%S") + f"-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
 
 
 # -- submitting ----------------------------------------------------------------------------
+
 
 def in_flight(store: Store, key: str) -> tuple[Submission | None, dict[str, str]]:
     """The latest submission of this spec and its jobs that are still live."""
@@ -206,10 +212,20 @@ def in_flight(store: Store, key: str) -> tuple[Submission | None, dict[str, str]
     return sub, {n: j for n, j in pending.items() if states[j].live}
 
 
-def submit(store: Store, spec: PipelineSpec, bound: dict[str, BoundStage], spec_text: str,
-           overrides: list[str], *, force=(), only=(), downstream=(),
-           options: SlurmOptions | None = None, reporter: Reporter | None = None,
-           argv: list[str] | None = None) -> tuple[Submission, dict[str, StageResult]]:
+def submit(
+    store: Store,
+    spec: PipelineSpec,
+    bound: dict[str, BoundStage],
+    spec_text: str,
+    overrides: list[str],
+    *,
+    force=(),
+    only=(),
+    downstream=(),
+    options: SlurmOptions | None = None,
+    reporter: Reporter | None = None,
+    argv: list[str] | None = None,
+) -> tuple[Submission, dict[str, StageResult]]:
     """Decide what can be decided now and submit a job for every other stage.
 
     Returns the submission and the outcomes already known (cached stages, stages
@@ -226,31 +242,45 @@ def submit(store: Store, spec: PipelineSpec, bound: dict[str, BoundStage], spec_
     previous, live = in_flight(store, key)
     if live:
         jobs = ", ".join(f"{n}={j}" for n, j in sorted(live.items()))
-        raise RunError(f"{spec.source} already has jobs in flight in {store.root} "
-                       f"(run {previous.run_id}: {jobs}); follow them with `brainwam status`, "
-                       f"or stop them with `brainwam cancel`")
+        raise RunError(
+            f"{spec.source} already has jobs in flight in {store.root} "
+            f"(run {previous.run_id}: {jobs}); follow them with `brainwam status`, "
+            f"or stop them with `brainwam cancel`"
+        )
     selected = select(spec, list(only), list(downstream))
     needed = spec.upstream_of(selected)
-    sub = Submission.create(store, {
-        "run_id": _run_id(), "created": time.time(), "store": str(store.root.resolve()),
-        "spec": {"source": spec.source, "key": key, "name": spec.name, "text": spec_text,
-                 "overrides": list(overrides)},
-        "force": list(force), "only": list(only), "downstream": list(downstream),
-        "options": {"max_timeouts": options.max_timeouts,
-                    "max_preemptions": options.max_preemptions},
-        "argv": argv or [], "host": socket.gethostname(), "cwd": os.getcwd(),
-        "python": sys.executable, "stages": {},
-    })
+    sub = Submission.create(
+        store,
+        {
+            "run_id": _run_id(),
+            "created": time.time(),
+            "store": str(store.root.resolve()),
+            "spec": {
+                "source": spec.source,
+                "key": key,
+                "name": spec.name,
+                "text": spec_text,
+                "overrides": list(overrides),
+            },
+            "force": list(force),
+            "only": list(only),
+            "downstream": list(downstream),
+            "options": {"max_timeouts": options.max_timeouts, "max_preemptions": options.max_preemptions},
+            "argv": argv or [],
+            "host": socket.gethostname(),
+            "cwd": os.getcwd(),
+            "python": sys.executable,
+            "stages": {},
+        },
+    )
     results: dict[str, StageResult] = {}
     done: dict[str, dict] = {}
     submitted: list[str] = []
     try:
         for name in [n for n in spec.topo_order() if n in needed]:
             b = bound[name]
-            rec = sub.stages[name] = {"depends_on": sorted(set(b.upstream.values())),
-                                      "job_id": None}
-            known = _known_at_submit(store, spec, b, rec, selected, results, done,
-                                     forced=name in force)
+            rec = sub.stages[name] = {"depends_on": sorted(set(b.upstream.values())), "job_id": None}
+            known = _known_at_submit(store, spec, b, rec, selected, results, done, forced=name in force)
             if known is not None:
                 results[name] = known
                 rec.update(status=known.status, artifact=known.artifact, reason=known.reason)
@@ -273,9 +303,17 @@ def submit(store: Store, spec: PipelineSpec, bound: dict[str, BoundStage], spec_
     return sub, results
 
 
-def _known_at_submit(store: Store, spec: PipelineSpec, b: BoundStage, rec: dict,
-                     selected: set[str], results: dict[str, StageResult], done: dict[str, dict],
-                     *, forced: bool) -> StageResult | None:
+def _known_at_submit(
+    store: Store,
+    spec: PipelineSpec,
+    b: BoundStage,
+    rec: dict,
+    selected: set[str],
+    results: dict[str, StageResult],
+    done: dict[str, dict],
+    *,
+    forced: bool,
+) -> StageResult | None:
     """The stage's outcome if it is known before any job runs (cached, not selected,
     refused, below a refused stage); None when it needs a job.  Fills `done` with the
     manifests of stages whose output is known, and `rec` with why it runs."""
@@ -286,11 +324,11 @@ def _known_at_submit(store: Store, spec: PipelineSpec, b: BoundStage, rec: dict,
     try:
         if b.name not in selected:
             done[b.name] = unselected_input(store, b.name)
-            return StageResult("cached", done[b.name]["id"],
-                               "not selected: using its latest artifact")
+            return StageResult("cached", done[b.name]["id"], "not selected: using its latest artifact")
         if not all(u in done for u in ups):
-            rec["reason"] = (f"waits for {', '.join(u for u in ups if u not in done)}; "
-                             f"reruns only if their output changes")
+            rec["reason"] = (
+                f"waits for {', '.join(u for u in ups if u not in done)}; reruns only if their output changes"
+            )
             return None
         d = decide(store, spec, b, done, forced=forced)
     except UserError as exc:
@@ -302,15 +340,23 @@ def _known_at_submit(store: Store, spec: PipelineSpec, b: BoundStage, rec: dict,
     return None
 
 
-def _submit_stage(sub: Submission, store: Store, spec: PipelineSpec, b: BoundStage, rec: dict,
-                  options: SlurmOptions) -> None:
+def _submit_stage(
+    sub: Submission, store: Store, spec: PipelineSpec, b: BoundStage, rec: dict, options: SlurmOptions
+) -> None:
     """Write the stage's batch script and sbatch it after its upstream jobs."""
     deps = [sub.stages[u]["job_id"] for u in rec["depends_on"] if sub.stages[u].get("job_id")]
     lead = options.signal_lead or slurm.default_signal_lead(b.spec.resources)
     script = slurm.render_script(
-        b.spec.resources, job_name=f"bw-{spec.name}-{b.name}", output=sub.log_path(b.name),
-        chdir=Path.cwd(), signal_lead=lead, store=store.root.resolve(), run_dir=sub.dir,
-        stage=b.name, setup=slurm.site_setup())
+        b.spec.resources,
+        job_name=f"bw-{spec.name}-{b.name}",
+        output=sub.log_path(b.name),
+        chdir=Path.cwd(),
+        signal_lead=lead,
+        store=store.root.resolve(),
+        run_dir=sub.dir,
+        stage=b.name,
+        setup=slurm.site_setup(),
+    )
     write_text(sub.script_path(b.name), script)
     rec.update(status="submitted", signal_lead=lead, depends_on_jobs=deps)
     rec["job_id"] = slurm.sbatch(sub.script_path(b.name), deps, slurm.site_sbatch_args())
@@ -318,8 +364,10 @@ def _submit_stage(sub: Submission, store: Store, spec: PipelineSpec, b: BoundSta
 
 # -- following -----------------------------------------------------------------------------
 
-def outcome(sub: Submission, name: str, known: dict[str, StageResult],
-            state: slurm.JobState | None) -> StageResult | None:
+
+def outcome(
+    sub: Submission, name: str, known: dict[str, StageResult], state: slurm.JobState | None
+) -> StageResult | None:
     """A stage's outcome, or None while its job may still run.  `known` holds the
     outcomes of its upstream stages (stages are visited in topological order)."""
     rec = sub.stages[name]
@@ -327,11 +375,16 @@ def outcome(sub: Submission, name: str, known: dict[str, StageResult],
         return StageResult(rec["status"], rec.get("artifact"), rec.get("reason", ""))
     res = sub.result(name)
     if res is not None:
-        return StageResult(res["status"], res.get("artifact"), res.get("reason", ""),
-                           res.get("resumed_from_step"), bad_input=res.get("bad_input", False),
-                           exit_code=res.get("exit_code"), skipped=res.get("skipped"))
-    bad_up = [u for u in rec.get("depends_on", [])
-              if u in known and known[u].status in ("failed", "skipped")]
+        return StageResult(
+            res["status"],
+            res.get("artifact"),
+            res.get("reason", ""),
+            res.get("resumed_from_step"),
+            bad_input=res.get("bad_input", False),
+            exit_code=res.get("exit_code"),
+            skipped=res.get("skipped"),
+        )
+    bad_up = [u for u in rec.get("depends_on", []) if u in known and known[u].status in ("failed", "skipped")]
     if state is not None and state.live and not (bad_up and state.reason == DEPENDENCY_NEVER):
         return None
     if bad_up:
@@ -339,15 +392,14 @@ def outcome(sub: Submission, name: str, known: dict[str, StageResult],
     if sub.cancelled:
         return StageResult("skipped", reason="cancelled (brainwam cancel)")
     what = state.state if state else "UNKNOWN"
-    return StageResult("failed", reason=f"job {rec['job_id']} ended {what} without a result "
-                                        f"(log: {sub.log_path(name)})")
+    return StageResult(
+        "failed", reason=f"job {rec['job_id']} ended {what} without a result (log: {sub.log_path(name)})"
+    )
 
 
-def poll(sub: Submission, spec: PipelineSpec) -> tuple[dict[str, StageResult],
-                                                       dict[str, slurm.JobState]]:
+def poll(sub: Submission, spec: PipelineSpec) -> tuple[dict[str, StageResult], dict[str, slurm.JobState]]:
     """Every stage's outcome so far and the Slurm state of the jobs still open."""
-    open_jobs = {n: r["job_id"] for n, r in sub.stages.items()
-                 if r.get("job_id") and sub.result(n) is None}
+    open_jobs = {n: r["job_id"] for n, r in sub.stages.items() if r.get("job_id") and sub.result(n) is None}
     states = slurm.job_states(list(open_jobs.values())) if open_jobs else {}
     known: dict[str, StageResult] = {}
     for name in [n for n in spec.topo_order() if n in sub.stages]:
@@ -390,18 +442,27 @@ def wait(store: Store, sub: Submission, reporter: Reporter | None = None) -> dic
         time.sleep(POLL_S)
 
 
-def write_ledger(store: Store, sub: Submission, results: dict[str, StageResult],
-                 final: bool) -> None:
-    write_json(store.runs_dir / f"{sub.run_id}.json", {
-        "run_id": sub.run_id, "spec": sub.data["spec"]["source"], "argv": sub.data["argv"],
-        "executor": "slurm", "host": sub.data["host"], "pid": os.getpid(), "finished": final,
-        "time": time.time(), "submission": str(sub.dir),
-        "jobs": sub.job_ids(),
-        "stages": {k: v.to_json() for k, v in results.items()},
-    })
+def write_ledger(store: Store, sub: Submission, results: dict[str, StageResult], final: bool) -> None:
+    write_json(
+        store.runs_dir / f"{sub.run_id}.json",
+        {
+            "run_id": sub.run_id,
+            "spec": sub.data["spec"]["source"],
+            "argv": sub.data["argv"],
+            "executor": "slurm",
+            "host": sub.data["host"],
+            "pid": os.getpid(),
+            "finished": final,
+            "time": time.time(),
+            "submission": str(sub.dir),
+            "jobs": sub.job_ids(),
+            "stages": {k: v.to_json() for k, v in results.items()},
+        },
+    )
 
 
 # -- status and cancel -----------------------------------------------------------------------
+
 
 def status(store: Store, key: str) -> dict:
     """Each stage of the latest submission of this spec: job id, Slurm state, outcome."""
@@ -419,16 +480,20 @@ def status(store: Store, key: str) -> dict:
             "job_id": rec.get("job_id"),
             "state": st.state if st else ("DONE" if rec.get("job_id") else None),
             "slurm_reason": st.reason if st else None,
-            "status": res.status if res else ("running" if st and st.state == "RUNNING"
-                                              else "pending"),
+            "status": res.status if res else ("running" if st and st.state == "RUNNING" else "pending"),
             "artifact": res.artifact if res else None,
             "reason": res.reason if res else rec.get("reason", ""),
             "fingerprint": info.get("fingerprint"),
             "requeues": len(sub.requeues(name)),
             "log": str(sub.log_path(name)) if rec.get("job_id") else None,
         }
-    return {"run_id": sub.run_id, "spec": sub.data["spec"]["source"],
-            "submission": str(sub.dir), "cancelled": sub.cancelled, "stages": stages}
+    return {
+        "run_id": sub.run_id,
+        "spec": sub.data["spec"]["source"],
+        "submission": str(sub.dir),
+        "cancelled": sub.cancelled,
+        "stages": stages,
+    }
 
 
 def cancel(store: Store, key: str, timeout_s: float = 300.0) -> dict[str, str]:
@@ -447,7 +512,9 @@ def cancel(store: Store, key: str, timeout_s: float = 300.0) -> dict[str, str]:
         if not any(st.live for st in states.values()):
             break
         if time.monotonic() > deadline:
-            raise RunError(f"cancelled jobs still running after {timeout_s:.0f} s: "
-                           + ", ".join(j for j, st in states.items() if st.live))
+            raise RunError(
+                f"cancelled jobs still running after {timeout_s:.0f} s: "
+                + ", ".join(j for j, st in states.items() if st.live)
+            )
         time.sleep(POLL_S)
     return live

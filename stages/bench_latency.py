@@ -38,9 +38,9 @@ from dataclasses import dataclass
 from base.timing import MIN_PAIRS
 from pipeline.program import Input, Param, Program, StageContext
 
-PEAK_N = 1024        # the matmul that measures the peak: PEAK_N^3 multiply-adds
-GOAL_FLOOR = 1.05    # latency / floor, every cached async k
-GOAL_PEAK = 0.30     # planning FLOP/s over the matmul peak
+PEAK_N = 1024  # the matmul that measures the peak: PEAK_N^3 multiply-adds
+GOAL_FLOOR = 1.05  # latency / floor, every cached async k
+GOAL_PEAK = 0.30  # planning FLOP/s over the matmul peak
 
 PROGRAM = Program(
     name="bench_latency",
@@ -57,8 +57,11 @@ PROGRAM = Program(
         "joint_steps": Param(int, 10, "steps of the joint schedule (video and actions denoised together)"),
         "batch_size": Param(int, 1, "samples per planning call (latency is reported per sample)"),
         "warmup": Param(int, 3, "untimed interleaved rounds before the timed ones"),
-        "repeats": Param(int, 30, "timed interleaved rounds (pairs): each runs every setting once; "
-                                  ">= 30 for a ratio worth publishing"),
+        "repeats": Param(
+            int,
+            30,
+            "timed interleaved rounds (pairs): each runs every setting once; >= 30 for a ratio worth publishing",
+        ),
         "device": Param(str, "auto", "auto (GPU if any), cpu or cuda", choices=("auto", "cpu", "cuda")),
         "dtype": Param(str, "float32", "autocast dtype", choices=("float32", "bfloat16")),
         "threads": Param(int, 0, "torch intra-op threads on the CPU; 0: leave torch's default"),
@@ -146,8 +149,7 @@ def _scaled(values: list[float], c: float) -> dict:
     return Spread.of([v * c for v in values]).as_dict()
 
 
-def _against_floor(res, name: str, other: str, vp: float, pp: float, n: int, flops: int | None,
-                   mm_flops: int) -> dict:
+def _against_floor(res, name: str, other: str, vp: float, pp: float, n: int, flops: int | None, mm_flops: int) -> dict:
     """Per round: the floor (vp WAM passes + pp prefixes + n expert steps timed in that
     round), latency / floor, the ratio to the other-cache twin, the fraction of the peak."""
     t = res.times
@@ -162,12 +164,17 @@ def _against_floor(res, name: str, other: str, vp: float, pp: float, n: int, flo
     }
 
 
-def _cpu_figures(cpu, name: str, other: str, vp: float, pp: float, n: int, flops: int | None, mm_flops: int,
-                 per_sample: float) -> dict:
+def _cpu_figures(
+    cpu, name: str, other: str, vp: float, pp: float, n: int, flops: int | None, mm_flops: int, per_sample: float
+) -> dict:
     f = _against_floor(cpu, name, other, vp, pp, n, flops, mm_flops)
-    return {"p50_ms": cpu.median(name) * per_sample, "times_ms": [x * per_sample for x in cpu.times[name]],
-            "vs_other_cache": f["vs_other_cache"],
-            "latency_over_floor": f["latency_over_floor"], "peak_fraction": f["peak_fraction"]}
+    return {
+        "p50_ms": cpu.median(name) * per_sample,
+        "times_ms": [x * per_sample for x in cpu.times[name]],
+        "vs_other_cache": f["vs_other_cache"],
+        "latency_over_floor": f["latency_over_floor"],
+        "peak_fraction": f["peak_fraction"],
+    }
 
 
 def benchmark(net, cfg: BenchConfig, device) -> dict:
@@ -192,10 +199,12 @@ def benchmark(net, cfg: BenchConfig, device) -> dict:
         def run():
             with torch.no_grad(), autocast(device, cfg.dtype):
                 return fn()
+
         return run
 
     calls = {}
     for schedule, k, cache in settings(cfg):
+
         def plan(schedule=schedule, k=k, cache=cache):
             gen = torch.Generator().manual_seed(cfg.seed)
             if schedule == "joint":
@@ -203,8 +212,11 @@ def benchmark(net, cfg: BenchConfig, device) -> dict:
             return net.plan(batch, video_steps=k, action_steps=cfg.action_steps, cache=cache, generator=gen)
 
         calls[setting_name(schedule, k, cache)] = under(plan)
-    pieces = under(lambda: plan_pieces(net, batch, action_steps=cfg.action_steps,
-                                       generator=torch.Generator().manual_seed(cfg.seed)))()
+    pieces = under(
+        lambda: plan_pieces(
+            net, batch, action_steps=cfg.action_steps, generator=torch.Generator().manual_seed(cfg.seed)
+        )
+    )()
     for name, fn in pieces.items():
         calls[f"piece/{name}"] = under(fn)
     mm_gen = torch.Generator().manual_seed(cfg.seed)
@@ -233,10 +245,9 @@ def benchmark(net, cfg: BenchConfig, device) -> dict:
     # On the CPU this process's CPU time is read beside the wall clock: it leaves out the
     # time spent waiting for a core, so its ratios hold on a loaded machine (the latency
     # itself is the wall clock). On a GPU it means nothing.
-    res = paired(calls, pairs=cfg.repeats, warmup=cfg.warmup, sync=sync,
-                 cpu_clock=None if cuda else time.process_time)
+    res = paired(calls, pairs=cfg.repeats, warmup=cfg.warmup, sync=sync, cpu_clock=None if cuda else time.process_time)
     cpu = None if cuda else res.cpu()
-    per_sample = 1e3 / cfg.batch_size                       # seconds per call -> ms per sample
+    per_sample = 1e3 / cfg.batch_size  # seconds per call -> ms per sample
     t = res.times
     mm_flops = facts["peak/matmul"]["flops"]
     vcfg, qcfg = net.cfg.video, net.cfg.vlm
@@ -250,53 +261,90 @@ def benchmark(net, cfg: BenchConfig, device) -> dict:
         n = k if schedule == "joint" else cfg.action_steps
         other = setting_name(schedule, k, not cache)
         wall = _against_floor(res, name, other, vp, pp, n, f["flops"], mm_flops)
-        rows.append({
-            "schedule": schedule, "video_steps": k, "action_steps": n, "cache": cache,
-            "p50_ms": percentile(times, 50), "p90_ms": percentile(times, 90), "mean_ms": sum(times) / len(times),
-            "min_ms": min(times), "times_ms": times,
-            "video_backbone_passes": vp, "vlm_backbone_passes": pp,
-            "layer_counts": f["counts"], "peak_memory_mb": f["mem"], "peak_memory_kind": f["mem_kind"],
-            # paired: this setting over its cached / recomputed twin, round by round
-            "vs_other_cache": wall["vs_other_cache"],
-            "floor_ms": percentile([x * per_sample for x in wall["floors"]], 50),
-            "latency_over_floor": wall["latency_over_floor"],
-            "flops": f["flops"],
-            "gflop_per_s": None if f["flops"] is None else f["flops"] / res.median(name) / 1e9,
-            "peak_fraction": wall["peak_fraction"],
-            # the same ratios on CPU time (None on a GPU)
-            "cpu_time": None if cpu is None else _cpu_figures(cpu, name, other, vp, pp, n, f["flops"], mm_flops,
-                                                              per_sample),
-        })
-    piece_rows = {name.split("/", 1)[1]: {
-        "p50_ms": res.median(name) * per_sample, "min_ms": res.min(name) * per_sample,
-        "times_ms": [x * per_sample for x in t[name]], "flops": facts[name]["flops"],
-        "layer_counts": facts[name]["counts"],
-        "cpu_p50_ms": None if cpu is None else cpu.median(name) * per_sample,
-        "cpu_times_ms": None if cpu is None else [x * per_sample for x in cpu.times[name]],
-    } for name in calls if name.startswith("piece/")}
+        rows.append(
+            {
+                "schedule": schedule,
+                "video_steps": k,
+                "action_steps": n,
+                "cache": cache,
+                "p50_ms": percentile(times, 50),
+                "p90_ms": percentile(times, 90),
+                "mean_ms": sum(times) / len(times),
+                "min_ms": min(times),
+                "times_ms": times,
+                "video_backbone_passes": vp,
+                "vlm_backbone_passes": pp,
+                "layer_counts": f["counts"],
+                "peak_memory_mb": f["mem"],
+                "peak_memory_kind": f["mem_kind"],
+                # paired: this setting over its cached / recomputed twin, round by round
+                "vs_other_cache": wall["vs_other_cache"],
+                "floor_ms": percentile([x * per_sample for x in wall["floors"]], 50),
+                "latency_over_floor": wall["latency_over_floor"],
+                "flops": f["flops"],
+                "gflop_per_s": None if f["flops"] is None else f["flops"] / res.median(name) / 1e9,
+                "peak_fraction": wall["peak_fraction"],
+                # the same ratios on CPU time (None on a GPU)
+                "cpu_time": None
+                if cpu is None
+                else _cpu_figures(cpu, name, other, vp, pp, n, f["flops"], mm_flops, per_sample),
+            }
+        )
+    piece_rows = {
+        name.split("/", 1)[1]: {
+            "p50_ms": res.median(name) * per_sample,
+            "min_ms": res.min(name) * per_sample,
+            "times_ms": [x * per_sample for x in t[name]],
+            "flops": facts[name]["flops"],
+            "layer_counts": facts[name]["counts"],
+            "cpu_p50_ms": None if cpu is None else cpu.median(name) * per_sample,
+            "cpu_times_ms": None if cpu is None else [x * per_sample for x in cpu.times[name]],
+        }
+        for name in calls
+        if name.startswith("piece/")
+    }
     load = res.load
     return {
-        "format": "brainwam-latency", "version": 2,
-        "config": net.cfg.name, "variant": net.variant,
+        "format": "brainwam-latency",
+        "version": 2,
+        "config": net.cfg.name,
+        "variant": net.variant,
         "device": str(device),
         "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({cpu_name()})",
-        "dtype": cfg.dtype, "threads": torch.get_num_threads(), "torch": torch.__version__,
+        "dtype": cfg.dtype,
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
         # Other processes on the machine disturb CPU timings: the 1-minute load says how much
         # (the higher of the readings before and after the timed rounds).
-        "load_avg_1min": load.load_1min, "cores": usable_cores(), "load_overloaded": load.overloaded,
-        "batch_size": cfg.batch_size, "warmup": cfg.warmup, "repeats": cfg.repeats,
+        "load_avg_1min": load.load_1min,
+        "cores": usable_cores(),
+        "load_overloaded": load.overloaded,
+        "batch_size": cfg.batch_size,
+        "warmup": cfg.warmup,
+        "repeats": cfg.repeats,
         "action_steps": cfg.action_steps,
         "timer": "wall_clock+cuda_sync" if cuda else "wall_clock",
-        "cpu_clock": None if cuda else "process_time",      # read beside the timer: each row's `cpu_time`
-        "timing": {"method": "paired", "order": res.order, "pairs": res.pairs, "warmup": res.warmup,
-                   "variants": res.names, "load_before": res.load_before.as_dict(),
-                   "load_after": res.load_after.as_dict(), "min_pairs": MIN_PAIRS},
+        "cpu_clock": None if cuda else "process_time",  # read beside the timer: each row's `cpu_time`
+        "timing": {
+            "method": "paired",
+            "order": res.order,
+            "pairs": res.pairs,
+            "warmup": res.warmup,
+            "variants": res.names,
+            "load_before": res.load_before.as_dict(),
+            "load_after": res.load_after.as_dict(),
+            "min_pairs": MIN_PAIRS,
+        },
         "pieces": piece_rows,
-        "peak": {"what": f"{PEAK_N}^3 matmul ({cfg.dtype}, {torch.get_num_threads()} threads)", "flops": mm_flops,
-                 "p50_ms": res.median("peak/matmul") * 1e3, "min_ms": res.min("peak/matmul") * 1e3,
-                 "gflop_per_s": mm_flops / res.median("peak/matmul") / 1e9,
-                 "best_gflop_per_s": mm_flops / res.min("peak/matmul") / 1e9,
-                 "cpu_gflop_per_s": None if cpu is None else mm_flops / cpu.median("peak/matmul") / 1e9},
+        "peak": {
+            "what": f"{PEAK_N}^3 matmul ({cfg.dtype}, {torch.get_num_threads()} threads)",
+            "flops": mm_flops,
+            "p50_ms": res.median("peak/matmul") * 1e3,
+            "min_ms": res.min("peak/matmul") * 1e3,
+            "gflop_per_s": mm_flops / res.median("peak/matmul") / 1e9,
+            "best_gflop_per_s": mm_flops / res.min("peak/matmul") / 1e9,
+            "cpu_gflop_per_s": None if cpu is None else mm_flops / cpu.median("peak/matmul") / 1e9,
+        },
         "goals": {"latency_over_floor_max": GOAL_FLOOR, "peak_fraction_min": GOAL_PEAK},
         "rows": rows,
     }
@@ -324,8 +372,17 @@ def main(ctx: StageContext) -> dict:
     if not ctx.is_rank0:
         return {}
     p = ctx.params
-    cfg = BenchConfig(tuple(p["video_steps"]), p["action_steps"], p["joint"], p["joint_steps"], p["batch_size"],
-                      p["warmup"], p["repeats"], p["dtype"], ctx.seed)
+    cfg = BenchConfig(
+        tuple(p["video_steps"]),
+        p["action_steps"],
+        p["joint"],
+        p["joint_steps"],
+        p["batch_size"],
+        p["warmup"],
+        p["repeats"],
+        p["dtype"],
+        ctx.seed,
+    )
     cfg.check()
     if p["threads"] < 0:
         from base.errors import UserError
@@ -337,8 +394,9 @@ def main(ctx: StageContext) -> dict:
     report = read_report(ctx.inputs["report"].path) if "report" in ctx.inputs else None
     net = load_model(ctx.inputs["model"].path, device=device)
     bench = benchmark(net, cfg, device)
-    bench["inputs"] = {k: {"id": a.id, "stage": a.stage, "kind": a.kind, "version": a.version}
-                       for k, a in ctx.inputs.items()}
+    bench["inputs"] = {
+        k: {"id": a.id, "stage": a.stage, "kind": a.kind, "version": a.version} for k, a in ctx.inputs.items()
+    }
     if report is not None:
         used = report.get("inputs", {}).get("model", {}).get("id")
         bench["report_model_matches"] = used == ctx.inputs["model"].id
@@ -388,8 +446,9 @@ def cli(argv: list[str] | None = None) -> int:
             torch.set_num_threads(args.threads)
         device = pick_device(args.device, 0, "--device")
         ks = tuple(int(k) for k in args.video_steps.split(",") if k.strip())
-        cfg = BenchConfig(ks, args.action_steps, True, args.joint_steps, args.batch_size, args.warmup, args.repeats,
-                          args.dtype)
+        cfg = BenchConfig(
+            ks, args.action_steps, True, args.joint_steps, args.batch_size, args.warmup, args.repeats, args.dtype
+        )
         net = model_pkg.build(args.config, variant=args.variant, seed=0, device=device)
         report = read_report(args.report) if args.report else None
         bench = benchmark(net, cfg, device)

@@ -18,8 +18,12 @@ def _world_arguments(p: argparse.ArgumentParser, common: argparse.ArgumentParser
     w.add_argument("--logs", type=int, default=8)
     w.add_argument("--seconds", type=float, default=20.0)
     w.add_argument("--seed", type=int, default=0)
-    w.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                   help="processes generating logs in parallel (default: one per core)")
+    w.add_argument(
+        "--workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="processes generating logs in parallel (default: one per core)",
+    )
 
 
 def _world(args: argparse.Namespace) -> int:

@@ -42,9 +42,13 @@ PROGRAM = Program(
         "max_scenes": Param(int, 0, "evaluate the first N scenes in (log, time) order; 0: all"),
         "batch_size": Param(int, 8, "scenes per planning batch"),
         "cache": Param(bool, True, "reuse video and prefix features across action steps"),
-        "warm_start_steps": Param(int, 0, "action steps run from the previous frame's plan (moved 0.5 s on, "
-                                          "re-noised; model/warm_start.py) where that frame was evaluated; "
-                                          "0: every plan starts from noise"),
+        "warm_start_steps": Param(
+            int,
+            0,
+            "action steps run from the previous frame's plan (moved 0.5 s on, "
+            "re-noised; model/warm_start.py) where that frame was evaluated; "
+            "0: every plan starts from noise",
+        ),
         "human_filter": Param(bool, True, "NAVSIM v2 human-penalty filter"),
         "plots": Param(int, 4, "BEV plots of this many sample scenes"),
         "device": Param(str, "auto", "auto (this rank's GPU if any), cpu or cuda", choices=("auto", "cpu", "cuda")),
@@ -83,9 +87,11 @@ def select_scenes(metric, latent, split: str, max_scenes: int):
     missing = [t for t in tokens if t not in rows]
     if missing:
         e = metric.entry(missing[0])
-        raise UserError(f"latent cache {latent.path}: no sample for scene {missing[0]} "
-                        f"(log {e['log']}, time {e['timestamp_ns']} ns) of metric cache {metric.path}"
-                        + (f", and {len(missing) - 1} more" if len(missing) > 1 else ""))
+        raise UserError(
+            f"latent cache {latent.path}: no sample for scene {missing[0]} "
+            f"(log {e['log']}, time {e['timestamp_ns']} ns) of metric cache {metric.path}"
+            + (f", and {len(missing) - 1} more" if len(missing) > 1 else "")
+        )
     entries = [(t, metric.entry(t)["log"], metric.entry(t)["timestamp_ns"] / 1e9) for t in tokens]
     scenes = link_previous(entries)
     if max_scenes > 0:
@@ -107,8 +113,10 @@ def check_layout(latent, cfg) -> None:
         if arr is None:
             raise UserError(f"latent cache {latent.path}: no key {key!r}")
         if tuple(arr.shape[1:]) != shape or arr.dtype != dtype:
-            raise UserError(f"latent cache {latent.path}: key {key!r} is {arr.dtype} {list(arr.shape[1:])}, "
-                            f"model config {cfg.name} wants {dtype} {list(shape)}")
+            raise UserError(
+                f"latent cache {latent.path}: key {key!r} is {arr.dtype} {list(arr.shape[1:])}, "
+                f"model config {cfg.name} wants {dtype} {list(shape)}"
+            )
 
 
 def stream_seed(seed: int, *parts) -> int:
@@ -143,12 +151,26 @@ def plan_batches(scenes, batch_size: int, warm: bool) -> list[list[list[int]]]:
     number of ranks."""
     if not warm:
         return [[list(r) for r in batches(len(scenes), batch_size)]]
-    return [[wave[i:i + batch_size] for i in range(0, len(wave), batch_size)] for wave in waves(scenes)]
+    return [[wave[i : i + batch_size] for i in range(0, len(wave), batch_size)] for wave in waves(scenes)]
 
 
-def plan_scenes(net, latent, scenes, rows: list[int], rounds: list[list[list[int]]], rank: int, ranks, ks: list[int],
-                action_steps: int, cache: bool, seed: int, device, dtype: str, warm_steps: int = 0,
-                progress=lambda done, total: None):
+def plan_scenes(
+    net,
+    latent,
+    scenes,
+    rows: list[int],
+    rounds: list[list[list[int]]],
+    rank: int,
+    ranks,
+    ks: list[int],
+    action_steps: int,
+    cache: bool,
+    seed: int,
+    device,
+    dtype: str,
+    warm_steps: int = 0,
+    progress=lambda done, total: None,
+):
     """Plans [N, K, 8, 3] of every scene, each batch planned by one rank.  Batches are
     numbered across rounds; batch b's noise is drawn from (seed, b), the same for every k.
     With warm starts, a scene whose previous frame was planned starts from that plan."""
@@ -178,19 +200,28 @@ def plan_scenes(net, latent, scenes, rows: list[int], rounds: list[list[list[int
                     start = None
                     if warm_steps and any(p >= 0 for p in prev):
                         before = torch.as_tensor(plans[[max(p, 0) for p in prev], j], dtype=torch.float32)
-                        start = WarmStart(shift_plan(before.to(device), batch["ego_history"][:, -1].float()),
-                                          torch.tensor([p >= 0 for p in prev], device=device), warm_steps)
+                        start = WarmStart(
+                            shift_plan(before.to(device), batch["ego_history"][:, -1].float()),
+                            torch.tensor([p >= 0 for p in prev], device=device),
+                            warm_steps,
+                        )
                     gen = torch.Generator().manual_seed(stream_seed(seed, "eval_async", b + g))
                     with autocast(device, dtype):
-                        traj = net.plan(batch, video_steps=k, action_steps=action_steps, cache=cache, generator=gen,
-                                        warm_start=start)
+                        traj = net.plan(
+                            batch,
+                            video_steps=k,
+                            action_steps=action_steps,
+                            cache=cache,
+                            generator=gen,
+                            warm_start=start,
+                        )
                     part[idx, j] = traj["trajectory"].float().cpu().numpy()
                 done += 1
                 progress(done, mine)
         except UserError as exc:
             error = exc
         ranks.raise_together(error, "eval_async")
-        plans += ranks.sum(part)      # every rank holds every plan of this round before the next
+        plans += ranks.sum(part)  # every rank holds every plan of this round before the next
         b += len(groups)
     return plans
 
@@ -203,7 +234,7 @@ def score_scenes(metric, scenes, plans, ks: list[int], methods, positions: list[
     from drive.report.score import RolloutCache, baseline_plans, score_scene_methods
 
     index = {s.token: i for i, s in enumerate(scenes)}
-    rollouts = RolloutCache()       # EC reuses the previous frame's simulated plans
+    rollouts = RolloutCache()  # EC reuses the previous frame's simulated plans
     out = np.zeros((len(scenes), len(methods), len(SCORE_KEYS)))
     loaded: dict[str, object] = {}
 
@@ -221,8 +252,14 @@ def score_scenes(metric, scenes, plans, ks: list[int], methods, positions: list[
         s = scenes[i]
         prev_inputs = inputs_of(s.previous) if s.previous else None
         prev_plans = plans_of(s.previous) if s.previous else None
-        rows = score_scene_methods(inputs_of(s.token), plans_of(s.token), previous=prev_inputs,
-                                   previous_plans=prev_plans, human_filter=human_filter, rollouts=rollouts)
+        rows = score_scene_methods(
+            inputs_of(s.token),
+            plans_of(s.token),
+            previous=prev_inputs,
+            previous_plans=prev_plans,
+            human_filter=human_filter,
+            rollouts=rollouts,
+        )
         for m, method in enumerate(methods):
             if method not in rows:
                 out[i, m] = np.nan
@@ -259,11 +296,19 @@ def write_report(ctx: StageContext, metric, scenes, plans, scores, ks, methods, 
         for i, s in enumerate(scenes):
             vals = scores[i, m]
             if all(math.isnan(v) for v in vals):
-                continue                      # the method had no plan here (no human future)
+                continue  # the method had no plan here (no human future)
             row = dict(zip(SCORE_KEYS, map(float, vals)))
             rows.append(row)
-            records.append({"token": s.token, "log": s.log, "timestamp_s": s.timestamp_s, "method": method[0],
-                            "video_steps": method[1], **row})
+            records.append(
+                {
+                    "token": s.token,
+                    "log": s.log,
+                    "timestamp_s": s.timestamp_s,
+                    "method": method[0],
+                    "video_steps": method[1],
+                    **row,
+                }
+            )
         if rows:
             per_method[method] = rows
     report = build_report(per_method, len(scenes), facts)
@@ -309,8 +354,10 @@ def main(ctx: StageContext) -> dict:
     if p["batch_size"] < 1:
         raise UserError(f"eval_async.batch_size: must be >= 1, got {p['batch_size']}")
     if not 0 <= p["warm_start_steps"] < p["action_steps"]:
-        raise UserError(f"eval_async.warm_start_steps: must be in 0..{p['action_steps'] - 1} "
-                        f"(below action_steps), got {p['warm_start_steps']}")
+        raise UserError(
+            f"eval_async.warm_start_steps: must be in 0..{p['action_steps'] - 1} "
+            f"(below action_steps), got {p['warm_start_steps']}"
+        )
     ranks = Ranks(ctx.world_size)
     error: UserError | None = None
     t0 = time.perf_counter()
@@ -327,9 +374,23 @@ def main(ctx: StageContext) -> dict:
     except UserError as exc:
         error = exc
     ranks.raise_together(error, "eval_async")
-    plans = plan_scenes(net, latent, scenes, rows, rounds, ctx.rank, ranks, ks, p["action_steps"], p["cache"],
-                        ctx.seed, device, p["dtype"], p["warm_start_steps"],
-                        progress=lambda done, total: ctx.progress(done, total, "batches"))
+    plans = plan_scenes(
+        net,
+        latent,
+        scenes,
+        rows,
+        rounds,
+        ctx.rank,
+        ranks,
+        ks,
+        p["action_steps"],
+        p["cache"],
+        ctx.seed,
+        device,
+        p["dtype"],
+        p["warm_start_steps"],
+        progress=lambda done, total: ctx.progress(done, total, "batches"),
+    )
     t_plan = time.perf_counter() - t0
     methods = [("brainwam", k) for k in ks] + [(b, None) for b in BASELINES]
     flat = [idx for groups in rounds for idx in groups]
@@ -345,19 +406,31 @@ def main(ctx: StageContext) -> dict:
     if not ctx.is_rank0:
         return {}
     facts = {
-        "config": meta["config"], "variant": meta["variant"], "action_steps": p["action_steps"],
-        "video_steps": ks, "cache": p["cache"], "warm_start_steps": p["warm_start_steps"],
-        "split": p["split"], "human_filter": p["human_filter"],
-        "dtype": p["dtype"], "device": str(device), "seed": ctx.seed,
-        "inputs": {k: {"id": a.id, "stage": a.stage, "kind": a.kind, "version": a.version}
-                   for k, a in ctx.inputs.items()},
+        "config": meta["config"],
+        "variant": meta["variant"],
+        "action_steps": p["action_steps"],
+        "video_steps": ks,
+        "cache": p["cache"],
+        "warm_start_steps": p["warm_start_steps"],
+        "split": p["split"],
+        "human_filter": p["human_filter"],
+        "dtype": p["dtype"],
+        "device": str(device),
+        "seed": ctx.seed,
+        "inputs": {
+            k: {"id": a.id, "stage": a.stage, "kind": a.kind, "version": a.version} for k, a in ctx.inputs.items()
+        },
     }
     # Timings, ranks and threads are run records (run/summary.json), not results: the
     # report's bytes — and so everything downstream — must not depend on them.
     report = write_report(ctx, metric, scenes, plans, scores, ks, methods, facts)
     ctx.log(f"{len(scenes)} scenes, plan {t_plan:.1f} s, score {t_score:.1f} s")
-    summary = {"scenes": len(scenes), "seconds": {"plan": t_plan, "score": t_score},
-               "world_size": ctx.world_size, "torch_threads": torch.get_num_threads()}
+    summary = {
+        "scenes": len(scenes),
+        "seconds": {"plan": t_plan, "score": t_score},
+        "world_size": ctx.world_size,
+        "torch_threads": torch.get_num_threads(),
+    }
     for row in report["rows"]:
         label = row["method"] if row["video_steps"] is None else f"{row['method']}@{row['video_steps']}"
         summary[f"{label}/pdms"] = row["pdms"]

@@ -25,7 +25,7 @@ from pipeline.program import Param, Program, StageContext
 LOG_SET_FILE = "log_set.json"
 LOG_SET_FORMAT = "brainwam.log-set"
 LOG_SET_VERSION = 1
-LOG_INFO_METADATA = "log-info"      # drive.logs.reader.LOG_INFO_METADATA
+LOG_INFO_METADATA = "log-info"  # drive.logs.reader.LOG_INFO_METADATA
 COPY_CHUNK = 8 << 20
 
 
@@ -37,8 +37,11 @@ def observe(params: dict[str, Any]) -> dict:
     folder = Path(params["path"])
     if not folder.is_dir():
         return {"missing": str(folder)}
-    return {"files": [[p.relative_to(folder).as_posix(), p.stat().st_size, p.stat().st_mtime_ns]
-                      for p in _source_logs(folder)]}
+    return {
+        "files": [
+            [p.relative_to(folder).as_posix(), p.stat().st_size, p.stat().st_mtime_ns] for p in _source_logs(folder)
+        ]
+    }
 
 
 PROGRAM = Program(
@@ -95,10 +98,14 @@ def import_file(src: Path, dst: Path, where: str) -> dict:
     copy_file(src, dst)
     landed = sha256_file(dst)
     after_stat = src.stat()
-    if landed != before or (after_stat.st_size, after_stat.st_mtime_ns) != (before_stat.st_size,
-                                                                          before_stat.st_mtime_ns):
-        raise UserError(f"{where}: {src} changed while it was imported (sha256 {before[:12]} before the copy, "
-                        f"{landed[:12]} copied); import it again once it is complete")
+    if landed != before or (after_stat.st_size, after_stat.st_mtime_ns) != (
+        before_stat.st_size,
+        before_stat.st_mtime_ns,
+    ):
+        raise UserError(
+            f"{where}: {src} changed while it was imported (sha256 {before[:12]} before the copy, "
+            f"{landed[:12]} copied); import it again once it is complete"
+        )
     here, there = os.stat(dst), before_stat
     if (here.st_dev, here.st_ino) == (there.st_dev, there.st_ino) or here.st_nlink != 1:
         raise UserError(f"{where}: {dst} shares its inode with another file; the store keeps its own copy")
@@ -123,12 +130,18 @@ def main(ctx: StageContext) -> dict:
         log_id = log_id_of(src)
         if log_id in by_id:
             # Two files of one log would give every scene token twice downstream.
-            raise UserError(f"{where}: {folder}: {by_id[log_id]} and {rel} are the same log "
-                            f"(log_id {log_id!r}); keep one")
+            raise UserError(
+                f"{where}: {folder}: {by_id[log_id]} and {rel} are the same log (log_id {log_id!r}); keep one"
+            )
         by_id[log_id] = rel
         entries.append({"file": rel, "log_id": log_id, **import_file(src, ctx.out_dir / rel, where)})
-    write_json(ctx.out_dir / LOG_SET_FILE, {
-        "format": LOG_SET_FORMAT, "version": LOG_SET_VERSION, "source": str(folder.resolve()),
-        "logs": entries,
-    })
+    write_json(
+        ctx.out_dir / LOG_SET_FILE,
+        {
+            "format": LOG_SET_FORMAT,
+            "version": LOG_SET_VERSION,
+            "source": str(folder.resolve()),
+            "logs": entries,
+        },
+    )
     return {"logs": len(entries), "bytes": sum(e["bytes"] for e in entries)}

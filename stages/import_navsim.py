@@ -34,8 +34,11 @@ def observe(params: dict[str, Any]) -> dict:
     seen = {"logs": [[p.name, p.stat().st_size, p.stat().st_mtime_ns] for p in files]}
     maps = _maps_root(params)
     if maps.is_dir():
-        seen["maps"] = [[p.relative_to(maps).as_posix(), p.stat().st_size, p.stat().st_mtime_ns]
-                        for p in sorted(maps.rglob("*")) if p.is_file() and p.suffix in (".gpkg", ".json")]
+        seen["maps"] = [
+            [p.relative_to(maps).as_posix(), p.stat().st_size, p.stat().st_mtime_ns]
+            for p in sorted(maps.rglob("*"))
+            if p.is_file() and p.suffix in (".gpkg", ".json")
+        ]
     if params["scene_filter"]:
         f = Path(params["scene_filter"])
         seen["scene_filter"] = [f.stat().st_size, f.stat().st_mtime_ns] if f.is_file() else "missing"
@@ -52,10 +55,12 @@ PROGRAM = Program(
         "scene_filter": Param(str, "", "optional NAVSIM scene-filter YAML (navtrain / navtest style)"),
         "max_logs": Param(int, 0, "convert at most this many logs (0: all), for trials"),
         "map_radius": Param(float, 120.0, "metres of map kept around each log's driven path (>= 100)"),
-        "assign_split": Param(str, "", "give every log this scene split (train, val or test); "
-                                       "empty: the caches assign splits by log"),
-        "on_bad_log": Param(str, "skip", "a log that cannot be converted: skip it (printed) or fail",
-                            choices=("skip", "fail")),
+        "assign_split": Param(
+            str, "", "give every log this scene split (train, val or test); empty: the caches assign splits by log"
+        ),
+        "on_bad_log": Param(
+            str, "skip", "a log that cannot be converted: skip it (printed) or fail", choices=("skip", "fail")
+        ),
         "max_skipped": Param(str, "any", "skipped logs allowed: a count ('2'), a share ('25%') or 'any' short of all"),
     },
     doc="Converts a NAVSIM / OpenScene split (log pickles, sensor blobs, nuPlan maps) into MCAP logs.",
@@ -70,8 +75,10 @@ def _check(ctx: StageContext) -> None:
     if p["assign_split"] and p["assign_split"] not in SPLITS:
         raise UserError(f"stage {ctx.stage}: params.assign_split: {p['assign_split']!r} is not one of {list(SPLITS)}")
     if p["map_radius"] < 100.0:
-        raise UserError(f"stage {ctx.stage}: params.map_radius: {p['map_radius']} m is less than the 100 m "
-                        "that scenes and NAVSIM's metric cache use")
+        raise UserError(
+            f"stage {ctx.stage}: params.map_radius: {p['map_radius']} m is less than the 100 m "
+            "that scenes and NAVSIM's metric cache use"
+        )
     if p["max_logs"] < 0:
         raise UserError(f"stage {ctx.stage}: params.max_logs: must be >= 0, got {p['max_logs']}")
 
@@ -96,7 +103,7 @@ def main(ctx: StageContext) -> dict:
     entries, stats, skipped, filtered = [], {}, [], []
     error: UserError | None = None
     start = time.perf_counter()
-    mine = plan.pickles[ctx.rank::ctx.world_size]
+    mine = plan.pickles[ctx.rank :: ctx.world_size]
     try:
         for done, path in enumerate(mine):
             ctx.progress(done, len(mine), "logs")
@@ -120,9 +127,17 @@ def main(ctx: StageContext) -> dict:
     except UserError as exc:
         error = exc
     if error is None:
-        write_json(parts / f"rank-{ctx.rank}-of-{ctx.world_size}.json",
-                   {"entries": entries, "stats": stats, "skipped": skipped, "filtered": filtered,
-                    "seconds": time.perf_counter() - start, "map_read_s": importer.map_read_s})
+        write_json(
+            parts / f"rank-{ctx.rank}-of-{ctx.world_size}.json",
+            {
+                "entries": entries,
+                "stats": stats,
+                "skipped": skipped,
+                "filtered": filtered,
+                "seconds": time.perf_counter() - start,
+                "map_read_s": importer.map_read_s,
+            },
+        )
     ranks.raise_together(error, ctx.stage)
     if not ctx.is_rank0:
         return {}
@@ -130,32 +145,45 @@ def main(ctx: StageContext) -> dict:
     all_entries = sorted((e for m in merged for e in m["entries"]), key=lambda e: e["log_id"])
     all_stats = {k: v for m in merged for k, v in m["stats"].items()}
     all_skipped = sorted((s for m in merged for s in m["skipped"]), key=lambda s: s["item"])
-    all_skipped += [skips.record(name, f"named by the scene filter but not in navsim_logs/{p['split']}")
-                    for name in plan.not_found]
+    all_skipped += [
+        skips.record(name, f"named by the scene filter but not in navsim_logs/{p['split']}") for name in plan.not_found
+    ]
     skips.check(all_skipped, len(plan.pickles) + len(plan.not_found), budget, what="logs", where=ctx.stage)
     if not all_entries:
-        raise UserError(f"{ctx.stage}: no log converted: the scene filter keeps no frame of the "
-                        f"{len(plan.pickles)} logs")
-    write_json(ctx.out_dir / LOG_SET_FILE, {
-        "format": "brainwam.log-set", "version": 1, "source": str(layout.root.resolve()),
-        "importer": "import_navsim", "split": p["split"], "logs": all_entries,
-    })
+        raise UserError(
+            f"{ctx.stage}: no log converted: the scene filter keeps no frame of the {len(plan.pickles)} logs"
+        )
+    write_json(
+        ctx.out_dir / LOG_SET_FILE,
+        {
+            "format": "brainwam.log-set",
+            "version": 1,
+            "source": str(layout.root.resolve()),
+            "importer": "import_navsim",
+            "split": p["split"],
+            "logs": all_entries,
+        },
+    )
     frames = sum(s["frames"] for s in all_stats.values())
     busy = sum(m["seconds"] for m in merged)
-    totals = {k: round(sum(s[k] for s in all_stats.values()), 3)
-              for k in TIMES}
+    totals = {k: round(sum(s[k] for s in all_stats.values()), 3) for k in TIMES}
     totals["map_read_s"] = round(sum(m["map_read_s"] for m in merged), 3)
     missing: dict[str, int] = {}
     for s in all_stats.values():
         for reason, n in s["skipped_images"].items():
             missing[reason] = missing.get(reason, 0) + n
     return {
-        "logs": len(all_entries), "frames": frames, "images": sum(s["images"] for s in all_stats.values()),
+        "logs": len(all_entries),
+        "frames": frames,
+        "images": sum(s["images"] for s in all_stats.values()),
         "bytes": sum(e["bytes"] for e in all_entries),
-        skips.METRICS_KEY: all_skipped, "filtered_out_logs": sorted(n for m in merged for n in m["filtered"]),
+        skips.METRICS_KEY: all_skipped,
+        "filtered_out_logs": sorted(n for m in merged for n in m["filtered"]),
         "left_out_by_max_logs": plan.left_out,
         "images_skipped": missing,
         "dropped_source_frames": sum(s["dropped_source_frames"] for s in all_stats.values()),
-        "frames_per_s": round(frames / busy, 2) if busy > 0 else 0.0, "seconds": totals,
-        "world_size": ctx.world_size, "per_log": all_stats,
+        "frames_per_s": round(frames / busy, 2) if busy > 0 else 0.0,
+        "seconds": totals,
+        "world_size": ctx.world_size,
+        "per_log": all_stats,
     }

@@ -13,13 +13,22 @@ PROGRAM = Program(
     output_kind="metric-cache",
     inputs={"logs": Input("log-set", "a folder of MCAP driving logs with a manifest")},
     params={
-        "splits": Param(list, ["val", "test"], "scene splits to cache (by log, from the spec seed); each must "
-                        "come out non-empty"),
+        "splits": Param(
+            list, ["val", "test"], "scene splits to cache (by log, from the spec seed); each must come out non-empty"
+        ),
         "stride": Param(int, 1, "keep every n-th scene anchor of a log"),
-        "on_bad_log": Param(str, "skip", "a log that fails the log contract: skip it (recorded) or fail the stage",
-                            choices=("skip", "fail")),
-        "max_skipped": Param(str, "any", "most logs that may be skipped: a count ('0', '2'), a percentage "
-                             "of the logs ('25%') or 'any' (any number short of all)"),
+        "on_bad_log": Param(
+            str,
+            "skip",
+            "a log that fails the log contract: skip it (recorded) or fail the stage",
+            choices=("skip", "fail"),
+        ),
+        "max_skipped": Param(
+            str,
+            "any",
+            "most logs that may be skipped: a count ('0', '2'), a percentage "
+            "of the logs ('25%') or 'any' (any number short of all)",
+        ),
     },
     doc="Precompute map, agents, lights, human and PDM-Closed trajectories per evaluation scene.",
 )
@@ -34,10 +43,24 @@ def main(ctx: StageContext) -> dict:
 
     p = ctx.params
     splits = tuple(str(s) for s in p["splits"])
-    config = MetricCacheConfig(split_seed=ctx.seed, splits=splits, required_splits=splits, stride=p["stride"],
-                               on_bad_log=p["on_bad_log"], max_skipped=p["max_skipped"])
-    log_set = open_log_set(ctx.inputs["logs"].path)       # every rank: a bad set fails before any work
-    summary = build_metric_cache(log_set, ctx.out_dir, ctx.checkpoint_dir / PARTS_DIR,
-                                 config, rank=ctx.rank, world_size=ctx.world_size, ranks=Ranks(ctx.world_size),
-                                 echo=ctx.log, progress=lambda done, total: ctx.progress(done, total, "logs"))
+    config = MetricCacheConfig(
+        split_seed=ctx.seed,
+        splits=splits,
+        required_splits=splits,
+        stride=p["stride"],
+        on_bad_log=p["on_bad_log"],
+        max_skipped=p["max_skipped"],
+    )
+    log_set = open_log_set(ctx.inputs["logs"].path)  # every rank: a bad set fails before any work
+    summary = build_metric_cache(
+        log_set,
+        ctx.out_dir,
+        ctx.checkpoint_dir / PARTS_DIR,
+        config,
+        rank=ctx.rank,
+        world_size=ctx.world_size,
+        ranks=Ranks(ctx.world_size),
+        echo=ctx.log,
+        progress=lambda done, total: ctx.progress(done, total, "logs"),
+    )
     return summary or {}

@@ -65,8 +65,9 @@ def config_from_dict(data: dict, cls: type, where: str):
         raise UserError(f"{where}: {e}") from None
 
 
-def save_model(out_dir: str | Path, model, config_name: str, variant: str, *,
-               extra: dict | None = None, **build_kwargs) -> Path:
+def save_model(
+    out_dir: str | Path, model, config_name: str, variant: str, *, extra: dict | None = None, **build_kwargs
+) -> Path:
     """Write `model.safetensors` and `model.json` into `out_dir` (atomically); returns out_dir.
 
     `build_kwargs` are the arguments `model.build` was called with besides config and
@@ -89,16 +90,19 @@ def save_model(out_dir: str | Path, model, config_name: str, variant: str, *,
     build = {k: (str(v) if isinstance(v, Path) else v) for k, v in build_kwargs.items()}
     build.setdefault("seed", int(getattr(model, "seed", 0)))
     write_bytes(out / MODEL_WEIGHTS, save(state))
-    write_json(out / MODEL_JSON, {
-        "format": FORMAT,
-        "config": config_name,
-        "variant": variant,
-        "build": build,
-        "model_config": _plain(model.cfg),
-        "tensors": len(state),
-        "parameters": int(sum(p.numel() for p in model.parameters())),
-        "extra": dict(extra or {}),
-    })
+    write_json(
+        out / MODEL_JSON,
+        {
+            "format": FORMAT,
+            "config": config_name,
+            "variant": variant,
+            "build": build,
+            "model_config": _plain(model.cfg),
+            "tensors": len(state),
+            "parameters": int(sum(p.numel() for p in model.parameters())),
+            "extra": dict(extra or {}),
+        },
+    )
     return out
 
 
@@ -158,8 +162,12 @@ def load_model(artifact, device=None):
             raise UserError(f"{root / MODEL_JSON}: build.{key} folder {folder} does not exist")
     weights = root / MODEL_WEIGHTS
     state = read_safetensors(weights, "model weights")
-    net = model_pkg.build(cfg, seed=int(build.get("seed", 0)), pretrained_video=build.get("pretrained_video"),
-                          pretrained_vlm=build.get("pretrained_vlm"))
+    net = model_pkg.build(
+        cfg,
+        seed=int(build.get("seed", 0)),
+        pretrained_video=build.get("pretrained_video"),
+        pretrained_vlm=build.get("pretrained_vlm"),
+    )
     want = net.state_dict()
     missing = sorted(set(want) - set(state))
     unexpected = sorted(set(state) - set(want))
@@ -168,8 +176,9 @@ def load_model(artifact, device=None):
         raise UserError(f"{weights}: {kind} tensor {key} ({len(missing)} missing, {len(unexpected)} unexpected)")
     for key, value in state.items():
         if tuple(value.shape) != tuple(want[key].shape):
-            raise UserError(f"{weights}: tensor {key} has shape {tuple(value.shape)}, "
-                            f"the model wants {tuple(want[key].shape)}")
+            raise UserError(
+                f"{weights}: tensor {key} has shape {tuple(value.shape)}, the model wants {tuple(want[key].shape)}"
+            )
     net.load_state_dict(state, strict=True)
     net.eval()
     if device is not None:

@@ -101,8 +101,7 @@ def build_optimizer(model, cfg: AdamW):
     import torch
 
     cfg.check()
-    return torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas),
-                             eps=cfg.eps)
+    return torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps)
 
 
 def build_schedule(optimizer, schedule: Schedule, steps: int):

@@ -7,8 +7,10 @@ from pipeline.program import Input, Program, StageContext
 PROGRAM = Program(
     name="smoke_report",
     output_kind="report",
-    inputs={"model": Input("checkpoint", "trained weights (model.safetensors)"),
-            "data": Input("dataset", "data.safetensors with x and y")},
+    inputs={
+        "model": Input("checkpoint", "trained weights (model.safetensors)"),
+        "data": Input("dataset", "data.safetensors with x and y"),
+    },
     doc="Writes report.json with the model's mean squared error on the dataset.",
 )
 

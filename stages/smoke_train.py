@@ -30,8 +30,9 @@ PROGRAM = Program(
         "grad_accum": Param(int, 1, "micro-batches per optimizer step"),
         "grad_clip": Param(float, 1.0, "max gradient norm (<= 0 disables)"),
         "bf16": Param(bool, False, "bfloat16 autocast"),
-        "progress_every_s": Param(float, 2.0, "seconds between progress lines and progress.json updates",
-                                  affects_result=False),
+        "progress_every_s": Param(
+            float, 2.0, "seconds between progress lines and progress.json updates", affects_result=False
+        ),
     },
     doc="Tiny MLP regression for smoke-testing training, checkpoints and resume.",
 )
@@ -89,14 +90,17 @@ def build_task(ctx: StageContext):
 
     def build_model(_gen):
         return nn.Sequential(
-            nn.Linear(x.shape[1], p["hidden"]), nn.Tanh(),
-            nn.Linear(p["hidden"], p["hidden"]), nn.Tanh(),
+            nn.Linear(x.shape[1], p["hidden"]),
+            nn.Tanh(),
+            nn.Linear(p["hidden"], p["hidden"]),
+            nn.Tanh(),
             nn.Linear(p["hidden"], y.shape[1]),
         )
 
     def build_data(spec):
-        return ShuffledSource(lambda idx: (x[idx], y[idx]), x.shape[0], p["batch_size"], spec,
-                              where=f"stage {ctx.stage}")
+        return ShuffledSource(
+            lambda idx: (x[idx], y[idx]), x.shape[0], p["batch_size"], spec, where=f"stage {ctx.stage}"
+        )
 
     def step(model, batch, info):
         xb, yb = (t.to(info.device) for t in batch)
@@ -112,10 +116,15 @@ def train_config(p: dict[str, Any]):
     from stages.trainer import TrainConfig
 
     return TrainConfig(
-        steps=p["steps"], optimizer=AdamW(lr=p["lr"], weight_decay=0.01),
+        steps=p["steps"],
+        optimizer=AdamW(lr=p["lr"], weight_decay=0.01),
         schedule=WarmupCosine(warmup=max(1, p["steps"] // 10), min_lr_ratio=0.1),
-        save_every=p["save_every"], keep_last=p["keep_last"], grad_clip=p["grad_clip"],
-        grad_accum=p["grad_accum"], bf16=p["bf16"], progress_every_s=p["progress_every_s"],
+        save_every=p["save_every"],
+        keep_last=p["keep_last"],
+        grad_clip=p["grad_clip"],
+        grad_accum=p["grad_accum"],
+        bf16=p["bf16"],
+        progress_every_s=p["progress_every_s"],
     )
 
 

@@ -28,12 +28,19 @@ PROGRAM = Program(
     },
     params={
         **common_params(),
-        "variant": Param(str, "brainwam", "model variant trained in stage 3",
-                         choices=("brainwam", "cab-only", "cif-only", "tri-mot")),
-        "ego_token": Param(str, "vla", "which action experts carry the ego-state token E: vla (the VLA "
-                           "expert only, the paper) or both (the WAM expert too)", choices=("vla", "both")),
-        "mode": Param(str, "frozen", "frozen: only CAB, fusion and decoder train; full: everything",
-                      choices=("frozen", "full")),
+        "variant": Param(
+            str, "brainwam", "model variant trained in stage 3", choices=("brainwam", "cab-only", "cif-only", "tri-mot")
+        ),
+        "ego_token": Param(
+            str,
+            "vla",
+            "which action experts carry the ego-state token E: vla (the VLA "
+            "expert only, the paper) or both (the WAM expert too)",
+            choices=("vla", "both"),
+        ),
+        "mode": Param(
+            str, "frozen", "frozen: only CAB, fusion and decoder train; full: everything", choices=("frozen", "full")
+        ),
     },
     doc="Stage 3: load both branch checkpoints, freeze them, train CAB + CIF + decoder on L_fuse.",
 )
@@ -60,8 +67,10 @@ def check_ego_token(net, name: str, artifact, want: str) -> None:
     from base.errors import UserError
 
     if name == "wam" and net.cfg.ego_token != want:
-        raise UserError(f"input wam ({artifact.stage}:v{artifact.version}, {artifact.path}): its WAM expert was "
-                        f"trained with ego_token {net.cfg.ego_token!r}, this stage builds {want!r}")
+        raise UserError(
+            f"input wam ({artifact.stage}:v{artifact.version}, {artifact.path}): its WAM expert was "
+            f"trained with ego_token {net.cfg.ego_token!r}, this stage builds {want!r}"
+        )
 
 
 def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
@@ -74,8 +83,7 @@ def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
 
     p = ctx.params
     check_params(p, ctx.stage)
-    cfg = dataclasses.replace(model.with_variant(model.get_config(p["model"]), p["variant"]),
-                              ego_token=p["ego_token"])
+    cfg = dataclasses.replace(model.with_variant(model.get_config(p["model"]), p["variant"]), ego_token=p["ego_token"])
     branches = {}
     for name, variant, attr in BRANCHES:
         meta, net = load_branch(ctx.inputs[name], name, variant, p["model"])
@@ -102,8 +110,10 @@ def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
             except RuntimeError as exc:
                 first = str(exc).strip().splitlines()
                 detail = first[1].strip() if len(first) > 1 else first[0]
-                raise UserError(f"input {name} ({ctx.inputs[name].path}): its {attr} weights do not fit "
-                                f"the {p['variant']} model: {detail}") from None
+                raise UserError(
+                    f"input {name} ({ctx.inputs[name].path}): its {attr} weights do not fit "
+                    f"the {p['variant']} model: {detail}"
+                ) from None
         return net
 
     def prepare(net) -> list[str]:
@@ -111,8 +121,14 @@ def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
         return [attr for _, _, attr in BRANCHES] if p["mode"] == "frozen" else []
 
     plan = StagePlan(
-        stage="fuse", config=cfg, config_name=p["model"], variant=p["variant"],
-        build_net=build_net, build_kwargs=build_kwargs, prepare=prepare, build_replica=replica,
+        stage="fuse",
+        config=cfg,
+        config_name=p["model"],
+        variant=p["variant"],
+        build_net=build_net,
+        build_kwargs=build_kwargs,
+        prepare=prepare,
+        build_replica=replica,
         extra={"mode": p["mode"], "branches": {n: ctx.inputs[n].digest for n, _, _ in BRANCHES}},
     )
     summary = run_stage(ctx, plan, ctx.inputs["cache"], wrap_task)

@@ -17,10 +17,17 @@ PROGRAM = Program(
     inputs={"cache": Input("latent-cache", "cached training samples (train and val splits)")},
     params={
         **common_params(),
-        "variant": Param(str, "vla-only", "the model this stage trains: the VLA branch alone "
-                         "(also the paper's vla-only row)", choices=("vla-only",)),
-        "pretrained_vlm": Param(str, "", "transformers Qwen3-VL-4B folder to start from (and its "
-                                "tokenizer); empty: random init, byte tokenizer"),
+        "variant": Param(
+            str,
+            "vla-only",
+            "the model this stage trains: the VLA branch alone (also the paper's vla-only row)",
+            choices=("vla-only",),
+        ),
+        "pretrained_vlm": Param(
+            str,
+            "",
+            "transformers Qwen3-VL-4B folder to start from (and its tokenizer); empty: random init, byte tokenizer",
+        ),
     },
     doc="Stage 2: train the VLA branch (L_sem) on the latent cache.",
 )
@@ -29,5 +36,4 @@ PROGRAM = Program(
 def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
     from stages.training_common import run_branch_stage
 
-    return run_branch_stage(ctx, stage="vla", variant="vla-only", pretrained_key="pretrained_vlm",
-                            wrap_task=wrap_task)
+    return run_branch_stage(ctx, stage="vla", variant="vla-only", pretrained_key="pretrained_vlm", wrap_task=wrap_task)

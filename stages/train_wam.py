@@ -19,10 +19,19 @@ PROGRAM = Program(
     inputs={"cache": Input("latent-cache", "cached training samples (train and val splits)")},
     params={
         **common_params(),
-        "variant": Param(str, "wam-only", "the model this stage trains: the WAM branch alone "
-                         "(also the paper's wam-only row)", choices=("wam-only",)),
-        "ego_token": Param(str, "vla", "which action experts carry the ego-state token E: vla (the VLA "
-                           "expert only, the paper) or both (the WAM expert too)", choices=("vla", "both")),
+        "variant": Param(
+            str,
+            "wam-only",
+            "the model this stage trains: the WAM branch alone (also the paper's wam-only row)",
+            choices=("wam-only",),
+        ),
+        "ego_token": Param(
+            str,
+            "vla",
+            "which action experts carry the ego-state token E: vla (the VLA "
+            "expert only, the paper) or both (the WAM expert too)",
+            choices=("vla", "both"),
+        ),
         "pretrained_video": Param(str, "", "diffusers Wan2.2-TI2V-5B folder to start from; empty: random init"),
     },
     doc="Stage 1: train the WAM branch (L_vid + lambda * L_pred) on the latent cache.",
@@ -32,5 +41,6 @@ PROGRAM = Program(
 def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
     from stages.training_common import run_branch_stage
 
-    return run_branch_stage(ctx, stage="wam", variant="wam-only", pretrained_key="pretrained_video",
-                            wrap_task=wrap_task)
+    return run_branch_stage(
+        ctx, stage="wam", variant="wam-only", pretrained_key="pretrained_video", wrap_task=wrap_task
+    )

@@ -79,12 +79,12 @@ class TrainConfig:
     schedule: Schedule = field(default_factory=Constant)
     save_every: int = 3000
     keep_last: int = 2
-    grad_clip: float = 1.0          # max global grad norm; <= 0 disables clipping
-    grad_accum: int = 1             # micro-batches per optimizer step
-    bf16: bool = False              # autocast the step (and validation) to bfloat16
-    log_every: int = 1              # metrics.jsonl / TensorBoard every N steps
-    val_every: int = 0              # validate after every N-th step (0: after the last only)
-    progress_every_s: float = 5.0   # progress line and progress.json cadence
+    grad_clip: float = 1.0  # max global grad norm; <= 0 disables clipping
+    grad_accum: int = 1  # micro-batches per optimizer step
+    bf16: bool = False  # autocast the step (and validation) to bfloat16
+    log_every: int = 1  # metrics.jsonl / TensorBoard every N steps
+    val_every: int = 0  # validate after every N-th step (0: after the last only)
+    progress_every_s: float = 5.0  # progress line and progress.json cadence
 
     def validate(self) -> None:
         for name in ("steps", "grad_accum", "log_every"):
@@ -138,12 +138,12 @@ def placement(ctx: StageContext) -> Placement:
 
 @dataclass
 class StepInfo:
-    step: int          # 1-based index of the optimizer step being computed
-    micro: int         # micro-batch index within the step
+    step: int  # 1-based index of the optimizer step being computed
+    micro: int  # micro-batch index within the step
     rank: int
     world_size: int
     device: Any
-    generator: Any     # this rank's torch.Generator (noise, timesteps, dropout masks)
+    generator: Any  # this rank's torch.Generator (noise, timesteps, dropout masks)
 
 
 def replicate(model, where: Placement):
@@ -159,12 +159,12 @@ def replicate(model, where: Placement):
 class TrainTask:
     """The hooks of one training program (see the module docstring for their order)."""
 
-    build_model: Callable[[Any], Any]                        # (init generator) -> nn.Module
+    build_model: Callable[[Any], Any]  # (init generator) -> nn.Module
     build_data: Callable[[DataSpec], DataSource]
-    step: Callable[[Any, Any, StepInfo], dict[str, Any]]     # (module, batch, info) -> loss terms
+    step: Callable[[Any, Any, StepInfo], dict[str, Any]]  # (module, batch, info) -> loss terms
     parallelize: Callable[[Any, Placement], Any] = replicate
-    validate: Callable[[Any, int], None] | None = None       # (model, steps done)
-    export: Callable[[Any], dict[str, Any]] | None = None    # (model) -> summary additions
+    validate: Callable[[Any, int], None] | None = None  # (model, steps done)
+    export: Callable[[Any], dict[str, Any]] | None = None  # (model) -> summary additions
     name: str = "train"
 
 
@@ -178,12 +178,18 @@ class EpochSource:
     the global number of samples consumed, so `seek` can reposition for another world size.
     """
 
-    def __init__(self, order: Callable[[int], Any], fetch: Callable[[Any], Any], num_samples: int,
-                 global_batch: int, spec: DataSpec, where: str = "data"):
+    def __init__(
+        self,
+        order: Callable[[int], Any],
+        fetch: Callable[[Any], Any],
+        num_samples: int,
+        global_batch: int,
+        spec: DataSpec,
+        where: str = "data",
+    ):
         if global_batch < 1 or global_batch % spec.world_size:
             raise UserError(
-                f"{where}: batch size {global_batch} is not a positive multiple of "
-                f"world size {spec.world_size}"
+                f"{where}: batch size {global_batch} is not a positive multiple of world size {spec.world_size}"
             )
         if num_samples < global_batch:
             raise UserError(f"{where}: {num_samples} samples < batch size {global_batch}")
@@ -216,16 +222,14 @@ class EpochSource:
     def load_state_dict(self, state: dict[str, int]) -> None:
         if int(state["global_batch"]) != self.global_batch:
             raise UserError(
-                f"data position was saved for batch size {state['global_batch']}, "
-                f"this run uses {self.global_batch}"
+                f"data position was saved for batch size {state['global_batch']}, this run uses {self.global_batch}"
             )
         self.epoch, self.batch = int(state["epoch"]), int(state["batch"])
 
     def seek(self, samples_seen: int) -> None:
         if samples_seen % self.global_batch:
             raise UserError(
-                f"data position: {samples_seen} samples is not a whole number of "
-                f"batches of {self.global_batch}"
+                f"data position: {samples_seen} samples is not a whole number of batches of {self.global_batch}"
             )
         self.epoch, self.batch = divmod(samples_seen // self.global_batch, self.batches_per_epoch)
 
@@ -233,8 +237,9 @@ class EpochSource:
 class ShuffledSource(EpochSource):
     """An EpochSource whose epoch order is a permutation drawn from (seed, epoch)."""
 
-    def __init__(self, fetch: Callable[[Any], Any], num_samples: int, global_batch: int, spec: DataSpec,
-                 where: str = "data"):
+    def __init__(
+        self, fetch: Callable[[Any], Any], num_samples: int, global_batch: int, spec: DataSpec, where: str = "data"
+    ):
         def order(epoch: int):
             import torch
 
@@ -274,9 +279,7 @@ def capture_rank_state(stream, data: DataSource) -> dict[str, Any]:
         "rng.numpy_keys": torch.from_numpy(np_keys.astype(np.int64)),
         "rng.numpy_meta": torch.tensor([np_pos, np_has_gauss, np_gauss], dtype=torch.float64),
         "rng.python": torch.tensor(py_internal, dtype=torch.int64),
-        "rng.python_meta": torch.tensor(
-            [py_version, py_gauss is not None, py_gauss or 0.0], dtype=torch.float64
-        ),
+        "rng.python_meta": torch.tensor([py_version, py_gauss is not None, py_gauss or 0.0], dtype=torch.float64),
     }
     if torch.cuda.is_available():
         state["rng.cuda"] = torch.cuda.get_rng_state()
@@ -296,14 +299,10 @@ def restore_rank_state(state: dict[str, Any], stream, data: DataSource) -> None:
         ("MT19937", state["rng.numpy_keys"].numpy().astype(np.uint32), int(meta[0]), int(meta[1]), meta[2])
     )
     py_meta = state["rng.python_meta"].tolist()
-    random.setstate(
-        (int(py_meta[0]), tuple(state["rng.python"].tolist()), py_meta[2] if py_meta[1] else None)
-    )
+    random.setstate((int(py_meta[0]), tuple(state["rng.python"].tolist()), py_meta[2] if py_meta[1] else None))
     if "rng.cuda" in state:
         torch.cuda.set_rng_state(state["rng.cuda"])
-    data.load_state_dict(
-        {k[len("data."):]: int(v) for k, v in state.items() if k.startswith("data.")}
-    )
+    data.load_state_dict({k[len("data.") :]: int(v) for k, v in state.items() if k.startswith("data.")})
 
 
 # -- signals -----------------------------------------------------------------------
@@ -368,9 +367,11 @@ class _Reporter:
             from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
             self.bar = Progress(
-                TextColumn(f"{ctx.stage}"), BarColumn(),
+                TextColumn(f"{ctx.stage}"),
+                BarColumn(),
                 TextColumn("step {task.completed}/{task.total}"),
-                TextColumn("loss {task.fields[loss]}"), TextColumn("{task.fields[rate]} it/s"),
+                TextColumn("loss {task.fields[loss]}"),
+                TextColumn("{task.fields[rate]} it/s"),
                 TimeRemainingColumn(),
             )
             self.bar.start()
@@ -397,8 +398,7 @@ class _Reporter:
             if key != "step" and isinstance(value, (int, float)):
                 self.tb.add_scalar(key.replace(".", "/"), value, record["step"])
 
-    def progress(self, step: int, loss: float | None, state: str = "running", force: bool = False,
-                 **more: Any) -> None:
+    def progress(self, step: int, loss: float | None, state: str = "running", force: bool = False, **more: Any) -> None:
         if not self.active:
             return
         now = time.monotonic()
@@ -409,8 +409,14 @@ class _Reporter:
         finite_loss = loss if loss is not None and math.isfinite(loss) else None
         write_json(
             self.ctx.work_dir / "progress.json",
-            {"step": step, "total": self.cfg.steps, "loss": finite_loss,
-             "eta_s": round(eta, 1) if math.isfinite(eta) else None, "state": state, **more},
+            {
+                "step": step,
+                "total": self.cfg.steps,
+                "loss": finite_loss,
+                "eta_s": round(eta, 1) if math.isfinite(eta) else None,
+                "state": state,
+                **more,
+            },
         )
         loss_text = f"{loss:.5g}" if loss is not None else "-"
         if self.bar is not None:
@@ -418,8 +424,10 @@ class _Reporter:
         elif step != self.printed:
             self.printed = step
             eta_text = f"{eta:.0f}s" if math.isfinite(eta) else "-"
-            print(f"[{self.ctx.stage}] step {step}/{self.cfg.steps} loss {loss_text} "
-                  f"{rate:.2f} it/s eta {eta_text}", flush=True)
+            print(
+                f"[{self.ctx.stage}] step {step}/{self.cfg.steps} loss {loss_text} {rate:.2f} it/s eta {eta_text}",
+                flush=True,
+            )
 
     def close(self) -> None:
         if self.bar is not None:
@@ -589,7 +597,10 @@ class _Run:
         if latest > self.cfg.steps:
             raise UserError(f"{folder}: checkpoint step {latest} is beyond steps={self.cfg.steps}")
         restored = self.manager.load(
-            latest, model=self.model, optimizer=self.optimizer, scheduler=self.scheduler,
+            latest,
+            model=self.model,
+            optimizer=self.optimizer,
+            scheduler=self.scheduler,
             rank_state=capture_rank_state(self.stream, self.data),
         )
         saved_sps = restored.extra.get("samples_per_step")
@@ -614,10 +625,12 @@ class _Run:
         _seed_globals(ctx.seed, where.rank, latest)
         self.stream.manual_seed(_stream_seed(ctx.seed, where.rank, latest))
         if where.rank == 0:
-            ctx.log(f"notice: {folder.name} was saved with {restored.saved_world_size} ranks, "
-                    f"resuming on {where.world_size}: model/optimizer resharded, data position recomputed "
-                    f"from {latest * self.samples_per_step} samples, per-rank RNG re-derived from "
-                    f"(seed, step {latest}, rank)")
+            ctx.log(
+                f"notice: {folder.name} was saved with {restored.saved_world_size} ranks, "
+                f"resuming on {where.world_size}: model/optimizer resharded, data position recomputed "
+                f"from {latest * self.samples_per_step} samples, per-rank RNG re-derived from "
+                f"(seed, step {latest}, rank)"
+            )
         return latest
 
     def _autocast(self):
@@ -679,18 +692,29 @@ class _Run:
     def record(self, sums: dict[str, Any], grad_norm, lr: float, dt: float, waited: float) -> dict[str, Any]:
         keys = sorted(sums)
         self.last_terms = dict(zip(keys, _reduce_mean([float(sums[k]) for k in keys], self.where.device)))
-        record = {"step": self.step, "lr": lr, "grad_norm": float(grad_norm),
-                  "samples_per_s": self.samples_per_step / dt if dt > 0 else 0.0,
-                  "data_wait_frac": waited / dt if dt > 0 else 0.0}
+        record = {
+            "step": self.step,
+            "lr": lr,
+            "grad_norm": float(grad_norm),
+            "samples_per_s": self.samples_per_step / dt if dt > 0 else 0.0,
+            "data_wait_frac": waited / dt if dt > 0 else 0.0,
+        }
         record.update({f"loss.{k}" if k != "loss" else "loss": v for k, v in self.last_terms.items()})
         return record
 
     def save(self) -> None:
         self.manager.save(
-            self.step, model=self.model, optimizer=self.optimizer, scheduler=self.scheduler,
+            self.step,
+            model=self.model,
+            optimizer=self.optimizer,
+            scheduler=self.scheduler,
             rank_state=capture_rank_state(self.stream, self.data),
-            extra={"samples_seen": self.step * self.samples_per_step, "samples_per_step": self.samples_per_step,
-                   "seed": self.ctx.seed, "steps": self.cfg.steps},
+            extra={
+                "samples_seen": self.step * self.samples_per_step,
+                "samples_per_step": self.samples_per_step,
+                "seed": self.ctx.seed,
+                "steps": self.cfg.steps,
+            },
         )
         self.saved.append(self.step)
 
@@ -710,8 +734,10 @@ class _Run:
         export = self.task.export or (lambda model: export_weights(self.ctx, model))
         extra = export(self.model) or {}
         if self.where.rank == 0:
-            write_json(self.ctx.out_dir / "train_state.json",
-                       {"step": self.step, "samples_seen": self.step * self.samples_per_step, "seed": self.ctx.seed})
+            write_json(
+                self.ctx.out_dir / "train_state.json",
+                {"step": self.step, "samples_seen": self.step * self.samples_per_step, "seed": self.ctx.seed},
+            )
         return extra
 
     def stop_nonfinite(self, reporter: _Reporter, loss: float, grad_norm: float) -> TrainingStopped:
@@ -725,8 +751,7 @@ class _Run:
         )
         if self.where.rank == 0:
             print(f"error: {self.ctx.stage}: {message}", file=sys.stderr, flush=True)
-        reporter.progress(self.step, None, state="nonfinite", force=True, exit_code=EXIT_NONFINITE,
-                          message=message)
+        reporter.progress(self.step, None, state="nonfinite", force=True, exit_code=EXIT_NONFINITE, message=message)
         return TrainingStopped(EXIT_NONFINITE, message)
 
     def stop_preempted(self, reporter: _Reporter, signum: int, loss: float | None) -> TrainingStopped:
@@ -735,6 +760,5 @@ class _Run:
         message = f"preempted by {signal.Signals(signum).name} at step {self.step}; saved {step_name(self.step)}"
         if self.where.rank == 0:
             self.ctx.log(message)
-        reporter.progress(self.step, loss, state="preempted", force=True, exit_code=EXIT_PREEMPTED,
-                          message=message)
+        reporter.progress(self.step, loss, state="preempted", force=True, exit_code=EXIT_PREEMPTED, message=message)
         return TrainingStopped(EXIT_PREEMPTED, message)

@@ -39,18 +39,35 @@ from pipeline.program import Param, StageContext
 from stages.optim import SCHEDULES, AdamW, schedule_named
 from stages.trainer import DataSpec, EpochSource, TrainConfig
 
-VAL_FILE = "val.jsonl"       # in checkpoint_dir (kept across attempts) and in out/run/
+VAL_FILE = "val.jsonl"  # in checkpoint_dir (kept across attempts) and in out/run/
 SHARDINGS = ("auto", "ddp", "zero2")
 
 
 def common_params(**defaults: Any) -> dict[str, Param]:
     """The params of every training stage; `defaults` overrides a default per stage."""
     d = {
-        "model": "tiny", "steps": 100_000, "batch_size": 48, "lr": 5e-5, "schedule": "warmup-cosine",
-        "warmup": 200, "min_lr_ratio": 0.0, "weight_decay": 0.01, "adam_beta1": 0.9, "adam_beta2": 0.999,
-        "adam_eps": 1e-8, "save_every": 3000, "keep_last": 2, "grad_clip": 1.0, "grad_accum": 1,
-        "bf16": False, "activation_checkpointing": False, "sharding": "auto", "val_every": 1000,
-        "val_samples": 256, "log_every": 1, "progress_every_s": 2.0,
+        "model": "tiny",
+        "steps": 100_000,
+        "batch_size": 48,
+        "lr": 5e-5,
+        "schedule": "warmup-cosine",
+        "warmup": 200,
+        "min_lr_ratio": 0.0,
+        "weight_decay": 0.01,
+        "adam_beta1": 0.9,
+        "adam_beta2": 0.999,
+        "adam_eps": 1e-8,
+        "save_every": 3000,
+        "keep_last": 2,
+        "grad_clip": 1.0,
+        "grad_accum": 1,
+        "bf16": False,
+        "activation_checkpointing": False,
+        "sharding": "auto",
+        "val_every": 1000,
+        "val_samples": 256,
+        "log_every": 1,
+        "progress_every_s": 2.0,
     }
     unknown = set(defaults) - set(d)
     if unknown:
@@ -59,11 +76,18 @@ def common_params(**defaults: Any) -> dict[str, Param]:
     return {
         "model": Param(str, d["model"], "model config", choices=("tiny", "small", "paper")),
         "steps": Param(int, d["steps"], "optimizer steps"),
-        "batch_size": Param(int, d["batch_size"], "global batch per micro-batch, all ranks together "
-                            "(per-rank batch = batch_size / world size)"),
+        "batch_size": Param(
+            int,
+            d["batch_size"],
+            "global batch per micro-batch, all ranks together (per-rank batch = batch_size / world size)",
+        ),
         "lr": Param(float, d["lr"], "peak AdamW learning rate"),
-        "schedule": Param(str, d["schedule"], "lr schedule after the warmup: cosine decay to "
-                          "min_lr_ratio, or constant", choices=SCHEDULES),
+        "schedule": Param(
+            str,
+            d["schedule"],
+            "lr schedule after the warmup: cosine decay to min_lr_ratio, or constant",
+            choices=SCHEDULES,
+        ),
         "warmup": Param(int, d["warmup"], "linear warmup steps before the schedule"),
         "min_lr_ratio": Param(float, d["min_lr_ratio"], "cosine floor as a fraction of the peak lr"),
         "weight_decay": Param(float, d["weight_decay"], "AdamW weight decay (matrices only)"),
@@ -75,15 +99,26 @@ def common_params(**defaults: Any) -> dict[str, Param]:
         "grad_clip": Param(float, d["grad_clip"], "max global gradient norm (<= 0 disables)"),
         "grad_accum": Param(int, d["grad_accum"], "micro-batches per optimizer step"),
         "bf16": Param(bool, d["bf16"], "bfloat16 autocast of the forward pass"),
-        "activation_checkpointing": Param(bool, d["activation_checkpointing"],
-                                          "recompute per-layer FFN activations in backward"),
-        "sharding": Param(str, d["sharding"], "ddp (replicated), zero2 (FSDP2, reshard_after_forward=False); "
-                          "auto: zero2 for the paper config, else ddp", choices=SHARDINGS),
-        "val_every": Param(int, d["val_every"], "validation loss every N steps (and at the start and end)", affects_result=False),
+        "activation_checkpointing": Param(
+            bool, d["activation_checkpointing"], "recompute per-layer FFN activations in backward"
+        ),
+        "sharding": Param(
+            str,
+            d["sharding"],
+            "ddp (replicated), zero2 (FSDP2, reshard_after_forward=False); auto: zero2 for the paper config, else ddp",
+            choices=SHARDINGS,
+        ),
+        "val_every": Param(
+            int, d["val_every"], "validation loss every N steps (and at the start and end)", affects_result=False
+        ),
         "val_samples": Param(int, d["val_samples"], "val-split samples per validation (0: all)", affects_result=False),
         "log_every": Param(int, d["log_every"], "metrics.jsonl / TensorBoard every N steps", affects_result=False),
-        "progress_every_s": Param(float, d["progress_every_s"], "seconds between progress lines and "
-                                  "progress.json updates", affects_result=False),
+        "progress_every_s": Param(
+            float,
+            d["progress_every_s"],
+            "seconds between progress lines and progress.json updates",
+            affects_result=False,
+        ),
     }
 
 
@@ -117,11 +152,17 @@ def train_config(p: dict[str, Any]) -> TrainConfig:
     """The trainer's config for a stage's params: AdamW, the lr schedule, cadence, switches."""
     return TrainConfig(
         steps=p["steps"],
-        optimizer=AdamW(lr=p["lr"], betas=(p["adam_beta1"], p["adam_beta2"]), eps=p["adam_eps"],
-                        weight_decay=p["weight_decay"]),
+        optimizer=AdamW(
+            lr=p["lr"], betas=(p["adam_beta1"], p["adam_beta2"]), eps=p["adam_eps"], weight_decay=p["weight_decay"]
+        ),
         schedule=schedule_named(p["schedule"], p["warmup"], p["min_lr_ratio"]),
-        save_every=p["save_every"], keep_last=p["keep_last"], grad_clip=p["grad_clip"],
-        grad_accum=p["grad_accum"], bf16=p["bf16"], log_every=p["log_every"], val_every=p["val_every"],
+        save_every=p["save_every"],
+        keep_last=p["keep_last"],
+        grad_clip=p["grad_clip"],
+        grad_accum=p["grad_accum"],
+        bf16=p["bf16"],
+        log_every=p["log_every"],
+        val_every=p["val_every"],
         progress_every_s=p["progress_every_s"],
     )
 
@@ -136,24 +177,24 @@ class CacheSource(EpochSource):
     epoch order is `CacheLoader.order` (the one every loader of this split and seed uses).
     """
 
-    def __init__(self, cache, global_batch: int, seed: int, rank: int, world_size: int,
-                 split: str = "train", where: str = "data"):
+    def __init__(
+        self, cache, global_batch: int, seed: int, rank: int, world_size: int, split: str = "train", where: str = "data"
+    ):
         from drive.cache.loader import CacheLoader
         from drive.cache.threads import cpu_threads
 
         if global_batch < 1 or global_batch % world_size:
-            raise UserError(f"{where}: batch size {global_batch} is not a positive multiple of "
-                            f"world size {world_size}")
-        loader = CacheLoader(cache, global_batch // world_size, seed=seed, split=split,
-                             rank=rank, world_size=world_size, workers=0)
+            raise UserError(f"{where}: batch size {global_batch} is not a positive multiple of world size {world_size}")
+        loader = CacheLoader(
+            cache, global_batch // world_size, seed=seed, split=split, rank=rank, world_size=world_size, workers=0
+        )
 
         def fetch(rows):
             # One thread: a parallel copy of a small batch loses to its own wake-up cost.
             with cpu_threads(1):
                 return loader.cache.gather(rows, loader.keys)
 
-        super().__init__(loader.order, fetch, len(loader.rows), global_batch,
-                         DataSpec(seed, rank, world_size), where)
+        super().__init__(loader.order, fetch, len(loader.rows), global_batch, DataSpec(seed, rank, world_size), where)
 
 
 def open_cache(artifact, cfg) -> Any:
@@ -392,15 +433,15 @@ class ValLog:
 class StagePlan:
     """What differs between the three stages."""
 
-    stage: str                                  # model loss: wam | vla | fuse
-    config: Any                                 # the ModelConfig (variant applied)
+    stage: str  # model loss: wam | vla | fuse
+    config: Any  # the ModelConfig (variant applied)
     config_name: str
     variant: str
-    build_net: Callable[[], Any]                # -> the model with its starting weights
-    build_kwargs: dict[str, Any]                # recorded by model_io.save_model
-    prepare: Callable[[Any], list[str]] | None = None   # (net) -> frozen module names, stage 3
+    build_net: Callable[[], Any]  # -> the model with its starting weights
+    build_kwargs: dict[str, Any]  # recorded by model_io.save_model
+    prepare: Callable[[Any], list[str]] | None = None  # (net) -> frozen module names, stage 3
     extra: dict[str, Any] = field(default_factory=dict)  # recorded in model.json
-    build_replica: Callable[[], Any] | None = None      # a net to receive final weights (default build_net)
+    build_replica: Callable[[], Any] | None = None  # a net to receive final weights (default build_net)
 
 
 # Receives a stage's TrainTask and returns the one to train: the seam through which test
@@ -408,8 +449,9 @@ class StagePlan:
 WrapTask = Callable[[Any], Any]
 
 
-def run_branch_stage(ctx: StageContext, *, stage: str, variant: str, pretrained_key: str,
-                     wrap_task: WrapTask | None = None) -> dict[str, Any]:
+def run_branch_stage(
+    ctx: StageContext, *, stage: str, variant: str, pretrained_key: str, wrap_task: WrapTask | None = None
+) -> dict[str, Any]:
     """Stage 1 or 2: one branch alone (`wam-only` or `vla-only`), from the pretrained folder
     named by the `pretrained_key` param or from random init, on the latent cache."""
     import model
@@ -420,13 +462,18 @@ def run_branch_stage(ctx: StageContext, *, stage: str, variant: str, pretrained_
     if "ego_token" in p:
         cfg = dataclasses.replace(cfg, ego_token=p["ego_token"])
     kwargs = {"seed": ctx.seed, pretrained_key: p[pretrained_key] or None}
-    plan = StagePlan(stage=stage, config=cfg, config_name=p["model"], variant=variant,
-                     build_net=lambda: model.build(cfg, **kwargs), build_kwargs=kwargs)
+    plan = StagePlan(
+        stage=stage,
+        config=cfg,
+        config_name=p["model"],
+        variant=variant,
+        build_net=lambda: model.build(cfg, **kwargs),
+        build_kwargs=kwargs,
+    )
     return run_stage(ctx, plan, ctx.inputs["cache"], wrap_task)
 
 
-def run_stage(ctx: StageContext, plan: StagePlan, cache_artifact, wrap_task: WrapTask | None = None
-              ) -> dict[str, Any]:
+def run_stage(ctx: StageContext, plan: StagePlan, cache_artifact, wrap_task: WrapTask | None = None) -> dict[str, Any]:
     """Train `plan` with the shared loop; the outputs are model.json/model.safetensors,
     run/val.jsonl and the summary."""
     from stages.trainer import placement, train
@@ -434,8 +481,9 @@ def run_stage(ctx: StageContext, plan: StagePlan, cache_artifact, wrap_task: Wra
     p = ctx.params
     cache = open_cache(cache_artifact, plan.config)
     where = placement(ctx)
-    validator = Validator(cache, ctx.seed, p["val_samples"], max(1, p["batch_size"] // where.world_size),
-                          where.rank, where.world_size)
+    validator = Validator(
+        cache, ctx.seed, p["val_samples"], max(1, p["batch_size"] // where.world_size), where.rank, where.world_size
+    )
     val_log = ValLog(ctx)
     try:
         task = stage_task(ctx, plan, cache, validator, val_log)
@@ -452,9 +500,14 @@ def run_stage(ctx: StageContext, plan: StagePlan, cache_artifact, wrap_task: Wra
         val_log.close()
     first, last = history[0], history[-1]
     summary.update(
-        stage_loss=plan.stage, model=plan.config_name, variant=plan.variant, val_samples=validator.samples,
-        val_loss_initial=first["val_loss"], val_loss_initial_step=first["step"],
-        val_loss_final=last["val_loss"], val_loss_final_step=last["step"],
+        stage_loss=plan.stage,
+        model=plan.config_name,
+        variant=plan.variant,
+        val_samples=validator.samples,
+        val_loss_initial=first["val_loss"],
+        val_loss_initial_step=first["step"],
+        val_loss_final=last["val_loss"],
+        val_loss_final_step=last["step"],
         val_loss_ratio=last["val_loss"] / first["val_loss"] if first["val_loss"] else None,
     )
     return summary
@@ -484,14 +537,14 @@ def stage_task(ctx: StageContext, plan: StagePlan, cache, validator: Validator, 
         if sharding != "zero2":
             return replicate(objective, where)
         if not (torch.distributed.is_available() and torch.distributed.is_initialized()):
-            raise UserError(f"stage {ctx.stage}.params.sharding: zero2 needs torch.distributed "
-                            "(run with nproc_per_node >= 2)")
+            raise UserError(
+                f"stage {ctx.stage}.params.sharding: zero2 needs torch.distributed (run with nproc_per_node >= 2)"
+            )
         shard_zero2(objective)
         return objective
 
     def build_data(spec):
-        return CacheSource(cache, p["batch_size"], spec.seed, spec.rank, spec.world_size,
-                           where=f"stage {ctx.stage}")
+        return CacheSource(cache, p["batch_size"], spec.seed, spec.rank, spec.world_size, where=f"stage {ctx.stage}")
 
     def step(module, batch, info):
         return module({k: v.to(info.device) for k, v in batch.items()}, info.generator)
@@ -503,11 +556,22 @@ def stage_task(ctx: StageContext, plan: StagePlan, cache, validator: Validator, 
         full = _full_state(objective, sharding)  # the one gather (collective under zero2)
         if ctx.is_rank0:
             _write_model(ctx, plan, full, objective, sharding)
-        return {"sharding": sharding, "trainable_parameters": _count(objective, True),
-                "frozen_parameters": _count(objective, False), "unreached_parameters": len(objective.unreached)}
+        return {
+            "sharding": sharding,
+            "trainable_parameters": _count(objective, True),
+            "frozen_parameters": _count(objective, False),
+            "unreached_parameters": len(objective.unreached),
+        }
 
-    return TrainTask(build_model=build_model, build_data=build_data, step=step, parallelize=parallelize,
-                     validate=validate, export=export, name=ctx.stage)
+    return TrainTask(
+        build_model=build_model,
+        build_data=build_data,
+        step=step,
+        parallelize=parallelize,
+        validate=validate,
+        export=export,
+        name=ctx.stage,
+    )
 
 
 def _count(module, trainable: bool) -> int:
@@ -523,7 +587,7 @@ def _full_state(objective, sharding: str) -> dict[str, Any]:
     else:
         state = objective.state_dict()
     prefix = "body.net."
-    return {k[len(prefix):]: v.detach().to("cpu") for k, v in state.items() if k.startswith(prefix)}
+    return {k[len(prefix) :]: v.detach().to("cpu") for k, v in state.items() if k.startswith(prefix)}
 
 
 def _write_model(ctx: StageContext, plan: StagePlan, full: dict, objective, sharding: str) -> None:
@@ -533,7 +597,12 @@ def _write_model(ctx: StageContext, plan: StagePlan, full: dict, objective, shar
     # A plain replica carries the final weights (under FSDP2 the trained one holds DTensors).
     net = (plan.build_replica or plan.build_net)()
     net.load_state_dict(full, strict=True)
-    extra = {"stage": ctx.stage, "stage_loss": plan.stage, "sharding": sharding,
-             "frozen_modules": objective.frozen_modules, "unreached_parameters": objective.unreached,
-             **plan.extra}
+    extra = {
+        "stage": ctx.stage,
+        "stage_loss": plan.stage,
+        "sharding": sharding,
+        "frozen_modules": objective.frozen_modules,
+        "unreached_parameters": objective.unreached,
+        **plan.extra,
+    }
     save_model(ctx.out_dir, net, plan.config_name, plan.variant, extra=extra, **plan.build_kwargs)

@@ -32,8 +32,14 @@ def main(ctx: StageContext) -> dict:
     if not ctx.is_rank0:
         return {}
     manifest = generate(
-        ctx.out_dir, logs=p["logs"], seconds=p["seconds"], seed=ctx.seed, workers=p["workers"],
-        width=p["camera_width"], height=p["camera_height"], views=p["views"],
+        ctx.out_dir,
+        logs=p["logs"],
+        seconds=p["seconds"],
+        seed=ctx.seed,
+        workers=p["workers"],
+        width=p["camera_width"],
+        height=p["camera_height"],
+        views=p["views"],
         jpeg_quality=p["jpeg_quality"],
     )
     layouts: dict[str, int] = {}

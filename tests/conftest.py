@@ -59,9 +59,14 @@ def cli(capsys, tmp_path):
 
 def run_cli_process(args: list[str], env: dict | None = None, timeout: float = 300) -> Result:
     """Run `python -m pipeline.cli ARGS` as a real process."""
-    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", *map(str, args)],
-                          capture_output=True, text=True, timeout=timeout, cwd=REPO,
-                          env={**os.environ, **(env or {})})
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=REPO,
+        env={**os.environ, **(env or {})},
+    )
     return Result(proc.returncode, proc.stdout, proc.stderr)
 
 

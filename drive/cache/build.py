@@ -65,7 +65,7 @@ from pipeline import skips
 
 ON_BAD_LOG = ("skip", "fail")
 REPORTS = "reports"
-LOGS_FILE = "logs.json"          # per-log records (split, scenes, drops, skip) in a shard and the cache
+LOGS_FILE = "logs.json"  # per-log records (split, scenes, drops, skip) in a shard and the cache
 
 
 @dataclass(frozen=True)
@@ -74,17 +74,17 @@ class BuildConfig:
 
     layout: CacheLayout
     vae_path: str = ""
-    text_encoder_path: str = ""    # local umT5 folder (diffusers Wan2.2 layout); "": the seeded random one
+    text_encoder_path: str = ""  # local umT5 folder (diffusers Wan2.2 layout); "": the seeded random one
     split_seed: int = 0
     stride: int = 1
     logs_per_shard: int = 1
     encode_batch: int = 4
     on_bad_log: str = "fail"
-    device: str = "cpu"            # "cpu" or "cuda" (this rank's GPU): the bytes depend on it
-    cpu_threads: int = 1           # intra-op threads for CPU encoding (so do they)
-    splits: tuple[str, ...] = SPLITS   # splits whose scenes are cached
-    required_splits: tuple[str, ...] = ()   # splits that must come out non-empty (the stage: all of `splits`)
-    max_skipped: str = skips.ANY   # pipeline/skips.py: "any", a count or "P%"
+    device: str = "cpu"  # "cpu" or "cuda" (this rank's GPU): the bytes depend on it
+    cpu_threads: int = 1  # intra-op threads for CPU encoding (so do they)
+    splits: tuple[str, ...] = SPLITS  # splits whose scenes are cached
+    required_splits: tuple[str, ...] = ()  # splits that must come out non-empty (the stage: all of `splits`)
+    max_skipped: str = skips.ANY  # pipeline/skips.py: "any", a count or "P%"
 
     def __post_init__(self) -> None:
         if self.on_bad_log not in ON_BAD_LOG:
@@ -93,8 +93,9 @@ class BuildConfig:
         if bad or not self.splits or len(set(self.splits)) != len(self.splits):
             raise UserError(f"cache_latents: splits {list(self.splits)} must be a non-empty subset of {list(SPLITS)}")
         if not set(self.required_splits) <= set(self.splits):
-            raise UserError(f"cache_latents: required splits {list(self.required_splits)} are not all cached "
-                            f"({list(self.splits)})")
+            raise UserError(
+                f"cache_latents: required splits {list(self.required_splits)} are not all cached ({list(self.splits)})"
+            )
         skips.parse_budget(self.max_skipped, "cache_latents.max_skipped")
         for name in ("stride", "logs_per_shard", "encode_batch", "cpu_threads"):
             if getattr(self, name) < 1:
@@ -113,7 +114,7 @@ class Timings:
     decode_s: float = 0.0
     encode_s: float = 0.0
     write_s: float = 0.0
-    frames: int = 0            # images decoded (clip frames and VLM views)
+    frames: int = 0  # images decoded (clip frames and VLM views)
     samples: int = 0
 
     def add(self, other: Timings) -> None:
@@ -121,10 +122,17 @@ class Timings:
             setattr(self, k, getattr(self, k) + v)
 
 
-def shard_fingerprint(config: BuildConfig, vae: FrozenVae, input_digest: str, logs: list[str],
-                      sizes: dict[str, int], log_set: LogSet, splits: dict[str, str]) -> str:
+def shard_fingerprint(
+    config: BuildConfig,
+    vae: FrozenVae,
+    input_digest: str,
+    logs: list[str],
+    sizes: dict[str, int],
+    log_set: LogSet,
+    splits: dict[str, str],
+) -> str:
     build = config.to_json()
-    del build["max_skipped"], build["required_splits"]   # whether to commit, never a shard's bytes
+    del build["max_skipped"], build["required_splits"]  # whether to commit, never a shard's bytes
     # The text features are made at the merge: a shard's bytes never depend on them.
     del build["text_encoder_path"], build["layout"]["text_dim"], build["layout"]["text_len"]
     payload = {
@@ -137,8 +145,16 @@ def shard_fingerprint(config: BuildConfig, vae: FrozenVae, input_digest: str, lo
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
 
-def encode_log(log_set: LogSet, name: str, split: str, vae: FrozenVae, config: BuildConfig,
-               reader: CutLog | None, timings: Timings, stats: dict) -> LogSamples:
+def encode_log(
+    log_set: LogSet,
+    name: str,
+    split: str,
+    vae: FrozenVae,
+    config: BuildConfig,
+    reader: CutLog | None,
+    timings: Timings,
+    stats: dict,
+) -> LogSamples:
     """All samples of one log.  A log failing the shared contract raises its LogError (skip
     or fail); one this cache cannot decode raises a UserError (always a failure)."""
     layout = config.layout
@@ -156,7 +172,7 @@ def encode_log(log_set: LogSet, name: str, split: str, vae: FrozenVae, config: B
     t = time.perf_counter()
     scenes = accept_log(log_set.entry(name), split, stride=config.stride, stats=stats, cut=reader)
     if split not in config.splits:
-        scenes = []              # accepted like in every cache, but not a split this one keeps
+        scenes = []  # accepted like in every cache, but not a split this one keeps
     for scene in scenes:
         decoded = decode_scene(scene, layout, name)
         clips.append(decoded.clip)
@@ -170,7 +186,7 @@ def encode_log(log_set: LogSet, name: str, split: str, vae: FrozenVae, config: B
         if len(clips) == config.encode_batch:
             flush()
         t = time.perf_counter()
-    timings.decode_s += time.perf_counter() - t     # the last scene's bookkeeping
+    timings.decode_s += time.perf_counter() - t  # the last scene's bookkeeping
     flush()
     arrays = {}
     shapes = layout.shapes()
@@ -185,9 +201,19 @@ def encode_log(log_set: LogSet, name: str, split: str, vae: FrozenVae, config: B
     return LogSamples(name, arrays, tokens, splits, stamps)
 
 
-def build_shard(index: int, logs: list[str], log_set: LogSet, splits: dict[str, str], root: Path,
-                fingerprint: str, vae: FrozenVae, config: BuildConfig, reader: CutLog | None,
-                timings: Timings, echo: Callable[[str], None]) -> None:
+def build_shard(
+    index: int,
+    logs: list[str],
+    log_set: LogSet,
+    splits: dict[str, str],
+    root: Path,
+    fingerprint: str,
+    vae: FrozenVae,
+    config: BuildConfig,
+    reader: CutLog | None,
+    timings: Timings,
+    echo: Callable[[str], None],
+) -> None:
     clean_partials(root, index)
     writer = ShardWriter(root, index, config.layout, fingerprint, logs)
     records = []
@@ -200,7 +226,7 @@ def build_shard(index: int, logs: list[str], log_set: LogSet, splits: dict[str, 
             except LogError as exc:
                 if config.on_bad_log == "fail":
                     raise
-                reason = str(exc)          # one line naming the log (accept_log)
+                reason = str(exc)  # one line naming the log (accept_log)
                 writer.skip(name, reason)
                 records.append(log_record(entry, splits[name], 0, stats, reason))
                 echo(f"skipped log {name}: {reason}")
@@ -227,8 +253,11 @@ def _records(root: Path, index: int, fingerprint: str, meta: dict | None = None)
         logs = json.loads((folder / LOGS_FILE).read_text())
     except (OSError, ValueError):
         return None
-    if meta.get("fingerprint") != fingerprint or logs.get("fingerprint") != fingerprint \
-            or [r["log"] for r in logs.get("logs", [])] != meta["logs"]:
+    if (
+        meta.get("fingerprint") != fingerprint
+        or logs.get("fingerprint") != fingerprint
+        or [r["log"] for r in logs.get("logs", [])] != meta["logs"]
+    ):
         return None
     return meta, logs["logs"]
 
@@ -248,12 +277,23 @@ class RankReport:
     timings: Timings = field(default_factory=Timings)
 
 
-def build_cache(logs: LogSet | dict[str, Path], out_dir: Path, shard_root: Path, config: BuildConfig, *,
-                input_digest: str, rank: int = 0, world_size: int = 1,
-                ranks: Ranks | None = None, reader: CutLog | None = None,
-                echo: Callable[[str], None] | None = None, progress: Callable[[int, int], None] | None = None,
-                vae: FrozenVae | None = None,
-                local_rank: int = 0, text_encoder: FrozenTextEncoder | None = None) -> dict | None:
+def build_cache(
+    logs: LogSet | dict[str, Path],
+    out_dir: Path,
+    shard_root: Path,
+    config: BuildConfig,
+    *,
+    input_digest: str,
+    rank: int = 0,
+    world_size: int = 1,
+    ranks: Ranks | None = None,
+    reader: CutLog | None = None,
+    echo: Callable[[str], None] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    vae: FrozenVae | None = None,
+    local_rank: int = 0,
+    text_encoder: FrozenTextEncoder | None = None,
+) -> dict | None:
     """Build this rank's shards, agree, check the skips and splits (every rank), and
     (rank 0) merge, encoding the distinct instructions once; rank 0 returns the summary.
     `reader` replaces the log opener and scene cutter of the contract (tests); a plain
@@ -267,7 +307,7 @@ def build_cache(logs: LogSet | dict[str, Path], out_dir: Path, shard_root: Path,
     splits = log_set.splits(config.split_seed)
     require_splits(splits, config.required_splits, "cache_latents")
     if text_encoder is None and config.text_encoder_path:
-        check_text_encoder_path(config.text_encoder_path, config.layout)   # before hours of VAE work
+        check_text_encoder_path(config.text_encoder_path, config.layout)  # before hours of VAE work
     device = f"cuda:{local_rank}" if config.device == "cuda" else "cpu"
     vae = vae or load_vae(config.vae_path or None, config.layout, device, config.cpu_threads)
     shards = plan_shards(list(log_set), config.logs_per_shard)
@@ -284,17 +324,17 @@ def build_cache(logs: LogSet | dict[str, Path], out_dir: Path, shard_root: Path,
                 report.reused.append(i)
                 echo(f"{shard_name(i)} reused ({', '.join(shards[i])})")
                 continue
-            build_shard(i, shards[i], log_set, splits, shard_root, prints[i], vae, config, reader,
-                        report.timings, echo)
+            build_shard(i, shards[i], log_set, splits, shard_root, prints[i], vae, config, reader, report.timings, echo)
             report.computed.append(i)
             echo(f"{shard_name(i)} computed ({', '.join(shards[i])})")
         progress(len(mine), len(mine))
     except UserError as exc:
         error = exc
     if error is None:
-        write_json(shard_root / REPORTS / f"rank-{rank}-of-{world_size}.json", {
-            "rank": rank, "reused": report.reused, "computed": report.computed,
-            "timings": asdict(report.timings)})
+        write_json(
+            shard_root / REPORTS / f"rank-{rank}-of-{world_size}.json",
+            {"rank": rank, "reused": report.reused, "computed": report.computed, "timings": asdict(report.timings)},
+        )
     ranks.raise_together(error, "cache_latents")
     # Every rank reads every shard's records, so all of them stop alike on a bad outcome
     # (the merge re-hashes the files; no rank needs to here).
@@ -306,8 +346,13 @@ def build_cache(logs: LogSet | dict[str, Path], out_dir: Path, shard_root: Path,
         metas.append(done[0])
         records += done[1]
     skipped = [skips.record(r["log"], r["skipped"]) for r in records if r["skipped"]]
-    skips.check(skipped, len(log_set), skips.parse_budget(config.max_skipped, "cache_latents.max_skipped"),
-                what="logs", where="cache_latents")
+    skips.check(
+        skipped,
+        len(log_set),
+        skips.parse_budget(config.max_skipped, "cache_latents.max_skipped"),
+        what="logs",
+        where="cache_latents",
+    )
     counts: dict[str, int] = {}
     for meta in metas:
         for row in meta["rows"]:
@@ -322,9 +367,18 @@ def build_cache(logs: LogSet | dict[str, Path], out_dir: Path, shard_root: Path,
     return _merge(metas, records, skipped, shards, shard_root, out_dir, config, vae, text_encoder, world_size)
 
 
-def _merge(metas: list[dict], records: list[dict], skipped: list[dict], shards: list[list[str]],
-           shard_root: Path, out_dir: Path, config: BuildConfig, vae: FrozenVae,
-           text_encoder: FrozenTextEncoder, world_size: int) -> dict:
+def _merge(
+    metas: list[dict],
+    records: list[dict],
+    skipped: list[dict],
+    shards: list[list[str]],
+    shard_root: Path,
+    out_dir: Path,
+    config: BuildConfig,
+    vae: FrozenVae,
+    text_encoder: FrozenTextEncoder,
+    world_size: int,
+) -> dict:
     total = Timings()
     reused: list[int] = []
     computed: list[int] = []
@@ -335,9 +389,9 @@ def _merge(metas: list[dict], records: list[dict], skipped: list[dict], shards: 
         total.add(Timings(**rep["timings"]))
     t = time.perf_counter()
     build = config.to_json()
-    del build["vae_path"]        # the VAE is identified by its digest, not where it lives
-    del build["text_encoder_path"]   # so is the text encoder (index "text.encoder")
-    del build["max_skipped"], build["required_splits"]   # checks that let the build through change no byte
+    del build["vae_path"]  # the VAE is identified by its digest, not where it lives
+    del build["text_encoder_path"]  # so is the text encoder (index "text.encoder")
+    del build["max_skipped"], build["required_splits"]  # checks that let the build through change no byte
     header = {"vae": vae.describe(), "build": build}
     index = merge_shards(shard_root, metas, out_dir, config.layout, header, text_encoder)
     write_json(out_dir / LOGS_FILE, sorted(records, key=lambda r: r["log"]))

@@ -30,11 +30,11 @@ VIEW_ORDER = ("front", "left", "right")
 
 # Value bounds: generous physical limits.  They exist to catch garbage (NaN/inf,
 # unit mix-ups such as degrees or centimetres), not to clip real driving.
-POSE_XY_MAX = 250.0            # m within 4 s at up to ~60 m/s
-SPEED_MAX = 80.0               # m/s
-ACCEL_MAX = 50.0               # m/s^2
-LATENT_ABS_MAX = 1.0e4         # normalised latents; finite and sane
-TEXT_ABS_MAX = 1.0e4           # umT5 features; finite and sane
+POSE_XY_MAX = 250.0  # m within 4 s at up to ~60 m/s
+SPEED_MAX = 80.0  # m/s
+ACCEL_MAX = 50.0  # m/s^2
+LATENT_ABS_MAX = 1.0e4  # normalised latents; finite and sane
+TEXT_ABS_MAX = 1.0e4  # umT5 features; finite and sane
 
 ROW_KEYS = ("video_latents", "images", "instruction", "ego_history", "ego_status", "target")
 TEXT_KEY = "text_features"
@@ -48,8 +48,8 @@ class TextRows:
     """
 
     def __init__(self, table: torch.Tensor, index: torch.Tensor) -> None:
-        self.table = table          # [K, text_len, text_dim] float32
-        self.index = index          # [N] int64 into the table
+        self.table = table  # [K, text_len, text_dim] float32
+        self.index = index  # [N] int64 into the table
 
     @property
     def shape(self) -> torch.Size:
@@ -78,30 +78,28 @@ class CacheLayout:
     """Sizes of one cached sample for a model config."""
 
     name: str
-    frame_hw: tuple[int, int]          # VAE input frames (H, W)
-    image_hw: tuple[int, int]          # VLM images (Hv, Wv)
-    views: tuple[str, ...]             # camera views stored in `images`, in VIEW_ORDER
-    future_frames: int = 8             # F future front frames at 2 Hz after the current one
-    text_dim: int = 4096               # umT5 feature width = the DiT's text_dim
-    text_len: int = 512                # umT5 tokens per text (Wan pads to 512)
+    frame_hw: tuple[int, int]  # VAE input frames (H, W)
+    image_hw: tuple[int, int]  # VLM images (Hv, Wv)
+    views: tuple[str, ...]  # camera views stored in `images`, in VIEW_ORDER
+    future_frames: int = 8  # F future front frames at 2 Hz after the current one
+    text_dim: int = 4096  # umT5 feature width = the DiT's text_dim
+    text_len: int = 512  # umT5 tokens per text (Wan pads to 512)
 
     def __post_init__(self) -> None:
         h, w = self.frame_hw
         if h % SPATIAL_FACTOR or w % SPATIAL_FACTOR:
-            raise UserError(
-                f"cache layout {self.name!r}: frame size {h}x{w} is not a multiple of {SPATIAL_FACTOR}"
-            )
+            raise UserError(f"cache layout {self.name!r}: frame size {h}x{w} is not a multiple of {SPATIAL_FACTOR}")
         if self.future_frames % TEMPORAL_FACTOR:
             raise UserError(
-                f"cache layout {self.name!r}: future_frames={self.future_frames} "
-                f"is not a multiple of {TEMPORAL_FACTOR}"
+                f"cache layout {self.name!r}: future_frames={self.future_frames} is not a multiple of {TEMPORAL_FACTOR}"
             )
         unknown = [v for v in self.views if v not in VIEW_ORDER]
         if unknown or not self.views:
             raise UserError(f"cache layout {self.name!r}: views {list(self.views)} not a subset of {list(VIEW_ORDER)}")
         if self.text_dim < 1 or self.text_len < 1:
-            raise UserError(f"cache layout {self.name!r}: text_dim {self.text_dim} and text_len {self.text_len} "
-                            "must be >= 1")
+            raise UserError(
+                f"cache layout {self.name!r}: text_dim {self.text_dim} and text_len {self.text_len} must be >= 1"
+            )
 
     @property
     def latent_frames(self) -> int:
@@ -161,9 +159,13 @@ LAYOUTS: dict[str, CacheLayout] = {
 }
 
 
-def layout_for(config: str, frame_hw: tuple[int, int] | None = None,
-               image_hw: tuple[int, int] | None = None, views: int | None = None,
-               text_len: int | None = None) -> CacheLayout:
+def layout_for(
+    config: str,
+    frame_hw: tuple[int, int] | None = None,
+    image_hw: tuple[int, int] | None = None,
+    views: int | None = None,
+    text_len: int | None = None,
+) -> CacheLayout:
     """The layout of a model config, with optional size overrides."""
     base = LAYOUTS.get(config)
     if base is None:
@@ -196,8 +198,7 @@ def sample_spec(layout: CacheLayout):
     hist_lo, hist_hi = _pose_bounds(HISTORY_STEPS)
     tgt_lo, tgt_hi = _pose_bounds(FUTURE_STEPS)
     return Composite(
-        video_latents=Bounded(-LATENT_ABS_MAX, LATENT_ABS_MAX, shape=shapes["video_latents"][0],
-                              dtype=torch.float32),
+        video_latents=Bounded(-LATENT_ABS_MAX, LATENT_ABS_MAX, shape=shapes["video_latents"][0], dtype=torch.float32),
         images=Bounded(0, 255, shape=shapes["images"][0], dtype=torch.uint8),
         instruction=Bounded(0, 255, shape=shapes["instruction"][0], dtype=torch.uint8),
         ego_history=Bounded(hist_lo, hist_hi, shape=shapes["ego_history"][0], dtype=torch.float32),
@@ -218,16 +219,16 @@ def check_layout(arrays: dict[str, torch.Tensor], layout: CacheLayout, where: st
             raise UserError(f"{where}: key {key!r} has dtype {value.dtype}, expected {want.dtype}")
         if tuple(value.shape[1:]) != tuple(want.shape):
             raise UserError(
-                f"{where}: key {key!r} has per-sample shape {list(value.shape[1:])}, "
-                f"expected {list(want.shape)}"
+                f"{where}: key {key!r} has per-sample shape {list(value.shape[1:])}, expected {list(want.shape)}"
             )
     extra = sorted(set(arrays) - set(SAMPLE_KEYS))
     if extra:
         raise UserError(f"{where}: unknown key {extra[0]!r} (contract keys: {list(SAMPLE_KEYS)})")
 
 
-def check_values(arrays: dict[str, torch.Tensor], layout: CacheLayout, where: str,
-                 rows: torch.Tensor | None = None) -> None:
+def check_values(
+    arrays: dict[str, torch.Tensor], layout: CacheLayout, where: str, rows: torch.Tensor | None = None
+) -> None:
     """Values inside the spec's bounds (on `rows`, or all rows), plus one-hot commands."""
     spec = sample_spec(layout)
     for key in SAMPLE_KEYS:
@@ -258,8 +259,9 @@ def _check_text_table(source: TextRows, spec, where: str, rows: torch.Tensor | N
     entries = torch.arange(source.table.shape[0]) if rows is None else torch.unique(source.index[rows])
     for k in entries.tolist():
         if not bool(spec.is_in(source.table[k])):
-            raise UserError(f"{where}: key {TEXT_KEY!r} text entry {k} is outside the contract's bounds "
-                            "(or not finite)")
+            raise UserError(
+                f"{where}: key {TEXT_KEY!r} text entry {k} is outside the contract's bounds (or not finite)"
+            )
 
 
 def _first_bad_row(spec, value: torch.Tensor) -> int:

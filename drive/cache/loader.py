@@ -52,18 +52,34 @@ class WaitMeter:
         return self.wait_s / self.step_s if self.step_s > 0 else 0.0
 
     def as_dict(self) -> dict:
-        return {"data_wait_fraction": self.fraction(), "data_wait_s": self.wait_s,
-                "data_step_s": self.step_s, "data_batches": self.batches}
+        return {
+            "data_wait_fraction": self.fraction(),
+            "data_wait_s": self.wait_s,
+            "data_step_s": self.step_s,
+            "data_batches": self.batches,
+        }
 
 
 class CacheLoader:
     """Deterministic, rank-sharded, resumable batches from a `LatentCache`."""
 
-    def __init__(self, cache: LatentCache | str | Path, batch_size: int, *, seed: int,
-                 split: str | None = "train", rank: int = 0, world_size: int = 1,
-                 shuffle: bool = True, drop_last: bool = True, workers: int = 0,
-                 worker_mode: str = "thread", prefetch: int = 2,
-                 keys: tuple[str, ...] = SAMPLE_KEYS, clock=time.perf_counter) -> None:
+    def __init__(
+        self,
+        cache: LatentCache | str | Path,
+        batch_size: int,
+        *,
+        seed: int,
+        split: str | None = "train",
+        rank: int = 0,
+        world_size: int = 1,
+        shuffle: bool = True,
+        drop_last: bool = True,
+        workers: int = 0,
+        worker_mode: str = "thread",
+        prefetch: int = 2,
+        keys: tuple[str, ...] = SAMPLE_KEYS,
+        clock=time.perf_counter,
+    ) -> None:
         if batch_size < 1:
             raise UserError(f"loader: batch_size must be >= 1, got {batch_size}")
         if not 0 <= rank < world_size:
@@ -89,7 +105,7 @@ class CacheLoader:
                 f"fewer than one global batch ({self.batch_size} x {world_size} ranks)"
             )
         self.epoch = 0
-        self.offset = 0             # samples of this epoch's order already handed out (all ranks)
+        self.offset = 0  # samples of this epoch's order already handed out (all ranks)
         self.meter = WaitMeter()
         self._clock = clock
         self._last_yield: float | None = None
@@ -118,7 +134,7 @@ class CacheLoader:
         n = len(order)
         plan = []
         while offset < n and (not self.drop_last or offset + self.global_batch <= n):
-            chunk = order[offset:offset + self.global_batch]
+            chunk = order[offset : offset + self.global_batch]
             # A short last batch (drop_last=False) is split as evenly as ranks allow.
             mine = torch.tensor_split(chunk, self.world_size)[self.rank]
             offset += len(chunk)
@@ -275,19 +291,28 @@ class CacheLoader:
         """Continue from `state`; returns a one-line notice when the world size changed."""
         if state.get("version") != STATE_VERSION:
             raise UserError(f"loader state: version {state.get('version')!r}, expected {STATE_VERSION}")
-        for key, mine in (("seed", self.seed), ("split", self.split), ("num_rows", len(self.rows)),
-                          ("shuffle", self.shuffle), ("drop_last", self.drop_last)):
+        for key, mine in (
+            ("seed", self.seed),
+            ("split", self.split),
+            ("num_rows", len(self.rows)),
+            ("shuffle", self.shuffle),
+            ("drop_last", self.drop_last),
+        ):
             if state.get(key) != mine:
-                raise UserError(f"loader state: {key} is {state.get(key)!r}, this loader has {mine!r}; "
-                                "the saved position does not apply to this data")
+                raise UserError(
+                    f"loader state: {key} is {state.get(key)!r}, this loader has {mine!r}; "
+                    "the saved position does not apply to this data"
+                )
         offset = int(state["offset"])
         if not 0 <= offset <= len(self.rows):
             raise UserError(f"loader state: offset {offset} outside the split's {len(self.rows)} samples")
         self.epoch = int(state["epoch"])
         self.offset = offset
         if (state["batch_size"], state["world_size"]) != (self.batch_size, self.world_size):
-            return (f"loader: resuming epoch {self.epoch} at sample {offset} with {self.world_size} x "
-                    f"{self.batch_size} (saved with {state['world_size']} x {state['batch_size']})")
+            return (
+                f"loader: resuming epoch {self.epoch} at sample {offset} with {self.world_size} x "
+                f"{self.batch_size} (saved with {state['world_size']} x {state['batch_size']})"
+            )
         return None
 
     def close(self) -> None:

@@ -21,8 +21,8 @@ from drive.logs.scenes import Scene
 class DecodedScene:
     """A scene's pixels and small arrays, ready for encoding and writing."""
 
-    clip: np.ndarray                   # [F+1, H, W, 3] uint8 RGB, front camera
-    arrays: dict[str, np.ndarray]      # images, instruction, ego_history, ego_status, target
+    clip: np.ndarray  # [F+1, H, W, 3] uint8 RGB, front camera
+    arrays: dict[str, np.ndarray]  # images, instruction, ego_history, ego_status, target
 
 
 def _where(scene: Scene, source: str, camera: str, offset: str) -> str:
@@ -39,14 +39,17 @@ def decode_scene(scene: Scene, layout: CacheLayout, source: str) -> DecodedScene
             f"{len(scene.future_front)} future front frames, the layout needs {layout.future_frames}"
         )
     frames = [decode_resized(scene.images["front"], layout.frame_hw, _where(scene, source, "front", ""))]
-    for k, jpeg in enumerate(scene.future_front[:layout.future_frames]):
-        frames.append(decode_resized(jpeg, layout.frame_hw,
-                                     _where(scene, source, "front", f" + {0.5 * (k + 1):.1f} s")))
+    for k, jpeg in enumerate(scene.future_front[: layout.future_frames]):
+        frames.append(
+            decode_resized(jpeg, layout.frame_hw, _where(scene, source, "front", f" + {0.5 * (k + 1):.1f} s"))
+        )
     views = []
     for view in layout.views:
         if view not in scene.images:
-            raise UserError(f"{source}: scene {scene.token} at log time {scene.timestamp_ns} ns has no "
-                            f"{view} camera (the {layout.name} layout stores {list(layout.views)})")
+            raise UserError(
+                f"{source}: scene {scene.token} at log time {scene.timestamp_ns} ns has no "
+                f"{view} camera (the {layout.name} layout stores {list(layout.views)})"
+            )
         img = decode_resized(scene.images[view], layout.image_hw, _where(scene, source, view, ""))
         views.append(img.transpose(2, 0, 1))
     arrays = {
@@ -62,6 +65,8 @@ def decode_scene(scene: Scene, layout: CacheLayout, source: str) -> DecodedScene
 def _checked(value, shape: tuple[int, ...], key: str, scene: Scene, source: str) -> np.ndarray:
     arr = np.asarray(value, dtype=np.float32)
     if arr.shape != shape or not np.isfinite(arr).all():
-        raise UserError(f"{source}: scene {scene.token} at log time {scene.timestamp_ns} ns: {key} "
-                        f"has shape {list(arr.shape)} (expected {list(shape)}) or non-finite values")
+        raise UserError(
+            f"{source}: scene {scene.token} at log time {scene.timestamp_ns} ns: {key} "
+            f"has shape {list(arr.shape)} (expected {list(shape)}) or non-finite values"
+        )
     return arr

@@ -33,7 +33,7 @@ def shard_name(index: int) -> str:
 def plan_shards(logs: list[str], logs_per_shard: int) -> list[list[str]]:
     """Sorted logs cut into consecutive groups of `logs_per_shard`."""
     ordered = sorted(logs)
-    return [ordered[i:i + logs_per_shard] for i in range(0, len(ordered), logs_per_shard)]
+    return [ordered[i : i + logs_per_shard] for i in range(0, len(ordered), logs_per_shard)]
 
 
 def shards_of_rank(num_shards: int, rank: int, world_size: int) -> list[int]:
@@ -83,7 +83,9 @@ class ShardWriter:
             shape, dtype = shapes[key]
             want_dtype = np.dtype(str(dtype).removeprefix("torch."))
             if arr.dtype != want_dtype or tuple(arr.shape[1:]) != shape or arr.shape[0] != samples.count:
-                raise ValueError(f"{samples.log}: {key} is {arr.dtype} {list(arr.shape)}, expected {want_dtype} [{samples.count}, {shape}]")
+                raise ValueError(
+                    f"{samples.log}: {key} is {arr.dtype} {list(arr.shape)}, expected {want_dtype} [{samples.count}, {shape}]"
+                )
             with open(self._tmp / f"{key}.bin", "ab") as f:
                 f.write(np.ascontiguousarray(arr).astype(arr.dtype.newbyteorder("<"), copy=False).tobytes())
         for token, split, ts in zip(samples.tokens, samples.splits, samples.timestamps):
@@ -97,18 +99,21 @@ class ShardWriter:
         for key in ROW_KEYS:
             path = self._tmp / f"{key}.bin"
             files[key] = {"file": path.name, "sha256": sha256_file(path), "bytes": path.stat().st_size}
-        write_json(self._tmp / SHARD_META, {
-            "shard": self.index,
-            "fingerprint": self.fingerprint,
-            "logs": self.logs,
-            "count": len(self._rows),
-            "rows": self._rows,
-            "skipped": self._skipped,
-            "files": files,
-        })
+        write_json(
+            self._tmp / SHARD_META,
+            {
+                "shard": self.index,
+                "fingerprint": self.fingerprint,
+                "logs": self.logs,
+                "count": len(self._rows),
+                "rows": self._rows,
+                "skipped": self._skipped,
+                "files": files,
+            },
+        )
         fsync_tree(self._tmp)
         final = self.root / shard_name(self.index)
-        if final.exists():          # an older, mismatched shard: replace it
+        if final.exists():  # an older, mismatched shard: replace it
             shutil.rmtree(final)
         os.replace(self._tmp, final)
         fsync_dir(self.root)

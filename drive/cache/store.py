@@ -45,7 +45,7 @@ from drive.cache.shards import SHARD_META, shard_name
 from drive.cache.text import FrozenTextEncoder, clean_text, load_text_encoder, text_digest
 
 FORMAT = "brainwam-latent-cache"
-VERSION = 2          # 2: umT5 text features (text_features.bin, text_index.bin, index "text")
+VERSION = 2  # 2: umT5 text features (text_features.bin, text_index.bin, index "text")
 INDEX = "index.json"
 SKIPPED = "skipped.json"
 TEXT_FEATURES = "text_features.bin"
@@ -66,8 +66,12 @@ def _write_array(path: Path, array: np.ndarray) -> dict:
         f.flush()
         os.fsync(f.fileno())
     tmp.replace(path)
-    return {"file": path.name, "shape": list(array.shape), "dtype": str(array.dtype),
-            "sha256": hashlib.sha256(data).hexdigest()}
+    return {
+        "file": path.name,
+        "shape": list(array.shape),
+        "dtype": str(array.dtype),
+        "sha256": hashlib.sha256(data).hexdigest(),
+    }
 
 
 def write_text_table(out_dir: Path, layout: CacheLayout, encoder: FrozenTextEncoder) -> dict:
@@ -77,12 +81,13 @@ def write_text_table(out_dir: Path, layout: CacheLayout, encoder: FrozenTextEnco
     sorted by digest (so it depends on the set of texts only), each row points at its entry.
     """
     if encoder.dim != layout.text_dim or encoder.max_length != layout.text_len:
-        raise UserError(f"text encoder: gives [{encoder.max_length}, {encoder.dim}] features, the {layout.name} "
-                        f"layout stores [{layout.text_len}, {layout.text_dim}]")
+        raise UserError(
+            f"text encoder: gives [{encoder.max_length}, {encoder.dim}] features, the {layout.name} "
+            f"layout stores [{layout.text_len}, {layout.text_dim}]"
+        )
     raw = np.fromfile(out_dir / "instruction.bin", dtype=np.uint8)
     raw = raw.reshape(-1, layout.shapes()["instruction"][0][0])
-    distinct, inverse = (np.unique(raw, axis=0, return_inverse=True) if len(raw)
-                         else (raw, np.zeros(0, dtype=np.int64)))
+    distinct, inverse = np.unique(raw, axis=0, return_inverse=True) if len(raw) else (raw, np.zeros(0, dtype=np.int64))
     texts = [clean_text(decode_instruction(row)) for row in distinct]
     keys = [text_digest(t) for t in texts]
     order = sorted(set(zip(keys, texts)))
@@ -103,8 +108,14 @@ def write_text_table(out_dir: Path, layout: CacheLayout, encoder: FrozenTextEnco
     }
 
 
-def merge_shards(shard_root: Path, metas: list[dict], out_dir: Path, layout: CacheLayout,
-                 header: dict, text_encoder: FrozenTextEncoder | None = None) -> dict:
+def merge_shards(
+    shard_root: Path,
+    metas: list[dict],
+    out_dir: Path,
+    layout: CacheLayout,
+    header: dict,
+    text_encoder: FrozenTextEncoder | None = None,
+) -> dict:
     """Concatenate complete shards (in shard order) into `out_dir`; return the index.
 
     Each shard file is streamed and re-hashed on the way, so a shard damaged after it
@@ -137,8 +148,12 @@ def merge_shards(shard_root: Path, metas: list[dict], out_dir: Path, layout: Cac
             os.fsync(dst.fileno())
         tmp.replace(final)
         shape, dtype = shapes[key]
-        keys[key] = {"file": final.name, "shape": [total, *shape], "dtype": str(dtype).removeprefix("torch."),
-                     "sha256": whole.hexdigest()}
+        keys[key] = {
+            "file": final.name,
+            "shape": [total, *shape],
+            "dtype": str(dtype).removeprefix("torch."),
+            "sha256": whole.hexdigest(),
+        }
     rows, shard_rows, skipped, start = [], [], [], 0
     for meta in metas:
         rows.extend(meta["rows"])
@@ -176,7 +191,7 @@ class LatentCache:
     path: Path
     index: dict
     layout: CacheLayout
-    arrays: dict[str, torch.Tensor]     # row keys: memory maps; `text_features`: a TextRows view
+    arrays: dict[str, torch.Tensor]  # row keys: memory maps; `text_features`: a TextRows view
 
     @classmethod
     def open(cls, path: Path | str, check_rows: int = VALUE_CHECK_ROWS) -> LatentCache:
@@ -196,8 +211,10 @@ class LatentCache:
         except ValueError as exc:
             raise CorruptArtifactError(f"{where}: {INDEX} is not JSON ({exc})") from None
         if index.get("format") != FORMAT or index.get("version") != VERSION:
-            raise UserError(f"{where}: {INDEX} format {index.get('format')!r} v{index.get('version')}, "
-                            f"expected {FORMAT!r} v{VERSION}")
+            raise UserError(
+                f"{where}: {INDEX} format {index.get('format')!r} v{index.get('version')}, "
+                f"expected {FORMAT!r} v{VERSION}"
+            )
         try:
             layout = CacheLayout.from_json(index["layout"])
             count = int(index["count"])
@@ -206,6 +223,7 @@ class LatentCache:
             raise CorruptArtifactError(f"{where}: {INDEX} lacks {exc}") from None
         if len(index.get("rows", [])) != count:
             raise CorruptArtifactError(f"{where}: {INDEX} has {len(index.get('rows', []))} rows, count {count}")
+
         def mapped(name: str, info: dict) -> torch.Tensor:
             file = path / info["file"]
             dtype = getattr(torch, info["dtype"], None)
@@ -243,8 +261,10 @@ class LatentCache:
         except (KeyError, TypeError, ValueError) as exc:
             raise CorruptArtifactError(f"{where}: {INDEX} text section lacks {exc}") from None
         if rows.ndim != 1 or rows.shape[0] != count or rows.dtype != torch.int64 or table.shape[0] != entries:
-            raise CorruptArtifactError(f"{where}: text table {list(table.shape)} / index {list(rows.shape)} do not "
-                                       f"match {entries} entries and {count} rows")
+            raise CorruptArtifactError(
+                f"{where}: text table {list(table.shape)} / index {list(rows.shape)} do not "
+                f"match {entries} entries and {count} rows"
+            )
         if count and (int(rows.min()) < 0 or int(rows.max()) >= entries):
             raise CorruptArtifactError(f"{where}: {TEXT_INDEX} points outside the {entries} text entries")
         return TextRows(table, rows)

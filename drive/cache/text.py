@@ -64,8 +64,8 @@ class FrozenTextEncoder:
     model: torch.nn.Module
     tokenizer: object
     max_length: int
-    source: str              # "random" or the folder it was loaded from
-    digest: str              # sha256 over the encoder and tokenizer (config, weights, files)
+    source: str  # "random" or the folder it was loaded from
+    digest: str  # sha256 over the encoder and tokenizer (config, weights, files)
     device: torch.device = torch.device("cpu")
     threads: int = DEFAULT_CPU_THREADS
 
@@ -84,8 +84,15 @@ class FrozenTextEncoder:
         counts = torch.zeros(len(texts), dtype=torch.int64)
         with cpu_threads(self.threads if self.device.type == "cpu" else None):
             for i, text in enumerate(texts):
-                tok = self.tokenizer([text], padding="max_length", max_length=self.max_length, truncation=True,
-                                     add_special_tokens=True, return_attention_mask=True, return_tensors="pt")
+                tok = self.tokenizer(
+                    [text],
+                    padding="max_length",
+                    max_length=self.max_length,
+                    truncation=True,
+                    add_special_tokens=True,
+                    return_attention_mask=True,
+                    return_tensors="pt",
+                )
                 ids, mask = tok["input_ids"].to(self.device), tok["attention_mask"].to(self.device)
                 n = int(mask.gt(0).sum())
                 hidden = self.model(input_ids=ids, attention_mask=mask).last_hidden_state
@@ -96,10 +103,17 @@ class FrozenTextEncoder:
     def describe(self) -> dict:
         # No folder path: the same weights elsewhere must give the same cache bytes.
         random = self.source == "random"
-        return {"source": "random" if random else "pretrained", "digest": self.digest,
-                "seed": RANDOM_TEXT_SEED if random else None, "class": type(self.model).__name__,
-                "tokenizer": type(self.tokenizer).__name__, "max_length": self.max_length, "dim": self.dim,
-                "device": self.device.type, "cpu_threads": self.threads if self.device.type == "cpu" else None}
+        return {
+            "source": "random" if random else "pretrained",
+            "digest": self.digest,
+            "seed": RANDOM_TEXT_SEED if random else None,
+            "class": type(self.model).__name__,
+            "tokenizer": type(self.tokenizer).__name__,
+            "max_length": self.max_length,
+            "dim": self.dim,
+            "device": self.device.type,
+            "cpu_threads": self.threads if self.device.type == "cpu" else None,
+        }
 
 
 def random_tokenizer():
@@ -112,10 +126,20 @@ def random_tokenizer():
 
 def random_text_config(dim: int, vocab_size: int) -> dict:
     return dict(
-        vocab_size=vocab_size, d_model=dim, d_kv=RANDOM_TEXT_HEAD_DIM, d_ff=RANDOM_TEXT_FFN,
-        num_layers=RANDOM_TEXT_LAYERS, num_heads=RANDOM_TEXT_HEADS, relative_attention_num_buckets=32,
-        relative_attention_max_distance=128, feed_forward_proj="gated-gelu", dropout_rate=0.0,
-        layer_norm_epsilon=1e-6, pad_token_id=0, eos_token_id=1, decoder_start_token_id=0,
+        vocab_size=vocab_size,
+        d_model=dim,
+        d_kv=RANDOM_TEXT_HEAD_DIM,
+        d_ff=RANDOM_TEXT_FFN,
+        num_layers=RANDOM_TEXT_LAYERS,
+        num_heads=RANDOM_TEXT_HEADS,
+        relative_attention_num_buckets=32,
+        relative_attention_max_distance=128,
+        feed_forward_proj="gated-gelu",
+        dropout_rate=0.0,
+        layer_norm_epsilon=1e-6,
+        pad_token_id=0,
+        eos_token_id=1,
+        decoder_start_token_id=0,
         tie_word_embeddings=False,
     )
 
@@ -144,8 +168,10 @@ def text_encoder_folders(path: str | Path) -> tuple[Path, Path]:
         raise UserError(f"text_encoder_path {root}: no config.json (nor text_encoder/config.json) in the folder")
     tok = next((c for c in candidates if any((c / f).is_file() for f in TOKENIZER_FILES)), None)
     if tok is None:
-        raise UserError(f"text_encoder_path {root}: no tokenizer files ({', '.join(TOKENIZER_FILES)}) in "
-                        f"{' or '.join(str(c) for c in candidates)}")
+        raise UserError(
+            f"text_encoder_path {root}: no tokenizer files ({', '.join(TOKENIZER_FILES)}) in "
+            f"{' or '.join(str(c) for c in candidates)}"
+        )
     return enc, tok
 
 
@@ -159,14 +185,17 @@ def check_text_encoder_path(path: str | Path, layout: CacheLayout) -> None:
     if config.get("model_type") not in ("umt5", "t5"):
         raise UserError(f"text_encoder_path {path}: model_type is {config.get('model_type')!r}, expected 'umt5'")
     if config.get("d_model") != layout.text_dim:
-        raise UserError(f"text_encoder_path {path}: d_model is {config.get('d_model')}, the {layout.name} "
-                        f"model's text_dim is {layout.text_dim}")
+        raise UserError(
+            f"text_encoder_path {path}: d_model is {config.get('d_model')}, the {layout.name} "
+            f"model's text_dim is {layout.text_dim}"
+        )
     if not any(enc.glob("*.safetensors")):
         raise UserError(f"text_encoder_path {path}: no .safetensors weights in {enc}")
 
 
-def load_text_encoder(path: str | None, layout: CacheLayout, device: str | torch.device = "cpu",
-                      threads: int = DEFAULT_CPU_THREADS) -> FrozenTextEncoder:
+def load_text_encoder(
+    path: str | None, layout: CacheLayout, device: str | torch.device = "cpu", threads: int = DEFAULT_CPU_THREADS
+) -> FrozenTextEncoder:
     """The local pretrained umT5 at `path`, or the seeded random one when it is empty."""
     device = torch.device(device)
     if path:
@@ -178,8 +207,10 @@ def load_text_encoder(path: str | None, layout: CacheLayout, device: str | torch
             model = UMT5EncoderModel.from_pretrained(str(enc), local_files_only=True, dtype=torch.float32)
             tok = AutoTokenizer.from_pretrained(str(tok_dir), local_files_only=True)
         except (OSError, ValueError, KeyError, RuntimeError) as exc:
-            raise UserError(f"text_encoder_path {path}: cannot load UMT5EncoderModel or its tokenizer "
-                            f"({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from None
+            raise UserError(
+                f"text_encoder_path {path}: cannot load UMT5EncoderModel or its tokenizer "
+                f"({type(exc).__name__}: {str(exc).splitlines()[0][:200]})"
+            ) from None
         tok.padding_side = "right"
         digest = _folder_digest(enc, tok_dir)
         source = str(Path(path).resolve())
@@ -213,6 +244,8 @@ def _folder_digest(enc: Path, tok: Path) -> str:
     """The bytes of the encoder's config and weights and of the tokenizer's files."""
     h = hashlib.sha256()
     for label, folder in (("text_encoder", enc), ("tokenizer", tok)):
-        for path in sorted(p for p in folder.iterdir() if p.is_file() and p.suffix in (".json", ".safetensors", ".model")):
+        for path in sorted(
+            p for p in folder.iterdir() if p.is_file() and p.suffix in (".json", ".safetensors", ".model")
+        ):
             h.update(f"{label}/{path.name}:{sha256_file(path)}\n".encode())
     return h.hexdigest()

@@ -37,10 +37,10 @@ class FrozenVae:
     """An eval-mode VAE plus the statistics that normalise its latents."""
 
     model: torch.nn.Module
-    mean: torch.Tensor       # [48]
-    std: torch.Tensor        # [48]
-    source: str              # "random" or the folder it was loaded from
-    digest: str              # sha256 over config + weights + statistics
+    mean: torch.Tensor  # [48]
+    std: torch.Tensor  # [48]
+    source: str  # "random" or the folder it was loaded from
+    digest: str  # sha256 over config + weights + statistics
     device: torch.device = torch.device("cpu")
     threads: int = DEFAULT_CPU_THREADS
 
@@ -64,23 +64,36 @@ class FrozenVae:
     def describe(self) -> dict:
         # No folder path: the same weights elsewhere must give the same cache bytes.
         random = self.source == "random"
-        return {"source": "random" if random else "pretrained", "digest": self.digest,
-                "seed": RANDOM_VAE_SEED if random else None, "device": self.device.type,
-                "cpu_threads": self.threads if self.device.type == "cpu" else None}
+        return {
+            "source": "random" if random else "pretrained",
+            "digest": self.digest,
+            "seed": RANDOM_VAE_SEED if random else None,
+            "device": self.device.type,
+            "cpu_threads": self.threads if self.device.type == "cpu" else None,
+        }
 
 
 def random_vae_config() -> dict:
     return dict(
-        base_dim=RANDOM_VAE_BASE_DIM, z_dim=LATENT_CHANNELS, in_channels=12, out_channels=12,
-        is_residual=True, patch_size=2, dim_mult=[1, 1, 1, 1], num_res_blocks=1,
-        scale_factor_spatial=SPATIAL_FACTOR, scale_factor_temporal=TEMPORAL_FACTOR,
+        base_dim=RANDOM_VAE_BASE_DIM,
+        z_dim=LATENT_CHANNELS,
+        in_channels=12,
+        out_channels=12,
+        is_residual=True,
+        patch_size=2,
+        dim_mult=[1, 1, 1, 1],
+        num_res_blocks=1,
+        scale_factor_spatial=SPATIAL_FACTOR,
+        scale_factor_temporal=TEMPORAL_FACTOR,
         temperal_downsample=[False, True, True],
-        latents_mean=[0.0] * LATENT_CHANNELS, latents_std=[1.0] * LATENT_CHANNELS,
+        latents_mean=[0.0] * LATENT_CHANNELS,
+        latents_std=[1.0] * LATENT_CHANNELS,
     )
 
 
-def load_vae(vae_path: str | None, layout: CacheLayout, device: str | torch.device = "cpu",
-             threads: int = DEFAULT_CPU_THREADS) -> FrozenVae:
+def load_vae(
+    vae_path: str | None, layout: CacheLayout, device: str | torch.device = "cpu", threads: int = DEFAULT_CPU_THREADS
+) -> FrozenVae:
     """The local pretrained VAE at `vae_path`, or the seeded random one when it is empty."""
     from diffusers import AutoencoderKLWan
 
@@ -125,8 +138,7 @@ def _load_pretrained(cls, path: Path):
 
 
 @torch.no_grad()
-def _calibrate(model: torch.nn.Module, layout: CacheLayout,
-               device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+def _calibrate(model: torch.nn.Module, layout: CacheLayout, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-channel latent mean/std on seeded smooth random clips at the layout's size."""
     gen = torch.Generator().manual_seed(RANDOM_VAE_SEED)
     h, w = layout.frame_hw

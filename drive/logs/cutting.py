@@ -33,9 +33,9 @@ from drive.logs.scenes import (
     to_local,
 )
 
-MATCH_NS = L.MATCH_NS      # a frame / message counts as "at" t within 60 ms
+MATCH_NS = L.MATCH_NS  # a frame / message counts as "at" t within 60 ms
 SEC = 1_000_000_000
-WINDOW_NS = (int(HISTORY_S[0] * SEC), int(FUTURE_S[-1] * SEC))   # -2 s, +4 s about t0
+WINDOW_NS = (int(HISTORY_S[0] * SEC), int(FUTURE_S[-1] * SEC))  # -2 s, +4 s about t0
 
 # Drop reasons (keys of the `stats` dict besides "anchors" and "scenes").
 HISTORY_MISSING = "history before log start"
@@ -99,28 +99,51 @@ class _LogIndex:
         m = log.map
         elems: list[MapElement] = []
         for lid, lane in m.lanes.items():
-            elems.append(MapElement(lid, "lane", m.lane_polygon(lid), lane["centerline"],
-                                    roadblock_id=lane.get("roadblock_id")))
+            elems.append(
+                MapElement(lid, "lane", m.lane_polygon(lid), lane["centerline"], roadblock_id=lane.get("roadblock_id"))
+            )
         for cid, c in m.lane_connectors.items():
-            elems.append(MapElement(cid, "lane_connector", m.lane_polygon(cid), c["centerline"],
-                                    incoming=(c["incoming_lane"],), outgoing=(c["outgoing_lane"],),
-                                    intersection_id=c.get("intersection_id"),
-                                    has_traffic_light=bool(c.get("has_traffic_light", False)),
-                                    roadblock_id=c.get("roadblock_id"),
-                                    stop_line_ids=tuple(c.get("stop_line_ids", ()))))
-        for kind, table in (("intersection", m.intersections), ("drivable_area", m.drivable_areas),
-                            ("crosswalk", m.crosswalks), ("roadblock_connector", m.roadblock_connectors),
-                            ("walkway", m.walkways)):
+            elems.append(
+                MapElement(
+                    cid,
+                    "lane_connector",
+                    m.lane_polygon(cid),
+                    c["centerline"],
+                    incoming=(c["incoming_lane"],),
+                    outgoing=(c["outgoing_lane"],),
+                    intersection_id=c.get("intersection_id"),
+                    has_traffic_light=bool(c.get("has_traffic_light", False)),
+                    roadblock_id=c.get("roadblock_id"),
+                    stop_line_ids=tuple(c.get("stop_line_ids", ())),
+                )
+            )
+        for kind, table in (
+            ("intersection", m.intersections),
+            ("drivable_area", m.drivable_areas),
+            ("crosswalk", m.crosswalks),
+            ("roadblock_connector", m.roadblock_connectors),
+            ("walkway", m.walkways),
+        ):
             for eid, poly in table.items():
-                elems.append(MapElement(eid, kind, poly, type=m.drivable_area_types.get(eid, "generic")
-                                        if kind == "drivable_area" else None))
+                elems.append(
+                    MapElement(
+                        eid,
+                        kind,
+                        poly,
+                        type=m.drivable_area_types.get(eid, "generic") if kind == "drivable_area" else None,
+                    )
+                )
         for eid, line in m.stop_lines.items():
             elems.append(MapElement(eid, "stop_line", line["polygon"], type=line["type"]))
         self.elements = elems
-        self.bbox = np.array([[e.polygon[:, 0].min(), e.polygon[:, 1].min(),
-                               e.polygon[:, 0].max(), e.polygon[:, 1].max()] for e in elems])
+        self.bbox = np.array(
+            [
+                [e.polygon[:, 0].min(), e.polygon[:, 1].min(), e.polygon[:, 0].max(), e.polygon[:, 1].max()]
+                for e in elems
+            ]
+        )
         self.route_times = np.asarray([t for t, _ in log.routes], dtype=np.int64)
-        lines: dict[tuple[str, ...], np.ndarray] = {}     # routes with the same lanes share one
+        lines: dict[tuple[str, ...], np.ndarray] = {}  # routes with the same lanes share one
         self.routes = []
         for _, r in log.routes:
             if r.lane_ids not in lines:
@@ -130,15 +153,24 @@ class _LogIndex:
         self.light_ids = tuple(ids)
         code = {s: i for i, s in enumerate(LIGHT_STATES)}
         unknown = code["unknown"]
-        self.light_codes = np.array([[code[s.get(c, "unknown")] if c in s else unknown for c in ids]
-                                     for s in log.lights], dtype=np.uint8).reshape(len(log.lights), len(ids))
+        self.light_codes = np.array(
+            [[code[s.get(c, "unknown")] if c in s else unknown for c in ids] for s in log.lights], dtype=np.uint8
+        ).reshape(len(log.lights), len(ids))
         self.calibrations = {}
         for name, cam in log.cameras.items():
             c = cam.calibration
             trans, quat = cam.extrinsic
-            self.calibrations[name] = CameraCalibration(name, c["frame_id"] or L.camera_frame(name), c["width"],
-                                                        c["height"], c["K"], c["D"], c["distortion_model"],
-                                                        np.asarray(trans), np.asarray(quat))
+            self.calibrations[name] = CameraCalibration(
+                name,
+                c["frame_id"] or L.camera_frame(name),
+                c["width"],
+                c["height"],
+                c["K"],
+                c["D"],
+                c["distortion_model"],
+                np.asarray(trans),
+                np.asarray(quat),
+            )
 
     def _route_lanes(self, route: L.RouteData) -> tuple[str, ...]:
         """NAVSIM's on-route set: with roadblocks, every lane and connector in them (driving
@@ -147,8 +179,9 @@ class _LogIndex:
             return route.lane_ids
         blocks = set(route.roadblock_ids)
         m = self.log.map
-        inside = {k for table in (m.lanes, m.lane_connectors) for k, v in table.items()
-                  if v.get("roadblock_id") in blocks}
+        inside = {
+            k for table in (m.lanes, m.lane_connectors) for k, v in table.items() if v.get("roadblock_id") in blocks
+        }
         return tuple(dict.fromkeys(route.lane_ids)) + tuple(sorted(inside - set(route.lane_ids)))
 
     def route_at(self, t0: int) -> tuple[tuple[str, ...], np.ndarray]:
@@ -174,8 +207,11 @@ class _LogIndex:
             tt = tr.times.astype(np.float64)
             st = tr.states
             h = np.unwrap(st[:, 2])
-            col = np.stack([np.interp(q, tt, st[:, 0]), np.interp(q, tt, st[:, 1]), np.interp(q, tt, h)]
-                           + [np.interp(q, tt, st[:, k]) for k in range(3, 8)], 1)
+            col = np.stack(
+                [np.interp(q, tt, st[:, 0]), np.interp(q, tt, st[:, 1]), np.interp(q, tt, h)]
+                + [np.interp(q, tt, st[:, k]) for k in range(3, 8)],
+                1,
+            )
             col[:, 2] = np.arctan2(np.sin(col[:, 2]), np.cos(col[:, 2]))
             col[~ok] = 0.0
             ids.append(tid)
@@ -183,8 +219,13 @@ class _LogIndex:
             cols.append(col)
             valid.append(ok)
         boxes = np.stack(cols, 1) if cols else np.zeros((HORIZON_STEPS, 0, 8))
-        return AgentBoxes(np.arange(HORIZON_STEPS) * STEP_S, tuple(ids), tuple(cats), boxes.astype(np.float64),
-                          np.stack(valid, 1) if valid else np.zeros((HORIZON_STEPS, 0), bool))
+        return AgentBoxes(
+            np.arange(HORIZON_STEPS) * STEP_S,
+            tuple(ids),
+            tuple(cats),
+            boxes.astype(np.float64),
+            np.stack(valid, 1) if valid else np.zeros((HORIZON_STEPS, 0), bool),
+        )
 
     def lights(self, t0: int) -> TrafficLights:
         states = np.full((HORIZON_STEPS, len(self.light_ids)), LIGHT_STATES.index("unknown"), dtype=np.uint8)
@@ -215,9 +256,16 @@ def _gap_windows(log: L.LogReader) -> np.ndarray:
     return np.array([(g.start_ns, g.end_ns) for g in log.gaps if g.topic in streams], dtype=np.int64).reshape(-1, 2)
 
 
-def cut_scenes(log: L.LogReader, split: str, *, stride: int = 1, map_radius: float = 100.0,
-               tokens: Collection[str] | None = None, stats: dict[str, int] | None = None,
-               scene_rate_hz: float | None = 2.0) -> Iterator[Scene]:
+def cut_scenes(
+    log: L.LogReader,
+    split: str,
+    *,
+    stride: int = 1,
+    map_radius: float = 100.0,
+    tokens: Collection[str] | None = None,
+    stats: dict[str, int] | None = None,
+    scene_rate_hz: float | None = 2.0,
+) -> Iterator[Scene]:
     """Scenes of one log, labelled `split`.  `tokens`: keep only these scene tokens.
     `stats`: counts added to it (anchors, scenes, and one key per drop reason)."""
     idx = _LogIndex(log)
@@ -362,6 +410,7 @@ def scenes_from_log(
     if split is not None and split != label:
         return
     if tokens is not None and not isinstance(tokens, (set, frozenset)):
-        tokens = frozenset(tokens)      # one hash lookup per anchor
-    yield from cut_scenes(log, label, stride=stride, map_radius=map_radius, tokens=tokens, stats=stats,
-                          scene_rate_hz=scene_rate_hz)
+        tokens = frozenset(tokens)  # one hash lookup per anchor
+    yield from cut_scenes(
+        log, label, stride=stride, map_radius=map_radius, tokens=tokens, stats=stats, scene_rate_hz=scene_rate_hz
+    )

@@ -43,18 +43,19 @@ CUT_COUNTS = ("anchors", "scenes")
 class LogEntry:
     """One log of a set."""
 
-    name: str                              # path relative to the set's folder (posix)
+    name: str  # path relative to the set's folder (posix)
     path: Path
     log_id: str
-    split: str | None = None               # a fixed assignment, or None: assign_splits decides
-    tokens: frozenset[str] | None = None   # scene tokens to keep; None: every scene
+    split: str | None = None  # a fixed assignment, or None: assign_splits decides
+    tokens: frozenset[str] | None = None  # scene tokens to keep; None: every scene
 
 
 class LogSet(Mapping):
     """The logs of a set, as a mapping name -> path (sorted by name) with their entries."""
 
-    def __init__(self, entries: Iterable[LogEntry], *, where: str, folder: Path | None = None,
-                 source: str = "") -> None:
+    def __init__(
+        self, entries: Iterable[LogEntry], *, where: str, folder: Path | None = None, source: str = ""
+    ) -> None:
         self.where, self.folder, self.source = where, folder, source
         by_name: dict[str, LogEntry] = {}
         by_id: dict[str, str] = {}
@@ -63,8 +64,9 @@ class LogSet(Mapping):
                 raise UserError(f"{where}: lists {e.name} twice")
             if e.log_id in by_id:
                 # Two files of one log would give the same scene tokens twice.
-                raise UserError(f"{where}: log_id {e.log_id!r} is both {by_id[e.log_id]} and {e.name}; "
-                                f"a log may appear once")
+                raise UserError(
+                    f"{where}: log_id {e.log_id!r} is both {by_id[e.log_id]} and {e.name}; a log may appear once"
+                )
             if e.split is not None and e.split not in SPLITS:
                 raise UserError(f"{where}: {e.name}: split {e.split!r} is not one of {list(SPLITS)}")
             by_name[e.name] = e
@@ -72,14 +74,30 @@ class LogSet(Mapping):
         self._entries = {k: by_name[k] for k in sorted(by_name)}
 
     @classmethod
-    def from_paths(cls, paths: Mapping[str, Path], *, splits: Mapping[str, str] | None = None,
-                   tokens: Mapping[str, Iterable[str]] | None = None, where: str = "logs") -> LogSet:
+    def from_paths(
+        cls,
+        paths: Mapping[str, Path],
+        *,
+        splits: Mapping[str, str] | None = None,
+        tokens: Mapping[str, Iterable[str]] | None = None,
+        where: str = "logs",
+    ) -> LogSet:
         """A set from name -> path (log id = the file's stem, as a log without log-info has),
         with optional fixed splits and token filters keyed by name."""
         splits, tokens = splits or {}, tokens or {}
-        return cls([LogEntry(name, Path(path), PurePosixPath(name).stem, splits.get(name),
-                             frozenset(tokens[name]) if name in tokens else None)
-                    for name, path in paths.items()], where=where)
+        return cls(
+            [
+                LogEntry(
+                    name,
+                    Path(path),
+                    PurePosixPath(name).stem,
+                    splits.get(name),
+                    frozenset(tokens[name]) if name in tokens else None,
+                )
+                for name, path in paths.items()
+            ],
+            where=where,
+        )
 
     def __getitem__(self, name: str) -> Path:
         return self._entries[name].path
@@ -109,6 +127,7 @@ def as_log_set(logs: LogSet | Mapping[str, Path]) -> LogSet:
 
 
 # ------------------------------------------------------------------------------ reading
+
 
 def _entry(folder: Path, manifest: Path, i: int, raw) -> LogEntry:
     where = f"{manifest}: logs[{i}]"
@@ -154,8 +173,9 @@ def open_log_set(folder: Path | str) -> LogSet:
     if not isinstance(data, dict) or not isinstance(data.get("logs"), list):
         raise UserError(f"{manifest}: not a log-set manifest (needs logs[].file)")
     if data.get("format", FORMAT) != FORMAT or data.get("version", VERSION) != VERSION:
-        raise UserError(f"{manifest}: format {data.get('format')!r} v{data.get('version')}, "
-                        f"expected {FORMAT!r} v{VERSION}")
+        raise UserError(
+            f"{manifest}: format {data.get('format')!r} v{data.get('version')}, expected {FORMAT!r} v{VERSION}"
+        )
     entries = [_entry(folder, manifest, i, raw) for i, raw in enumerate(data["logs"])]
     return LogSet(entries, where=str(manifest), folder=folder, source=str(data.get("source", "")))
 
@@ -166,6 +186,7 @@ def find_logs(folder: Path | str) -> LogSet:
 
 
 # ----------------------------------------------------------------------------- splits
+
 
 def _hash_key(seed: int, log_id: str) -> str:
     return hashlib.sha256(f"{int(seed)}:{log_id}".encode()).hexdigest()
@@ -223,14 +244,16 @@ def assign_splits(log_ids: Iterable[str], seed: int, fixed: Mapping[str, str] | 
     else:
         # Fixed logs overfill a split: the free logs go to the others in proportion to
         # what they still lack, and a split with no log at all gets one first.
-        empty = sorted((i for i, s in enumerate(SPLITS) if have[s] == 0 and need[i] > 0),
-                       key=lambda i: (-need[i], i))[: len(free)]
-        quotas = _apportion(len(free), [Fraction(x) for x in need],
-                            [1 if i in empty else 0 for i in range(len(SPLITS))])
+        empty = sorted((i for i, s in enumerate(SPLITS) if have[s] == 0 and need[i] > 0), key=lambda i: (-need[i], i))[
+            : len(free)
+        ]
+        quotas = _apportion(
+            len(free), [Fraction(x) for x in need], [1 if i in empty else 0 for i in range(len(SPLITS))]
+        )
     out = dict(fixed)
     start = 0
     for split, q in zip(SPLITS, quotas):
-        for log_id in free[start:start + q]:
+        for log_id in free[start : start + q]:
             out[log_id] = split
         start += q
     return {i: out[i] for i in ids}
@@ -244,20 +267,24 @@ def require_splits(assignment: Mapping[str, str], needed: Iterable[str], where: 
     for split in needed:
         if counts.get(split, 0) == 0:
             have = ", ".join(f"{s} {n}" for s, n in counts.items())
-            raise UserError(f"{where}: split {split!r} gets no log: the {len(assignment)} logs "
-                            f"are assigned {have} (it needs at least {len(SPLITS)} logs, "
-                            f"or leave {split!r} out of splits)")
+            raise UserError(
+                f"{where}: split {split!r} gets no log: the {len(assignment)} logs "
+                f"are assigned {have} (it needs at least {len(SPLITS)} logs, "
+                f"or leave {split!r} out of splits)"
+            )
 
 
-def require_scenes(scene_counts: Mapping[str, int], needed: Iterable[str], log_records: list[dict],
-                   where: str) -> None:
+def require_scenes(scene_counts: Mapping[str, int], needed: Iterable[str], log_records: list[dict], where: str) -> None:
     """After the logs were read: a needed split without scenes is a one-line error naming it
     and what became of its logs."""
     for split in needed:
         if scene_counts.get(split, 0) > 0:
             continue
-        logs = [f"{r['log']} ({'skipped' if r.get('skipped') else str(r['scenes']) + ' scenes'})"
-                for r in log_records if r["split"] == split]
+        logs = [
+            f"{r['log']} ({'skipped' if r.get('skipped') else str(r['scenes']) + ' scenes'})"
+            for r in log_records
+            if r["split"] == split
+        ]
         detail = f"its logs: {', '.join(logs)}" if logs else "no log is assigned to it"
         raise UserError(f"{where}: split {split!r} came out empty; {detail}")
 
@@ -268,8 +295,7 @@ def require_scenes(scene_counts: Mapping[str, int], needed: Iterable[str], log_r
 CutLog = Callable[..., Iterable[Scene]]
 
 
-def cut_log(path: Path, *, log_split: str, tokens: frozenset[str] | None, stride: int,
-            stats: dict) -> Iterable[Scene]:
+def cut_log(path: Path, *, log_split: str, tokens: frozenset[str] | None, stride: int, stats: dict) -> Iterable[Scene]:
     """Open a log with its images validated and cut its scenes."""
     log = open_log(path, validate_images=True)
     return scenes_from_log(log, log_split=log_split, tokens=tokens, stride=stride, stats=stats)
@@ -292,8 +318,9 @@ def _dropped(stats: Mapping) -> str:
     return f" ({stats.get('anchors', 0)} anchors, dropped: {', '.join(parts)})" if parts else ""
 
 
-def accept_log(entry: LogEntry, log_split: str, *, stride: int = 1, stats: dict | None = None,
-               cut: CutLog | None = None) -> list[Scene]:
+def accept_log(
+    entry: LogEntry, log_split: str, *, stride: int = 1, stats: dict | None = None, cut: CutLog | None = None
+) -> list[Scene]:
     """The scenes of one log, or a `LogError` (one line, naming the log by its name in the
     set) that means "skip this log".
 
@@ -303,12 +330,14 @@ def accept_log(entry: LogEntry, log_split: str, *, stride: int = 1, stats: dict 
     """
     stats = {} if stats is None else stats
     try:
-        scenes = list((cut or cut_log)(entry.path, log_split=log_split, tokens=entry.tokens,
-                                       stride=stride, stats=stats))
+        scenes = list(
+            (cut or cut_log)(entry.path, log_split=log_split, tokens=entry.tokens, stride=stride, stats=stats)
+        )
         for scene in scenes:
             if scene.log_id != entry.log_id:
-                raise LogError(f"{entry.path}: the log calls itself {scene.log_id!r}, "
-                               f"the log set lists it as {entry.log_id!r}")
+                raise LogError(
+                    f"{entry.path}: the log calls itself {scene.log_id!r}, the log set lists it as {entry.log_id!r}"
+                )
         if not scenes:
             wanted = f" of its {len(entry.tokens)} listed scene tokens" if entry.tokens else ""
             raise LogError(f"{entry.path}: no usable scene{wanted}{_dropped(stats)}")
@@ -320,8 +349,15 @@ def accept_log(entry: LogEntry, log_split: str, *, stride: int = 1, stats: dict 
 def log_record(entry: LogEntry, split: str, scenes: int, stats: Mapping, skipped: str | None = None) -> dict:
     """What a cache keeps per log: its split, the scenes it holds from it, the cutter's
     anchors and dropped anchors per reason, and the skip reason if it was left out."""
-    return {"log": entry.name, "log_id": entry.log_id, "split": split, "scenes": int(scenes),
-            "anchors": int(stats.get("anchors", 0)), "dropped": drop_counts(stats), "skipped": skipped}
+    return {
+        "log": entry.name,
+        "log_id": entry.log_id,
+        "split": split,
+        "scenes": int(scenes),
+        "anchors": int(stats.get("anchors", 0)),
+        "dropped": drop_counts(stats),
+        "skipped": skipped,
+    }
 
 
 def dropped_totals(records: Iterable[dict]) -> dict[str, int]:

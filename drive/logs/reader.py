@@ -67,8 +67,7 @@ CALIBRATION_SCHEMA = "foxglove.CameraCalibration"
 
 # The `category` of an agent entity.  The scorer has the same list
 # (drive.pdm.inputs.CATEGORIES; a test keeps the two equal).  The first three move.
-CATEGORIES = ("vehicle", "pedestrian", "bicycle", "static", "traffic_cone", "barrier", "czone_sign",
-              "generic_object")
+CATEGORIES = ("vehicle", "pedestrian", "bicycle", "static", "traffic_cone", "barrier", "czone_sign", "generic_object")
 # Frames an agent entity's pose may be given in: `base_link` is the ego rear axle at the
 # message's log time.
 ENTITY_FRAMES = (MAP_FRAME, EGO_FRAME)
@@ -92,9 +91,9 @@ class Gap(NamedTuple):
     """Two consecutive messages of a periodic stream further apart than GAP_FACTOR x its
     median period: the stream says nothing between start_ns and end_ns (log time)."""
 
-    topic: str          # /tf (the map->base_link poses), an image topic, /ego/dynamics, /markers/agents
-    start_ns: int       # the message before the gap
-    end_ns: int         # the message after it
+    topic: str  # /tf (the map->base_link poses), an image topic, /ego/dynamics, /markers/agents
+    start_ns: int  # the message before the gap
+    end_ns: int  # the message after it
 
 
 def _where(path: Path, topic: str | None, t_rel: float | None) -> str:
@@ -110,15 +109,15 @@ def _where(path: Path, topic: str | None, t_rel: float | None) -> str:
 @dataclass
 class MapData:
     map_id: str
-    lanes: dict[str, dict]               # id -> the JSON item, geometry as [n, 2] arrays
+    lanes: dict[str, dict]  # id -> the JSON item, geometry as [n, 2] arrays
     lane_connectors: dict[str, dict]
     intersections: dict[str, np.ndarray]
     drivable_areas: dict[str, np.ndarray]
     crosswalks: dict[str, np.ndarray]
-    drivable_area_types: dict[str, str] = field(default_factory=dict)    # id -> DRIVABLE_AREA_TYPES
+    drivable_area_types: dict[str, str] = field(default_factory=dict)  # id -> DRIVABLE_AREA_TYPES
     roadblock_connectors: dict[str, np.ndarray] = field(default_factory=dict)
     walkways: dict[str, np.ndarray] = field(default_factory=dict)
-    stop_lines: dict[str, dict] = field(default_factory=dict)            # id -> {polygon, type}
+    stop_lines: dict[str, dict] = field(default_factory=dict)  # id -> {polygon, type}
 
     def lane_polygon(self, lane_id: str) -> np.ndarray:
         lane = self.lanes.get(lane_id) or self.lane_connectors[lane_id]
@@ -138,24 +137,24 @@ class MapData:
 
 @dataclass(frozen=True)
 class RouteData:
-    lane_ids: tuple[str, ...]               # lanes and lane connectors in driving order
-    roadblock_ids: tuple[str, ...] = ()     # roadblocks and roadblock connectors; () when not given
+    lane_ids: tuple[str, ...]  # lanes and lane connectors in driving order
+    roadblock_ids: tuple[str, ...] = ()  # roadblocks and roadblock connectors; () when not given
 
 
 @dataclass
 class Track:
     category: str
-    times: np.ndarray        # [n] int64 ns
-    states: np.ndarray       # [n, 8] x, y, heading, length, width, height, vx, vy
+    times: np.ndarray  # [n] int64 ns
+    states: np.ndarray  # [n, 8] x, y, heading, length, width, height, vx, vy
 
 
 @dataclass
 class CameraStream:
     name: str
-    times: np.ndarray        # [n] int64 ns
+    times: np.ndarray  # [n] int64 ns
     jpegs: list[bytes]
-    calibration: dict        # width, height, K, D, R, P, distortion_model
-    extrinsic: tuple[np.ndarray, np.ndarray] | None = None   # translation, quaternion xyzw
+    calibration: dict  # width, height, K, D, R, P, distortion_model
+    extrinsic: tuple[np.ndarray, np.ndarray] | None = None  # translation, quaternion xyzw
 
 
 @dataclass
@@ -169,23 +168,23 @@ class LogReader:
     start_ns: int
     end_ns: int
     cameras: dict[str, CameraStream]
-    pose_times: np.ndarray            # [n]
-    poses: np.ndarray                 # [n, 3] x, y, heading of base_link in map
+    pose_times: np.ndarray  # [n]
+    poses: np.ndarray  # [n, 3] x, y, heading of base_link in map
     dyn_times: np.ndarray
-    velocity: np.ndarray              # [n, 2]
-    acceleration: np.ndarray          # [n, 2]
-    yaw_rate: np.ndarray              # [n]
+    velocity: np.ndarray  # [n, 2]
+    acceleration: np.ndarray  # [n, 2]
+    yaw_rate: np.ndarray  # [n]
     cmd_times: np.ndarray
     commands: list[str]
     instructions: list[str]
-    agent_times: np.ndarray           # log times of the /markers/agents messages
+    agent_times: np.ndarray  # log times of the /markers/agents messages
     tracks: dict[str, Track]
     light_times: np.ndarray
     lights: list[dict[str, str]]
     map: MapData
-    routes: list[tuple[int, RouteData]]   # (log time, route), in time order; each holds until the next
-    frame_tokens: dict[int, str]          # log time -> the source's frame token (/frame_token)
-    gaps: list[Gap]                       # time gaps of the periodic streams, in topic then time order
+    routes: list[tuple[int, RouteData]]  # (log time, route), in time order; each holds until the next
+    frame_tokens: dict[int, str]  # log time -> the source's frame token (/frame_token)
+    gaps: list[Gap]  # time gaps of the periodic streams, in topic then time order
     schemas: dict[str, tuple[str, str]] = field(default_factory=dict)  # topic -> (schema, encodings)
 
     @property
@@ -240,9 +239,16 @@ def _decode_image(schema: str, enc: str, data: bytes) -> tuple[str, str, bytes]:
 def _decode_calibration(enc: str, data: bytes) -> dict:
     if enc == "protobuf":
         m = _fox_classes()["foxglove.CameraCalibration"].FromString(data)
-        d = {"frame_id": m.frame_id, "width": m.width, "height": m.height,
-             "distortion_model": m.distortion_model, "D": list(m.D), "K": list(m.K),
-             "R": list(m.R), "P": list(m.P)}
+        d = {
+            "frame_id": m.frame_id,
+            "width": m.width,
+            "height": m.height,
+            "distortion_model": m.distortion_model,
+            "D": list(m.D),
+            "K": list(m.K),
+            "R": list(m.R),
+            "P": list(m.P),
+        }
     else:
         d = json.loads(data)
     out = {
@@ -264,11 +270,14 @@ def _decode_transforms(enc: str, data: bytes) -> tuple[str, str, np.ndarray, np.
     if enc == "protobuf":
         m = _fox_classes()["foxglove.FrameTransform"].FromString(data)
         t, q = m.translation, m.rotation
-        return (m.parent_frame_id, m.child_frame_id, np.array([t.x, t.y, t.z]),
-                np.array([q.x, q.y, q.z, q.w]))
+        return (m.parent_frame_id, m.child_frame_id, np.array([t.x, t.y, t.z]), np.array([q.x, q.y, q.z, q.w]))
     d = json.loads(data)
-    return (d.get("parent_frame_id", ""), d.get("child_frame_id", ""),
-            _vec(d.get("translation"), "xyz"), _vec(d.get("rotation"), "xyzw"))
+    return (
+        d.get("parent_frame_id", ""),
+        d.get("child_frame_id", ""),
+        _vec(d.get("translation"), "xyz"),
+        _vec(d.get("rotation"), "xyzw"),
+    )
 
 
 def _decode_scene_update(enc: str, data: bytes) -> list[tuple[str, str, dict, np.ndarray, np.ndarray, np.ndarray]]:
@@ -281,9 +290,16 @@ def _decode_scene_update(enc: str, data: bytes) -> list[tuple[str, str, dict, np
                 continue
             c = e.cubes[0]
             p, q, s = c.pose.position, c.pose.orientation, c.size
-            out.append((e.id, e.frame_id, {kv.key: kv.value for kv in e.metadata},
-                        np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w]),
-                        np.array([s.x, s.y, s.z])))
+            out.append(
+                (
+                    e.id,
+                    e.frame_id,
+                    {kv.key: kv.value for kv in e.metadata},
+                    np.array([p.x, p.y, p.z]),
+                    np.array([q.x, q.y, q.z, q.w]),
+                    np.array([s.x, s.y, s.z]),
+                )
+            )
         return out
     d = json.loads(data)
     for e in d.get("entities", []):
@@ -293,8 +309,16 @@ def _decode_scene_update(enc: str, data: bytes) -> list[tuple[str, str, dict, np
         c = cubes[0]
         pose = c.get("pose") or {}
         meta = {kv["key"]: kv["value"] for kv in e.get("metadata", [])}
-        out.append((str(e["id"]), str(e.get("frame_id", "")), meta, _vec(pose.get("position"), "xyz"),
-                    _vec(pose.get("orientation"), "xyzw"), _vec(c.get("size"), "xyz")))
+        out.append(
+            (
+                str(e["id"]),
+                str(e.get("frame_id", "")),
+                meta,
+                _vec(pose.get("position"), "xyz"),
+                _vec(pose.get("orientation"), "xyzw"),
+                _vec(c.get("size"), "xyz"),
+            )
+        )
     return out
 
 
@@ -376,8 +400,9 @@ def _read_raw(path: Path) -> tuple[dict[str, _Raw], dict[str, dict]]:
                     raw = topics.setdefault(ch.topic, _Raw())
                     if ch.id not in raw.channels:
                         sc = schemas.get(ch.schema_id)
-                        raw.channels[ch.id] = _Channel(sc.name if sc else "", sc.encoding if sc else "",
-                                                       ch.message_encoding, rec.log_time)
+                        raw.channels[ch.id] = _Channel(
+                            sc.name if sc else "", sc.encoding if sc else "", ch.message_encoding, rec.log_time
+                        )
                     raw.messages.append((rec.log_time, rec.data, ch.message_encoding))
                     first_t = rec.log_time if first_t is None else min(first_t, rec.log_time)
                     last_t = rec.log_time if last_t is None else max(last_t, rec.log_time)
@@ -392,13 +417,16 @@ def _read_raw(path: Path) -> tuple[dict[str, _Raw], dict[str, dict]]:
                 raise
             if first_t is None:
                 if not schemas and not channels:
-                    raise LogError(f"{path}: not an MCAP file or truncated before any message "
-                                   f"({type(exc).__name__})") from None
-                raise LogError(f"{path}: truncated or corrupt MCAP before the first message "
-                               f"({type(exc).__name__})") from None
+                    raise LogError(
+                        f"{path}: not an MCAP file or truncated before any message ({type(exc).__name__})"
+                    ) from None
+                raise LogError(
+                    f"{path}: truncated or corrupt MCAP before the first message ({type(exc).__name__})"
+                ) from None
             t_rel = (last_t - first_t) / 1e9
-            raise LogError(f"{path}: truncated or corrupt MCAP after log time {t_rel:.3f} s "
-                           f"({type(exc).__name__})") from None
+            raise LogError(
+                f"{path}: truncated or corrupt MCAP after log time {t_rel:.3f} s ({type(exc).__name__})"
+            ) from None
     if not footer:
         raise LogError(f"{path}: truncated MCAP (no footer)")
     for raw in topics.values():
@@ -413,8 +441,9 @@ def _check_schema(path: Path, topic: str, raw: _Raw, expected: str, t0: int) -> 
     names = {c.schema for c in chans}
     if len(names) > 1:
         second = next(c for c in chans if c.schema != chans[0].schema)
-        raise LogError(f"{_where(path, topic, (second.first_t - t0) / 1e9)}: channels with different schemas "
-                       f"{sorted(names)}")
+        raise LogError(
+            f"{_where(path, topic, (second.first_t - t0) / 1e9)}: channels with different schemas {sorted(names)}"
+        )
     for ch in chans:
         at = _where(path, topic, (ch.first_t - t0) / 1e9)
         if ch.schema != expected:
@@ -514,8 +543,10 @@ def _parse_routes(path: Path, msgs: list[tuple[int, dict]], map_data: MapData, t
                 raise LogError(f"{at}: route lane {lane_id!r} not in the map")
         for block in obj.get("roadblock_ids", []):
             if block not in blocks:
-                raise LogError(f"{at}: route roadblock {block!r} is neither a drivable area of type "
-                               f"roadblock nor a roadblock connector of the map")
+                raise LogError(
+                    f"{at}: route roadblock {block!r} is neither a drivable area of type "
+                    f"roadblock nor a roadblock connector of the map"
+                )
         routes.append((int(t), RouteData(tuple(obj["lane_ids"]), tuple(obj.get("roadblock_ids", ())))))
     return routes
 
@@ -526,8 +557,10 @@ def _parse_frame_tokens(path: Path, msgs: list[tuple[int, dict]], t0: int) -> di
     for t, obj in msgs:
         token = obj["token"]
         if token in seen:
-            raise LogError(f"{_where(path, FRAME_TOKEN_TOPIC, (t - t0) / 1e9)}: token {token!r} repeats the "
-                           f"token at log time {(seen[token] - t0) / 1e9:.3f} s")
+            raise LogError(
+                f"{_where(path, FRAME_TOKEN_TOPIC, (t - t0) / 1e9)}: token {token!r} repeats the "
+                f"token at log time {(seen[token] - t0) / 1e9:.3f} s"
+            )
         seen[token] = int(t)
     return {t: token for token, t in seen.items()}
 
@@ -551,8 +584,9 @@ def _parse_vehicle(path: Path, text: str) -> VehicleParams:
     except UserError as exc:
         raise LogError(f"{at}: {exc}") from None
     if "length" in obj and abs(float(obj["length"]) - vehicle.length) > LENGTH_TOLERANCE_M:
-        raise LogError(f"{at}: length {obj['length']} is not rear_axle_to_front + rear_axle_to_rear "
-                       f"= {vehicle.length:.3f}")
+        raise LogError(
+            f"{at}: length {obj['length']} is not rear_axle_to_front + rear_axle_to_rear = {vehicle.length:.3f}"
+        )
     return vehicle
 
 
@@ -561,15 +595,20 @@ class _EgoPoses:
 
     def __init__(self, times: np.ndarray, poses: np.ndarray) -> None:
         self.times, self.poses = times, poses
-        self.rel = (times - times[0]).astype(np.float64)      # ns from the first pose: exact in float64
+        self.rel = (times - times[0]).astype(np.float64)  # ns from the first pose: exact in float64
         self.heading = np.unwrap(poses[:, 2])
 
     def at(self, t: int) -> np.ndarray | None:
         if not (self.times[0] - MATCH_NS <= t <= self.times[-1] + MATCH_NS):
             return None
         q = float(t - self.times[0])
-        return np.array([np.interp(q, self.rel, self.poses[:, 0]), np.interp(q, self.rel, self.poses[:, 1]),
-                         np.interp(q, self.rel, self.heading)])
+        return np.array(
+            [
+                np.interp(q, self.rel, self.poses[:, 0]),
+                np.interp(q, self.rel, self.poses[:, 1]),
+                np.interp(q, self.rel, self.heading),
+            ]
+        )
 
 
 def _agent_row(where: str, eid: str, frame_id: str, meta: dict, pos, quat, size, ego: np.ndarray | None) -> list[float]:
@@ -581,13 +620,16 @@ def _agent_row(where: str, eid: str, frame_id: str, meta: dict, pos, quat, size,
     except ValueError:
         vx = vy = float("nan")
     if not (np.isfinite(vx) and np.isfinite(vy)):
-        raise LogError(f"{where}: agent {eid!r} has vx, vy {meta.get('vx')!r}, {meta.get('vy')!r}, "
-                       f"expected finite numbers")
+        raise LogError(
+            f"{where}: agent {eid!r} has vx, vy {meta.get('vx')!r}, {meta.get('vy')!r}, expected finite numbers"
+        )
     x, y, heading = float(pos[0]), float(pos[1]), yaw_of(quat)
     if frame_id == EGO_FRAME:
         if ego is None:
-            raise LogError(f"{where}: agent {eid!r} is in {EGO_FRAME} but no ego pose is within "
-                           f"{MATCH_NS / 1e6:.0f} ms of the message")
+            raise LogError(
+                f"{where}: agent {eid!r} is in {EGO_FRAME} but no ego pose is within "
+                f"{MATCH_NS / 1e6:.0f} ms of the message"
+            )
         c, s = np.cos(ego[2]), np.sin(ego[2])
         x, y = ego[0] + c * x - s * y, ego[1] + s * x + c * y
         heading = float(np.arctan2(np.sin(heading + ego[2]), np.cos(heading + ego[2])))
@@ -613,8 +655,9 @@ def open_log(path: str | Path, *, validate_images: bool = True) -> LogReader:
 
     # --- required topics and their schemas
     camera_names = sorted(
-        t[len("/cam_"): -len("/image_rect_compressed")]
-        for t in topics if t.startswith("/cam_") and t.endswith("/image_rect_compressed")
+        t[len("/cam_") : -len("/image_rect_compressed")]
+        for t in topics
+        if t.startswith("/cam_") and t.endswith("/image_rect_compressed")
     )
     if "front" not in camera_names:
         raise LogError(f"{_where(path, image_topic('front'), None)}: required topic missing")
@@ -676,8 +719,10 @@ def open_log(path: str | Path, *, validate_images: bool = True) -> LogReader:
         frame = calib["frame_id"] or camera_frame(cam)
         ext = extrinsics.get(frame)
         if ext is None:
-            raise LogError(f"{_where(path, ctopic, rel(t_c))}: camera {cam} is in frame {frame!r}, but {TF_TOPIC} "
-                           f"has no {EGO_FRAME}->{frame} transform")
+            raise LogError(
+                f"{_where(path, ctopic, rel(t_c))}: camera {cam} is in frame {frame!r}, but {TF_TOPIC} "
+                f"has no {EGO_FRAME}->{frame} transform"
+            )
         cameras[cam] = CameraStream(cam, times_a, jpegs, calib, ext)
 
     # --- ego dynamics
@@ -740,13 +785,15 @@ def open_log(path: str | Path, *, validate_images: bool = True) -> LogReader:
     for t, m in msgs:
         for s in m["states"]:
             if s["lane_connector_id"] not in map_data.lane_connectors:
-                raise LogError(f"{_where(path, LIGHTS_TOPIC, rel(t))}: unknown lane connector "
-                               f"{s['lane_connector_id']!r}")
+                raise LogError(
+                    f"{_where(path, LIGHTS_TOPIC, rel(t))}: unknown lane connector {s['lane_connector_id']!r}"
+                )
         lights.append({s["lane_connector_id"]: s["state"] for s in m["states"]})
     frame_tokens = {}
     if FRAME_TOKEN_TOPIC in topics:
         frame_tokens = _parse_frame_tokens(
-            path, _json_messages(path, FRAME_TOKEN_TOPIC, topics[FRAME_TOKEN_TOPIC], t0), t0)
+            path, _json_messages(path, FRAME_TOKEN_TOPIC, topics[FRAME_TOKEN_TOPIC], t0), t0
+        )
 
     info = metadata.get(LOG_INFO_METADATA, {})
     vehicle = _parse_vehicle(path, info["vehicle"]) if "vehicle" in info else EGO

@@ -17,13 +17,13 @@ import numpy as np
 
 from drive.logs.vehicle import VehicleParams
 
-COMMANDS = ("left", "straight", "right", "unknown")   # NAVSIM's one-hot order
+COMMANDS = ("left", "straight", "right", "unknown")  # NAVSIM's one-hot order
 SPLITS = ("train", "val", "test")
 SPLIT_FRACTIONS = (0.8, 0.1, 0.1)
 
 HISTORY_S = (-2.0, -1.5, -1.0, -0.5)
 FUTURE_S = tuple(0.5 * (k + 1) for k in range(8))
-HORIZON_STEPS = 41                                   # 0.0 ... 4.0 s at 10 Hz
+HORIZON_STEPS = 41  # 0.0 ... 4.0 s at 10 Hz
 STEP_S = 0.1
 INSTRUCTION_BYTES = 64
 
@@ -36,15 +36,15 @@ class CameraCalibration:
     from /tf (translation metres, rotation quaternion x, y, z, w; camera frame is the usual
     optical frame: x right, y down, z forward)."""
 
-    name: str                    # "front", "left", "right"
-    frame_id: str                # "cam_front"
+    name: str  # "front", "left", "right"
+    frame_id: str  # "cam_front"
     width: int
     height: int
-    K: np.ndarray                # [3, 3]
-    D: np.ndarray                # [n]
+    K: np.ndarray  # [3, 3]
+    D: np.ndarray  # [n]
     distortion_model: str
-    translation: np.ndarray      # [3]
-    rotation: np.ndarray         # [4] x, y, z, w
+    translation: np.ndarray  # [3]
+    rotation: np.ndarray  # [4] x, y, z, w
 
 
 @dataclass(frozen=True)
@@ -55,15 +55,15 @@ class MapElement:
     # lane | lane_connector | intersection | drivable_area | crosswalk, and (carried, not
     # scored) roadblock_connector | walkway | stop_line
     kind: str
-    polygon: np.ndarray          # [K, 2] exterior ring, not closed
-    centerline: np.ndarray | None = None          # [M, 2] for lanes and lane connectors
-    incoming: tuple[str, ...] = ()                # predecessor lane ids (connectors)
-    outgoing: tuple[str, ...] = ()                # successor lane ids (connectors)
+    polygon: np.ndarray  # [K, 2] exterior ring, not closed
+    centerline: np.ndarray | None = None  # [M, 2] for lanes and lane connectors
+    incoming: tuple[str, ...] = ()  # predecessor lane ids (connectors)
+    outgoing: tuple[str, ...] = ()  # successor lane ids (connectors)
     intersection_id: str | None = None
     has_traffic_light: bool = False
-    roadblock_id: str | None = None               # lanes: roadblock; connectors: roadblock connector
-    stop_line_ids: tuple[str, ...] = ()           # connectors
-    type: str | None = None                       # drivable areas and stop lines: their type
+    roadblock_id: str | None = None  # lanes: roadblock; connectors: roadblock connector
+    stop_line_ids: tuple[str, ...] = ()  # connectors
+    type: str | None = None  # drivable areas and stop lines: their type
 
 
 @dataclass(frozen=True)
@@ -71,11 +71,11 @@ class AgentBoxes:
     """Other agents at 10 Hz over the horizon, global frame.  An agent exists only between
     its first and last sighting in the log (no extrapolation)."""
 
-    times_s: np.ndarray          # [S] seconds from t0: 0.0, 0.1, ..., 4.0
-    track_ids: tuple[str, ...]   # [N]
+    times_s: np.ndarray  # [S] seconds from t0: 0.0, 0.1, ..., 4.0
+    track_ids: tuple[str, ...]  # [N]
     categories: tuple[str, ...]  # [N] vehicle | pedestrian | bicycle | traffic_cone | barrier | generic_object
-    boxes: np.ndarray            # [S, N, 8] x, y, heading, length, width, height, vx, vy
-    valid: np.ndarray            # [S, N] bool
+    boxes: np.ndarray  # [S, N, 8] x, y, heading, length, width, height, vx, vy
+    valid: np.ndarray  # [S, N] bool
 
 
 @dataclass(frozen=True)
@@ -83,8 +83,8 @@ class TrafficLights:
     """Light state of every lane connector that has one, per 10 Hz step (held from the
     latest message at or before the step)."""
 
-    lane_connector_ids: tuple[str, ...]   # [L]
-    states: np.ndarray                    # [S, L] uint8 codes into LIGHT_STATES
+    lane_connector_ids: tuple[str, ...]  # [L]
+    states: np.ndarray  # [S, L] uint8 codes into LIGHT_STATES
 
     def red_at(self, step: int) -> list[str]:
         red = LIGHT_STATES.index("red")
@@ -94,32 +94,32 @@ class TrafficLights:
 @dataclass(frozen=True)
 class Scene:
     log_id: str
-    token: str                            # the source's frame token at t0, else a hash of log id and t0
-    timestamp_ns: int                     # log time of t0
-    split: str                            # train | val | test, by log
+    token: str  # the source's frame token at t0, else a hash of log id and t0
+    timestamp_ns: int  # log time of t0
+    split: str  # train | val | test, by log
     # --- sensors ---
-    camera_names: tuple[str, ...]         # view order: front, left, right, then the rest sorted (those present)
-    images: dict[str, bytes]              # current JPEG per camera
-    future_front: tuple[bytes, ...]       # 8 front JPEGs at t0 + 0.5 ... 4.0 s
+    camera_names: tuple[str, ...]  # view order: front, left, right, then the rest sorted (those present)
+    images: dict[str, bytes]  # current JPEG per camera
+    future_front: tuple[bytes, ...]  # 8 front JPEGs at t0 + 0.5 ... 4.0 s
     calibrations: dict[str, CameraCalibration]
     # --- the training-sample contract ---
-    ego_history: np.ndarray               # [4, 3] float32, local frame
-    ego_status: np.ndarray                # [8] float32 vx, vy, ax, ay, one-hot command
-    command: str                          # one of COMMANDS
+    ego_history: np.ndarray  # [4, 3] float32, local frame
+    ego_status: np.ndarray  # [8] float32 vx, vy, ax, ay, one-hot command
+    command: str  # one of COMMANDS
     instruction: str
-    target: np.ndarray                    # [8, 3] float32, local frame
+    target: np.ndarray  # [8, 3] float32, local frame
     # --- what the metric cache needs (global frame) ---
-    ego_pose: np.ndarray                  # [3] x, y, heading of the rear axle at t0
-    ego_velocity: np.ndarray              # [2] rear-axle frame
-    ego_acceleration: np.ndarray          # [2] rear-axle frame
+    ego_pose: np.ndarray  # [3] x, y, heading of the rear axle at t0
+    ego_velocity: np.ndarray  # [2] rear-axle frame
+    ego_acceleration: np.ndarray  # [2] rear-axle frame
     vehicle: VehicleParams
     map_elements: tuple[MapElement, ...]  # within map_radius of the ego
-    route_lane_ids: tuple[str, ...]       # on-route lanes and connectors (a set; driving order first)
-    route_centerline: np.ndarray          # [M, 3] x, y, heading along the route's lane ids
+    route_lane_ids: tuple[str, ...]  # on-route lanes and connectors (a set; driving order first)
+    route_centerline: np.ndarray  # [M, 3] x, y, heading along the route's lane ids
     agents: AgentBoxes
     traffic_lights: TrafficLights
-    human_trajectory: np.ndarray          # [8, 3] global poses at t0 + 0.5 ... 4.0 s
-    past_human_trajectory: np.ndarray     # [5, 3] global poses at t0 - 2.0 ... 0.0 s
+    human_trajectory: np.ndarray  # [8, 3] global poses at t0 + 0.5 ... 4.0 s
+    past_human_trajectory: np.ndarray  # [5, 3] global poses at t0 - 2.0 ... 0.0 s
     ego_states_10hz: np.ndarray = field(default=None)  # [41, 7] t, x, y, heading, v, a_lon, yaw_rate (0 ... 4 s)
 
     def instruction_bytes(self) -> np.ndarray:
@@ -127,6 +127,7 @@ class Scene:
 
 
 # ----------------------------------------------------------------------------- helpers
+
 
 def instruction_bytes(text: str) -> np.ndarray:
     """UTF-8 bytes zero-padded / truncated to 64 (cut on a character boundary)."""

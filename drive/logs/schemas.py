@@ -85,9 +85,14 @@ _LANE_COMMON = {
 
 def _polygons(required: tuple[str, ...] = (), **extra: dict) -> dict:
     """A list of `{id, polygon, ...extra}` items."""
-    return {"type": "array",
-            "items": {"type": "object", "required": ["id", "polygon", *required],
-                      "properties": {"id": _ID, "polygon": _POLYGON, **extra}}}
+    return {
+        "type": "array",
+        "items": {
+            "type": "object",
+            "required": ["id", "polygon", *required],
+            "properties": {"id": _ID, "polygon": _POLYGON, **extra},
+        },
+    }
 
 
 MAP = {
@@ -115,8 +120,7 @@ MAP = {
             "type": "array",
             "items": {
                 "type": "object",
-                "required": ["id", "centerline", "left_boundary", "right_boundary",
-                             "incoming_lane", "outgoing_lane"],
+                "required": ["id", "centerline", "left_boundary", "right_boundary", "incoming_lane", "outgoing_lane"],
                 "properties": {
                     **_LANE_COMMON,
                     "incoming_lane": _ID,
@@ -141,7 +145,7 @@ ROUTE = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": "brainwam.Route",
     "description": "The ego's route from this log time on: lane and lane-connector ids in driving order, "
-                   "and optionally the roadblocks and roadblock connectors it passes.",
+    "and optionally the roadblocks and roadblock connectors it passes.",
     "type": "object",
     "required": ["timestamp_ns", "lane_ids"],
     "properties": {

@@ -37,7 +37,9 @@ class LogWriter:
         self._buf = io.BytesIO() if stream is None else stream
         # zstd: most bytes in these logs are JSON and agent markers; small JPEGs barely grow.
         # Small chunks: a damaged file loses little, and a time window reads little.
-        self._w = Writer(self._buf, chunk_size=chunk_size, compression=CompressionType.ZSTD if compress else CompressionType.NONE)
+        self._w = Writer(
+            self._buf, chunk_size=chunk_size, compression=CompressionType.ZSTD if compress else CompressionType.NONE
+        )
         self._w.start(profile="", library=LIBRARY)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -58,8 +60,9 @@ class LogWriter:
         if topic not in self._channels:
             fds = build_file_descriptor_set(type(msg)).SerializeToString()
             self._channel(topic, name, "protobuf", fds, "protobuf")
-        self._w.add_message(channel_id=self._channels[topic], log_time=int(t_ns),
-                            publish_time=int(t_ns), data=msg.SerializeToString())
+        self._w.add_message(
+            channel_id=self._channels[topic], log_time=int(t_ns), publish_time=int(t_ns), data=msg.SerializeToString()
+        )
 
     def frame_token(self, token: str, t_ns: int) -> None:
         """The source dataset's id of the frame at t_ns (scenes anchored there take it)."""
@@ -90,12 +93,16 @@ class LogWriter:
 
         P = np.zeros((3, 4))
         P[:, :3] = K
-        m = CameraCalibration(frame_id=L.camera_frame(camera), width=int(width), height=int(height),
-                              distortion_model="plumb_bob",
-                              D=[float(v) for v in (np.zeros(5) if D is None else np.asarray(D).ravel())],
-                              K=[float(v) for v in np.asarray(K).ravel()],
-                              R=[float(v) for v in np.eye(3).ravel()],
-                              P=[float(v) for v in P.ravel()])
+        m = CameraCalibration(
+            frame_id=L.camera_frame(camera),
+            width=int(width),
+            height=int(height),
+            distortion_model="plumb_bob",
+            D=[float(v) for v in (np.zeros(5) if D is None else np.asarray(D).ravel())],
+            K=[float(v) for v in np.asarray(K).ravel()],
+            R=[float(v) for v in np.eye(3).ravel()],
+            P=[float(v) for v in P.ravel()],
+        )
         _stamp(m.timestamp, t_ns)
         self.proto(L.calibration_topic(camera), m, t_ns)
 
@@ -108,8 +115,14 @@ class LogWriter:
         m.rotation.x, m.rotation.y, m.rotation.z, m.rotation.w = (float(v) for v in quat)
         self.proto(L.TF_TOPIC, m, t_ns)
 
-    def agents(self, entities: list[dict], deleted: list[str], t_ns: int, lifetime_ns: int = 200_000_000,
-               frame_id: str = L.MAP_FRAME) -> None:
+    def agents(
+        self,
+        entities: list[dict],
+        deleted: list[str],
+        t_ns: int,
+        lifetime_ns: int = 200_000_000,
+        frame_id: str = L.MAP_FRAME,
+    ) -> None:
         """entities: dicts with id, category (one of drive.logs.reader.CATEGORIES), x, y, z, heading,
         length, width, height, vx, vy, color; poses and velocities in `frame_id` (`map`, or
         `base_link`: the ego rear axle at t_ns)."""
@@ -129,7 +142,7 @@ class LogWriter:
             _stamp(e.timestamp, t_ns)
             e.frame_id = frame_id
             e.id = a["id"]
-            e.lifetime.FromNanoseconds(lifetime_ns)   # shown until the next refresh
+            e.lifetime.FromNanoseconds(lifetime_ns)  # shown until the next refresh
             for key in ("category", "vx", "vy"):
                 kv = e.metadata.add()
                 kv.key = key

@@ -18,9 +18,13 @@ from drive.navsim.route import lane_path
 from drive.navsim.source import NavsimError
 
 FRAME_PERIOD_US = 500_000
-AGENT_LIFETIME_NS = 600_000_000      # a 2 Hz marker stays visible until the next frame replaces it
-INSTRUCTIONS = {"left": "The route goes left ahead.", "straight": "The route goes straight ahead.",
-                "right": "The route goes right ahead.", "unknown": "No route command."}
+AGENT_LIFETIME_NS = 600_000_000  # a 2 Hz marker stays visible until the next frame replaces it
+INSTRUCTIONS = {
+    "left": "The route goes left ahead.",
+    "straight": "The route goes straight ahead.",
+    "right": "The route goes right ahead.",
+    "unknown": "No route command.",
+}
 _SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
@@ -39,9 +43,9 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
         if marker in (0x01, *range(0xD0, 0xD9)):
             i += 2
             continue
-        seg = int.from_bytes(data[i + 2:i + 4], "big")
+        seg = int.from_bytes(data[i + 2 : i + 4], "big")
         if marker in _SOF:
-            h, w = int.from_bytes(data[i + 5:i + 7], "big"), int.from_bytes(data[i + 7:i + 9], "big")
+            h, w = int.from_bytes(data[i + 5 : i + 7], "big"), int.from_bytes(data[i + 7 : i + 9], "big")
             return (w, h) if w > 0 and h > 0 else None
         i += 2 + seg
     return None
@@ -85,20 +89,20 @@ class ConvertStats:
     images: int = 0
     boxes: int = 0
     routes: int = 0
-    dropped_source_frames: int = 0          # frames missing from the source (timestamp gaps)
+    dropped_source_frames: int = 0  # frames missing from the source (timestamp gaps)
     gaps: int = 0
-    skipped_images: dict = field(default_factory=dict)     # reason -> count
-    skipped_boxes: dict = field(default_factory=dict)      # reason -> count
-    examples: list = field(default_factory=list)           # first few skipped blobs, one line each
+    skipped_images: dict = field(default_factory=dict)  # reason -> count
+    skipped_boxes: dict = field(default_factory=dict)  # reason -> count
+    examples: list = field(default_factory=list)  # first few skipped blobs, one line each
     frames_without_route: int = 0
     map_elements: dict = field(default_factory=dict)
     # seconds, by phase (TIMES); the location's map read is the importer's, once per process
-    parse_s: float = 0.0         # log pickle loaded and checked
-    map_s: float = 0.0           # map crop and route
-    convert_s: float = 0.0       # frames -> message fields
-    read_s: float = 0.0          # sensor blobs read from disk
-    serialise_s: float = 0.0     # protobuf, JSON and MCAP records
-    io_s: float = 0.0            # file writes and fsync
+    parse_s: float = 0.0  # log pickle loaded and checked
+    map_s: float = 0.0  # map crop and route
+    convert_s: float = 0.0  # frames -> message fields
+    read_s: float = 0.0  # sensor blobs read from disk
+    serialise_s: float = 0.0  # protobuf, JSON and MCAP records
+    io_s: float = 0.0  # file writes and fsync
 
     def skip_image(self, reason: str, example: str) -> None:
         self.skipped_images[reason] = self.skipped_images.get(reason, 0) + 1
@@ -121,17 +125,33 @@ def _agents(frame: Frame, stats: ConvertStats, where: str) -> list[dict]:
             stats.skipped_boxes["box of the ego itself"] = stats.skipped_boxes.get("box of the ego itself", 0) + 1
             continue
         if tid in seen:
-            raise NavsimError(f"{where}: frame {frame.index} (token {frame.token}): key 'anns.track_tokens': "
-                              f"track {tid} appears twice")
+            raise NavsimError(
+                f"{where}: frame {frame.index} (token {frame.token}): key 'anns.track_tokens': "
+                f"track {tid} appears twice"
+            )
         seen.add(tid)
         x, y, z, length, width, height, heading = (float(v) for v in box)
         if min(length, width, height) <= 0:
-            raise NavsimError(f"{where}: frame {frame.index} (token {frame.token}): key 'anns.gt_boxes': "
-                              f"track {tid} has a non-positive size {length}x{width}x{height}")
+            raise NavsimError(
+                f"{where}: frame {frame.index} (token {frame.token}): key 'anns.gt_boxes': "
+                f"track {tid} has a non-positive size {length}x{width}x{height}"
+            )
         h = float(np.arctan2(np.sin(heading + yaw), np.cos(heading + yaw)))
-        out.append({"id": tid, "category": cat, "x": ex + c * x - s * y, "y": ey + s * x + c * y, "z": ez + z,
-                    "heading": h, "length": length, "width": width, "height": height,
-                    "vx": float(c * vel[0] - s * vel[1]), "vy": float(s * vel[0] + c * vel[1])})
+        out.append(
+            {
+                "id": tid,
+                "category": cat,
+                "x": ex + c * x - s * y,
+                "y": ey + s * x + c * y,
+                "z": ez + z,
+                "heading": h,
+                "length": length,
+                "width": width,
+                "height": height,
+                "vx": float(c * vel[0] - s * vel[1]),
+                "vy": float(s * vel[0] + c * vel[1]),
+            }
+        )
     return out
 
 
@@ -144,8 +164,9 @@ def _route_messages(frames: list[Frame], map_obj: dict, where: str, stats: Conve
             continue
         if f.roadblock_ids != current:
             current = f.roadblock_ids
-            lanes = lane_path(map_obj, f.roadblock_ids, f.translation[:2], f.yaw,
-                              f"{where}: frame {f.index} (token {f.token})")
+            lanes = lane_path(
+                map_obj, f.roadblock_ids, f.translation[:2], f.yaw, f"{where}: frame {f.index} (token {f.token})"
+            )
             t = frames[0].timestamp_ns if not out else f.timestamp_ns
             out.append((t, {"timestamp_ns": t, "lane_ids": lanes, "roadblock_ids": list(dict.fromkeys(current))}))
     if not out:
@@ -153,8 +174,9 @@ def _route_messages(frames: list[Frame], map_obj: dict, where: str, stats: Conve
     return out
 
 
-def convert_log(frames: list[Frame], location: LocationMap, sensor_root: Path, out_path: Path, *,
-                map_radius: float, source: dict) -> ConvertStats:
+def convert_log(
+    frames: list[Frame], location: LocationMap, sensor_root: Path, out_path: Path, *, map_radius: float, source: dict
+) -> ConvertStats:
     """Write `out_path` (atomically: a temporary name, fsync, rename) and return what was done."""
     stats = ConvertStats(frames=len(frames))
     where = str(source.get("pickle", frames[0].log_name))
@@ -162,8 +184,9 @@ def convert_log(frames: list[Frame], location: LocationMap, sensor_root: Path, o
     path_xy = np.stack([f.translation[:2] for f in frames])
     roadblocks = {r for f in frames for r in f.roadblock_ids}
     lit = {cid for f in frames for cid, _ in f.traffic_lights}
-    map_obj = location.crop(path_xy, map_radius, roadblocks=roadblocks, connectors=lit,
-                            map_id=f"{location.location}/{frames[0].log_name}")
+    map_obj = location.crop(
+        path_xy, map_radius, roadblocks=roadblocks, connectors=lit, map_id=f"{location.location}/{frames[0].log_name}"
+    )
     routes = _route_messages(frames, map_obj, where, stats)
     stats.routes = len(routes)
     stats.map_elements = {k: len(v) for k, v in map_obj.items() if isinstance(v, list)}
@@ -184,13 +207,16 @@ def convert_log(frames: list[Frame], location: LocationMap, sensor_root: Path, o
             out = _TimedFile(fh)
             w = LogWriter(chunk_size=256 * 1024, stream=out, compress=False)
             tw, write_s = time.perf_counter(), 0.0
-            w.metadata(L.LOG_INFO_METADATA, {"log_id": first.log_name, "source": "navsim",
-                                             "map_location": first.map_location, **source})
+            w.metadata(
+                L.LOG_INFO_METADATA,
+                {"log_id": first.log_name, "source": "navsim", "map_location": first.map_location, **source},
+            )
             t_start = first.timestamp_ns
             w.json(L.MAP_TOPIC, "brainwam.Map", map_obj, t_start)
             for cam, info in first.cameras.items():
-                w.transform(L.EGO_FRAME, L.camera_frame(CAMERA_NAMES[cam]), info.translation,
-                            _quat_xyzw(info.rotation), t_start)
+                w.transform(
+                    L.EGO_FRAME, L.camera_frame(CAMERA_NAMES[cam]), info.translation, _quat_xyzw(info.rotation), t_start
+                )
             write_s += time.perf_counter() - tw
             calibrated: dict[str, tuple] = {}
             route_iter = iter(routes)
@@ -232,20 +258,37 @@ def convert_log(frames: list[Frame], location: LocationMap, sensor_root: Path, o
                     info = f.cameras[cam]
                     w.image(name, data, t)
                     calib = (width, height, info.intrinsic.tobytes(), info.distortion.tobytes())
-                    if calibrated.get(name) != calib:    # camera_info again only when it changes
+                    if calibrated.get(name) != calib:  # camera_info again only when it changes
                         w.calibration(name, width, height, info.intrinsic, t, D=info.distortion)
                         calibrated[name] = calib
                     stats.images += 1
-                dyn = {"timestamp_ns": t, "frame_id": L.EGO_FRAME, "velocity": f.dynamic_state[:2].tolist(),
-                       "acceleration": f.dynamic_state[2:].tolist()}
+                dyn = {
+                    "timestamp_ns": t,
+                    "frame_id": L.EGO_FRAME,
+                    "velocity": f.dynamic_state[:2].tolist(),
+                    "acceleration": f.dynamic_state[2:].tolist(),
+                }
                 if f.yaw_rate is not None:
                     dyn["yaw_rate"] = f.yaw_rate
                 w.json(L.DYNAMICS_TOPIC, "brainwam.EgoDynamics", dyn, t)
-                w.json(L.COMMAND_TOPIC, "brainwam.DrivingCommand",
-                       {"timestamp_ns": t, "command": f.command, "instruction": INSTRUCTIONS[f.command]}, t)
-                w.json(L.LIGHTS_TOPIC, "brainwam.TrafficLightStates",
-                       {"timestamp_ns": t, "states": [{"lane_connector_id": cid, "state": "red" if red else "unknown"}
-                                                      for cid, red in f.traffic_lights]}, t)
+                w.json(
+                    L.COMMAND_TOPIC,
+                    "brainwam.DrivingCommand",
+                    {"timestamp_ns": t, "command": f.command, "instruction": INSTRUCTIONS[f.command]},
+                    t,
+                )
+                w.json(
+                    L.LIGHTS_TOPIC,
+                    "brainwam.TrafficLightStates",
+                    {
+                        "timestamp_ns": t,
+                        "states": [
+                            {"lane_connector_id": cid, "state": "red" if red else "unknown"}
+                            for cid, red in f.traffic_lights
+                        ],
+                    },
+                    t,
+                )
                 w.agents(agents, sorted(previous - ids), t, lifetime_ns=AGENT_LIFETIME_NS)
                 w.json(L.FRAME_TOKEN_TOPIC, "brainwam.FrameToken", {"timestamp_ns": t, "token": f.token}, t)
                 previous = ids
@@ -257,7 +300,7 @@ def convert_log(frames: list[Frame], location: LocationMap, sensor_root: Path, o
             stats.io_s = out.io_s
             stats.serialise_s = write_s - out.io_s
     except BaseException:
-        tmp.unlink(missing_ok=True)   # a log that fails half-way leaves nothing behind
+        tmp.unlink(missing_ok=True)  # a log that fails half-way leaves nothing behind
         raise
     os.replace(tmp, out_path)
     return stats

@@ -15,13 +15,23 @@ from drive.navsim.source import NavsimError
 
 CAMERAS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
 # Our camera names (docs/logs.md): the three the model sees first, then the rest.
-CAMERA_NAMES = {"CAM_F0": "front", "CAM_L0": "left", "CAM_R0": "right", "CAM_L1": "left_side",
-                "CAM_L2": "left_rear", "CAM_R1": "right_side", "CAM_R2": "right_rear", "CAM_B0": "back"}
+CAMERA_NAMES = {
+    "CAM_F0": "front",
+    "CAM_L0": "left",
+    "CAM_R0": "right",
+    "CAM_L1": "left_side",
+    "CAM_L2": "left_rear",
+    "CAM_R1": "right_side",
+    "CAM_R2": "right_rear",
+    "CAM_B0": "back",
+}
 # The one-hot `driving_command` order (left, forward, right, unknown) -> our commands.
 COMMANDS = ("left", "straight", "right", "unknown")
 # nuPlan box categories -> ours (the same names); `ego` (accepted by NAVSIM) is not an agent.
-CATEGORIES = {name: name for name in ("vehicle", "pedestrian", "bicycle", "traffic_cone", "barrier",
-                                      "czone_sign", "generic_object")}
+CATEGORIES = {
+    name: name
+    for name in ("vehicle", "pedestrian", "bicycle", "traffic_cone", "barrier", "czone_sign", "generic_object")
+}
 NOT_AN_AGENT = ("ego",)
 MAP_LOCATIONS = ("sg-one-north", "us-ma-boston", "us-nv-las-vegas-strip", "us-pa-pittsburgh-hazelwood")
 
@@ -29,10 +39,10 @@ MAP_LOCATIONS = ("sg-one-north", "us-ma-boston", "us-nv-las-vegas-strip", "us-pa
 @dataclass(frozen=True)
 class Camera:
     data_path: str
-    rotation: np.ndarray        # [3, 3] camera -> ego
-    translation: np.ndarray     # [3]
-    intrinsic: np.ndarray       # [3, 3]
-    distortion: np.ndarray      # [5] k1, k2, p1, p2, k3
+    rotation: np.ndarray  # [3, 3] camera -> ego
+    translation: np.ndarray  # [3]
+    intrinsic: np.ndarray  # [3, 3]
+    distortion: np.ndarray  # [5] k1, k2, p1, p2, k3
 
 
 @dataclass(frozen=True)
@@ -42,19 +52,19 @@ class Frame:
     timestamp_us: int
     log_name: str
     map_location: str
-    translation: np.ndarray     # [3] rear axle in global UTM
-    rotation_wxyz: np.ndarray   # [4]
-    dynamic_state: np.ndarray   # [4] vx, vy, ax, ay in the ego frame
+    translation: np.ndarray  # [3] rear axle in global UTM
+    rotation_wxyz: np.ndarray  # [4]
+    dynamic_state: np.ndarray  # [4] vx, vy, ax, ay in the ego frame
     command: str
     roadblock_ids: tuple[str, ...]
     traffic_lights: tuple[tuple[str, bool], ...]
     cameras: dict[str, Camera]
-    boxes: np.ndarray           # [N, 7] x, y, z, l, w, h, heading in the ego frame (heading unwrapped)
+    boxes: np.ndarray  # [N, 7] x, y, z, l, w, h, heading in the ego frame (heading unwrapped)
     categories: tuple[str, ...]
-    velocities: np.ndarray      # [N, 3] ego frame
+    velocities: np.ndarray  # [N, 3] ego frame
     track_tokens: tuple[str, ...]
     has_annotations: bool
-    yaw_rate: float | None      # from can_bus when present
+    yaw_rate: float | None  # from can_bus when present
 
     @property
     def timestamp_ns(self) -> int:
@@ -89,14 +99,18 @@ class _Check:
             raise self.fail(name or key, f"expected a non-empty str, got {type(value).__name__}")
         return value
 
-    def array(self, key: str, shape: tuple, container: dict | None = None, name: str | None = None,
-              dtype=np.float64) -> np.ndarray:
+    def array(
+        self, key: str, shape: tuple, container: dict | None = None, name: str | None = None, dtype=np.float64
+    ) -> np.ndarray:
         value = self.has(key, container, name)
         if isinstance(value, (list, tuple)):
             value = np.asarray(value)
         if not isinstance(value, np.ndarray) or value.dtype.kind not in "fiub":
-            raise self.fail(name or key, f"expected a numeric array of shape {shape}, got {type(value).__name__}"
-                            + (f" of {value.dtype}" if isinstance(value, np.ndarray) else ""))
+            raise self.fail(
+                name or key,
+                f"expected a numeric array of shape {shape}, got {type(value).__name__}"
+                + (f" of {value.dtype}" if isinstance(value, np.ndarray) else ""),
+            )
         got = value.shape
         if len(got) != len(shape) or not all(s is None or s == v for s, v in zip(shape, got)):
             raise self.fail(name or key, f"expected shape {shape}, got {tuple(got)}")
@@ -125,12 +139,18 @@ def _parse_frame(path: Path, index: int, frame) -> Frame:
         raise c.fail("roadblock_ids", "expected a list of non-empty str")
     lights_raw = c.has("traffic_lights")
     if not isinstance(lights_raw, (list, tuple)):
-        raise c.fail("traffic_lights", f"expected a list of (lane_connector_id, is_red), got {type(lights_raw).__name__}")
+        raise c.fail(
+            "traffic_lights", f"expected a list of (lane_connector_id, is_red), got {type(lights_raw).__name__}"
+        )
     lights = []
     for item in lights_raw:
-        ok = (isinstance(item, (tuple, list)) and len(item) == 2
-              and isinstance(item[0], (int, np.integer)) and not isinstance(item[0], (bool, np.bool_))
-              and isinstance(item[1], (bool, np.bool_)))
+        ok = (
+            isinstance(item, (tuple, list))
+            and len(item) == 2
+            and isinstance(item[0], (int, np.integer))
+            and not isinstance(item[0], (bool, np.bool_))
+            and isinstance(item[1], (bool, np.bool_))
+        )
         if not ok:
             raise c.fail("traffic_lights", f"expected (int lane_connector_id, bool is_red), got {item!r}")
         lights.append((str(int(item[0])), bool(item[1])))
@@ -165,8 +185,11 @@ def _parse_frame(path: Path, index: int, frame) -> Frame:
         names = tuple(str(x) for x in np.asarray(raw_names).reshape(-1)) if len(np.asarray(raw_names)) else ()
         tracks = tuple(raw_tracks)
         if len(names) != n or len(tracks) != n or len(instances) != n:
-            raise c.fail("anns", f"gt_boxes has {n} rows but gt_names {len(names)}, track_tokens {len(tracks)}, "
-                         f"instance_tokens {len(instances)}")
+            raise c.fail(
+                "anns",
+                f"gt_boxes has {n} rows but gt_names {len(names)}, track_tokens {len(tracks)}, "
+                f"instance_tokens {len(instances)}",
+            )
         for name in names:
             if name not in CATEGORIES and name not in NOT_AN_AGENT:
                 raise c.fail("anns.gt_names", f"unknown category {name!r}; expected one of {sorted(CATEGORIES)}")
@@ -177,13 +200,23 @@ def _parse_frame(path: Path, index: int, frame) -> Frame:
     if "can_bus" in frame:
         yaw_rate = float(c.array("can_bus", (18,))[15])
     return Frame(
-        index=index, token=token, timestamp_us=int(stamp), log_name=c.string("log_name"),
+        index=index,
+        token=token,
+        timestamp_us=int(stamp),
+        log_name=c.string("log_name"),
         map_location=location,
         translation=c.array("ego2global_translation", (3,)),
         rotation_wxyz=c.array("ego2global_rotation", (4,)),
-        dynamic_state=dyn, command=COMMANDS[int(np.argmax(command_vec))],
-        roadblock_ids=tuple(roadblocks), traffic_lights=tuple(lights), cameras=cameras,
-        boxes=boxes, categories=names, velocities=vel, track_tokens=tracks, has_annotations=has_anns,
+        dynamic_state=dyn,
+        command=COMMANDS[int(np.argmax(command_vec))],
+        roadblock_ids=tuple(roadblocks),
+        traffic_lights=tuple(lights),
+        cameras=cameras,
+        boxes=boxes,
+        categories=names,
+        velocities=vel,
+        track_tokens=tracks,
+        has_annotations=has_anns,
         yaw_rate=yaw_rate,
     )
 
@@ -191,19 +224,25 @@ def _parse_frame(path: Path, index: int, frame) -> Frame:
 def parse_log(obj, path: Path) -> list[Frame]:
     """The frames of one log pickle, in time order, checked (NavsimError otherwise)."""
     if not isinstance(obj, list) or not obj:
-        raise NavsimError(f"{path}: expected a non-empty list of frame dicts, got {type(obj).__name__}"
-                          + (" (empty)" if isinstance(obj, list) else ""))
+        raise NavsimError(
+            f"{path}: expected a non-empty list of frame dicts, got {type(obj).__name__}"
+            + (" (empty)" if isinstance(obj, list) else "")
+        )
     frames = [_parse_frame(path, i, f) for i, f in enumerate(obj)]
     first = frames[0]
     for f in frames[1:]:
         if f.log_name != first.log_name or f.map_location != first.map_location:
             which = "log_name" if f.log_name != first.log_name else "map_location"
-            raise NavsimError(f"{path}: frame {f.index} (token {f.token}): key {which!r}: "
-                              f"{getattr(f, which)!r} differs from frame 0's {getattr(first, which)!r}")
+            raise NavsimError(
+                f"{path}: frame {f.index} (token {f.token}): key {which!r}: "
+                f"{getattr(f, which)!r} differs from frame 0's {getattr(first, which)!r}"
+            )
     for a, b in zip(frames, frames[1:]):
         if b.timestamp_us <= a.timestamp_us:
-            raise NavsimError(f"{path}: frame {b.index} (token {b.token}): key 'timestamp': "
-                              f"{b.timestamp_us} us is not after frame {a.index}'s {a.timestamp_us} us")
+            raise NavsimError(
+                f"{path}: frame {b.index} (token {b.token}): key 'timestamp': "
+                f"{b.timestamp_us} us is not after frame {a.index}'s {a.timestamp_us} us"
+            )
     seen: dict[str, int] = {}
     for f in frames:
         if f.token in seen:

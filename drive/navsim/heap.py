@@ -15,7 +15,7 @@ import platform
 
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
 GLIBC_DEFAULT = 128 << 10
-RAISED = 32 << 20               # glibc's own upper bound for its dynamic threshold
+RAISED = 32 << 20  # glibc's own upper bound for its dynamic threshold
 
 
 def set_mmap_threshold(nbytes: int) -> bool:

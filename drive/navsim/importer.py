@@ -37,14 +37,15 @@ class Layout:
 class ImportPlan:
     pickles: list[Path]
     scene_filter: SceneFilter | None
-    not_found: list[str]          # scene-filter logs absent from the split folder
-    left_out: int                 # logs beyond max_logs
+    not_found: list[str]  # scene-filter logs absent from the split folder
+    left_out: int  # logs beyond max_logs
 
 
 def plan_import(layout: Layout, scene_filter: str = "", max_logs: int = 0) -> ImportPlan:
     if not layout.logs_dir.is_dir():
-        raise NavsimError(f"{layout.logs_dir}: no such folder (expected navsim_logs/{layout.split}/ "
-                          f"below {layout.root})")
+        raise NavsimError(
+            f"{layout.logs_dir}: no such folder (expected navsim_logs/{layout.split}/ below {layout.root})"
+        )
     pickles = sorted(p for p in layout.logs_dir.iterdir() if p.is_file() and p.suffix == ".pkl")
     others = sorted(p.name for p in layout.logs_dir.iterdir() if p.suffix != ".pkl" and not p.name.startswith("."))
     if others:
@@ -90,9 +91,18 @@ class Importer:
                 return None, {"frames": len(frames), "filtered_out": True}
         location = self.location(frames[0].map_location)
         out = self.out_dir / f"{name}.mcap"
-        stats = convert_log(frames, location, self.layout.sensor_dir, out, map_radius=self.map_radius,
-                            source={"pickle": f"navsim_logs/{self.layout.split}/{pickle_path.name}",
-                                    "pickle_sha256": source_digest, "data_split": self.layout.split})
+        stats = convert_log(
+            frames,
+            location,
+            self.layout.sensor_dir,
+            out,
+            map_radius=self.map_radius,
+            source={
+                "pickle": f"navsim_logs/{self.layout.split}/{pickle_path.name}",
+                "pickle_sha256": source_digest,
+                "data_split": self.layout.split,
+            },
+        )
         stats.parse_s = parse_s
         entry = {"file": out.name, "log_id": name, "bytes": out.stat().st_size}
         if tokens is not None:

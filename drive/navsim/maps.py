@@ -21,9 +21,20 @@ import numpy as np
 from drive.navsim.source import NavsimError
 
 VERSION_FILE = "nuplan-maps-v1.0.json"
-LAYERS = ("lanes_polygons", "lane_connectors", "gen_lane_connectors_scaled_width_polygons", "baseline_paths",
-          "boundaries", "lane_groups_polygons", "lane_group_connectors", "intersections", "stop_polygons",
-          "carpark_areas", "crosswalks", "walkways")
+LAYERS = (
+    "lanes_polygons",
+    "lane_connectors",
+    "gen_lane_connectors_scaled_width_polygons",
+    "baseline_paths",
+    "boundaries",
+    "lane_groups_polygons",
+    "lane_group_connectors",
+    "intersections",
+    "stop_polygons",
+    "carpark_areas",
+    "crosswalks",
+    "walkways",
+)
 STOP_LINE_TYPES = ("pedestrian_crossing", "stop_sign", "traffic_light", "turn_stop", "yield", "unknown")
 
 
@@ -118,8 +129,9 @@ class LocationMap:
         return np.round(xy, 4).tolist()
 
     # -------------------------------------------------------------------- the crop
-    def crop(self, path_xy: np.ndarray, radius: float, *, roadblocks: set[str], connectors: set[str],
-             map_id: str) -> dict:
+    def crop(
+        self, path_xy: np.ndarray, radius: float, *, roadblocks: set[str], connectors: set[str], map_id: str
+    ) -> dict:
         """A `brainwam.Map` of everything within `radius` of the driven path, plus the
         route's roadblocks (with their lanes) and the connectors named by traffic lights."""
         from shapely.geometry import LineString, Point
@@ -133,8 +145,10 @@ class LocationMap:
         rbc = self._select("lane_group_connectors", region) | (roadblocks & set(L["lane_group_connectors"].index))
         unknown = sorted(roadblocks - set(L["lane_groups_polygons"].index) - set(L["lane_group_connectors"].index))
         if unknown:
-            raise NavsimError(f"{self.path}: route roadblock {unknown[0]} is in neither lane_groups_polygons "
-                              "nor lane_group_connectors")
+            raise NavsimError(
+                f"{self.path}: route roadblock {unknown[0]} is in neither lane_groups_polygons "
+                "nor lane_group_connectors"
+            )
         lanes_df, conns_df = L["lanes_polygons"], L["lane_connectors"]
         lanes = self._select("lanes_polygons", region)
         lanes |= {str(i) for i, g in zip(lanes_df.index, lanes_df["lane_group_fid"]) if _fid(g) in roadblocks}
@@ -143,7 +157,7 @@ class LocationMap:
         missing = sorted(connectors - set(conns_df.index))
         if missing:
             raise NavsimError(f"{self.path}: traffic light lane connector {missing[0]} not in layer lane_connectors")
-        for cid in conns:   # both ends of every connector are in the map
+        for cid in conns:  # both ends of every connector are in the map
             row = self.row("lane_connectors", cid)
             for col in ("exit_lane_fid", "entry_lane_fid"):
                 lane = _fid(row.get(col))
@@ -167,29 +181,43 @@ class LocationMap:
             stop_lines |= set(stops) & set(L["stop_polygons"].index)
             out_conns.append(entry)
         drivable = []
-        for kind, layer, ids, prefix in (("roadblock", "lane_groups_polygons", rb, ""),
-                                         ("car_park", "carpark_areas", self._select("carpark_areas", region), "carpark-")):
+        for kind, layer, ids, prefix in (
+            ("roadblock", "lane_groups_polygons", rb, ""),
+            ("car_park", "carpark_areas", self._select("carpark_areas", region), "carpark-"),
+        ):
             for fid in sorted(ids, key=int):
                 for k, part in enumerate(_parts(self.row(layer, fid)["geometry"])):
-                    drivable.append({"id": f"{prefix}{fid}" + (f"#{k}" if k else ""), "polygon": _ring(part),
-                                     "type": kind})
+                    drivable.append(
+                        {"id": f"{prefix}{fid}" + (f"#{k}" if k else ""), "polygon": _ring(part), "type": kind}
+                    )
 
         def polygons(layer: str, ids) -> list[dict]:
-            return [{"id": fid, "polygon": _ring(_parts(self.row(layer, fid)["geometry"])[0])} for fid in sorted(ids, key=int)]
+            return [
+                {"id": fid, "polygon": _ring(_parts(self.row(layer, fid)["geometry"])[0])}
+                for fid in sorted(ids, key=int)
+            ]
 
         stops = []
         for fid in sorted(stop_lines, key=int):
             row = self.row("stop_polygons", fid)
             kind = _fid(row.get("stop_polygon_type_fid"))
-            stops.append({"id": fid, "polygon": _ring(_parts(row["geometry"])[0]),
-                          "type": STOP_LINE_TYPES[int(kind)] if kind is not None and 0 <= int(kind) < 6 else "unknown"})
+            stops.append(
+                {
+                    "id": fid,
+                    "polygon": _ring(_parts(row["geometry"])[0]),
+                    "type": STOP_LINE_TYPES[int(kind)] if kind is not None and 0 <= int(kind) < 6 else "unknown",
+                }
+            )
         return {
             "map_id": map_id,
             "frame_id": "map",
             "lanes": out_lanes,
             "lane_connectors": out_conns,
-            "intersections": polygons("intersections", self._select("intersections", region)
-                                      | {c["intersection_id"] for c in out_conns if "intersection_id" in c}),
+            "intersections": polygons(
+                "intersections",
+                self._select("intersections", region)
+                | {c["intersection_id"] for c in out_conns if "intersection_id" in c},
+            ),
             "drivable_areas": drivable,
             "crosswalks": polygons("crosswalks", self._select("crosswalks", region)),
             "walkways": polygons("walkways", self._select("walkways", region)),
@@ -227,20 +255,20 @@ class LocationMap:
             raise NavsimError(f"{self.where('baseline_paths')}: no baseline for lane connector {cid}")
         poly = self._by_lane["conn_poly"].get(cid)
         if poly is None:
-            raise NavsimError(f"{self.where('gen_lane_connectors_scaled_width_polygons')}: "
-                              f"no polygon for lane connector {cid}")
+            raise NavsimError(
+                f"{self.where('gen_lane_connectors_scaled_width_polygons')}: no polygon for lane connector {cid}"
+            )
         center = _line(base)
         layer = "gen_lane_connectors_scaled_width_polygons"
         raw_stops = row.get("traffic_light_stop_line_fids")
-        stops = [s.strip() for s in str(raw_stops).split(",") if s.strip()] \
-            if isinstance(raw_stops, str) else []
+        stops = [s.strip() for s in str(raw_stops).split(",") if s.strip()] if isinstance(raw_stops, str) else []
         entry = {
             "id": cid,
             "centerline": np.round(center, 4).tolist(),
             "left_boundary": self._boundary(_fid(poly.get("left_boundary_fid")), layer, cid, center),
             "right_boundary": self._boundary(_fid(poly.get("right_boundary_fid")), layer, cid, center),
             "polygon": _ring(_parts(poly["geometry"])[0]),
-            "incoming_lane": _fid(row["exit_lane_fid"]),      # exit_lane_fid is the lane it leaves (upstream)
+            "incoming_lane": _fid(row["exit_lane_fid"]),  # exit_lane_fid is the lane it leaves (upstream)
             "outgoing_lane": _fid(row["entry_lane_fid"]),
             "has_traffic_light": bool(stops),
             "stop_line_ids": stops,
@@ -302,8 +330,9 @@ def load_location(maps_root: Path, location: str) -> LocationMap:
         try:
             df = df.to_crs(crs)
         except Exception as exc:
-            raise NavsimError(f"{path}: layer meta: projectedCoordSystem {crs!r} unusable "
-                              f"({str(exc).splitlines()[0]})") from None
+            raise NavsimError(
+                f"{path}: layer meta: projectedCoordSystem {crs!r} unusable ({str(exc).splitlines()[0]})"
+            ) from None
         df.index = df.index.astype(str)
         layers[name] = df
     return LocationMap(location, path, crs, layers, time.perf_counter() - start)

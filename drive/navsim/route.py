@@ -27,8 +27,9 @@ def _heading_at(center: np.ndarray, xy: np.ndarray) -> tuple[float, float]:
     return float(dist[k]), float(np.arctan2(d[k, 1], d[k, 0]))
 
 
-def lane_path(map_obj: dict, roadblock_ids: tuple[str, ...], ego_xy: np.ndarray, ego_yaw: float,
-              where: str) -> list[str]:
+def lane_path(
+    map_obj: dict, roadblock_ids: tuple[str, ...], ego_xy: np.ndarray, ego_yaw: float, where: str
+) -> list[str]:
     from shapely.geometry import Point, Polygon
 
     order: dict[str, int] = {}

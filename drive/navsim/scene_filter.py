@@ -12,9 +12,22 @@ from pathlib import Path
 
 from drive.navsim.source import NavsimError
 
-_KNOWN = {"_target_", "_convert_", "num_history_frames", "num_future_frames", "frame_interval", "has_route",
-          "max_scenes", "log_names", "tokens", "include_synthetic_scenes", "all_mapping",
-          "synthetic_scene_tokens", "reactive_synthetic_initial_tokens", "non_reactive_synthetic_initial_tokens"}
+_KNOWN = {
+    "_target_",
+    "_convert_",
+    "num_history_frames",
+    "num_future_frames",
+    "frame_interval",
+    "has_route",
+    "max_scenes",
+    "log_names",
+    "tokens",
+    "include_synthetic_scenes",
+    "all_mapping",
+    "synthetic_scene_tokens",
+    "reactive_synthetic_initial_tokens",
+    "non_reactive_synthetic_initial_tokens",
+}
 
 
 @dataclass(frozen=True)
@@ -59,5 +72,6 @@ def read_scene_filter(path: Path) -> SceneFilter:
 
     if data.get("include_synthetic_scenes"):
         raise NavsimError(f"{path}: include_synthetic_scenes: synthetic (two-stage) scenes are not imported")
-    return SceneFilter(Path(path), names("log_names"), names("tokens"),
-                       count("num_history_frames", 4), count("num_future_frames", 10))
+    return SceneFilter(
+        Path(path), names("log_names"), names("tokens"), count("num_history_frames", 4), count("num_future_frames", 10)
+    )

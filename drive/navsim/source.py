@@ -75,8 +75,9 @@ def load_log_pickle(path: Path) -> tuple[object, str]:
         data = Path(path).read_bytes()
         return _RestrictedUnpickler(io.BytesIO(data)).load(), hashlib.sha256(data).hexdigest()
     except _Refused as exc:
-        raise NavsimError(f"{path}: pickle refers to {exc}, which a NAVSIM log never holds; "
-                          "refused without running it") from None
+        raise NavsimError(
+            f"{path}: pickle refers to {exc}, which a NAVSIM log never holds; refused without running it"
+        ) from None
     except OSError as exc:
         raise NavsimError(f"{path}: cannot read: {exc.strerror or exc}") from None
     except Exception as exc:  # truncated or corrupt streams raise many types

@@ -69,7 +69,10 @@ def _obstacles(inputs: SceneInputs, geo: SceneGeometry, steps: int) -> tuple[np.
     if len(ag.track_ids):
         corners = []
         for a in range(len(ag.track_ids)):
-            row = [shapely.get_coordinates(p)[:4] if p is not None else np.full((4, 2), np.nan) for p in geo.agent_polygons[a, :steps]]
+            row = [
+                shapely.get_coordinates(p)[:4] if p is not None else np.full((4, 2), np.nan)
+                for p in geo.agent_polygons[a, :steps]
+            ]
             corners.append(row)
         c = np.asarray(corners)  # (A, T, 4, 2)
         ok = np.isfinite(c[..., 0, 0])
@@ -97,7 +100,9 @@ def _obstacles(inputs: SceneInputs, geo: SceneGeometry, steps: int) -> tuple[np.
     return s_min, lat_lo, lat_hi, v_along
 
 
-def idm_proposals(inputs: SceneInputs, geo: SceneGeometry, cfg: PDMClosedConfig = PDMClosedConfig()) -> tuple[np.ndarray, list[tuple[float, float]]]:
+def idm_proposals(
+    inputs: SceneInputs, geo: SceneGeometry, cfg: PDMClosedConfig = PDMClosedConfig()
+) -> tuple[np.ndarray, list[tuple[float, float]]]:
     """(P, 40, 3) global proposal poses at 0.1 s .. 4.0 s and their (speed, offset)."""
     steps = SIM_STEPS
     limit = speed_limit(inputs, geo, cfg)
@@ -133,7 +138,9 @@ def idm_proposals(inputs: SceneInputs, geo: SceneGeometry, cfg: PDMClosedConfig 
     return poses, combos
 
 
-def pdm_closed(inputs: SceneInputs, geometry: SceneGeometry | None = None, cfg: PDMClosedConfig = PDMClosedConfig()) -> np.ndarray:
+def pdm_closed(
+    inputs: SceneInputs, geometry: SceneGeometry | None = None, cfg: PDMClosedConfig = PDMClosedConfig()
+) -> np.ndarray:
     """The PDM-Closed plan: (8, 3) rear-axle-frame poses, 0.5 s apart."""
     geo = geometry if geometry is not None else SceneGeometry.build(inputs)
     poses, _ = idm_proposals(inputs, geo, cfg)

@@ -34,7 +34,9 @@ def multipliers(version: str) -> tuple[str, ...]:
     return V1_MULTIPLIERS if check_version(version) == "v1" else V2_MULTIPLIERS
 
 
-def normalize_progress(raw: np.ndarray, mult: np.ndarray, version: str, threshold: float = PROGRESS_THRESHOLD_M) -> np.ndarray:
+def normalize_progress(
+    raw: np.ndarray, mult: np.ndarray, version: str, threshold: float = PROGRESS_THRESHOLD_M
+) -> np.ndarray:
     """EP of every proposal from raw progress (m) and multiplier products.
 
     norm = max_i raw_i * m_i. v2: clip(raw / norm, 0, 1) if norm > threshold else 1.
@@ -106,8 +108,14 @@ def gaussian_weights(distances_m: np.ndarray, sigma2: float = 0.1) -> np.ndarray
     return w / total
 
 
-def two_stage_entry_score(orig: float, now_scores: np.ndarray, now_weights: np.ndarray,
-                          prev: float, prev_scores: np.ndarray, prev_weights: np.ndarray) -> float:
+def two_stage_entry_score(
+    orig: float,
+    now_scores: np.ndarray,
+    now_weights: np.ndarray,
+    prev: float,
+    prev_scores: np.ndarray,
+    prev_weights: np.ndarray,
+) -> float:
     """(S(orig) * sum w S(now_i) + S(prev) * sum w' S(prev_i)) / 2 for one split entry."""
     g1 = float(orig) * float(np.dot(now_weights, now_scores))
     g2 = float(prev) * float(np.dot(prev_weights, prev_scores))

@@ -88,8 +88,15 @@ def comfort_v1(states: np.ndarray, dt: float = 0.1, bounds: ComfortBounds = Comf
     t = states.shape[-2]
     ax, ay, h = states[..., AX], states[..., AY], states[..., H]
     mag = np.hypot(ax, ay)
-    return _within(_acceleration(ax, t), _acceleration(ay, t), _jerk(mag, t, dt), _jerk(ax, t, dt),
-                   _yaw_accel(h, dt), _yaw_rate(h, dt), bounds)
+    return _within(
+        _acceleration(ax, t),
+        _acceleration(ay, t),
+        _jerk(mag, t, dt),
+        _jerk(ax, t, dt),
+        _yaw_accel(h, dt),
+        _yaw_rate(h, dt),
+        bounds,
+    )
 
 
 def history_states(past: EgoHistory, dt: float = 0.1) -> np.ndarray:
@@ -108,8 +115,13 @@ def history_states(past: EgoHistory, dt: float = 0.1) -> np.ndarray:
     return out
 
 
-def history_comfort(states: np.ndarray, past: EgoHistory | None, rear_axle_to_center: float, dt: float = 0.1,
-                    bounds: ComfortBounds = ComfortBounds()) -> np.ndarray:
+def history_comfort(
+    states: np.ndarray,
+    past: EgoHistory | None,
+    rear_axle_to_center: float,
+    dt: float = 0.1,
+    bounds: ComfortBounds = ComfortBounds(),
+) -> np.ndarray:
     """HC per proposal of (..., P, T, 11) states: comfort over the logged past followed by
     the simulated states."""
     if past is None:
@@ -120,8 +132,15 @@ def history_comfort(states: np.ndarray, past: EgoHistory | None, rear_axle_to_ce
     # Longitudinal acceleration moved from the rear axle to the vehicle centre.
     ax_c = ax + rear_axle_to_center * (full[..., YAW_RATE] ** 2 + full[..., YAW_ACC])
     mag = np.hypot(ax, ay)
-    return _within(_acceleration(ax_c, 8), _acceleration(ay, 8), _jerk(mag, 15, dt), _jerk(ax_c, 15, dt),
-                   _yaw_accel(h, dt), _yaw_rate(h, dt), bounds)
+    return _within(
+        _acceleration(ax_c, 8),
+        _acceleration(ay, 8),
+        _jerk(mag, 15, dt),
+        _jerk(ax_c, 15, dt),
+        _yaw_accel(h, dt),
+        _yaw_rate(h, dt),
+        bounds,
+    )
 
 
 def _ec_signals(states: np.ndarray, dt: float) -> tuple[np.ndarray, ...]:
@@ -130,8 +149,13 @@ def _ec_signals(states: np.ndarray, dt: float) -> tuple[np.ndarray, ...]:
     return _acceleration(mag, 8), _jerk(mag, 15, dt), _yaw_rate(h, dt), _yaw_accel(h, dt, poly=2)
 
 
-def extended_comfort(current: np.ndarray, previous: np.ndarray, frame_dt_s: float, dt: float = 0.1,
-                     bounds: ExtendedComfortBounds = ExtendedComfortBounds()) -> tuple[float, dict[str, float]]:
+def extended_comfort(
+    current: np.ndarray,
+    previous: np.ndarray,
+    frame_dt_s: float,
+    dt: float = 0.1,
+    bounds: ExtendedComfortBounds = ExtendedComfortBounds(),
+) -> tuple[float, dict[str, float]]:
     """EC between the simulated plan now (T, 11) and the one made frame_dt_s earlier.
 
     The overlap is `current[:-k]` against `previous[k:]`, k = round(frame_dt_s / dt).

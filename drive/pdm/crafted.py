@@ -101,10 +101,15 @@ def straight_road(
         inters = Polygons(("junction",), (_rect(x0, x1, y_e0, y_w1),))
         route_ids = ("east_in", "east_conn", "east_out")
     lanes = east + [west]
-    lane_set = Lanes(tuple(lane[0] for lane in lanes), tuple(lane[1] for lane in lanes), tuple(lane[2] for lane in lanes),
-                     np.full(len(lanes), limit))
-    conn_set = Lanes(tuple(c[0] for c in conns), tuple(c[1] for c in conns), tuple(c[2] for c in conns),
-                     np.full(len(conns), limit))
+    lane_set = Lanes(
+        tuple(lane[0] for lane in lanes),
+        tuple(lane[1] for lane in lanes),
+        tuple(lane[2] for lane in lanes),
+        np.full(len(lanes), limit),
+    )
+    conn_set = Lanes(
+        tuple(c[0] for c in conns), tuple(c[1] for c in conns), tuple(c[2] for c in conns), np.full(len(conns), limit)
+    )
     red: tuple[tuple[str, ...], ...] = ()
     if red_from_step is not None and conns:
         red = tuple(("east_conn",) if t >= red_from_step else () for t in range(SIM_STEPS))

@@ -41,7 +41,13 @@ def box_points(center: np.ndarray, length: np.ndarray | float, width: np.ndarray
     left = np.stack([-s, c], -1)
     xy = center[..., :2]
     hl, hw = np.broadcast_to(hl, c.shape)[..., None], np.broadcast_to(hw, c.shape)[..., None]
-    pts = [xy + hl * fwd + hw * left, xy - hl * fwd + hw * left, xy - hl * fwd - hw * left, xy + hl * fwd - hw * left, xy]
+    pts = [
+        xy + hl * fwd + hw * left,
+        xy - hl * fwd + hw * left,
+        xy - hl * fwd - hw * left,
+        xy + hl * fwd - hw * left,
+        xy,
+    ]
     return np.stack(pts, axis=-2)
 
 

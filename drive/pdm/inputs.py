@@ -219,12 +219,15 @@ class MapData:
         if self.drivable_area_types is not None:
             types = tuple(str(t) for t in self.drivable_area_types)
             if len(types) != len(self.drivable_areas):
-                raise SceneInputError(f"map.drivable_area_types: {len(types)} types for "
-                                      f"{len(self.drivable_areas)} drivable areas")
+                raise SceneInputError(
+                    f"map.drivable_area_types: {len(types)} types for {len(self.drivable_areas)} drivable areas"
+                )
             for i, t in zip(self.drivable_areas.ids, types):
                 if t not in DRIVABLE_AREA_TYPES:
-                    raise SceneInputError(f"map.drivable_area_types: area {i!r} has unknown type {t!r}, "
-                                          f"expected one of {list(DRIVABLE_AREA_TYPES)}")
+                    raise SceneInputError(
+                        f"map.drivable_area_types: area {i!r} has unknown type {t!r}, "
+                        f"expected one of {list(DRIVABLE_AREA_TYPES)}"
+                    )
             object.__setattr__(self, "drivable_area_types", types)
 
     @property
@@ -300,7 +303,9 @@ class Agents:
 
     @classmethod
     def empty(cls, steps: int = SIM_STEPS) -> Agents:
-        return cls((), (), np.zeros((0, 3)), np.zeros((0, steps, 3)), np.zeros((0, steps, 2)), np.zeros((0, steps), bool))
+        return cls(
+            (), (), np.zeros((0, 3)), np.zeros((0, steps, 3)), np.zeros((0, steps, 2)), np.zeros((0, steps), bool)
+        )
 
 
 @dataclass(frozen=True)
@@ -353,7 +358,9 @@ class SceneInputs:
         if self.human_future is not None:
             object.__setattr__(self, "human_future", _plan(self.human_future, "human_future"))
         if self.pdm_closed_trajectory is not None:
-            object.__setattr__(self, "pdm_closed_trajectory", _plan(self.pdm_closed_trajectory, "pdm_closed_trajectory"))
+            object.__setattr__(
+                self, "pdm_closed_trajectory", _plan(self.pdm_closed_trajectory, "pdm_closed_trajectory")
+            )
         for name, plan in (("pdm_closed_states", "pdm_closed_trajectory"), ("human_states", "human_future")):
             states = getattr(self, name)
             if states is None:
@@ -387,7 +394,10 @@ class SceneInputs:
             "vehicle": asdict(self.vehicle),
             "state_fields": list(STATE_FIELDS),
         }
-        for key, polys in (("map.drivable_areas", self.map.drivable_areas), ("map.intersections", self.map.intersections)):
+        for key, polys in (
+            ("map.drivable_areas", self.map.drivable_areas),
+            ("map.intersections", self.map.intersections),
+        ):
             _pack_rings(arrays, key, polys.rings)
             header[f"{key}.ids"] = list(polys.ids)
         if self.map.drivable_area_types is not None:
@@ -433,8 +443,10 @@ class SceneInputs:
     @classmethod
     def _from_arrays(cls, arrays: dict[str, np.ndarray], header: dict[str, Any]) -> SceneInputs:
         if header.get("format") != FORMAT_VERSION:
-            raise SceneInputError(f"header.format: scene inputs of format {header.get('format')!r}, this scorer reads "
-                                  f"format {FORMAT_VERSION}: rebuild the metric cache")
+            raise SceneInputError(
+                f"header.format: scene inputs of format {header.get('format')!r}, this scorer reads "
+                f"format {FORMAT_VERSION}: rebuild the metric cache"
+            )
         if list(header.get("state_fields", [])) != list(STATE_FIELDS):
             raise SceneInputError("header.state_fields: does not match this scorer's state layout")
         polys = {}
@@ -456,8 +468,13 @@ class SceneInputs:
             timestamp_s=float(header["timestamp_s"]),
             ego=EgoState.from_array(arrays["ego.state"]),
             vehicle=VehicleParams.from_json(dict(header["vehicle"])),
-            map=MapData(polys["map.drivable_areas"], lanes["map.lanes"], lanes["map.lane_connectors"], polys["map.intersections"],
-                        drivable_area_types=_optional_strings(header.get("map.drivable_areas.types"))),
+            map=MapData(
+                polys["map.drivable_areas"],
+                lanes["map.lanes"],
+                lanes["map.lane_connectors"],
+                polys["map.intersections"],
+                drivable_area_types=_optional_strings(header.get("map.drivable_areas.types")),
+            ),
             route=Route(tuple(header["route.lane_ids"]), arrays["route.centerline"]),
             agents=Agents(
                 tuple(header["agents.track_ids"]),
@@ -483,7 +500,9 @@ class SceneInputs:
         from artifacts.atomic import write_bytes
 
         arrays, header = self.to_arrays()
-        data = st_save({k: np.ascontiguousarray(v) for k, v in arrays.items()}, metadata={"scene_inputs": json.dumps(header)})
+        data = st_save(
+            {k: np.ascontiguousarray(v) for k, v in arrays.items()}, metadata={"scene_inputs": json.dumps(header)}
+        )
         write_bytes(Path(path), data)
 
     @classmethod

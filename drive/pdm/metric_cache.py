@@ -63,7 +63,7 @@ from drive.pdm.scorer import with_reference_states
 from pipeline import skips
 
 FORMAT = "brainwam-metric-cache"
-VERSION = 2   # 2: scenes hold the simulated states of PDM-Closed's and the human's plans
+VERSION = 2  # 2: scenes hold the simulated states of PDM-Closed's and the human's plans
 INDEX = "index.json"
 SKIPPED = "skipped.json"
 SCENES = "scenes"
@@ -72,6 +72,7 @@ PARTS = "metric-parts"
 
 
 # ---------------------------------------------------------------------------- conversion
+
 
 def _polygons(elements, kind: str):
 
@@ -85,14 +86,17 @@ def _lanes(elements, kind: str, where: str):
     for e in chosen:
         if e.centerline is None or len(e.centerline) < 2:
             raise UserError(f"{where}: map {kind} {e.id!r} has no centerline")
-    return Lanes(tuple(e.id for e in chosen), tuple(np.asarray(e.polygon, float) for e in chosen),
-                 tuple(np.asarray(e.centerline, float)[:, :2] for e in chosen))
+    return Lanes(
+        tuple(e.id for e in chosen),
+        tuple(np.asarray(e.polygon, float) for e in chosen),
+        tuple(np.asarray(e.centerline, float)[:, :2] for e in chosen),
+    )
 
 
 def _agents(scene: Scene, where: str):
 
-    boxes = np.asarray(scene.agents.boxes, float)          # [S, N, 8]
-    valid = np.asarray(scene.agents.valid, bool)           # [S, N]
+    boxes = np.asarray(scene.agents.boxes, float)  # [S, N, 8]
+    valid = np.asarray(scene.agents.valid, bool)  # [S, N]
     n = len(scene.agents.track_ids)
     for tid, cat in zip(scene.agents.track_ids, scene.agents.categories):
         if cat not in CATEGORIES:
@@ -110,7 +114,7 @@ def _agents(scene: Scene, where: str):
 def _past_states(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     """Past ego states (t = -2.0 ... 0 s at 2 Hz) with speeds and accelerations from the poses."""
 
-    poses = np.asarray(scene.past_human_trajectory, float)      # [P, 3] global, last one is t0
+    poses = np.asarray(scene.past_human_trajectory, float)  # [P, 3] global, last one is t0
     p = len(poses)
     times = 0.5 * (np.arange(p) - (p - 1))
     states = np.zeros((p, N_STATE))
@@ -142,17 +146,24 @@ def scene_inputs(scene: Scene, with_pdm_closed: bool = True, where: str = ""):
     known = set(connectors.ids)
     steps = len(scene.agents.times_s)
     # Lights of connectors outside the map radius cannot be entered within 4 s: dropped.
-    red = tuple(tuple(c for c in scene.traffic_lights.red_at(s) if c in known) for s in range(steps)) \
-        if scene.traffic_lights.lane_connector_ids else ()
+    red = (
+        tuple(tuple(c for c in scene.traffic_lights.red_at(s) if c in known) for s in range(steps))
+        if scene.traffic_lights.lane_connector_ids
+        else ()
+    )
     times, states = _past_states(scene)
     area_types = tuple(e.type or "generic" for e in elements if e.kind == "drivable_area")
     inputs = SceneInputs(
         token=scene.token,
         timestamp_s=scene.timestamp_ns / 1e9,
         ego=EgoState(x, y, heading, vx, vy, ax, ay, steering_angle=steering, yaw_rate=yaw_rate),
-        map=MapData(_polygons(elements, "drivable_area"), _lanes(elements, "lane", where), connectors,
-                    _polygons(elements, "intersection"),
-                    drivable_area_types=area_types),
+        map=MapData(
+            _polygons(elements, "drivable_area"),
+            _lanes(elements, "lane", where),
+            connectors,
+            _polygons(elements, "intersection"),
+            drivable_area_types=area_types,
+        ),
         route=Route(tuple(scene.route_lane_ids), np.asarray(scene.route_centerline, float)[:, :2]),
         agents=_agents(scene, where),
         traffic_lights=TrafficLights(red),
@@ -165,14 +176,15 @@ def scene_inputs(scene: Scene, with_pdm_closed: bool = True, where: str = ""):
 
 # ------------------------------------------------------------------------------- build
 
+
 @dataclass(frozen=True)
 class MetricCacheConfig:
     split_seed: int = 0
     splits: tuple[str, ...] = EVAL_SPLITS
     stride: int = 1
     on_bad_log: str = "skip"
-    required_splits: tuple[str, ...] = ()   # splits that must come out non-empty (the stage: all of `splits`)
-    max_skipped: str = skips.ANY   # pipeline/skips.py: "any", a count or "P%"
+    required_splits: tuple[str, ...] = ()  # splits that must come out non-empty (the stage: all of `splits`)
+    max_skipped: str = skips.ANY  # pipeline/skips.py: "any", a count or "P%"
 
     def __post_init__(self) -> None:
         if self.on_bad_log not in ("skip", "fail"):
@@ -183,13 +195,15 @@ class MetricCacheConfig:
         if self.stride < 1:
             raise UserError(f"metric_cache: stride must be >= 1, got {self.stride}")
         if not set(self.required_splits) <= set(self.splits):
-            raise UserError(f"metric_cache: required splits {list(self.required_splits)} are not all cached "
-                            f"({list(self.splits)})")
+            raise UserError(
+                f"metric_cache: required splits {list(self.required_splits)} are not all cached ({list(self.splits)})"
+            )
         skips.parse_budget(self.max_skipped, "metric_cache.max_skipped")
 
 
-def _log_scenes(log_set: LogSet, name: str, split: str, config: MetricCacheConfig, reader: CutLog | None,
-                stats: dict) -> list[tuple[Scene, object]]:
+def _log_scenes(
+    log_set: LogSet, name: str, split: str, config: MetricCacheConfig, reader: CutLog | None, stats: dict
+) -> list[tuple[Scene, object]]:
     """Every wanted scene of one log with its inputs; nothing is written until all succeed.
     A log of a split not cached here is still put through the contract, like in every cache."""
     scenes = accept_log(log_set.entry(name), split, stride=config.stride, stats=stats, cut=reader)
@@ -199,14 +213,25 @@ def _log_scenes(log_set: LogSet, name: str, split: str, config: MetricCacheConfi
             continue
         if "front" not in scene.images:
             raise UserError(f"{name}: scene {scene.token} at log time {scene.timestamp_ns} ns has no front camera")
-        out.append((scene, scene_inputs(scene, where=f"{name}: scene {scene.token} at log time {scene.timestamp_ns} ns")))
+        out.append(
+            (scene, scene_inputs(scene, where=f"{name}: scene {scene.token} at log time {scene.timestamp_ns} ns"))
+        )
     return out
 
 
-def build_metric_cache(logs: LogSet | dict[str, Path], out_dir: Path, parts_dir: Path, config: MetricCacheConfig, *,
-                       rank: int = 0, world_size: int = 1, ranks: Ranks | None = None, reader: CutLog | None = None,
-                       echo: Callable[[str], None] | None = None,
-                       progress: Callable[[int, int], None] | None = None) -> dict | None:
+def build_metric_cache(
+    logs: LogSet | dict[str, Path],
+    out_dir: Path,
+    parts_dir: Path,
+    config: MetricCacheConfig,
+    *,
+    rank: int = 0,
+    world_size: int = 1,
+    ranks: Ranks | None = None,
+    reader: CutLog | None = None,
+    echo: Callable[[str], None] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict | None:
     """Write this rank's scenes; after all ranks agree (and every rank checked the skips and
     splits), rank 0 writes the index and returns a summary.  `reader` replaces the contract's
     log opener and scene cutter (tests)."""
@@ -234,7 +259,7 @@ def build_metric_cache(logs: LogSet | dict[str, Path], out_dir: Path, parts_dir:
             except LogError as exc:
                 if config.on_bad_log == "fail":
                     raise
-                reason = str(exc)          # one line naming the log (accept_log)
+                reason = str(exc)  # one line naming the log (accept_log)
                 skipped.append({"log": name, "reason": reason})
                 records.append(log_record(log_set.entry(name), assigned[name], 0, stats, reason))
                 echo(f"skipped log {name}: {reason}")
@@ -243,17 +268,22 @@ def build_metric_cache(logs: LogSet | dict[str, Path], out_dir: Path, parts_dir:
             for scene, inputs in scenes:
                 inputs.save(out_dir / SCENES / f"{scene.token}.safetensors")
                 write_bytes(out_dir / SCENES / f"{scene.token}.front.jpg", scene.images["front"])
-                entries[scene.token] = {"file": f"{SCENES}/{scene.token}.safetensors",
-                                        "front": f"{SCENES}/{scene.token}.front.jpg",
-                                        "log": name, "split": scene.split, "timestamp_ns": int(scene.timestamp_ns)}
+                entries[scene.token] = {
+                    "file": f"{SCENES}/{scene.token}.safetensors",
+                    "front": f"{SCENES}/{scene.token}.front.jpg",
+                    "log": name,
+                    "split": scene.split,
+                    "timestamp_ns": int(scene.timestamp_ns),
+                }
             echo(f"{name}: {len(scenes)} scenes")
         progress(len(mine), len(mine))
     except UserError as exc:
         error = exc
     if error is None:
-        write_json(parts_dir / f"rank-{rank}-of-{world_size}.json",
-                   {"scenes": entries, "skipped": skipped, "logs": records,
-                    "seconds": time.perf_counter() - start})
+        write_json(
+            parts_dir / f"rank-{rank}-of-{world_size}.json",
+            {"scenes": entries, "skipped": skipped, "logs": records, "seconds": time.perf_counter() - start},
+        )
     ranks.raise_together(error, "metric_cache")
     # Every rank reads every part, so all of them stop alike on a bad outcome.
     all_scenes: dict[str, dict] = {}
@@ -264,15 +294,21 @@ def build_metric_cache(logs: LogSet | dict[str, Path], out_dir: Path, parts_dir:
         part = json.loads((parts_dir / f"rank-{r}-of-{world_size}.json").read_text())
         for token, entry in part["scenes"].items():
             if token in all_scenes:
-                raise UserError(f"metric_cache: scene token {token} occurs in logs {all_scenes[token]['log']} "
-                                f"and {entry['log']}")
+                raise UserError(
+                    f"metric_cache: scene token {token} occurs in logs {all_scenes[token]['log']} and {entry['log']}"
+                )
             all_scenes[token] = entry
         all_skipped += part["skipped"]
         all_records += part["logs"]
         busy += part["seconds"]
     records_out = [skips.record(s["log"], s["reason"]) for s in sorted(all_skipped, key=lambda s: s["log"])]
-    skips.check(records_out, len(names), skips.parse_budget(config.max_skipped, "metric_cache.max_skipped"),
-                what="logs", where="metric_cache")
+    skips.check(
+        records_out,
+        len(names),
+        skips.parse_budget(config.max_skipped, "metric_cache.max_skipped"),
+        what="logs",
+        where="metric_cache",
+    )
     splits: dict[str, int] = {}
     for entry in all_scenes.values():
         splits[entry["split"]] = splits.get(entry["split"], 0) + 1
@@ -282,20 +318,36 @@ def build_metric_cache(logs: LogSet | dict[str, Path], out_dir: Path, parts_dir:
     all_records.sort(key=lambda r: r["log"])
 
     write_json(out_dir / SKIPPED, sorted(all_skipped, key=lambda s: s["log"]))
-    write_json(out_dir / INDEX, {
-        "format": FORMAT, "version": VERSION, "scene_inputs_format": FORMAT_VERSION,
-        "splits_included": list(config.splits), "split_seed": config.split_seed, "stride": config.stride,
-        "count": len(all_scenes), "splits": dict(sorted(splits.items())),
-        "scenes": dict(sorted(all_scenes.items())), "skipped": len(all_skipped),
-        "logs": all_records,
-    })
-    return {"scenes": len(all_scenes), "splits": dict(sorted(splits.items())),
-            skips.METRICS_KEY: records_out, "anchors": sum(r["anchors"] for r in all_records),
-            "dropped": dropped_totals(all_records), "logs": len(names),
-            "scenes_per_s": len(all_scenes) / busy if busy > 0 else 0.0, "world_size": world_size}
+    write_json(
+        out_dir / INDEX,
+        {
+            "format": FORMAT,
+            "version": VERSION,
+            "scene_inputs_format": FORMAT_VERSION,
+            "splits_included": list(config.splits),
+            "split_seed": config.split_seed,
+            "stride": config.stride,
+            "count": len(all_scenes),
+            "splits": dict(sorted(splits.items())),
+            "scenes": dict(sorted(all_scenes.items())),
+            "skipped": len(all_skipped),
+            "logs": all_records,
+        },
+    )
+    return {
+        "scenes": len(all_scenes),
+        "splits": dict(sorted(splits.items())),
+        skips.METRICS_KEY: records_out,
+        "anchors": sum(r["anchors"] for r in all_records),
+        "dropped": dropped_totals(all_records),
+        "logs": len(names),
+        "scenes_per_s": len(all_scenes) / busy if busy > 0 else 0.0,
+        "world_size": world_size,
+    }
 
 
 # -------------------------------------------------------------------------------- read
+
 
 class MetricCache:
     """An opened metric cache: scene tokens and their SceneInputs, loaded on demand."""
@@ -309,11 +361,16 @@ class MetricCache:
         except ValueError as exc:
             raise CorruptArtifactError(f"metric cache {self.path}: {INDEX} is not JSON ({exc})") from None
         if self.index.get("format") != FORMAT or self.index.get("version") != VERSION:
-            old = self.index.get("format") == FORMAT and isinstance(self.index.get("version"), int) \
+            old = (
+                self.index.get("format") == FORMAT
+                and isinstance(self.index.get("version"), int)
                 and self.index["version"] < VERSION
-            raise UserError(f"metric cache {self.path}: format {self.index.get('format')!r} "
-                            f"v{self.index.get('version')}, expected {FORMAT!r} v{VERSION}"
-                            + (" (an older cache: rebuild it, e.g. `brainwam run SPEC --force metric_cache`)" if old else ""))
+            )
+            raise UserError(
+                f"metric cache {self.path}: format {self.index.get('format')!r} "
+                f"v{self.index.get('version')}, expected {FORMAT!r} v{VERSION}"
+                + (" (an older cache: rebuild it, e.g. `brainwam run SPEC --force metric_cache`)" if old else "")
+            )
 
     @property
     def tokens(self) -> list[str]:

@@ -81,8 +81,9 @@ def _relative_angle(ego_xyh: np.ndarray, target_xy: np.ndarray) -> float:
     return float(np.arccos(np.clip(cosang, -1.0, 1.0)))
 
 
-def no_at_fault_collisions(states: np.ndarray, areas: EgoAreas, geo: SceneGeometry,
-                           cfg: MetricConfig = MetricConfig()) -> np.ndarray:
+def no_at_fault_collisions(
+    states: np.ndarray, areas: EgoAreas, geo: SceneGeometry, cfg: MetricConfig = MetricConfig()
+) -> np.ndarray:
     """NC per proposal (0, 0.5, 1).
 
     An agent hit without fault is ignored for the rest of NC only: TTC keeps its own
@@ -125,8 +126,9 @@ def drivable_area_compliance(areas: EgoAreas) -> np.ndarray:
     return (~areas.non_drivable.any(axis=1)).astype(np.float64)
 
 
-def driving_direction_compliance(areas: EgoAreas, exclude_intersections: bool,
-                                 cfg: MetricConfig = MetricConfig()) -> np.ndarray:
+def driving_direction_compliance(
+    areas: EgoAreas, exclude_intersections: bool, cfg: MetricConfig = MetricConfig()
+) -> np.ndarray:
     center = areas.points[:, :, CENTER]
     step = np.zeros(center.shape[:2])
     step[:, 1:] = np.linalg.norm(np.diff(center, axis=1), axis=-1)
@@ -166,8 +168,9 @@ def raw_progress(areas: EgoAreas, geo: SceneGeometry) -> np.ndarray:
     return np.maximum(s1 - s0, 0.0)
 
 
-def time_to_collision(states: np.ndarray, areas: EgoAreas, geo: SceneGeometry, obs_steps: int,
-                      cfg: MetricConfig = MetricConfig()) -> np.ndarray:
+def time_to_collision(
+    states: np.ndarray, areas: EgoAreas, geo: SceneGeometry, obs_steps: int, cfg: MetricConfig = MetricConfig()
+) -> np.ndarray:
     """TTC per proposal: 0 if the footprint projected 0-0.9 s ahead meets a relevant object.
 
     The ignore list starts empty (not from NC's not-at-fault agents): an object first met
@@ -182,7 +185,9 @@ def time_to_collision(states: np.ndarray, areas: EgoAreas, geo: SceneGeometry, o
     speed = np.hypot(states[:, :t_last, 3], states[:, :t_last, 4])
     heading = states[:, :t_last, 2]
     shift = np.stack([np.cos(heading), np.sin(heading)], -1) * speed[..., None]  # (P, T, 2) m/s
-    corners = areas.points[:, :t_last, None, :4] + shift[:, :, None, None, :] * (offsets * cfg.dt)[None, None, :, None, None]
+    corners = (
+        areas.points[:, :t_last, None, :4] + shift[:, :, None, None, :] * (offsets * cfg.dt)[None, None, :, None, None]
+    )
     p_idx, t_idx, k_idx = np.meshgrid(np.arange(p_n), np.arange(t_last), np.arange(len(offsets)), indexing="ij")
     keep = (speed[p_idx, t_idx] >= cfg.ttc_stopped_speed).reshape(-1)
     p_f, t_f, k_f = p_idx.reshape(-1)[keep], t_idx.reshape(-1)[keep], k_idx.reshape(-1)[keep]
@@ -216,7 +221,9 @@ def lane_keeping(areas: EgoAreas, geo: SceneGeometry, cfg: MetricConfig = Metric
     return lane_keeping_from_distances(dist, areas.in_intersection, need, cfg.lk_max_distance_m)
 
 
-def lane_keeping_from_distances(dist: np.ndarray, in_intersection: np.ndarray, need: int, max_dist: float) -> np.ndarray:
+def lane_keeping_from_distances(
+    dist: np.ndarray, in_intersection: np.ndarray, need: int, max_dist: float
+) -> np.ndarray:
     scores = np.ones(len(dist))
     for p in range(len(dist)):
         run = 0

@@ -22,8 +22,14 @@ class BicycleConfig:
     max_steering_angle: float = np.pi / 3
 
 
-def propagate(states: np.ndarray, accel_cmd: np.ndarray, steer_rate_cmd: np.ndarray, dt: float, wheelbase: float,
-              cfg: BicycleConfig = BicycleConfig()) -> np.ndarray:
+def propagate(
+    states: np.ndarray,
+    accel_cmd: np.ndarray,
+    steer_rate_cmd: np.ndarray,
+    dt: float,
+    wheelbase: float,
+    cfg: BicycleConfig = BicycleConfig(),
+) -> np.ndarray:
     """One step: states (B, 11), commands (B,) -> next states (B, 11)."""
     accel = states[:, AX] + dt / (dt + cfg.accel_time_constant) * (accel_cmd - states[:, AX])
     ideal_steer = states[:, STEER] + dt * steer_rate_cmd

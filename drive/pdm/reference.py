@@ -66,8 +66,13 @@ class StepwiseGeometry(SceneGeometry):
         return np.stack([q[same], self.agent_flat[e[same], 0]], axis=1)
 
 
-def simulate(reference: np.ndarray, ego: EgoState, vehicle: VehicleParams,
-             tracker: TrackerConfig = TrackerConfig(), bicycle: BicycleConfig = BicycleConfig()) -> np.ndarray:
+def simulate(
+    reference: np.ndarray,
+    ego: EgoState,
+    vehicle: VehicleParams,
+    tracker: TrackerConfig = TrackerConfig(),
+    bicycle: BicycleConfig = BicycleConfig(),
+) -> np.ndarray:
     """reference (B, T, 11) -> (B, T, 11): one batched numpy step after the other."""
     reference = np.asarray(reference, dtype=np.float64)
     b, t, _ = reference.shape
@@ -102,8 +107,9 @@ def _ego_areas(states: np.ndarray, geo: SceneGeometry) -> EgoAreas:
     return areas
 
 
-def _no_at_fault_collisions(states: np.ndarray, areas: EgoAreas, geo: SceneGeometry,
-                           cfg: MetricConfig = MetricConfig()) -> np.ndarray:
+def _no_at_fault_collisions(
+    states: np.ndarray, areas: EgoAreas, geo: SceneGeometry, cfg: MetricConfig = MetricConfig()
+) -> np.ndarray:
     """NC per proposal (0, 0.5, 1).
 
     An agent hit without fault is ignored for the rest of NC only: TTC keeps its own
@@ -143,8 +149,9 @@ def _no_at_fault_collisions(states: np.ndarray, areas: EgoAreas, geo: SceneGeome
     return scores
 
 
-def _time_to_collision(states: np.ndarray, areas: EgoAreas, geo: SceneGeometry, obs_steps: int,
-                      cfg: MetricConfig = MetricConfig()) -> np.ndarray:
+def _time_to_collision(
+    states: np.ndarray, areas: EgoAreas, geo: SceneGeometry, obs_steps: int, cfg: MetricConfig = MetricConfig()
+) -> np.ndarray:
     """TTC per proposal: 0 if the footprint projected 0-0.9 s ahead meets a relevant object.
 
     The ignore list starts empty (not from NC's not-at-fault agents): an object first met
@@ -159,7 +166,9 @@ def _time_to_collision(states: np.ndarray, areas: EgoAreas, geo: SceneGeometry, 
     speed = np.hypot(states[:, :t_last, 3], states[:, :t_last, 4])
     heading = states[:, :t_last, 2]
     shift = np.stack([np.cos(heading), np.sin(heading)], -1) * speed[..., None]  # (P, T, 2) m/s
-    corners = areas.points[:, :t_last, None, :4] + shift[:, :, None, None, :] * (offsets * cfg.dt)[None, None, :, None, None]
+    corners = (
+        areas.points[:, :t_last, None, :4] + shift[:, :, None, None, :] * (offsets * cfg.dt)[None, None, :, None, None]
+    )
     p_idx, t_idx, k_idx = np.meshgrid(np.arange(p_n), np.arange(t_last), np.arange(len(offsets)), indexing="ij")
     keep = (speed[p_idx, t_idx] >= cfg.ttc_stopped_speed).reshape(-1)
     polys = shapely.polygons(corners.reshape(-1, 4, 2)[keep])
@@ -186,8 +195,9 @@ def _time_to_collision(states: np.ndarray, areas: EgoAreas, geo: SceneGeometry, 
     return scores
 
 
-def score_states(states: np.ndarray, geo: SceneGeometry, version: str, past: EgoHistory | None,
-                 cfg: MetricConfig = MetricConfig()) -> dict[str, np.ndarray]:
+def score_states(
+    states: np.ndarray, geo: SceneGeometry, version: str, past: EgoHistory | None, cfg: MetricConfig = MetricConfig()
+) -> dict[str, np.ndarray]:
     check_version(version)
     areas = _ego_areas(states, geo)
     nc = _no_at_fault_collisions(states, areas, geo, cfg)
@@ -208,8 +218,9 @@ def score_states(states: np.ndarray, geo: SceneGeometry, version: str, past: Ego
     return out
 
 
-def pdm_closed(inputs: SceneInputs, geometry: SceneGeometry | None = None,
-               cfg: PDMClosedConfig = PDMClosedConfig()) -> np.ndarray:
+def pdm_closed(
+    inputs: SceneInputs, geometry: SceneGeometry | None = None, cfg: PDMClosedConfig = PDMClosedConfig()
+) -> np.ndarray:
     geo = geometry if geometry is not None else StepwiseGeometry.of(inputs)
     poses, _ = idm_proposals(inputs, geo, cfg)
     origin = inputs.ego.to_array()[:3]
@@ -230,16 +241,26 @@ def simulate_plan(inputs: SceneInputs, trajectory: np.ndarray, interval_s: float
     return simulate(ref[None], inputs.ego, inputs.vehicle)[0]
 
 
-def score_scene(inputs: SceneInputs, trajectory: np.ndarray, version: str = "v1", *, interval_s: float = 0.5,
-                previous: tuple[SceneInputs, np.ndarray] | None = None, human_filter: bool | None = None,
-                geometry: SceneGeometry | None = None) -> dict[str, float]:
+def score_scene(
+    inputs: SceneInputs,
+    trajectory: np.ndarray,
+    version: str = "v1",
+    *,
+    interval_s: float = 0.5,
+    previous: tuple[SceneInputs, np.ndarray] | None = None,
+    human_filter: bool | None = None,
+    geometry: SceneGeometry | None = None,
+) -> dict[str, float]:
     """drive.pdm.score_scene as it was: the references re-simulated on every call."""
     check_version(version)
     geo = geometry if geometry is not None else StepwiseGeometry.of(inputs)
     ref_plan = inputs.pdm_closed_trajectory
     if ref_plan is None:
         ref_plan = pdm_closed(inputs, geometry=geo)
-    refs = [reference_states(ref_plan, inputs.plan_interval_s, inputs.ego), reference_states(trajectory, interval_s, inputs.ego)]
+    refs = [
+        reference_states(ref_plan, inputs.plan_interval_s, inputs.ego),
+        reference_states(trajectory, interval_s, inputs.ego),
+    ]
     if version == "v1":
         use_filter = False
     elif human_filter is None:

@@ -25,16 +25,24 @@ from drive.pdm.metrics import (
 from drive.pdm.scene_geometry import SceneGeometry
 
 
-def score_states(states: np.ndarray, geo: SceneGeometry, version: str, past: EgoHistory | None,
-                 cfg: MetricConfig = MetricConfig()) -> dict[str, np.ndarray]:
+def score_states(
+    states: np.ndarray, geo: SceneGeometry, version: str, past: EgoHistory | None, cfg: MetricConfig = MetricConfig()
+) -> dict[str, np.ndarray]:
     """Every sub-metric (before EP normalisation) of each proposal in (P, T, 11) states,
     the proposals scored together."""
     return score_rows(states, geo, (version,), past, cfg)[version]
 
 
-def score_rows(states: np.ndarray, geo: SceneGeometry, versions: tuple[str, ...], past: EgoHistory | None,
-               cfg: MetricConfig = MetricConfig(), *, comfort_from: int = 0,
-               scored_with: np.ndarray | None = None) -> dict[str, dict[str, np.ndarray]]:
+def score_rows(
+    states: np.ndarray,
+    geo: SceneGeometry,
+    versions: tuple[str, ...],
+    past: EgoHistory | None,
+    cfg: MetricConfig = MetricConfig(),
+    *,
+    comfort_from: int = 0,
+    scored_with: np.ndarray | None = None,
+) -> dict[str, dict[str, np.ndarray]]:
     """`score_states` of (P, T, 11) states for each of `versions`, sharing what does not
     depend on the version: footprint areas, NC, DAC, progress (and TTC when both versions
     observe the same steps).
@@ -48,8 +56,11 @@ def score_rows(states: np.ndarray, geo: SceneGeometry, versions: tuple[str, ...]
     for version in versions:
         check_version(version)
     areas = ego_areas(states, geo)
-    shared = {"nc": no_at_fault_collisions(states, areas, geo, cfg), "dac": drivable_area_compliance(areas),
-              "progress_m": raw_progress(areas, geo)}
+    shared = {
+        "nc": no_at_fault_collisions(states, areas, geo, cfg),
+        "dac": drivable_area_compliance(areas),
+        "progress_m": raw_progress(areas, geo),
+    }
     rest = states[comfort_from:]
     comfort_states = rest if scored_with is None else _pairs(scored_with, rest)
 
@@ -65,9 +76,13 @@ def score_rows(states: np.ndarray, geo: SceneGeometry, versions: tuple[str, ...]
         obs = geo.num_obs_steps if version == "v1" else min(geo.num_obs_steps, SIM_STEPS)
         if obs not in ttc:
             ttc[obs] = time_to_collision(states, areas, geo, obs, cfg)
-        sub = {"nc": shared["nc"], "dac": shared["dac"],
-               "ddc": driving_direction_compliance(areas, exclude_intersections=version == "v2", cfg=cfg),
-               "progress_m": shared["progress_m"], "ttc": ttc[obs]}
+        sub = {
+            "nc": shared["nc"],
+            "dac": shared["dac"],
+            "ddc": driving_direction_compliance(areas, exclude_intersections=version == "v2", cfg=cfg),
+            "progress_m": shared["progress_m"],
+            "ttc": ttc[obs],
+        }
         if version == "v1":
             sub["c"] = padded(comfort_v1(comfort_states, cfg.dt))
         else:
@@ -93,8 +108,9 @@ def reference_part(sub: dict[str, np.ndarray], row: int, version: str) -> tuple[
     return float(sub["progress_m"][row]), float(mult)
 
 
-def normalized_with_reference(sub: dict[str, np.ndarray], reference: tuple[float, float],
-                              version: str) -> list[dict[str, float]]:
+def normalized_with_reference(
+    sub: dict[str, np.ndarray], reference: tuple[float, float], version: str
+) -> list[dict[str, float]]:
     """Per-proposal dicts, EP of each normalised over the pair [PDM-Closed, proposal]
     (`reference` from `reference_part`), as `normalized_scores` of the pair gives it."""
     mult = np.prod([sub[k] for k in multipliers(version)], axis=0)

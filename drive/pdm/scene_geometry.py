@@ -86,8 +86,9 @@ class SceneGeometry:
             route_line=shapely.LineString(route_xy),
             route_xy=route_xy,
             agent_polygons=agent_polys,
-            agent_bounds=np.where(ag.valid[..., None], np.concatenate([pts[..., :4, :].min(-2), pts[..., :4, :].max(-2)], -1),
-                                  np.nan),
+            agent_bounds=np.where(
+                ag.valid[..., None], np.concatenate([pts[..., :4, :].min(-2), pts[..., :4, :].max(-2)], -1), np.nan
+            ),
             agent_flat=flat.reshape(-1, 2),
             agent_is_vehicle_like=np.array([c in AGENT_CATEGORIES for c in ag.categories], dtype=bool),
             agent_first_speed=_first_speeds(ag.velocities, ag.valid),
@@ -151,8 +152,12 @@ class SceneGeometry:
         """(query, agent) pairs whose bounding boxes (xmin, ymin, xmax, ymax) meet at the
         query's step, touching included (as GEOS envelopes): a superset of the hits."""
         ab = self.agent_bounds[:, steps]  # (A, N, 4), NaN where the agent is absent
-        meet = ((bounds[:, 0] <= ab[..., 2]) & (bounds[:, 2] >= ab[..., 0])
-                & (bounds[:, 1] <= ab[..., 3]) & (bounds[:, 3] >= ab[..., 1]))
+        meet = (
+            (bounds[:, 0] <= ab[..., 2])
+            & (bounds[:, 2] >= ab[..., 0])
+            & (bounds[:, 1] <= ab[..., 3])
+            & (bounds[:, 3] >= ab[..., 1])
+        )
         a, q = np.nonzero(meet)
         return q, a
 

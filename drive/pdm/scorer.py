@@ -32,7 +32,11 @@ from drive.pdm.trajectory import reference_states
 
 def ordered_row(row: dict[str, float], version: str) -> dict[str, float]:
     """The row `score_scene` returns: sub-metrics in NAVSIM's order, the score, progress."""
-    keys = ("nc", "dac", "ddc", "ttc", "ep", "c") if version == "v1" else ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec")
+    keys = (
+        ("nc", "dac", "ddc", "ttc", "ep", "c")
+        if version == "v1"
+        else ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec")
+    )
     out = {k: row[k] for k in keys}
     out["pdms" if version == "v1" else "epdms"] = combine(out, version)
     out["progress_m"] = row["progress_m"]
@@ -51,8 +55,12 @@ def with_reference_states(inputs: SceneInputs, geometry: SceneGeometry | None = 
     stores, so that no scoring simulates them again."""
     bare = replace(inputs, pdm_closed_states=None, human_states=None)
     scorer = SceneScorer(bare, geometry)
-    return replace(bare, pdm_closed_trajectory=scorer.reference_plan(), pdm_closed_states=scorer.reference_states(),
-                   human_states=scorer.human_states() if bare.human_future is not None else None)
+    return replace(
+        bare,
+        pdm_closed_trajectory=scorer.reference_plan(),
+        pdm_closed_states=scorer.reference_states(),
+        human_states=scorer.human_states() if bare.human_future is not None else None,
+    )
 
 
 @dataclass(frozen=True)
@@ -98,8 +106,11 @@ class SceneScorer:
         """(41, 11) simulated states of PDM-Closed's plan."""
         if "pdm_closed" not in self._states:
             cached = self.inputs.pdm_closed_states if self.inputs.pdm_closed_trajectory is not None else None
-            self._states["pdm_closed"] = cached if cached is not None else \
-                simulate_plan(self.inputs, self.reference_plan(), self.inputs.plan_interval_s)
+            self._states["pdm_closed"] = (
+                cached
+                if cached is not None
+                else simulate_plan(self.inputs, self.reference_plan(), self.inputs.plan_interval_s)
+            )
         return self._states["pdm_closed"]
 
     def human_states(self) -> np.ndarray:
@@ -108,8 +119,11 @@ class SceneScorer:
             if self.inputs.human_future is None:
                 raise UserError(f"scene {self.inputs.token}: the scene has no human_future")
             cached = self.inputs.human_states
-            self._states["human"] = cached if cached is not None else \
-                simulate_plan(self.inputs, self.inputs.human_future, self.inputs.plan_interval_s)
+            self._states["human"] = (
+                cached
+                if cached is not None
+                else simulate_plan(self.inputs, self.inputs.human_future, self.inputs.plan_interval_s)
+            )
         return self._states["human"]
 
     # ---- plans ------------------------------------------------------------------------
@@ -141,8 +155,14 @@ class SceneScorer:
             return self.human_states()
         return None
 
-    def score(self, states: np.ndarray, version: str = "v1", *, previous: list[Rollout | None] | None = None,
-              human_filter: bool | None = None) -> list[dict[str, float]]:
+    def score(
+        self,
+        states: np.ndarray,
+        version: str = "v1",
+        *,
+        previous: list[Rollout | None] | None = None,
+        human_filter: bool | None = None,
+    ) -> list[dict[str, float]]:
         """One `score_scene` row per plan of (P, 41, 11) simulated states.
 
         previous (v2): per plan, the same planner's plan in the scene 0.5 s earlier,
@@ -151,9 +171,14 @@ class SceneScorer:
         """
         return self.score_versions(states, (version,), previous=previous, human_filter=human_filter)[version]
 
-    def score_versions(self, states: np.ndarray, versions: tuple[str, ...] = ("v1", "v2"), *,
-                       previous: list[Rollout | None] | None = None,
-                       human_filter: bool | None = None) -> dict[str, list[dict[str, float]]]:
+    def score_versions(
+        self,
+        states: np.ndarray,
+        versions: tuple[str, ...] = ("v1", "v2"),
+        *,
+        previous: list[Rollout | None] | None = None,
+        human_filter: bool | None = None,
+    ) -> dict[str, list[dict[str, float]]]:
         """`score` for each version, the footprints and what else does not depend on the
         version computed once."""
         states = np.asarray(states, dtype=np.float64)
@@ -166,8 +191,11 @@ class SceneScorer:
             extra.append("pdm_closed")
         if any(filters[v] and v not in self._human for v in versions):
             extra.append("human")
-        rows_in = np.concatenate([np.stack([ref if e == "pdm_closed" else self.human_states() for e in extra]), states]) \
-            if extra else states
+        rows_in = (
+            np.concatenate([np.stack([ref if e == "pdm_closed" else self.human_states() for e in extra]), states])
+            if extra
+            else states
+        )
         k = len(extra)
         subs = score_rows(rows_in, self.geometry, versions, inputs.human_past, comfort_from=k, scored_with=ref)
         out: dict[str, list[dict[str, float]]] = {}
@@ -200,9 +228,17 @@ class SceneScorer:
         return use
 
 
-def score_scene(inputs: SceneInputs, trajectory: np.ndarray, version: str = "v1", *, interval_s: float = 0.5,
-                previous: tuple[SceneInputs, np.ndarray] | None = None, human_filter: bool | None = None,
-                geometry: SceneGeometry | None = None, previous_states: np.ndarray | None = None) -> dict[str, float]:
+def score_scene(
+    inputs: SceneInputs,
+    trajectory: np.ndarray,
+    version: str = "v1",
+    *,
+    interval_s: float = 0.5,
+    previous: tuple[SceneInputs, np.ndarray] | None = None,
+    human_filter: bool | None = None,
+    geometry: SceneGeometry | None = None,
+    previous_states: np.ndarray | None = None,
+) -> dict[str, float]:
     """Every sub-metric and the scene's PDMS (v1) or EPDMS (v2).
 
     trajectory: (N, 3) poses in the t0 rear-axle frame, `interval_s` apart.

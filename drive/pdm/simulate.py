@@ -29,8 +29,13 @@ _PI = math.pi
 _TWO_PI = 2 * math.pi
 
 
-def simulate(reference: np.ndarray, ego: EgoState, vehicle: VehicleParams,
-             tracker: TrackerConfig = TrackerConfig(), bicycle: BicycleConfig = BicycleConfig()) -> np.ndarray:
+def simulate(
+    reference: np.ndarray,
+    ego: EgoState,
+    vehicle: VehicleParams,
+    tracker: TrackerConfig = TrackerConfig(),
+    bicycle: BicycleConfig = BicycleConfig(),
+) -> np.ndarray:
     """reference (B, T, 11) global reference states -> (B, T, 11) simulated states.
 
     Rollouts are independent: a row's states do not depend on the other rows.
@@ -61,7 +66,7 @@ def _pairwise(a: list[float], lo: int, n: int) -> float:
             res += a[i]
         return res
     if n <= 128:
-        r0, r1, r2, r3, r4, r5, r6, r7 = a[lo:lo + 8]
+        r0, r1, r2, r3, r4, r5, r6, r7 = a[lo : lo + 8]
         i, stop = lo + 8, lo + n - n % 8
         while i < stop:
             r0 += a[i]
@@ -93,8 +98,9 @@ def _hsum(a: list[float]) -> float:
     return 0.0 + _pairwise(a, 0, len(a))
 
 
-def _rollout(start: list[float], schedule: tuple, cfg: TrackerConfig, bicycle: BicycleConfig,
-             wheelbase: float) -> list[list[float]]:
+def _rollout(
+    start: list[float], schedule: tuple, cfg: TrackerConfig, bicycle: BicycleConfig, wheelbase: float
+) -> list[list[float]]:
     """One rollout: the states at every step, as lists of the 11 state fields."""
     ref_x, ref_y, ref_h, ref_sin, ref_cos, v_ref, kappa, ref_stops = schedule
     dt_t, horizon = cfg.dt, cfg.horizon

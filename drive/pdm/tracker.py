@@ -120,8 +120,18 @@ class BatchLQRTracker:
         kappa = self.curvature[:, np.minimum(k[:, None] + np.arange(cfg.horizon)[None], last)]
         sin, cos = np.sin(poses[..., 2]), np.cos(poses[..., 2])
         stops = v_ref <= cfg.stopping_velocity
-        return list(zip(poses[..., 0].tolist(), poses[..., 1].tolist(), poses[..., 2].tolist(), sin.tolist(),
-                        cos.tolist(), v_ref.tolist(), kappa.tolist(), stops.tolist()))
+        return list(
+            zip(
+                poses[..., 0].tolist(),
+                poses[..., 1].tolist(),
+                poses[..., 2].tolist(),
+                sin.tolist(),
+                cos.tolist(),
+                v_ref.tolist(),
+                kappa.tolist(),
+                stops.tolist(),
+            )
+        )
 
     def command(self, step: int, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Acceleration and steering-rate commands (B,) for states (B, 11) at `step`.

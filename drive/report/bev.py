@@ -19,7 +19,7 @@ CATEGORY_COLORS = {"vehicle": "#1f77b4", "pedestrian": "#9467bd", "bicycle": "#1
 STATIC_COLOR = "#7f7f7f"
 TRAJ_STYLES = {"human": ("#2ca02c", "-"), "constant_velocity": ("#ff7f0e", "--"), "pdm_closed": ("#8c564b", ":")}
 MODEL_COLORS = ("#d62728", "#e377c2", "#bcbd22", "#9edae5", "#ff9896")
-VIEW_FORWARD = (-15.0, 60.0)   # metres behind / ahead of the rear axle
+VIEW_FORWARD = (-15.0, 60.0)  # metres behind / ahead of the rear axle
 VIEW_LATERAL = 30.0
 
 
@@ -64,8 +64,15 @@ def draw_bev(ax, inputs, plans: dict[str, np.ndarray]) -> None:
     for lanes in (m.lanes, m.lane_connectors):
         for lane_id, ring, centre in zip(lanes.ids, lanes.polygons, lanes.centerlines):
             is_red = lane_id in red
-            _poly(ax, ring, ego, facecolor="none", edgecolor="#d62728" if is_red else "#b0b0b0",
-                  linewidth=1.2 if is_red else 0.5, zorder=2)
+            _poly(
+                ax,
+                ring,
+                ego,
+                facecolor="none",
+                edgecolor="#d62728" if is_red else "#b0b0b0",
+                linewidth=1.2 if is_red else 0.5,
+                zorder=2,
+            )
             _line(ax, centre, ego, color="#a0a0a0", linewidth=0.5, linestyle=(0, (4, 4)), zorder=2)
     _line(ax, inputs.route.centerline, ego, color="#1f77b4", linewidth=0.8, alpha=0.5, zorder=3, label="route")
     ag = inputs.agents
@@ -77,13 +84,27 @@ def draw_bev(ax, inputs, plans: dict[str, np.ndarray]) -> None:
         if ag.valid[i, 0]:
             x, y, h = ag.poses[i, 0]
             length, width = ag.sizes[i, 0], ag.sizes[i, 1]
-            _poly(ax, box_corners(x, y, h, length / 2, length / 2, width), ego, facecolor=color, alpha=0.6,
-                  edgecolor=color, zorder=4)
+            _poly(
+                ax,
+                box_corners(x, y, h, length / 2, length / 2, width),
+                ego,
+                facecolor=color,
+                alpha=0.6,
+                edgecolor=color,
+                zorder=4,
+            )
         if len(steps) > 1:
             _line(ax, ag.poses[i, steps, :2], ego, color=color, linewidth=0.6, alpha=0.4, zorder=4)
     v = inputs.vehicle
-    _poly(ax, box_corners(ego.x, ego.y, ego.heading, v.rear_axle_to_front, v.rear_axle_to_rear, v.width), ego,
-          facecolor="black", alpha=0.8, edgecolor="black", zorder=5)
+    _poly(
+        ax,
+        box_corners(ego.x, ego.y, ego.heading, v.rear_axle_to_front, v.rear_axle_to_rear, v.width),
+        ego,
+        facecolor="black",
+        alpha=0.8,
+        edgecolor="black",
+        zorder=5,
+    )
     k = 0
     for label, plan in plans.items():
         pts = np.vstack([[0.0, 0.0], np.asarray(plan, float)[:, :2]])
@@ -94,8 +115,7 @@ def draw_bev(ax, inputs, plans: dict[str, np.ndarray]) -> None:
             color, style = MODEL_COLORS[k % len(MODEL_COLORS)], "-"
             k += 1
         hx, hy = _screen(pts)
-        ax.plot(hx, hy, color=color, linestyle=style, marker="o", markersize=2.5, linewidth=1.4, zorder=6,
-                label=label)
+        ax.plot(hx, hy, color=color, linestyle=style, marker="o", markersize=2.5, linewidth=1.4, zorder=6, label=label)
     ax.set_xlim(-VIEW_LATERAL, VIEW_LATERAL)
     ax.set_ylim(*VIEW_FORWARD)
     ax.set_aspect("equal")
@@ -134,7 +154,8 @@ def render_scene(inputs, plans: dict[str, np.ndarray], front: np.ndarray | None 
     return buf.getvalue()
 
 
-def write_scene_plot(path: Path, inputs, plans: dict[str, np.ndarray], front_jpeg: bytes | None = None,
-                     title: str = "") -> None:
+def write_scene_plot(
+    path: Path, inputs, plans: dict[str, np.ndarray], front_jpeg: bytes | None = None, title: str = ""
+) -> None:
     front = decode_jpeg(front_jpeg) if front_jpeg else None
     write_bytes(path, render_scene(inputs, plans, front, title))

@@ -66,7 +66,7 @@ def table_lines(bench: dict, report: dict | None) -> list[dict]:
         score = find_row(report, "brainwam", k) if report is not None and schedule == "async" else None
         c = cached["p50_ms"] if cached else float("nan")
         r = recomputed["p50_ms"] if recomputed else float("nan")
-        paired = _spread(cached.get("vs_other_cache")) if cached else None       # cached / recomputed
+        paired = _spread(cached.get("vs_other_cache")) if cached else None  # cached / recomputed
         if paired is not None:
             speedup = 1.0 / paired["median"] if paired["median"] > 0 else float("nan")
         else:
@@ -74,24 +74,27 @@ def table_lines(bench: dict, report: dict | None) -> list[dict]:
         floor = _spread(cached.get("latency_over_floor")) if cached else None
         peak = _spread(cached.get("peak_fraction")) if cached else None
         cpu = cached.get("cpu_time") if cached else None
-        lines.append({
-            "schedule": schedule,
-            "video_steps": k if schedule == "async" else (cached or recomputed)["video_steps"],
-            "cached_p50_ms": c, "recomputed_p50_ms": r,
-            "cached_min_ms": cached["min_ms"] if cached else float("nan"),
-            "recomputed_min_ms": recomputed["min_ms"] if recomputed else float("nan"),
-            "speedup": speedup,
-            "cached_over_recomputed": paired,
-            "floor_ms": _num(cached, "floor_ms"),
-            "latency_over_floor": floor,
-            "gflop_per_s": _num(cached, "gflop_per_s"),
-            "peak_fraction": peak,
-            "cpu_cached_over_recomputed": _spread(cpu.get("vs_other_cache")) if cpu else None,
-            "cpu_latency_over_floor": _spread(cpu.get("latency_over_floor")) if cpu else None,
-            "cpu_peak_fraction": _spread(cpu.get("peak_fraction")) if cpu else None,
-            "pdms": score["pdms"] if score else float("nan"),
-            "epdms": score["epdms"] if score else float("nan"),
-        })
+        lines.append(
+            {
+                "schedule": schedule,
+                "video_steps": k if schedule == "async" else (cached or recomputed)["video_steps"],
+                "cached_p50_ms": c,
+                "recomputed_p50_ms": r,
+                "cached_min_ms": cached["min_ms"] if cached else float("nan"),
+                "recomputed_min_ms": recomputed["min_ms"] if recomputed else float("nan"),
+                "speedup": speedup,
+                "cached_over_recomputed": paired,
+                "floor_ms": _num(cached, "floor_ms"),
+                "latency_over_floor": floor,
+                "gflop_per_s": _num(cached, "gflop_per_s"),
+                "peak_fraction": peak,
+                "cpu_cached_over_recomputed": _spread(cpu.get("vs_other_cache")) if cpu else None,
+                "cpu_latency_over_floor": _spread(cpu.get("latency_over_floor")) if cpu else None,
+                "cpu_peak_fraction": _spread(cpu.get("peak_fraction")) if cpu else None,
+                "pdms": score["pdms"] if score else float("nan"),
+                "epdms": score["epdms"] if score else float("nan"),
+            }
+        )
     return lines
 
 
@@ -133,14 +136,20 @@ def goal_lines(bench: dict, lines: list[dict]) -> list[str]:
     limit = goals["latency_over_floor_max"]
     parts = clocks("latency_over_floor", True)
     if parts:
-        text = [f"{clock}: {'met' if worst[k]['median'] <= limit else 'NOT met'} (highest {figure} at k = "
-                f"{worst['video_steps']})" for clock, k, worst, figure in parts]
+        text = [
+            f"{clock}: {'met' if worst[k]['median'] <= limit else 'NOT met'} (highest {figure} at k = "
+            f"{worst['video_steps']})"
+            for clock, k, worst, figure in parts
+        ]
         out.append(f"- goal latency / floor <= {limit:.2f} for every k: " + "; ".join(text))
     peak_min = goals["peak_fraction_min"]
     parts = clocks("peak_fraction", False, 100.0, "{:.1f} %")
     if parts:
-        text = [f"{clock}: {'met' if worst[k]['median'] >= peak_min else 'NOT met'} (lowest {figure} at k = "
-                f"{worst['video_steps']})" for clock, k, worst, figure in parts]
+        text = [
+            f"{clock}: {'met' if worst[k]['median'] >= peak_min else 'NOT met'} (lowest {figure} at k = "
+            f"{worst['video_steps']})"
+            for clock, k, worst, figure in parts
+        ]
         out.append(f"- goal planning >= {100 * peak_min:.0f} % of the matmul peak for every k: " + "; ".join(text))
     return out
 
@@ -151,9 +160,15 @@ def hardware_table(bench: dict, lines: list[dict]) -> str:
     if not goals or not any(ln["latency_over_floor"] is not None for ln in lines):
         return ""
     limit, peak_min = goals["latency_over_floor_max"], goals["peak_fraction_min"]
-    header = ["Schedule", "Video steps", "Cached / recomputed (paired, median [IQR])", "Floor (ms)",
-              f"Latency / floor [IQR] (goal <= {limit:.2f})", "GFLOP/s",
-              f"% of peak [IQR] (goal >= {100 * peak_min:.0f} %)"]
+    header = [
+        "Schedule",
+        "Video steps",
+        "Cached / recomputed (paired, median [IQR])",
+        "Floor (ms)",
+        f"Latency / floor [IQR] (goal <= {limit:.2f})",
+        "GFLOP/s",
+        f"% of peak [IQR] (goal >= {100 * peak_min:.0f} %)",
+    ]
     cpu = any(ln["cpu_latency_over_floor"] is not None for ln in lines)
     if cpu:
         header[3:3] = ["CPU time: cached / recomputed"]
@@ -163,19 +178,28 @@ def hardware_table(bench: dict, lines: list[dict]) -> str:
     def floor_cell(fl, schedule):
         if fl is None:
             return "–"
-        return f"{_ratio_cell(fl)} {_verdict(fl['median'] <= limit)}" + (" (goal for async k)" if schedule == "joint"
-                                                                         else "")
+        return f"{_ratio_cell(fl)} {_verdict(fl['median'] <= limit)}" + (
+            " (goal for async k)" if schedule == "joint" else ""
+        )
 
     def peak_cell(pk):
         if pk is None:
             return "–"
-        return f"{100 * pk['median']:.1f} [{100 * pk['q1']:.1f}–{100 * pk['q3']:.1f}] {_verdict(pk['median'] >= peak_min)}"
+        return (
+            f"{100 * pk['median']:.1f} [{100 * pk['q1']:.1f}–{100 * pk['q3']:.1f}] {_verdict(pk['median'] >= peak_min)}"
+        )
 
     body = []
     for ln in lines:
-        cells = [ln["schedule"], str(ln["video_steps"]), _ratio_cell(ln["cached_over_recomputed"]),
-                 _ms(ln["floor_ms"]), floor_cell(ln["latency_over_floor"], ln["schedule"]),
-                 "–" if math.isnan(ln["gflop_per_s"]) else f"{ln['gflop_per_s']:.2f}", peak_cell(ln["peak_fraction"])]
+        cells = [
+            ln["schedule"],
+            str(ln["video_steps"]),
+            _ratio_cell(ln["cached_over_recomputed"]),
+            _ms(ln["floor_ms"]),
+            floor_cell(ln["latency_over_floor"], ln["schedule"]),
+            "–" if math.isnan(ln["gflop_per_s"]) else f"{ln['gflop_per_s']:.2f}",
+            peak_cell(ln["peak_fraction"]),
+        ]
         if cpu:
             cells[3:3] = [_ratio_cell(ln["cpu_cached_over_recomputed"])]
             cells[6:6] = [floor_cell(ln["cpu_latency_over_floor"], ln["schedule"])]
@@ -189,8 +213,10 @@ def _facts(bench: dict) -> str:
     if timing is None:
         runs = f"{bench['warmup']} warm-up + {bench['repeats']} timed runs"
     else:
-        runs = (f"paired: {timing['warmup']} warm-up + {timing['pairs']} timed interleaved rounds "
-                f"of {len(timing['variants'])} calls (order rotating)")
+        runs = (
+            f"paired: {timing['warmup']} warm-up + {timing['pairs']} timed interleaved rounds "
+            f"of {len(timing['variants'])} calls (order rotating)"
+        )
         if timing["pairs"] < timing.get("min_pairs", 0):
             runs += f" — fewer than the {timing['min_pairs']} rounds a published ratio needs"
     load = ""
@@ -202,11 +228,14 @@ def _facts(bench: dict) -> str:
                 load += " — WARNING: load above the core count, single timings are disturbed"
     cpu = ""
     if any(r.get("cpu_time") for r in bench["rows"]):
-        cpu = ", wall clock and process CPU time" + (" (CPU time adds up the threads: not a latency)"
-                                                    if bench["threads"] > 1 else "")
-    return (f"{bench['config']} / {bench['variant']}, {bench['device_name']}, {bench['dtype']}, "
-            f"{bench['threads']} threads, batch {bench['batch_size']}, {bench['action_steps']} action steps, "
-            f"{runs}{cpu}, per-sample latency{load}")
+        cpu = ", wall clock and process CPU time" + (
+            " (CPU time adds up the threads: not a latency)" if bench["threads"] > 1 else ""
+        )
+    return (
+        f"{bench['config']} / {bench['variant']}, {bench['device_name']}, {bench['dtype']}, "
+        f"{bench['threads']} threads, batch {bench['batch_size']}, {bench['action_steps']} action steps, "
+        f"{runs}{cpu}, per-sample latency{load}"
+    )
 
 
 def _pieces_line(bench: dict) -> str:
@@ -214,23 +243,44 @@ def _pieces_line(bench: dict) -> str:
     if not pieces or not peak:
         return ""
     names = {"wam_pass": "WAM backbone pass", "vlm_prefix": "VLM prefix", "expert_step": "action-expert step"}
-    parts = [f"{names.get(n, n)} {v['p50_ms']:.2f} ms (min {v['min_ms']:.2f}"
-             + (f", CPU time {v['cpu_p50_ms']:.2f}" if v.get("cpu_p50_ms") is not None else "")
-             + f", {v['flops'] / 1e6:.1f} MFLOP)" for n, v in pieces.items()]
-    return (f"Floor pieces, each timed alone (p50 per sample): {'; '.join(parts)}. "
-            f"Floor = video passes x WAM pass + VLM passes x prefix + action steps x expert step. "
-            f"Peak: {peak['what']} {peak['gflop_per_s']:.1f} GFLOP/s (p50; best {peak['best_gflop_per_s']:.1f}"
-            + (f"; on CPU time {peak['cpu_gflop_per_s']:.1f}" if peak.get("cpu_gflop_per_s") else "") + ").\n\n")
+    parts = [
+        f"{names.get(n, n)} {v['p50_ms']:.2f} ms (min {v['min_ms']:.2f}"
+        + (f", CPU time {v['cpu_p50_ms']:.2f}" if v.get("cpu_p50_ms") is not None else "")
+        + f", {v['flops'] / 1e6:.1f} MFLOP)"
+        for n, v in pieces.items()
+    ]
+    return (
+        f"Floor pieces, each timed alone (p50 per sample): {'; '.join(parts)}. "
+        f"Floor = video passes x WAM pass + VLM passes x prefix + action steps x expert step. "
+        f"Peak: {peak['what']} {peak['gflop_per_s']:.1f} GFLOP/s (p50; best {peak['best_gflop_per_s']:.1f}"
+        + (f"; on CPU time {peak['cpu_gflop_per_s']:.1f}" if peak.get("cpu_gflop_per_s") else "")
+        + ").\n\n"
+    )
 
 
 def latency_markdown(bench: dict, report: dict | None) -> str:
-    header = ["Schedule", "Video steps", "Latency (ms, p50, cached)", "Recomputed (ms, p50)", "Caching speed-up",
-              "PDMS", "EPDMS"]
+    header = [
+        "Schedule",
+        "Video steps",
+        "Latency (ms, p50, cached)",
+        "Recomputed (ms, p50)",
+        "Caching speed-up",
+        "PDMS",
+        "EPDMS",
+    ]
     body = []
     for ln in table_lines(bench, report):
-        body.append([ln["schedule"], str(ln["video_steps"]), _ms(ln["cached_p50_ms"]), _ms(ln["recomputed_p50_ms"]),
-                     "–" if math.isnan(ln["speedup"]) else f"{ln['speedup']:.2f}x", pct(ln["pdms"]),
-                     pct(ln["epdms"])])
+        body.append(
+            [
+                ln["schedule"],
+                str(ln["video_steps"]),
+                _ms(ln["cached_p50_ms"]),
+                _ms(ln["recomputed_p50_ms"]),
+                "–" if math.isnan(ln["speedup"]) else f"{ln['speedup']:.2f}x",
+                pct(ln["pdms"]),
+                pct(ln["epdms"]),
+            ]
+        )
     lines = table_lines(bench, report)
     out = f"# Planning latency\n\n{_facts(bench)}\n\n{markdown_table(header, body)}"
     hw = hardware_table(bench, lines)
@@ -255,8 +305,13 @@ def latency_plot(bench: dict, report: dict | None) -> bytes:
         for key, marker in (("pdms", "o"), ("epdms", "s")):
             ax.plot(lat, [100 * ln[key] for ln in lines], marker=marker, label=key.upper())
         for ln in lines:
-            ax.annotate(f"k={ln['video_steps']}", (ln["cached_p50_ms"], 100 * ln["pdms"]), fontsize=7,
-                        textcoords="offset points", xytext=(4, 4))
+            ax.annotate(
+                f"k={ln['video_steps']}",
+                (ln["cached_p50_ms"], 100 * ln["pdms"]),
+                fontsize=7,
+                textcoords="offset points",
+                xytext=(4, 4),
+            )
         ax.set_ylabel("score")
         ax.legend(fontsize=7)
     else:

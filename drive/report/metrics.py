@@ -14,17 +14,48 @@ V2_KEYS: tuple[str, ...] = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", 
 
 # Flat row keys, in report order.
 SCORE_KEYS: tuple[str, ...] = (
-    "pdms", "epdms",
-    "nc", "dac", "ddc", "ttc", "c", "ep", "progress_m",
-    "v2_nc", "v2_dac", "v2_ddc", "v2_tlc", "v2_ep", "v2_ttc", "v2_lk", "v2_hc", "v2_ec", "v2_progress_m",
+    "pdms",
+    "epdms",
+    "nc",
+    "dac",
+    "ddc",
+    "ttc",
+    "c",
+    "ep",
+    "progress_m",
+    "v2_nc",
+    "v2_dac",
+    "v2_ddc",
+    "v2_tlc",
+    "v2_ep",
+    "v2_ttc",
+    "v2_lk",
+    "v2_hc",
+    "v2_ec",
+    "v2_progress_m",
 )
 
 # The paper's table layouts: (column title, row key).
-V1_TABLE: tuple[tuple[str, str], ...] = (("NC", "nc"), ("DAC", "dac"), ("TTC", "ttc"), ("C", "c"), ("EP", "ep"),
-                                         ("PDMS", "pdms"))
-V2_TABLE: tuple[tuple[str, str], ...] = (("NC", "v2_nc"), ("DAC", "v2_dac"), ("DDC", "v2_ddc"), ("TLC", "v2_tlc"),
-                                         ("EP", "v2_ep"), ("TTC", "v2_ttc"), ("LK", "v2_lk"), ("HC", "v2_hc"),
-                                         ("EC", "v2_ec"), ("EPDMS", "epdms"))
+V1_TABLE: tuple[tuple[str, str], ...] = (
+    ("NC", "nc"),
+    ("DAC", "dac"),
+    ("TTC", "ttc"),
+    ("C", "c"),
+    ("EP", "ep"),
+    ("PDMS", "pdms"),
+)
+V2_TABLE: tuple[tuple[str, str], ...] = (
+    ("NC", "v2_nc"),
+    ("DAC", "v2_dac"),
+    ("DDC", "v2_ddc"),
+    ("TLC", "v2_tlc"),
+    ("EP", "v2_ep"),
+    ("TTC", "v2_ttc"),
+    ("LK", "v2_lk"),
+    ("HC", "v2_hc"),
+    ("EC", "v2_ec"),
+    ("EPDMS", "epdms"),
+)
 
 
 def flat_row(v1: dict[str, float], v2: dict[str, float]) -> dict[str, float]:

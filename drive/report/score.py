@@ -30,7 +30,7 @@ class EvalScene:
     token: str
     log: str
     timestamp_s: float
-    previous: str | None = None     # token of the frame 0.5 s earlier in the same log
+    previous: str | None = None  # token of the frame 0.5 s earlier in the same log
 
 
 def link_previous(entries: list[tuple[str, str, float]]) -> list[EvalScene]:
@@ -85,9 +85,15 @@ class RolloutCache:
         return entry[1]
 
 
-def score_scene_methods(inputs, plans: dict[Method, np.ndarray], *, previous=None,
-                        previous_plans: dict[Method, np.ndarray] | None = None,
-                        human_filter: bool = True, rollouts: RolloutCache | None = None) -> dict[Method, dict[str, float]]:
+def score_scene_methods(
+    inputs,
+    plans: dict[Method, np.ndarray],
+    *,
+    previous=None,
+    previous_plans: dict[Method, np.ndarray] | None = None,
+    human_filter: bool = True,
+    rollouts: RolloutCache | None = None,
+) -> dict[Method, dict[str, float]]:
     """Flat v1+v2 rows of every method's plan on one scene, each as `score_scene` gives it.
 
     The plans are simulated together once (a plan equal to PDM-Closed's or the human's
@@ -106,8 +112,10 @@ def score_scene_methods(inputs, plans: dict[Method, np.ndarray], *, previous=Non
     prev: list = [None] * len(methods)
     if previous is not None and previous_plans is not None:
         wanted = [i for i, m in enumerate(methods) if m in previous_plans]
-        known = {i: rollouts.get(previous.token, methods[i], previous_plans[methods[i]]) if rollouts else None
-                 for i in wanted}
+        known = {
+            i: rollouts.get(previous.token, methods[i], previous_plans[methods[i]]) if rollouts else None
+            for i in wanted
+        }
         missing = [i for i in wanted if known[i] is None]
         if missing:
             simulated = SceneScorer(previous).simulate([previous_plans[methods[i]] for i in missing])

@@ -46,11 +46,19 @@ def build_report(per_scene: dict[Method, list[dict[str, float]]], scenes: int, f
     rows = []
     for method in sorted(per_scene, key=method_order):
         name, k = method
-        rows.append({"method": name, "video_steps": k, "scenes": len(per_scene[method]),
-                     **mean_rows(per_scene[method])})
-    return json_safe({"format": FORMAT, "version": VERSION, "scenes": int(scenes), "rows": rows,
-                      "metrics": {"v1": list(V1_KEYS), "v2": list(V2_KEYS), "row_keys": list(SCORE_KEYS)},
-                      **facts})
+        rows.append(
+            {"method": name, "video_steps": k, "scenes": len(per_scene[method]), **mean_rows(per_scene[method])}
+        )
+    return json_safe(
+        {
+            "format": FORMAT,
+            "version": VERSION,
+            "scenes": int(scenes),
+            "rows": rows,
+            "metrics": {"v1": list(V1_KEYS), "v2": list(V2_KEYS), "row_keys": list(SCORE_KEYS)},
+            **facts,
+        }
+    )
 
 
 def _number(value: Any, where: str) -> float:

@@ -10,10 +10,20 @@ import math
 
 from drive.report.metrics import V1_TABLE, V2_TABLE
 
-NAMES = {"brainwam": "BrainWAM", "constant_velocity": "Constant velocity", "human": "Human (expert)",
-         "pdm_closed": "PDM-Closed"}
-VARIANT_NAMES = {"brainwam": "BrainWAM", "wam-only": "WAM-only", "vla-only": "VLA-only", "tri-mot": "Tri-MoT",
-                 "cab-only": "CAB-only", "cif-only": "CIF-only"}
+NAMES = {
+    "brainwam": "BrainWAM",
+    "constant_velocity": "Constant velocity",
+    "human": "Human (expert)",
+    "pdm_closed": "PDM-Closed",
+}
+VARIANT_NAMES = {
+    "brainwam": "BrainWAM",
+    "wam-only": "WAM-only",
+    "vla-only": "VLA-only",
+    "tri-mot": "Tri-MoT",
+    "cab-only": "CAB-only",
+    "cif-only": "CIF-only",
+}
 
 
 def pct(value: float | None) -> str:
@@ -39,8 +49,9 @@ def score_table(rows: list[dict], layout, variant: str | None = None) -> str:
     body = []
     for row in rows:
         k = row.get("video_steps")
-        body.append([method_name(row, variant), "–" if k is None else str(k),
-                     *(pct(row.get(key)) for _, key in layout)])
+        body.append(
+            [method_name(row, variant), "–" if k is None else str(k), *(pct(row.get(key)) for _, key in layout)]
+        )
     return markdown_table(header, body)
 
 
@@ -48,6 +59,8 @@ def paper_tables(report: dict) -> str:
     """Both tables of one eval report as a markdown document."""
     variant = report.get("variant")
     n = report["scenes"]
-    return (f"# Evaluation: {n} scenes, {report.get('action_steps', '?')} action steps\n\n"
-            f"## NAVSIM v1 (PDMS)\n\n{score_table(report['rows'], V1_TABLE, variant)}\n"
-            f"## NAVSIM v2 (EPDMS)\n\n{score_table(report['rows'], V2_TABLE, variant)}")
+    return (
+        f"# Evaluation: {n} scenes, {report.get('action_steps', '?')} action steps\n\n"
+        f"## NAVSIM v1 (PDMS)\n\n{score_table(report['rows'], V1_TABLE, variant)}\n"
+        f"## NAVSIM v2 (EPDMS)\n\n{score_table(report['rows'], V2_TABLE, variant)}"
+    )

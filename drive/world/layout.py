@@ -15,10 +15,10 @@ import numpy as np
 from drive.world.paths import Path, build, turn_between, wrap
 
 LANE_W = 3.5
-HALF_ROAD = 2 * LANE_W          # centre line to road edge (the white edge line)
-SHOULDER = 1.0                  # paved strip beyond the edge line: drivable, not a lane
-JUNCTION_HALF = 13.0            # half size of the square junction box
-LANE_SPEED = 12.0               # m/s
+HALF_ROAD = 2 * LANE_W  # centre line to road edge (the white edge line)
+SHOULDER = 1.0  # paved strip beyond the edge line: drivable, not a lane
+JUNCTION_HALF = 13.0  # half size of the square junction box
+LANE_SPEED = 12.0  # m/s
 CONNECTOR_SPEED = 9.0
 LAYOUTS = ("straight", "curve", "intersection", "t_junction")
 
@@ -28,15 +28,15 @@ class Lane:
     id: str
     path: Path
     speed_limit: float
-    kind: str = "lane"                       # lane | lane_connector
+    kind: str = "lane"  # lane | lane_connector
     predecessors: list[str] = field(default_factory=list)
     successors: list[str] = field(default_factory=list)
     turn: str = "straight"
     intersection_id: str | None = None
-    signal_group: int | None = None          # connectors: which approach's light controls it
-    arm: int | None = None                   # junction lanes: arm index
-    direction: str = ""                      # "in" | "out" | "fwd" | "bwd"
-    index: int = 0                           # 0 inner, 1 outer
+    signal_group: int | None = None  # connectors: which approach's light controls it
+    arm: int | None = None  # junction lanes: arm index
+    direction: str = ""  # "in" | "out" | "fwd" | "bwd"
+    index: int = 0  # 0 inner, 1 outer
 
     def boundaries(self) -> tuple[np.ndarray, np.ndarray]:
         return self.path.offset(LANE_W / 2).xy, self.path.offset(-LANE_W / 2).xy
@@ -45,16 +45,16 @@ class Lane:
 @dataclass
 class Crosswalk:
     id: str
-    polygon: np.ndarray            # [4, 2]
-    walk: tuple[np.ndarray, np.ndarray]   # sidewalk-to-sidewalk endpoints
+    polygon: np.ndarray  # [4, 2]
+    walk: tuple[np.ndarray, np.ndarray]  # sidewalk-to-sidewalk endpoints
     stripes: list[np.ndarray]
 
 
 @dataclass
 class SignalHead:
     group: int
-    position: np.ndarray           # ground point below the head (x, y)
-    facing: float                  # heading the lamps face (towards approaching traffic)
+    position: np.ndarray  # ground point below the head (x, y)
+    facing: float  # heading the lamps face (towards approaching traffic)
 
 
 @dataclass
@@ -65,7 +65,7 @@ class WorldMap:
     intersections: dict[str, np.ndarray]
     drivable_areas: dict[str, np.ndarray]
     crosswalks: dict[str, Crosswalk]
-    markings: list[tuple[np.ndarray, str]]   # (polyline, style) style: yellow | white | dashed
+    markings: list[tuple[np.ndarray, str]]  # (polyline, style) style: yellow | white | dashed
     stop_lines: list[np.ndarray]
     signal_heads: list[SignalHead]
     n_groups: int = 0
@@ -99,13 +99,15 @@ class WorldMap:
                 entry["successors"] = list(lane.successors)
                 lanes.append(entry)
             else:
-                entry.update({
-                    "incoming_lane": lane.predecessors[0],
-                    "outgoing_lane": lane.successors[0],
-                    "intersection_id": lane.intersection_id,
-                    "has_traffic_light": lane.signal_group is not None,
-                    "turn": lane.turn,
-                })
+                entry.update(
+                    {
+                        "incoming_lane": lane.predecessors[0],
+                        "outgoing_lane": lane.successors[0],
+                        "intersection_id": lane.intersection_id,
+                        "has_traffic_light": lane.signal_group is not None,
+                        "turn": lane.turn,
+                    }
+                )
                 conns.append(entry)
         return {
             "map_id": self.map_id,
@@ -114,8 +116,10 @@ class WorldMap:
             "lane_connectors": conns,
             "intersections": [{"id": k, "polygon": pts(v, True)} for k, v in self.intersections.items()],
             # Road surfaces are roadblocks (NAVSIM's DAC set); the junction box is its intersection.
-            "drivable_areas": [{"id": k, "polygon": pts(v, True), "type": "generic" if k in self.intersections else "roadblock"}
-                               for k, v in self.drivable_areas.items()],
+            "drivable_areas": [
+                {"id": k, "polygon": pts(v, True), "type": "generic" if k in self.intersections else "roadblock"}
+                for k, v in self.drivable_areas.items()
+            ],
             "crosswalks": [{"id": k, "polygon": pts(c.polygon, True)} for k, c in self.crosswalks.items()],
         }
 
@@ -199,7 +203,9 @@ def junction_layout(rng: np.random.Generator, arm_length: float, arms: tuple[int
         ref = build((J * u[0], J * u[1]), phi, [("straight", arm_length)])
         for k, o in enumerate((LANE_W / 2, 1.5 * LANE_W)):
             lanes[f"out_{a}_{k}"] = Lane(f"out_{a}_{k}", ref.offset(-o), LANE_SPEED, arm=a, direction="out", index=k)
-            lanes[f"in_{a}_{k}"] = Lane(f"in_{a}_{k}", ref.offset(o).reversed(), LANE_SPEED, arm=a, direction="in", index=k)
+            lanes[f"in_{a}_{k}"] = Lane(
+                f"in_{a}_{k}", ref.offset(o).reversed(), LANE_SPEED, arm=a, direction="in", index=k
+            )
         markings += _road_markings(ref)
         drivable[f"road_{a}"] = _road_polygon(ref)
         n = np.array([-u[1], u[0]])
@@ -213,7 +219,7 @@ def junction_layout(rng: np.random.Generator, arm_length: float, arms: tuple[int
         for b in arms:
             if b == a:
                 continue
-            turn_q = (b - (a + 2)) % 4          # 0 straight, 1 left, 3 right (quarter turns CCW)
+            turn_q = (b - (a + 2)) % 4  # 0 straight, 1 left, 3 right (quarter turns CCW)
             turn = {0: "straight", 1: "left", 3: "right"}.get(turn_q)
             if turn is None:
                 continue
@@ -223,9 +229,18 @@ def junction_layout(rng: np.random.Generator, arm_length: float, arms: tuple[int
                 end = src.path.at(src.path.length)
                 start = dst.path.at(0.0)
                 cid = f"conn_{a}_{b}_{k}"
-                lanes[cid] = Lane(cid, turn_between(end, start), CONNECTOR_SPEED, kind="lane_connector",
-                                  predecessors=[src.id], successors=[dst.id], turn=turn,
-                                  intersection_id="junction_0", signal_group=groups.index(a), arm=a)
+                lanes[cid] = Lane(
+                    cid,
+                    turn_between(end, start),
+                    CONNECTOR_SPEED,
+                    kind="lane_connector",
+                    predecessors=[src.id],
+                    successors=[dst.id],
+                    turn=turn,
+                    intersection_id="junction_0",
+                    signal_group=groups.index(a),
+                    arm=a,
+                )
                 src.successors.append(cid)
                 dst.predecessors.append(cid)
     box = np.array([[-J, -J], [J, -J], [J, J], [-J, J]], dtype=np.float64)

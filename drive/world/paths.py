@@ -13,10 +13,10 @@ def wrap(a):
 
 @dataclass(frozen=True)
 class Path:
-    xy: np.ndarray        # [N, 2]
-    heading: np.ndarray   # [N]
-    kappa: np.ndarray     # [N] signed curvature (left positive)
-    s: np.ndarray         # [N] arc length from the first point
+    xy: np.ndarray  # [N, 2]
+    heading: np.ndarray  # [N]
+    kappa: np.ndarray  # [N] signed curvature (left positive)
+    s: np.ndarray  # [N] arc length from the first point
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_uheading", np.unwrap(self.heading))
@@ -41,8 +41,9 @@ class Path:
     def kappa_at(self, s) -> np.ndarray:
         return np.interp(s, self.s, self.kappa)
 
-    def project(self, pts: np.ndarray, s_lo: float | None = None,
-                s_hi: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def project(
+        self, pts: np.ndarray, s_lo: float | None = None, s_hi: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Arc length and signed lateral offset (left positive) of points [M, 2], searched
         over the part of the path between s_lo and s_hi when given."""
         if len(pts) == 0:
@@ -75,6 +76,7 @@ class Path:
     def reversed(self) -> Path:
         return Path.from_arrays(self.xy[::-1].copy(), wrap(self.heading[::-1] + np.pi), -self.kappa[::-1])
 
+
 def concat(paths: list[Path]) -> Path:
     """Join paths end to start (each starts where the previous ends)."""
     xy, h, k = [paths[0].xy], [paths[0].heading], [paths[0].kappa]
@@ -85,8 +87,9 @@ def concat(paths: list[Path]) -> Path:
     return Path.from_arrays(np.concatenate(xy), np.concatenate(h), np.concatenate(k))
 
 
-def build(start: tuple[float, float], heading: float, segments: list[tuple], ds: float = 0.5,
-          ds_straight: float = 1.0) -> Path:
+def build(
+    start: tuple[float, float], heading: float, segments: list[tuple], ds: float = 0.5, ds_straight: float = 1.0
+) -> Path:
     """Integrate a path from segments: ("straight", length) or ("turn", angle, length).
 
     A turn's heading follows a smoothstep in arc length, so curvature rises from 0 and
@@ -148,5 +151,5 @@ def turn_between(a: np.ndarray, b: np.ndarray, ds: float = 0.5) -> Path:
     length = t / _turn_leg(dh)
     p = build((a[0], a[1]), a[2], [("turn", dh, length)], ds=ds)
     xy = p.xy.copy()
-    xy[-1] = b[:2]     # remove integration drift at the joint
+    xy[-1] = b[:2]  # remove integration drift at the joint
     return Path.from_arrays(xy, p.heading, p.kappa)

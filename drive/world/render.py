@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-SS = 2                        # supersampling factor
+SS = 2  # supersampling factor
 NEAR = 0.5
 FAR = 90.0
 BGR_SKY_TOP, BGR_SKY_LOW = (200, 160, 110), (235, 215, 190)
@@ -28,13 +28,13 @@ LAMP_OFF = (35, 35, 35)
 @dataclass(frozen=True)
 class CameraSpec:
     name: str
-    yaw: float            # mounting yaw in base_link (rad, left positive)
-    hfov: float           # horizontal field of view (rad)
+    yaw: float  # mounting yaw in base_link (rad, left positive)
+    hfov: float  # horizontal field of view (rad)
     width: int
     height: int
-    x: float = 1.5        # mount position in base_link (m)
+    x: float = 1.5  # mount position in base_link (m)
     z: float = 1.6
-    pitch: float = np.deg2rad(4.0)   # down
+    pitch: float = np.deg2rad(4.0)  # down
 
     @property
     def K(self) -> np.ndarray:
@@ -67,8 +67,10 @@ def _quat_from_matrix(R: np.ndarray) -> tuple[float, float, float, float]:
 def camera_rig(views: int, width: int, height: int) -> list[CameraSpec]:
     specs = [CameraSpec("front", 0.0, np.deg2rad(90.0), width, height)]
     if views >= 3:
-        specs += [CameraSpec("left", np.deg2rad(70.0), np.deg2rad(90.0), width, height),
-                  CameraSpec("right", np.deg2rad(-70.0), np.deg2rad(90.0), width, height)]
+        specs += [
+            CameraSpec("left", np.deg2rad(70.0), np.deg2rad(90.0), width, height),
+            CameraSpec("right", np.deg2rad(-70.0), np.deg2rad(90.0), width, height),
+        ]
     return specs
 
 
@@ -84,8 +86,8 @@ class Box:
     height: float
     color: tuple[int, int, int]
     z0: float = 0.0
-    brake: bool | None = None      # vehicles: brake lights on/off; None: no lights
-    lamp: str | None = None        # traffic-light heads: which lamp is lit
+    brake: bool | None = None  # vehicles: brake lights on/off; None: no lights
+    lamp: str | None = None  # traffic-light heads: which lamp is lit
 
 
 class StaticScene:
@@ -129,13 +131,13 @@ class Renderer:
     def __init__(self, spec: CameraSpec) -> None:
         self.spec = spec
         self.K = spec.K * np.array([[SS], [SS], [1.0]])
-        self.R_cb = spec.rotation().T          # base_link -> optical
+        self.R_cb = spec.rotation().T  # base_link -> optical
         self.t_b = np.array([spec.x, 0.0, spec.z])
 
     # -------------------------------------------------------------- transforms
     def _world_to_cam(self, ego: np.ndarray):
         c, s = np.cos(ego[2]), np.sin(ego[2])
-        R_bw = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])   # world -> base_link
+        R_bw = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # world -> base_link
         t_w = np.array([ego[0], ego[1], 0.0])
         R = self.R_cb @ R_bw
         t = -self.R_cb @ (R_bw @ t_w + self.t_b)
@@ -203,7 +205,7 @@ class Renderer:
         center = np.array([b.x, b.y, b.z0 + b.height / 2])
         for name, (idx, n, shade) in faces.items():
             fc = corners[idx].mean(0)
-            if np.dot(n, cam_w - fc) <= 0:       # back face
+            if np.dot(n, cam_w - fc) <= 0:  # back face
                 continue
             col = tuple(int(min(255, v * shade)) for v in b.color)
             cv2.fillConvexPoly(img, np.round(uv[idx] * 16).astype(np.int32), col, lineType=cv2.LINE_8, shift=4)
@@ -237,8 +239,20 @@ class Renderer:
             zc = b.z0 + b.height * (0.8 - 0.3 * k)
             h = b.height * 0.12
             col = LAMP[name] if b.lamp == name else LAMP_OFF
-            self._quad(img, np.array([[*(face + side), zc - h], [*(face - side), zc - h],
-                                      [*(face - side), zc + h], [*(face + side), zc + h]]), col, R, t)
+            self._quad(
+                img,
+                np.array(
+                    [
+                        [*(face + side), zc - h],
+                        [*(face - side), zc - h],
+                        [*(face - side), zc + h],
+                        [*(face + side), zc + h],
+                    ]
+                ),
+                col,
+                R,
+                t,
+            )
 
     def render(self, ego: np.ndarray, static: StaticScene, boxes: list[Box]) -> np.ndarray:
         import cv2

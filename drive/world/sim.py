@@ -33,20 +33,43 @@ class Driver:
     b_comf: float
     headway: float
     s0: float
-    a_lat: float          # lateral acceleration the speed profile allows
+    a_lat: float  # lateral acceleration the speed profile allows
     yaw_rate: float
     yaw_acc: float
-    b_curve: float        # deceleration of the braking curve towards lower limits
-    b_stop: float         # deceleration it accepts to stop for a yellow light
+    b_curve: float  # deceleration of the braking curve towards lower limits
+    b_stop: float  # deceleration it accepts to stop for a yellow light
     reaction: float
-    a_min: float          # hard floor on acceleration
-    jerk: float | None = None   # jerk limit (expert only)
+    a_min: float  # hard floor on acceleration
+    jerk: float | None = None  # jerk limit (expert only)
 
 
-EXPERT = Driver(a_max=1.5, b_comf=1.5, headway=1.5, s0=2.5, a_lat=2.0, yaw_rate=0.5,
-                yaw_acc=0.5, b_curve=0.7, b_stop=1.8, reaction=0.8, a_min=-3.5, jerk=2.2)
-TRAFFIC = Driver(a_max=1.5, b_comf=2.0, headway=1.3, s0=2.5, a_lat=3.0, yaw_rate=0.8,
-                 yaw_acc=1.5, b_curve=1.5, b_stop=3.0, reaction=0.3, a_min=-8.0)
+EXPERT = Driver(
+    a_max=1.5,
+    b_comf=1.5,
+    headway=1.5,
+    s0=2.5,
+    a_lat=2.0,
+    yaw_rate=0.5,
+    yaw_acc=0.5,
+    b_curve=0.7,
+    b_stop=1.8,
+    reaction=0.8,
+    a_min=-3.5,
+    jerk=2.2,
+)
+TRAFFIC = Driver(
+    a_max=1.5,
+    b_comf=2.0,
+    headway=1.3,
+    s0=2.5,
+    a_lat=3.0,
+    yaw_rate=0.8,
+    yaw_acc=1.5,
+    b_curve=1.5,
+    b_stop=3.0,
+    reaction=0.3,
+    a_min=-8.0,
+)
 
 
 @dataclass
@@ -54,9 +77,9 @@ class Route:
     """A path through consecutive lanes, with speed limits and signalised stop lines."""
 
     path: Path
-    lanes: list[tuple[str, float, float]]          # lane id, s start, s end
-    stops: list[tuple[float, int, str]]            # s of the stop line, signal group, connector id
-    limit: np.ndarray                              # [N] lane speed limit per path sample
+    lanes: list[tuple[str, float, float]]  # lane id, s start, s end
+    stops: list[tuple[float, int, str]]  # s of the stop line, signal group, connector id
+    limit: np.ndarray  # [N] lane speed limit per path sample
 
     @classmethod
     def through(cls, world: WorldMap, lane_ids: list[str]) -> Route:
@@ -72,6 +95,7 @@ class Route:
             limits.append(lim if not limits else lim[1:])
             s += lane.path.length
         return cls(concat(paths), spans, stops, np.concatenate(limits))
+
 
 def speed_profile(route: Route, d: Driver) -> np.ndarray:
     """Allowed speed per path sample: limits from curvature, then a backward braking curve."""
@@ -90,20 +114,20 @@ def speed_profile(route: Route, d: Driver) -> np.ndarray:
 class Vehicle:
     id: str
     route: Route
-    s: float                        # arc length of the reference point
+    s: float  # arc length of the reference point
     v: float
     length: float
     width: float
     height: float
     color: tuple[float, float, float]
     driver: Driver
-    front: float                    # reference point to front bumper
-    rear: float                     # reference point to rear bumper
+    front: float  # reference point to front bumper
+    rear: float  # reference point to rear bumper
     is_ego: bool = False
     category: str = "vehicle"
     a: float = 0.0
     alive: bool = True
-    brake: tuple[float, float, float, float] | None = None   # t0, t1, decel, v_floor
+    brake: tuple[float, float, float, float] | None = None  # t0, t1, decel, v_floor
     committed: set = field(default_factory=set)
     vprof: np.ndarray | None = None
 
@@ -195,22 +219,29 @@ class Obstacles:
     """A snapshot of everything a driver may have to stop for."""
 
     ids: list[str]
-    xy: np.ndarray        # [M, 2] centres
-    heading: np.ndarray   # [M]
-    speed: np.ndarray     # [M] along heading
+    xy: np.ndarray  # [M, 2] centres
+    heading: np.ndarray  # [M]
+    speed: np.ndarray  # [M] along heading
     length: np.ndarray
     width: np.ndarray
-    pred_xy: np.ndarray   # [M, P, 2] predicted centres at PREDICT_S
-    pred_h: np.ndarray    # [M, P]
+    pred_xy: np.ndarray  # [M, P, 2] predicted centres at PREDICT_S
+    pred_h: np.ndarray  # [M, P]
 
 
 class World:
-    def __init__(self, world: WorldMap, signals: Signals, ego: Vehicle, vehicles: list[Vehicle],
-                 pedestrians: list[Pedestrian], statics: list[Static]) -> None:
+    def __init__(
+        self,
+        world: WorldMap,
+        signals: Signals,
+        ego: Vehicle,
+        vehicles: list[Vehicle],
+        pedestrians: list[Pedestrian],
+        statics: list[Static],
+    ) -> None:
         self.map = world
         self.signals = signals
         self.ego = ego
-        self.vehicles = vehicles          # other vehicles
+        self.vehicles = vehicles  # other vehicles
         self.pedestrians = pedestrians
         self.statics = statics
         self.t = 0.0
@@ -249,8 +280,9 @@ class World:
             wd.append(o.width)
             pxy.append(np.repeat(o.pos[None], len(PREDICT_S), 0))
             ph.append(np.full(len(PREDICT_S), o.heading))
-        return Obstacles(ids, np.array(xy), np.array(hd), np.array(sp), np.array(ln), np.array(wd),
-                         np.array(pxy), np.array(ph))
+        return Obstacles(
+            ids, np.array(xy), np.array(hd), np.array(sp), np.array(ln), np.array(wd), np.array(pxy), np.array(ph)
+        )
 
     # ------------------------------------------------------------------- control
     def _accel(self, veh: Vehicle, obs: Obstacles) -> float:
@@ -259,7 +291,7 @@ class World:
         front_s = veh.s + veh.front
         v = veh.v
         v0 = max(float(np.interp(veh.s, path.s, veh.vprof)), 0.5)
-        worst = 0.0   # max over obstacles of (s*/gap)^2
+        worst = 0.0  # max over obstacles of (s*/gap)^2
 
         def interact(gap: float, v_lead: float) -> float:
             s_star = d.s0 + max(0.0, v * d.headway + v * (v - v_lead) / (2 * np.sqrt(d.a_max * d.b_comf)))
@@ -271,7 +303,7 @@ class World:
         idx = np.nonzero(near)[0]
         if len(idx):
             P = len(PREDICT_S)
-            mv = idx[obs.speed[idx] > 0.1]          # only moving things have a different future
+            mv = idx[obs.speed[idx] > 0.1]  # only moving things have a different future
             pts = np.concatenate([obs.xy[idx], obs.pred_xy[mv].reshape(-1, 2)])
             hs = np.concatenate([obs.heading[idx], obs.pred_h[mv].reshape(-1)])
             L = np.concatenate([obs.length[idx], np.repeat(obs.length[mv], P)])
@@ -281,7 +313,7 @@ class World:
             # cheap box test against the path window before the exact projection
             s_lo, s_hi = veh.s - veh.rear - 5.0, front_s + LOOKAHEAD + 5.0
             i0, i1 = np.searchsorted(path.s, [s_lo, s_hi])
-            win = path.xy[max(0, i0 - 1): i1 + 1]
+            win = path.xy[max(0, i0 - 1) : i1 + 1]
             lo, hi = win.min(0) - 6.0, win.max(0) + 6.0
             keep = np.all((pts >= lo) & (pts <= hi), axis=1)
             pts, hs, L, W, spd, is_pred = pts[keep], hs[keep], L[keep], W[keep], spd[keep], is_pred[keep]
@@ -308,7 +340,7 @@ class World:
             if state == "green" or cid in veh.committed:
                 continue
             if state == "yellow" and gap < v * d.reaction + v * v / (2 * d.b_stop) + 1.0:
-                veh.committed.add(cid)   # too close to stop comfortably: go through
+                veh.committed.add(cid)  # too close to stop comfortably: go through
                 continue
             worst = max(worst, interact(gap + d.s0 - 1.0, 0.0))
         a = d.a_max * (1.0 - (v / v0) ** 4 - worst)
@@ -392,7 +424,7 @@ class World:
             x = rel[0] * np.cos(c[2]) + rel[1] * np.sin(c[2])
             y = -rel[0] * np.sin(c[2]) + rel[1] * np.cos(c[2])
             if abs(x) < veh.length / 2 + 0.8 and abs(y) < veh.width / 2 + 0.8:
-                p.walking = False     # wait for it to pass
+                p.walking = False  # wait for it to pass
                 return
         p.pos = p.pos + direction * p.speed * DT
         if np.dot(p.end - p.pos, direction) <= 0:
@@ -402,8 +434,16 @@ class World:
 
 
 # ---------------------------------------------------------------------- populating
-PALETTE = [(0.75, 0.1, 0.1), (0.1, 0.25, 0.7), (0.85, 0.85, 0.85), (0.15, 0.15, 0.15),
-           (0.55, 0.55, 0.6), (0.1, 0.5, 0.25), (0.8, 0.6, 0.1), (0.35, 0.2, 0.5)]
+PALETTE = [
+    (0.75, 0.1, 0.1),
+    (0.1, 0.25, 0.7),
+    (0.85, 0.85, 0.85),
+    (0.15, 0.15, 0.15),
+    (0.55, 0.55, 0.6),
+    (0.1, 0.5, 0.25),
+    (0.8, 0.6, 0.1),
+    (0.35, 0.2, 0.5),
+]
 
 
 def _agent(vid: str, route: Route, s_center: float, v: float, rng: np.random.Generator) -> Vehicle:
@@ -411,15 +451,17 @@ def _agent(vid: str, route: Route, s_center: float, v: float, rng: np.random.Gen
     width = float(rng.uniform(1.8, 2.0))
     height = float(rng.uniform(1.4, 1.8))
     color = PALETTE[int(rng.integers(len(PALETTE)))]
-    return Vehicle(vid, route, s_center, v, length, width, height, color, TRAFFIC,
-                   front=length / 2, rear=length / 2)
+    return Vehicle(vid, route, s_center, v, length, width, height, color, TRAFFIC, front=length / 2, rear=length / 2)
 
 
 def _random_route(world: WorldMap, first: str, rng: np.random.Generator, banned: set[str]) -> list[str]:
     ids = [first]
     while world.lanes[ids[-1]].successors:
-        options = [s for s in world.lanes[ids[-1]].successors
-                   if not (set(world.lanes[s].successors) & banned) and s not in banned]
+        options = [
+            s
+            for s in world.lanes[ids[-1]].successors
+            if not (set(world.lanes[s].successors) & banned) and s not in banned
+        ]
         if not options:
             break
         ids.append(options[int(rng.integers(len(options)))])
@@ -434,7 +476,7 @@ def _stop_speed(gap: float, b: float = 2.0) -> float:
 class Scenario:
     world: World
     ego_lanes: list[str]
-    turn: str                 # left | straight | right (at the junction) or the road's bend
+    turn: str  # left | straight | right (at the junction) or the road's bend
     junction_s: float | None  # arc length on the ego route where the junction starts
     bend: str | None
 
@@ -446,7 +488,7 @@ def populate(world: WorldMap, rng: np.random.Generator, seconds: float, warmup: 
     signals.offset = float(rng.uniform(0, (signals.green + signals.yellow + signals.all_red) * max(world.n_groups, 1)))
     vehicles: list[Vehicle] = []
     statics: list[Static] = []
-    occupied: dict[str, list[tuple[float, float]]] = {}   # lane -> (s_lo, s_hi) taken on that lane
+    occupied: dict[str, list[tuple[float, float]]] = {}  # lane -> (s_lo, s_hi) taken on that lane
     n = 0
 
     def free(lane: str, lo: float, hi: float) -> bool:
@@ -484,16 +526,31 @@ def populate(world: WorldMap, rng: np.random.Generator, seconds: float, warmup: 
         slot = signals.green + signals.yellow + signals.all_red
         group = world.lanes[ego_lanes[1]].signal_group
         signals.offset = (group * slot - warmup - float(rng.uniform(0.0, 5.0))) % (slot * world.n_groups)
-    ego = Vehicle("ego", ego_route, s_ego, v_ego, EGO.length, EGO.width, EGO.height, (0.9, 0.9, 0.9),
-                  EXPERT, front=EGO.rear_axle_to_front, rear=EGO.rear_axle_to_rear, is_ego=True)
+    ego = Vehicle(
+        "ego",
+        ego_route,
+        s_ego,
+        v_ego,
+        EGO.length,
+        EGO.width,
+        EGO.height,
+        (0.9, 0.9, 0.9),
+        EXPERT,
+        front=EGO.rear_axle_to_front,
+        rear=EGO.rear_axle_to_rear,
+        is_ego=True,
+    )
     ego.v = min(ego.v, float(np.interp(s_ego, ego_route.path.s, ego.vprof)))
     take(ego_lanes[0], s_ego - EGO.rear_axle_to_rear, s_ego + EGO.rear_axle_to_front)
     banned: set[str] = set()
 
     # ---- static objects on a lane the ego does not use, far from the junction
     if rng.random() < 0.6:
-        cands = [lane for lane in world.lanes.values() if lane.kind == "lane" and lane.id not in ego_lanes
-                 and lane.direction in ("out", "fwd", "bwd")]
+        cands = [
+            lane
+            for lane in world.lanes.values()
+            if lane.kind == "lane" and lane.id not in ego_lanes and lane.direction in ("out", "fwd", "bwd")
+        ]
         lane = cands[int(rng.integers(len(cands)))]
         s0 = float(rng.uniform(35.0, 60.0)) if lane.direction == "out" else float(rng.uniform(s_ego + 40, s_ego + 90))
         s0 = min(s0, lane.path.length - 10)
@@ -501,9 +558,13 @@ def populate(world: WorldMap, rng: np.random.Generator, seconds: float, warmup: 
         for j in range(3 if cat == "traffic_cone" else 1):
             pose = lane.path.at(s0 + 2.5 * j)
             if cat == "traffic_cone":
-                statics.append(Static(f"static_{j}", cat, pose[:2].copy(), float(pose[2]), 0.4, 0.4, 0.7, (1.0, 0.45, 0.0)))
+                statics.append(
+                    Static(f"static_{j}", cat, pose[:2].copy(), float(pose[2]), 0.4, 0.4, 0.7, (1.0, 0.45, 0.0))
+                )
             else:
-                statics.append(Static("static_0", cat, pose[:2].copy(), float(pose[2] + np.pi / 2), 0.5, 3.0, 1.0, (0.9, 0.9, 0.2)))
+                statics.append(
+                    Static("static_0", cat, pose[:2].copy(), float(pose[2] + np.pi / 2), 0.5, 3.0, 1.0, (0.9, 0.9, 0.2))
+                )
         banned.add(lane.id)
 
     # ---- the lead vehicle in the ego's lane, sometimes braking hard
@@ -519,8 +580,12 @@ def populate(world: WorldMap, rng: np.random.Generator, seconds: float, warmup: 
         if lead.s + lead.front < r.path.length - 5:
             if rng.random() < 0.6:
                 t0 = warmup + float(rng.uniform(2.5, max(3.0, seconds - 6.0)))
-                lead.brake = (t0, t0 + float(rng.uniform(1.5, 3.0)), float(rng.uniform(2.0, 3.2)),
-                              float(rng.uniform(0.0, 3.0)))
+                lead.brake = (
+                    t0,
+                    t0 + float(rng.uniform(1.5, 3.0)),
+                    float(rng.uniform(2.0, 3.2)),
+                    float(rng.uniform(0.0, 3.0)),
+                )
             vehicles.append(lead)
             take(ego_lanes[0], lead.s - lead.rear, lead.s + lead.front)
             n += 1
@@ -544,7 +609,7 @@ def populate(world: WorldMap, rng: np.random.Generator, seconds: float, warmup: 
                 if s_c < 5.0:
                     continue
                 if lane.id == ego_lanes[0] and s_c < s_ego + 12.0:
-                    continue     # nothing spawned on top of, or just behind, the ego
+                    continue  # nothing spawned on top of, or just behind, the ego
                 if free(lane.id, s_c - 3.0, s_c + 3.0):
                     break
             else:
@@ -573,8 +638,16 @@ def populate(world: WorldMap, rng: np.random.Generator, seconds: float, warmup: 
         lateral = float(rng.uniform(-0.8, 0.8))
         along = (b - a) / np.linalg.norm(b - a)
         shift = np.array([-along[1], along[0]]) * lateral
-        peds.append(Pedestrian(f"ped_{j}", cw, a + shift, b + shift, float(rng.uniform(1.1, 1.6)),
-                               warmup + float(rng.uniform(0.0, max(seconds - 4.0, 1.0)))))
+        peds.append(
+            Pedestrian(
+                f"ped_{j}",
+                cw,
+                a + shift,
+                b + shift,
+                float(rng.uniform(1.1, 1.6)),
+                warmup + float(rng.uniform(0.0, max(seconds - 4.0, 1.0))),
+            )
+        )
     route_turn = turn
     junction_s = None
     bend = None

@@ -31,9 +31,9 @@ WARMUP_S = 3.0
 @dataclass(frozen=True)
 class WorldConfig:
     seconds: float = 20.0
-    width: int = 128            # camera frame width (px)
+    width: int = 128  # camera frame width (px)
     height: int = 64
-    views: int = 1              # 1: front; 3: front, left, right
+    views: int = 1  # 1: front; 3: front, left, right
     jpeg_quality: int = 90
 
     def check(self) -> None:
@@ -54,12 +54,21 @@ def log_id_for(seed: int, index: int) -> str:
 
 
 _TEMPLATES = {
-    "turn": ("Turn {d} at the intersection ahead.", "At the next intersection, turn {d}.",
-             "Take the {d} turn at the junction."),
-    "through": ("Go straight through the intersection.", "Continue straight at the junction.",
-                "Cross the intersection and keep going straight."),
-    "bend": ("Follow the road as it bends to the {d}.", "Stay in your lane through the {d} curve.",
-             "Keep following the road around the {d} bend."),
+    "turn": (
+        "Turn {d} at the intersection ahead.",
+        "At the next intersection, turn {d}.",
+        "Take the {d} turn at the junction.",
+    ),
+    "through": (
+        "Go straight through the intersection.",
+        "Continue straight at the junction.",
+        "Cross the intersection and keep going straight.",
+    ),
+    "bend": (
+        "Follow the road as it bends to the {d}.",
+        "Stay in your lane through the {d} curve.",
+        "Keep following the road around the {d} bend.",
+    ),
     "lane": ("Keep driving in your lane.", "Follow the current lane.", "Continue along this road."),
 }
 
@@ -110,11 +119,20 @@ def generate_log(seed: int, index: int, cfg: WorldConfig) -> tuple[bytes, dict]:
     log_id = log_id_for(seed, index)
 
     w = LogWriter()
-    w.metadata(L.LOG_INFO_METADATA, {
-        "log_id": log_id, "generator": GENERATOR, "seed": str(seed), "index": str(index),
-        "layout": kind, "route_turn": scn.turn, "state_hz": str(STATE_HZ), "camera_hz": str(CAMERA_HZ),
-        "vehicle": json.dumps(EGO.to_json(), sort_keys=True),
-    })
+    w.metadata(
+        L.LOG_INFO_METADATA,
+        {
+            "log_id": log_id,
+            "generator": GENERATOR,
+            "seed": str(seed),
+            "index": str(index),
+            "layout": kind,
+            "route_turn": scn.turn,
+            "state_hz": str(STATE_HZ),
+            "camera_hz": str(CAMERA_HZ),
+            "vehicle": json.dumps(EGO.to_json(), sort_keys=True),
+        },
+    )
     t0 = BASE_TIME_NS
     w.json(L.MAP_TOPIC, "brainwam.Map", world_map.to_json(), t0)
     w.json(L.ROUTE_TOPIC, "brainwam.Route", {"timestamp_ns": t0, "lane_ids": scn.ego_lanes}, t0)
@@ -134,38 +152,91 @@ def generate_log(seed: int, index: int, cfg: WorldConfig) -> tuple[bytes, dict]:
         pose = ego.pose()
         kappa = float(ego.route.path.kappa_at(ego.s))
         w.transform(L.MAP_FRAME, L.EGO_FRAME, (pose[0], pose[1], 0.0), quat_from_yaw(pose[2]), t_ns)
-        w.json(L.DYNAMICS_TOPIC, "brainwam.EgoDynamics", {
-            "timestamp_ns": t_ns, "frame_id": L.EGO_FRAME,
-            "velocity": [round(ego.v, 5), 0.0],
-            "acceleration": [round(ego.a, 5), round(ego.v * ego.v * kappa, 5)],
-            "yaw_rate": round(ego.v * kappa, 6),
-        }, t_ns)
+        w.json(
+            L.DYNAMICS_TOPIC,
+            "brainwam.EgoDynamics",
+            {
+                "timestamp_ns": t_ns,
+                "frame_id": L.EGO_FRAME,
+                "velocity": [round(ego.v, 5), 0.0],
+                "acceleration": [round(ego.a, 5), round(ego.v * ego.v * kappa, 5)],
+                "yaw_rate": round(ego.v * kappa, 6),
+            },
+            t_ns,
+        )
         command, instruction = _command(scn, ego.s + ego.front, variant)
-        w.json(L.COMMAND_TOPIC, "brainwam.DrivingCommand",
-               {"timestamp_ns": t_ns, "command": command, "instruction": instruction}, t_ns)
-        w.json(L.LIGHTS_TOPIC, "brainwam.TrafficLightStates", {
-            "timestamp_ns": t_ns,
-            "states": [{"lane_connector_id": lid, "state": world.signals.state(g, world.t)} for lid, g in signalised],
-        }, t_ns)
+        w.json(
+            L.COMMAND_TOPIC,
+            "brainwam.DrivingCommand",
+            {"timestamp_ns": t_ns, "command": command, "instruction": instruction},
+            t_ns,
+        )
+        w.json(
+            L.LIGHTS_TOPIC,
+            "brainwam.TrafficLightStates",
+            {
+                "timestamp_ns": t_ns,
+                "states": [
+                    {"lane_connector_id": lid, "state": world.signals.state(g, world.t)} for lid, g in signalised
+                ],
+            },
+            t_ns,
+        )
         entities, boxes = [], []
         for v in world.vehicles:
             if not v.alive:
                 continue
             c = v.center_pose()
-            entities.append({"id": v.id, "category": "vehicle", "x": float(c[0]), "y": float(c[1]),
-                             "heading": float(c[2]), "length": v.length, "width": v.width, "height": v.height,
-                             "vx": v.v * np.cos(c[2]), "vy": v.v * np.sin(c[2]), "color": v.color})
+            entities.append(
+                {
+                    "id": v.id,
+                    "category": "vehicle",
+                    "x": float(c[0]),
+                    "y": float(c[1]),
+                    "heading": float(c[2]),
+                    "length": v.length,
+                    "width": v.width,
+                    "height": v.height,
+                    "vx": v.v * np.cos(c[2]),
+                    "vy": v.v * np.sin(c[2]),
+                    "color": v.color,
+                }
+            )
             boxes.append(Box(c[0], c[1], c[2], v.length, v.width, v.height, _bgr(v.color), brake=v.a < -0.5))
         for p in world.pedestrians:
             vel = p.velocity
-            entities.append({"id": p.id, "category": "pedestrian", "x": float(p.pos[0]), "y": float(p.pos[1]),
-                             "heading": p.heading, "length": p.length, "width": p.width, "height": p.height,
-                             "vx": float(vel[0]), "vy": float(vel[1]), "color": p.color})
+            entities.append(
+                {
+                    "id": p.id,
+                    "category": "pedestrian",
+                    "x": float(p.pos[0]),
+                    "y": float(p.pos[1]),
+                    "heading": p.heading,
+                    "length": p.length,
+                    "width": p.width,
+                    "height": p.height,
+                    "vx": float(vel[0]),
+                    "vy": float(vel[1]),
+                    "color": p.color,
+                }
+            )
             boxes.append(Box(p.pos[0], p.pos[1], p.heading, p.length, p.width, p.height, _bgr(p.color)))
         for o in world.statics:
-            entities.append({"id": o.id, "category": o.category, "x": float(o.pos[0]), "y": float(o.pos[1]),
-                             "heading": o.heading, "length": o.length, "width": o.width, "height": o.height,
-                             "vx": 0.0, "vy": 0.0, "color": o.color})
+            entities.append(
+                {
+                    "id": o.id,
+                    "category": o.category,
+                    "x": float(o.pos[0]),
+                    "y": float(o.pos[1]),
+                    "heading": o.heading,
+                    "length": o.length,
+                    "width": o.width,
+                    "height": o.height,
+                    "vx": 0.0,
+                    "vy": 0.0,
+                    "color": o.color,
+                }
+            )
             boxes.append(Box(o.pos[0], o.pos[1], o.heading, o.length, o.width, o.height, _bgr(o.color)))
         w.agents(entities, gone, t_ns)
         if step % frame_every == 0:
@@ -202,8 +273,18 @@ def _job(args: tuple[int, int, WorldConfig]) -> tuple[bytes, dict]:
     return generate_log(*args)
 
 
-def generate(out_dir: str | Path, logs: int, seconds: float, seed: int, workers: int = 1,
-             *, width: int = 128, height: int = 64, views: int = 1, jpeg_quality: int = 90) -> dict:
+def generate(
+    out_dir: str | Path,
+    logs: int,
+    seconds: float,
+    seed: int,
+    workers: int = 1,
+    *,
+    width: int = 128,
+    height: int = 64,
+    views: int = 1,
+    jpeg_quality: int = 90,
+) -> dict:
     """Write `logs` logs of `seconds` each into `out_dir`, plus log_set.json; returns it."""
     from artifacts.atomic import write_bytes, write_json
     from base.errors import UserError

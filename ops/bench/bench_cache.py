@@ -39,21 +39,28 @@ def bench_build(root: Path, logs: int, seconds: float, model: str, encode_batch:
     configure_threads()
     layout = layout_for(model)
     t = time.perf_counter()
-    generate(root / "logs", logs, seconds, 0, 1, width=layout.frame_hw[1], height=layout.frame_hw[0],
-             views=len(layout.views))
+    generate(
+        root / "logs", logs, seconds, 0, 1, width=layout.frame_hw[1], height=layout.frame_hw[0], views=len(layout.views)
+    )
     gen_s = time.perf_counter() - t
     found = find_logs(root / "logs")
     config = BuildConfig(layout, encode_batch=encode_batch, cpu_threads=threads)
     t = time.perf_counter()
-    summary = build_cache(found, root / "cache", root / "shards", config, input_digest="bench",
-                          echo=lambda m: None)
+    summary = build_cache(found, root / "cache", root / "shards", config, input_digest="bench", echo=lambda m: None)
     wall = time.perf_counter() - t
     busy = summary["decode_s"] + summary["encode_s"] + summary["write_s"]
     return {
-        "logs": len(found), "log_seconds": seconds, "generate_s": gen_s, "samples": summary["samples"],
-        "frames": summary["frames"], "wall_s": wall, "frames_per_s": summary["frames_per_s"],
+        "logs": len(found),
+        "log_seconds": seconds,
+        "generate_s": gen_s,
+        "samples": summary["samples"],
+        "frames": summary["frames"],
+        "wall_s": wall,
+        "frames_per_s": summary["frames_per_s"],
         "frames_per_s_wall": summary["frames"] / wall,
-        "decode_s": summary["decode_s"], "encode_s": summary["encode_s"], "write_s": summary["write_s"],
+        "decode_s": summary["decode_s"],
+        "encode_s": summary["encode_s"],
+        "write_s": summary["write_s"],
         "merge_s": summary["merge_s"],
         "split_pct": {k: 100.0 * summary[f"{k}_s"] / busy for k in ("decode", "encode", "write")},
     }
@@ -95,7 +102,7 @@ def bench_loader(cache_path: Path, batch_sizes: list[int], batches: int) -> list
         for workers, mode in ((0, "thread"), (1, "thread"), (2, "process")):
             loader = CacheLoader(cache, bs, seed=0, split="train", workers=workers, worker_mode=mode, prefetch=4)
             it = loader.forever()
-            next(it)                      # worker start-up and first page faults excluded
+            next(it)  # worker start-up and first page faults excluded
             loader.reset_meter()
             t = time.perf_counter()
             for _ in range(batches):
@@ -104,8 +111,16 @@ def bench_loader(cache_path: Path, batch_sizes: list[int], batches: int) -> list
             it.close()
             loader.close()
             mb = sum(v.element_size() * v[0].numel() for v in cache.arrays.values()) * bs / 2**20
-            rows.append({"batch": bs, "workers": workers, "mode": mode if workers else "inline",
-                         "batches_per_s": batches / dt, "MB_per_batch": mb, "MB_per_s": mb * batches / dt})
+            rows.append(
+                {
+                    "batch": bs,
+                    "workers": workers,
+                    "mode": mode if workers else "inline",
+                    "batches_per_s": batches / dt,
+                    "MB_per_batch": mb,
+                    "MB_per_s": mb * batches / dt,
+                }
+            )
     return rows
 
 
@@ -129,20 +144,28 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if not args.skip_build:
             b = bench_build(root, args.logs, args.seconds, args.model, args.encode_batch, args.threads)
-            print(f"latent caching ({args.model}, {b['logs']} logs x {b['log_seconds']:.0f} s, "
-                  f"{b['samples']} samples, {b['frames']} frames, encode batch {args.encode_batch}, "
-                  f"{args.threads} encode thread(s)):")
-            print(f"  {b['frames_per_s']:.1f} frames/s busy, {b['frames_per_s_wall']:.1f} frames/s wall "
-                  f"({b['wall_s']:.2f} s incl. VAE build + merge {b['merge_s']:.3f} s)")
-            print(f"  read+decode {b['decode_s']:.2f} s ({b['split_pct']['decode']:.0f}%), "
-                  f"encode {b['encode_s']:.2f} s ({b['split_pct']['encode']:.0f}%), "
-                  f"write {b['write_s']:.3f} s ({b['split_pct']['write']:.1f}%)")
+            print(
+                f"latent caching ({args.model}, {b['logs']} logs x {b['log_seconds']:.0f} s, "
+                f"{b['samples']} samples, {b['frames']} frames, encode batch {args.encode_batch}, "
+                f"{args.threads} encode thread(s)):"
+            )
+            print(
+                f"  {b['frames_per_s']:.1f} frames/s busy, {b['frames_per_s_wall']:.1f} frames/s wall "
+                f"({b['wall_s']:.2f} s incl. VAE build + merge {b['merge_s']:.3f} s)"
+            )
+            print(
+                f"  read+decode {b['decode_s']:.2f} s ({b['split_pct']['decode']:.0f}%), "
+                f"encode {b['encode_s']:.2f} s ({b['split_pct']['encode']:.0f}%), "
+                f"write {b['write_s']:.3f} s ({b['split_pct']['write']:.1f}%)"
+            )
         cache = write_random_cache(root, args.rows, args.model)
         sizes = [int(s) for s in args.batch_sizes.split(",")]
         print(f"loader ({args.model} samples, {args.rows}-sample cache, {args.batches} batches after warm-up):")
         for r in bench_loader(cache, sizes, args.batches):
-            print(f"  batch {r['batch']:>3} {r['mode']:>7} workers={r['workers']}: {r['batches_per_s']:8.1f} batches/s "
-                  f"({r['MB_per_batch']:.2f} MB/batch, {r['MB_per_s']:.0f} MB/s)")
+            print(
+                f"  batch {r['batch']:>3} {r['mode']:>7} workers={r['workers']}: {r['batches_per_s']:8.1f} batches/s "
+                f"({r['MB_per_batch']:.2f} MB/batch, {r['MB_per_s']:.0f} MB/s)"
+            )
     finally:
         shutil.rmtree(root, ignore_errors=True)
     return 0

@@ -40,8 +40,11 @@ def main() -> None:
     if first.returncode != 0:
         sys.exit(f"first run failed: {first.stderr.strip().splitlines()[-1:]}")
     stages = json.loads(first.stdout)["stages"]
-    files = sum(len(json.loads((d / "MANIFEST.json").read_text())["files"])
-                for d in (store / "artifacts").iterdir() if (d / "MANIFEST.json").is_file())
+    files = sum(
+        len(json.loads((d / "MANIFEST.json").read_text())["files"])
+        for d in (store / "artifacts").iterdir()
+        if (d / "MANIFEST.json").is_file()
+    )
 
     def rerun() -> None:
         out = brainwam("run", args.spec, "--store", str(store), "--json", "--quiet")
@@ -49,14 +52,22 @@ def main() -> None:
         if statuses != {"cached"}:
             sys.exit(f"a rerun was not fully cached: {statuses}")
 
-    result = paired({
-        "cached rerun": rerun,
-        "import pipeline.cli": lambda: subprocess.run([sys.executable, "-c", "import pipeline.cli"], env=ENV,
-                                                      check=True),
-        "python -c pass": lambda: subprocess.run([sys.executable, "-c", "pass"], env=ENV, check=True),
-    }, pairs=args.pairs, warmup=2, cpu_clock=None)
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"python {platform.python_version()}")
+    result = paired(
+        {
+            "cached rerun": rerun,
+            "import pipeline.cli": lambda: subprocess.run(
+                [sys.executable, "-c", "import pipeline.cli"], env=ENV, check=True
+            ),
+            "python -c pass": lambda: subprocess.run([sys.executable, "-c", "pass"], env=ENV, check=True),
+        },
+        pairs=args.pairs,
+        warmup=2,
+        cpu_clock=None,
+    )
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"python {platform.python_version()}"
+    )
     print(f"spec {args.spec}: {len(stages)} stages, {files} artifact files, every stage cached")
     print(f"{result.pairs} interleaved rounds; {result.load.text()}")
     print(f"{'variant':<22}{'median s':>10}{'min s':>10}")

@@ -43,22 +43,42 @@ def bench_training(config: str, batch: dict, repeats: int, warmup: int = 1) -> l
 
             steps[(variant, stage)] = step
     res = paired({f"{v}/{s}": fn for (v, s), fn in steps.items()}, pairs=repeats, warmup=warmup)
-    return [{"variant": v, "stage": s, "ms": res.median(f"{v}/{s}") * 1e3, "best_ms": res.min(f"{v}/{s}") * 1e3}
-            for v, s in steps]
+    return [
+        {"variant": v, "stage": s, "ms": res.median(f"{v}/{s}") * 1e3, "best_ms": res.min(f"{v}/{s}") * 1e3}
+        for v, s in steps
+    ]
 
 
-def bench_sampling(config: str, batch_size: int, repeats: int, action_steps: int, joint_steps: int,
-                   warmup: int = 1) -> tuple[list[dict], dict]:
+def bench_sampling(
+    config: str, batch_size: int, repeats: int, action_steps: int, joint_steps: int, warmup: int = 1
+) -> tuple[list[dict], dict]:
     """`stages.bench_latency.benchmark` on a random-weight model: its rows, and its record."""
     model = build(config, seed=0).eval()
-    cfg = BenchConfig(video_steps=(0, 1, 2, 3), action_steps=action_steps, joint=True, joint_steps=joint_steps,
-                      batch_size=batch_size, warmup=warmup, repeats=repeats)
+    cfg = BenchConfig(
+        video_steps=(0, 1, 2, 3),
+        action_steps=action_steps,
+        joint=True,
+        joint_steps=joint_steps,
+        batch_size=batch_size,
+        warmup=warmup,
+        repeats=repeats,
+    )
     record = benchmark(model, cfg, torch.device("cpu"))
-    rows = [{"schedule": r["schedule"], "video_steps": r["video_steps"], "action_steps": r["action_steps"],
-             "cache": r["cache"], "ms": r["p50_ms"], "best_ms": r["min_ms"],
-             "video_layers": r["layer_counts"].get("video_layer", 0), "vlm_layers": r["layer_counts"].get("vlm_layer", 0),
-             "latency_over_floor": r["latency_over_floor"]["median"],
-             "over_other_cache": r["vs_other_cache"]["median"]} for r in record["rows"]]
+    rows = [
+        {
+            "schedule": r["schedule"],
+            "video_steps": r["video_steps"],
+            "action_steps": r["action_steps"],
+            "cache": r["cache"],
+            "ms": r["p50_ms"],
+            "best_ms": r["min_ms"],
+            "video_layers": r["layer_counts"].get("video_layer", 0),
+            "vlm_layers": r["layer_counts"].get("vlm_layer", 0),
+            "latency_over_floor": r["latency_over_floor"]["median"],
+            "over_other_cache": r["vs_other_cache"]["median"],
+        }
+        for r in record["rows"]
+    ]
     return rows, record
 
 
@@ -80,15 +100,24 @@ def main(argv: list[str] | None = None) -> int:
     train_batch = random_batch(cfg, args.batch, torch.Generator().manual_seed(0))
     before = load_note()
     training = bench_training(args.config, train_batch, args.repeats, args.warmup)
-    sampling, record = bench_sampling(args.config, args.plan_batch, args.repeats, args.action_steps,
-                                      args.joint_steps, args.warmup)
+    sampling, record = bench_sampling(
+        args.config, args.plan_batch, args.repeats, args.action_steps, args.joint_steps, args.warmup
+    )
     loads = [x for x in (before.load_1min, record["load_avg_1min"], load_note().load_1min) if x is not None]
-    load = LoadNote(max(loads) if loads else None, usable_cores())      # the highest reading of the run
-    env = {"config": args.config, "torch": torch.__version__, "threads": torch.get_num_threads(),
-           "cpus": usable_cores(), "machine": platform.machine(),
-           "load_avg_1min": None if load.load_1min is None else round(load.load_1min, 2),
-           "load_overloaded": load.overloaded, "train_batch": args.batch, "plan_batch": args.plan_batch,
-           "repeats": args.repeats, "warmup": args.warmup}
+    load = LoadNote(max(loads) if loads else None, usable_cores())  # the highest reading of the run
+    env = {
+        "config": args.config,
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "cpus": usable_cores(),
+        "machine": platform.machine(),
+        "load_avg_1min": None if load.load_1min is None else round(load.load_1min, 2),
+        "load_overloaded": load.overloaded,
+        "train_batch": args.batch,
+        "plan_batch": args.plan_batch,
+        "repeats": args.repeats,
+        "warmup": args.warmup,
+    }
     if args.json:
         print(json.dumps({"env": env, "training": training, "sampling": sampling}, indent=2))
         return 0
@@ -98,14 +127,20 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  {'variant':<10} {'stage':<6} {'median ms':>9} {'best ms':>9}")
     for r in training:
         print(f"  {r['variant']:<10} {r['stage']:<6} {r['ms']:>9.1f} {r['best_ms']:>9.1f}")
-    print(f"\nsampling latency, {args.plan_batch} sample(s), {args.repeats} interleaved rounds "
-          "(stages.bench_latency: paired with its floor pieces):")
-    print(f"  {'schedule':<8} {'video':>5} {'action':>6} {'cache':>5} {'median ms':>9} {'best ms':>9} "
-          f"{'video layers':>12} {'vlm layers':>10} {'lat/floor':>9} {'vs other cache':>14}")
+    print(
+        f"\nsampling latency, {args.plan_batch} sample(s), {args.repeats} interleaved rounds "
+        "(stages.bench_latency: paired with its floor pieces):"
+    )
+    print(
+        f"  {'schedule':<8} {'video':>5} {'action':>6} {'cache':>5} {'median ms':>9} {'best ms':>9} "
+        f"{'video layers':>12} {'vlm layers':>10} {'lat/floor':>9} {'vs other cache':>14}"
+    )
     for r in sampling:
-        print(f"  {r['schedule']:<8} {r['video_steps']:>5} {r['action_steps']:>6} {str(r['cache']):>5} "
-              f"{r['ms']:>9.1f} {r['best_ms']:>9.1f} {r['video_layers']:>12} {r['vlm_layers']:>10} "
-              f"{r['latency_over_floor']:>9.2f} {r['over_other_cache']:>14.2f}")
+        print(
+            f"  {r['schedule']:<8} {r['video_steps']:>5} {r['action_steps']:>6} {str(r['cache']):>5} "
+            f"{r['ms']:>9.1f} {r['best_ms']:>9.1f} {r['video_layers']:>12} {r['vlm_layers']:>10} "
+            f"{r['latency_over_floor']:>9.2f} {r['over_other_cache']:>14.2f}"
+        )
     return 0
 
 

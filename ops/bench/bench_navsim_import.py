@@ -59,14 +59,22 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="bench-navsim-"))
     try:
         t = time.perf_counter()
-        ds = write_navsim_dataset(tmp / "data", n_logs=args.logs, frames_per_log=args.frames,
-                                  image_size=(args.width, args.height), with_lidar=False)
-        print(f"fixture: {args.logs} logs x {args.frames} frames x 8 cameras at {args.width}x{args.height} "
-              f"written in {time.perf_counter() - t:.1f} s")
+        ds = write_navsim_dataset(
+            tmp / "data",
+            n_logs=args.logs,
+            frames_per_log=args.frames,
+            image_size=(args.width, args.height),
+            with_lidar=False,
+        )
+        print(
+            f"fixture: {args.logs} logs x {args.frames} frames x 8 cameras at {args.width}x{args.height} "
+            f"written in {time.perf_counter() - t:.1f} s"
+        )
         blobs = _blobs_by_log(ds.sensor_root)
         jpeg_bytes = sum(p.stat().st_size for log in blobs for p in log)
         layout = Layout(ds.root, ds.split, ds.maps_root)
         plan = plan_import(layout)
+
         def convert(r: int, variant: str) -> dict:
             out = tmp / f"out-{r}-{variant}"
             importer = Importer(layout, out, 120.0)
@@ -80,16 +88,22 @@ def main() -> None:
                     phases[k] += stats[k]
             wall = time.perf_counter() - t
             t = time.perf_counter()
-            for f in sorted(out.glob("*.mcap")):     # what the store's commit re-reads
+            for f in sorted(out.glob("*.mcap")):  # what the store's commit re-reads
                 sha256_file(f)
             commit_s = time.perf_counter() - t
             shutil.rmtree(out)
-            return {"wall": wall, "steady": wall - importer.map_read_s, "frames": frames,
-                    "map_read": importer.map_read_s, "commit": commit_s, **phases}
+            return {
+                "wall": wall,
+                "steady": wall - importer.map_read_s,
+                "frames": frames,
+                "map_read": importer.map_read_s,
+                "commit": commit_s,
+                **phases,
+            }
 
         loads, rows = [], []
         tuned = True
-        for r in range(args.repeats + 1):            # the first round warms caches and is not counted
+        for r in range(args.repeats + 1):  # the first round warms caches and is not counted
             floor_dir = tmp / f"floor-{r}"
             floor_dir.mkdir()
             row = {"floor": _floor(blobs, floor_dir)}
@@ -110,23 +124,34 @@ def main() -> None:
         frames = pairs[0]["frames"]
         cores = os.cpu_count() or 1
         load = max(loads)
-        print(f"machine: {cores} cores, {platform.processor() or platform.machine()}, "
-              f"{platform.python_implementation()} {platform.python_version()}; load average up to {load:.2f}"
-              + ("  WARNING: load above the core count, figures are pessimistic" if load > cores else ""))
-        print(f"{len(rows)} interleaved rounds (floor, conversion with glibc's default mmap threshold, conversion "
-              f"as import_navsim runs it) after one warm-up; {frames} frames, {jpeg_bytes / 1e6:.1f} MB of JPEG "
-              f"per conversion; medians" + ("" if tuned else "; NOTE: not glibc, both variants are the same"))
+        print(
+            f"machine: {cores} cores, {platform.processor() or platform.machine()}, "
+            f"{platform.python_implementation()} {platform.python_version()}; load average up to {load:.2f}"
+            + ("  WARNING: load above the core count, figures are pessimistic" if load > cores else "")
+        )
+        print(
+            f"{len(rows)} interleaved rounds (floor, conversion with glibc's default mmap threshold, conversion "
+            f"as import_navsim runs it) after one warm-up; {frames} frames, {jpeg_bytes / 1e6:.1f} MB of JPEG "
+            f"per conversion; medians" + ("" if tuned else "; NOTE: not glibc, both variants are the same")
+        )
         print(f"{'phase (as import_navsim runs)':<34} {'ms/frame':>9} {'share':>6}")
-        names = {"parse_s": "pickle load + checks", "map_s": "map crop + route (per log)",
-                 "convert_s": "frames -> message fields", "read_s": "blob reads   (floor)",
-                 "serialise_s": "protobuf / JSON / MCAP records", "io_s": "write + fsync (floor)"}
+        names = {
+            "parse_s": "pickle load + checks",
+            "map_s": "map crop + route (per log)",
+            "convert_s": "frames -> message fields",
+            "read_s": "blob reads   (floor)",
+            "serialise_s": "protobuf / JSON / MCAP records",
+            "io_s": "write + fsync (floor)",
+        }
         wall = med("wall")
         for k in TIMES:
             print(f"{names[k]:<34} {med(k) / frames * 1e3:>9.2f} {med(k) / wall:>6.1%}")
         other = statistics.median(p["steady"] - sum(p[k] for k in TIMES) for p in pairs)
         print(f"{'other (loop, stats)':<34} {other / frames * 1e3:>9.2f} {other / wall:>6.1%}")
-        print(f"{'map read (once per location)':<34} {med('map_read') / frames * 1e3:>9.2f} "
-              f"{med('map_read') / wall:>6.1%}   {med('map_read'):.2f} s per location")
+        print(
+            f"{'map read (once per location)':<34} {med('map_read') / frames * 1e3:>9.2f} "
+            f"{med('map_read') / wall:>6.1%}   {med('map_read'):.2f} s per location"
+        )
 
         def spread(values: list[float]) -> str:
             values = sorted(values)
@@ -135,13 +160,19 @@ def main() -> None:
         print(f"floor (read + write + fsync, timed alone): {frames / med('floor'):.1f} frames/s")
         for variant, label in (("default", "glibc default mmap threshold"), ("raised", "as import_navsim runs")):
             steady = [row[variant]["steady"] for row in rows]
-            print(f"conversion, steady state, {label:<28}: {frames / statistics.median(steady):6.1f} frames/s "
-                  f"per core; x floor {spread([s / row['floor'] for s, row in zip(steady, rows)])}")
-        print(f"per-round ratio default / raised (steady): "
-              f"{spread([row['default']['steady'] / row['raised']['steady'] for row in rows])}")
+            print(
+                f"conversion, steady state, {label:<28}: {frames / statistics.median(steady):6.1f} frames/s "
+                f"per core; x floor {spread([s / row['floor'] for s, row in zip(steady, rows)])}"
+            )
+        print(
+            f"per-round ratio default / raised (steady): "
+            f"{spread([row['default']['steady'] / row['raised']['steady'] for row in rows])}"
+        )
         print(f"conversion including the one map read (as import_navsim runs): {frames / wall:.1f} frames/s per core")
-        print(f"then the store's commit digests each log once (sha256, in the engine): "
-              f"{med('commit') / frames * 1e3:.2f} ms/frame, {frames / med('commit'):.0f} frames/s")
+        print(
+            f"then the store's commit digests each log once (sha256, in the engine): "
+            f"{med('commit') / frames * 1e3:.2f} ms/frame, {frames / med('commit'):.0f} frames/s"
+        )
         print("goal: >= 100 frames/s per core, steady state")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

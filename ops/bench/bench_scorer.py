@@ -56,7 +56,7 @@ from drive.pdm.scorer import Rollout, SceneScorer, with_reference_states  # noqa
 from drive.report.metrics import flat_row  # noqa: E402
 from drive.report.score import RolloutCache, link_previous, score_scene_methods  # noqa: E402
 
-BASELINE = {"v1": 27.7, "v2": 13.9}   # scenes/s per core, issue 13
+BASELINE = {"v1": 27.7, "v2": 13.9}  # scenes/s per core, issue 13
 GOAL_X = 3.0
 
 
@@ -67,10 +67,26 @@ def make_scenes(n: int, agents: int, seed: int) -> list[SceneInputs]:
         specs = []
         for a in range(agents):
             lane = int(rng.integers(0, 2))
-            specs.append(AgentSpec(f"a{a}", float(rng.uniform(15, 180)), 3.5 * lane, np.pi * lane,
-                                   float(rng.uniform(0, 12)), "vehicle" if rng.random() < 0.8 else "traffic_cone"))
-        scenes.append(straight_road(ego_speed=float(rng.uniform(3, 14)), agents=specs, intersection_x=80.0,
-                                    red_from_step=20 if i % 2 else None, token=f"bench{i}", timestamp_s=0.5 * i))
+            specs.append(
+                AgentSpec(
+                    f"a{a}",
+                    float(rng.uniform(15, 180)),
+                    3.5 * lane,
+                    np.pi * lane,
+                    float(rng.uniform(0, 12)),
+                    "vehicle" if rng.random() < 0.8 else "traffic_cone",
+                )
+            )
+        scenes.append(
+            straight_road(
+                ego_speed=float(rng.uniform(3, 14)),
+                agents=specs,
+                intersection_x=80.0,
+                red_from_step=20 if i % 2 else None,
+                token=f"bench{i}",
+                timestamp_s=0.5 * i,
+            )
+        )
     return [with_reference_states(s) for s in scenes]
 
 
@@ -82,8 +98,13 @@ def world_scenes(root: Path) -> tuple[list[SceneInputs], list[int | None]]:
     from drive.world.writer import generate
 
     generate(root / "logs", logs=2, seconds=7.5, seed=0)
-    build_metric_cache(find_logs(root / "logs"), root / "metric", root / "metric-parts",
-                       MetricCacheConfig(splits=("train", "val", "test")), echo=lambda msg: None)
+    build_metric_cache(
+        find_logs(root / "logs"),
+        root / "metric",
+        root / "metric-parts",
+        MetricCacheConfig(splits=("train", "val", "test")),
+        echo=lambda msg: None,
+    )
     cache = MetricCache(root / "metric")
     linked = link_previous([(t, cache.entry(t)["log"], cache.entry(t)["timestamp_ns"] / 1e9) for t in cache.tokens])
     where = {s.token: i for i, s in enumerate(linked)}
@@ -139,8 +160,10 @@ class Workloads:
             rows = {}
             for method, plan in self.plans[i].items():
                 prev = (self.scenes[p], self.plans[p][method]) if p is not None else None
-                rows[method] = flat_row(old.score_scene(s, plan, "v1", geometry=geo),
-                                        old.score_scene(s, plan, "v2", geometry=geo, previous=prev, human_filter=True))
+                rows[method] = flat_row(
+                    old.score_scene(s, plan, "v1", geometry=geo),
+                    old.score_scene(s, plan, "v2", geometry=geo, previous=prev, human_filter=True),
+                )
             out.append(rows)
         return out
 
@@ -149,8 +172,15 @@ class Workloads:
         out = []
         for i in range(len(self.scenes)) if indices is None else indices:
             p = self.prev[i]
-            out.append(score_scene_methods(self.scenes[i], self.plans[i], previous=self.scenes[p] if p is not None else None,
-                                           previous_plans=self.plans[p] if p is not None else None, rollouts=rollouts))
+            out.append(
+                score_scene_methods(
+                    self.scenes[i],
+                    self.plans[i],
+                    previous=self.scenes[p] if p is not None else None,
+                    previous_plans=self.plans[p] if p is not None else None,
+                    rollouts=rollouts,
+                )
+            )
         return out
 
     def old_references(self) -> None:
@@ -166,6 +196,7 @@ def _same(a: list, b: list) -> bool:
     def bits(rows):
         flat = [r for row in rows for r in (row.values() if isinstance(next(iter(row.values())), dict) else [row])]
         return [(tuple(r), np.array(list(r.values()), dtype=np.float64).tobytes()) for r in flat]
+
     return bits(a) == bits(b)
 
 
@@ -224,9 +255,11 @@ def main() -> None:
     w = Workloads(scenes, prev)
     n = len(scenes)
     # The two paths must agree to the bit before their speeds mean anything.
-    checks = {"score_scene v1": _same(w.old_score("v1"), w.new_score("v1")),
-              "score_scene v2": _same(w.old_score("v2"), w.new_score("v2")),
-              "eval scoring": _same(w.old_eval(), w.new_eval())}
+    checks = {
+        "score_scene v1": _same(w.old_score("v1"), w.new_score("v1")),
+        "score_scene v2": _same(w.old_score("v2"), w.new_score("v2")),
+        "eval scoring": _same(w.old_eval(), w.new_eval()),
+    }
     if not all(checks.values()):
         raise SystemExit(f"bench_scorer: old and new scores differ: {checks}")
 
@@ -237,21 +270,30 @@ def main() -> None:
         "metric-cache references": (w.old_references, w.new_references),
     }
     start = load_note()
-    results = {name: paired({"old": a, "new": b}, pairs=args.pairs, warmup=args.warmup, clock=time.process_time)
-               for name, (a, b) in workloads.items()}
+    results = {
+        name: paired({"old": a, "new": b}, pairs=args.pairs, warmup=args.warmup, clock=time.process_time)
+        for name, (a, b) in workloads.items()
+    }
     end = load_note()
     ranks = rank_speedup(scenes, prev, args.pairs, args.warmup) if args.ranks else None
 
-    what = ("eval fixture world (2 logs x 7.5 s, seed 0)" if args.source == "world"
-            else f"crafted straight roads, {args.agents} agents each")
+    what = (
+        "eval fixture world (2 logs x 7.5 s, seed 0)"
+        if args.source == "world"
+        else f"crafted straight roads, {args.agents} agents each"
+    )
     print(f"scorer throughput: {n} scenes, {what}; {sum(p is not None for p in w.prev)} with a previous frame")
-    print(f"{cpu_model()}, {start.cores} cores; one process, one BLAS thread, CPU time (per core); "
-          f"{args.pairs} interleaved rounds (AB BA ...) after {args.warmup} warm-up; old and new scores bit-identical")
+    print(
+        f"{cpu_model()}, {start.cores} cores; one process, one BLAS thread, CPU time (per core); "
+        f"{args.pairs} interleaved rounds (AB BA ...) after {args.warmup} warm-up; old and new scores bit-identical"
+    )
     print(f"before: {start.text()}")
     print(f"after:  {end.text()}")
     print()
-    print("| workload | old scenes/s (median, best) | new scenes/s (median, best) | new/old speed-up, paired "
-          "(IQR, min-max) | goal |")
+    print(
+        "| workload | old scenes/s (median, best) | new scenes/s (median, best) | new/old speed-up, paired "
+        "(IQR, min-max) | goal |"
+    )
     print("|---|---|---|---|---|")
     for name, r in results.items():
         speed = r.ratio("old", "new")
@@ -264,17 +306,27 @@ def main() -> None:
             goal = f">= {GOAL_X:.0f}x: {'met' if speed.median >= GOAL_X else 'NOT met'}"
         else:
             goal = "-"
-        print(f"| {name} | {n / r.median('old'):.1f}, {n / r.min('old'):.1f} | {new_rate:.1f}, {n / r.min('new'):.1f} "
-              f"| {speed.text()} | {goal} |")
+        print(
+            f"| {name} | {n / r.median('old'):.1f}, {n / r.min('old'):.1f} | {new_rate:.1f}, {n / r.min('new'):.1f} "
+            f"| {speed.text()} | {goal} |"
+        )
     if ranks is not None:
         r, per_rank = ranks
         print()
-        print(f"eval scoring on worker processes (wall time; ranks get {[len(p) for p in per_rank]} scenes): "
-              f"1 rank {n / r.median('1 rank'):.1f} scenes/s, 2 ranks {n / r.median('2 ranks'):.1f} scenes/s, "
-              f"speed-up 1 -> 2 ranks {r.ratio('1 rank', '2 ranks').text()}; {r.load.text()}")
+        print(
+            f"eval scoring on worker processes (wall time; ranks get {[len(p) for p in per_rank]} scenes): "
+            f"1 rank {n / r.median('1 rank'):.1f} scenes/s, 2 ranks {n / r.median('2 ranks'):.1f} scenes/s, "
+            f"speed-up 1 -> 2 ranks {r.ratio('1 rank', '2 ranks').text()}; {r.load.text()}"
+        )
     if args.json:
-        out = {"scenes": n, "source": args.source, "cpu": cpu_model(), "load_before": start.as_dict(),
-               "load_after": end.as_dict(), "workloads": {k: v.as_dict() for k, v in results.items()}}
+        out = {
+            "scenes": n,
+            "source": args.source,
+            "cpu": cpu_model(),
+            "load_before": start.as_dict(),
+            "load_after": end.as_dict(),
+            "workloads": {k: v.as_dict() for k, v in results.items()},
+        }
         if ranks is not None:
             out["ranks"] = ranks[0].as_dict()
         args.json.write_text(json.dumps(out, indent=1))

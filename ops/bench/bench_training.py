@@ -68,8 +68,14 @@ def make_cache(root: Path) -> Path:
     from drive.world.writer import generate
 
     generate(root / "logs", logs=4, seconds=12.0, seed=0)
-    build_cache(find_logs(root / "logs"), root / "latent", root / "shards", BuildConfig(LAYOUTS["tiny"]),
-                input_digest="bench", echo=lambda msg: None)
+    build_cache(
+        find_logs(root / "logs"),
+        root / "latent",
+        root / "shards",
+        BuildConfig(LAYOUTS["tiny"]),
+        input_digest="bench",
+        echo=lambda msg: None,
+    )
     return root / "latent"
 
 
@@ -88,8 +94,13 @@ def main(argv: list[str] | None = None) -> int:
     from stages.training_common import CacheSource
 
     torch.set_num_threads(args.threads)
-    out: dict = {"config": args.config, "batch": args.batch, "steps": args.steps, "threads": args.threads,
-                 "torch": torch.__version__}
+    out: dict = {
+        "config": args.config,
+        "batch": args.batch,
+        "steps": args.steps,
+        "threads": args.threads,
+        "torch": torch.__version__,
+    }
 
     # 1. frozen vs full, same model and batch (random batch held in memory).
     cfg = model.get_config(args.config)
@@ -106,8 +117,11 @@ def main(argv: list[str] | None = None) -> int:
         with tempfile.TemporaryDirectory() as tmp:
             cache = make_cache(Path(tmp))
             stages = {}
-            for name, stage, mode in (("train_wam", "wam", None), ("train_vla", "vla", None),
-                                      ("train_coord", "fuse", "frozen")):
+            for name, stage, mode in (
+                ("train_wam", "wam", None),
+                ("train_vla", "vla", None),
+                ("train_coord", "fuse", "frozen"),
+            ):
                 _, objective, optimizer, trainable = build(args.config, stage, mode)
                 source = CacheSource(cache, args.batch, seed=0, rank=0, world_size=1)
                 r = timed_steps(objective, optimizer, source.next_batch, args.steps)
@@ -117,8 +131,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
-    print(f"config {args.config}, batch {args.batch}, {args.steps} timed steps, {args.threads} threads, "
-          f"torch {torch.__version__}")
+    print(
+        f"config {args.config}, batch {args.batch}, {args.steps} timed steps, {args.threads} threads, "
+        f"torch {torch.__version__}"
+    )
     print("stage 3, same model and batch:")
     for mode in ("frozen", "full"):
         c = coord[mode]
@@ -127,8 +143,10 @@ def main(argv: list[str] | None = None) -> int:
     if "stages" in out:
         print("per stage, batches from the latent cache:")
         for name, r in out["stages"].items():
-            print(f"  {name:12s} {1000 * r['step_s']:8.1f} ms/step  {r['samples_per_s']:7.1f} samples/s  "
-                  f"data wait {100 * r['data_wait_frac']:5.2f} %  (goal <= 5 %)")
+            print(
+                f"  {name:12s} {1000 * r['step_s']:8.1f} ms/step  {r['samples_per_s']:7.1f} samples/s  "
+                f"data wait {100 * r['data_wait_frac']:5.2f} %  (goal <= 5 %)"
+            )
     return 0
 
 

@@ -57,9 +57,11 @@ def main() -> None:
             times[name].append(once(start))
         loads.append(os.getloadavg()[0])
     cores = os.cpu_count() or 1
-    print(f"machine: {cores} cores, {platform.processor() or platform.machine()}, torch {torch.__version__}, "
-          f"1 thread; load average up to {max(loads):.2f}"
-          + ("  WARNING: load above the core count" if max(loads) > cores else ""))
+    print(
+        f"machine: {cores} cores, {platform.processor() or platform.machine()}, torch {torch.__version__}, "
+        f"1 thread; load average up to {max(loads):.2f}"
+        + ("  WARNING: load above the core count" if max(loads) > cores else "")
+    )
     print(f"{args.config}, batch {args.batch}, {k} video steps, {n} action steps, {args.pairs} interleaved rounds")
     print(f"{'setting':<12} {'action steps':>12} {'median ms':>10} {'min ms':>8} {'ratio to cold':>22}")
     cold = times["cold"]

@@ -29,8 +29,10 @@ def main() -> None:
             m = generate(out, args.logs, args.seconds, seed=0, workers=workers, width=w, height=h, views=views)
             dt = time.perf_counter() - t
             size = sum(e["bytes"] for e in m["logs"]) / 1e6
-            print(f"generate {args.logs} logs x {args.seconds:.0f} s, {views} view(s) {h}x{w}, "
-                  f"workers={workers}: {dt:.1f} s ({dt / args.logs:.2f} s/log, {size:.1f} MB)")
+            print(
+                f"generate {args.logs} logs x {args.seconds:.0f} s, {views} view(s) {h}x{w}, "
+                f"workers={workers}: {dt:.1f} s ({dt / args.logs:.2f} s/log, {size:.1f} MB)"
+            )
         out = Path(tmp) / "w1v1"
         t = time.perf_counter()
         n = sum(1 for p in sorted(out.glob("*.mcap")) for _ in scenes_from_log(p))

@@ -31,8 +31,14 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 
 # Dense bf16 tensor-core peaks (no sparsity), from the vendors' data sheets.
-BF16_PEAK_TFLOPS = {"H100 80GB HBM3": 989.0, "H100 SXM": 989.0, "H100 PCIe": 756.0, "H200": 989.0,
-                    "A100": 312.0, "L40S": 362.0}
+BF16_PEAK_TFLOPS = {
+    "H100 80GB HBM3": 989.0,
+    "H100 SXM": 989.0,
+    "H100 PCIe": 756.0,
+    "H200": 989.0,
+    "A100": 312.0,
+    "L40S": 362.0,
+}
 
 
 def bf16_peak(name: str) -> float | None:
@@ -47,7 +53,7 @@ def section(rows: list[dict], name: str, fn) -> None:
     try:
         figures = fn()
         rows.append({"section": name, "ok": True, "seconds": round(time.perf_counter() - t0, 1), **figures})
-    except Exception as exc:                                   # report and go on to the next
+    except Exception as exc:  # report and go on to the next
         traceback.print_exc(file=sys.stderr)
         last = (str(exc).strip().splitlines() or [type(exc).__name__])[-1]
         rows.append({"section": name, "ok": False, "seconds": round(time.perf_counter() - t0, 1), "error": last})
@@ -55,8 +61,21 @@ def section(rows: list[dict], name: str, fn) -> None:
 
 def smoke(dry: bool) -> dict:
     store = Path(tempfile.mkdtemp(prefix="gpu-check-smoke-"))
-    argv = [sys.executable, "-m", "pipeline.cli", "run", "smoke", "--store", str(store), "--json", "--quiet",
-            "--set", "train.resources.nproc_per_node=1", "--set", f"train.bf16={'false' if dry else 'true'}"]
+    argv = [
+        sys.executable,
+        "-m",
+        "pipeline.cli",
+        "run",
+        "smoke",
+        "--store",
+        str(store),
+        "--json",
+        "--quiet",
+        "--set",
+        "train.resources.nproc_per_node=1",
+        "--set",
+        f"train.bf16={'false' if dry else 'true'}",
+    ]
     if dry:
         argv += ["--set", "train.steps=4", "--set", "train.save_every=2"]
     out = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=420)
@@ -75,7 +94,7 @@ def train_steps(net, device, batch, steps: int, bf16: bool) -> tuple[float, floa
     times = []
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    for _ in range(steps + 2):                               # two warm-up steps
+    for _ in range(steps + 2):  # two warm-up steps
         t0 = time.perf_counter()
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             loss = net.loss("fuse", batch, gen)["loss"]
@@ -107,8 +126,9 @@ def paper_slice_config(layers: int, dry: bool):
     cfg = get_config("tiny" if dry else "paper")
     video = dataclasses.replace(cfg.video, num_layers=layers)
     vlm = dataclasses.replace(cfg.vlm, num_layers=layers)
-    return dataclasses.replace(cfg, name=f"{cfg.name}-slice{layers}", video=video, vlm=vlm,
-                               cab_layers=tuple(i for i in (0,) if i < layers))
+    return dataclasses.replace(
+        cfg, name=f"{cfg.name}-slice{layers}", video=video, vlm=vlm, cab_layers=tuple(i for i in (0,) if i < layers)
+    )
 
 
 def step_flops(net, batch) -> float:
@@ -134,10 +154,15 @@ def paper_slice(device, dry: bool) -> dict:
     ms, peak = train_steps(net, device, batch, 1 if dry else 10, bf16=True)
     achieved = flops / (ms / 1e3)
     peak_flops = bf16_peak(torch.cuda.get_device_name(device)) if device.type == "cuda" else None
-    return {"layers": cfg.video.num_layers, "params_m": round(sum(p.numel() for p in net.parameters()) / 1e6, 1),
-            "ms_per_step": round(ms, 1), "peak_gib": None if peak is None else round(peak, 2), "tflops": round(achieved / 1e12, 2),
-            "mfu": round(achieved / peak_flops, 3) if peak_flops else None,
-            "note": "FlopCounterMode totals; attention kernels it has no formula for are not counted"}
+    return {
+        "layers": cfg.video.num_layers,
+        "params_m": round(sum(p.numel() for p in net.parameters()) / 1e6, 1),
+        "ms_per_step": round(ms, 1),
+        "peak_gib": None if peak is None else round(peak, 2),
+        "tflops": round(achieved / 1e12, 2),
+        "mfu": round(achieved / peak_flops, 3) if peak_flops else None,
+        "note": "FlopCounterMode totals; attention kernels it has no formula for are not counted",
+    }
 
 
 def planning(device, dry: bool) -> dict:
@@ -154,15 +179,16 @@ def planning(device, dry: bool) -> dict:
     def plan(k):
         def run():
             with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16):
-                net.plan(batch, video_steps=k, action_steps=steps, cache=True,
-                         generator=torch.Generator().manual_seed(0))
+                net.plan(
+                    batch, video_steps=k, action_steps=steps, cache=True, generator=torch.Generator().manual_seed(0)
+                )
             if device.type == "cuda":
                 torch.cuda.synchronize(device)
+
         return run
 
     result = paired({f"k={k}": plan(k) for k in range(4)}, pairs=2 if dry else 30, warmup=1 if dry else 3)
-    return {"ms": {name: round(1e3 * result.median(name), 2) for name in result.names},
-            "load": result.load.text()}
+    return {"ms": {name: round(1e3 * result.median(name), 2) for name in result.names}, "load": result.load.text()}
 
 
 def main() -> None:
@@ -182,7 +208,9 @@ def main() -> None:
     section(rows, "tiny bf16 steps", lambda: tiny(device, args.dry_run))
     section(rows, "paper-width slice", lambda: paper_slice(device, args.dry_run))
     section(rows, "planning k=0..3", lambda: planning(device, args.dry_run))
-    print(f"gpu_check on {name}, torch {torch.__version__}" + (" (dry run: figures mean nothing)" if args.dry_run else ""))
+    print(
+        f"gpu_check on {name}, torch {torch.__version__}" + (" (dry run: figures mean nothing)" if args.dry_run else "")
+    )
     for row in rows:
         status = "ok" if row["ok"] else "FAILED"
         rest = {k: v for k, v in row.items() if k not in ("section", "ok", "seconds")}

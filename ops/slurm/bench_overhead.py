@@ -35,8 +35,14 @@ HOLD = 11  # checkpoint 10 committed, both ranks in step 11
 
 
 def brainwam(*args: str, wait: bool = True):
-    proc = subprocess.Popen([*BRAINWAM, *args], cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env={**os.environ, **FAULT_ENV})
+    proc = subprocess.Popen(
+        [*BRAINWAM, *args],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, **FAULT_ENV},
+    )
     if not wait:
         return proc
     out, err = proc.communicate()
@@ -60,8 +66,11 @@ def stage_gaps(store: Path, run_id: str) -> dict[str, tuple[float, float]]:
             continue
         state = json.loads((run_dir / "stages" / f"{name}.json").read_text())
         result = json.loads((run_dir / "results" / f"{name}.json").read_text())
-        ups = [json.loads((run_dir / "results" / f"{u}.json").read_text())["time"]
-               for u in rec["depends_on"] if sub["stages"][u].get("job_id")]
+        ups = [
+            json.loads((run_dir / "results" / f"{u}.json").read_text())["time"]
+            for u in rec["depends_on"]
+            if sub["stages"][u].get("job_id")
+        ]
         ready = max(ups) if ups else sub["created"]
         out[name] = (state["time"] - ready, result["time"] - state["time"])
     return out
@@ -74,8 +83,9 @@ def held_smoke_spec(root: Path) -> tuple[Path, Path]:
     events = root / "events"
     _, text = read_spec_text("smoke")
     text = re.sub(r'(\[stages\.train\]\nprogram = )"smoke_train"', r'\1"t_fault_smoke"', text)
-    text = re.sub(r"(\[stages\.train\]\n(?:.*\n)*?params = \{ )",
-                  rf'\1hold_at_step = {HOLD}, hold_dir = "{events}", ', text)
+    text = re.sub(
+        r"(\[stages\.train\]\n(?:.*\n)*?params = \{ )", rf'\1hold_at_step = {HOLD}, hold_dir = "{events}", ', text
+    )
     spec = root / "smoke-held.toml"
     spec.write_text(text)
     return spec, events
@@ -92,22 +102,23 @@ def main() -> None:
         root = Path(tmp)
         local_s, _ = timed("run", "smoke", "--store", str(root / "local"), "--json", "--quiet")
         slurm_store = root / "slurm"
-        slurm_s, res = timed("run", "smoke", "--executor", "slurm", "--store", str(slurm_store),
-                             "--json", "--quiet")
+        slurm_s, res = timed("run", "smoke", "--executor", "slurm", "--store", str(slurm_store), "--json", "--quiet")
         print(f"smoke local                 {local_s:6.1f} s")
         print(f"smoke --executor slurm      {slurm_s:6.1f} s")
         for name, (start, ran) in stage_gaps(slurm_store, res["run_id"]).items():
             print(f"  {name:<8} ready -> decided {start:5.1f} s, stage ran {ran:5.1f} s")
 
         spec, events = held_smoke_spec(root)
-        proc = brainwam("run", str(spec), "--executor", "slurm", "--store", str(slurm_store),
-                        "--json", "--quiet", wait=False)
+        proc = brainwam(
+            "run", str(spec), "--executor", "slurm", "--store", str(slurm_store), "--json", "--quiet", wait=False
+        )
         while not all((events / f"held.train.step-{HOLD}.rank-{r}").exists() for r in range(2)):
             time.sleep(0.1)
             if proc.poll() is not None:
                 raise SystemExit(proc.communicate()[1])
-        job = subprocess.run(["squeue", "-h", "-n", "bw-smoke-train", "-o", "%i"],
-                             capture_output=True, text=True).stdout.split()[0]
+        job = subprocess.run(
+            ["squeue", "-h", "-n", "bw-smoke-train", "-o", "%i"], capture_output=True, text=True
+        ).stdout.split()[0]
         subprocess.run(["scancel", "--signal=USR2", job], check=True)
         out, err = proc.communicate()
         if proc.returncode != 0:
@@ -116,11 +127,12 @@ def main() -> None:
         run_dir = slurm_store / "slurm" / run_id
         [requeue] = [json.loads(x) for x in (run_dir / "requeues" / "train.jsonl").read_text().splitlines()]
         resumed = json.loads((run_dir / "stages" / "train.json").read_text())
-        print(f"preemption: requeue -> next attempt decided {resumed['time'] - requeue['time']:5.1f} s "
-              f"(restart {resumed['restart']})")
+        print(
+            f"preemption: requeue -> next attempt decided {resumed['time'] - requeue['time']:5.1f} s "
+            f"(restart {resumed['restart']})"
+        )
 
-        cached_s, res = timed("run", "smoke", "--executor", "slurm", "--store", str(slurm_store),
-                              "--json", "--quiet")
+        cached_s, res = timed("run", "smoke", "--executor", "slurm", "--store", str(slurm_store), "--json", "--quiet")
         assert all(v["status"] == "cached" for v in res["stages"].values())
         print(f"cached rerun --executor slurm {cached_s:5.1f} s")
 

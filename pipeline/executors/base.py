@@ -28,7 +28,7 @@ class StageJob:
     resources: Resources
     attempt: int
     env: dict[str, str] = field(default_factory=dict)
-    on_spawn: Callable[[int], None] | None = None   # told the pid of each launched process
+    on_spawn: Callable[[int], None] | None = None  # told the pid of each launched process
 
     def worker_command(self) -> list[str]:
         return ["-m", "pipeline.entry", "--context", str(self.context_path)]
@@ -55,14 +55,17 @@ class Executor(ABC):
 
 
 def worker_env(job: StageJob) -> dict[str, str]:
-    return {**os.environ, "PYTHONUNBUFFERED": "1",
-            # A restarted worker group must not reuse the agent's store: in torch 2.13
-            # it can read the dead workers' gloo addresses and hang or refuse.
-            "TORCH_DISABLE_SHARE_RDZV_TCP_STORE": "1", **job.env}
+    return {
+        **os.environ,
+        "PYTHONUNBUFFERED": "1",
+        # A restarted worker group must not reuse the agent's store: in torch 2.13
+        # it can read the dead workers' gloo addresses and hang or refuse.
+        "TORCH_DISABLE_SHARE_RDZV_TCP_STORE": "1",
+        **job.env,
+    }
 
 
-def run_logged(cmd: list[str], job: StageJob, stop: threading.Event, stop_signal: int,
-               echo: bool = False) -> int:
+def run_logged(cmd: list[str], job: StageJob, stop: threading.Event, stop_signal: int, echo: bool = False) -> int:
     """Run `cmd` in its own session with output appended to the attempt's log; when
     `stop` is set, send `stop_signal` once (the launcher forwards it to the ranks, which
     save at the next step boundary and exit "preempted")."""
@@ -71,8 +74,9 @@ def run_logged(cmd: list[str], job: StageJob, stop: threading.Event, stop_signal
         if echo:
             log.write(f"+ {shlex.join(cmd)}\n".encode())
             log.flush()
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=worker_env(job),
-                                cwd=os.getcwd(), start_new_session=True)
+        proc = subprocess.Popen(
+            cmd, stdout=log, stderr=subprocess.STDOUT, env=worker_env(job), cwd=os.getcwd(), start_new_session=True
+        )
         if job.on_spawn:
             job.on_spawn(proc.pid)
         signalled = False
@@ -84,4 +88,3 @@ def run_logged(cmd: list[str], job: StageJob, stop: threading.Event, stop_signal
             if stop.is_set() and not signalled:
                 proc.send_signal(stop_signal)
                 signalled = True
-

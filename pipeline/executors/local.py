@@ -23,11 +23,18 @@ class LocalExecutor(Executor):
     def command(self, job: StageJob) -> list[str]:
         r = job.resources
         return [
-            sys.executable, "-m", "torch.distributed.run",
-            "--standalone", "--nnodes", "1",
-            "--nproc-per-node", str(r.nproc_per_node),
-            "--max-restarts", str(r.max_restarts),
-            "--signals-to-handle", FORWARDED_SIGNALS,
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nnodes",
+            "1",
+            "--nproc-per-node",
+            str(r.nproc_per_node),
+            "--max-restarts",
+            str(r.max_restarts),
+            "--signals-to-handle",
+            FORWARDED_SIGNALS,
             *job.worker_command(),
         ]
 

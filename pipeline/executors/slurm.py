@@ -28,9 +28,19 @@ from pipeline.executors.base import FORWARDED_SIGNALS, Executor, StageJob, run_l
 from pipeline.spec import Resources
 
 # Job states in which a job may still start or is running (squeue's long names).
-LIVE_STATES = {"PENDING", "CONFIGURING", "RUNNING", "COMPLETING", "REQUEUED",
-               "REQUEUE_HOLD", "REQUEUE_FED", "RESIZING", "SUSPENDED", "STAGE_OUT",
-               "SIGNALING"}
+LIVE_STATES = {
+    "PENDING",
+    "CONFIGURING",
+    "RUNNING",
+    "COMPLETING",
+    "REQUEUED",
+    "REQUEUE_HOLD",
+    "REQUEUE_FED",
+    "RESIZING",
+    "SUSPENDED",
+    "STAGE_OUT",
+    "SIGNALING",
+}
 COMMAND_TIMEOUT_S = 60
 
 
@@ -43,8 +53,7 @@ def slurm_unavailable() -> str | None:
     if shutil.which("sbatch") is None or shutil.which("sinfo") is None:
         return "Slurm client commands (sbatch, sinfo) are not installed"
     try:
-        out = subprocess.run(["sinfo", "-h", "-o", "%a"], capture_output=True, text=True,
-                             timeout=20)
+        out = subprocess.run(["sinfo", "-h", "-o", "%a"], capture_output=True, text=True, timeout=20)
     except subprocess.TimeoutExpired:
         return "sinfo did not answer within 20 s"
     if out.returncode != 0:
@@ -70,6 +79,7 @@ def _run(cmd: list[str], what: str) -> str:
 
 # -- the batch script -------------------------------------------------------------------
 
+
 def default_signal_lead(resources: Resources) -> int:
     """Seconds before the time limit at which the job is warned (SIGUSR2) to save:
     a tenth of the limit, at least 10 s, at most 300 s (a large model's collective
@@ -82,8 +92,7 @@ def cpus_per_task(resources: Resources) -> int:
     return resources.cpus_per_task or resources.nproc_per_node
 
 
-def sbatch_directives(resources: Resources, *, job_name: str, output: Path, chdir: Path,
-                      signal_lead: int) -> list[str]:
+def sbatch_directives(resources: Resources, *, job_name: str, output: Path, chdir: Path, signal_lead: int) -> list[str]:
     """The `#SBATCH` lines for a stage with these resources."""
     r = resources
     lines = [
@@ -104,8 +113,7 @@ def sbatch_directives(resources: Resources, *, job_name: str, output: Path, chdi
     ]
     if r.gpus_per_node:
         lines.append(f"--gpus-per-node={r.gpus_per_node}")
-    for key, flag in (("mem", "--mem"), ("partition", "--partition"),
-                      ("account", "--account"), ("qos", "--qos")):
+    for key, flag in (("mem", "--mem"), ("partition", "--partition"), ("account", "--account"), ("qos", "--qos")):
         value = getattr(r, key)
         if value:
             lines.append(f"{flag}={value}")
@@ -116,12 +124,21 @@ def template_text() -> str:
     return importlib_resources.files("pipeline.executors").joinpath("stage.sbatch.tmpl").read_text()
 
 
-def render_script(resources: Resources, *, job_name: str, output: Path, chdir: Path,
-                  signal_lead: int, store: Path, run_dir: Path, stage: str,
-                  python: str = sys.executable, setup: str = "") -> str:
+def render_script(
+    resources: Resources,
+    *,
+    job_name: str,
+    output: Path,
+    chdir: Path,
+    signal_lead: int,
+    store: Path,
+    run_dir: Path,
+    stage: str,
+    python: str = sys.executable,
+    setup: str = "",
+) -> str:
     """The batch script of one stage job (see pipeline/executors/stage.sbatch.tmpl)."""
-    directives = sbatch_directives(resources, job_name=job_name, output=output, chdir=chdir,
-                                   signal_lead=signal_lead)
+    directives = sbatch_directives(resources, job_name=job_name, output=output, chdir=chdir, signal_lead=signal_lead)
     return Template(template_text()).substitute(
         directives="\n".join(directives),
         setup=setup,
@@ -150,6 +167,7 @@ def site_sbatch_args() -> list[str]:
 
 # -- Slurm commands ---------------------------------------------------------------------
 
+
 def dependency_arg(job_ids: list[str]) -> list[str]:
     return [f"--dependency=afterok:{':'.join(job_ids)}"] if job_ids else []
 
@@ -176,7 +194,7 @@ def sbatch(script: Path, depends_on: list[str], extra: list[str] | None = None) 
 @dataclass
 class JobState:
     job_id: str
-    state: str        # PENDING, RUNNING, COMPLETED, FAILED, CANCELLED, TIMEOUT, ... or UNKNOWN
+    state: str  # PENDING, RUNNING, COMPLETED, FAILED, CANCELLED, TIMEOUT, ... or UNKNOWN
     reason: str = ""
     exit_code: str = ""
     restarts: int = 0
@@ -199,14 +217,20 @@ def job_states(job_ids: list[str]) -> dict[str, JobState]:
     """Current state of each job; a job the controller no longer knows is UNKNOWN."""
     out: dict[str, JobState] = {}
     for job_id in job_ids:
-        res = subprocess.run(["scontrol", "-o", "show", "job", job_id], capture_output=True,
-                             text=True, timeout=COMMAND_TIMEOUT_S)
+        res = subprocess.run(
+            ["scontrol", "-o", "show", "job", job_id], capture_output=True, text=True, timeout=COMMAND_TIMEOUT_S
+        )
         if res.returncode != 0 or not res.stdout.strip():
             out[job_id] = JobState(job_id, "UNKNOWN", "not known to the controller")
             continue
         f = _parse_scontrol(res.stdout.splitlines()[0])
-        out[job_id] = JobState(job_id, f.get("JobState", "UNKNOWN"), f.get("Reason", ""),
-                               f.get("ExitCode", ""), int(f.get("Restarts", "0") or 0))
+        out[job_id] = JobState(
+            job_id,
+            f.get("JobState", "UNKNOWN"),
+            f.get("Reason", ""),
+            f.get("ExitCode", ""),
+            int(f.get("Restarts", "0") or 0),
+        )
     return out
 
 
@@ -257,6 +281,7 @@ def free_port() -> int:
 
 # -- the job-side executor --------------------------------------------------------------
 
+
 class SrunExecutor(Executor):
     """Runs a stage attempt inside a Slurm allocation:
 
@@ -273,7 +298,7 @@ class SrunExecutor(Executor):
     def __init__(self, head: str | None = None, port: int | None = None):
         self.head = head
         self.port = port
-        self.forward = signal.SIGTERM   # what to send srun when asked to stop
+        self.forward = signal.SIGTERM  # what to send srun when asked to stop
         self.job_id = os.environ.get("SLURM_JOB_ID", "")
         self.restart = int(os.environ.get("SLURM_RESTART_COUNT", "0") or 0)
 
@@ -282,23 +307,41 @@ class SrunExecutor(Executor):
         head = self.head or allocation_hosts()[0]
         port = self.port or free_port()
         return [
-            "srun", f"--nodes={r.nodes}", f"--ntasks={r.nodes}", "--ntasks-per-node=1",
+            "srun",
+            f"--nodes={r.nodes}",
+            f"--ntasks={r.nodes}",
+            "--ntasks-per-node=1",
             f"--cpus-per-task={cpus_per_task(r)}",
             # Stated again for the step: it does not inherit the job's GPUs everywhere.
             *([f"--gpus-per-node={r.gpus_per_node}"] if r.gpus_per_node else []),
-            "--kill-on-bad-exit=1", "--unbuffered",
-            sys.executable, "-m", "torch.distributed.run",
-            "--nnodes", str(r.nodes), "--nproc-per-node", str(r.nproc_per_node),
-            "--rdzv-backend", "c10d", "--rdzv-endpoint", f"{head}:{port}",
-            "--rdzv-id", f"{self.job_id or 'local'}-{self.restart}",
-            "--max-restarts", str(r.max_restarts),
-            "--signals-to-handle", FORWARDED_SIGNALS,
+            "--kill-on-bad-exit=1",
+            "--unbuffered",
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nnodes",
+            str(r.nodes),
+            "--nproc-per-node",
+            str(r.nproc_per_node),
+            "--rdzv-backend",
+            "c10d",
+            "--rdzv-endpoint",
+            f"{head}:{port}",
+            "--rdzv-id",
+            f"{self.job_id or 'local'}-{self.restart}",
+            "--max-restarts",
+            str(r.max_restarts),
+            "--signals-to-handle",
+            FORWARDED_SIGNALS,
             *job.worker_command(),
         ]
 
     def attempt_info(self) -> dict:
-        return {"slurm_job_id": self.job_id, "slurm_restart_count": self.restart,
-                "nodes": os.environ.get("SLURM_JOB_NODELIST", "")}
+        return {
+            "slurm_job_id": self.job_id,
+            "slurm_restart_count": self.restart,
+            "nodes": os.environ.get("SLURM_JOB_NODELIST", ""),
+        }
 
     def run(self, job: StageJob, stop: threading.Event) -> int:
         # srun forwards the signal to every torchrun agent, which forwards it to its ranks.

@@ -31,8 +31,14 @@ def main() -> int:
     configure_threads()
     logs = {p.name: p for p in sorted(args.logs.glob("*.mcap"))}
     try:
-        summary = build_cache(logs, args.out, args.shards, BuildConfig(LAYOUTS["tiny"], on_bad_log=args.mode),
-                              input_digest="fixture", reader=FixtureReader(die_at=args.die_at))
+        summary = build_cache(
+            logs,
+            args.out,
+            args.shards,
+            BuildConfig(LAYOUTS["tiny"], on_bad_log=args.mode),
+            input_digest="fixture",
+            reader=FixtureReader(die_at=args.die_at),
+        )
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr, flush=True)
         return 2

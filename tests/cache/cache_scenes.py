@@ -49,28 +49,59 @@ def _road(ego: np.ndarray) -> tuple[MapElement, ...]:
     c, s = np.cos(ego[2]), np.sin(ego[2])
     forward, left = np.array([c, s]), np.array([-s, c])
     base = ego[:2]
-    lane = np.array([base - 20 * forward - 2 * left, base + 80 * forward - 2 * left,
-                     base + 80 * forward + 2 * left, base - 20 * forward + 2 * left])
-    road = np.array([base - 30 * forward - 6 * left, base + 100 * forward - 6 * left,
-                     base + 100 * forward + 6 * left, base - 30 * forward + 6 * left])
+    lane = np.array(
+        [
+            base - 20 * forward - 2 * left,
+            base + 80 * forward - 2 * left,
+            base + 80 * forward + 2 * left,
+            base - 20 * forward + 2 * left,
+        ]
+    )
+    road = np.array(
+        [
+            base - 30 * forward - 6 * left,
+            base + 100 * forward - 6 * left,
+            base + 100 * forward + 6 * left,
+            base - 30 * forward + 6 * left,
+        ]
+    )
     center = np.array([base - 20 * forward, base + 80 * forward])
-    conn = np.array([base + 80 * forward - 2 * left, base + 90 * forward - 2 * left,
-                     base + 90 * forward + 2 * left, base + 80 * forward + 2 * left])
-    inter = np.array([base + 78 * forward - 6 * left, base + 92 * forward - 6 * left,
-                      base + 92 * forward + 6 * left, base + 78 * forward + 6 * left])
+    conn = np.array(
+        [
+            base + 80 * forward - 2 * left,
+            base + 90 * forward - 2 * left,
+            base + 90 * forward + 2 * left,
+            base + 80 * forward + 2 * left,
+        ]
+    )
+    inter = np.array(
+        [
+            base + 78 * forward - 6 * left,
+            base + 92 * forward - 6 * left,
+            base + 92 * forward + 6 * left,
+            base + 78 * forward + 6 * left,
+        ]
+    )
     return (
         MapElement("lane-1", "lane", lane, centerline=center),
-        MapElement("conn-1", "lane_connector", conn,
-                   centerline=np.array([base + 80 * forward, base + 90 * forward]),
-                   incoming=("lane-1",), intersection_id="int-1", has_traffic_light=True),
+        MapElement(
+            "conn-1",
+            "lane_connector",
+            conn,
+            centerline=np.array([base + 80 * forward, base + 90 * forward]),
+            incoming=("lane-1",),
+            intersection_id="int-1",
+            has_traffic_light=True,
+        ),
         MapElement("int-1", "intersection", inter),
         MapElement("road-1", "drivable_area", road, type="roadblock"),
         MapElement("cross-1", "crosswalk", inter[:3]),
     )
 
 
-def make_scene(log_id: str, k: int, views: tuple[str, ...] = ("front",),
-               hw: tuple[int, int] = (64, 128), split: str = "train") -> Scene:
+def make_scene(
+    log_id: str, k: int, views: tuple[str, ...] = ("front",), hw: tuple[int, int] = (64, 128), split: str = "train"
+) -> Scene:
     rng = np.random.default_rng(_seed(log_id, k))
     ts = 1_000_000_000 * (10 + k)
     speed = float(rng.uniform(2.0, 12.0))
@@ -144,8 +175,13 @@ class FixtureReader:
     run killed mid-shard.
     """
 
-    def __init__(self, views: tuple[str, ...] = ("front",), hw: tuple[int, int] = (64, 128),
-                 die_at: str | None = None, scenes: int = SCENES_PER_LOG) -> None:
+    def __init__(
+        self,
+        views: tuple[str, ...] = ("front",),
+        hw: tuple[int, int] = (64, 128),
+        die_at: str | None = None,
+        scenes: int = SCENES_PER_LOG,
+    ) -> None:
         self.views, self.hw, self.die_at, self.scenes = views, hw, die_at, scenes
         self.opened: list[str] = []
 
@@ -157,8 +193,9 @@ class FixtureReader:
         if "empty" in log_id:
             stats.update(anchors=self.scenes, scenes=0, **{"future past log end": self.scenes})
             return
-        ks = [k for k in range(self.scenes)
-              if tokens is None or scene_token(log_id, 1_000_000_000 * (10 + k)) in tokens]
+        ks = [
+            k for k in range(self.scenes) if tokens is None or scene_token(log_id, 1_000_000_000 * (10 + k)) in tokens
+        ]
         kept = ks[::stride]
         stats.update(anchors=self.scenes, scenes=len(kept))
         if tokens is not None and len(ks) < self.scenes:
@@ -167,6 +204,8 @@ class FixtureReader:
             stats["stride"] = len(ks) - len(kept)
         for k in kept:
             if "bad" in log_id and k == 1:
-                raise LogError(f"{path}: topic /cam_front/image_rect_compressed at log time "
-                               f"{11_000_000_000} ns: JPEG does not decode")
+                raise LogError(
+                    f"{path}: topic /cam_front/image_rect_compressed at log time "
+                    f"{11_000_000_000} ns: JPEG does not decode"
+                )
             yield make_scene(log_id, k, self.views, self.hw, log_split)

@@ -40,8 +40,16 @@ def digests(folder: Path) -> dict[str, str]:
 def build(tmp: Path, names: list[str], vae, tag: str = "run", shard_dir: Path | None = None, **kw):
     logs = write_logs(tmp / "logs", names)
     config = BuildConfig(TINY, **{"on_bad_log": "skip", **kw.pop("config", {})})
-    summary = build_cache(logs, tmp / tag, shard_dir or tmp / f"{tag}-shards", config, input_digest="fixture",
-                          vae=vae, echo=lambda m: None, **kw)
+    summary = build_cache(
+        logs,
+        tmp / tag,
+        shard_dir or tmp / f"{tag}-shards",
+        config,
+        input_digest="fixture",
+        vae=vae,
+        echo=lambda m: None,
+        **kw,
+    )
     return summary, tmp / tag
 
 
@@ -77,9 +85,16 @@ def test_small_layout_keeps_three_views_in_order(tmp_path):
     layout = LAYOUTS["small"]
     small_vae = load_vae(None, layout)
     logs = write_logs(tmp_path / "logs", ["log-a"])
-    build_cache(logs, tmp_path / "out", tmp_path / "shards", BuildConfig(layout), input_digest="x",
-                vae=small_vae, echo=lambda m: None, reader=FixtureReader(views=("front", "left", "right"),
-                                                                         hw=(128, 256), scenes=1))
+    build_cache(
+        logs,
+        tmp_path / "out",
+        tmp_path / "shards",
+        BuildConfig(layout),
+        input_digest="x",
+        vae=small_vae,
+        echo=lambda m: None,
+        reader=FixtureReader(views=("front", "left", "right"), hw=(128, 256), scenes=1),
+    )
     cache = LatentCache.open(tmp_path / "out")
     assert cache.arrays["video_latents"].shape == (1, 48, 3, 8, 16)
     assert cache.arrays["images"].shape == (1, 3, 3, 128, 256)
@@ -94,8 +109,16 @@ def test_missing_view_is_an_error_naming_the_camera_in_either_mode(tmp_path, vae
     logs = write_logs(tmp_path / "logs", ["log-a", "log-b"])
     config = BuildConfig(LAYOUTS["small"], on_bad_log=mode)
     with pytest.raises(UserError, match="log-a.mcap: scene .* has no left camera"):
-        build_cache(logs, tmp_path / "out", tmp_path / "shards", config, input_digest="x", vae=vae,
-                    echo=lambda m: None, reader=FixtureReader(hw=(128, 256)))
+        build_cache(
+            logs,
+            tmp_path / "out",
+            tmp_path / "shards",
+            config,
+            input_digest="x",
+            vae=vae,
+            echo=lambda m: None,
+            reader=FixtureReader(hw=(128, 256)),
+        )
     assert not (tmp_path / "out" / "index.json").exists()
 
 
@@ -147,8 +170,9 @@ def test_skip_mode_records_the_bad_log_and_completes_the_rest(tmp_path, vae):
     skipped = json.loads((out / "skipped.json").read_text())
     assert [s["log"] for s in skipped] == ["bad-b.mcap"]
     assert summary["skipped"] == [{"item": "bad-b.mcap", "reason": skipped[0]["reason"]}]
-    assert skipped[0]["reason"] == ("bad-b.mcap: topic /cam_front/image_rect_compressed at log time "
-                                    "11000000000 ns: JPEG does not decode")   # the log's name, not a path
+    assert skipped[0]["reason"] == (
+        "bad-b.mcap: topic /cam_front/image_rect_compressed at log time 11000000000 ns: JPEG does not decode"
+    )  # the log's name, not a path
     # The bad log failed half-way; none of its scenes made it in, every other scene did.
     logs = [r["log"] for r in cache.index["rows"]]
     assert logs == ["log-a.mcap"] * SCENES_PER_LOG + ["log-c.mcap"] * SCENES_PER_LOG
@@ -156,11 +180,17 @@ def test_skip_mode_records_the_bad_log_and_completes_the_rest(tmp_path, vae):
     # Per-log records: split, scenes held, the cutter's anchors and drops, the skip reason.
     records = {r["log"]: r for r in json.loads((out / "logs.json").read_text())}
     assigned = LogSet.from_paths({n: tmp_path / n for n in records}).splits(0)
-    assert sorted(assigned.values()) == ["test", "train", "val"]      # three logs, one split each
+    assert sorted(assigned.values()) == ["test", "train", "val"]  # three logs, one split each
     assert [r["split"] for r in cache.index["rows"]] == [assigned["log-a.mcap"]] * 3 + [assigned["log-c.mcap"]] * 3
-    assert records["log-a.mcap"] == {"log": "log-a.mcap", "log_id": "log-a", "split": assigned["log-a.mcap"],
-                                     "scenes": SCENES_PER_LOG, "anchors": SCENES_PER_LOG, "dropped": {},
-                                     "skipped": None}
+    assert records["log-a.mcap"] == {
+        "log": "log-a.mcap",
+        "log_id": "log-a",
+        "split": assigned["log-a.mcap"],
+        "scenes": SCENES_PER_LOG,
+        "anchors": SCENES_PER_LOG,
+        "dropped": {},
+        "skipped": None,
+    }
     assert records["bad-b.mcap"]["scenes"] == 0 and records["bad-b.mcap"]["skipped"] == skipped[0]["reason"]
 
 
@@ -173,23 +203,37 @@ def test_drop_counts_per_log_and_in_total(tmp_path, vae):
 
 def test_a_log_without_usable_scenes_is_skipped_naming_the_drops(tmp_path, vae):
     summary, out = build(tmp_path, ["log-a", "empty-b"], vae, reader=FixtureReader())
-    assert summary["skipped"] == [{"item": "empty-b.mcap", "reason":
-                                   "empty-b.mcap: no usable scene (3 anchors, dropped: future past log end 3)"}]
+    assert summary["skipped"] == [
+        {"item": "empty-b.mcap", "reason": "empty-b.mcap: no usable scene (3 anchors, dropped: future past log end 3)"}
+    ]
     assert len(LatentCache.open(out)) == SCENES_PER_LOG
 
 
 def test_all_skipped_or_over_budget_fails_and_writes_no_cache(tmp_path, vae):
-    with pytest.raises(UserError, match=r"cache_latents: all 2 logs were skipped, nothing to commit "
-                                        r"\(first: bad-a.mcap: topic"):
+    with pytest.raises(
+        UserError,
+        match=r"cache_latents: all 2 logs were skipped, nothing to commit "
+        r"\(first: bad-a.mcap: topic",
+    ):
         build(tmp_path / "all", ["bad-a", "empty-b"], vae, reader=FixtureReader())
     assert not (tmp_path / "all" / "run").exists()
     with pytest.raises(UserError, match=r"cache_latents: 1 of 2 logs skipped, over max_skipped = '0' \(at most 0\)"):
         build(tmp_path / "zero", ["log-a", "bad-b"], vae, reader=FixtureReader(), config={"max_skipped": "0"})
     with pytest.raises(UserError, match=r"2 of 4 logs skipped, over max_skipped = '25%' \(at most 1\)"):
-        build(tmp_path / "pct", ["log-a", "bad-b", "bad-c", "log-d"], vae, reader=FixtureReader(),
-              config={"max_skipped": "25%"})
-    summary, _ = build(tmp_path / "ok", ["log-a", "bad-b", "log-c", "log-d"], vae, reader=FixtureReader(),
-                       config={"max_skipped": "25%"})
+        build(
+            tmp_path / "pct",
+            ["log-a", "bad-b", "bad-c", "log-d"],
+            vae,
+            reader=FixtureReader(),
+            config={"max_skipped": "25%"},
+        )
+    summary, _ = build(
+        tmp_path / "ok",
+        ["log-a", "bad-b", "log-c", "log-d"],
+        vae,
+        reader=FixtureReader(),
+        config={"max_skipped": "25%"},
+    )
     assert [r["item"] for r in summary["skipped"]] == ["bad-b.mcap"]
     with pytest.raises(UserError, match=r"cache_latents.max_skipped: 'some' is not a skip budget"):
         BuildConfig(TINY, max_skipped="some")
@@ -198,17 +242,30 @@ def test_all_skipped_or_over_budget_fails_and_writes_no_cache(tmp_path, vae):
 def test_a_required_split_that_comes_out_empty_names_the_split(tmp_path, vae):
     every = {"required_splits": ("train", "val", "test")}
     # Two logs cannot cover three splits: stopped before any work.
-    with pytest.raises(UserError, match=r"cache_latents: split 'val' gets no log: the 2 logs are assigned "
-                                        r"train 2, val 0, test 0"):
+    with pytest.raises(
+        UserError,
+        match=r"cache_latents: split 'val' gets no log: the 2 logs are assigned "
+        r"train 2, val 0, test 0",
+    ):
         build(tmp_path / "two", ["log-a", "log-b"], vae, reader=FixtureReader(), config=every)
     # Three logs get one split each; the bad one's split then holds no scene.
     logs = write_logs(tmp_path / "three" / "logs", ["log-a", "bad-b", "log-c"])
     split_of_bad = LogSet.from_paths(logs).splits(0)["bad-b.mcap"]
-    with pytest.raises(UserError, match=rf"cache_latents: split '{split_of_bad}' came out empty; "
-                                        r"its logs: bad-b.mcap \(skipped\)"):
-        build_cache(logs, tmp_path / "three" / "out", tmp_path / "three" / "shards",
-                    BuildConfig(TINY, on_bad_log="skip", **every),
-                    input_digest="x", vae=vae, echo=lambda m: None, reader=FixtureReader())
+    with pytest.raises(
+        UserError,
+        match=rf"cache_latents: split '{split_of_bad}' came out empty; "
+        r"its logs: bad-b.mcap \(skipped\)",
+    ):
+        build_cache(
+            logs,
+            tmp_path / "three" / "out",
+            tmp_path / "three" / "shards",
+            BuildConfig(TINY, on_bad_log="skip", **every),
+            input_digest="x",
+            vae=vae,
+            echo=lambda m: None,
+            reader=FixtureReader(),
+        )
     assert not (tmp_path / "three" / "out" / "index.json").exists()
 
 
@@ -239,12 +296,19 @@ def test_killed_build_recomputes_only_unfinished_shards(tmp_path, vae):
     assert [n for n in left[2:] if not n.startswith(f"{shard_name(2)}.partial-")] == []
     assert len(left) == 3 and not (tmp_path / "out" / "index.json").exists()
     reader = FixtureReader()
-    summary = build_cache({p.name: p for p in sorted(logs_dir.glob("*.mcap"))}, tmp_path / "out", shards,
-                          BuildConfig(TINY, on_bad_log="skip"), input_digest="fixture", vae=vae,
-                          echo=lambda m: None, reader=reader)
+    summary = build_cache(
+        {p.name: p for p in sorted(logs_dir.glob("*.mcap"))},
+        tmp_path / "out",
+        shards,
+        BuildConfig(TINY, on_bad_log="skip"),
+        input_digest="fixture",
+        vae=vae,
+        echo=lambda m: None,
+        reader=reader,
+    )
     assert summary["shards_reused"] == [0, 1]
     assert summary["shards_computed"] == [2, 3]
-    assert reader.opened == ["log-c", "log-d"]              # logs a and b were not read again
+    assert reader.opened == ["log-c", "log-d"]  # logs a and b were not read again
     assert not list(shards.glob("*.partial-*"))
     _, clean = build(tmp_path / "clean", names, vae, reader=FixtureReader())
     assert digests(tmp_path / "out") == digests(clean)

@@ -23,11 +23,14 @@ def write_cache(folder: Path, rows: int = ROWS) -> Path:
     shapes = TINY.shapes()
     rng = np.random.default_rng(0)
     arrays = {}
-    for key in ROW_KEYS:            # the text features are made at the merge
+    for key in ROW_KEYS:  # the text features are made at the merge
         shape, dtype = shapes[key]
         np_dtype = np.dtype(str(dtype).removeprefix("torch."))
-        arrays[key] = (rng.standard_normal((rows, *shape)) * 0.1).astype(np_dtype) if np_dtype.kind == "f" \
+        arrays[key] = (
+            (rng.standard_normal((rows, *shape)) * 0.1).astype(np_dtype)
+            if np_dtype.kind == "f"
             else rng.integers(0, 255, (rows, *shape)).astype(np_dtype)
+        )
     arrays["target"][:, 0, 0] = np.arange(rows)
     arrays["ego_status"][:, 4:] = 0
     arrays["ego_status"][:, 5] = 1
@@ -58,11 +61,11 @@ def take(it, n: int) -> list[list[int]]:
 def test_order_is_a_function_of_seed_and_epoch_only(cache):
     a = CacheLoader(cache, 3, seed=7, split=None)
     b = CacheLoader(cache, 3, seed=7, split=None)
-    torch.manual_seed(123)                    # global RNG state must not matter
+    torch.manual_seed(123)  # global RNG state must not matter
     first = [rows_of(x) for x in a]
     torch.manual_seed(999)
     assert first == [rows_of(x) for x in b]
-    assert sorted(sum(first, [])) == list(range(ROWS))         # one epoch: every row once
+    assert sorted(sum(first, [])) == list(range(ROWS))  # one epoch: every row once
     assert a.epoch == 1 and a.offset == 0
     second = [rows_of(x) for x in a]
     assert second != first and sorted(sum(second, [])) == list(range(ROWS))
@@ -85,7 +88,7 @@ def test_split_selection_uses_the_index(cache):
 
 def test_exact_resume_across_an_epoch_boundary(cache):
     straight = CacheLoader(cache, 5, seed=3, split=None).forever()
-    expected = take(straight, 10)             # 4 batches per epoch (drop_last), so 2.5 epochs
+    expected = take(straight, 10)  # 4 batches per epoch (drop_last), so 2.5 epochs
     first = CacheLoader(cache, 5, seed=3, split=None)
     it = first.forever()
     got = take(it, 6)
@@ -115,7 +118,7 @@ def test_two_ranks_resume_as_one_from_the_same_sample(cache):
     take(i1, 3)
     state = r0.state_dict()
     assert state["samples_consumed"] == 12 == r1.state_dict()["samples_consumed"]
-    after = [a + b for a, b in zip(take(i0, 5), take(i1, 5))]       # what 2 ranks would see next
+    after = [a + b for a, b in zip(take(i0, 5), take(i1, 5))]  # what 2 ranks would see next
     one = CacheLoader(cache, 4, seed=11, split=None, rank=0, world_size=1)
     notice = one.load_state_dict(state)
     assert notice is not None and "resuming epoch 0 at sample 12 with 1 x 4 (saved with 2 x 2)" in notice
@@ -135,9 +138,9 @@ def test_thread_workers_give_the_same_batches_and_stop_cleanly(cache):
     threaded = CacheLoader(cache, 4, seed=9, split=None, workers=1, worker_mode="thread", prefetch=2)
     it = iter(threaded)
     got = take(it, 2)
-    it.close()                                 # consumer stops early: position is what it received
+    it.close()  # consumer stops early: position is what it received
     assert threaded.offset == 8
-    got += [rows_of(b) for b in threaded]      # the rest of the epoch resumes at sample 8
+    got += [rows_of(b) for b in threaded]  # the rest of the epoch resumes at sample 8
     assert got == plain
 
 
@@ -150,10 +153,10 @@ def test_spawned_process_workers_give_the_same_batches(cache):
     try:
         it = iter(loader)
         got = take(it, 2)
-        it.close()                              # stopped early; prefetched batches do not count
+        it.close()  # stopped early; prefetched batches do not count
         assert loader.offset == 8
         got += [rows_of(b) for b in loader]
-        again = [rows_of(b) for b in loader]    # persistent workers, next epoch
+        again = [rows_of(b) for b in loader]  # persistent workers, next epoch
     finally:
         loader.close()
     assert got == plain
@@ -184,16 +187,16 @@ def test_data_wait_fraction_is_waiting_time_over_step_time(cache):
     gather = cache.gather
 
     def slow_gather(rows, keys):
-        clock.now += 1.0                        # each batch takes 1 s to arrive
+        clock.now += 1.0  # each batch takes 1 s to arrive
         return gather(rows, keys)
 
     loader.cache = type(cache)(cache.path, cache.index, cache.layout, cache.arrays)
     loader.cache.gather = slow_gather
     for _ in loader:
-        clock.now += 3.0                        # each training step computes for 3 s
+        clock.now += 3.0  # each training step computes for 3 s
     figures = loader.reset_meter()
     assert figures["data_batches"] == ROWS // 2
     # Between consecutive batches: 3 s of compute + 1 s waiting -> 0.25 (first batch excluded).
     assert figures["data_wait_fraction"] == pytest.approx(0.25)
     assert figures["data_step_s"] == pytest.approx(4.0 * (ROWS // 2 - 1))
-    assert loader.data_wait_fraction() == 0.0   # a fresh window
+    assert loader.data_wait_fraction() == 0.0  # a fresh window

@@ -23,8 +23,9 @@ ROLES = {TRAIN: "train", VAL: "val", TEST: "test", BAD: "val", BAD_TRAIN: "train
 def build(tmp: Path, names: list[str], tag: str = "out", **kw) -> tuple[dict, Path]:
     paths = write_logs(tmp / "logs", names)
     logs = LogSet.from_paths(paths, splits={f"{n}.mcap": ROLES[n] for n in names if n in ROLES})
-    summary = build_metric_cache(logs, tmp / tag, tmp / f"{tag}-parts", MetricCacheConfig(**kw),
-                                 reader=FixtureReader(), echo=lambda m: None)
+    summary = build_metric_cache(
+        logs, tmp / tag, tmp / f"{tag}-parts", MetricCacheConfig(**kw), reader=FixtureReader(), echo=lambda m: None
+    )
     return summary, tmp / tag
 
 
@@ -40,7 +41,7 @@ def arrays_equal(a: SceneInputs, b: SceneInputs) -> None:
 def test_round_trip_of_every_evaluation_scene(tmp_path):
     summary, out = build(tmp_path, [TRAIN, VAL, TEST])
     cache = MetricCache(out)
-    assert summary["scenes"] == len(cache) == 2 * SCENES_PER_LOG          # the train log is left out
+    assert summary["scenes"] == len(cache) == 2 * SCENES_PER_LOG  # the train log is left out
     assert summary["splits"] == {"test": SCENES_PER_LOG, "val": SCENES_PER_LOG}
     assert {cache.entry(t)["log"] for t in cache.tokens} == {f"{VAL}.mcap", f"{TEST}.mcap"}
     for k in range(SCENES_PER_LOG):
@@ -52,7 +53,8 @@ def test_round_trip_of_every_evaluation_scene(tmp_path):
         assert loaded.agents.num_steps == 41 and loaded.human_past.states.shape == (5, 11)
         # The scorer gives the same answer on the stored inputs as on fresh ones.
         assert score_scene(loaded, scene.target, version="v2") == pytest.approx(
-            score_scene(direct, scene.target, version="v2"), nan_ok=True)
+            score_scene(direct, scene.target, version="v2"), nan_ok=True
+        )
         assert cache.front_jpeg(scene.token) == scene.images["front"]
     assert cache.tokens_of("test") == sorted(make_scene(TEST, k).token for k in range(SCENES_PER_LOG))
 
@@ -64,7 +66,7 @@ def test_scene_inputs_carry_map_agents_lights_and_route(tmp_path):
     assert inputs.map.intersections.ids == ("int-1",) and inputs.map.drivable_areas.ids == ("road-1",)
     assert inputs.route.lane_ids == ("lane-1", "conn-1")
     assert inputs.agents.track_ids == ("car-1", "cone-1")
-    assert inputs.agents.valid[1].sum() == 30                  # the cone vanishes after step 29
+    assert inputs.agents.valid[1].sum() == 30  # the cone vanishes after step 29
     np.testing.assert_allclose(inputs.agents.sizes[0], (4.5, 1.9, 1.6))
     assert inputs.traffic_lights.red_at(19) == () and inputs.traffic_lights.red_at(20) == ("conn-1",)
     np.testing.assert_allclose(inputs.human_past.times_s, [-2.0, -1.5, -1.0, -0.5, 0.0])
@@ -82,9 +84,15 @@ def test_a_bad_log_is_skipped_with_its_reason_and_the_rest_is_complete(tmp_path)
     assert not any(cache.entry(t)["log"] == f"{bad}.mcap" for t in cache.tokens)
     # Per-log records in the index: split, scenes held, the cutter's counts, the skip reason.
     records = {r["log"]: r for r in cache.index["logs"]}
-    assert records[f"{VAL}.mcap"] == {"log": f"{VAL}.mcap", "log_id": VAL, "split": "val",
-                                      "scenes": SCENES_PER_LOG, "anchors": SCENES_PER_LOG, "dropped": {},
-                                      "skipped": None}
+    assert records[f"{VAL}.mcap"] == {
+        "log": f"{VAL}.mcap",
+        "log_id": VAL,
+        "split": "val",
+        "scenes": SCENES_PER_LOG,
+        "anchors": SCENES_PER_LOG,
+        "dropped": {},
+        "skipped": None,
+    }
     assert records[f"{bad}.mcap"]["skipped"] == cache.skipped[0]["reason"]
     with pytest.raises(UserError, match=f"{bad}.mcap: topic /cam_front"):
         build(tmp_path / "fail", [VAL, bad], on_bad_log="fail")
@@ -95,15 +103,18 @@ def test_splits_come_from_the_whole_set_and_a_train_log_is_checked_too(tmp_path)
     summary, out = build(tmp_path, names, required_splits=("val", "test"))
     paths = {f"{n}.mcap": tmp_path for n in names}
     assigned = LogSet.from_paths(paths, splits={f"{BAD_TRAIN}.mcap": "train"}).splits(0)
-    assert sorted(assigned.values()) == ["test", "train", "train", "train", "val"]   # 5 logs: 3 / 1 / 1
+    assert sorted(assigned.values()) == ["test", "train", "train", "train", "val"]  # 5 logs: 3 / 1 / 1
     cache = MetricCache(out)
     assert {cache.entry(t)["log"] for t in cache.tokens} == {n for n, s in assigned.items() if s != "train"}
     # A bad train log is put through the contract and skipped, as in the latent cache.
     assert [r["item"] for r in summary["skipped"]] == [f"{BAD_TRAIN}.mcap"]
     with pytest.raises(UserError, match=r"metric_cache: 1 of 5 logs skipped, over max_skipped = '0'"):
         build(tmp_path / "zero", names, max_skipped="0")
-    with pytest.raises(UserError, match=r"metric_cache: split 'val' gets no log: the 2 logs are assigned "
-                                        r"train 2, val 0, test 0"):
+    with pytest.raises(
+        UserError,
+        match=r"metric_cache: split 'val' gets no log: the 2 logs are assigned "
+        r"train 2, val 0, test 0",
+    ):
         build(tmp_path / "few", ["log-a", "log-b"], required_splits=("val", "test"))
 
 
@@ -112,8 +123,11 @@ def test_same_logs_give_identical_bytes(tmp_path):
     _, b = build(tmp_path / "b", [VAL, TEST])
 
     def digests(root: Path) -> dict[str, str]:
-        return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-                for p in sorted(root.rglob("*")) if p.is_file()}
+        return {
+            p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*"))
+            if p.is_file()
+        }
 
     assert digests(a) == digests(b) and len(digests(a)) == 2 + 4 * SCENES_PER_LOG
 
@@ -144,8 +158,11 @@ def test_an_older_cache_is_refused_in_one_line(tmp_path):
     SceneInputs.from_arrays(arrays, header)
     for key in ("pdm_closed_states", "human_states"):
         del arrays[key]
-    with pytest.raises(UserError, match=r"^x\.safetensors: header\.format: scene inputs of format 1, this scorer "
-                                        r"reads format 2: rebuild the metric cache$") as err:
+    with pytest.raises(
+        UserError,
+        match=r"^x\.safetensors: header\.format: scene inputs of format 1, this scorer "
+        r"reads format 2: rebuild the metric cache$",
+    ) as err:
         SceneInputs.from_arrays(arrays, {**header, "format": 1}, where="x.safetensors")
     assert "\n" not in str(err.value)
     index = json.loads((out / "index.json").read_text())
@@ -163,6 +180,9 @@ def test_scenes_hold_the_references_simulated_once(tmp_path):
     for token in cache.tokens:
         inputs = cache.load(token)
         assert inputs.pdm_closed_states.shape == inputs.human_states.shape == (41, 11)
-        np.testing.assert_array_equal(inputs.pdm_closed_states,
-                                      simulate_plan(inputs, inputs.pdm_closed_trajectory, inputs.plan_interval_s))
-        np.testing.assert_array_equal(inputs.human_states, simulate_plan(inputs, inputs.human_future, inputs.plan_interval_s))
+        np.testing.assert_array_equal(
+            inputs.pdm_closed_states, simulate_plan(inputs, inputs.pdm_closed_trajectory, inputs.plan_interval_s)
+        )
+        np.testing.assert_array_equal(
+            inputs.human_states, simulate_plan(inputs, inputs.human_future, inputs.plan_interval_s)
+        )

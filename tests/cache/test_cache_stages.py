@@ -22,7 +22,7 @@ from pipeline.program import InputArtifact, StageContext
 from stages import cache_latents, metric_cache
 
 REPO = Path(__file__).resolve().parents[2]
-SPLIT_SEED = 29        # with world seed 0, logs 0, 1 fall in test, val and logs 2, 3 in train
+SPLIT_SEED = 29  # with world seed 0, logs 0, 1 fall in test, val and logs 2, 3 in train
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +31,11 @@ def log_set(tmp_path_factory) -> Path:
     manifest = generate(folder, 4, 8.0, 0, 1)
     # Four logs: 2 / 1 / 1 by the fractions (largest remainder, one per split at least).
     assert assign_splits([e["log_id"] for e in manifest["logs"]], SPLIT_SEED) == {
-        "synth-s0-00000": "test", "synth-s0-00001": "val", "synth-s0-00002": "train", "synth-s0-00003": "train"}
+        "synth-s0-00000": "test",
+        "synth-s0-00001": "val",
+        "synth-s0-00002": "train",
+        "synth-s0-00003": "train",
+    }
     return folder
 
 
@@ -40,14 +44,25 @@ def context(tmp: Path, program, logs: Path, name: str, **params) -> StageContext
     out.mkdir(parents=True, exist_ok=True)
     art = InputArtifact("logs", "logset-1", "log-set", "world", 1, "digest-logs", logs, {})
     resolved = program.PROGRAM.resolve_params(params, f"stage {name}")
-    return StageContext(stage=name, program=program.PROGRAM.name, params=resolved, seed=SPLIT_SEED,
-                        inputs={"logs": art}, work_dir=tmp / name, out_dir=out, checkpoint_dir=ckpt)
+    return StageContext(
+        stage=name,
+        program=program.PROGRAM.name,
+        params=resolved,
+        seed=SPLIT_SEED,
+        inputs={"logs": art},
+        work_dir=tmp / name,
+        out_dir=out,
+        checkpoint_dir=ckpt,
+    )
 
 
 def digests(folder: Path) -> dict[str, str]:
     """Payload digests; `run/` holds run records, outside an artifact's digest."""
-    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file() and p.relative_to(folder).parts[0] != "run"}
+    return {
+        p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.relative_to(folder).parts[0] != "run"
+    }
 
 
 def test_cache_latents_stage_builds_resumes_and_feeds_the_loader(tmp_path, log_set):
@@ -96,8 +111,11 @@ def test_a_truncated_log_is_skipped_with_the_readers_reason(tmp_path, log_set):
     reason = cache.skipped[0]["reason"]
     assert summary["skipped"] == [{"item": "synth-s0-00002.mcap", "reason": reason}]
     assert reason.startswith("synth-s0-00002.mcap: truncated") and str(folder) not in reason
-    assert {r["log"] for r in cache.index["rows"]} == {"synth-s0-00000.mcap", "synth-s0-00001.mcap",
-                                                       "synth-s0-00003.mcap"}
+    assert {r["log"] for r in cache.index["rows"]} == {
+        "synth-s0-00000.mcap",
+        "synth-s0-00001.mcap",
+        "synth-s0-00003.mcap",
+    }
     failing = context(tmp_path, cache_latents, folder, "strict", on_bad_log="fail")
     with pytest.raises(UserError, match="synth-s0-00002.mcap"):
         cache_latents.main(failing)
@@ -136,16 +154,30 @@ def test_two_torchrun_ranks_split_the_shards_and_merge_the_same_bytes(tmp_path, 
     manifest = json.loads((log_set / "log_set.json").read_text())
     for entry in manifest["logs"]:
         (folder / entry["file"]).write_bytes((log_set / entry["file"]).read_bytes())
-    bad = folder / manifest["logs"][3]["file"]       # a train log: the other train log remains
+    bad = folder / manifest["logs"][3]["file"]  # a train log: the other train log remains
     bad.write_bytes(bad.read_bytes()[:5000])
     (folder / "log_set.json").write_text(json.dumps(manifest))
     (folder / "MANIFEST.json").write_text("{}")
     ctx = context(tmp_path, cache_latents, folder, "ranks")
     (tmp_path / "context.json").write_text(json.dumps(ctx.to_json()))
     proc = subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-         "-m", "pipeline.entry", "--context", str(tmp_path / "context.json")],
-        capture_output=True, text=True, cwd=REPO, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc_per_node=2",
+            "-m",
+            "pipeline.entry",
+            "--context",
+            str(tmp_path / "context.json"),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=300,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((ctx.out_dir / "run" / "summary.json").read_text())
     assert summary["world_size"] == 2 and summary["shards_computed"] == [0, 1, 2, 3]

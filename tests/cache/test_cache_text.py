@@ -62,8 +62,11 @@ def write_cache(folder: Path, instructions: list[str], encoder: FrozenTextEncode
     for key in ROW_KEYS:
         shape, dtype = shapes[key]
         np_dtype = np.dtype(str(dtype).removeprefix("torch."))
-        arrays[key] = (rng.standard_normal((rows, *shape)) * 0.1).astype(np_dtype) if np_dtype.kind == "f" \
+        arrays[key] = (
+            (rng.standard_normal((rows, *shape)) * 0.1).astype(np_dtype)
+            if np_dtype.kind == "f"
             else rng.integers(0, 255, (rows, *shape)).astype(np_dtype)
+        )
     arrays["instruction"] = np.stack([instruction_bytes(t) for t in instructions])
     arrays["ego_status"][:, 4:] = 0
     arrays["ego_status"][:, 5] = 1
@@ -86,8 +89,15 @@ def test_features_follow_wans_padding_and_the_byte_tokenizer(encoder):
     for f, n in zip(feats, counts.tolist()):
         assert f[n:].abs().sum() == 0 and (f[:n].abs().sum(-1) > 0).all()
     # What WanPipeline._get_t5_prompt_embeds does, by hand: tokenizer, encoder with the mask, cut.
-    tok = encoder.tokenizer([TEXTS[1]], padding="max_length", max_length=TINY.text_len, truncation=True,
-                            add_special_tokens=True, return_attention_mask=True, return_tensors="pt")
+    tok = encoder.tokenizer(
+        [TEXTS[1]],
+        padding="max_length",
+        max_length=TINY.text_len,
+        truncation=True,
+        add_special_tokens=True,
+        return_attention_mask=True,
+        return_tensors="pt",
+    )
     with torch.no_grad():
         hidden = encoder.model(tok.input_ids, tok.attention_mask).last_hidden_state[0]
     n = int(tok.attention_mask.sum())
@@ -96,7 +106,7 @@ def test_features_follow_wans_padding_and_the_byte_tokenizer(encoder):
     _, long_counts = encoder.encode(["x" * 200])
     assert long_counts.tolist() == [TINY.text_len]
     assert type(encoder.model).__name__ == "UMT5EncoderModel" and encoder.dim == 32
-    assert load_text_encoder(None, TINY).digest == encoder.digest           # fixed seed
+    assert load_text_encoder(None, TINY).digest == encoder.digest  # fixed seed
 
 
 def test_umt5_round_trips_through_from_pretrained_in_the_wan_layout(tmp_path, encoder):
@@ -143,10 +153,11 @@ def test_each_distinct_text_is_encoded_once_and_rows_share_its_features(tmp_path
     instructions[3] = "turn  left at the next junction "
     spy = counting(encoder)
     cache = LatentCache.open(write_cache(tmp_path, instructions, spy))
-    assert sorted(spy.calls) == sorted(TEXTS)                 # each text once, in one merge
+    assert sorted(spy.calls) == sorted(TEXTS)  # each text once, in one merge
     text = cache.index["text"]
-    assert text["count"] == 3 and [e["text"] for e in cache.texts] == [t for _, t in sorted(
-        (text_digest(t), t) for t in TEXTS)]
+    assert text["count"] == 3 and [e["text"] for e in cache.texts] == [
+        t for _, t in sorted((text_digest(t), t) for t in TEXTS)
+    ]
     assert [e["sha256"] for e in cache.texts] == sorted(text_digest(t) for t in TEXTS)
     assert text["encoder"]["source"] == "random" and text["encoder"]["digest"] == encoder.digest
     # Rows reference their entry; a batch carries the entry's features.
@@ -204,16 +215,17 @@ def test_another_text_encoder_reuses_every_shard_and_changes_only_the_text_table
     config = json.loads((other / "text_encoder" / "config.json").read_text())
     config["layer_norm_epsilon"] = 1e-2
     (other / "text_encoder" / "config.json").write_text(json.dumps(config))
-    second = build_cache(logs, tmp_path / "b", shards, BuildConfig(TINY, text_encoder_path=str(other)),
-                         reader=FixtureReader(), **run)
+    second = build_cache(
+        logs, tmp_path / "b", shards, BuildConfig(TINY, text_encoder_path=str(other)), reader=FixtureReader(), **run
+    )
     assert second["shards_reused"] == [0, 1] and second["shards_computed"] == []
-    assert first["texts"] == second["texts"] == 6                  # every fixture scene has its own text
+    assert first["texts"] == second["texts"] == 6  # every fixture scene has its own text
     assert first["text_features_sha256"] != second["text_features_sha256"]
     for key in ROW_KEYS:
         assert (tmp_path / "a" / f"{key}.bin").read_bytes() == (tmp_path / "b" / f"{key}.bin").read_bytes()
     a, b = (LatentCache.open(tmp_path / x) for x in ("a", "b"))
     assert a.index["text"]["encoder"]["source"] == "random" and b.index["text"]["encoder"]["source"] == "pretrained"
-    assert "text_encoder_path" not in b.index["build"]                # a path is no part of the bytes
+    assert "text_encoder_path" not in b.index["build"]  # a path is no part of the bytes
 
 
 def test_layout_text_sizes_are_the_model_configs():
@@ -222,7 +234,7 @@ def test_layout_text_sizes_are_the_model_configs():
     for name in ("tiny", "small", "paper"):
         cfg = get_config(name)
         assert (LAYOUTS[name].text_dim, LAYOUTS[name].text_len) == (cfg.video.text_dim, cfg.data.text_len), name
-    assert (LAYOUTS["paper"].text_dim, LAYOUTS["paper"].text_len) == (4096, 512)   # umT5-xxl, Wan's 512
+    assert (LAYOUTS["paper"].text_dim, LAYOUTS["paper"].text_len) == (4096, 512)  # umT5-xxl, Wan's 512
 
 
 # ------------------------------------------------------------------------ through the engine
@@ -257,7 +269,7 @@ def test_text_features_are_in_the_artifacts_manifest_and_lineage(tmp_path, cli, 
     files = manifest["files"]
     assert {TEXT_FEATURES, TEXT_INDEX, "index.json"} <= set(files)
     assert files[TEXT_FEATURES]["sha256"] == text["text_features_sha256"]
-    assert text["text_encoder"] == load_text_encoder(str(text_dir), TINY).digest   # the folder's files
+    assert text["text_encoder"] == load_text_encoder(str(text_dir), TINY).digest  # the folder's files
     # The world's instructions repeat: fewer texts than rows, each encoded once.
     assert 0 < text["texts"] < text["samples"]
     # Lineage: the cache node's digest covers the text table (its manifest's payload).

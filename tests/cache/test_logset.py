@@ -33,13 +33,17 @@ def test_every_split_is_non_empty_for_every_seed(n):
 
 def test_split_sizes_follow_the_fractions():
     assert [split_counts(n) for n in (1, 2, 3, 4, 5, 8, 20)] == [
-        {"train": 1, "val": 0, "test": 0}, {"train": 2, "val": 0, "test": 0},
-        {"train": 1, "val": 1, "test": 1}, {"train": 2, "val": 1, "test": 1},
-        {"train": 3, "val": 1, "test": 1}, {"train": 6, "val": 1, "test": 1},
-        {"train": 16, "val": 2, "test": 2}]
+        {"train": 1, "val": 0, "test": 0},
+        {"train": 2, "val": 0, "test": 0},
+        {"train": 1, "val": 1, "test": 1},
+        {"train": 2, "val": 1, "test": 1},
+        {"train": 3, "val": 1, "test": 1},
+        {"train": 6, "val": 1, "test": 1},
+        {"train": 16, "val": 2, "test": 2},
+    ]
     ids = [f"log-{i}" for i in range(997)]
     got = Counter(assign_splits(ids, 5).values())
-    assert got == {"train": 797, "val": 100, "test": 100}      # 797.6 / 99.7 / 99.7: largest remainders
+    assert got == {"train": 797, "val": 100, "test": 100}  # 797.6 / 99.7 / 99.7: largest remainders
     assert all(abs(got[s] - f * 997) < 1 for s, f in zip(SPLITS, (0.8, 0.1, 0.1)))
 
 
@@ -49,7 +53,7 @@ def test_assignment_is_by_log_deterministic_and_independent_of_input_order():
     shuffled = ids[:]
     random.Random(1).shuffle(shuffled)
     assert assign_splits(shuffled, 7) == first
-    assert assign_splits(ids, 8) != first                       # the seed reshuffles
+    assert assign_splits(ids, 8) != first  # the seed reshuffles
     # A log keeps its split when the set is listed again, and the split is a log's, never a frame's.
     assert all(assign_splits(ids, 7)[i] == first[i] for i in ids)
 
@@ -71,16 +75,23 @@ def test_fixed_splits_are_kept_and_the_free_logs_fill_the_rest():
 
 
 def _manifest(folder: Path, logs: list[dict]) -> None:
-    (folder / "log_set.json").write_text(json.dumps({"format": "brainwam.log-set", "version": 1,
-                                                     "source": "test", "logs": logs}))
+    (folder / "log_set.json").write_text(
+        json.dumps({"format": "brainwam.log-set", "version": 1, "source": "test", "logs": logs})
+    )
 
 
 def test_open_log_set_reads_entries_and_refuses_bad_ones(tmp_path):
     for name in ("a.mcap", "b.mcap", "sub/c.mcap"):
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / name).write_bytes(b"x")
-    _manifest(tmp_path, [{"file": "a.mcap", "log_id": "log-a", "split": "test", "tokens": ["t1", "t2"]},
-                         {"file": "sub/c.mcap", "log_id": "log-c"}, {"file": "b.mcap", "log_id": "log-b"}])
+    _manifest(
+        tmp_path,
+        [
+            {"file": "a.mcap", "log_id": "log-a", "split": "test", "tokens": ["t1", "t2"]},
+            {"file": "sub/c.mcap", "log_id": "log-c"},
+            {"file": "b.mcap", "log_id": "log-b"},
+        ],
+    )
     logs = open_log_set(tmp_path)
     assert list(logs) == ["a.mcap", "b.mcap", "sub/c.mcap"] and logs["sub/c.mcap"] == tmp_path / "sub/c.mcap"
     a = logs.entry("a.mcap")
@@ -89,8 +100,10 @@ def test_open_log_set_reads_entries_and_refuses_bad_ones(tmp_path):
     assert logs.splits(0)["a.mcap"] == "test"
     manifest = tmp_path / "log_set.json"
     cases = [
-        ([{"file": "a.mcap", "log_id": "same"}, {"file": "b.mcap", "log_id": "same"}],
-         f"{manifest}: log_id 'same' is both a.mcap and b.mcap; a log may appear once"),
+        (
+            [{"file": "a.mcap", "log_id": "same"}, {"file": "b.mcap", "log_id": "same"}],
+            f"{manifest}: log_id 'same' is both a.mcap and b.mcap; a log may appear once",
+        ),
         ([{"file": "gone.mcap", "log_id": "g"}], f"{manifest}: lists gone.mcap, which is not in the log set"),
         ([{"file": "a.mcap", "split": "dev"}], f"{manifest}: logs\\[0\\]: a.mcap: split 'dev' is not one of"),
         ([{"file": "a.mcap", "tokens": []}], "tokens must be a non-empty list of scene tokens"),
@@ -103,7 +116,7 @@ def test_open_log_set_reads_entries_and_refuses_bad_ones(tmp_path):
     manifest.write_text(json.dumps({"format": "other", "version": 1, "logs": []}))
     with pytest.raises(UserError, match="format 'other' v1, expected 'brainwam.log-set' v1"):
         open_log_set(tmp_path)
-    manifest.unlink()                          # a bare folder: every .mcap, ids from the stems
+    manifest.unlink()  # a bare folder: every .mcap, ids from the stems
     bare = open_log_set(tmp_path)
     assert [e.log_id for e in bare.entries] == ["a", "b", "c"]
 
@@ -114,7 +127,7 @@ def test_duplicate_log_ids_stop_the_cache_stage_before_any_work(tmp_path):
     for name in ("a.mcap", "b.mcap"):
         (tmp_path / name).write_bytes(b"x")
     _manifest(tmp_path, [{"file": "a.mcap", "log_id": "x"}, {"file": "b.mcap", "log_id": "x"}])
-    for rank in (0, 1):                         # each rank refuses the whole set alike
+    for rank in (0, 1):  # each rank refuses the whole set alike
         ctx = context(tmp_path, cache_latents, tmp_path, f"dup{rank}")
         ctx.rank, ctx.world_size = rank, 2
         with pytest.raises(UserError, match="log_id 'x' is both a.mcap and b.mcap"):
@@ -146,8 +159,9 @@ def _rewrite(src: Path, dst: Path, keep) -> None:
             if (name, schema.data) not in schemas:
                 schemas[(name, schema.data)] = w.register_schema(name, schema.encoding, schema.data)
             if channel.topic not in channels:
-                channels[channel.topic] = w.register_channel(channel.topic, channel.message_encoding,
-                                                             schemas[(name, schema.data)])
+                channels[channel.topic] = w.register_channel(
+                    channel.topic, channel.message_encoding, schemas[(name, schema.data)]
+                )
             w.add_message(channels[channel.topic], message.log_time, message.data, message.log_time)
         w.finish()
 
@@ -165,19 +179,20 @@ def broken_set(tmp_path_factory) -> tuple[Path, dict]:
     for name in files[:3]:
         (out / name).write_bytes((src / name).read_bytes())
     data = bytearray((src / files[3]).read_bytes())
-    data[len(data) // 2: len(data) // 2 + 64] = bytes(64)
+    data[len(data) // 2 : len(data) // 2 + 64] = bytes(64)
     (out / files[3]).write_bytes(bytes(data))
     whole = (src / files[4]).read_bytes()
     (out / files[4]).write_bytes(whole[: len(whole) // 2])
     _rewrite(src / files[5], out / files[5], lambda topic, s, t: "foxglove.PoseInFrame" if topic == "/tf" else s)
     _rewrite(src / files[6], out / files[6], lambda topic, s, t: s if t <= 5.0 else None)
     tokens = [s.token for s in scenes_from_log(out / files[0], log_split="val")]
-    assert len(tokens) == 3                      # anchors at 2.0, 2.5 and 3.0 s
+    assert len(tokens) == 3  # anchors at 2.0, 2.5 and 3.0 s
     entries = []
     for e in manifest["logs"]:
         body = (out / e["file"]).read_bytes()
-        entries.append({"file": e["file"], "log_id": e["log_id"], "bytes": len(body),
-                        "sha256": hashlib.sha256(body).hexdigest()})
+        entries.append(
+            {"file": e["file"], "log_id": e["log_id"], "bytes": len(body), "sha256": hashlib.sha256(body).hexdigest()}
+        )
     # Fixed splits, as an importer writes them; log 0 keeps two of its three scenes.
     entries[0].update(split="val", tokens=[tokens[0], tokens[2]])
     entries[1]["split"] = "test"
@@ -229,7 +244,7 @@ def test_a_needed_split_left_empty_by_skips_fails_naming_it(tmp_path, broken_set
     bad.mkdir()
     for e in logs:
         (bad / e["file"]).symlink_to(folder / e["file"])
-    logs[1]["split"], logs[4]["split"] = "train", "test"   # the truncated log is now the only test log
+    logs[1]["split"], logs[4]["split"] = "train", "test"  # the truncated log is now the only test log
     _manifest(bad, logs)
     empty = rf"split 'test' came out empty; its logs: {files[4]} \(skipped\)"
     with pytest.raises(UserError, match=f"metric_cache: {empty}"):

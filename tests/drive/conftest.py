@@ -28,8 +28,9 @@ def log_paths(logset) -> list[Path]:
 Transform = Callable[[str, str, str, int, bytes], "tuple[str, str, str, int, bytes] | None"]
 
 
-def rewrite(src: Path, dst: Path, transform: Transform | None = None, *, chunk_size: int = 1 << 20,
-            compression: str = "zstd") -> None:
+def rewrite(
+    src: Path, dst: Path, transform: Transform | None = None, *, chunk_size: int = 1 << 20, compression: str = "zstd"
+) -> None:
     """Copy every message of `src` into `dst` with a plain mcap writer; `transform` gets
     (topic, schema name, message encoding, log time, data) and returns the same tuple
     (possibly changed) or None to drop the message."""
@@ -78,8 +79,10 @@ def read_messages(src: Path) -> tuple[list[Message], dict[str, dict]]:
     with open(src, "rb") as f:
         reader = make_reader(f)
         meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-        msgs = [(c.topic, s.name, s.encoding, s.data, c.message_encoding, m.log_time, m.data)
-                for s, c, m in reader.iter_messages(log_time_order=False)]
+        msgs = [
+            (c.topic, s.name, s.encoding, s.data, c.message_encoding, m.log_time, m.data)
+            for s, c, m in reader.iter_messages(log_time_order=False)
+        ]
     return msgs, meta
 
 
@@ -112,5 +115,4 @@ def json_message(topic: str, schema: str, obj: dict, t: int) -> Message:
 
     from drive.logs.schemas import schema_bytes
 
-    return (topic, schema, "jsonschema", schema_bytes(schema), "json", t,
-            json.dumps(obj, sort_keys=True).encode())
+    return (topic, schema, "jsonschema", schema_bytes(schema), "json", t, json.dumps(obj, sort_keys=True).encode())

@@ -50,8 +50,9 @@ def test_missing_topic(log_paths, tmp_path):
 
 def test_wrong_schema(log_paths, tmp_path):
     bad = tmp_path / "wrong_schema.mcap"
-    rewrite(log_paths[0], bad,
-            lambda topic, s, e, t, d: (topic, "foxglove.PoseInFrame" if topic == "/tf" else s, e, t, d))
+    rewrite(
+        log_paths[0], bad, lambda topic, s, e, t, d: (topic, "foxglove.PoseInFrame" if topic == "/tf" else s, e, t, d)
+    )
     msg = _err(bad)
     assert "topic /tf" in msg and "foxglove.PoseInFrame" in msg and "foxglove.FrameTransform" in msg
     assert "log time 0.000 s" in msg
@@ -93,8 +94,17 @@ def test_corrupt_jpeg(log_paths, tmp_path, damage):
 
 def test_undecodable_protobuf(log_paths, tmp_path):
     bad = tmp_path / "bad_proto.mcap"
-    rewrite(log_paths[0], bad, lambda topic, s, e, t, d: (
-        topic, s, e, t, b"\xff\xff\xff" if topic == "/markers/agents" and t == T0 + 2 * SEC else d))
+    rewrite(
+        log_paths[0],
+        bad,
+        lambda topic, s, e, t, d: (
+            topic,
+            s,
+            e,
+            t,
+            b"\xff\xff\xff" if topic == "/markers/agents" and t == T0 + 2 * SEC else d,
+        ),
+    )
     msg = _err(bad)
     assert "topic /markers/agents" in msg and "log time 2.000 s" in msg and "cannot decode" in msg
 

@@ -29,24 +29,24 @@ def test_plain_reader_sees_documented_topics_and_schemas(log_paths):
     with open(log_paths[0], "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()
-        seen = {ch.topic: (summary.schemas[ch.schema_id].name, ch.message_encoding)
-                for ch in summary.channels.values()}
+        seen = {ch.topic: (summary.schemas[ch.schema_id].name, ch.message_encoding) for ch in summary.channels.values()}
         assert seen == DOCUMENTED
         for schema in summary.schemas.values():
             assert schema.encoding == ("protobuf" if schema.name.startswith("foxglove.") else "jsonschema")
         counts = summary.statistics.channel_message_counts
         by_topic = {summary.channels[c].topic: n for c, n in counts.items()}
-        assert by_topic["/cam_front/image_rect_compressed"] == 21      # 10 s at 2 Hz, both ends
-        assert by_topic["/ego/dynamics"] == 101                         # 10 s at 10 Hz
+        assert by_topic["/cam_front/image_rect_compressed"] == 21  # 10 s at 2 Hz, both ends
+        assert by_topic["/ego/dynamics"] == 101  # 10 s at 10 Hz
         assert by_topic["/map"] == 1 and by_topic["/route"] == 1
         images = 0
         for schema, _channel, _message, decoded in reader.iter_decoded_messages(
-                topics=["/cam_front/image_rect_compressed", "/tf", "/markers/agents"]):
+            topics=["/cam_front/image_rect_compressed", "/tf", "/markers/agents"]
+        ):
             if schema.name == "foxglove.CompressedImage":
                 img = cv2.imdecode(np.frombuffer(decoded.data, np.uint8), cv2.IMREAD_COLOR)
                 assert img is not None and img.shape == (64, 128, 3)
                 assert decoded.format == "jpeg" and decoded.frame_id == "cam_front"
-                assert img.std() > 5.0          # a rendered scene, not a flat frame
+                assert img.std() > 5.0  # a rendered scene, not a flat frame
                 images += 1
             elif schema.name == "foxglove.FrameTransform":
                 assert decoded.parent_frame_id in ("map", "base_link")
@@ -58,7 +58,9 @@ def test_plain_reader_sees_documented_topics_and_schemas(log_paths):
                     assert len(e.cubes) == 1 and e.frame_id == "map"
         assert images == 21
         # every JSON message validates against its schema
-        for schema, channel, message in reader.iter_messages(topics=[t for t, (_, e) in DOCUMENTED.items() if e == "json"]):
+        for schema, channel, message in reader.iter_messages(
+            topics=[t for t, (_, e) in DOCUMENTED.items() if e == "json"]
+        ):
             obj = json.loads(message.data)
             assert not list(validator(schema.name).iter_errors(obj)), channel.topic
         meta = {m.name: m.metadata for m in reader.iter_metadata()}

@@ -37,7 +37,7 @@ def _err(path, **kwargs) -> str:
 def _arr(h, a) -> None:
     a = np.asarray(a)
     if a.dtype.kind == "f":
-        a = np.round(a.astype(np.float64), 6) + 0.0      # +0.0: no negative zeros
+        a = np.round(a.astype(np.float64), 6) + 0.0  # +0.0: no negative zeros
     h.update(str(a.shape).encode())
     h.update(np.ascontiguousarray(a).tobytes())
 
@@ -56,8 +56,18 @@ def scene_digest(s) -> str:
         h.update(f"{c.name}|{c.frame_id}|{c.width}|{c.height}|{c.distortion_model}".encode())
         for a in (c.K, c.D, c.translation, c.rotation):
             _arr(h, a)
-    for a in (s.ego_history, s.ego_status, s.target, s.ego_pose, s.ego_velocity, s.ego_acceleration,
-              s.route_centerline, s.human_trajectory, s.past_human_trajectory, s.ego_states_10hz):
+    for a in (
+        s.ego_history,
+        s.ego_status,
+        s.target,
+        s.ego_pose,
+        s.ego_velocity,
+        s.ego_acceleration,
+        s.route_centerline,
+        s.human_trajectory,
+        s.past_human_trajectory,
+        s.ego_states_10hz,
+    ):
         _arr(h, a)
     h.update(repr(s.vehicle).encode())
     for e in s.map_elements:
@@ -143,8 +153,17 @@ def test_agent_category_is_checked(log_paths, tmp_path, case):
         else:
             e.metadata.remove(kv)
 
-    rewrite(log_paths[2], bad, lambda topic, s, e, t, d: (
-        topic, s, e, t, _set_meta(d, t, T0 + 2 * SEC, change) if topic == L.AGENTS_TOPIC else d))
+    rewrite(
+        log_paths[2],
+        bad,
+        lambda topic, s, e, t, d: (
+            topic,
+            s,
+            e,
+            t,
+            _set_meta(d, t, T0 + 2 * SEC, change) if topic == L.AGENTS_TOPIC else d,
+        ),
+    )
     msg = _err(bad)
     assert "topic /markers/agents" in msg and "log time 2.000 s" in msg
     assert ("'truck'" in msg and "vehicle" in msg) if case == "unknown" else "no category" in msg
@@ -182,8 +201,11 @@ def test_agents_in_base_link_give_the_same_tracks(log_paths, tmp_path):
     src = log_paths[0]
     poses = _poses(src)
     dst = tmp_path / "base_link.mcap"
-    rewrite(src, dst, lambda topic, s, e, t, d: (
-        topic, s, e, t, _to_base_link(d, poses[t]) if topic == L.AGENTS_TOPIC else d))
+    rewrite(
+        src,
+        dst,
+        lambda topic, s, e, t, d: (topic, s, e, t, _to_base_link(d, poses[t]) if topic == L.AGENTS_TOPIC else d),
+    )
     a, b = open_log(src), open_log(dst)
     assert sorted(a.tracks) == sorted(b.tracks) and len(a.tracks) > 3
     for k, tr in a.tracks.items():
@@ -192,34 +214,50 @@ def test_agents_in_base_link_give_the_same_tracks(log_paths, tmp_path):
         cols = [0, 1, 3, 4, 5, 6, 7]
         assert np.allclose(tr.states[:, cols], other[:, cols], rtol=0, atol=1e-9), k
         dh = tr.states[:, 2] - other[:, 2]
-        assert np.allclose(np.arctan2(np.sin(dh), np.cos(dh)), 0.0, atol=1e-12), k   # equal up to 2 pi
-    assert any(np.abs(tr.states[:, 6:8]).max() > 1.0 for tr in a.tracks.values())   # moving agents were rotated
+        assert np.allclose(np.arctan2(np.sin(dh), np.cos(dh)), 0.0, atol=1e-12), k  # equal up to 2 pi
+    assert any(np.abs(tr.states[:, 6:8]).max() > 1.0 for tr in a.tracks.values())  # moving agents were rotated
 
     odd = tmp_path / "odom.mcap"
 
     def odom(e):
         e.frame_id = "odom"
-    rewrite(src, odd, lambda topic, s, e, t, d: (
-        topic, s, e, t, _set_meta(d, t, T0 + 3 * SEC, odom) if topic == L.AGENTS_TOPIC else d))
+
+    rewrite(
+        src,
+        odd,
+        lambda topic, s, e, t, d: (
+            topic,
+            s,
+            e,
+            t,
+            _set_meta(d, t, T0 + 3 * SEC, odom) if topic == L.AGENTS_TOPIC else d,
+        ),
+    )
     msg = _err(odd)
     assert "topic /markers/agents" in msg and "log time 3.000 s" in msg and "'odom'" in msg
 
     # base_link needs the ego pose at the message's time: here the poses end at 9.5 s
     short = tmp_path / "short_poses.mcap"
-    rewrite(dst, short, lambda topic, s, e, t, d: None if (
-        topic == L.TF_TOPIC and t > T0 + 95 * SEC // 10) else (topic, s, e, t, d))
+    rewrite(
+        dst,
+        short,
+        lambda topic, s, e, t, d: None if (topic == L.TF_TOPIC and t > T0 + 95 * SEC // 10) else (topic, s, e, t, d),
+    )
     msg = _err(short)
     assert "topic /markers/agents" in msg and "log time 9.600 s" in msg and "base_link" in msg
 
 
 # ------------------------------------------------------------------- vehicle metadata
-@pytest.mark.parametrize("vehicle, expect", [
-    ({"wheelbase": 3.0, "mass": 2100}, "unknown key 'mass'"),
-    ({"rear_axle_to_front": 4.0, "rear_axle_to_rear": 1.0, "length": 5.5}, "length 5.5"),
-    ({"width": -2.0}, "vehicle.width: must be a positive number"),
-    ({"width": "wide"}, "width must be a number"),
-    ([1, 2], "must be a JSON object"),
-])
+@pytest.mark.parametrize(
+    "vehicle, expect",
+    [
+        ({"wheelbase": 3.0, "mass": 2100}, "unknown key 'mass'"),
+        ({"rear_axle_to_front": 4.0, "rear_axle_to_rear": 1.0, "length": 5.5}, "length 5.5"),
+        ({"width": -2.0}, "vehicle.width: must be a positive number"),
+        ({"width": "wide"}, "width must be a number"),
+        ([1, 2], "must be a JSON object"),
+    ],
+)
 def test_vehicle_metadata_is_checked(log_paths, tmp_path, vehicle, expect):
     msgs, meta = read_messages(log_paths[2])
     bad = tmp_path / "vehicle.mcap"
@@ -247,9 +285,10 @@ def test_topic_split_over_two_encodings(log_paths, tmp_path):
     for topic, sname, senc, sdata, enc, t, data in msgs:
         if topic in k:
             k[topic] += 1
-            if k[topic] % 2:      # every other message as Foxglove JSON, on a second channel
-                out.append((topic, sname, "jsonschema", b'{"type": "object"}', "json", t,
-                            _to_foxglove_json(sname, data)))
+            if k[topic] % 2:  # every other message as Foxglove JSON, on a second channel
+                out.append(
+                    (topic, sname, "jsonschema", b'{"type": "object"}', "json", t, _to_foxglove_json(sname, data))
+                )
                 continue
         out.append((topic, sname, senc, sdata, enc, t, data))
     dst = tmp_path / "split.mcap"
@@ -259,8 +298,9 @@ def test_topic_split_over_two_encodings(log_paths, tmp_path):
     assert log.schemas[L.AGENTS_TOPIC] == ("foxglove.SceneUpdate", "json+protobuf")
     _same_scenes(src, dst)
 
-    renamed = [(m[0], "foxglove.PoseInFrame", *m[2:]) if m[0] == L.TF_TOPIC and m[5] >= T0 + 4 * SEC else m
-               for m in msgs]
+    renamed = [
+        (m[0], "foxglove.PoseInFrame", *m[2:]) if m[0] == L.TF_TOPIC and m[5] >= T0 + 4 * SEC else m for m in msgs
+    ]
     bad = tmp_path / "split_schemas.mcap"
     write_messages(bad, renamed, meta)
     msg = _err(bad)
@@ -269,7 +309,7 @@ def test_topic_split_over_two_encodings(log_paths, tmp_path):
 
 
 # ----------------------------------------------------------------------- maps and routes
-SQUARE = [[-7.0, 13.0], [-3.5, 13.0], [-3.5, 245.0], [-7.0, 245.0]]   # in_1_1, drawn from another corner
+SQUARE = [[-7.0, 13.0], [-3.5, 13.0], [-3.5, 245.0], [-7.0, 245.0]]  # in_1_1, drawn from another corner
 
 
 def _rich_map(obj: dict) -> dict:
@@ -290,13 +330,15 @@ def _rich_map(obj: dict) -> dict:
     for area in obj["drivable_areas"]:
         if area["id"].startswith("road_"):
             area["type"] = "roadblock"
-    obj["drivable_areas"].append({"id": "park_0", "polygon": [[20, 20], [40, 20], [40, 40], [20, 40]],
-                                  "type": "car_park"})
+    obj["drivable_areas"].append(
+        {"id": "park_0", "polygon": [[20, 20], [40, 20], [40, 40], [20, 40]], "type": "car_park"}
+    )
     obj["roadblock_connectors"] = [{"id": f"rbc_{a}_{b}", "polygon": junction} for a, b in sorted(pairs)]
     obj["walkways"] = [{"id": "walk_0", "polygon": [[-20, 20], [-14, 20], [-14, 40], [-20, 40]]}]
     line = [[-9, 13], [-1, 13], [-1, 14], [-9, 14]]
-    obj["stop_lines"] = [{"id": f"stop_{a}", "polygon": line, "type": "traffic_light"}
-                         for a in sorted({a for a, _ in pairs})]
+    obj["stop_lines"] = [
+        {"id": f"stop_{a}", "polygon": line, "type": "traffic_light"} for a in sorted({a for a, _ in pairs})
+    ]
     return obj
 
 
@@ -330,15 +372,24 @@ def test_map_layers_and_changing_routes(log_paths, tmp_path, originals):
     log = open_log(dst)
     m = log.map
     assert np.array_equal(m.lane_polygon("in_1_1"), np.array(SQUARE))
-    assert np.array_equal(m.lane_polygon("in_1_0"), np.concatenate(
-        [m.lanes["in_1_0"]["left_boundary"], m.lanes["in_1_0"]["right_boundary"][::-1]]))
-    assert m.drivable_area_types == {"road_0": "roadblock", "road_1": "roadblock", "road_2": "roadblock",
-                                     "junction_0": "generic", "park_0": "car_park"}
+    assert np.array_equal(
+        m.lane_polygon("in_1_0"),
+        np.concatenate([m.lanes["in_1_0"]["left_boundary"], m.lanes["in_1_0"]["right_boundary"][::-1]]),
+    )
+    assert m.drivable_area_types == {
+        "road_0": "roadblock",
+        "road_1": "roadblock",
+        "road_2": "roadblock",
+        "junction_0": "generic",
+        "park_0": "car_park",
+    }
     assert m.roadblocks == ("road_0", "road_1", "road_2")
     assert sorted(m.roadblock_connectors) == ["rbc_0_1", "rbc_0_2", "rbc_1_0", "rbc_1_2", "rbc_2_0", "rbc_2_1"]
     assert list(m.walkways) == ["walk_0"] and m.stop_lines["stop_1"]["type"] == "traffic_light"
     assert [(t - T0, r.lane_ids, r.roadblock_ids) for t, r in log.routes] == [
-        (3 * SEC, tuple(ROUTE_A), ()), (45 * SEC // 10, tuple(ROUTE_B["lane_ids"]), tuple(ROUTE_B["roadblock_ids"]))]
+        (3 * SEC, tuple(ROUTE_A), ()),
+        (45 * SEC // 10, tuple(ROUTE_B["lane_ids"]), tuple(ROUTE_B["roadblock_ids"])),
+    ]
     assert log.route_lane_ids == tuple(ROUTE_A)
 
     scenes = list(scenes_from_log(log))
@@ -357,8 +408,16 @@ def test_map_layers_and_changing_routes(log_paths, tmp_path, originals):
             assert len(s.route_centerline) < len(b.route_centerline)
     s = scenes[-1]
     kinds = {e.kind for e in s.map_elements}
-    assert kinds == {"lane", "lane_connector", "intersection", "drivable_area", "crosswalk",
-                     "roadblock_connector", "walkway", "stop_line"}
+    assert kinds == {
+        "lane",
+        "lane_connector",
+        "intersection",
+        "drivable_area",
+        "crosswalk",
+        "roadblock_connector",
+        "walkway",
+        "stop_line",
+    }
     by_id = {(e.kind, e.id): e for e in s.map_elements}
     assert by_id["drivable_area", "park_0"].type == "car_park"
     assert by_id["drivable_area", "junction_0"].type == "generic"
@@ -380,11 +439,14 @@ def test_map_layers_and_changing_routes(log_paths, tmp_path, originals):
     assert score_scene(lanes_only, lanes_only.human_future, "v2")["ddc"] < 1.0
 
 
-@pytest.mark.parametrize("route_b, expect", [
-    ({"lane_ids": ["conn_1_2_1"], "roadblock_ids": ["road_9"]}, "route roadblock 'road_9'"),
-    ({"lane_ids": ["conn_1_2_1"], "roadblock_ids": ["junction_0"]}, "route roadblock 'junction_0'"),
-    ({"lane_ids": ["conn_1_2_1", "nowhere"]}, "route lane 'nowhere' not in the map"),
-])
+@pytest.mark.parametrize(
+    "route_b, expect",
+    [
+        ({"lane_ids": ["conn_1_2_1"], "roadblock_ids": ["road_9"]}, "route roadblock 'road_9'"),
+        ({"lane_ids": ["conn_1_2_1"], "roadblock_ids": ["junction_0"]}, "route roadblock 'junction_0'"),
+        ({"lane_ids": ["conn_1_2_1", "nowhere"]}, "route lane 'nowhere' not in the map"),
+    ],
+)
 def test_routes_are_checked_against_the_map(log_paths, tmp_path, route_b, expect):
     bad = tmp_path / "bad_route.mcap"
     _with_map_and_routes(log_paths[0], bad, route_b=route_b)
@@ -413,12 +475,15 @@ def _bad_area_type(obj):
     return obj
 
 
-@pytest.mark.parametrize("change, expect", [
-    (_dup_area, "drivable_areas id 'road_0' appears twice"),
-    (_clash, "is both a lane and a lane connector"),
-    (_bad_stop, "stop_lines/0/type"),
-    (_bad_area_type, "drivable_areas/0/type"),
-])
+@pytest.mark.parametrize(
+    "change, expect",
+    [
+        (_dup_area, "drivable_areas id 'road_0' appears twice"),
+        (_clash, "is both a lane and a lane connector"),
+        (_bad_stop, "stop_lines/0/type"),
+        (_bad_area_type, "drivable_areas/0/type"),
+    ],
+)
 def test_map_is_checked(log_paths, tmp_path, change, expect):
     bad = tmp_path / "bad_map.mcap"
     _with_map_and_routes(log_paths[0], bad, change_map=change)
@@ -429,8 +494,10 @@ def test_map_is_checked(log_paths, tmp_path, change, expect):
 # ------------------------------------------------------------------------- frame tokens
 def _with_tokens(src: Path, dst: Path, tokens: dict[int, str]) -> None:
     msgs, meta = read_messages(src)
-    msgs += [json_message(L.FRAME_TOKEN_TOPIC, "brainwam.FrameToken", {"timestamp_ns": t, "token": tok}, t)
-             for t, tok in tokens.items()]
+    msgs += [
+        json_message(L.FRAME_TOKEN_TOPIC, "brainwam.FrameToken", {"timestamp_ns": t, "token": tok}, t)
+        for t, tok in tokens.items()
+    ]
     write_messages(dst, msgs, meta)
 
 
@@ -444,8 +511,12 @@ def test_frame_tokens_name_scenes(log_paths, tmp_path, originals):
     log = open_log(dst)
     assert log.frame_tokens == tokens
     scenes = list(scenes_from_log(log))
-    expect = [scene_token(log.log_id, s.timestamp_ns) if s.timestamp_ns == T0 + 3 * SEC
-              else f"tok{(s.timestamp_ns - T0) // (SEC // 2):04d}" for s in originals[2]]
+    expect = [
+        scene_token(log.log_id, s.timestamp_ns)
+        if s.timestamp_ns == T0 + 3 * SEC
+        else f"tok{(s.timestamp_ns - T0) // (SEC // 2):04d}"
+        for s in originals[2]
+    ]
     assert [s.token for s in scenes] == expect and expect[0] == "tok0004"
     assert all(np.array_equal(s.target, b.target) for s, b in zip(scenes, originals[2]))
 
@@ -453,8 +524,13 @@ def test_frame_tokens_name_scenes(log_paths, tmp_path, originals):
     wanted = {"tok0004", "tok0009", scene_token(log.log_id, T0 + 3 * SEC), "tok9999"}
     picked = list(scenes_from_log(log, tokens=wanted, stats=stats))
     assert [s.token for s in picked] == [expect[0], expect[2], "tok0009"]
-    assert stats == {"anchors": 21, "scenes": 3, "history before log start": 4, "future past log end": 8,
-                     "not in tokens": 6}
+    assert stats == {
+        "anchors": 21,
+        "scenes": 3,
+        "history before log start": 4,
+        "future past log end": 8,
+        "not in tokens": 6,
+    }
     with pytest.raises(UserError):
         list(scenes_from_log(log, tokens="tok0004"))
 
@@ -475,6 +551,7 @@ def _is_pose(data: bytes) -> bool:
 def test_a_gap_drops_the_scenes_that_cross_it(log_paths, tmp_path, originals, topic):
     """Messages between 7.5 and 8.5 s dropped: scenes whose 6 s window (t0 - 2 ... t0 + 4 s)
     overlaps the gap go; the others are the scenes the whole log gives."""
+
     def drop(tp, s, e, t, d):
         if tp == topic and T0 + 75 * SEC // 10 < t < T0 + 85 * SEC // 10 and (tp != L.TF_TOPIC or _is_pose(d)):
             return None
@@ -489,8 +566,13 @@ def test_a_gap_drops_the_scenes_that_cross_it(log_paths, tmp_path, originals, to
     assert [s.timestamp_ns - T0 for s in scenes] == [2 * SEC, 25 * SEC // 10, 3 * SEC, 35 * SEC // 10]
     assert [scene_digest(s) for s in scenes] == [scene_digest(s) for s in originals[0][:4]]
     front_frames = 20 if topic == FRONT else 21
-    assert stats == {"anchors": front_frames, "scenes": 4, "history before log start": 4,
-                     "future past log end": front_frames - 13, "time gap": 5}
+    assert stats == {
+        "anchors": front_frames,
+        "scenes": 4,
+        "history before log start": 4,
+        "future past log end": front_frames - 13,
+        "time gap": 5,
+    }
 
 
 def test_gaps_of_other_cameras_drop_only_their_frames(three_view, tmp_path):
@@ -521,13 +603,20 @@ def test_gaps_of_other_cameras_drop_only_their_frames(three_view, tmp_path):
     write_messages(dst, out, meta)
     log = open_log(dst)
     assert log.camera_names == ("front", "left", "right", "back", "left_side")
-    assert sorted(log.gaps) == [Gap("/cam_back/image_rect_compressed", T0 + 25 * SEC // 10, T0 + 35 * SEC // 10),
-                                Gap("/cam_left/image_rect_compressed", T0 + 2 * SEC, T0 + 3 * SEC)]
+    assert sorted(log.gaps) == [
+        Gap("/cam_back/image_rect_compressed", T0 + 25 * SEC // 10, T0 + 35 * SEC // 10),
+        Gap("/cam_left/image_rect_compressed", T0 + 2 * SEC, T0 + 3 * SEC),
+    ]
     stats: dict[str, int] = {}
     scenes = list(scenes_from_log(log, stats=stats))
     assert [s.timestamp_ns - T0 for s in scenes] == [2 * SEC, 3 * SEC]
-    assert stats == {"anchors": 15, "scenes": 2, "history before log start": 4, "future past log end": 8,
-                     "camera left frame missing": 1}
+    assert stats == {
+        "anchors": 15,
+        "scenes": 2,
+        "history before log start": 4,
+        "future past log end": 8,
+        "camera left frame missing": 1,
+    }
     assert scenes[0].camera_names == ("front", "left", "right", "back", "left_side")
     assert scenes[1].camera_names == ("front", "left", "right", "left_side")
     assert scenes[0].images["back"] == scenes[0].images["front"] == scenes[0].images["left_side"]
@@ -566,7 +655,7 @@ def test_ten_hz_cameras_give_two_hz_scenes(log_paths, tmp_path, originals):
     assert len(log.front_frames) == 101 and log.gaps == []
     assert [scene_digest(s) for s in scenes_from_log(log)] == [scene_digest(s) for s in originals[2]]
     every: dict[str, int] = {}
-    assert len(list(scenes_from_log(log, scene_rate_hz=None, stats=every))) == 41     # 2.0 ... 6.0 s
+    assert len(list(scenes_from_log(log, scene_rate_hz=None, stats=every))) == 41  # 2.0 ... 6.0 s
     assert every["anchors"] == 101
     slow: dict[str, int] = {}
     got = [s.timestamp_ns - T0 for s in scenes_from_log(log, scene_rate_hz=1.0, stats=slow)]
@@ -585,8 +674,13 @@ def test_twelve_hz_jittered_cameras(log_paths, tmp_path):
     dt = np.diff([s.timestamp_ns for s in scenes]) / SEC
     assert len(scenes) >= 8 and np.all((dt >= 0.44) & (dt <= 0.56)), dt
     # the last frame is at 9.92 s: the anchor at 5.99 s has no frame within 60 ms of 9.99 s
-    assert stats == {"anchors": 21, "scenes": 8, "history before log start": 4, "future past log end": 8,
-                     "future front frame missing": 1}
+    assert stats == {
+        "anchors": 21,
+        "scenes": 8,
+        "history before log start": 4,
+        "future past log end": 8,
+        "future front frame missing": 1,
+    }
     frames = open_log(dst, validate_images=False).front_frames
     for s in scenes:
         assert s.timestamp_ns in frames
@@ -634,6 +728,7 @@ def test_docs_field_table_matches_the_schemas():
 
         def names(cell):
             return tuple(re.findall(r"`([^`]+)`", cell))
+
         documented.add((cells[0].strip("`"), cells[1], names(cells[2]), names(cells[3])))
     expected = {row for name, schema in SCHEMAS.items() for row in _schema_rows(name, schema)}
     assert documented == expected
@@ -647,8 +742,15 @@ def test_a_missing_camera_mount_names_the_calibration(log_paths, tmp_path):
     from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 
     bad = tmp_path / "no_mount.mcap"
-    rewrite(log_paths[2], bad, lambda topic, s, e, t, d: None if (
-        topic == L.TF_TOPIC and FrameTransform.FromString(d).child_frame_id == "cam_front") else (topic, s, e, t, d))
+    rewrite(
+        log_paths[2],
+        bad,
+        lambda topic, s, e, t, d: (
+            None
+            if (topic == L.TF_TOPIC and FrameTransform.FromString(d).child_frame_id == "cam_front")
+            else (topic, s, e, t, d)
+        ),
+    )
     msg = _err(bad)
     assert "topic /cam_front/camera_info" in msg and "log time 10.000 s" in msg and "base_link->cam_front" in msg
 
@@ -659,7 +761,16 @@ def test_agent_velocity_must_be_a_number(log_paths, tmp_path):
     def change(e):
         next(kv for kv in e.metadata if kv.key == "vx").value = "fast"
 
-    rewrite(log_paths[2], bad, lambda topic, s, e, t, d: (
-        topic, s, e, t, _set_meta(d, t, T0 + 15 * SEC // 10, change) if topic == L.AGENTS_TOPIC else d))
+    rewrite(
+        log_paths[2],
+        bad,
+        lambda topic, s, e, t, d: (
+            topic,
+            s,
+            e,
+            t,
+            _set_meta(d, t, T0 + 15 * SEC // 10, change) if topic == L.AGENTS_TOPIC else d,
+        ),
+    )
     msg = _err(bad)
     assert "topic /markers/agents" in msg and "log time 1.500 s" in msg and "'fast'" in msg

@@ -90,8 +90,11 @@ def test_expert_stays_on_road_and_never_collides(log_paths):
 def check_red_lights(path) -> int | None:
     """Stop-line crossings checked (None without a signalised route); asserts none on red."""
     log = open_log(path, validate_images=False)
-    conns = [lid for lid in log.route_lane_ids if lid in log.map.lane_connectors
-             and log.map.lane_connectors[lid]["has_traffic_light"]]
+    conns = [
+        lid
+        for lid in log.route_lane_ids
+        if lid in log.map.lane_connectors and log.map.lane_connectors[lid]["has_traffic_light"]
+    ]
     if not conns:
         return None
     cid = conns[0]
@@ -99,7 +102,8 @@ def check_red_lights(path) -> int | None:
     entry_dir = np.diff(log.map.lane_connectors[cid]["centerline"][:2], axis=0)[0]
     entry_dir /= np.linalg.norm(entry_dir)
     front = log.poses[:, :2] + log.vehicle.rear_axle_to_front * np.stack(
-        [np.cos(log.poses[:, 2]), np.sin(log.poses[:, 2])], 1)
+        [np.cos(log.poses[:, 2]), np.sin(log.poses[:, 2])], 1
+    )
     past = (front - stop) @ entry_dir > 0
     crossings = np.nonzero(~past[:-1] & past[1:])[0]
     for i in crossings:

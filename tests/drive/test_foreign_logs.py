@@ -49,7 +49,7 @@ def test_log_written_with_mcap_protobuf_support(log_paths, tmp_path):
         r = make_reader(f)
         msgs = [(c.topic, s.name, c.message_encoding, s.data, m.log_time, m.data) for s, c, m in r.iter_messages()]
         meta = {m.name: dict(m.metadata) for m in r.iter_metadata()}
-    msgs.sort(key=lambda m: (m[0], m[4]))          # grouped by topic: chunks overlap in time
+    msgs.sort(key=lambda m: (m[0], m[4]))  # grouped by topic: chunks overlap in time
     with open(dst, "wb") as g:
         w = Writer(g, compression=CompressionType.NONE, chunk_size=64 * 1024)
         w.start(profile="", library="another-writer")
@@ -86,6 +86,7 @@ def _to_foxglove_json(sname: str, data: bytes) -> bytes:
                     fix(sub_node, sub)
             elif f.message_type is not None and f.message_type.full_name != "google.protobuf.Duration":
                 fix(node[f.name], v)
+
     fix(d, msg)
     if sname == "foxglove.CompressedImage":
         assert base64.b64decode(d["data"]) == msg.data

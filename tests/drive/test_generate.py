@@ -19,7 +19,7 @@ def test_same_seed_same_bytes_any_workers(tmp_path):
         assert (tmp_path / "a" / e["file"]).read_bytes() == (tmp_path / "b" / e["file"]).read_bytes()
     c = generate(tmp_path / "c", logs=2, seconds=7.0, seed=12, workers=1)
     assert [e["sha256"] for e in c["logs"]] != [e["sha256"] for e in a["logs"]]
-    assert not list((tmp_path / "a").glob(".*tmp*"))           # atomic writes leave no temp files
+    assert not list((tmp_path / "a").glob(".*tmp*"))  # atomic writes leave no temp files
 
 
 def test_bad_arguments(tmp_path):
@@ -36,10 +36,19 @@ def test_stage_program_writes_a_log_set(tmp_path):
     from stages.world_generate import PROGRAM, main
 
     assert PROGRAM.name == "world_generate" and PROGRAM.output_kind == "log-set" and not PROGRAM.inputs
-    params = PROGRAM.resolve_params({"logs": 1, "seconds": 7.0, "workers": 1, "views": 3,
-                                     "camera_width": 256, "camera_height": 128}, "stage world")
-    ctx = StageContext(stage="world", program="world_generate", params=params, seed=5, inputs={},
-                       work_dir=tmp_path / "work", out_dir=tmp_path / "out", checkpoint_dir=tmp_path / "ckpt")
+    params = PROGRAM.resolve_params(
+        {"logs": 1, "seconds": 7.0, "workers": 1, "views": 3, "camera_width": 256, "camera_height": 128}, "stage world"
+    )
+    ctx = StageContext(
+        stage="world",
+        program="world_generate",
+        params=params,
+        seed=5,
+        inputs={},
+        work_dir=tmp_path / "work",
+        out_dir=tmp_path / "out",
+        checkpoint_dir=tmp_path / "ckpt",
+    )
     summary = main(ctx)
     assert summary["logs"] == 1 and summary["seed"] == 5
     manifest = json.loads((tmp_path / "out" / "log_set.json").read_text())

@@ -21,7 +21,7 @@ def test_scene_shapes_and_frames(scenes, log_paths):
     from drive.logs.reader import open_log
 
     sc = scenes[log_paths[2].stem]
-    assert len(sc) == 21 - 4 - 8            # 10 s at 2 Hz: anchors with 2 s past and 4 s future
+    assert len(sc) == 21 - 4 - 8  # 10 s at 2 Hz: anchors with 2 s past and 4 s future
     s = sc[3]
     assert s.ego_history.shape == (4, 3) and s.ego_history.dtype == np.float32
     assert s.target.shape == (8, 3) and s.target.dtype == np.float32
@@ -40,14 +40,15 @@ def test_scene_shapes_and_frames(scenes, log_paths):
     cam = log.cameras["front"]
     i = int(np.searchsorted(cam.times, s.timestamp_ns))
     assert s.images["front"] == cam.jpegs[i]
-    assert s.future_front == tuple(cam.jpegs[i + 1: i + 9])
+    assert s.future_front == tuple(cam.jpegs[i + 1 : i + 9])
 
 
 def test_targets_are_the_future_in_the_current_frame(scenes):
     for sc in scenes.values():
         for s in sc:
-            assert np.allclose(to_global(s.target.astype(np.float64), s.ego_pose)[:, :2],
-                               s.human_trajectory[:, :2], atol=1e-3)
+            assert np.allclose(
+                to_global(s.target.astype(np.float64), s.ego_pose)[:, :2], s.human_trajectory[:, :2], atol=1e-3
+            )
             assert np.allclose(to_local(s.past_human_trajectory[-1:], s.ego_pose), 0.0, atol=1e-9)
             # moving forward in x, with the step sizes the logged speed allows
             steps = np.linalg.norm(np.diff(np.r_[np.zeros((1, 2)), s.target[:, :2]], axis=0), axis=1)
@@ -69,10 +70,10 @@ def test_splits_are_by_log(scenes, log_paths):
         assert {s.split for s in sc} == {split_of(log_id, 0)}
     ids = [f"log-{i}" for i in range(2000)]
     got = [split_of(i, 3) for i in ids]
-    assert got == [split_of(i, 3) for i in ids]                 # deterministic
+    assert got == [split_of(i, 3) for i in ids]  # deterministic
     frac = {k: got.count(k) / len(got) for k in ("train", "val", "test")}
     assert 0.75 < frac["train"] < 0.85 and 0.07 < frac["val"] < 0.13 and 0.07 < frac["test"] < 0.13
-    assert got != [split_of(i, 4) for i in ids]                 # the seed reshuffles
+    assert got != [split_of(i, 4) for i in ids]  # the seed reshuffles
     p = log_paths[0]
     mine = split_of(p.stem, 0)
     other = next(k for k in ("train", "val", "test") if k != mine)
@@ -94,7 +95,7 @@ def test_instruction_bytes():
     b = instruction_bytes("Turn left at the intersection ahead.")
     assert b.dtype == np.uint8 and b.shape == (64,)
     assert bytes(b[: b.nonzero()[0][-1] + 1]).decode() == "Turn left at the intersection ahead."
-    long = instruction_bytes("é" * 40)                          # 80 bytes: cut on a character boundary
+    long = instruction_bytes("é" * 40)  # 80 bytes: cut on a character boundary
     assert bytes(long[long != 0]).decode() == "é" * 32
-    odd = instruction_bytes("a" + "é" * 40)                     # the 64th byte would split a character
+    odd = instruction_bytes("a" + "é" * 40)  # the 64th byte would split a character
     assert bytes(odd[odd != 0]).decode() == "a" + "é" * 31

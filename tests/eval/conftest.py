@@ -15,7 +15,7 @@ import pytest
 from pipeline.program import InputArtifact, StageContext
 
 LOGS = 2
-SECONDS = 7.5          # 4 scene anchors per log at 2 Hz
+SECONDS = 7.5  # 4 scene anchors per log at 2 Hz
 
 
 @dataclass(frozen=True)
@@ -33,8 +33,16 @@ def artifact(name: str, kind: str, path: Path, version: int = 1) -> InputArtifac
 
 def make_ctx(program, params: dict, inputs: dict[str, InputArtifact], out: Path, seed: int = 0) -> StageContext:
     resolved = program.resolve_params(params, program.name)
-    return StageContext(program.name, program.name, resolved, seed, inputs, out.parent / f"{out.name}-work", out,
-                        out.parent / f"{out.name}-ckpt")
+    return StageContext(
+        program.name,
+        program.name,
+        resolved,
+        seed,
+        inputs,
+        out.parent / f"{out.name}-work",
+        out,
+        out.parent / f"{out.name}-ckpt",
+    )
 
 
 @pytest.fixture(scope="session")
@@ -51,18 +59,22 @@ def eval_data(tmp_path_factory) -> EvalData:
     generate(root / "logs", logs=LOGS, seconds=SECONDS, seed=0)
     logs = find_logs(root / "logs")
     quiet = lambda msg: None  # noqa: E731
-    build_cache(logs, root / "latent", root / "latent-shards", BuildConfig(LAYOUTS["tiny"]), input_digest="t",
-                echo=quiet)
-    build_metric_cache(logs, root / "metric", root / "metric-parts",
-                       MetricCacheConfig(splits=("train", "val", "test")), echo=quiet)
+    build_cache(
+        logs, root / "latent", root / "latent-shards", BuildConfig(LAYOUTS["tiny"]), input_digest="t", echo=quiet
+    )
+    build_metric_cache(
+        logs, root / "metric", root / "metric-parts", MetricCacheConfig(splits=("train", "val", "test")), echo=quiet
+    )
     save_model(root / "model", model.build("tiny", seed=0), "tiny", "brainwam", seed=0)
     return EvalData(root, root / "logs", root / "latent", root / "metric", root / "model")
 
 
 def eval_inputs(data: EvalData, model_dir: Path | None = None) -> dict[str, InputArtifact]:
-    return {"model": artifact("model", "checkpoint", model_dir or data.model),
-            "metric_cache": artifact("metric_cache", "metric-cache", data.metric),
-            "latent_cache": artifact("latent_cache", "latent-cache", data.latent)}
+    return {
+        "model": artifact("model", "checkpoint", model_dir or data.model),
+        "metric_cache": artifact("metric_cache", "metric-cache", data.metric),
+        "latent_cache": artifact("latent_cache", "latent-cache", data.latent),
+    }
 
 
 EVAL_KS = [0, 2, 3]
@@ -74,6 +86,7 @@ def eval_report(eval_data, tmp_path_factory) -> tuple[Path, dict]:
     import stages.eval_async as ev
 
     out = tmp_path_factory.mktemp("eval") / "out"
-    summary = ev.main(make_ctx(ev.PROGRAM, {"video_steps": EVAL_KS, "plots": 2, "batch_size": 3},
-                               eval_inputs(eval_data), out))
+    summary = ev.main(
+        make_ctx(ev.PROGRAM, {"video_steps": EVAL_KS, "plots": 2, "batch_size": 3}, eval_inputs(eval_data), out)
+    )
     return out, summary

@@ -8,8 +8,16 @@ from pipeline.program import registered_programs
 from pipeline.spec import load_spec
 from stages.compare_reports import ROWS
 
-ROW_VARIANTS = {"vla_only": "vla-only", "wam_only": "wam-only", "tri_mot": "tri-mot", "brainwam": "brainwam",
-                "cab_only": "cab-only", "cif_only": "cif-only", "full_finetune": "brainwam", "ego_both": "brainwam"}
+ROW_VARIANTS = {
+    "vla_only": "vla-only",
+    "wam_only": "wam-only",
+    "tri_mot": "tri-mot",
+    "brainwam": "brainwam",
+    "cab_only": "cab-only",
+    "cif_only": "cif-only",
+    "full_finetune": "brainwam",
+    "ego_both": "brainwam",
+}
 
 
 @pytest.fixture(scope="module")
@@ -43,10 +51,16 @@ def test_every_variant_shares_one_of_each_upstream_artifact(spec):
     assert len(coords) == 6
     for c in coords:
         wam = "wam_ego_both" if c == "coord_ego_both" else "wam"
-        assert (upstream(spec, c, "wam"), upstream(spec, c, "vla"), upstream(spec, c, "cache")) == (wam, "vla",
-                                                                                                  "latents")
-    assert [n for n, s in spec.stages.items() if s.program in ("train_wam", "train_vla")] == ["wam", "vla",
-                                                                                            "wam_ego_both"]
+        assert (upstream(spec, c, "wam"), upstream(spec, c, "vla"), upstream(spec, c, "cache")) == (
+            wam,
+            "vla",
+            "latents",
+        )
+    assert [n for n, s in spec.stages.items() if s.program in ("train_wam", "train_vla")] == [
+        "wam",
+        "vla",
+        "wam_ego_both",
+    ]
     assert [n for n, s in spec.stages.items() if s.program == "cache_latents"] == ["latents"]
 
 
@@ -57,8 +71,11 @@ def test_the_ego_token_row_differs_from_brainwam_in_the_ego_token_alone(spec):
     assert ego.params.pop("ego_token") == "both" and wam_ego.params.pop("ego_token") == "both"
     assert ego.params == base.params and wam_ego.params == wam.params
     assert wam_ego.inputs == wam.inputs and ego.inputs["vla"] == base.inputs["vla"] == "vla"
-    others = [s for n, s in spec.stages.items() if s.program in ("train_wam", "train_coord")
-              and n not in ("wam_ego_both", "coord_ego_both")]
+    others = [
+        s
+        for n, s in spec.stages.items()
+        if s.program in ("train_wam", "train_coord") and n not in ("wam_ego_both", "coord_ego_both")
+    ]
     assert all("ego_token" not in s.params for s in others)  # the paper's placement, the default
     assert spec.stages["ablation_table"].inputs["ego_both"] == "eval_ego_both"
 
@@ -70,8 +87,11 @@ def test_the_spec_binds_to_the_registered_programs(spec, monkeypatch):
     import importlib.util
 
     programs = registered_programs()
-    missing = sorted(p for p in {s.program for s in spec.stages.values()}
-                     if p not in programs or importlib.util.find_spec(programs[p]) is None)
+    missing = sorted(
+        p
+        for p in {s.program for s in spec.stages.values()}
+        if p not in programs or importlib.util.find_spec(programs[p]) is None
+    )
     if missing:
         pytest.skip(f"programs not registered yet: {missing}")
     bound = bind(spec)

@@ -20,17 +20,21 @@ KS = [0, 1, 3]
 def bench(eval_data, eval_report, tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "out"
     report_dir, _ = eval_report
-    inputs = {"model": artifact("model", "checkpoint", eval_data.model),
-              "report": artifact("eval", "report", report_dir)}
+    inputs = {
+        "model": artifact("model", "checkpoint", eval_data.model),
+        "report": artifact("eval", "report", report_dir),
+    }
     import torch
 
     threads = torch.get_num_threads()
     try:
-        summary = bl.main(make_ctx(bl.PROGRAM, {"video_steps": KS, "warmup": 1, "repeats": 3, "threads": 1,
-                                                 "joint_steps": 4},
-                                   inputs, out))
+        summary = bl.main(
+            make_ctx(
+                bl.PROGRAM, {"video_steps": KS, "warmup": 1, "repeats": 3, "threads": 1, "joint_steps": 4}, inputs, out
+            )
+        )
     finally:
-        torch.set_num_threads(threads)           # the stage sets it for its whole process
+        torch.set_num_threads(threads)  # the stage sets it for its whole process
     return out, summary, read_report(report_dir)
 
 
@@ -50,7 +54,9 @@ def test_every_setting_is_timed_with_its_statistics(bench):
 
 def test_caching_runs_one_video_pass_per_video_step_and_the_prefix_once(bench):
     out, _, _ = bench
-    rows = {(r["schedule"], r["video_steps"], r["cache"]): r for r in json.loads((out / "latency.json").read_text())["rows"]}
+    rows = {
+        (r["schedule"], r["video_steps"], r["cache"]): r for r in json.loads((out / "latency.json").read_text())["rows"]
+    }
     for k in KS:
         cached, full = rows[("async", k, True)], rows[("async", k, False)]
         # k denoising passes plus the recording pass of the first action step.
@@ -68,13 +74,17 @@ def test_the_table_joins_eval_scores_and_the_plot_is_written(bench):
     md = (out / "latency.md").read_text()
     data = json.loads((out / "latency.json").read_text())
     lines = table_lines(data, report)
-    assert [(ln["schedule"], ln["video_steps"]) for ln in lines] == [("async", 0), ("async", 1), ("async", 3),
-                                                                      ("joint", 4)]
+    assert [(ln["schedule"], ln["video_steps"]) for ln in lines] == [
+        ("async", 0),
+        ("async", 1),
+        ("async", 3),
+        ("joint", 4),
+    ]
     k0 = next(r for r in report["rows"] if r["method"] == "brainwam" and r["video_steps"] == 0)
     row0 = next(ln for ln in md.splitlines() if ln.startswith("| async | 0 |")).split("|")
     assert row0[6].strip() == f"{100 * k0['pdms']:.1f}" and row0[7].strip() == f"{100 * k0['epdms']:.1f}"
     row1 = next(ln for ln in md.splitlines() if ln.startswith("| async | 1 |")).split("|")
-    assert row1[6].strip() == "–"                     # the report has no 1-step row
+    assert row1[6].strip() == "–"  # the report has no 1-step row
     # the speed-up is paired: 1 / the median of the per-round ratios cached / recomputed
     rows = {(r["schedule"], r["video_steps"], r["cache"]): r for r in data["rows"]}
     c, r = rows[("async", 0, True)]["times_ms"], rows[("async", 0, False)]["times_ms"]
@@ -90,8 +100,9 @@ def test_rounds_are_paired_and_the_load_is_recorded(bench):
     timing = data["timing"]
     assert (timing["method"], timing["order"], timing["pairs"], timing["warmup"]) == ("paired", "rotate", 3, 1)
     # every setting, the three floor pieces and the matmul peak share the rounds
-    assert timing["variants"] == [bl.setting_name(r["schedule"], r["video_steps"], r["cache"]) for r in data["rows"]] \
-        + ["piece/wam_pass", "piece/vlm_prefix", "piece/expert_step", "peak/matmul"]
+    assert timing["variants"] == [
+        bl.setting_name(r["schedule"], r["video_steps"], r["cache"]) for r in data["rows"]
+    ] + ["piece/wam_pass", "piece/vlm_prefix", "piece/expert_step", "peak/matmul"]
     for key in ("load_before", "load_after"):
         assert set(timing[key]) == {"load_avg_1min", "cores", "overloaded"}
     assert data["cores"] >= 1 and data["load_overloaded"] == (data["load_avg_1min"] > data["cores"])
@@ -103,27 +114,33 @@ def test_the_floor_is_the_passes_times_the_pieces_of_the_same_round(bench):
     data = json.loads((out / "latency.json").read_text())
     pieces = data["pieces"]
     assert set(pieces) == {"wam_pass", "vlm_prefix", "expert_step"}
-    assert pieces["wam_pass"]["layer_counts"] == {"video_layer": 2}               # the backbone alone
+    assert pieces["wam_pass"]["layer_counts"] == {"video_layer": 2}  # the backbone alone
     assert pieces["vlm_prefix"]["layer_counts"] == {"vlm_layer": 2, "vlm_vision": 1}
     assert pieces["expert_step"]["layer_counts"] == {"wam_expert_layer": 2, "vla_expert_layer": 2}
     w, p, e = (pieces[n]["times_ms"] for n in ("wam_pass", "vlm_prefix", "expert_step"))
     for row in data["rows"]:
         assert row["action_steps"] == (4 if row["schedule"] == "joint" else 3)
-        floors = [row["video_backbone_passes"] * a + row["vlm_backbone_passes"] * b + row["action_steps"] * c
-                  for a, b, c in zip(w, p, e)]
+        floors = [
+            row["video_backbone_passes"] * a + row["vlm_backbone_passes"] * b + row["action_steps"] * c
+            for a, b, c in zip(w, p, e)
+        ]
         ratios = sorted(t / f for t, f in zip(row["times_ms"], floors))
         assert row["latency_over_floor"]["median"] == pytest.approx(ratios[1])
         assert (row["latency_over_floor"]["min"], row["latency_over_floor"]["max"]) == pytest.approx(
-            (ratios[0], ratios[-1]))
+            (ratios[0], ratios[-1])
+        )
         assert row["floor_ms"] == pytest.approx(sorted(floors)[1])
         # the same on CPU time (read beside the wall clock in the same rounds)
         cw, cp, ce = (pieces[n]["cpu_times_ms"] for n in ("wam_pass", "vlm_prefix", "expert_step"))
         cpu = row["cpu_time"]
-        cpu_floors = [row["video_backbone_passes"] * a + row["vlm_backbone_passes"] * b + row["action_steps"] * c
-                      for a, b, c in zip(cw, cp, ce)]
+        cpu_floors = [
+            row["video_backbone_passes"] * a + row["vlm_backbone_passes"] * b + row["action_steps"] * c
+            for a, b, c in zip(cw, cp, ce)
+        ]
         assert len(cpu["times_ms"]) == 3 and cpu["p50_ms"] == pytest.approx(sorted(cpu["times_ms"])[1])
         assert cpu["latency_over_floor"]["median"] == pytest.approx(
-            sorted(t / f for t, f in zip(cpu["times_ms"], cpu_floors))[1])
+            sorted(t / f for t, f in zip(cpu["times_ms"], cpu_floors))[1]
+        )
         tag = bl.setting_name(row["schedule"], row["video_steps"], row["cache"])
         assert summary[f"{tag}/latency_over_floor"] == row["latency_over_floor"]["median"]
 
@@ -136,10 +153,10 @@ def test_flops_and_the_fraction_of_the_peak(bench):
     by_cache = {True: [], False: []}
     for row in data["rows"]:
         by_cache[row["cache"]].append(row)
-    for row in by_cache[False]:                       # not counted: FlopCounterMode costs ~10x a call
+    for row in by_cache[False]:  # not counted: FlopCounterMode costs ~10x a call
         assert row["flops"] is None and row["gflop_per_s"] is None and row["peak_fraction"] is None
     flops = {row["video_steps"]: row["flops"] for row in by_cache[True] if row["schedule"] == "async"}
-    assert flops[0] < flops[1] < flops[3]             # each video step adds a backbone pass
+    assert flops[0] < flops[1] < flops[3]  # each video step adds a backbone pass
     # each video step adds exactly one WAM pass's FLOPs (the piece the floor counts per pass)
     assert flops[3] - flops[1] == 2 * data["pieces"]["wam_pass"]["flops"]
     for row in by_cache[True]:
@@ -160,8 +177,10 @@ def test_the_markdown_prints_the_goals_beside_the_figures(bench):
     assert all("; CPU time: " in g for g in goals)
     data = json.loads((out / "latency.json").read_text())
     cached = [r for r in data["rows"] if r["schedule"] == "async" and r["cache"]]
-    for clock, get in (("wall clock", lambda r: r["latency_over_floor"]),
-                       ("CPU time", lambda r: r["cpu_time"]["latency_over_floor"])):
+    for clock, get in (
+        ("wall clock", lambda r: r["latency_over_floor"]),
+        ("CPU time", lambda r: r["cpu_time"]["latency_over_floor"]),
+    ):
         worst = max(cached, key=lambda r, get=get: get(r)["median"])
         verdict = "met" if get(worst)["median"] <= 1.05 else "NOT met"
         assert f"{clock}: {verdict} (highest {get(worst)['median']:.2f} at k = {worst['video_steps']})" in goals[1]
@@ -174,21 +193,34 @@ def test_a_loaded_machine_is_flagged_and_version_1_records_still_render():
     from drive.report.latency import latency_markdown
 
     row = {"schedule": "async", "video_steps": 0, "cache": True, "p50_ms": 10.0, "min_ms": 9.0}
-    old = {"config": "tiny", "variant": "brainwam", "device_name": "CPU", "dtype": "float32", "threads": 1,
-           "batch_size": 1, "action_steps": 3, "warmup": 2, "repeats": 10, "load_avg_1min": 3.5,
-           "rows": [row, dict(row, cache=False, p50_ms=20.0)]}
+    old = {
+        "config": "tiny",
+        "variant": "brainwam",
+        "device_name": "CPU",
+        "dtype": "float32",
+        "threads": 1,
+        "batch_size": 1,
+        "action_steps": 3,
+        "warmup": 2,
+        "repeats": 10,
+        "load_avg_1min": 3.5,
+        "rows": [row, dict(row, cache=False, p50_ms=20.0)],
+    }
     md = latency_markdown(old, None)
     assert "2 warm-up + 10 timed runs" in md and "Against the hardware" not in md
-    assert table_lines(old, None)[0]["speedup"] == 2.0             # unpaired: the ratio of the p50s
+    assert table_lines(old, None)[0]["speedup"] == 2.0  # unpaired: the ratio of the p50s
     hot = dict(old, cores=2, load_overloaded=True)
     assert "load average 3.50 on 2 cores — WARNING: load above the core count" in latency_markdown(hot, None)
 
 
 def test_bad_settings_are_refused(eval_data, tmp_path):
     inputs = {"model": artifact("model", "checkpoint", eval_data.model)}
-    for params, msg in (({"video_steps": [5]}, "video_steps: 5"), ({"repeats": 0}, "repeats: must be >= 1"),
-                        ({"threads": -1}, "threads: must be >= 0"),
-                        ({"joint_steps": 0}, "joint_steps: must be >= 1")):
+    for params, msg in (
+        ({"video_steps": [5]}, "video_steps: 5"),
+        ({"repeats": 0}, "repeats: must be >= 1"),
+        ({"threads": -1}, "threads: must be >= 0"),
+        ({"joint_steps": 0}, "joint_steps: must be >= 1"),
+    ):
         with pytest.raises(UserError, match=msg):
             bl.main(make_ctx(bl.PROGRAM, params, inputs, tmp_path / "x"))
 

@@ -37,11 +37,17 @@ def test_means_skip_nan_and_the_report_is_strict_json():
     rows = [flat_row(*scores(0.2)), flat_row(*scores(0.6, ec=0.5)), flat_row(*scores(1.0, ec=1.0))]
     m = mean_rows(rows)
     assert m["pdms"] == pytest.approx(0.6) and m["v2_ec"] == pytest.approx(0.75)
-    report = build_report({("brainwam", 1): rows[:1], ("human", None): rows, ("brainwam", 0): rows},
-                          3, {"variant": "brainwam", "action_steps": 3})
-    assert [(r["method"], r["video_steps"]) for r in report["rows"]] == [("brainwam", 0), ("brainwam", 1),
-                                                                         ("human", None)]
-    assert report["rows"][1]["v2_ec"] is None              # only NaN there -> null
+    report = build_report(
+        {("brainwam", 1): rows[:1], ("human", None): rows, ("brainwam", 0): rows},
+        3,
+        {"variant": "brainwam", "action_steps": 3},
+    )
+    assert [(r["method"], r["video_steps"]) for r in report["rows"]] == [
+        ("brainwam", 0),
+        ("brainwam", 1),
+        ("human", None),
+    ]
+    assert report["rows"][1]["v2_ec"] is None  # only NaN there -> null
     text = json.dumps(report, allow_nan=False)
     assert json.loads(text)["scenes"] == 3
     assert json_safe([float("inf"), 1.0]) == [None, 1.0]
@@ -51,10 +57,10 @@ def test_means_skip_nan_and_the_report_is_strict_json():
 
 
 def test_frames_link_to_their_predecessor_within_a_log():
-    scenes = link_previous([("c", "L1", 11.0), ("a", "L1", 10.0), ("b", "L1", 10.5), ("d", "L2", 10.5),
-                            ("e", "L2", 12.0)])
-    assert [(s.token, s.previous) for s in scenes] == [("a", None), ("b", "a"), ("c", "b"), ("d", None),
-                                                       ("e", None)]
+    scenes = link_previous(
+        [("c", "L1", 11.0), ("a", "L1", 10.0), ("b", "L1", 10.5), ("d", "L2", 10.5), ("e", "L2", 12.0)]
+    )
+    assert [(s.token, s.previous) for s in scenes] == [("a", None), ("b", "a"), ("c", "b"), ("d", None), ("e", None)]
 
 
 def test_batches_and_plot_picks():
@@ -63,14 +69,17 @@ def test_batches_and_plot_picks():
     assert pick_plot_scenes(2, 5) == [0, 1] and pick_plot_scenes(5, 0) == [] and pick_plot_scenes(5, 1) == [0]
 
 
-@pytest.mark.parametrize("edit, message", [
-    (lambda d: d.update(format="x"), "not a brainwam-eval-report"),
-    (lambda d: d.update(rows=[]), "'rows' missing or empty"),
-    (lambda d: d.update(scenes=0), "'scenes' must be a positive integer"),
-    (lambda d: d["rows"][1].pop("epdms"), r"rows\[1\]: missing key 'epdms'"),
-    (lambda d: d["rows"][0].update(pdms="high"), r"rows\[0\].pdms: expected a number"),
-    (lambda d: d["rows"][0].update(video_steps=1.5), r"rows\[0\].video_steps"),
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda d: d.update(format="x"), "not a brainwam-eval-report"),
+        (lambda d: d.update(rows=[]), "'rows' missing or empty"),
+        (lambda d: d.update(scenes=0), "'scenes' must be a positive integer"),
+        (lambda d: d["rows"][1].pop("epdms"), r"rows\[1\]: missing key 'epdms'"),
+        (lambda d: d["rows"][0].update(pdms="high"), r"rows\[0\].pdms: expected a number"),
+        (lambda d: d["rows"][0].update(video_steps=1.5), r"rows\[0\].video_steps"),
+    ],
+)
 def test_a_malformed_report_is_refused_naming_the_key(eval_report, tmp_path, edit, message):
     data = json.loads((eval_report[0] / "report.json").read_text())
     edit(data)
@@ -84,8 +93,10 @@ def test_a_malformed_report_is_refused_naming_the_key(eval_report, tmp_path, edi
 
 def test_compare_reports_builds_one_table(eval_report, tmp_path):
     report_dir, _ = eval_report
-    inputs = {"brainwam": artifact("eval_brainwam", "report", report_dir),
-              "vla_only": artifact("eval_vla", "report", report_dir)}
+    inputs = {
+        "brainwam": artifact("eval_brainwam", "report", report_dir),
+        "vla_only": artifact("eval_vla", "report", report_dir),
+    }
     summary = cr.main(make_ctx(cr.PROGRAM, {"video_steps": 2}, inputs, tmp_path / "out"))
     comp = json.loads((tmp_path / "out" / "comparison.json").read_text())
     labels = [r["label"] for r in comp["rows"]]
@@ -107,8 +118,11 @@ def test_compare_reports_refuses_incomparable_inputs(eval_report, tmp_path):
     (other / "report.json").write_text(json.dumps(data))
     good = artifact("eval_a", "report", report_dir)
     with pytest.raises(UserError, match="input brainwam .* scored other scenes than input cab_only"):
-        cr.main(make_ctx(cr.PROGRAM, {}, {"brainwam": good, "cab_only": artifact("eval_b", "report", other)},
-                         tmp_path / "o1"))
+        cr.main(
+            make_ctx(
+                cr.PROGRAM, {}, {"brainwam": good, "cab_only": artifact("eval_b", "report", other)}, tmp_path / "o1"
+            )
+        )
     with pytest.raises(UserError, match=r"no model row at 1 video steps \(has \[0, 2, 3\]\)"):
         cr.main(make_ctx(cr.PROGRAM, {"video_steps": 1}, {"brainwam": good}, tmp_path / "o2"))
     with pytest.raises(UserError, match="no report inputs"):

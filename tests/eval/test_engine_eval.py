@@ -15,7 +15,7 @@ import pytest
 
 from drive.report.summary import read_report
 
-pytestmark = pytest.mark.process      # every test here starts processes
+pytestmark = pytest.mark.process  # every test here starts processes
 
 SPEC = """
 [pipeline]
@@ -51,8 +51,10 @@ program = "compare_reports"
 inputs = {{ brainwam = "eval" }}
 """
 
-PROGRAMS = ",".join(["eval_async=stages.eval_async", "compare_reports=stages.compare_reports"]
-                    + [f"t_copy_{n}=tests.eval.plugins.copy_{n}" for n in ("latents", "metric", "model")])
+PROGRAMS = ",".join(
+    ["eval_async=stages.eval_async", "compare_reports=stages.compare_reports"]
+    + [f"t_copy_{n}=tests.eval.plugins.copy_{n}" for n in ("latents", "metric", "model")]
+)
 
 
 def test_pipeline_runs_eval_on_two_ranks_with_lineage(eval_data, tmp_path, cli, capsys, monkeypatch):
@@ -64,8 +66,7 @@ def test_pipeline_runs_eval_on_two_ranks_with_lineage(eval_data, tmp_path, cli, 
     monkeypatch.setenv("PYTHONPATH", str(REPO))
     monkeypatch.setenv("BRAINWAM_LOCAL_SLOTS", "3")
     spec = tmp_path / "spec.toml"
-    spec.write_text(SPEC.format(latent=eval_data.latent, metric=eval_data.metric,
-                                model=eval_data.model))
+    spec.write_text(SPEC.format(latent=eval_data.latent, metric=eval_data.metric, model=eval_data.model))
     res = cli("run", spec, "--json")
     assert res.rc == 0, res.err[-3000:]
     stages = res.json()["stages"]
@@ -81,14 +82,20 @@ def test_pipeline_runs_eval_on_two_ranks_with_lineage(eval_data, tmp_path, cli, 
         assert stages[upstream]["artifact"] in lineage
 
     # The same evaluation in one process gives the same rows.
-    art = {k: artifact(k, kind, path[s]) for k, kind, s in (("model", "model", "model"),
-                                                           ("metric_cache", "metric-cache", "metric"),
-                                                           ("latent_cache", "latent-cache", "latents"))}
+    art = {
+        k: artifact(k, kind, path[s])
+        for k, kind, s in (
+            ("model", "model", "model"),
+            ("metric_cache", "metric-cache", "metric"),
+            ("latent_cache", "latent-cache", "latents"),
+        )
+    }
     ev.main(make_ctx(ev.PROGRAM, {"video_steps": [0, 2], "plots": 0, "batch_size": 2}, art, tmp_path / "single"))
     capsys.readouterr()
     one = read_report(tmp_path / "single")
-    assert [(r["method"], r["video_steps"]) for r in one["rows"]] == [(r["method"], r["video_steps"])
-                                                                      for r in report["rows"]]
+    assert [(r["method"], r["video_steps"]) for r in one["rows"]] == [
+        (r["method"], r["video_steps"]) for r in report["rows"]
+    ]
     for a, b in zip(report["rows"], one["rows"]):
         for key in ("pdms", "epdms", "nc", "v2_ec", "ep"):
             assert (math.isnan(a[key]) and math.isnan(b[key])) or a[key] == pytest.approx(b[key], abs=1e-6), key
@@ -96,20 +103,25 @@ def test_pipeline_runs_eval_on_two_ranks_with_lineage(eval_data, tmp_path, cli, 
     # Warm starts plan in waves with a collective after each; 2 ranks equal 1 process.
     warm = read_report(path["eval_warm"])
     assert warm["warm_start_steps"] == 1 and report["warm_start_steps"] == 0
-    ev.main(make_ctx(ev.PROGRAM, {"video_steps": [2], "plots": 0, "batch_size": 2, "warm_start_steps": 1}, art,
-                     tmp_path / "single_warm"))
+    ev.main(
+        make_ctx(
+            ev.PROGRAM,
+            {"video_steps": [2], "plots": 0, "batch_size": 2, "warm_start_steps": 1},
+            art,
+            tmp_path / "single_warm",
+        )
+    )
     capsys.readouterr()
     for a, b in zip(warm["rows"], read_report(tmp_path / "single_warm")["rows"]):
         for key in ("pdms", "epdms", "v2_ec"):
             assert (math.isnan(a[key]) and math.isnan(b[key])) or a[key] == pytest.approx(b[key], abs=1e-6), key
     cold_plan = next(r for r in report["rows"] if r["method"] == "brainwam" and r["video_steps"] == 2)
     warm_plan = next(r for r in warm["rows"] if r["method"] == "brainwam")
-    assert warm_plan["ep"] != cold_plan["ep"]            # the plans changed
+    assert warm_plan["ep"] != cold_plan["ep"]  # the plans changed
 
     comp = json.loads((path["compare"] / "comparison.json").read_text())
     k2 = next(r for r in report["rows"] if r["method"] == "brainwam" and r["video_steps"] == 2)
     assert comp["rows"][0]["pdms"] == pytest.approx(k2["pdms"])
     # The tables are printed into the stage logs.
-    text = "".join(p.read_text() for s in ("eval", "compare")
-                   for p in (cli.store / "work" / s).rglob("attempt-*.log"))
+    text = "".join(p.read_text() for s in ("eval", "compare") for p in (cli.store / "work" / s).rglob("attempt-*.log"))
     assert "## NAVSIM v1 (PDMS)" in text and "| BrainWAM (stage 3 frozen) | 89.5 |" in text

@@ -29,8 +29,14 @@ def test_report_json_has_every_method_and_sub_metric(evaluated, eval_data):
     n = len(MetricCache(eval_data.metric))
     assert raw["scenes"] == n and n == LOGS * 4
     methods = [(r["method"], r["video_steps"]) for r in raw["rows"]]
-    assert methods == [("brainwam", 0), ("brainwam", 2), ("brainwam", 3), ("constant_velocity", None),
-                       ("human", None), ("pdm_closed", None)]
+    assert methods == [
+        ("brainwam", 0),
+        ("brainwam", 2),
+        ("brainwam", 3),
+        ("constant_velocity", None),
+        ("human", None),
+        ("pdm_closed", None),
+    ]
     for row in raw["rows"]:
         assert set(SCORE_KEYS) <= set(row) and row["scenes"] == n
         for key in ("pdms", "epdms", "nc", "dac", "ttc", "c", "ep", "v2_tlc", "v2_lk", "v2_hc"):
@@ -53,14 +59,23 @@ def test_rows_are_per_scene_means_and_tables_show_them(evaluated):
         lines = list(csv.DictReader(f))
     assert len(lines) == report["scenes"] * len(report["rows"])
     for row in report["rows"]:
-        mine = [ln for ln in lines if ln["method"] == row["method"]
-                and ln["video_steps"] == ("" if row["video_steps"] is None else str(row["video_steps"]))]
+        mine = [
+            ln
+            for ln in lines
+            if ln["method"] == row["method"]
+            and ln["video_steps"] == ("" if row["video_steps"] is None else str(row["video_steps"]))
+        ]
         assert len(mine) == report["scenes"]
         for key in ("pdms", "epdms", "ep", "v2_ttc"):
             assert row[key] == pytest.approx(sum(float(m[key]) for m in mine) / len(mine))
     scenes = json.loads((out / "scenes.json").read_text())
-    assert len(scenes["records"]) == len(lines) and scenes["columns"][:5] == ["token", "log", "timestamp_s",
-                                                                               "method", "video_steps"]
+    assert len(scenes["records"]) == len(lines) and scenes["columns"][:5] == [
+        "token",
+        "log",
+        "timestamp_s",
+        "method",
+        "video_steps",
+    ]
     tables = (out / "tables.md").read_text()
     human = next(r for r in report["rows"] if r["method"] == "human")
     v1_line = next(ln for ln in tables.splitlines() if ln.startswith("| Human"))
@@ -76,7 +91,7 @@ def test_ec_pairs_each_scene_with_the_frame_before_it(evaluated):
     firsts = {r["log"]: r["token"] for r in reversed(human)}
     for r in human:
         if r["token"] in firsts.values():
-            assert r["v2_ec"] is None              # no earlier frame: EC carries no weight
+            assert r["v2_ec"] is None  # no earlier frame: EC carries no weight
         else:
             assert r["v2_ec"] is not None and 0.0 <= r["v2_ec"] <= 1.0
 
@@ -95,8 +110,14 @@ def test_cached_features_give_the_same_plans_and_reruns_are_identical(eval_data,
     rows = {}
     for cache in (True, False):
         out = tmp_path / f"c{cache}"
-        ev.main(make_ctx(ev.PROGRAM, {"video_steps": [1], "plots": 0, "max_scenes": 3, "cache": cache},
-                         eval_inputs(eval_data), out))
+        ev.main(
+            make_ctx(
+                ev.PROGRAM,
+                {"video_steps": [1], "plots": 0, "max_scenes": 3, "cache": cache},
+                eval_inputs(eval_data),
+                out,
+            )
+        )
         rows[cache] = read_report(out)["rows"]
         assert not (out / "plots").exists()
     for a, b in zip(rows[True], rows[False]):
@@ -138,8 +159,14 @@ def test_a_scene_missing_from_the_latent_cache_is_named(eval_data, tmp_path):
 def test_waves_put_every_scene_after_its_previous_frame():
     from drive.report.score import EvalScene
 
-    scenes = [EvalScene("a0", "a", 0.0), EvalScene("a1", "a", 0.5, "a0"), EvalScene("a2", "a", 1.0, "a1"),
-              EvalScene("b0", "b", 0.0), EvalScene("b1", "b", 0.5, "b0"), EvalScene("b5", "b", 3.0)]
+    scenes = [
+        EvalScene("a0", "a", 0.0),
+        EvalScene("a1", "a", 0.5, "a0"),
+        EvalScene("a2", "a", 1.0, "a1"),
+        EvalScene("b0", "b", 0.0),
+        EvalScene("b1", "b", 0.5, "b0"),
+        EvalScene("b5", "b", 3.0),
+    ]
     assert ev.waves(scenes) == [[0, 3, 5], [1, 4], [2]]
     assert ev.plan_batches(scenes, 2, warm=True) == [[[0, 3], [5]], [[1, 4]], [[2]]]
     assert ev.plan_batches(scenes, 4, warm=False) == [[[0, 1, 2, 3], [4, 5]]]
@@ -147,5 +174,6 @@ def test_waves_put_every_scene_after_its_previous_frame():
 
 def test_warm_start_steps_are_checked(eval_data, tmp_path):
     with pytest.raises(UserError, match=r"warm_start_steps: must be in 0\.\.2"):
-        ev.main(make_ctx(ev.PROGRAM, {"action_steps": 3, "warm_start_steps": 3}, eval_inputs(eval_data),
-                         tmp_path / "w"))
+        ev.main(
+            make_ctx(ev.PROGRAM, {"action_steps": 3, "warm_start_steps": 3}, eval_inputs(eval_data), tmp_path / "w")
+        )

@@ -21,12 +21,17 @@ def plan(net, seed=0):
 @pytest.mark.parametrize("variant", ["brainwam", "cab-only", "wam-only", "tri-mot"])
 def test_round_trip_gives_the_same_plans(tmp_path, variant):
     net = model.build("tiny", variant=variant, seed=4)
-    with torch.no_grad():                      # move off the seeded init so the weights must come from the file
+    with torch.no_grad():  # move off the seeded init so the weights must come from the file
         for p in net.parameters():
             p.add_(0.01)
     save_model(tmp_path, net, "tiny", variant, seed=4, extra={"step": 7})
     meta = read_model_json(tmp_path)
-    assert (meta["config"], meta["variant"], meta["build"], meta["extra"]) == ("tiny", variant, {"seed": 4}, {"step": 7})
+    assert (meta["config"], meta["variant"], meta["build"], meta["extra"]) == (
+        "tiny",
+        variant,
+        {"seed": 4},
+        {"step": 7},
+    )
     back = load_model(tmp_path)
     assert back.variant == variant and not back.training
     for (k, a), (k2, b) in zip(net.state_dict().items(), back.state_dict().items()):
@@ -79,18 +84,24 @@ def edit_json(path, fn):
     (path / MODEL_JSON).write_text(json.dumps(meta))
 
 
-@pytest.mark.parametrize("damage, message", [
-    (lambda p: (p / MODEL_JSON).unlink(), "no model.json"),
-    (lambda p: (p / MODEL_JSON).write_text("{not json"), "not valid JSON"),
-    (lambda p: edit_json(p, lambda m: m.update(format=9)), "'format' is 9"),
-    (lambda p: edit_json(p, lambda m: m["build"].update(lr=1)), "unknown key 'build.lr'"),
-    (lambda p: edit_json(p, lambda m: m["model_config"].update(depth=3)), "model_config: unknown key 'depth'"),
-    (lambda p: edit_json(p, lambda m: m["model_config"].update(fusion="bogus")), "unknown fusion 'bogus'"),
-    (lambda p: edit_json(p, lambda m: m.update(variant="wam-only")), "says 'wam-only'"),
-    (lambda p: edit_json(p, lambda m: m["build"].update(pretrained_vlm="/no/such/dir")), "does not exist"),
-    (lambda p: (p / MODEL_WEIGHTS).unlink(), r"model.safetensors: model weights missing"),
-    (lambda p: (p / MODEL_WEIGHTS).write_bytes((p / MODEL_WEIGHTS).read_bytes()[:1000]), r"model.safetensors: unreadable model weights \("),
-])
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        (lambda p: (p / MODEL_JSON).unlink(), "no model.json"),
+        (lambda p: (p / MODEL_JSON).write_text("{not json"), "not valid JSON"),
+        (lambda p: edit_json(p, lambda m: m.update(format=9)), "'format' is 9"),
+        (lambda p: edit_json(p, lambda m: m["build"].update(lr=1)), "unknown key 'build.lr'"),
+        (lambda p: edit_json(p, lambda m: m["model_config"].update(depth=3)), "model_config: unknown key 'depth'"),
+        (lambda p: edit_json(p, lambda m: m["model_config"].update(fusion="bogus")), "unknown fusion 'bogus'"),
+        (lambda p: edit_json(p, lambda m: m.update(variant="wam-only")), "says 'wam-only'"),
+        (lambda p: edit_json(p, lambda m: m["build"].update(pretrained_vlm="/no/such/dir")), "does not exist"),
+        (lambda p: (p / MODEL_WEIGHTS).unlink(), r"model.safetensors: model weights missing"),
+        (
+            lambda p: (p / MODEL_WEIGHTS).write_bytes((p / MODEL_WEIGHTS).read_bytes()[:1000]),
+            r"model.safetensors: unreadable model weights \(",
+        ),
+    ],
+)
 def test_a_damaged_artifact_is_refused_in_one_line(saved, tmp_path, damage, message):
     d = copy_of(saved, tmp_path)
     damage(d)

@@ -17,7 +17,7 @@ ALLOWED: dict[str, set[str]] = {
     "base": set(),
     "artifacts": {"base"},
     "pipeline": {"base", "artifacts"},
-    "model": {"base", "artifacts"},                        # knows nothing of the pipeline
+    "model": {"base", "artifacts"},  # knows nothing of the pipeline
     "drive.logs": {"base", "artifacts"},
     "drive.world": {"base", "artifacts", "drive.logs"},
     "drive.navsim": {"base", "artifacts", "pipeline", "drive.logs"},
@@ -49,13 +49,13 @@ def imports(path: Path, known: dict[str, Path]) -> list[tuple[str, int]]:
     """(imported project module, line) for every import statement in the file, relative
     imports resolved."""
     parts = path.relative_to(ROOT).with_suffix("").parts
-    package = parts[:-1]                  # the package a relative import starts from
+    package = parts[:-1]  # the package a relative import starts from
     found = []
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
             names = [a.name for a in node.names]
         elif isinstance(node, ast.ImportFrom):
-            base = ".".join(package[:len(package) - node.level + 1]) if node.level else ""
+            base = ".".join(package[: len(package) - node.level + 1]) if node.level else ""
             source = ".".join(filter(None, [base, node.module]))
             # `from pkg import sub` imports the submodule when there is one.
             names = [f"{source}.{a.name}" if f"{source}.{a.name}" in known else source for a in node.names]
@@ -91,7 +91,7 @@ def test_no_import_cycle():
         state[m] = 1
         for n in edges[m]:
             if state.get(n) == 1:
-                cycles.append(" -> ".join(stack[stack.index(n):] + [m, n]) if n in stack else f"{m} -> {n}")
+                cycles.append(" -> ".join(stack[stack.index(n) :] + [m, n]) if n in stack else f"{m} -> {n}")
             elif n not in state:
                 visit(n, stack + [m])
         state[m] = 2

@@ -24,7 +24,7 @@ def test_residual_measures_from_the_constant_velocity_rollout(tiny_model):
     # a 2.5 m/s^2 brake (the reach's acceleration) ends one unit behind the rollout at 4 s,
     # and reaches one unit of offset at every waypoint in proportion to t^2
     braking = cv.clone()
-    braking[..., 0] -= 0.5 * 2.5 * t ** 2
+    braking[..., 0] -= 0.5 * 2.5 * t**2
     x = tiny_model.normalize_actions(braking, status)
     assert torch.allclose(x[..., 0], torch.full((2, 8), -1.0))
     poses = torch.randn(2, 8, 3, generator=torch.Generator().manual_seed(0)) * 5

@@ -28,14 +28,17 @@ def test_instruction_bytes():
     assert bytes(x[:9].tolist()) == b"turn left" and int(x[9:].sum()) == 0
 
 
-@pytest.mark.parametrize("mutate, message", [
-    (lambda b: b.pop("images"), "missing key 'images'"),
-    (lambda b: b.__setitem__("speed", torch.zeros(2)), "unknown key 'speed'"),
-    (lambda b: b.__setitem__("images", b["images"].float()), "dtype"),
-    (lambda b: b.__setitem__("target", torch.zeros(2, 7, 3)), "shape"),
-    (lambda b: b.__setitem__("ego_status", torch.full((2, 8), float("nan"))), "non-finite"),
-    (lambda b: b.__setitem__("ego_history", torch.zeros(3, 4, 3)), "batch size"),
-])
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (lambda b: b.pop("images"), "missing key 'images'"),
+        (lambda b: b.__setitem__("speed", torch.zeros(2)), "unknown key 'speed'"),
+        (lambda b: b.__setitem__("images", b["images"].float()), "dtype"),
+        (lambda b: b.__setitem__("target", torch.zeros(2, 7, 3)), "shape"),
+        (lambda b: b.__setitem__("ego_status", torch.full((2, 8), float("nan"))), "non-finite"),
+        (lambda b: b.__setitem__("ego_history", torch.zeros(3, 4, 3)), "batch size"),
+    ],
+)
 def test_bad_batches_are_one_line_user_errors(tiny_cfg, mutate, message):
     b = random_batch(tiny_cfg, 2, torch.Generator().manual_seed(0))
     mutate(b)

@@ -4,8 +4,9 @@ from ops.bench import bench_model
 
 
 def test_benchmark_script_reports_every_row(capsys):
-    assert bench_model.main(["--config", "tiny", "--repeats", "1", "--warmup", "0", "--joint-steps", "2",
-                             "--json"]) == 0
+    assert (
+        bench_model.main(["--config", "tiny", "--repeats", "1", "--warmup", "0", "--joint-steps", "2", "--json"]) == 0
+    )
     report = json.loads(capsys.readouterr().out)
     rows = {(r["variant"], r["stage"]) for r in report["training"]}
     assert ("brainwam", "fuse") in rows and ("tri-mot", "fuse") in rows and len(rows) == 12

@@ -71,10 +71,20 @@ def test_tokenizer_from_pretrained_folder(tmp_path, tiny_cfg, tiny_batch):
     from tokenizers import Tokenizer, models, pre_tokenizers
     from transformers import PreTrainedTokenizerFast, Qwen3VLForConditionalGeneration
 
-    words = sorted({w for text in ("turn left at the next intersection", "go straight and keep the lane",
-                                   "turn right after the crosswalk", "follow the road and stop at the red light",
-                                   "change to the left lane and continue", "slow down and yield to the pedestrian")
-                    for w in text.split()})
+    words = sorted(
+        {
+            w
+            for text in (
+                "turn left at the next intersection",
+                "go straight and keep the lane",
+                "turn right after the crosswalk",
+                "follow the road and stop at the red light",
+                "change to the left lane and continue",
+                "slow down and yield to the pedestrian",
+            )
+            for w in text.split()
+        }
+    )
     vocab = {"[UNK]": 7, **{w: 20 + i for i, w in enumerate(words)}}
     tk = Tokenizer(models.WordLevel(vocab, unk_token="[UNK]"))
     tk.pre_tokenizer = pre_tokenizers.Whitespace()

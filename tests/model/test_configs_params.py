@@ -21,12 +21,27 @@ def expert_count(g: ExpertGeometry) -> int:
     """An action expert's parameters from its geometry (model/expert.py, term by term)."""
     w, hd = g.width, g.head_dim
     qn, kn = (g.q_heads * hd, g.kv_heads * hd) if g.qk_norm == "across" else (hd, hd)
-    layer = (linear(w, g.q_heads * hd, g.bias) + 2 * linear(w, g.kv_heads * hd, g.bias)
-             + linear(g.q_heads * hd, w, g.bias) + qn + kn
-             + linear(w, g.ffn_dim) + linear(g.ffn_dim, w) + 6 * w)
+    layer = (
+        linear(w, g.q_heads * hd, g.bias)
+        + 2 * linear(w, g.kv_heads * hd, g.bias)
+        + linear(g.q_heads * hd, w, g.bias)
+        + qn
+        + kn
+        + linear(w, g.ffn_dim)
+        + linear(g.ffn_dim, w)
+        + 6 * w
+    )
     ego = linear(g.ego_dim, w) if g.ego_token else 0
-    return (linear(g.pose_dim, w) + ego + (int(g.ego_token) + g.horizon) * w + time_mlp(g.freq_dim, w)
-            + linear(w, 6 * w) + g.depth * layer + 2 * w + linear(w, g.pose_dim))
+    return (
+        linear(g.pose_dim, w)
+        + ego
+        + (int(g.ego_token) + g.horizon) * w
+        + time_mlp(g.freq_dim, w)
+        + linear(w, 6 * w)
+        + g.depth * layer
+        + 2 * w
+        + linear(w, g.pose_dim)
+    )
 
 
 def cif_count(cfg) -> int:
@@ -38,7 +53,7 @@ def cif_count(cfg) -> int:
 
 def cab_count(cfg) -> int:
     w, inner = cfg.expert.width, cfg.cab_heads * cfg.cab_head_dim
-    cross = 2 * (2 * w) + 3 * w * inner + inner * w   # two affine LayerNorms, q/k/v/o without bias
+    cross = 2 * (2 * w) + 3 * w * inner + inner * w  # two affine LayerNorms, q/k/v/o without bias
     return len(cfg.cab_layers) * (2 * cross + 2 * w)  # both directions and their gates
 
 
@@ -65,8 +80,8 @@ def test_paper_param_counts():
     # the WAM expert has no ego token by default (the paper's Eq. 7), the VLA expert has one
     assert c["wam_action_expert"] == expert_count(wam_geometry(cfg)) == 637_602_819
     assert c["vla_action_expert"] == expert_count(vla_geometry(cfg)) == 687_542_275
-    assert 4.9e9 <= c["video_backbone"] <= 5.1e9       # Wan2.2-TI2V-5B transformer
-    assert 4.2e9 <= c["vlm_backbone"] <= 4.6e9         # Qwen3-VL-4B (text + vision)
+    assert 4.9e9 <= c["video_backbone"] <= 5.1e9  # Wan2.2-TI2V-5B transformer
+    assert 4.2e9 <= c["vlm_backbone"] <= 4.6e9  # Qwen3-VL-4B (text + vision)
     assert c["total"] == sum(v for k, v in c.items() if k != "total")
 
 
@@ -88,7 +103,7 @@ def test_ego_token_placement():
     assert not wam_geometry(paper).ego_token and wam_geometry(both).ego_token and vla_geometry(paper).ego_token
     c, cb = param_counts(paper), param_counts(both)
     w, ego = paper.expert.width, paper.data.ego_dim
-    assert cb["wam_action_expert"] - c["wam_action_expert"] == ego * w + w + w   # ego_in and its position
+    assert cb["wam_action_expert"] - c["wam_action_expert"] == ego * w + w + w  # ego_in and its position
     assert cb["vla_action_expert"] == c["vla_action_expert"]
     with pytest.raises(UserError, match="ego_token"):
         dataclasses.replace(paper, ego_token="wam")

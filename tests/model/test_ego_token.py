@@ -30,7 +30,7 @@ def test_default_puts_the_ego_token_in_the_vla_expert_only(tiny_batch):
     assert model.video.expert.ego_in is None and model.vlm.expert.ego_in is not None
     assert model.video.expert.suffix_len == 8 and model.vlm.expert.suffix_len == 9
     base, moved = _velocities(model, tiny_batch, 1.0), _velocities(model, tiny_batch, 3.0)
-    assert torch.equal(base["wam_v"], moved["wam_v"])        # the WAM expert never reads the ego state
+    assert torch.equal(base["wam_v"], moved["wam_v"])  # the WAM expert never reads the ego state
     assert not torch.allclose(base["vla_v"], moved["vla_v"])
 
 
@@ -73,8 +73,8 @@ def test_the_ego_token_reaches_the_fused_plan_through_cab_only_when_the_wam_lack
         b = model.forward_pass(other, x_a, t, x_v=x_v, t_v=t)
         c = model.forward_pass(other, x_a, t, x_v=x_v, t_v=t, couple=False)
         d = model.forward_pass(enc, x_a, t, x_v=x_v, t_v=t, couple=False)
-    assert not torch.allclose(a["wam_v"], b["wam_v"])   # coupled: E reaches the WAM stream via CAB
-    assert torch.equal(c["wam_v"], d["wam_v"])          # uncoupled: it cannot
+    assert not torch.allclose(a["wam_v"], b["wam_v"])  # coupled: E reaches the WAM stream via CAB
+    assert torch.equal(c["wam_v"], d["wam_v"])  # uncoupled: it cannot
 
 
 def test_trimot_keeps_the_ego_token(tiny_batch):

@@ -37,7 +37,7 @@ def test_samplers_in_range_and_deterministic(kind):
 
 def test_beta_sampler_moments():
     t = sample_timesteps("beta", 20000, torch.Generator().manual_seed(0), t_min=0.0, beta_alpha=1.5, beta_beta=1.0)
-    assert abs(t.mean().item() - 0.6) < 0.01          # Beta(1.5, 1): mean a / (a + b)
+    assert abs(t.mean().item() - 0.6) < 0.01  # Beta(1.5, 1): mean a / (a + b)
     assert abs((t < 0.5).float().mean().item() - 0.5**1.5) < 0.015  # CDF t^1.5
     t2 = sample_timesteps("beta", 20000, torch.Generator().manual_seed(1), t_min=0.0, beta_alpha=0.5, beta_beta=2.0)
     assert abs(t2.mean().item() - 0.2) < 0.01

@@ -12,8 +12,20 @@ from model.wan_branch import WanBranch, WanRun
 
 
 def _geometry(width, depth, q, kv, hd, norm, bias):
-    return ExpertGeometry(width=width, depth=depth, ffn_dim=2 * width, q_heads=q, kv_heads=kv, head_dim=hd,
-                          qk_norm=norm, bias=bias, horizon=8, pose_dim=3, ego_dim=20, freq_dim=32)
+    return ExpertGeometry(
+        width=width,
+        depth=depth,
+        ffn_dim=2 * width,
+        q_heads=q,
+        kv_heads=kv,
+        head_dim=hd,
+        qk_norm=norm,
+        bias=bias,
+        horizon=8,
+        pose_dim=3,
+        ego_dim=20,
+        freq_dim=32,
+    )
 
 
 def test_wan_backbone_parity_with_diffusers():
@@ -53,8 +65,9 @@ def test_qwen_backbone_parity_with_transformers():
     vlm = build_vlm_backbone(cfg.vlm).eval()
     v = cfg.vlm
     tok = ByteTokenizer(v.byte_token_offset, v.pad_token_id, len(b"turn left at the next intersection"))
-    branch = QwenBranch(vlm, _geometry(32, 2, 4, 2, 16, "per_head", False), tok, v.image_mean, v.image_std,
-                        LayerCounter())
+    branch = QwenBranch(
+        vlm, _geometry(32, 2, 4, 2, 16, "per_head", False), tok, v.image_mean, v.image_std, LayerCounter()
+    )
     for views in (1, 2):
         images, instruction, text = _qwen_inputs(cfg, views)
         pixels, grid = patchify(images[0], 16, 2, 2, v.image_mean, v.image_std)
@@ -68,8 +81,12 @@ def test_qwen_backbone_parity_with_transformers():
         ids += text_ids
         types += [0] * len(text_ids)
         with torch.no_grad():
-            ref = vlm(input_ids=torch.tensor([ids]), pixel_values=pixels, image_grid_thw=grid,
-                      mm_token_type_ids=torch.tensor([types])).last_hidden_state
+            ref = vlm(
+                input_ids=torch.tensor([ids]),
+                pixel_values=pixels,
+                image_grid_thw=grid,
+                mm_token_type_ids=torch.tensor([types]),
+            ).last_hidden_state
             prefix = branch.prefix_inputs(images, instruction)
             run = QwenRun(branch, prefix, None, None)
             for i in range(run.depth):
@@ -84,8 +101,14 @@ def test_patchify_matches_qwen_image_processor():
 
     cfg = get_config("tiny").vlm
     images = torch.randint(0, 256, (2, 3, 64, 128), generator=torch.Generator().manual_seed(0), dtype=torch.uint8)
-    proc = Qwen2VLImageProcessorPil(patch_size=16, merge_size=2, temporal_patch_size=2, image_mean=list(cfg.image_mean),
-                                 image_std=list(cfg.image_std), do_resize=False)
+    proc = Qwen2VLImageProcessorPil(
+        patch_size=16,
+        merge_size=2,
+        temporal_patch_size=2,
+        image_mean=list(cfg.image_mean),
+        image_std=list(cfg.image_std),
+        do_resize=False,
+    )
     ref = proc(images=[im.permute(1, 2, 0).numpy() for im in images], return_tensors="pt")
     ours, grid = patchify(images, 16, 2, 2, cfg.image_mean, cfg.image_std)
     assert torch.equal(grid, ref["image_grid_thw"])

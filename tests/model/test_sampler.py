@@ -51,6 +51,7 @@ def test_counter_per_step_no_video_after_stop(tiny_batch):
             out = orig(*a, **kw)
             seen.append((name, model.counter["video_layer"] - before[0], model.counter["wam_expert_layer"] - before[1]))
             return out
+
         return run
 
     model.forward_pass = spy("pass", model.forward_pass)
@@ -104,8 +105,9 @@ def test_video_shift_one_is_the_unshifted_schedule(tiny_cfg, tiny_batch):
 def _video_velocity_beside_the_expert(model, enc, x_a, t_a, x_v, t_v):
     """The video velocity as the sampler computed it before video-only steps dropped the
     expert: one full WAM pass with the action expert beside the video."""
-    return model.forward_pass(enc, x_a, t_a, x_v=x_v, t_v=t_v, streams=("wam",), couple=False,
-                              want_video=True)["video_v"]
+    return model.forward_pass(enc, x_a, t_a, x_v=x_v, t_v=t_v, streams=("wam",), couple=False, want_video=True)[
+        "video_v"
+    ]
 
 
 @pytest.mark.parametrize("mask", ["prefix", "bidirectional"])
@@ -128,7 +130,7 @@ def test_a_video_only_step_equals_the_pass_beside_the_expert(mask, tiny_cfg, tin
         lv = tiny_cfg.video.num_layers
         assert model.counter["video_layer"] == lv
         assert model.counter["wam_expert_layer"] == (0 if mask == "prefix" else lv)
-        if mask == "bidirectional":   # the expert's keys matter here: the backbone alone differs
+        if mask == "bidirectional":  # the expert's keys matter here: the backbone alone differs
             assert not torch.equal(model.video_pass(enc, x_v, t_v), ref)
 
 
@@ -156,8 +158,9 @@ def test_passes_skip_the_last_layer_outputs_nothing_reads(tiny_batch):
         qrun = QwenRun(model.vlm, model.prefix_inputs(enc), None, None, record=ref_p)
         for i in range(qrun.depth):
             qrun.layer(i)
-        for a, b in zip(rec_v.keys + rec_v.values + rec_p.keys + rec_p.values,
-                        ref_v.keys + ref_v.values + ref_p.keys + ref_p.values):
+        for a, b in zip(
+            rec_v.keys + rec_v.values + rec_p.keys + rec_p.values, ref_v.keys + ref_v.values + ref_p.keys + ref_p.values
+        ):
             assert torch.equal(a, b)
         assert torch.equal(model.prefix_pass(enc).keys[-1], ref_p.keys[-1])
         trimmed = WanRun(model.video, vt, None, None, kv_only_last=True)

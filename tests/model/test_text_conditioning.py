@@ -18,8 +18,7 @@ def _velocities(model, batch):
     x_a = torch.randn(b, model.cfg.horizon, model.cfg.data.pose_dim, generator=g)
     t = torch.full((b,), 0.6)
     with torch.no_grad():
-        out = model.forward_pass(enc, x_a, t, x_v=enc.x0_video, t_v=t, streams=("wam",), couple=False,
-                                 want_video=True)
+        out = model.forward_pass(enc, x_a, t, x_v=enc.x0_video, t_v=t, streams=("wam",), couple=False, want_video=True)
     return out["video_v"], out["wam_v"]
 
 
@@ -36,7 +35,7 @@ def test_changing_the_text_features_changes_the_video_velocity(wam, tiny_batch):
     feats[1, :n] = torch.randn(n, feats.shape[-1], generator=torch.Generator().manual_seed(1))
     other["text_features"] = feats
     video2, action2 = _velocities(wam, other)
-    assert torch.equal(video2[0], video[0]) and torch.equal(action2[0], action[0])     # row 0 untouched
+    assert torch.equal(video2[0], video[0]) and torch.equal(action2[0], action[0])  # row 0 untouched
     assert (video2[1] - video[1]).abs().max() > 1e-4
     # The action expert attends to the video's keys, which the text now shapes from layer 2 on.
     assert (action2[1] - action[1]).abs().max() > 1e-6

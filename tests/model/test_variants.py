@@ -35,12 +35,34 @@ def _with_grad(model):
 EXPECTED = {
     ("brainwam", "wam"): {"video_backbone", "wam_expert"},
     ("brainwam", "vla"): {"vlm_backbone", "vlm_vision", "vla_expert"},
-    ("brainwam", "fuse"): {"video_backbone", "wam_expert", "vlm_backbone", "vlm_vision", "vla_expert",
-                           "cab", "fusion", "decoder"},
-    ("cab-only", "fuse"): {"video_backbone", "wam_expert", "vlm_backbone", "vlm_vision", "vla_expert",
-                           "cab", "decoder"},
-    ("cif-only", "fuse"): {"video_backbone", "wam_expert", "vlm_backbone", "vlm_vision", "vla_expert",
-                           "fusion", "decoder"},
+    ("brainwam", "fuse"): {
+        "video_backbone",
+        "wam_expert",
+        "vlm_backbone",
+        "vlm_vision",
+        "vla_expert",
+        "cab",
+        "fusion",
+        "decoder",
+    },
+    ("cab-only", "fuse"): {
+        "video_backbone",
+        "wam_expert",
+        "vlm_backbone",
+        "vlm_vision",
+        "vla_expert",
+        "cab",
+        "decoder",
+    },
+    ("cif-only", "fuse"): {
+        "video_backbone",
+        "wam_expert",
+        "vlm_backbone",
+        "vlm_vision",
+        "vla_expert",
+        "fusion",
+        "decoder",
+    },
     ("wam-only", "wam"): {"video_backbone", "wam_expert"},
     ("vla-only", "vla"): {"vlm_backbone", "vlm_vision", "vla_expert"},
     ("tri-mot", "fuse"): {"video_backbone", "vlm_backbone", "vlm_vision", "trimot_expert"},
@@ -90,8 +112,7 @@ def test_frozen_stage3_leaves_branches_bit_identical(tiny_batch):
     params = trainable_parameters(model, "frozen")
     model.train()
     assert not model.video.training and not model.vlm.training and model.cab.training
-    frozen_before = {k: v.clone() for k, v in model.state_dict().items()
-                     if k.startswith(("video.", "vlm."))}
+    frozen_before = {k: v.clone() for k, v in model.state_dict().items() if k.startswith(("video.", "vlm."))}
     coord_before = [p.detach().clone() for p in params]
     names = {id(p) for p in params}
     assert names == {id(p) for m in (model.cab, model.fusion, model.decoder) for p in m.parameters()}

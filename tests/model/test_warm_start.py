@@ -23,14 +23,14 @@ def test_a_steady_arc_shifts_onto_itself():
     dt, v, w = 0.5, 8.0, 0.3
     t = dt * torch.arange(1, 9, dtype=torch.float64)
     plan = arc(t, v, w)[None]
-    previous_pose = arc(torch.tensor([-dt], dtype=torch.float64), v, w)     # where the ego was, seen from now
+    previous_pose = arc(torch.tensor([-dt], dtype=torch.float64), v, w)  # where the ego was, seen from now
     out = shift_plan(plan, previous_pose)
     assert out.shape == plan.shape
     assert torch.allclose(out[0, :7], plan[0, :7], atol=1e-9)
     step = v * dt
     err = torch.linalg.norm(out[0, 7, :2] - plan[0, 7, :2]).item()
-    assert 0 < err <= step * (w * dt) * 1.01      # a linear continuation of an arc of angle w*dt
-    assert abs(out[0, 7, 2].item() - plan[0, 7, 2].item()) < 1e-9    # the yaw rate carries on exactly
+    assert 0 < err <= step * (w * dt) * 1.01  # a linear continuation of an arc of angle w*dt
+    assert abs(out[0, 7, 2].item() - plan[0, 7, 2].item()) < 1e-9  # the yaw rate carries on exactly
 
 
 def test_straight_and_rotated_frames():
@@ -44,8 +44,7 @@ def test_straight_and_rotated_frames():
 
 def _plan(model, batch, start=None, n=3, k=1):
     model.counter.reset()
-    out = model.plan(batch, video_steps=k, action_steps=n, generator=torch.Generator().manual_seed(3),
-                     warm_start=start)
+    out = model.plan(batch, video_steps=k, action_steps=n, generator=torch.Generator().manual_seed(3), warm_start=start)
     return out, dict(model.counter)
 
 
@@ -85,7 +84,7 @@ def test_warm_rows_start_from_the_renoised_previous_plan(tiny_batch):
 
     def still(*a, **kw):
         out = inner(*a, **kw)
-        if head in out:                      # video-only passes have no action head
+        if head in out:  # video-only passes have no action head
             out[head] = torch.zeros_like(out[head])
         return out
 
@@ -97,7 +96,7 @@ def test_warm_rows_start_from_the_renoised_previous_plan(tiny_batch):
     t_w = w / n
     start = (1 - t_w) * model.normalize_actions(previous, tiny_batch["ego_status"]) + t_w * eps
     assert torch.allclose(out["actions"][0], start[0], atol=1e-6)
-    assert torch.allclose(out["actions"][1], eps[1], atol=1e-6)      # the cold row: its noise
+    assert torch.allclose(out["actions"][1], eps[1], atol=1e-6)  # the cold row: its noise
 
 
 def test_warm_start_steps_are_checked(tiny_batch):
@@ -113,4 +112,6 @@ def test_warm_start_steps_are_checked(tiny_batch):
         with pytest.raises(UserError, match="warm-start steps must be in 1..2"):
             _plan(model, tiny_batch, WarmStart(plan, torch.tensor([True, True]), w), n=3)
     with pytest.raises(UserError, match="warm starts need the async schedule"):
-        model.plan(tiny_batch, action_steps=3, schedule="joint", warm_start=WarmStart(plan, torch.ones(2, dtype=bool), 1))
+        model.plan(
+            tiny_batch, action_steps=3, schedule="joint", warm_start=WarmStart(plan, torch.ones(2, dtype=bool), 1)
+        )

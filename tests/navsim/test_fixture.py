@@ -27,8 +27,16 @@ LOC = "us-pa-pittsburgh-hazelwood"
 
 @pytest.fixture(scope="module")
 def ds(tmp_path_factory):
-    return fx.write_navsim_dataset(tmp_path_factory.mktemp("navsim"), n_logs=3, frames_per_log=40, seed=0,
-                                   missing_blobs=4, drop_frames=2, with_scene_filter=True, image_size=(320, 180))
+    return fx.write_navsim_dataset(
+        tmp_path_factory.mktemp("navsim"),
+        n_logs=3,
+        frames_per_log=40,
+        seed=0,
+        missing_blobs=4,
+        drop_frames=2,
+        with_scene_filter=True,
+        image_size=(320, 180),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -43,8 +51,9 @@ def frames(ds):
 
 
 def _drivable(utm):
-    return shapely.union_all([*utm["lane_groups_polygons"].geometry, *utm["intersections"].geometry,
-                              *utm["carpark_areas"].geometry])
+    return shapely.union_all(
+        [*utm["lane_groups_polygons"].geometry, *utm["intersections"].geometry, *utm["carpark_areas"].geometry]
+    )
 
 
 def _yaw(q):
@@ -54,8 +63,11 @@ def _yaw(q):
 
 def _footprint(x, y, yaw):
     c, s = math.cos(yaw), math.sin(yaw)
-    return [(x + c * a - s * b, y + s * a + c * b) for a in (fx.EGO_FRONT, -fx.EGO_REAR)
-            for b in (fx.EGO_WIDTH / 2, -fx.EGO_WIDTH / 2)]
+    return [
+        (x + c * a - s * b, y + s * a + c * b)
+        for a in (fx.EGO_FRONT, -fx.EGO_REAR)
+        for b in (fx.EGO_WIDTH / 2, -fx.EGO_WIDTH / 2)
+    ]
 
 
 # --------------------------------------------------------------------------------------- maps
@@ -63,11 +75,18 @@ def _footprint(x, y, yaw):
 
 def test_maps_root_has_all_four_locations(ds):
     meta = json.loads((ds.maps_root / "nuplan-maps-v1.0.json").read_text())
-    assert meta == {"sg-one-north": {"version": "9.17.1964"}, "us-ma-boston": {"version": "9.12.1817"},
-                    "us-nv-las-vegas-strip": {"version": "9.15.1915"},
-                    "us-pa-pittsburgh-hazelwood": {"version": "9.17.1937"}}
-    assert ds.utm_epsg == {"sg-one-north": 32648, "us-ma-boston": 32619, "us-nv-las-vegas-strip": 32611,
-                           "us-pa-pittsburgh-hazelwood": 32617}
+    assert meta == {
+        "sg-one-north": {"version": "9.17.1964"},
+        "us-ma-boston": {"version": "9.12.1817"},
+        "us-nv-las-vegas-strip": {"version": "9.15.1915"},
+        "us-pa-pittsburgh-hazelwood": {"version": "9.17.1937"},
+    }
+    assert ds.utm_epsg == {
+        "sg-one-north": 32648,
+        "us-ma-boston": 32619,
+        "us-nv-las-vegas-strip": 32611,
+        "us-pa-pittsburgh-hazelwood": 32617,
+    }
     for loc, entry in meta.items():
         path = ds.maps_root / loc / entry["version"] / "map.gpkg"
         layers = dict(pyogrio.list_layers(path))
@@ -93,15 +112,17 @@ def test_layers_are_lonlat_keyed_by_fid_and_equal_the_truth(ds, utm):
         assert list(raw.index) == truth.ids(layer), layer
         if len(raw):
             x0, y0, x1, y1 = raw.total_bounds
-            assert -80.1 < x0 < x1 < -79.8 and 40.3 < y0 < y1 < 40.5, layer      # Pittsburgh lon/lat
+            assert -80.1 < x0 < x1 < -79.8 and 40.3 < y0 < y1 < 40.5, layer  # Pittsburgh lon/lat
         for fid, geom in truth.geoms(layer).items():
             assert shapely.equals_exact(utm[layer].geometry[fid], geom, tolerance=1e-6), (layer, fid)
     assert pyogrio.read_info(path, layer="dubins_nodes")["features"] == 0
     assert dict(pyogrio.list_layers(path))["dubins_nodes"] == "Point"
-    kinds = {"lanes_polygons": ["lane_fid", "lane_group_fid", "lane_index", "left_boundary_fid", "right_boundary_fid"],
-             "lane_connectors": ["exit_lane_fid", "entry_lane_fid", "lane_group_connector_fid", "intersection_fid"],
-             "gen_lane_connectors_scaled_width_polygons": ["lane_connector_fid"],
-             "lane_group_connectors": ["from_lane_group_fid", "to_lane_group_fid", "intersection_fid"]}
+    kinds = {
+        "lanes_polygons": ["lane_fid", "lane_group_fid", "lane_index", "left_boundary_fid", "right_boundary_fid"],
+        "lane_connectors": ["exit_lane_fid", "entry_lane_fid", "lane_group_connector_fid", "intersection_fid"],
+        "gen_lane_connectors_scaled_width_polygons": ["lane_connector_fid"],
+        "lane_group_connectors": ["from_lane_group_fid", "to_lane_group_fid", "intersection_fid"],
+    }
     for layer, cols in kinds.items():
         for col in cols:
             assert utm[layer][col].dtype.kind == "i", (layer, col)
@@ -112,8 +133,12 @@ def test_layers_are_lonlat_keyed_by_fid_and_equal_the_truth(ds, utm):
 
 def test_ids_link_across_layers(ds, utm):
     lanes, conns, gen = utm["lanes_polygons"], utm["lane_connectors"], utm["gen_lane_connectors_scaled_width_polygons"]
-    lgs, lgcs, ixs, bps = utm["lane_groups_polygons"], utm["lane_group_connectors"], utm["intersections"], \
-        utm["baseline_paths"]
+    lgs, lgcs, ixs, bps = (
+        utm["lane_groups_polygons"],
+        utm["lane_group_connectors"],
+        utm["intersections"],
+        utm["baseline_paths"],
+    )
     assert (lanes.lane_fid == lanes.index).all()
     assert set(lanes.lane_group_fid) == set(lgs.index)
     assert all(sorted(g.lane_index) == [0, 1] for _, g in lanes.groupby("lane_group_fid"))
@@ -156,8 +181,11 @@ def test_geometry_runs_in_travel_direction_and_nests(ds, utm):
     lanes, conns, gen = utm["lanes_polygons"], utm["lane_connectors"], utm["gen_lane_connectors_scaled_width_polygons"]
     bps = utm["baseline_paths"]
     lane_path = {int(r.lane_fid): np.asarray(r.geometry.coords) for r in bps.itertuples() if not math.isnan(r.lane_fid)}
-    conn_path = {int(r.lane_connector_fid): np.asarray(r.geometry.coords) for r in bps.itertuples()
-                 if not math.isnan(r.lane_connector_fid)}
+    conn_path = {
+        int(r.lane_connector_fid): np.asarray(r.geometry.coords)
+        for r in bps.itertuples()
+        if not math.isnan(r.lane_connector_fid)
+    }
     for fid, c in conns.iterrows():
         path = conn_path[fid]
         # exit lane upstream: a connector leaves where its exit lane's baseline ends, enters where the next starts
@@ -166,8 +194,9 @@ def test_geometry_runs_in_travel_direction_and_nests(ds, utm):
         assert np.allclose(np.asarray(c.geometry.coords), path, atol=1e-6)
         ix = utm["intersections"].geometry[c.intersection_fid].buffer(1e-6)
         poly = gen.geometry[gen.index[gen.lane_connector_fid == fid][0]]
-        assert ix.contains(poly) and utm["lane_group_connectors"].geometry[c.lane_group_connector_fid] \
-            .buffer(1e-6).contains(poly)
+        assert ix.contains(poly) and utm["lane_group_connectors"].geometry[c.lane_group_connector_fid].buffer(
+            1e-6
+        ).contains(poly)
     for fid, lane in lanes.iterrows():
         assert utm["lane_groups_polygons"].geometry[lane.lane_group_fid].buffer(1e-6).contains(lane.geometry)
         assert lane.geometry.buffer(1e-6).contains(shapely.LineString(lane_path[fid]))
@@ -193,14 +222,21 @@ def test_frames_carry_every_key_with_the_reference_types(ds, frames):
             assert type(f["timestamp"]) is int and type(f["frame_idx"]) is int
             for key in ("log_token", "scene_token", "scene_name", "vehicle_name", "lidar_path"):
                 assert isinstance(f[key], str)
-            for key, shape in (("ego2global_translation", (3,)), ("ego2global_rotation", (4,)), ("can_bus", (18,)),
-                               ("lidar2ego_translation", (3,)), ("ego2global", (4, 4)), ("lidar2ego", (4, 4)),
-                               ("lidar2global", (4, 4))):
+            for key, shape in (
+                ("ego2global_translation", (3,)),
+                ("ego2global_rotation", (4,)),
+                ("can_bus", (18,)),
+                ("lidar2ego_translation", (3,)),
+                ("ego2global", (4, 4)),
+                ("lidar2ego", (4, 4)),
+                ("lidar2global", (4, 4)),
+            ):
                 assert f[key].dtype == np.float64 and f[key].shape == shape, key
             q = f["ego2global_rotation"]
             assert abs(np.linalg.norm(q) - 1) < 1e-12
-            assert np.allclose(f["ego2global"][:3, :3], fx.quat_matrix(q)) and \
-                np.allclose(f["ego2global"][:3, 3], f["ego2global_translation"])
+            assert np.allclose(f["ego2global"][:3, :3], fx.quat_matrix(q)) and np.allclose(
+                f["ego2global"][:3, 3], f["ego2global_translation"]
+            )
             assert np.array_equal(f["can_bus"][:7], np.concatenate([f["ego2global_translation"], q]))
             assert isinstance(f["lidar2ego_rotation"], list) and len(f["lidar2ego_rotation"]) == 4
             dyn = f["ego_dynamic_state"]
@@ -212,8 +248,13 @@ def test_frames_carry_every_key_with_the_reference_types(ds, frames):
             assert f["lidar_path"] == f"{name}/MergedPointCloud/{f['token']}.pcd"
             assert list(f["cams"]) == list(fx.CAMERAS)
             for cam, info in f["cams"].items():
-                assert set(info) == {"data_path", "sensor2lidar_rotation", "sensor2lidar_translation",
-                                     "cam_intrinsic", "distortion"}
+                assert set(info) == {
+                    "data_path",
+                    "sensor2lidar_rotation",
+                    "sensor2lidar_translation",
+                    "cam_intrinsic",
+                    "distortion",
+                }
                 log, channel, file = info["data_path"].split("/")
                 assert (log, channel) == (name, cam) and HEX16.match(file[:-4]) and file.endswith(".jpg")
                 assert file[:-4] != f["token"]
@@ -287,13 +328,20 @@ def test_ego_drives_on_the_road_along_its_route(ds, utm):
     assert ds.map_truth.drivable().symmetric_difference(_drivable(utm)).area < 1e-4
     drivable = _drivable(utm).buffer(1e-6)
     blocks = {**utm["lane_groups_polygons"].geometry.to_dict(), **utm["lane_group_connectors"].geometry.to_dict()}
-    lanes = {**utm["lanes_polygons"].geometry.to_dict(),
-             **dict(zip(utm["gen_lane_connectors_scaled_width_polygons"].lane_connector_fid,
-                        utm["gen_lane_connectors_scaled_width_polygons"].geometry))}
+    lanes = {
+        **utm["lanes_polygons"].geometry.to_dict(),
+        **dict(
+            zip(
+                utm["gen_lane_connectors_scaled_width_polygons"].lane_connector_fid,
+                utm["gen_lane_connectors_scaled_width_polygons"].geometry,
+            )
+        ),
+    }
     main_ix = utm["intersections"].geometry[utm["intersections"].intersection_type_fid == 1].iloc[0]
     bps = utm["baseline_paths"]
-    path_of = {int(r.lane_fid if not math.isnan(r.lane_fid) else r.lane_connector_fid): r.geometry
-               for r in bps.itertuples()}
+    path_of = {
+        int(r.lane_fid if not math.isnan(r.lane_fid) else r.lane_connector_fid): r.geometry for r in bps.itertuples()
+    }
     for log in ds.logs.values():
         route = ds.map_truth.routes[log.maneuver]
         route_lanes = shapely.union_all([lanes[i] for i in route.lane_ids]).buffer(1e-6)
@@ -308,7 +356,7 @@ def test_ego_drives_on_the_road_along_its_route(ds, utm):
             assert shapely.union_all([blocks[int(i)] for i in ids]).buffer(1e-6).contains(Point(x, y))
             assert route_lanes.contains(Point(x, y))
             inside_ix += main_ix.contains(Point(x, y))
-        assert inside_ix >= 1, log.log_name                       # every log crosses the intersection
+        assert inside_ix >= 1, log.log_name  # every log crosses the intersection
         # the route starts at the ego's roadblock
         first = blocks[int(log.roadblock_ids[0][0])]
         assert first.buffer(1e-6).contains(Point(log.ego_xyz[0, :2]))
@@ -322,8 +370,9 @@ def test_commands_follow_the_route(ds):
 
 
 def test_agents_are_ego_frame_boxes_of_the_global_truth(ds, frames, utm):
-    on_road = shapely.union_all([*utm["lanes_polygons"].geometry,
-                                 *utm["gen_lane_connectors_scaled_width_polygons"].geometry]).buffer(1e-6)
+    on_road = shapely.union_all(
+        [*utm["lanes_polygons"].geometry, *utm["gen_lane_connectors_scaled_width_polygons"].geometry]
+    ).buffer(1e-6)
     sidewalk = shapely.union_all([*utm["crosswalks"].geometry, *utm["walkways"].geometry]).buffer(1e-6)
     categories, beyond_pi, worst_xy, worst_v = set(), 0, 0.0, 0.0
     for name, log in ds.logs.items():
@@ -332,8 +381,9 @@ def test_agents_are_ego_frame_boxes_of_the_global_truth(ds, frames, utm):
             rot, trans, yaw = f["ego2global"][:3, :3], f["ego2global_translation"], log.ego_yaw[j]
             anns = f["anns"]
             assert anns["track_tokens"] == list(truth)
-            for box, cat, vel, tok in zip(anns["gt_boxes"], anns["gt_names"], anns["gt_velocity_3d"],
-                                          anns["track_tokens"]):
+            for box, cat, vel, tok in zip(
+                anns["gt_boxes"], anns["gt_names"], anns["gt_velocity_3d"], anns["track_tokens"]
+            ):
                 x, y, heading, ln, wd, ht, vx, vy, category = truth[tok]
                 glob = rot @ box[:3] + trans
                 assert np.allclose(glob[:2], (x, y), atol=1e-6) and cat == category
@@ -341,9 +391,10 @@ def test_agents_are_ego_frame_boxes_of_the_global_truth(ds, frames, utm):
                 assert abs(box[6] - (heading - yaw)) < 1e-12 and -math.pi <= heading <= math.pi
                 assert np.allclose((rot @ vel)[:2], (vx, vy), atol=1e-9)
                 beyond_pi += abs(box[6]) > math.pi
-                c, s = math.cos(yaw), math.sin(yaw)                   # NAVSIM's yaw-only inverse
-                worst_xy = max(worst_xy, math.hypot(trans[0] + c * box[0] - s * box[1] - x,
-                                                    trans[1] + s * box[0] + c * box[1] - y))
+                c, s = math.cos(yaw), math.sin(yaw)  # NAVSIM's yaw-only inverse
+                worst_xy = max(
+                    worst_xy, math.hypot(trans[0] + c * box[0] - s * box[1] - x, trans[1] + s * box[0] + c * box[1] - y)
+                )
                 worst_v = max(worst_v, math.hypot(c * vel[0] - s * vel[1] - vx, s * vel[0] + c * vel[1] - vy))
                 seen.setdefault(tok, []).append(j)
                 categories.add(category)
@@ -352,9 +403,9 @@ def test_agents_are_ego_frame_boxes_of_the_global_truth(ds, frames, utm):
                 elif category in ("vehicle", "bicycle") and math.hypot(vx, vy) > 0:
                     assert on_road.contains(Point(x, y))
         sizes = {tok: {tuple(log.agents[j][tok][3:6]) for j in js} for tok, js in seen.items()}
-        assert all(len(s) == 1 for s in sizes.values())                 # one track, one box size
+        assert all(len(s) == 1 for s in sizes.values())  # one track, one box size
         n = len(log.tokens)
-        assert any(js[0] > 0 and js[-1] < n - 1 for js in seen.values())   # appears mid-log and vanishes
+        assert any(js[0] > 0 and js[-1] < n - 1 for js in seen.values())  # appears mid-log and vanishes
     assert categories == set(fx.CATEGORIES)
     assert beyond_pi > 0
     assert 0.005 < worst_xy < fx.YAW_ONLY_XY_TOL_M and worst_v < fx.YAW_ONLY_VEL_TOL_MPS
@@ -396,25 +447,43 @@ def test_sensor_blobs_are_jpegs_and_binary_pcds(ds, frames):
                     assert img.shape == (180, 320, 3)
             header, pts = fx.read_pcd(ds.sensor_root / f["lidar_path"])
             raw = (ds.sensor_root / f["lidar_path"]).read_bytes().split(b"\n")
-            assert [line.split(b" ")[0] for line in raw[1:11]] == [b"VERSION", b"FIELDS", b"SIZE", b"TYPE", b"COUNT",
-                                                                   b"WIDTH", b"HEIGHT", b"VIEWPOINT", b"POINTS",
-                                                                   b"DATA"]
+            assert [line.split(b" ")[0] for line in raw[1:11]] == [
+                b"VERSION",
+                b"FIELDS",
+                b"SIZE",
+                b"TYPE",
+                b"COUNT",
+                b"WIDTH",
+                b"HEIGHT",
+                b"VIEWPOINT",
+                b"POINTS",
+                b"DATA",
+            ]
             assert header["FIELDS"] == ["x", "y", "z", "intensity", "ring", "lidar_info"]
             assert header["DATA"] == ["binary"] and set(header["COUNT"]) == {"1"}
             assert all(v == str(int(v)) for v in header["VIEWPOINT"])
             assert 240 <= len(pts) < 1000 and int(header["POINTS"][0]) == len(pts)
             assert set(np.unique(pts["lidar_info"])) <= set(range(5))
-            assert np.abs(pts["z"][:240]).max() < 0.2                  # ground rings in the ego frame
+            assert np.abs(pts["z"][:240]).max() < 0.2  # ground rings in the ego frame
     n_images = sum(len(fs) * 8 for fs in frames.values())
-    assert len(digests) == n_images - 4                                # every image distinct
+    assert len(digests) == n_images - 4  # every image distinct
     assert sum(len(log.missing_blobs) for log in ds.logs.values()) == 4
     assert "CAM_F0" in missing_cams and len(missing_cams) == 4
 
 
 def test_scene_filter_is_navtest_style(ds):
     doc = yaml.safe_load(ds.scene_filter.read_text())
-    assert list(doc) == ["_target_", "_convert_", "num_history_frames", "num_future_frames", "frame_interval",
-                         "has_route", "max_scenes", "log_names", "tokens"]
+    assert list(doc) == [
+        "_target_",
+        "_convert_",
+        "num_history_frames",
+        "num_future_frames",
+        "frame_interval",
+        "has_route",
+        "max_scenes",
+        "log_names",
+        "tokens",
+    ]
     assert doc["_target_"] == "navsim.common.dataclasses.SceneFilter" and doc["_convert_"] == "all"
     assert (doc["num_history_frames"], doc["num_future_frames"], doc["frame_interval"]) == (4, 10, 1)
     assert doc["has_route"] is True and doc["max_scenes"] is None
@@ -438,8 +507,9 @@ def test_seeded_deterministic_and_other_locations(tmp_path):
     c = fx.write_navsim_dataset(tmp_path / "c", seed=4, **kw)
     (name,) = a.logs
     assert a.log_path(name).read_bytes() == b.log_path(name).read_bytes()
-    assert sorted(p.read_bytes() for p in (a.sensor_root / name).rglob("*.jpg")) == \
-        sorted(p.read_bytes() for p in (b.sensor_root / name).rglob("*.jpg"))
+    assert sorted(p.read_bytes() for p in (a.sensor_root / name).rglob("*.jpg")) == sorted(
+        p.read_bytes() for p in (b.sensor_root / name).rglob("*.jpg")
+    )
     assert not list(a.sensor_root.rglob("*.pcd"))
     assert set(c.logs) != set(a.logs) and not set(a.logs[name].tokens) & set(next(iter(c.logs.values())).tokens)
     assert not np.allclose(a.map_truth.origin, c.map_truth.origin)
@@ -467,16 +537,20 @@ def test_default_image_size_is_1920x1080(tmp_path):
 def test_bad_input_helpers(ds, tmp_path):
     small = fx.write_navsim_dataset(tmp_path, n_logs=1, frames_per_log=12, image_size=(32, 18), with_lidar=False)
     (name,) = small.logs
-    before = {layer: list(pyogrio.read_dataframe(small.map_truth.gpkg, layer=layer, fid_as_index=True).index)
-              for layer in SPATIAL}
+    before = {
+        layer: list(pyogrio.read_dataframe(small.map_truth.gpkg, layer=layer, fid_as_index=True).index)
+        for layer in SPATIAL
+    }
     fx.drop_layer(small.maps_root, LOC, "baseline_paths")
     layers = dict(pyogrio.list_layers(small.map_truth.gpkg))
     assert set(layers) == set(fx.FULL_LAYERS) - {"baseline_paths"} and layers["dubins_nodes"] == "Point"
     for layer in SPATIAL:
         if layer != "baseline_paths":
             got = pyogrio.read_dataframe(small.map_truth.gpkg, layer=layer, fid_as_index=True)
-            assert list(got.index) == before[layer] and pyogrio.read_info(small.map_truth.gpkg, layer=layer)[
-                "crs"] == "EPSG:4326"
+            assert (
+                list(got.index) == before[layer]
+                and pyogrio.read_info(small.map_truth.gpkg, layer=layer)["crs"] == "EPSG:4326"
+            )
     meta = gpd.read_file(small.map_truth.gpkg, layer="meta", engine="pyogrio")
     assert list(meta.columns) == ["key", "value"]
     assert list(meta.key) == ["projectedCoordSystem", "geographicCoordSystem"]

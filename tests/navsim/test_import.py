@@ -20,8 +20,15 @@ COMMAND = {"left": "left", "forward": "straight", "right": "right", "unknown": "
 @pytest.fixture(scope="module")
 def converted(tmp_path_factory):
     root = tmp_path_factory.mktemp("navsim")
-    ds = F.write_navsim_dataset(root / "data", n_logs=3, frames_per_log=30, image_size=(160, 90),
-                                missing_blobs=3, drop_frames=2, with_lidar=False)
+    ds = F.write_navsim_dataset(
+        root / "data",
+        n_logs=3,
+        frames_per_log=30,
+        image_size=(160, 90),
+        missing_blobs=3,
+        drop_frames=2,
+        with_lidar=False,
+    )
     layout = Layout(ds.root, ds.split, ds.maps_root)
     importer = Importer(layout, root / "out", 120.0)
     plan = plan_import(layout)
@@ -50,11 +57,12 @@ def test_ego_commands_lights_and_tokens_round_trip(converted):
         assert log.commands == [COMMAND[c] for c in truth.commands]
         assert [dict(sorted(d.items())) for d in log.lights] == [
             dict(sorted((str(cid), "red" if red else "unknown") for cid, red in frame))
-            for frame in truth.traffic_lights]
+            for frame in truth.traffic_lights
+        ]
         assert [log.frame_tokens[int(t)] for t in stamps] == truth.tokens
         assert stats["frames"] == len(truth.tokens)
         entry = done[name][0]
-        assert entry["bytes"] == log.path.stat().st_size and "sha256" not in entry   # the manifest has it
+        assert entry["bytes"] == log.path.stat().st_size and "sha256" not in entry  # the manifest has it
 
 
 def test_agents_are_global_boxes_with_stable_track_tokens(converted):
@@ -87,8 +95,11 @@ def test_routes_follow_the_scene_roadblocks(converted):
             assert {lanes[i]["roadblock_id"] for i in route.lane_ids} <= set(route.roadblock_ids)
             # consecutive path elements are linked in the lane graph
             for a, b in zip(route.lane_ids, route.lane_ids[1:]):
-                assert (log.map.lane_connectors[b]["incoming_lane"] == a if b in log.map.lane_connectors
-                        else log.map.lane_connectors[a]["outgoing_lane"] == b)
+                assert (
+                    log.map.lane_connectors[b]["incoming_lane"] == a
+                    if b in log.map.lane_connectors
+                    else log.map.lane_connectors[a]["outgoing_lane"] == b
+                )
 
 
 def test_cameras_pass_jpeg_bytes_through_and_missing_blobs_are_reasons(converted):
@@ -125,7 +136,7 @@ def test_dropped_source_frames_are_counted_and_never_inside_a_scene(converted):
     assert scenes and counts["time gap"] > 0
     for s in scenes:
         assert not (s.timestamp_ns - 2_000_000_000 < gap.end_ns and gap.start_ns < s.timestamp_ns + 4_000_000_000)
-        assert s.token in ds.logs[gapped].tokens       # NAVSIM's current-frame token
+        assert s.token in ds.logs[gapped].tokens  # NAVSIM's current-frame token
 
 
 def test_map_keeps_navsim_drivable_set_and_lane_polygons(converted):
@@ -141,16 +152,16 @@ def test_map_keeps_navsim_drivable_set_and_lane_polygons(converted):
     lanes = truth.geoms("lanes_polygons")
     for lid, lane in m.lanes.items():
         ring = np.asarray(lanes[int(lid)].exterior.coords)[:-1, :2]
-        assert np.allclose(lane["polygon"], ring, atol=1e-3)       # 4-decimal rounding of UTM metres
+        assert np.allclose(lane["polygon"], ring, atol=1e-3)  # 4-decimal rounding of UTM metres
     assert set(m.roadblock_connectors) and set(m.walkways) and set(m.stop_lines)
 
 
 # ----------------------------------------------------------------------------- bad input
 
+
 @pytest.fixture
 def small(tmp_path):
-    ds = F.write_navsim_dataset(tmp_path / "data", n_logs=1, frames_per_log=16, image_size=(64, 36),
-                                with_lidar=False)
+    ds = F.write_navsim_dataset(tmp_path / "data", n_logs=1, frames_per_log=16, image_size=(64, 36), with_lidar=False)
     name = next(iter(ds.logs))
     return ds, name, Importer(Layout(ds.root, ds.split, ds.maps_root), tmp_path / "out", 120.0)
 
@@ -167,8 +178,9 @@ def test_wrong_key_types_name_file_frame_and_key(small):
     path = F.rewrite_log(ds, name, frames)
     with pytest.raises(NavsimError) as err:
         _convert(ds, name, importer)
-    assert str(err.value) == (f"{path}: frame 3 (token {frames[3]['token']}): key 'timestamp': "
-                              "expected int microseconds, got str")
+    assert str(err.value) == (
+        f"{path}: frame 3 (token {frames[3]['token']}): key 'timestamp': expected int microseconds, got str"
+    )
     frames = copy.deepcopy(original)
     frames[5]["anns"]["gt_boxes"] = frames[5]["anns"]["gt_boxes"][:, :6]
     F.rewrite_log(ds, name, frames)
@@ -179,7 +191,7 @@ def test_wrong_key_types_name_file_frame_and_key(small):
     F.rewrite_log(ds, name, frames)
     with pytest.raises(NavsimError, match=r"frame 2 \(token \w+\): key 'cams.CAM_R2': missing"):
         _convert(ds, name, importer)
-    assert not importer.out_dir.exists() or not list(importer.out_dir.iterdir())   # nothing half-written
+    assert not importer.out_dir.exists() or not list(importer.out_dir.iterdir())  # nothing half-written
 
 
 def test_unknown_category_and_unknown_location(small):
@@ -189,13 +201,17 @@ def test_unknown_category_and_unknown_location(small):
     k = next(i for i, f in enumerate(frames) if len(f["anns"]["gt_names"]))
     frames[k]["anns"]["gt_names"] = np.array(["spaceship"] + list(frames[k]["anns"]["gt_names"][1:]))
     F.rewrite_log(ds, name, frames)
-    with pytest.raises(NavsimError, match=rf"frame {k} \(token \w+\): key 'anns.gt_names': unknown category 'spaceship'"):
+    with pytest.raises(
+        NavsimError, match=rf"frame {k} \(token \w+\): key 'anns.gt_names': unknown category 'spaceship'"
+    ):
         _convert(ds, name, importer)
     frames = copy.deepcopy(original)
     for f in frames:
         f["map_location"] = "us-ca-nowhere"
     F.rewrite_log(ds, name, frames)
-    with pytest.raises(NavsimError, match=r"frame 0 \(token \w+\): key 'map_location': unknown map location 'us-ca-nowhere'"):
+    with pytest.raises(
+        NavsimError, match=r"frame 0 \(token \w+\): key 'map_location': unknown map location 'us-ca-nowhere'"
+    ):
         _convert(ds, name, importer)
 
 

@@ -66,8 +66,14 @@ params = {{ root = "{root}", split = "mini"{extra} }}
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    return F.write_navsim_dataset(tmp_path_factory.mktemp("navsim") / "data", n_logs=3, frames_per_log=24,
-                                  image_size=(128, 72), missing_blobs=2, with_lidar=False)
+    return F.write_navsim_dataset(
+        tmp_path_factory.mktemp("navsim") / "data",
+        n_logs=3,
+        frames_per_log=24,
+        image_size=(128, 72),
+        missing_blobs=2,
+        with_lidar=False,
+    )
 
 
 @pytest.mark.process
@@ -86,8 +92,11 @@ def test_navsim_spec_runs_to_a_report(dataset, tmp_path, cli):
     manifest = json.loads((art["navsim_logs"] / "MANIFEST.json").read_text())
     for entry in log_set["logs"]:
         single, _ = one.convert(dataset.log_path(entry["log_id"]), None)
-        assert sha256_file(tmp_path / "one" / single["file"]) == manifest["files"][entry["file"]]["sha256"] \
+        assert (
+            sha256_file(tmp_path / "one" / single["file"])
+            == manifest["files"][entry["file"]]["sha256"]
             == sha256_file(art["navsim_logs"] / entry["file"])
+        )
     report = read_report(art["eval_async"])
     assert report["scenes"] > 0
     # report rows are keyed by NAVSIM's own current-frame tokens
@@ -109,8 +118,7 @@ def _import_artifacts(cli) -> int:
 
 @pytest.mark.process
 def test_skipped_logs_are_printed_and_all_bad_exits_2(tmp_path, cli):
-    ds = F.write_navsim_dataset(tmp_path / "data", n_logs=2, frames_per_log=16, image_size=(64, 36),
-                                with_lidar=False)
+    ds = F.write_navsim_dataset(tmp_path / "data", n_logs=2, frames_per_log=16, image_size=(64, 36), with_lidar=False)
     first, second = sorted(ds.logs)
     F.write_evil_log(ds, first)
     spec = tmp_path / "spec.toml"
@@ -128,15 +136,24 @@ def test_skipped_logs_are_printed_and_all_bad_exits_2(tmp_path, cli):
     assert res.rc == 2 and "over max_skipped" in res.err
 
     F.write_evil_log(ds, second)
-    spec.write_text(IMPORT_ONLY.format(root=ds.root, extra=', max_logs = 2'))
+    spec.write_text(IMPORT_ONLY.format(root=ds.root, extra=", max_logs = 2"))
     res = cli("run", spec)
     assert res.rc == 2 and "all 2 logs were skipped" in res.err
-    assert _import_artifacts(cli) == 1        # only the first run's: the failed ones committed nothing
+    assert _import_artifacts(cli) == 1  # only the first run's: the failed ones committed nothing
 
 
 def test_builtin_navsim_spec_plans_on_the_fixture(dataset, tmp_path, cli):
     filt = F.write_scene_filter(tmp_path / "navtest.yaml", list(dataset.logs.values()))
-    res = cli("plan", "navsim", "--set", f"navsim_logs.root={dataset.root}", "--set", "navsim_logs.split=mini",
-              "--set", f"navsim_logs.scene_filter={filt}", "--json")
+    res = cli(
+        "plan",
+        "navsim",
+        "--set",
+        f"navsim_logs.root={dataset.root}",
+        "--set",
+        "navsim_logs.split=mini",
+        "--set",
+        f"navsim_logs.scene_filter={filt}",
+        "--json",
+    )
     assert res.rc == 0, res.err
     assert "navsim_logs" in res.out

@@ -23,10 +23,18 @@ class _Other:
 
 
 def _frame():
-    return {"token": "0123456789abcdef", "timestamp": 1620857000000000, "ego2global_rotation": np.array([1.0, 0, 0, 0]),
-            "gt_names": np.array(["vehicle", "pedestrian"]), "flags": np.bool_(True), "count": np.int64(3),
-            "strided": np.arange(14.0).reshape(2, 7)[:, ::2], "objects": np.array(["a", None], dtype=object),
-            "lights": [(123, True), (456, False)], "ids": {"1", "2"}}
+    return {
+        "token": "0123456789abcdef",
+        "timestamp": 1620857000000000,
+        "ego2global_rotation": np.array([1.0, 0, 0, 0]),
+        "gt_names": np.array(["vehicle", "pedestrian"]),
+        "flags": np.bool_(True),
+        "count": np.int64(3),
+        "strided": np.arange(14.0).reshape(2, 7)[:, ::2],
+        "objects": np.array(["a", None], dtype=object),
+        "lights": [(123, True), (456, False)],
+        "ids": {"1", "2"},
+    }
 
 
 @pytest.mark.parametrize("protocol", [2, 3, 4, 5])
@@ -50,8 +58,9 @@ def test_a_pickle_that_imports_anything_else_is_refused_unrun(tmp_path, monkeypa
     path.write_bytes(pickle.dumps([{"token": "x", "payload": _Evil()}]))
     with pytest.raises(NavsimError) as err:
         load_log_pickle(path)
-    assert str(err.value) == (f"{path}: pickle refers to posix.system, which a NAVSIM log never holds; "
-                              "refused without running it")
+    assert str(err.value) == (
+        f"{path}: pickle refers to posix.system, which a NAVSIM log never holds; refused without running it"
+    )
     assert not (tmp_path / "pwned").exists()
     other = tmp_path / "other.pkl"
     other.write_bytes(pickle.dumps(_Other()))
@@ -63,11 +72,13 @@ def test_codecs_encode_admits_only_latin1_bytes(tmp_path):
     import _codecs
 
     path = tmp_path / "codec.pkl"
+
     # Referencing _codecs.encode is allowed (protocol-2 numpy uses it) but calling it with
     # anything but latin1 text is refused.
     class Call:
         def __reduce__(self):
             return (_codecs.encode, ("x", "rot13"))
+
     path.write_bytes(pickle.dumps(Call(), protocol=2))
     with pytest.raises(NavsimError, match="not a readable log pickle"):
         load_log_pickle(path)

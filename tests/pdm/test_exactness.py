@@ -46,9 +46,13 @@ def _plans(inputs: SceneInputs, rng: np.random.Generator, few: bool = False) -> 
     stop, a swerve off the road, a plan at 0.1 s (`few`: the first five)."""
     human = inputs.human_future
     speed = max(float(np.hypot(inputs.ego.vx, inputs.ego.vy)), 1.0)
-    plans = [("cv", constant_velocity(inputs), 0.5), ("human", human, 0.5),
-             ("pdm_closed", inputs.pdm_closed_trajectory, 0.5), ("stop", np.zeros((8, 3)), 0.5),
-             ("swerve", np.stack([speed * T, 0.4 * T**2, 0.15 * T], 1), 0.5)]
+    plans = [
+        ("cv", constant_velocity(inputs), 0.5),
+        ("human", human, 0.5),
+        ("pdm_closed", inputs.pdm_closed_trajectory, 0.5),
+        ("stop", np.zeros((8, 3)), 0.5),
+        ("swerve", np.stack([speed * T, 0.4 * T**2, 0.15 * T], 1), 0.5),
+    ]
     for i in range(2):
         plans.append((f"noisy{i}", human + rng.normal(scale=[1.0, 0.6, 0.08], size=human.shape), 0.5))
     fine_t = 0.1 * np.arange(1, 41)
@@ -56,8 +60,9 @@ def _plans(inputs: SceneInputs, rng: np.random.Generator, few: bool = False) -> 
     return [plans[i] for i in (0, 1, 2, 4, 5)] if few else plans
 
 
-def _compare_scene(inputs: SceneInputs, previous: SceneInputs | None, rng: np.random.Generator,
-                   few: bool = False) -> int:
+def _compare_scene(
+    inputs: SceneInputs, previous: SceneInputs | None, rng: np.random.Generator, few: bool = False
+) -> int:
     """Every plan, both versions (v2 with the filter on and off), with EC against the
     previous frame when there is one: the new score_scene (states cached or not) against
     the old."""
@@ -69,23 +74,43 @@ def _compare_scene(inputs: SceneInputs, previous: SceneInputs | None, rng: np.ra
     for name, plan, dt in _plans(inputs, rng, few):
         prev = (previous, prev_plans[name][0]) if name in prev_plans and prev_plans[name][1] == dt else None
         for version, filt in variants:
-            ref = old.score_scene(inputs, plan, version, interval_s=dt, previous=prev, human_filter=filt,
-                                  geometry=old_geo)
+            ref = old.score_scene(
+                inputs, plan, version, interval_s=dt, previous=prev, human_filter=filt, geometry=old_geo
+            )
             what = f"{inputs.token} {name} {version} filter={filt}"
-            assert_same_row(score_scene(inputs, plan, version, interval_s=dt, previous=prev, human_filter=filt,
-                                        geometry=geo), ref, what)
+            assert_same_row(
+                score_scene(inputs, plan, version, interval_s=dt, previous=prev, human_filter=filt, geometry=geo),
+                ref,
+                what,
+            )
             if filt is None:
-                assert_same_row(score_scene(bare, plan, version, interval_s=dt, previous=prev, human_filter=filt), ref,
-                                what + " (no cached states)")
+                assert_same_row(
+                    score_scene(bare, plan, version, interval_s=dt, previous=prev, human_filter=filt),
+                    ref,
+                    what + " (no cached states)",
+                )
             if prev is not None and version == "v2" and filt is None:
                 states = simulate_plan(prev[0], prev[1], dt)
-                assert_same_row(score_scene(inputs, plan, version, interval_s=dt, previous=prev, human_filter=filt,
-                                            geometry=geo, previous_states=states), ref, what + " (previous states)")
+                assert_same_row(
+                    score_scene(
+                        inputs,
+                        plan,
+                        version,
+                        interval_s=dt,
+                        previous=prev,
+                        human_filter=filt,
+                        geometry=geo,
+                        previous_states=states,
+                    ),
+                    ref,
+                    what + " (previous states)",
+                )
             n += 1
     return n
 
 
 # ------------------------------------------------------------------------ the eval fixture
+
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> list[tuple[SceneInputs, SceneInputs | None]]:
@@ -96,8 +121,13 @@ def world(tmp_path_factory) -> list[tuple[SceneInputs, SceneInputs | None]]:
 
     root = tmp_path_factory.mktemp("world")
     generate(root / "logs", logs=2, seconds=7.5, seed=0)
-    build_metric_cache(find_logs(root / "logs"), root / "metric", root / "metric-parts",
-                       MetricCacheConfig(splits=("train", "val", "test")), echo=lambda msg: None)
+    build_metric_cache(
+        find_logs(root / "logs"),
+        root / "metric",
+        root / "metric-parts",
+        MetricCacheConfig(splits=("train", "val", "test")),
+        echo=lambda msg: None,
+    )
     cache = MetricCache(root / "metric")
     linked = link_previous([(t, cache.entry(t)["log"], cache.entry(t)["timestamp_ns"] / 1e9) for t in cache.tokens])
     loaded = {s.token: cache.load(s.token) for s in linked}
@@ -115,10 +145,12 @@ def test_world_reference_plans_and_states_are_the_old_ones(world):
         bare = replace(_bare(inputs), pdm_closed_trajectory=None)
         np.testing.assert_array_equal(pdm_closed(bare), old.pdm_closed(bare))
         np.testing.assert_array_equal(inputs.pdm_closed_trajectory, old.pdm_closed(bare))
-        np.testing.assert_array_equal(inputs.pdm_closed_states,
-                                      old.simulate_plan(inputs, inputs.pdm_closed_trajectory, inputs.plan_interval_s))
-        np.testing.assert_array_equal(inputs.human_states,
-                                      old.simulate_plan(inputs, inputs.human_future, inputs.plan_interval_s))
+        np.testing.assert_array_equal(
+            inputs.pdm_closed_states, old.simulate_plan(inputs, inputs.pdm_closed_trajectory, inputs.plan_interval_s)
+        )
+        np.testing.assert_array_equal(
+            inputs.human_states, old.simulate_plan(inputs, inputs.human_future, inputs.plan_interval_s)
+        )
 
 
 def test_world_report_rows_are_the_old_loop(world):
@@ -129,8 +161,11 @@ def test_world_report_rows_are_the_old_loop(world):
     rollouts = RolloutCache(keep=2)
     plans_of: dict[str, dict] = {}
     for inputs, prev in world:
-        plans = {("constant_velocity", None): constant_velocity(inputs), ("human", None): inputs.human_future,
-                 ("pdm_closed", None): inputs.pdm_closed_trajectory}
+        plans = {
+            ("constant_velocity", None): constant_velocity(inputs),
+            ("human", None): inputs.human_future,
+            ("pdm_closed", None): inputs.pdm_closed_trajectory,
+        }
         for k in (0, 2):
             plans[("brainwam", k)] = inputs.human_future + rng.normal(scale=0.5, size=(8, 3))
         plans_of[inputs.token] = plans
@@ -140,26 +175,51 @@ def test_world_report_rows_are_the_old_loop(world):
         geo = old.StepwiseGeometry.of(inputs)
         for method, plan in plans.items():
             p = (prev, prev_plans[method]) if prev is not None else None
-            ref = flat_row(old.score_scene(inputs, plan, "v1", geometry=geo),
-                           old.score_scene(inputs, plan, "v2", geometry=geo, previous=p, human_filter=True))
+            ref = flat_row(
+                old.score_scene(inputs, plan, "v1", geometry=geo),
+                old.score_scene(inputs, plan, "v2", geometry=geo, previous=p, human_filter=True),
+            )
             assert_same_row(new[method], ref, f"{inputs.token} {method}")
             assert_same_row(again[method], ref, f"{inputs.token} {method} (no rollouts)")
 
 
 # ------------------------------------------------------------------------- crafted scenes
 
+
 def _crafted() -> list[tuple[SceneInputs, SceneInputs | None]]:
     rng = np.random.default_rng(5)
     scenes = []
     for i in range(2):  # the benchmark's kind: random cars and cones, a junction, red lights
-        specs = [AgentSpec(f"a{a}", float(rng.uniform(-20, 120)), 3.5 * int(rng.integers(0, 2)),
-                           np.pi * int(rng.integers(0, 2)), float(rng.uniform(0, 12)),
-                           "vehicle" if rng.random() < 0.7 else "traffic_cone") for a in range(8)]
-        scenes.append(straight_road(ego_speed=float(rng.uniform(3, 14)), agents=specs, intersection_x=40.0,
-                                    red_from_step=15 if i % 2 else None, token=f"random{i}"))
+        specs = [
+            AgentSpec(
+                f"a{a}",
+                float(rng.uniform(-20, 120)),
+                3.5 * int(rng.integers(0, 2)),
+                np.pi * int(rng.integers(0, 2)),
+                float(rng.uniform(0, 12)),
+                "vehicle" if rng.random() < 0.7 else "traffic_cone",
+            )
+            for a in range(8)
+        ]
+        scenes.append(
+            straight_road(
+                ego_speed=float(rng.uniform(3, 14)),
+                agents=specs,
+                intersection_x=40.0,
+                red_from_step=15 if i % 2 else None,
+                token=f"random{i}",
+            )
+        )
     road_edge = straight_road(token="edge")
-    road_edge = replace(road_edge, map=replace(road_edge.map, drivable_areas=type(road_edge.map.drivable_areas)(
-        ("road",), (_rect(-60.0, 200.0, -VehicleParams().width / 2, 1.5 * LANE_WIDTH),))))
+    road_edge = replace(
+        road_edge,
+        map=replace(
+            road_edge.map,
+            drivable_areas=type(road_edge.map.drivable_areas)(
+                ("road",), (_rect(-60.0, 200.0, -VehicleParams().width / 2, 1.5 * LANE_WIDTH),)
+            ),
+        ),
+    )
     scenes += [
         straight_road(ego_speed=0.0, agents=[AgentSpec("car", -10.0, 0.0, speed=10.0)], token="at_rest"),
         straight_road(ego_speed=0.15, agents=[AgentSpec("ped", 8.0, 0.5, category="pedestrian")], token="creeping"),
@@ -185,12 +245,19 @@ def test_crafted_scores_are_bit_identical():
 
 # ------------------------------------------------------------------------------ simulate
 
+
 def test_simulation_is_bit_identical_and_row_independent():
     rng = np.random.default_rng(3)
     for _ in range(6):
-        ego_state = dict(x=rng.normal(scale=50), y=rng.normal(scale=50), heading=float(rng.uniform(-np.pi, np.pi)),
-                         vx=float(rng.choice([0.0, 0.1, rng.uniform(0, 20)])), ax=float(rng.normal()),
-                         steering_angle=float(rng.normal(scale=0.2)), yaw_rate=float(rng.normal(scale=0.2)))
+        ego_state = dict(
+            x=rng.normal(scale=50),
+            y=rng.normal(scale=50),
+            heading=float(rng.uniform(-np.pi, np.pi)),
+            vx=float(rng.choice([0.0, 0.1, rng.uniform(0, 20)])),
+            ax=float(rng.normal()),
+            steering_angle=float(rng.normal(scale=0.2)),
+            yaw_rate=float(rng.normal(scale=0.2)),
+        )
         ego = EgoState(**ego_state)
         plans = [np.cumsum(rng.normal(scale=[3.0, 1.0, 0.4], size=(8, 3)), axis=0) for _ in range(5)]
         plans += [np.zeros((8, 3)), np.array([[1.0, 0.0, 3.0]]), np.stack([20 * T, 15 * T, 3.0 * T], 1)]
@@ -204,6 +271,7 @@ def test_simulation_is_bit_identical_and_row_independent():
 
 # ---------------------------------------------------------------------------- the fields
 
+
 def test_cached_states_must_fit_their_plan_and_ego():
     sc = with_reference_states(straight_road())
     assert sc.pdm_closed_states.shape == sc.human_states.shape == (41, 11)
@@ -213,7 +281,7 @@ def test_cached_states_must_fit_their_plan_and_ego():
         replace(sc, ego=replace(sc.ego, vx=sc.ego.vx + 1.0), pdm_closed_states=None)
     with pytest.raises(SceneInputError, match="pdm_closed_states: expected shape 41x11"):
         replace(sc, pdm_closed_states=sc.pdm_closed_states[:40])
-    assert sc.with_pdm_closed(sc.human_future).pdm_closed_states is None      # a new plan drops the old states
+    assert sc.with_pdm_closed(sc.human_future).pdm_closed_states is None  # a new plan drops the old states
     back = SceneInputs.from_arrays(*sc.to_arrays())
     np.testing.assert_array_equal(back.pdm_closed_states, sc.pdm_closed_states)
     np.testing.assert_array_equal(back.human_states, sc.human_states)

@@ -12,8 +12,12 @@ from drive.pdm.crafted import AgentSpec, straight_road
 
 @pytest.fixture(scope="module")
 def scene():
-    sc = straight_road(agents=[AgentSpec("car", 30, 0, speed=5.0), AgentSpec("cone", 60, 3.5, category="traffic_cone")],
-                       intersection_x=40, red_from_step=10, timestamp_s=12.5)
+    sc = straight_road(
+        agents=[AgentSpec("car", 30, 0, speed=5.0), AgentSpec("cone", 60, 3.5, category="traffic_cone")],
+        intersection_x=40,
+        red_from_step=10,
+        timestamp_s=12.5,
+    )
     return sc.with_pdm_closed(np.stack([np.arange(1, 9) * 5.0, np.zeros(8), np.zeros(8)], 1))
 
 
@@ -79,8 +83,15 @@ def test_unknown_category_and_connector(scene):
     with pytest.raises(SceneInputError, match="track cone has unknown category 'spaceship'"):
         SceneInputs.from_arrays(arrays, header)
     with pytest.raises(SceneInputError, match="step 0 names unknown lane connector 'nope'"):
-        SceneInputs(scene.token, 0.0, scene.ego, scene.map, scene.route, scene.agents,
-                    TrafficLights(tuple(("nope",) for _ in range(41))))
+        SceneInputs(
+            scene.token,
+            0.0,
+            scene.ego,
+            scene.map,
+            scene.route,
+            scene.agents,
+            TrafficLights(tuple(("nope",) for _ in range(41))),
+        )
 
 
 def test_wrong_format_and_short_horizon(scene):
@@ -88,7 +99,9 @@ def test_wrong_format_and_short_horizon(scene):
     with pytest.raises(SceneInputError, match="header.format"):
         SceneInputs.from_arrays(arrays, {**header, "format": 99})
     with pytest.raises(SceneInputError, match="agents: 20 steps, need >= 41"):
-        Agents(("a",), ("vehicle",), np.ones((1, 3)), np.zeros((1, 20, 3)), np.zeros((1, 20, 2)), np.ones((1, 20), bool))
+        Agents(
+            ("a",), ("vehicle",), np.ones((1, 3)), np.zeros((1, 20, 3)), np.zeros((1, 20, 2)), np.ones((1, 20), bool)
+        )
 
 
 def test_corrupt_file(tmp_path):

@@ -38,6 +38,7 @@ def _with_map(sc: SceneInputs, **changes) -> SceneInputs:
 
 # --------------------------------------------------------------------------- rule 1
 
+
 def test_ttc_does_not_inherit_nc_not_at_fault_set():
     # Ego at 5 m/s on y = 0; a car (centre x = -20, 15 m/s) comes up behind it.
     # Gap between the car's front (-17.75 + 1.5 n) and the ego's rear (-1.127 + 0.5 n)
@@ -68,6 +69,7 @@ def test_ttc_does_not_inherit_nc_not_at_fault_set():
 
 
 # --------------------------------------------------------------------------- rule 2
+
 
 def _pulling_away_from_rest(x0: float = -8.0, accel: float = 6.0) -> Agents:
     """A car at rest behind the ego at t0 that pulls away at `accel` m/s^2 along +x."""
@@ -105,10 +107,14 @@ def test_track_moving_when_first_seen_is_not_stopped():
 
 # --------------------------------------------------------------------------- rule 3
 
-@pytest.mark.parametrize("junction_x, ttc, pdms", [
-    ((-30.0, 0.5), 0.0, 7 / 12),  # rear axle (x = 0) inside, centre (x = 1.461) outside
-    ((1.0, 40.0), 1.0, 1.0),      # centre inside, rear axle outside
-])
+
+@pytest.mark.parametrize(
+    "junction_x, ttc, pdms",
+    [
+        ((-30.0, 0.5), 0.0, 7 / 12),  # rear axle (x = 0) inside, centre (x = 1.461) outside
+        ((1.0, 40.0), 1.0, 1.0),  # centre inside, rear axle outside
+    ],
+)
 def test_ttc_intersection_test_uses_rear_axle(junction_x, ttc, pdms):
     # Ego at 10 m/s on y = 0 in the single lane `east` (no lane split, so never
     # MULTIPLE_LANES), fully on the road. An intersection polygon x in `junction_x`,
@@ -135,12 +141,16 @@ def test_ttc_intersection_test_uses_rear_axle(junction_x, ttc, pdms):
 
 # --------------------------------------------------------------------------- rule 4
 
-@pytest.mark.parametrize("span_s, expected", [
-    (1.5, 14),        # arange(-1.5e6, 0, 1e5 us) has 15 entries; [:-1] -> 14
-    (1.500012, 15),   # 16 entries (the last at -0.100012 s); [:-1] -> 15
-    (1.45, 14),       # 15 entries; [:-1] -> 14
-    (1.4999, 14),     # 15 entries; [:-1] -> 14
-])
+
+@pytest.mark.parametrize(
+    "span_s, expected",
+    [
+        (1.5, 14),  # arange(-1.5e6, 0, 1e5 us) has 15 entries; [:-1] -> 14
+        (1.500012, 15),  # 16 entries (the last at -0.100012 s); [:-1] -> 15
+        (1.45, 14),  # 15 entries; [:-1] -> 14
+        (1.4999, 14),  # 15 entries; [:-1] -> 14
+    ],
+)
 def test_history_comfort_past_states_follow_arange(span_s, expected):
     # NAVSIM `_calculate_history_comfort`: times = arange(start_us, end_us, 100000)[:-1]
     # over the logged past, i.e. ceil(span / 0.1 s) - 1 states from the first logged time,
@@ -155,6 +165,7 @@ def test_history_comfort_past_states_follow_arange(span_s, expected):
 
 
 # --------------------------------------------------------------------------- rule 5
+
 
 def test_corner_on_drivable_edge_is_outside():
     # The drivable area `road` is moved so that its right edge is y = -1.1485, exactly
@@ -200,6 +211,7 @@ def test_boundary_predicates_per_call_site():
 
 # --------------------------------------------------------------------------- rule 6
 
+
 @pytest.mark.parametrize("kind, dac", [("roadblock", 1.0), ("car_park", 1.0), ("generic", 0.0)])
 def test_dac_drivable_set_is_roadblocks_car_parks_and_intersections(kind, dac):
     # NAVSIM's `PDMDrivableMap.from_simulation` holds ROADBLOCK, INTERSECTION and
@@ -217,8 +229,11 @@ def test_intersections_are_drivable_without_a_drivable_area():
     # Only an intersection polygon under the ego's whole path (the generic road area
     # counts for nothing): all corners are in an INTERSECTION polygon, DAC = 1.
     sc = straight_road()
-    sc = _with_map(sc, drivable_area_types=("generic",),
-                   intersections=Polygons(("junction",), (_rect(-60.0, 200.0, -LANE_WIDTH / 2, 1.5 * LANE_WIDTH),)))
+    sc = _with_map(
+        sc,
+        drivable_area_types=("generic",),
+        intersections=Polygons(("junction",), (_rect(-60.0, 200.0, -LANE_WIDTH / 2, 1.5 * LANE_WIDTH),)),
+    )
     assert score_scene(_same_reference(sc), sc.human_future, "v1")["dac"] == 1.0
 
 
@@ -248,7 +263,9 @@ def test_synthetic_world_types_its_road_areas_as_roadblocks(layout):
     m = make_layout(layout, np.random.default_rng(0), 120.0)
     areas = {a["id"]: a.get("type", "generic") for a in m.to_json()["drivable_areas"]}
     assert areas == {k: "generic" if k in m.intersections else "roadblock" for k in m.drivable_areas}
-    navsim_set = shapely.unary_union([shapely.Polygon(m.drivable_areas[k]) for k, t in areas.items() if t == "roadblock"]
-                                     + [shapely.Polygon(p) for p in m.intersections.values()])
+    navsim_set = shapely.unary_union(
+        [shapely.Polygon(m.drivable_areas[k]) for k, t in areas.items() if t == "roadblock"]
+        + [shapely.Polygon(p) for p in m.intersections.values()]
+    )
     everything = shapely.unary_union([shapely.Polygon(p) for p in m.drivable_areas.values()])
     assert navsim_set.symmetric_difference(everything).area < 1e-6

@@ -120,7 +120,9 @@ def test_drifting_off_centreline_lk_zero(clean):
 def test_extended_comfort_against_previous_frame(clean):
     prev = straight_road(timestamp_s=-0.5)
     smooth = score_scene(clean, clean.human_future, "v2", previous=(prev, prev.human_future))
-    jerky = score_scene(clean, plan(np.array([5, 5, 15, 15, 25, 25, 35, 35.0])), "v2", previous=(prev, prev.human_future))
+    jerky = score_scene(
+        clean, plan(np.array([5, 5, 15, 15, 25, 25, 35, 35.0])), "v2", previous=(prev, prev.human_future)
+    )
     assert smooth["ec"] == 1.0 and jerky["ec"] == 0.0
     assert jerky["epdms"] < smooth["epdms"]
 

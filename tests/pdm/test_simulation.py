@@ -115,5 +115,9 @@ def test_lateral_lqr_matches_matrix_form():
     x0 = rng.normal(scale=[0.5, 0.1, 0.05], size=(4, 3))
     v_prof = rng.uniform(0, 15, size=(4, 10))
     kappa = rng.normal(scale=0.02, size=(4, 10))
-    np.testing.assert_allclose(tracker._lateral(x0, v_prof, kappa),
-                               _lateral_by_matrices(x0, v_prof, kappa, 3.089, tracker.cfg), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(
+        tracker._lateral(x0, v_prof, kappa),
+        _lateral_by_matrices(x0, v_prof, kappa, 3.089, tracker.cfg),
+        rtol=1e-10,
+        atol=1e-12,
+    )

@@ -40,7 +40,7 @@ def test_the_code_index_remembers_files_by_stat_and_sees_every_edit(tmp_path, mo
     (pkg / "__init__.py").write_text("")
     (pkg / "prog.py").write_text("from bwindex import helper\n")
     (pkg / "helper.py").write_text("X = 1\n")
-    old = 1_000_000_000 * 1_600_000_000               # long before now: not racy
+    old = 1_000_000_000 * 1_600_000_000  # long before now: not racy
     for f in pkg.iterdir():
         os.utime(f, ns=(old, old))
     monkeypatch.syspath_prepend(str(tmp_path / "site"))
@@ -59,11 +59,11 @@ def test_the_code_index_remembers_files_by_stat_and_sees_every_edit(tmp_path, mo
     monkeypatch.undo()
     monkeypatch.syspath_prepend(str(tmp_path / "site"))
 
-    (pkg / "helper.py").write_text("X = 2\n")          # same size, new mtime (now: racy)
+    (pkg / "helper.py").write_text("X = 2\n")  # same size, new mtime (now: racy)
     index = codeversion.CodeIndex(index_file)
     b = code_version("bwindex.prog", index)
     assert b["files"]["bwindex/helper.py"] != a["files"]["bwindex/helper.py"] and b["digest"] != a["digest"]
     index.save()
     remembered = json.loads(index_file.read_text())["files"]
-    assert str(pkg / "helper.py") not in remembered          # edited just now: not remembered yet
+    assert str(pkg / "helper.py") not in remembered  # edited just now: not remembered yet
     assert all(entry["stamp"][2] == old for path, entry in remembered.items() if path != str(pkg / "helper.py"))

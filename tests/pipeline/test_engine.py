@@ -12,7 +12,7 @@ import pytest
 
 from tests.conftest import REPO
 
-pytestmark = pytest.mark.process      # every test here starts processes
+pytestmark = pytest.mark.process  # every test here starts processes
 
 SPEC = """
 [pipeline]
@@ -90,8 +90,7 @@ def test_code_edits_invalidate_only_importers(tmp_path, cli, plugins):
     (plugins / "unrelated.py").write_text('"""Edited."""\n\nUNUSED = 2\n')
     assert set(statuses(cli("run", path, "--json")).values()) == {"cached"}
 
-    (plugins / "helper.py").write_text(
-        (plugins / "helper.py").read_text() + "\n# a comment changes the code version\n")
+    (plugins / "helper.py").write_text((plugins / "helper.py").read_text() + "\n# a comment changes the code version\n")
     plan = cli("plan", path, "--json").json()["stages"]
     assert plan["a"]["action"] == "run" and plan["c"]["action"] == "run"
     assert "code changed: bwtest/helper.py" in plan["a"]["reasons"]
@@ -151,8 +150,10 @@ def test_lineage_lists_every_upstream(tmp_path, cli, plugins):
     for node in refs.values():
         assert len(node["digest"]) == 64 and node["code"]["digest"] and node["fingerprint"]
     assert refs["a:v1"]["params"]["value"] == 2 and refs["b:v1"]["params"]["value"] == 3
-    assert {(graph["artifacts"][e["from"]]["ref"], e["input"]) for e in graph["edges"]} == \
-        {("b:v1", "data"), ("a:v1", "src")}
+    assert {(graph["artifacts"][e["from"]]["ref"], e["input"]) for e in graph["edges"]} == {
+        ("b:v1", "data"),
+        ("a:v1", "src"),
+    }
     manifest = cli("show", "r:latest", "--json").json()
     assert manifest["inputs"][0]["digest"] == refs["b:v1"]["digest"]
     assert manifest["environment"]["torch"] and manifest["environment"]["world_size"] == 1
@@ -178,20 +179,24 @@ def test_two_concurrent_runs_share_one_store(tmp_path, plugins):
     path = spec(tmp_path, SPEC.replace("value = 2 }", "value = 2, sleep = 2.0 }"))
     store = tmp_path / "shared"
     cmd = [sys.executable, "-m", "pipeline.cli", "run", str(path), "--store", str(store), "--json"]
-    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                              cwd=REPO, env=os.environ.copy()) for _ in range(2)]
+    procs = [
+        subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=os.environ.copy()
+        )
+        for _ in range(2)
+    ]
     outs = [p.communicate(timeout=240) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     runs = [{k: v["status"] for k, v in json.loads(o)["stages"].items()} for o, _ in outs]
     for stage in ("a", "b", "c", "r"):
         # Each stage computed once; the other run found it cached (or waited for it).
         assert sorted(r[stage] for r in runs) == ["cached", "ran"], runs
-    listing = subprocess.run([*cmd[:3], "artifacts", "--store", str(store), "--json"],
-                             capture_output=True, text=True, cwd=REPO)
+    listing = subprocess.run(
+        [*cmd[:3], "artifacts", "--store", str(store), "--json"], capture_output=True, text=True, cwd=REPO
+    )
     versions = [(a["stage"], a["version"]) for a in json.loads(listing.stdout)]
     assert sorted(versions) == [("a", 1), ("b", 1), ("c", 1), ("r", 1)]
-    verify = subprocess.run([*cmd[:3], "verify", "--store", str(store)], capture_output=True,
-                            text=True, cwd=REPO)
+    verify = subprocess.run([*cmd[:3], "verify", "--store", str(store)], capture_output=True, text=True, cwd=REPO)
     assert verify.returncode == 0, verify.stdout
     assert not list((store / "locks").glob("stage-*.lock"))
 
@@ -204,8 +209,13 @@ def test_frozen_stage_uses_its_recorded_artifact(tmp_path, cli, plugins):
     first = cli("show", "a:latest", "--json").json()["id"]
     res = cli("run", path, "--json", "--set", "a.frozen=true", "--set", "a.value=99")
     st = res.json()["stages"]
-    assert st["a"] == {"status": "cached", "artifact": first, "wall_s": None,
-                       "reason": "frozen: using the recorded artifact", "resumed_from_step": None}
+    assert st["a"] == {
+        "status": "cached",
+        "artifact": first,
+        "wall_s": None,
+        "reason": "frozen: using the recorded artifact",
+        "resumed_from_step": None,
+    }
     assert st["b"]["status"] == "cached"
 
 
@@ -213,8 +223,7 @@ def test_gc_keeps_referenced_and_newest_checkpoints(tmp_path, cli):
     path = tmp_path / "g.toml"
     # keep_last 4 retires none of the 4 checkpoints while the stage runs, so each is
     # registered (by the watcher while it runs, or by its final sweep) whatever the timing.
-    path.write_text('[stages.train]\nprogram = "smoke_train"\n'
-                    'params = { steps = 8, save_every = 2, keep_last = 4 }\n')
+    path.write_text('[stages.train]\nprogram = "smoke_train"\nparams = { steps = 8, save_every = 2, keep_last = 4 }\n')
     assert cli("run", path).rc == 0
     ckpts = [a for a in cli("artifacts", "--json").json() if a["stage"] == "train.ckpt"]
     assert len(ckpts) == 4  # every committed checkpoint was registered

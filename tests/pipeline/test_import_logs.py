@@ -25,8 +25,7 @@ def _spec(tmp_path, src, name="imp.toml"):
 @pytest.mark.process
 def test_import_copies_so_rewriting_a_source_in_place_leaves_the_artifact_intact(tmp_path, cli):
     src = tmp_path / "recorded"
-    assert cli("world", "generate", "--out", src, "--logs", "2", "--seconds", "7",
-               "--workers", "1").rc == 0
+    assert cli("world", "generate", "--out", src, "--logs", "2", "--seconds", "7", "--workers", "1").rc == 0
     (src / "log_set.json").unlink()  # a plain folder of recordings, as a car leaves it
     sources = sorted(src.glob("*.mcap"))
     original = {p.name: _sha(p) for p in sources}
@@ -38,7 +37,8 @@ def test_import_copies_so_rewriting_a_source_in_place_leaves_the_artifact_intact
     listing = json.loads((root / "log_set.json").read_text())
     assert listing["format"] == "brainwam.log-set" and listing["version"] == 1
     assert [(e["file"], e["log_id"], e["sha256"]) for e in listing["logs"]] == [
-        (p.name, p.stem, original[p.name]) for p in sources]        # log ids from the logs' log-info
+        (p.name, p.stem, original[p.name]) for p in sources
+    ]  # log ids from the logs' log-info
     # Nothing in the store shares an inode with a file outside it.
     for p in sources:
         mine, theirs = os.stat(root / p.name), os.stat(p)
@@ -71,10 +71,9 @@ def test_import_copies_so_rewriting_a_source_in_place_leaves_the_artifact_intact
 @pytest.mark.process
 def test_two_files_of_one_log_and_a_missing_folder_are_bad_input(tmp_path, cli):
     src = tmp_path / "recorded"
-    assert cli("world", "generate", "--out", src, "--logs", "1", "--seconds", "7",
-               "--workers", "1").rc == 0
+    assert cli("world", "generate", "--out", src, "--logs", "1", "--seconds", "7", "--workers", "1").rc == 0
     first = sorted(src.glob("*.mcap"))[0]
-    shutil.copy(first, src / "extra.mcap")   # the same recording under another name
+    shutil.copy(first, src / "extra.mcap")  # the same recording under another name
     res = cli("run", _spec(tmp_path, src), "--json")
     reason = res.json()["stages"]["logs"]["reason"]
     assert res.rc == 2 and f"extra.mcap and {first.name} are the same log (log_id '{first.stem}')" in reason
@@ -93,13 +92,16 @@ def test_a_source_that_changes_during_the_copy_is_an_error(tmp_path, monkeypatch
     real_copy = imp.copy_file
 
     def copy_while_appending(a, b):
-        with open(a, "ab") as f:          # the recorder is still writing
+        with open(a, "ab") as f:  # the recorder is still writing
             f.write(b"more")
         real_copy(a, b)
 
     monkeypatch.setattr(imp, "copy_file", copy_while_appending)
-    with pytest.raises(UserError, match=rf"stage logs: {src} changed while it was imported \(sha256 \w{{12}} "
-                                        r"before the copy, \w{12} copied\); import it again"):
+    with pytest.raises(
+        UserError,
+        match=rf"stage logs: {src} changed while it was imported \(sha256 \w{{12}} "
+        r"before the copy, \w{12} copied\); import it again",
+    ):
         imp.import_file(src, dst, "stage logs")
     monkeypatch.setattr(imp, "copy_file", real_copy)
     dst.unlink()

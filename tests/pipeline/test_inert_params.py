@@ -28,8 +28,7 @@ def test_training_programs_declare_their_cadence_params_inert():
     for name in ("train_wam", "train_vla", "train_coord"):
         params = load_program(name, "test").program.params
         inert = {k for k, p in params.items() if not p.affects_result}
-        assert inert == {"save_every", "keep_last", "val_every", "val_samples", "log_every",
-                         "progress_every_s"}, name
+        assert inert == {"save_every", "keep_last", "val_every", "val_samples", "log_every", "progress_every_s"}, name
     params = load_program("smoke_train", "test").program.params
     assert {k for k, p in params.items() if not p.affects_result} == {"save_every", "keep_last", "progress_every_s"}
 
@@ -46,8 +45,8 @@ def test_preempted_run_resumes_after_save_every_changes(tmp_path):
 
     ref = brainwam("run", first, "--store", clean, "--json")
     polite = brainwam("run", held, "--store", stopped, "--json")
-    wait_for_hold(events, polite, ranks=1)   # in step 9, step 8 committed (one rank: no resources)
-    polite.send_signal(signal.SIGTERM)       # a preemption: save at the end of the step, stop
+    wait_for_hold(events, polite, ranks=1)  # in step 9, step 8 committed (one rank: no resources)
+    polite.send_signal(signal.SIGTERM)  # a preemption: save at the end of the step, stop
     out, err = polite.communicate(timeout=120)
     assert polite.returncode == 1 and "preempted" in json.loads(out)["stages"]["train"]["reason"], err
     out, err = ref.communicate(timeout=240)
@@ -65,7 +64,7 @@ def test_preempted_run_resumes_after_save_every_changes(tmp_path):
     assert result["status"] == "resumed" and result["resumed_from_step"] == step, result
     a, b = final(clean), final(stopped)
     assert a["fingerprint"] == b["fingerprint"] and a["digest"] == b["digest"]
-    assert b["params"]["save_every"] == 4          # the manifest records how it was run
+    assert b["params"]["save_every"] == 4  # the manifest records how it was run
 
     # Complete now: save_every 8 again finds it cached, and says why.
     again = plan_json(held, stopped)

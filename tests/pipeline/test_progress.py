@@ -12,8 +12,9 @@ from pipeline.report import Reporter
 
 
 def context(tmp_path, rank=0):
-    return StageContext("cache", "cache_latents", {}, 0, {}, tmp_path, tmp_path / "out", tmp_path / "ckpt",
-                        rank=rank, world_size=2)
+    return StageContext(
+        "cache", "cache_latents", {}, 0, {}, tmp_path, tmp_path / "out", tmp_path / "ckpt", rank=rank, world_size=2
+    )
 
 
 def test_progress_writes_done_total_rate_and_eta(tmp_path, monkeypatch):
@@ -23,13 +24,13 @@ def test_progress_writes_done_total_rate_and_eta(tmp_path, monkeypatch):
     ctx.progress(0, 4, "logs")
     first = json.loads((tmp_path / "progress.json").read_text())
     assert first == {"done": 0, "total": 4, "unit": "logs", "rate": 0.0, "eta_s": None, "state": "running"}
-    metrics = ctx.progress(1, 4, "logs")                 # 2 s in: 0.5 logs/s, 3 to go
+    metrics = ctx.progress(1, 4, "logs")  # 2 s in: 0.5 logs/s, 3 to go
     second = json.loads((tmp_path / "progress.json").read_text())
     assert (second["done"], second["rate"], second["eta_s"]) == (1, 0.5, 6.0)
     assert metrics == {"logs_per_s": 0.5, "seconds": 2.0}
-    ctx.progress(2, 4, "logs")                           # 0.5 s after the last write: not written
+    ctx.progress(2, 4, "logs")  # 0.5 s after the last write: not written
     assert json.loads((tmp_path / "progress.json").read_text())["done"] == 1
-    ctx.progress(4, 4, "logs")                           # the end is always written
+    ctx.progress(4, 4, "logs")  # the end is always written
     assert json.loads((tmp_path / "progress.json").read_text())["done"] == 4
 
 
@@ -59,8 +60,10 @@ def test_run_output_shows_items_and_eta_and_ends_with_a_summary_table(tmp_path, 
     lines = stream.getvalue().splitlines()
     assert "  cache: 3/8 logs (1.5/s) eta 1m15s" in lines
     assert "  train: step 40/100 loss 0.25 eta 1h01m" in lines
-    results = {"cache": SimpleNamespace(status="ran", wall_s=12.34, artifact="0123456789abcdef"),
-               "train": SimpleNamespace(status="cached", wall_s=None, artifact="fedcba9876543210")}
+    results = {
+        "cache": SimpleNamespace(status="ran", wall_s=12.34, artifact="0123456789abcdef"),
+        "train": SimpleNamespace(status="cached", wall_s=None, artifact="fedcba9876543210"),
+    }
     reporter.summary(["cache", "train", "eval"], results)
     table = stream.getvalue().split("run summary", 1)[1]
     rows = [line.split() for line in table.splitlines() if line.strip() and not set(line.strip()) <= {"─", " "}]

@@ -17,7 +17,7 @@ import pytest
 from tests.conftest import REPO
 from tests.plugins.bwfault import programs_env, release, wait_held
 
-pytestmark = pytest.mark.process      # every test here starts processes
+pytestmark = pytest.mark.process  # every test here starts processes
 
 SPEC = """
 [pipeline]
@@ -38,9 +38,15 @@ def hold(events: Path, step: int = HOLD) -> str:
 
 
 def brainwam(*args, **kw):
-    return subprocess.Popen([sys.executable, "-m", "pipeline.cli", *map(str, args)],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env={**os.environ, **programs_env()}, **kw)
+    return subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", *map(str, args)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, **programs_env()},
+        **kw,
+    )
 
 
 def kill_everything_under(store: Path) -> int:
@@ -63,21 +69,36 @@ def kill_everything_under(store: Path) -> int:
 
 
 def final(store: Path) -> dict:
-    out = subprocess.run([sys.executable, "-m", "pipeline.cli", "show", "train:latest",
-                          "--store", str(store), "--json"], capture_output=True, text=True,
-                         cwd=REPO, check=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", "show", "train:latest", "--store", str(store), "--json"],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        check=True,
+    )
     return json.loads(out.stdout)
 
 
 def wait_for_hold(events: Path, proc, step: int = HOLD, ranks: int = 2) -> None:
     """Until every rank of stage `train` holds at `step` (the checkpoints before it committed)."""
-    wait_held(events, "train", step, ranks, proc=proc,
-              describe=lambda: str(proc.communicate()) if proc.poll() is not None else "")
+    wait_held(
+        events,
+        "train",
+        step,
+        ranks,
+        proc=proc,
+        describe=lambda: str(proc.communicate()) if proc.poll() is not None else "",
+    )
 
 
 def plan_json(spec: Path, store: Path) -> dict:
-    out = subprocess.run([sys.executable, "-m", "pipeline.cli", "plan", str(spec), "--store", str(store), "--json"],
-                         capture_output=True, text=True, cwd=REPO, env={**os.environ, **programs_env()})
+    out = subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", "plan", str(spec), "--store", str(store), "--json"],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env={**os.environ, **programs_env()},
+    )
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout)["stages"]["train"]
 

@@ -15,7 +15,7 @@ def test_budget_parsing_and_limits():
     assert skips.parse_budget("2", "s.max_skipped").limit(100) == 2
     assert skips.parse_budget(" 0 ", "s.max_skipped").limit(5) == 0
     assert skips.parse_budget("25%", "s.max_skipped").limit(8) == 2
-    assert skips.parse_budget("10%", "s.max_skipped").limit(30) == 3        # not 2 from 2.9999
+    assert skips.parse_budget("10%", "s.max_skipped").limit(30) == 3  # not 2 from 2.9999
     assert skips.parse_budget("12.5%", "s.max_skipped").limit(7) == 0
     for bad in ("-1", "2.5", "150%", "some", "25 %x"):
         with pytest.raises(UserError, match=rf"s.max_skipped: '{bad}' is not a skip budget"):
@@ -27,8 +27,11 @@ def test_check_fails_on_all_skipped_and_over_budget():
     assert recs == [{"item": "a.mcap", "reason": "a.mcap: truncated"}, {"item": "b.mcap", "reason": "ValueError"}]
     skips.check([], 0, skips.parse_budget("0", "x"), what="logs", where="st")
     skips.check(recs, 3, skips.parse_budget("any", "x"), what="logs", where="st")
-    with pytest.raises(UserError, match=r"^st: all 2 logs were skipped, nothing to commit "
-                                        r"\(first: a.mcap: truncated\)$"):
+    with pytest.raises(
+        UserError,
+        match=r"^st: all 2 logs were skipped, nothing to commit "
+        r"\(first: a.mcap: truncated\)$",
+    ):
         skips.check(recs, 2, skips.parse_budget("100%", "x"), what="logs", where="st")
     with pytest.raises(UserError, match=r"^st: 2 of 8 logs skipped, over max_skipped = '1' \(at most 1\)"):
         skips.check(recs, 8, skips.parse_budget("1", "x"), what="logs", where="st")
@@ -60,11 +63,10 @@ inputs = { logs = "logs" }
 
 
 def _recordings(cli, folder, logs: int, bad: list[int]) -> list[str]:
-    assert cli("world", "generate", "--out", folder, "--logs", str(logs), "--seconds", "7",
-               "--workers", "2").rc == 0
+    assert cli("world", "generate", "--out", folder, "--logs", str(logs), "--seconds", "7", "--workers", "2").rc == 0
     (folder / "log_set.json").unlink()
     names = sorted(p.name for p in folder.glob("*.mcap"))
-    for i in bad:                                 # cut half-way: truncated MCAP
+    for i in bad:  # cut half-way: truncated MCAP
         data = (folder / names[i]).read_bytes()
         (folder / names[i]).write_bytes(data[: len(data) // 2])
     return names
@@ -80,7 +82,7 @@ def test_run_prints_skipped_logs_live_and_cached_and_enforces_the_budget(tmp_pat
     res = cli("run", spec, "--json")
     assert res.rc == 0, res.err[-3000:]
     stages = res.json()["stages"]
-    assert "skipped" not in stages["logs"]               # not a stage that skips
+    assert "skipped" not in stages["logs"]  # not a stage that skips
     for stage in ("cache_latents", "metric_cache"):
         skipped = stages[stage]["skipped"]
         assert [r["item"] for r in skipped] == [names[0]], stage

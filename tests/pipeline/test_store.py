@@ -25,17 +25,20 @@ def make_payload(tmp_path, name: str, content: bytes):
 
 def test_commit_versions_aliases_and_idempotence(tmp_path):
     store = Store(tmp_path / "s")
-    m1, new1 = store.commit(make_payload(tmp_path, "p1", b"abc"), kind="dataset", stage="d",
-                            fingerprint="f1", record={"params": {}})
-    m2, new2 = store.commit(make_payload(tmp_path, "p2", b"xyz"), kind="dataset", stage="d",
-                            fingerprint="f2", record={"params": {}})
+    m1, new1 = store.commit(
+        make_payload(tmp_path, "p1", b"abc"), kind="dataset", stage="d", fingerprint="f1", record={"params": {}}
+    )
+    m2, new2 = store.commit(
+        make_payload(tmp_path, "p2", b"xyz"), kind="dataset", stage="d", fingerprint="f2", record={"params": {}}
+    )
     assert new1 and new2 and (m1["version"], m2["version"]) == (1, 2)
     assert store.get("d:latest")["id"] == m2["id"] and store.get("d:v1")["id"] == m1["id"]
     assert store.get(m1["id"])["fingerprint"] == "f1"
     # Same result again: the same artifact, no new version.  Run records (metrics
     # under run/) differ between the two, yet they are left out of the digest.
-    m3, new3 = store.commit(make_payload(tmp_path, "p3", b"abc"), kind="dataset", stage="d",
-                            fingerprint="f1", record={})
+    m3, new3 = store.commit(
+        make_payload(tmp_path, "p3", b"abc"), kind="dataset", stage="d", fingerprint="f1", record={}
+    )
     assert not new3 and m3["id"] == m1["id"]
     assert "run/metrics.jsonl" in m1["files"]
     with pytest.raises(UserError, match="no artifact d:v9"):
@@ -54,7 +57,7 @@ import os, sys
 from pathlib import Path
 from artifacts.store import Store
 import artifacts.store as st
-src = Path({str(tmp_path / 'big')!r}); src.mkdir()
+src = Path({str(tmp_path / "big")!r}); src.mkdir()
 for i in range(50):
     (src / f"f{{i}}.bin").write_bytes(os.urandom(1 << 16))
 real = st.fsync_tree
@@ -63,8 +66,7 @@ def slow(root):
 st.fsync_tree = slow
 Store({str(store_dir)!r}).commit(src, kind="dataset", stage="d", fingerprint="f", record={{}})
 """
-    proc = subprocess.Popen([sys.executable, "-c", script], stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "writing"
     proc.kill()
     proc.wait()
@@ -87,8 +89,9 @@ def test_lock_waits_refuses_and_breaks_stale(tmp_path):
     FileLock(path).acquire(timeout=0).release()
 
     # A lock whose process died on this host is stale and gets broken.
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                          capture_output=True, text=True).stdout.strip()
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    ).stdout.strip()
     import socket
 
     path.write_text(json.dumps({"host": socket.gethostname(), "pid": int(dead), "token": "t"}))

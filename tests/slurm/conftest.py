@@ -39,9 +39,15 @@ def slurm():
 
 def brainwam(*args, timeout: float = 300, **popen) -> subprocess.Popen:
     """`python -m pipeline.cli ARGS` as a real process (stdout/stderr piped)."""
-    return subprocess.Popen([sys.executable, "-m", "pipeline.cli", *map(str, args)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, **PLUGIN_ENV}, **popen)
+    return subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", *map(str, args)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, **PLUGIN_ENV},
+        **popen,
+    )
 
 
 def finish(proc: subprocess.Popen, timeout: float = 300) -> Result:
@@ -78,13 +84,11 @@ def wait_for(what: str, predicate, timeout: float = 180, poll: float = 0.2, proc
 
 
 def running_jobs() -> set[str]:
-    out = subprocess.run(["squeue", "-h", "-t", "RUNNING", "-o", "%j"], capture_output=True,
-                         text=True, timeout=30)
+    out = subprocess.run(["squeue", "-h", "-t", "RUNNING", "-o", "%j"], capture_output=True, text=True, timeout=30)
     return set(out.stdout.split())
 
 
 def job_id_of(name: str) -> str | None:
-    out = subprocess.run(["squeue", "-h", "-n", name, "-o", "%i"], capture_output=True,
-                         text=True, timeout=30)
+    out = subprocess.run(["squeue", "-h", "-n", name, "-o", "%i"], capture_output=True, text=True, timeout=30)
     ids = out.stdout.split()
     return ids[0] if ids else None

@@ -24,7 +24,7 @@ from tests.slurm.conftest import (
     wait_for,
 )
 
-pytestmark = pytest.mark.process      # every test here starts processes
+pytestmark = pytest.mark.process  # every test here starts processes
 
 
 @pytest.fixture(scope="module")
@@ -32,21 +32,25 @@ def reference(slurm, tmp_path_factory):
     """The `smoke` spec run locally and through Slurm, side by side."""
     root = tmp_path_factory.mktemp("smoke")
     local, cluster = root / "local", root / "slurm"
-    procs = {"local": brainwam("run", "smoke", "--store", local, "--json", "--quiet"),
-             "slurm": brainwam("run", "smoke", "--executor", "slurm", "--store", cluster,
-                               "--json")}
+    procs = {
+        "local": brainwam("run", "smoke", "--store", local, "--json", "--quiet"),
+        "slurm": brainwam("run", "smoke", "--executor", "slurm", "--store", cluster, "--json"),
+    }
     results = {k: finish(p) for k, p in procs.items()}
     for name, res in results.items():
         assert res.rc == 0, f"{name}: {res.err}"
-    return {"local": local, "slurm": cluster,
-            "local_json": results["local"].json(), "slurm_json": results["slurm"].json(),
-            "slurm_err": results["slurm"].err}
+    return {
+        "local": local,
+        "slurm": cluster,
+        "local_json": results["local"].json(),
+        "slurm_json": results["slurm"].json(),
+        "slurm_err": results["slurm"].err,
+    }
 
 
 def test_smoke_through_slurm_matches_local(reference):
     by_slurm, by_local = reference["slurm_json"]["stages"], reference["local_json"]["stages"]
-    assert {k: v["status"] for k, v in by_slurm.items()} == \
-        {"data": "ran", "train": "ran", "report": "ran"}
+    assert {k: v["status"] for k, v in by_slurm.items()} == {"data": "ran", "train": "ran", "report": "ran"}
     jobs = {k: v["job_id"] for k, v in by_slurm.items()}
     assert len(set(jobs.values())) == 3 and all(jobs.values())
     for stage in ("data", "train", "report"):
@@ -71,14 +75,18 @@ def test_smoke_through_slurm_matches_local(reference):
     assert sub["stages"]["train"]["depends_on_jobs"] == [jobs["data"]]
     assert sorted(sub["stages"]["report"]["depends_on_jobs"]) == sorted([jobs["data"], jobs["train"]])
     script = (sub_dir / "scripts" / "train.sbatch").read_text()
-    for flag in ("--signal=USR2@", "--requeue", "--open-mode=append", "--cpus-per-task=2",
-                 "--time=00:10:00"):
+    for flag in ("--signal=USR2@", "--requeue", "--open-mode=append", "--cpus-per-task=2", "--time=00:10:00"):
         assert flag in script
-    attempt_log = (reference["slurm"] / show(reference["slurm"], "train:latest")
-                   ["attempts"][0]["log"]).read_text()
+    attempt_log = (reference["slurm"] / show(reference["slurm"], "train:latest")["attempts"][0]["log"]).read_text()
     launch = attempt_log.splitlines()[0]
-    for part in ("+ srun ", "--nproc-per-node 2", "--rdzv-backend c10d",
-                 f"--rdzv-id {jobs['train']}-0", "SIGUSR2", "-m pipeline.entry"):
+    for part in (
+        "+ srun ",
+        "--nproc-per-node 2",
+        "--rdzv-backend c10d",
+        f"--rdzv-id {jobs['train']}-0",
+        "SIGUSR2",
+        "-m pipeline.entry",
+    ):
         assert part in launch, launch
     assert (sub_dir / "logs" / "train.out").read_text().count("== job") == 1
 
@@ -86,8 +94,7 @@ def test_smoke_through_slurm_matches_local(reference):
     res = run("run", "smoke", "--executor", "slurm", "--store", reference["slurm"], "--json")
     assert res.rc == 0, res.err
     again = res.json()["stages"]
-    assert {k: (v["status"], v["job_id"]) for k, v in again.items()} == \
-        {k: ("cached", None) for k in again}
+    assert {k: (v["status"], v["job_id"]) for k, v in again.items()} == {k: ("cached", None) for k in again}
 
 
 def held_smoke_spec(folder: Path, events: Path, step: int) -> Path:
@@ -98,8 +105,9 @@ def held_smoke_spec(folder: Path, events: Path, step: int) -> Path:
 
     _, text = read_spec_text("smoke")
     text, programs = re.subn(r'(\[stages\.train\]\nprogram = )"smoke_train"', r'\1"t_gated_train"', text)
-    text, holds = re.subn(r"(\[stages\.train\]\n(?:.*\n)*?params = \{ )",
-                          rf'\1hold_at_step = {step}, hold_dir = "{events}", ', text)
+    text, holds = re.subn(
+        r"(\[stages\.train\]\n(?:.*\n)*?params = \{ )", rf'\1hold_at_step = {step}, hold_dir = "{events}", ', text
+    )
     assert programs == holds == 1, text
     path = folder / "smoke.toml"
     path.write_text(text)
@@ -126,8 +134,7 @@ def test_preempted_job_requeues_and_resumes_bit_identical(reference, tmp_path):
     assert (stages["report"]["status"], stages["report"]["artifact"]) == ("cached", ref_report["id"])
 
     final = show(store, "train:latest")
-    assert final["files"]["model.safetensors"]["sha256"] == \
-        ref_train["files"]["model.safetensors"]["sha256"]
+    assert final["files"]["model.safetensors"]["sha256"] == ref_train["files"]["model.safetensors"]["sha256"]
     attempts = final["attempts"]
     assert [a["exit_code"] for a in attempts] == [75, 0]
     assert [a["slurm_restart_count"] for a in attempts] == [0, 1]
@@ -200,12 +207,16 @@ def test_parallel_stages_failure_cancel_and_resubmit(slurm, tmp_path):
     watcher.join()
     assert res.rc == 1, res.err
     first = res.json()["stages"]
-    assert {k: v["status"] for k, v in first.items()} == \
-        {"data": "ran", "wam": "ran", "vla": "failed", "report": "skipped"}
+    assert {k: v["status"] for k, v in first.items()} == {
+        "data": "ran",
+        "wam": "ran",
+        "vla": "failed",
+        "report": "skipped",
+    }
     assert "upstream vla failed" in first["report"]["reason"]
     assert any({"bw-par-wam", "bw-par-vla"} <= names for names in seen), seen
     sub1 = _submission(store, res.json()["run_id"])
-    assert not (sub1 / "stages" / "report.json").exists()       # its job never started
+    assert not (sub1 / "stages" / "report.json").exists()  # its job never started
     assert not (store / "work" / "report").exists()
 
     # 2: gate still closed; resubmit without waiting, then cancel while vla holds in step 9
@@ -215,8 +226,12 @@ def test_parallel_stages_failure_cancel_and_resubmit(slurm, tmp_path):
     res = run("run", spec, "--executor", "slurm", "--store", store, "--json", "--no-wait")
     assert res.rc == 0, res.err
     second = res.json()
-    assert {k: v["status"] for k, v in second["stages"].items()} == \
-        {"data": "cached", "wam": "cached", "vla": "submitted", "report": "submitted"}
+    assert {k: v["status"] for k, v in second["stages"].items()} == {
+        "data": "cached",
+        "wam": "cached",
+        "vla": "submitted",
+        "report": "submitted",
+    }
     assert second["stages"]["data"]["job_id"] is None and second["stages"]["vla"]["job_id"]
     refused = run("run", spec, "--executor", "slurm", "--store", store)
     assert refused.rc == 1 and "already has jobs in flight" in refused.err
@@ -228,8 +243,12 @@ def test_parallel_stages_failure_cancel_and_resubmit(slurm, tmp_path):
     assert set(res.json()["cancelled"]) == {"vla", "report"}
     status = run("status", spec, "--store", store, "--json").json()
     assert status["cancelled"] and status["run_id"] == second["run_id"]
-    assert {k: v["status"] for k, v in status["stages"].items()} == \
-        {"data": "cached", "wam": "cached", "vla": "failed", "report": "skipped"}
+    assert {k: v["status"] for k, v in status["stages"].items()} == {
+        "data": "cached",
+        "wam": "cached",
+        "vla": "failed",
+        "report": "skipped",
+    }
     assert status["stages"]["vla"]["requeues"] == 0
     assert run("verify", "--store", store).rc == 0
 
@@ -239,8 +258,12 @@ def test_parallel_stages_failure_cancel_and_resubmit(slurm, tmp_path):
     res = run("run", spec, "--executor", "slurm", "--store", store, "--json")
     assert res.rc == 0, res.err
     third = res.json()["stages"]
-    assert {k: v["status"] for k, v in third.items()} == \
-        {"data": "cached", "wam": "cached", "vla": "resumed", "report": "ran"}
+    assert {k: v["status"] for k, v in third.items()} == {
+        "data": "cached",
+        "wam": "cached",
+        "vla": "resumed",
+        "report": "ran",
+    }
     assert third["vla"]["resumed_from_step"] >= 8
     assert [k for k, v in third.items() if v["job_id"]] == ["vla", "report"]
     vla = show(store, "vla:latest")
@@ -252,8 +275,9 @@ def test_rejected_sbatch_takes_back_the_jobs_already_submitted(slurm, tmp_path):
     from pipeline.executors.slurm import job_states
 
     store = tmp_path / "store"
-    res = run("run", "smoke", "--executor", "slurm", "--store", store,
-              "--set", "train.resources.partition=nope", "--quiet")
+    res = run(
+        "run", "smoke", "--executor", "slurm", "--store", store, "--set", "train.resources.partition=nope", "--quiet"
+    )
     assert res.rc == 2 and res.err.count("\n") == 1, res.err
     assert "sbatch train.sbatch:" in res.err and "partition" in res.err.lower()
     [sub_dir] = (store / "slurm").iterdir()
@@ -261,8 +285,7 @@ def test_rejected_sbatch_takes_back_the_jobs_already_submitted(slurm, tmp_path):
     data_job = sub["stages"]["data"]["job_id"]
     assert data_job and sub["stages"]["train"]["job_id"] is None
     assert (sub_dir / "CANCELLED").exists()
-    wait_for("the data job cancelled",
-             lambda: job_states([data_job])[data_job].state == "CANCELLED", timeout=30)
+    wait_for("the data job cancelled", lambda: job_states([data_job])[data_job].state == "CANCELLED", timeout=30)
 
 
 def _submission(store: Path, run_id: str) -> Path:

@@ -18,25 +18,37 @@ import pytest
 
 from tests.slurm.conftest import brainwam, finish, run
 
-pytestmark = pytest.mark.process      # every test here starts processes
+pytestmark = pytest.mark.process  # every test here starts processes
 
-STAGES = ("world_generate", "cache_latents", "metric_cache", "train_wam", "train_vla",
-          "train_coord", "eval_async", "bench_latency")
+STAGES = (
+    "world_generate",
+    "cache_latents",
+    "metric_cache",
+    "train_wam",
+    "train_vla",
+    "train_coord",
+    "eval_async",
+    "bench_latency",
+)
 TRAINING = ("train_wam", "train_vla", "train_coord")
-TIMED = ("bench_latency",)                         # its payload is measured latencies
+TIMED = ("bench_latency",)  # its payload is measured latencies
 
 # The same overrides for both runs: about a minute locally on 2 cores.  4 logs (not 2):
 # the log-set assignment gives each of train, val and test at least one log once there
 # are 3 or more (with 4: 2 / 1 / 1), and training's validation needs val.  7.0 s is just above the world's
 # minimum of 6.5 s.  4 steps with a checkpoint every 2 (2 per stage: keep_last=2 keeps
 # both, so each is registered); batch 4 splits over the 2 ranks.
-TRAIN = {"steps": 4, "save_every": 2, "val_every": 2, "val_samples": 4, "batch_size": 4,
-         "warmup": 1}
+TRAIN = {"steps": 4, "save_every": 2, "val_every": 2, "val_samples": 4, "batch_size": 4, "warmup": 1}
 SETS = {
-    "world_generate.logs": 4, "world_generate.seconds": 7.0,
+    "world_generate.logs": 4,
+    "world_generate.seconds": 7.0,
     **{f"{stage}.{k}": v for stage in TRAINING for k, v in TRAIN.items()},
-    "eval_async.max_scenes": 2, "eval_async.video_steps": "[0, 1]", "eval_async.plots": 1,
-    "bench_latency.repeats": 1, "bench_latency.warmup": 0, "bench_latency.video_steps": "[0, 1]",
+    "eval_async.max_scenes": 2,
+    "eval_async.video_steps": "[0, 1]",
+    "eval_async.plots": 1,
+    "bench_latency.repeats": 1,
+    "bench_latency.warmup": 0,
+    "bench_latency.video_steps": "[0, 1]",
     "bench_latency.joint_steps": 2,
 }
 OVERRIDES = [arg for key, value in SETS.items() for arg in ("--set", f"{key}={value}")]
@@ -49,15 +61,20 @@ def tiny(slurm, tmp_path_factory):
     root = tmp_path_factory.mktemp("tiny")
     local, cluster = root / "local", root / "slurm"
     t0 = time.monotonic()
-    procs = {"local": brainwam("run", "tiny", "--store", local, "--json", "--quiet", *OVERRIDES),
-             "slurm": brainwam("run", "tiny", "--executor", "slurm", "--store", cluster, "--json",
-                               *OVERRIDES)}
+    procs = {
+        "local": brainwam("run", "tiny", "--store", local, "--json", "--quiet", *OVERRIDES),
+        "slurm": brainwam("run", "tiny", "--executor", "slurm", "--store", cluster, "--json", *OVERRIDES),
+    }
     results = {k: finish(p, timeout=TIMEOUT) for k, p in procs.items()}
     for name, res in results.items():
         assert res.rc == 0, f"{name}: {res.err[-6000:]}"
     print(f"tiny local + slurm side by side: {time.monotonic() - t0:.0f} s")
-    return {"local": local, "slurm": cluster,
-            "local_json": results["local"].json(), "slurm_json": results["slurm"].json()}
+    return {
+        "local": local,
+        "slurm": cluster,
+        "local_json": results["local"].json(),
+        "slurm_json": results["slurm"].json(),
+    }
 
 
 def manifest(store: Path, artifact: str) -> dict:
@@ -109,14 +126,14 @@ def test_tiny_through_slurm_matches_local(tiny):
         # Checkpoint artifacts: same steps and fingerprints.  Not their digests: each
         # checkpoint's COMMITTED.json records the wall-clock time of the save, and rank
         # 0's saved Python `random` state (rng.python in __0_0.distcp) differs too.
-        ckpts = [sorted((c["step"], c["fingerprint"]) for c in
-                        (manifest(store, ck) for ck in m[stage]["checkpoints"]))
-                 for store, m in ((tiny["slurm"], a), (tiny["local"], b))]
+        ckpts = [
+            sorted((c["step"], c["fingerprint"]) for c in (manifest(store, ck) for ck in m[stage]["checkpoints"]))
+            for store, m in ((tiny["slurm"], a), (tiny["local"], b))
+        ]
         assert ckpts[0] == ckpts[1] and [s for s, _ in ckpts[0]] == [2, 4], (stage, ckpts)
 
     # A rerun through Slurm submits nothing.
     res = run("run", "tiny", "--executor", "slurm", "--store", tiny["slurm"], "--json", *OVERRIDES)
     assert res.rc == 0, res.err
     again = res.json()["stages"]
-    assert {k: (v["status"], v["job_id"]) for k, v in again.items()} == \
-        {s: ("cached", None) for s in STAGES}
+    assert {k: (v["status"], v["job_id"]) for k, v in again.items()} == {s: ("cached", None) for s in STAGES}

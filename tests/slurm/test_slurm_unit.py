@@ -16,42 +16,75 @@ from pipeline.executors import slurm
 from pipeline.executors.slurm import JobState, Resources, SrunExecutor
 from pipeline.submission import Submission, outcome, spec_key
 
-GPU = Resources(nproc_per_node=8, nodes=2, gpus_per_node=8, cpus_per_task=64, mem="480G",
-                time_limit="1-00:00:00", partition="gpu", account="proj", qos="high")
+GPU = Resources(
+    nproc_per_node=8,
+    nodes=2,
+    gpus_per_node=8,
+    cpus_per_task=64,
+    mem="480G",
+    time_limit="1-00:00:00",
+    partition="gpu",
+    account="proj",
+    qos="high",
+)
 
 
 def test_sbatch_directives_follow_resources(tmp_path):
-    lines = slurm.sbatch_directives(GPU, job_name="bw-x-wam", output=tmp_path / "o.out",
-                                    chdir=tmp_path, signal_lead=slurm.default_signal_lead(GPU))
+    lines = slurm.sbatch_directives(
+        GPU, job_name="bw-x-wam", output=tmp_path / "o.out", chdir=tmp_path, signal_lead=slurm.default_signal_lead(GPU)
+    )
     assert all(line.startswith("#SBATCH --") for line in lines)
     flags = {line.split()[1] for line in lines}
-    for flag in ("--job-name=bw-x-wam", "--nodes=2", "--ntasks-per-node=1", "--cpus-per-task=64",
-                 "--gpus-per-node=8", "--mem=480G", "--time=1-00:00:00", "--partition=gpu",
-                 "--account=proj", "--qos=high", "--signal=USR2@300", "--requeue",
-                 "--open-mode=append", f"--output={tmp_path / 'o.out'}",
-                 "--kill-on-invalid-dep=yes"):
+    for flag in (
+        "--job-name=bw-x-wam",
+        "--nodes=2",
+        "--ntasks-per-node=1",
+        "--cpus-per-task=64",
+        "--gpus-per-node=8",
+        "--mem=480G",
+        "--time=1-00:00:00",
+        "--partition=gpu",
+        "--account=proj",
+        "--qos=high",
+        "--signal=USR2@300",
+        "--requeue",
+        "--open-mode=append",
+        f"--output={tmp_path / 'o.out'}",
+        "--kill-on-invalid-dep=yes",
+    ):
         assert flag in flags, flag
     small = Resources(nproc_per_node=2, time_limit="00:01:40")
-    flags = {line.split()[1] for line in slurm.sbatch_directives(
-        small, job_name="j", output=tmp_path / "o", chdir=tmp_path,
-        signal_lead=slurm.default_signal_lead(small))}
+    flags = {
+        line.split()[1]
+        for line in slurm.sbatch_directives(
+            small, job_name="j", output=tmp_path / "o", chdir=tmp_path, signal_lead=slurm.default_signal_lead(small)
+        )
+    }
     assert "--cpus-per-task=2" in flags and "--signal=USR2@10" in flags
-    assert not any(f.startswith(("--gpus", "--mem", "--partition", "--account", "--qos"))
-                   for f in flags)
+    assert not any(f.startswith(("--gpus", "--mem", "--partition", "--account", "--qos")) for f in flags)
     assert slurm.default_signal_lead(Resources(time_limit="00:20:00")) == 120
 
 
 @pytest.mark.process
 def test_rendered_script_is_valid_bash(tmp_path):
     store = tmp_path / "my store"
-    text = slurm.render_script(GPU, job_name="bw-x-wam", output=tmp_path / "o.out",
-                               chdir=tmp_path, signal_lead=90, store=store,
-                               run_dir=store / "slurm" / "r1", stage="wam",
-                               python="/opt/py/bin/python", setup="source /etc/site.sh")
+    text = slurm.render_script(
+        GPU,
+        job_name="bw-x-wam",
+        output=tmp_path / "o.out",
+        chdir=tmp_path,
+        signal_lead=90,
+        store=store,
+        run_dir=store / "slurm" / "r1",
+        stage="wam",
+        python="/opt/py/bin/python",
+        setup="source /etc/site.sh",
+    )
     assert text.startswith("#!/bin/bash\n")
     assert "#SBATCH --signal=USR2@90" in text and "source /etc/site.sh" in text
-    assert f"exec /opt/py/bin/python -m pipeline.jobrun --store '{store}' " \
-           f"--run-dir '{store}/slurm/r1' --stage wam" in text
+    assert (
+        f"exec /opt/py/bin/python -m pipeline.jobrun --store '{store}' --run-dir '{store}/slurm/r1' --stage wam" in text
+    )
     script = tmp_path / "job.sbatch"
     script.write_text(text)
     assert subprocess.run(["bash", "-n", str(script)]).returncode == 0
@@ -68,39 +101,70 @@ def test_srun_torchrun_launch_line(monkeypatch, tmp_path):
     monkeypatch.setenv("SLURM_RESTART_COUNT", "2")
     monkeypatch.setenv("SLURM_JOB_NODELIST", "gpu[01-02]")
     ex = SrunExecutor(head="gpu01", port=29400)
-    job = StageJob("wam", "f" * 64, tmp_path, tmp_path / "context.json", tmp_path / "a.log",
-                   GPU, 1)
+    job = StageJob("wam", "f" * 64, tmp_path, tmp_path / "context.json", tmp_path / "a.log", GPU, 1)
     cmd = ex.command(job)
     assert cmd[0] == "srun"
-    assert {"--nodes=2", "--ntasks=2", "--ntasks-per-node=1", "--cpus-per-task=64",
-            "--gpus-per-node=8", "--kill-on-bad-exit=1"} <= set(cmd)
+    assert {
+        "--nodes=2",
+        "--ntasks=2",
+        "--ntasks-per-node=1",
+        "--cpus-per-task=64",
+        "--gpus-per-node=8",
+        "--kill-on-bad-exit=1",
+    } <= set(cmd)
     joined = " ".join(cmd)
-    for part in ("-m torch.distributed.run --nnodes 2 --nproc-per-node 8",
-                 "--rdzv-backend c10d --rdzv-endpoint gpu01:29400 --rdzv-id 42-2",
-                 "--signals-to-handle SIGTERM,SIGINT,SIGHUP,SIGQUIT,SIGUSR2",
-                 f"-m pipeline.entry --context {tmp_path / 'context.json'}"):
+    for part in (
+        "-m torch.distributed.run --nnodes 2 --nproc-per-node 8",
+        "--rdzv-backend c10d --rdzv-endpoint gpu01:29400 --rdzv-id 42-2",
+        "--signals-to-handle SIGTERM,SIGINT,SIGHUP,SIGQUIT,SIGUSR2",
+        f"-m pipeline.entry --context {tmp_path / 'context.json'}",
+    ):
         assert part in joined, part
-    assert ex.attempt_info() == {"slurm_job_id": "42", "slurm_restart_count": 2,
-                                 "nodes": "gpu[01-02]"}
+    assert ex.attempt_info() == {"slurm_job_id": "42", "slurm_restart_count": 2, "nodes": "gpu[01-02]"}
 
 
-@pytest.mark.parametrize("text,seconds", [
-    ("5:00", 300), ("1:02:03", 3723), ("2-00:00:01", 172801), ("0:09", 9),
-    ("INVALID", None), ("UNLIMITED", None), ("", None)])
+@pytest.mark.parametrize(
+    "text,seconds",
+    [
+        ("5:00", 300),
+        ("1:02:03", 3723),
+        ("2-00:00:01", 172801),
+        ("0:09", 9),
+        ("INVALID", None),
+        ("UNLIMITED", None),
+        ("", None),
+    ],
+)
 def test_parse_duration(text, seconds):
     assert slurm.parse_duration(text) == seconds
 
 
 def _submission(tmp_path) -> Submission:
     store = Store(tmp_path / "store")
-    stages = {"a": {"depends_on": [], "job_id": "1", "status": "submitted", "signal_lead": 30},
-              "b": {"depends_on": ["a"], "job_id": "2", "status": "submitted"},
-              "c": {"depends_on": ["b"], "job_id": "3", "status": "submitted"},
-              "d": {"depends_on": [], "job_id": None, "status": "cached", "artifact": "x" * 16,
-                    "reason": "fingerprint matches d:v1"}}
-    sub = Submission.create(store, {"run_id": "r1", "created": 0.0, "stages": stages,
-                                    "options": {"max_timeouts": 2, "max_preemptions": 5},
-                                    "force": [], "only": [], "downstream": []})
+    stages = {
+        "a": {"depends_on": [], "job_id": "1", "status": "submitted", "signal_lead": 30},
+        "b": {"depends_on": ["a"], "job_id": "2", "status": "submitted"},
+        "c": {"depends_on": ["b"], "job_id": "3", "status": "submitted"},
+        "d": {
+            "depends_on": [],
+            "job_id": None,
+            "status": "cached",
+            "artifact": "x" * 16,
+            "reason": "fingerprint matches d:v1",
+        },
+    }
+    sub = Submission.create(
+        store,
+        {
+            "run_id": "r1",
+            "created": 0.0,
+            "stages": stages,
+            "options": {"max_timeouts": 2, "max_preemptions": 5},
+            "force": [],
+            "only": [],
+            "downstream": [],
+        },
+    )
     sub.save()
     return Submission.load(sub.dir)
 
@@ -137,12 +201,12 @@ def test_requeue_budget_bounds_timeouts_not_preemptions(tmp_path, monkeypatch):
     preempted = StageResult("failed", reason="preempted", exit_code=75)
     left = {"s": 20}
     monkeypatch.setattr(slurm, "time_left_s", lambda job: left["s"])
-    assert jobrun.classify(sub, "a", "7") == "timeout"          # 20 s left, lead 30
+    assert jobrun.classify(sub, "a", "7") == "timeout"  # 20 s left, lead 30
     for _ in range(2):
         assert jobrun.try_requeue(sub, "a", preempted, _FakeJob()) is None
     why = jobrun.try_requeue(sub, "a", preempted, _FakeJob())
     assert why == "2 requeues after a timeout already (limit 2): not requeued"
-    left["s"] = 3000                                             # far from the limit
+    left["s"] = 3000  # far from the limit
     assert jobrun.classify(sub, "a", "7") == "preempt"
     assert jobrun.try_requeue(sub, "a", preempted, _FakeJob()) is None
     assert calls == ["7", "7", "7"]
@@ -161,10 +225,18 @@ def test_spec_snapshot_round_trip(tmp_path):
     spec = parse_spec(source, text)
     apply_overrides(spec, overrides)
     store = Store(tmp_path / "store")
-    sub = Submission.create(store, {"run_id": "r2", "created": 1.0, "stages": {},
-                                    "spec": {"source": source, "key": spec_key(source),
-                                             "text": text, "overrides": overrides},
-                                    "force": [], "only": [], "downstream": []})
+    sub = Submission.create(
+        store,
+        {
+            "run_id": "r2",
+            "created": 1.0,
+            "stages": {},
+            "spec": {"source": source, "key": spec_key(source), "text": text, "overrides": overrides},
+            "force": [],
+            "only": [],
+            "downstream": [],
+        },
+    )
     sub.save()
     again = Submission.load(sub.dir).load_spec()
     assert again.source == "builtin:smoke"

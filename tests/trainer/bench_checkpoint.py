@@ -56,7 +56,8 @@ def bench_loop(root: Path, steps: int, save_every: int) -> float:
 
     work = root / f"loop-{save_every}"
     params = smoke_train.PROGRAM.resolve_params(
-        {"steps": steps, "save_every": save_every, "hidden": 64, "batch_size": 32}, "bench")
+        {"steps": steps, "save_every": save_every, "hidden": 64, "batch_size": 32}, "bench"
+    )
     ctx = StageContext("bench", "smoke_train", params, 0, {}, work, work / "out", work / "ckpt")
     t0 = time.perf_counter()
     smoke_train.main(ctx)
@@ -78,13 +79,14 @@ def main() -> None:
         for width in widths:
             r = bench_save_load(root, width, repeats)
             mb = r["bytes"] / 1e6
-            print(f"{r['params']:>10} {mb:>11.1f} {r['save_s']:>8.3f} {r['load_s']:>8.3f} "
-                  f"{mb / r['save_s']:>10.1f}")
+            print(f"{r['params']:>10} {mb:>11.1f} {r['save_s']:>8.3f} {r['load_s']:>8.3f} {mb / r['save_s']:>10.1f}")
         steps = 60 if args.quick else 200
         plain = bench_loop(root, steps, save_every=10**6)
         every = bench_loop(root, steps, save_every=1)
-        print(f"smoke_train loop, {steps} steps: {plain:.1f} it/s without checkpoints, "
-              f"{every:.1f} it/s with a checkpoint every step")
+        print(
+            f"smoke_train loop, {steps} steps: {plain:.1f} it/s without checkpoints, "
+            f"{every:.1f} it/s with a checkpoint every step"
+        )
     finally:
         shutil.rmtree(root, ignore_errors=True)
 

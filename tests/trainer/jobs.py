@@ -51,8 +51,7 @@ class Job:
     def ctx(self, params: dict) -> StageContext:
         # smoke_train itself, or its fault-injection wrapper when a fault knob is given.
         program = "t_fault_smoke" if set(params) & set(FAULT_PARAMS) else "smoke_train"
-        return StageContext("smoke", program, dict(params), SEED, {},
-                            self.root, self.out, self.ckpt)
+        return StageContext("smoke", program, dict(params), SEED, {}, self.root, self.out, self.ckpt)
 
     def hold(self, step: int) -> dict:
         """Params that hold every rank at the start of `step` until released (or signalled)."""
@@ -60,8 +59,9 @@ class Job:
 
     def wait_held(self, step: int, ranks: int = 2) -> None:
         try:
-            wait_held(self.events, "smoke", step, ranks, proc=self.proc, timeout=60,
-                      describe=lambda: self.log_text()[-3000:])
+            wait_held(
+                self.events, "smoke", step, ranks, proc=self.proc, timeout=60, describe=lambda: self.log_text()[-3000:]
+            )
         except AssertionError:
             if self.proc.poll() is None:
                 self.kill_group()
@@ -76,18 +76,38 @@ class Job:
         shutil.rmtree(self.out, ignore_errors=True)  # the engine clears out/ per attempt
         self.ckpt.mkdir(parents=True, exist_ok=True)
         self.log = self.root / f"attempt-{len(list(self.root.glob('attempt-*.log'))) + 1}.log"
-        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nnodes", "1",
-               "--nproc-per-node", str(nproc), "--max-restarts", str(max_restarts),
-               "--monitor-interval", "0.2", "--signals-to-handle", SIGNALS,
-               "-m", "pipeline.entry", "--context", str(self.context)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nnodes",
+            "1",
+            "--nproc-per-node",
+            str(nproc),
+            "--max-restarts",
+            str(max_restarts),
+            "--monitor-interval",
+            "0.2",
+            "--signals-to-handle",
+            SIGNALS,
+            "-m",
+            "pipeline.entry",
+            "--context",
+            str(self.context),
+        ]
         # TORCH_DISABLE_SHARE_RDZV_TCP_STORE: with the agent's shared store, a restarted
         # group can read the dead workers' gloo addresses (keys are not prefixed per
         # round) and hang or fail to connect; a store per round avoids that.
-        env = {**os.environ, **programs_env(), "PYTHONUNBUFFERED": "1", "TORCH_ELASTIC_SHUTDOWN_TIMEOUT": "20",
-               "TORCH_DISABLE_SHARE_RDZV_TCP_STORE": "1"}
+        env = {
+            **os.environ,
+            **programs_env(),
+            "PYTHONUNBUFFERED": "1",
+            "TORCH_ELASTIC_SHUTDOWN_TIMEOUT": "20",
+            "TORCH_DISABLE_SHARE_RDZV_TCP_STORE": "1",
+        }
         with open(self.log, "wb") as log:
-            self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
-                                         start_new_session=True)
+            self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
         return self.proc
 
     def wait(self, timeout: float = 90) -> int:

@@ -43,15 +43,15 @@ def fresh():
 
 
 def rank_state(value: int = 3):
-    return {"rng.torch": torch.Generator().manual_seed(value).get_state(),
-            "data.batch": torch.tensor(value)}
+    return {"rng.torch": torch.Generator().manual_seed(value).get_state(), "data.batch": torch.tensor(value)}
 
 
 def test_save_layout_and_commit_record(tmp_path):
     model, opt, sched = make()
     mgr = CheckpointManager(tmp_path, save_every=5)
-    folder = mgr.save(5, model=model, optimizer=opt, scheduler=sched, rank_state=rank_state(),
-                      extra={"samples_seen": 40})
+    folder = mgr.save(
+        5, model=model, optimizer=opt, scheduler=sched, rank_state=rank_state(), extra={"samples_seen": 40}
+    )
     assert folder == tmp_path / "step-000000005"
     assert not list(tmp_path.glob("*.partial"))
     commit = json.loads((folder / COMMIT_FILE).read_text())
@@ -63,11 +63,9 @@ def test_save_layout_and_commit_record(tmp_path):
 def test_round_trip_restores_everything_exactly(tmp_path):
     model, opt, sched = make()
     mgr = CheckpointManager(tmp_path)
-    mgr.save(3, model=model, optimizer=opt, scheduler=sched, rank_state=rank_state(11),
-             extra={"samples_seen": 24})
+    mgr.save(3, model=model, optimizer=opt, scheduler=sched, rank_state=rank_state(11), extra={"samples_seen": 24})
     m2, o2, s2 = fresh()
-    restored = CheckpointManager(tmp_path).load(3, model=m2, optimizer=o2, scheduler=s2,
-                                                rank_state=rank_state(0))
+    restored = CheckpointManager(tmp_path).load(3, model=m2, optimizer=o2, scheduler=s2, rank_state=rank_state(0))
     for a, b in zip(model.state_dict().values(), m2.state_dict().values()):
         assert torch.equal(a, b)
     sa, sb = opt.state_dict(), o2.state_dict()
@@ -160,8 +158,10 @@ def test_dcp_shards_repeat_but_final_safetensors_are_byte_identical(tmp_path):
 
 
 def test_split_and_join_keep_non_tensor_values_out_of_dcp():
-    tree = {"state": {"w": {"step": torch.tensor(2.0), "buf": torch.ones(2)}},
-            "param_groups": [{"lr": 0.1, "betas": (0.9, 0.99), "params": ["w"]}]}
+    tree = {
+        "state": {"w": {"step": torch.tensor(2.0), "buf": torch.ones(2)}},
+        "param_groups": [{"lr": 0.1, "betas": (0.9, 0.99), "params": ["w"]}],
+    }
     tensors, skeleton = split_tensors(tree, "optim")
     assert set(tensors) == {"state"} and json.loads(json.dumps(skeleton)) == skeleton
     flat = {"optim.state.w.step": tensors["state"]["w"]["step"], "optim.state.w.buf": tensors["state"]["w"]["buf"]}

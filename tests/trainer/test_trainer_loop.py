@@ -20,8 +20,9 @@ from .jobs import BASE, Job
 
 
 def config(params: dict) -> TrainConfig:
-    return smoke_train.train_config(smoke_train.PROGRAM.resolve_params({**BASE, "progress_every_s": 0.0, **params},
-                                                                       "test"))
+    return smoke_train.train_config(
+        smoke_train.PROGRAM.resolve_params({**BASE, "progress_every_s": 0.0, **params}, "test")
+    )
 
 
 def task_for(job: Job, params: dict):
@@ -35,9 +36,14 @@ def test_outputs_metrics_and_progress(tmp_path):
     assert summary["step"] == 12 and summary["resumed_from_step"] is None
     assert summary["checkpoints_saved"] == [4, 8, 12] and summary["samples_seen"] == 96
     assert set(load_file(str(job.out / "model.safetensors"))) == {
-        "0.weight", "0.bias", "2.weight", "2.bias", "4.weight", "4.bias"}
-    assert json.loads((job.out / "train_state.json").read_text()) == {
-        "step": 12, "samples_seen": 96, "seed": 7}
+        "0.weight",
+        "0.bias",
+        "2.weight",
+        "2.bias",
+        "4.weight",
+        "4.bias",
+    }
+    assert json.loads((job.out / "train_state.json").read_text()) == {"step": 12, "samples_seen": 96, "seed": 7}
     records = [json.loads(x) for x in (job.out / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records] == list(range(1, 13))
     assert {"loss", "loss.mae", "lr", "grad_norm", "samples_per_s", "data_wait_frac"} <= set(records[0])
@@ -149,12 +155,15 @@ def test_dataset_input_is_used(tmp_path):
     assert weights["0.weight"].shape[1] == 3 and weights["4.weight"].shape[0] == 1
 
 
-@pytest.mark.parametrize("tensors, message", [
-    ({"x": torch.zeros(8, 2)}, "missing tensor 'y'"),
-    ({"x": torch.zeros(8, 2), "y": torch.zeros(8)}, "'y' must be a 2-D float tensor"),
-    ({"x": torch.zeros(8, 2), "y": torch.zeros(7, 1)}, "x has 8 rows but y has 7"),
-    ({"x": torch.full((8, 2), float("nan")), "y": torch.zeros(8, 1)}, "'x' holds NaN"),
-])
+@pytest.mark.parametrize(
+    "tensors, message",
+    [
+        ({"x": torch.zeros(8, 2)}, "missing tensor 'y'"),
+        ({"x": torch.zeros(8, 2), "y": torch.zeros(8)}, "'y' must be a 2-D float tensor"),
+        ({"x": torch.zeros(8, 2), "y": torch.zeros(7, 1)}, "x has 8 rows but y has 7"),
+        ({"x": torch.full((8, 2), float("nan")), "y": torch.zeros(8, 1)}, "'x' holds NaN"),
+    ],
+)
 def test_bad_dataset_is_a_one_line_user_error(tmp_path, tensors, message):
     ds = write_dataset(tmp_path, tensors)
     with pytest.raises(UserError, match=message) as err:
@@ -212,8 +221,10 @@ def test_program_declaration_imports_without_torch():
     import subprocess
     import sys
 
-    code = ("import sys, stages.smoke_train as m, stages.trainer, artifacts.checkpoint; "
-            "assert 'torch' not in sys.modules, 'torch imported'; "
-            "assert m.PROGRAM.inputs['dataset'].optional; "
-            "assert m.PROGRAM.output_kind == 'checkpoint'")
+    code = (
+        "import sys, stages.smoke_train as m, stages.trainer, artifacts.checkpoint; "
+        "assert 'torch' not in sys.modules, 'torch imported'; "
+        "assert m.PROGRAM.inputs['dataset'].optional; "
+        "assert m.PROGRAM.output_kind == 'checkpoint'"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

@@ -71,7 +71,7 @@ def test_sigkill_during_checkpoint_write_never_counts(tmp_path):
         assert job.proc.poll() is None, job.log_text()[-3000:]
         time.sleep(0.0005)
     assert caught is not None, "never saw a checkpoint being written"
-    step = int(caught.name[len("step-"):-len(".partial")])
+    step = int(caught.name[len("step-") : -len(".partial")])
     assert step not in job.steps()
     assert not (job.ckpt / caught.name[: -len(".partial")]).exists()
     complete = job.steps()
@@ -105,10 +105,14 @@ def test_sigusr2_saves_at_step_boundary_and_resumes_bit_identical(reference: Job
 def test_nan_exits_65_names_the_step_and_keeps_earlier_checkpoints(tmp_path):
     job = Job(tmp_path)
     job.write({"nan_at_step": 5, "save_every": 2})
-    env = {**{k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")},
-           **programs_env()}
-    proc = subprocess.run([sys.executable, "-m", "pipeline.entry", "--context", str(job.context)],
-                          capture_output=True, text=True, env=env, timeout=120)
+    env = {**{k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}, **programs_env()}
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipeline.entry", "--context", str(job.context)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert proc.returncode == EXIT_NONFINITE, proc.stderr[-2000:]
     errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
     assert len(errors) == 1 and "non-finite loss at step 5" in errors[0], proc.stderr[-2000:]

@@ -15,8 +15,16 @@ from tests.conftest import run_cli_process
 from tests.plugins.bwfault import WRAPS, programs_env
 
 # One parameter set for every stage; the kill tests reuse it (plus a hold at a step).
-PARAMS = {"model": "tiny", "steps": 6, "batch_size": 4, "lr": 1e-3, "warmup": 1, "save_every": 2,
-          "val_every": 3, "val_samples": 4}
+PARAMS = {
+    "model": "tiny",
+    "steps": 6,
+    "batch_size": 4,
+    "lr": 1e-3,
+    "warmup": 1,
+    "save_every": 2,
+    "val_every": 3,
+    "val_samples": 4,
+}
 PROGRAMS = "t_train_cache=tests.training.plugins"
 # Ranks per stage: stage 3 (the one that joins both branches) runs on 2 ranks; the branch
 # stages on 1, which keeps the suite fast (every torchrun launch pays for its imports).
@@ -92,10 +100,12 @@ def cache_dir(tmp_path_factory) -> Path:
     # Three train logs and one val log, fixed: these tests need no test split, and their
     # tolerances were set on this data.
     names = sorted(found)
-    logs = LogSet.from_paths({n: found[n] for n in names},
-                             splits={n: ("val" if n == names[-1] else "train") for n in names})
-    build_cache(logs, root / "latent", root / "shards", BuildConfig(LAYOUTS["tiny"]),
-                input_digest="t", echo=lambda msg: None)
+    logs = LogSet.from_paths(
+        {n: found[n] for n in names}, splits={n: ("val" if n == names[-1] else "train") for n in names}
+    )
+    build_cache(
+        logs, root / "latent", root / "shards", BuildConfig(LAYOUTS["tiny"]), input_digest="t", echo=lambda msg: None
+    )
     return root / "latent"
 
 
@@ -119,11 +129,27 @@ def context_for(run: EngineRun, stage: str, root: Path, params: dict, faults: bo
     inputs = {}
     for ref in manifest["inputs"]:
         path = run.store / "artifacts" / ref["id"]
-        inputs[ref["name"]] = InputArtifact(ref["name"], ref["id"], ref["kind"], ref["stage"], ref["version"],
-                                            ref["digest"], path, json.loads((path / "MANIFEST.json").read_text()))
+        inputs[ref["name"]] = InputArtifact(
+            ref["name"],
+            ref["id"],
+            ref["kind"],
+            ref["stage"],
+            ref["version"],
+            ref["digest"],
+            path,
+            json.loads((path / "MANIFEST.json").read_text()),
+        )
     program = WRAPS[manifest["program"]] if faults else manifest["program"]
-    ctx = StageContext(stage, program, {**manifest["params"], **params}, manifest["seed"], inputs,
-                       root, root / "out", root / "checkpoints")
+    ctx = StageContext(
+        stage,
+        program,
+        {**manifest["params"], **params},
+        manifest["seed"],
+        inputs,
+        root,
+        root / "out",
+        root / "checkpoints",
+    )
     root.mkdir(parents=True, exist_ok=True)
     (root / "checkpoints").mkdir(exist_ok=True)
     path = root / "context.json"
@@ -134,12 +160,33 @@ def context_for(run: EngineRun, stage: str, root: Path, params: dict, faults: bo
 def torchrun_cmd(context: Path, nproc: int = 2, max_restarts: int = 0) -> list[str]:
     import sys
 
-    return [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nnodes", "1",
-            "--nproc-per-node", str(nproc), "--max-restarts", str(max_restarts), "--monitor-interval", "0.2",
-            "--signals-to-handle", "SIGTERM,SIGINT,SIGHUP,SIGQUIT,SIGUSR2",
-            "-m", "pipeline.entry", "--context", str(context)]
+    return [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nnodes",
+        "1",
+        "--nproc-per-node",
+        str(nproc),
+        "--max-restarts",
+        str(max_restarts),
+        "--monitor-interval",
+        "0.2",
+        "--signals-to-handle",
+        "SIGTERM,SIGINT,SIGHUP,SIGQUIT,SIGUSR2",
+        "-m",
+        "pipeline.entry",
+        "--context",
+        str(context),
+    ]
 
 
 def torchrun_env() -> dict:
-    return {**os.environ, **programs_env(), "PYTHONUNBUFFERED": "1", "TORCH_ELASTIC_SHUTDOWN_TIMEOUT": "20",
-            "TORCH_DISABLE_SHARE_RDZV_TCP_STORE": "1"}
+    return {
+        **os.environ,
+        **programs_env(),
+        "PYTHONUNBUFFERED": "1",
+        "TORCH_ELASTIC_SHUTDOWN_TIMEOUT": "20",
+        "TORCH_DISABLE_SHARE_RDZV_TCP_STORE": "1",
+    }

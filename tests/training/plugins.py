@@ -8,8 +8,9 @@ from pathlib import Path
 
 from pipeline.program import Param, Program, StageContext
 
-PROGRAM = Program(name="t_train_cache", output_kind="latent-cache",
-                  params={"src": Param(str, "", "latent cache folder to commit")})
+PROGRAM = Program(
+    name="t_train_cache", output_kind="latent-cache", params={"src": Param(str, "", "latent cache folder to commit")}
+)
 
 
 def main(ctx: StageContext) -> dict:

@@ -28,10 +28,19 @@ def test_no_manifest_of_a_training_run_carries_a_test_knob(engine_run):
     for m in manifests:
         assert not TEST_KNOBS & set(m["params"]), m["stage"]
 
+
 def test_tiny_spec_runs_the_whole_pipeline_with_two_rank_training(cli):
     spec = load_spec("tiny")
-    assert list(spec.stages) == ["world_generate", "cache_latents", "metric_cache", "train_wam", "train_vla",
-                                 "train_coord", "eval_async", "bench_latency"]
+    assert list(spec.stages) == [
+        "world_generate",
+        "cache_latents",
+        "metric_cache",
+        "train_wam",
+        "train_vla",
+        "train_coord",
+        "eval_async",
+        "bench_latency",
+    ]
     for name in TRAINING:
         stage = spec.stages[name]
         assert stage.program == name and stage.resources.nproc_per_node == 2

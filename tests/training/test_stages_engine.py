@@ -92,13 +92,18 @@ def test_sigkilled_rank_is_restarted_and_the_stage_ends_bit_identical(stage, eng
     from artifacts.checkpoint import CheckpointManager
 
     events = tmp_path / "events"
-    context = context_for(engine_run, stage, tmp_path / stage, {"hold_at_step": 3, "hold_dir": str(events)},
-                          faults=True)
+    context = context_for(
+        engine_run, stage, tmp_path / stage, {"hold_at_step": 3, "hold_dir": str(events)}, faults=True
+    )
     log = tmp_path / "torchrun.log"
     with open(log, "wb") as fh:
-        proc = subprocess.Popen(torchrun_cmd(context, nproc=NPROC[stage], max_restarts=1), stdout=fh,
-                                stderr=subprocess.STDOUT,
-                                env=torchrun_env(), start_new_session=True)
+        proc = subprocess.Popen(
+            torchrun_cmd(context, nproc=NPROC[stage], max_restarts=1),
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            env=torchrun_env(),
+            start_new_session=True,
+        )
     wait_held(events, stage, 3, NPROC[stage], proc=proc, describe=lambda: log.read_text()[-3000:])
     assert CheckpointManager(tmp_path / stage / "checkpoints").complete_steps() == [2]
     workers = descendants(proc.pid)  # the agent's workers (rank processes)
@@ -122,8 +127,9 @@ def test_zero2_sharding_of_stage_three_matches_replicated_training(engine_run, t
     context = context_for(engine_run, "coord", tmp_path / "zero2", {"sharding": "zero2"})
     # One restart allowed: gloo on CPU has aborted a worker once in many runs; a restart
     # resumes from the last checkpoint and must still end on the same weights.
-    proc = subprocess.run(torchrun_cmd(context, nproc=2, max_restarts=1), capture_output=True, text=True,
-                          env=torchrun_env(), timeout=240)
+    proc = subprocess.run(
+        torchrun_cmd(context, nproc=2, max_restarts=1), capture_output=True, text=True, env=torchrun_env(), timeout=240
+    )
     assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
     summary = json.loads((tmp_path / "zero2" / "out" / "run" / "summary.json").read_text())
     assert summary["sharding"] == "zero2" and summary["world_size"] == 2
@@ -138,7 +144,8 @@ def test_zero2_sharding_of_stage_three_matches_replicated_training(engine_run, t
 
 @pytest.mark.process
 def test_stage_stopped_then_resumed_with_other_validation_and_checkpoint_cadence_ends_bit_identical(
-        engine_run, tmp_path):
+    engine_run, tmp_path
+):
     """val_every, val_samples, save_every and log_every are declared not to change the
     result: a run killed while it holds at step 3 (step 2 committed) and resumed with all
     four changed ends with the engine run's bytes (that run used val_every 3,
@@ -146,23 +153,33 @@ def test_stage_stopped_then_resumed_with_other_validation_and_checkpoint_cadence
     from artifacts.checkpoint import CheckpointManager
 
     root, events = tmp_path / "vla", tmp_path / "events"
-    first = context_for(engine_run, "vla", root, {"val_every": 1, "val_samples": 2, "hold_at_step": 3,
-                                                  "hold_dir": str(events)}, faults=True)
+    first = context_for(
+        engine_run,
+        "vla",
+        root,
+        {"val_every": 1, "val_samples": 2, "hold_at_step": 3, "hold_dir": str(events)},
+        faults=True,
+    )
     log = tmp_path / "torchrun.log"
     with open(log, "wb") as fh:
-        proc = subprocess.Popen(torchrun_cmd(first, nproc=NPROC["vla"]), stdout=fh, stderr=subprocess.STDOUT,
-                                env=torchrun_env(), start_new_session=True)
+        proc = subprocess.Popen(
+            torchrun_cmd(first, nproc=NPROC["vla"]),
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            env=torchrun_env(),
+            start_new_session=True,
+        )
     wait_held(events, "vla", 3, NPROC["vla"], proc=proc, describe=lambda: log.read_text()[-3000:])
-    for pid in [*descendants(proc.pid), proc.pid]:    # the ranks run in sessions of their own
+    for pid in [*descendants(proc.pid), proc.pid]:  # the ranks run in sessions of their own
         os.kill(pid, signal.SIGKILL)
     proc.wait(timeout=60)
     stopped_at = CheckpointManager(root / "checkpoints").complete_steps()[-1]
     assert stopped_at == 2
     # The production program resumes what its fault-injection wrapper began.
-    second = context_for(engine_run, "vla", root, {"val_every": 5, "val_samples": 0, "save_every": 5,
-                                                   "log_every": 2})
-    done = subprocess.run(torchrun_cmd(second, nproc=NPROC["vla"]), capture_output=True, text=True,
-                          env=torchrun_env(), timeout=240)
+    second = context_for(engine_run, "vla", root, {"val_every": 5, "val_samples": 0, "save_every": 5, "log_every": 2})
+    done = subprocess.run(
+        torchrun_cmd(second, nproc=NPROC["vla"]), capture_output=True, text=True, env=torchrun_env(), timeout=240
+    )
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     summary = json.loads((root / "out" / "run" / "summary.json").read_text())
     assert summary["resumed_from_step"] == stopped_at and summary["step"] == 6

@@ -104,8 +104,16 @@ def test_nan_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint(cache_d
     from tests.plugins.bwfault import train_wam as faulty_wam  # train_wam with a NaN at step 3
 
     params = faulty_wam.PROGRAM.resolve_params({**PARAMS, "nan_at_step": 3}, "stage wam.params")
-    ctx = StageContext("wam", "t_fault_wam", params, 0, {"cache": artifact("cache", "latent-cache", cache_dir)},
-                       tmp_path, tmp_path / "out", tmp_path / "checkpoints")
+    ctx = StageContext(
+        "wam",
+        "t_fault_wam",
+        params,
+        0,
+        {"cache": artifact("cache", "latent-cache", cache_dir)},
+        tmp_path,
+        tmp_path / "out",
+        tmp_path / "checkpoints",
+    )
     with pytest.raises(TrainingStopped) as stop:
         faulty_wam.main(ctx)
     assert stop.value.code == EXIT_NONFINITE
@@ -120,8 +128,9 @@ def test_stage_three_refuses_a_branch_of_the_wrong_kind(engine_run):
     from stages.train_coord import load_branch
 
     wam = engine_run.final("wam")
-    art = InputArtifact("vla", wam["id"], "checkpoint", "wam", wam["version"], wam["digest"], engine_run.path("wam"),
-                        wam)
+    art = InputArtifact(
+        "vla", wam["id"], "checkpoint", "wam", wam["version"], wam["digest"], engine_run.path("wam"), wam
+    )
     with pytest.raises(UserError, match=r"model variant is 'wam-only', stage 3 needs 'vla-only'") as err:
         load_branch(art, "vla", "vla-only", "tiny")
     assert "\n" not in str(err.value)
@@ -142,8 +151,15 @@ def test_bad_params_are_one_line_errors(cache_dir, tmp_path):
     import stages.train_vla as vla
 
     params = vla.PROGRAM.resolve_params({**PARAMS, "warmup": -1}, "stage vla.params")
-    ctx = StageContext("vla", "train_vla", params, 0,
-                       {"cache": artifact("cache", "latent-cache", cache_dir)}, tmp_path, tmp_path / "out",
-                       tmp_path / "checkpoints")
+    ctx = StageContext(
+        "vla",
+        "train_vla",
+        params,
+        0,
+        {"cache": artifact("cache", "latent-cache", cache_dir)},
+        tmp_path,
+        tmp_path / "out",
+        tmp_path / "checkpoints",
+    )
     with pytest.raises(UserError, match=r"stage vla.params.warmup: must be >= 0, got -1"):
         vla.main(ctx)

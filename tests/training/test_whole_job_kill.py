@@ -20,7 +20,7 @@ from tests.plugins.bwfault import WRAPS, release, wait_held
 
 from .conftest import PARAMS, engine_env, toml_table
 
-pytestmark = pytest.mark.process      # every test here starts processes
+pytestmark = pytest.mark.process  # every test here starts processes
 
 # The fault-injection wrappers of train_wam, train_vla, train_coord (tests.plugins.bwfault).
 PROGRAMS = {"wam": WRAPS["train_wam"], "vla": WRAPS["train_vla"], "coord": WRAPS["train_coord"]}
@@ -55,9 +55,14 @@ def store_with_upstream(engine_run, stage: str, store: Path) -> dict[str, str]:
 
 
 def brainwam_run(spec: Path, store: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "pipeline.cli", "run", str(spec), "--store", str(store),
-                             "--json"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, **engine_env()})
+    return subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", "run", str(spec), "--store", str(store), "--json"],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, **engine_env()},
+    )
 
 
 def finish(proc: subprocess.Popen, timeout: float = 180) -> dict:
@@ -73,8 +78,11 @@ def finish(proc: subprocess.Popen, timeout: float = 180) -> dict:
 
 def committed_steps(store: Path, stage: str) -> list[int]:
     """Committed steps as the trainer sees them (a `.partial` directory being renamed is not one)."""
-    return sorted(step for ckpt in (store / "work" / stage).glob("*/checkpoints")
-                  for step in CheckpointManager(ckpt).complete_steps())
+    return sorted(
+        step
+        for ckpt in (store / "work" / stage).glob("*/checkpoints")
+        for step in CheckpointManager(ckpt).complete_steps()
+    )
 
 
 def log_tail(store: Path, stage: str, proc: subprocess.Popen | None = None) -> str:
@@ -98,8 +106,14 @@ def test_sigkilled_whole_stage_job_reruns_from_its_checkpoint_bit_identical(stag
     assert store_with_upstream(engine_run, stage, store) == pinned
     events = tmp_path / "events"
     spec = tmp_path / "spec.toml"
-    spec.write_text(SPEC.format(stage=stage, program=PROGRAMS[stage], inputs=toml_table(pinned),
-                                params=toml_table({**KILL_PARAMS, "hold_dir": str(events)})))
+    spec.write_text(
+        SPEC.format(
+            stage=stage,
+            program=PROGRAMS[stage],
+            inputs=toml_table(pinned),
+            params=toml_table({**KILL_PARAMS, "hold_dir": str(events)}),
+        )
+    )
 
     victim = brainwam_run(spec, store)
     try:
@@ -107,8 +121,7 @@ def test_sigkilled_whole_stage_job_reruns_from_its_checkpoint_bit_identical(stag
         assert committed_steps(store, stage) == [SAVE_EVERY]
         assert kill_everything_under(store) >= 4  # engine, torchrun agent, two ranks
         victim.communicate(timeout=30)
-        assert victim.returncode == -9, ("the run was not killed (it had finished or failed)\n"
-                                         + log_tail(store, stage))
+        assert victim.returncode == -9, "the run was not killed (it had finished or failed)\n" + log_tail(store, stage)
     finally:
         if victim.poll() is None:
             kill_everything_under(store)

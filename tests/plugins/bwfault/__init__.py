@@ -25,8 +25,12 @@ PROGRAMS = {
     "t_fault_coord": "tests.plugins.bwfault.train_coord",
 }
 # The fault program of each production program.
-WRAPS = {"smoke_train": "t_fault_smoke", "train_wam": "t_fault_wam", "train_vla": "t_fault_vla",
-         "train_coord": "t_fault_coord"}
+WRAPS = {
+    "smoke_train": "t_fault_smoke",
+    "train_wam": "t_fault_wam",
+    "train_vla": "t_fault_vla",
+    "train_coord": "t_fault_coord",
+}
 RELEASE = "release"
 
 
@@ -49,14 +53,14 @@ def release(folder: Path) -> None:
     (Path(folder) / RELEASE).touch()
 
 
-def wait_held(folder: Path, stage: str, step: int, ranks: int, proc=None, timeout: float = 180,
-              describe=lambda: "") -> None:
+def wait_held(
+    folder: Path, stage: str, step: int, ranks: int, proc=None, timeout: float = 180, describe=lambda: ""
+) -> None:
     """Until every rank of `stage` holds at `step`; fails early if `proc` ends first."""
     deadline = time.monotonic() + timeout
     while not is_held(folder, stage, step, ranks):
         if proc is not None and proc.poll() is not None:
-            raise AssertionError(f"the run ended (rc {proc.returncode}) before holding at step {step}\n"
-                                 + describe())
+            raise AssertionError(f"the run ended (rc {proc.returncode}) before holding at step {step}\n" + describe())
         if time.monotonic() > deadline:
             raise AssertionError(f"no hold at step {step} within {timeout} s\n" + describe())
         time.sleep(0.02)

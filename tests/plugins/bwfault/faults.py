@@ -19,11 +19,16 @@ from . import RELEASE, held_marker
 HOLD_TIMEOUT_S = 600.0
 
 FAULT_PARAMS = {
-    "hold_at_step": Param(int, -1, "every rank holds at the start of this step, first torchrun attempt "
-                          "only (-1 never)", affects_result=False),
+    "hold_at_step": Param(
+        int,
+        -1,
+        "every rank holds at the start of this step, first torchrun attempt only (-1 never)",
+        affects_result=False,
+    ),
     "hold_dir": Param(str, "", "folder of the hold's markers and of the release file", affects_result=False),
-    "fail_at_step": Param(int, -1, "the last rank raises at this step, first torchrun attempt only "
-                          "(-1 never)", affects_result=False),
+    "fail_at_step": Param(
+        int, -1, "the last rank raises at this step, first torchrun attempt only (-1 never)", affects_result=False
+    ),
     "nan_at_step": Param(int, -1, "the loss becomes NaN at this step (-1 never)"),
 }
 
@@ -95,8 +100,13 @@ class Faults:
 
 def fault_program(name: str, inner: Program) -> Program:
     """`inner`'s declaration plus the fault knobs, under another name."""
-    return Program(name=name, output_kind=inner.output_kind, inputs=inner.inputs,
-                   params={**inner.params, **FAULT_PARAMS}, doc=f"{inner.name} with fault injection (tests)")
+    return Program(
+        name=name,
+        output_kind=inner.output_kind,
+        inputs=inner.inputs,
+        params={**inner.params, **FAULT_PARAMS},
+        doc=f"{inner.name} with fault injection (tests)",
+    )
 
 
 def run_with_faults(ctx: StageContext, program: Program, inner_main: Callable[..., Any]) -> Any:

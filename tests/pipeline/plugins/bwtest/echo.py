@@ -32,8 +32,12 @@ def main(ctx: StageContext) -> dict:
     upstream = None
     if "src" in ctx.inputs:
         upstream = json.loads(ctx.inputs["src"].file("value.json").read_text())
-    record = {**describe(ctx.params["value"]), "label": ctx.params["label"],
-              "scale": ctx.params["scale"], "upstream": upstream}
+    record = {
+        **describe(ctx.params["value"]),
+        "label": ctx.params["label"],
+        "scale": ctx.params["scale"],
+        "upstream": upstream,
+    }
     write_json(ctx.out_dir / "value.json", record)
     write_json(ctx.run_dir / "timing.json", {"t": time.time()})
     return {"value": ctx.params["value"]}

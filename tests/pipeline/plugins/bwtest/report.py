@@ -4,8 +4,7 @@ from __future__ import annotations
 
 from pipeline.program import Input, Program, StageContext
 
-PROGRAM = Program(name="t_report", output_kind="report",
-                  inputs={"data": Input("dataset")}, show=("report.txt",))
+PROGRAM = Program(name="t_report", output_kind="report", inputs={"data": Input("dataset")}, show=("report.txt",))
 
 
 def main(ctx: StageContext) -> dict:

@@ -20,9 +20,12 @@ PROGRAM = Program(
     name="t_gated_train",
     output_kind="checkpoint",
     inputs=smoke_train.PROGRAM.inputs,
-    params={**smoke_train.PROGRAM.params, **FAULT_PARAMS,
-            "gate": Param(str, "", "fail while this file exists"),
-            "gate_step": Param(int, -1, "the step that fails")},
+    params={
+        **smoke_train.PROGRAM.params,
+        **FAULT_PARAMS,
+        "gate": Param(str, "", "fail while this file exists"),
+        "gate_step": Param(int, -1, "the step that fails"),
+    },
 )
 
 
