@@ -22,6 +22,7 @@ looks complete but is missing files.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import re
 import shutil
@@ -31,8 +32,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from artifacts.atomic import fsync_dir, fsync_tree, write_json
-from base.errors import UserError
+from artifacts.atomic import NO_SPACE, disk_full, fsync_dir, fsync_tree, no_space_errno, write_json
+from base.errors import RunError, UserError
 
 COMMIT_FILE = "COMMITTED.json"
 STATE_FILE = "state.json"
@@ -79,6 +80,57 @@ def _barrier() -> None:
     dist = _dist()
     if dist is not None:
         dist.barrier()
+
+
+def _max_over_ranks(value: int) -> int:
+    dist = _dist()
+    if dist is None:
+        return value
+    import torch
+
+    t = torch.tensor([value], dtype=torch.int64)
+    if dist.get_backend() == "nccl":
+        t = t.cuda()
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return int(t.item())
+
+
+def _local_bytes(tree: Any) -> int:
+    """Bytes of the tensors in a payload as this rank holds them (a DTensor: its shard)."""
+    import torch
+
+    if isinstance(tree, torch.Tensor):
+        local = tree.to_local() if hasattr(tree, "to_local") else tree
+        return local.numel() * local.element_size()
+    if isinstance(tree, dict):
+        return sum(_local_bytes(v) for v in tree.values())
+    return 0
+
+
+def _failure_code(failed: BaseException, folder: Path, needed: int) -> int:
+    """ENOSPC or EDQUOT when a failed write ran out of room, else 1.
+
+    DCP wraps each rank's exception in `failures`.  torch.save's zip writer, which DCP
+    uses for each tensor, reports a short write as "unexpected pos" without the OSError,
+    so a failed write that leaves less room than this rank's payload counts as a full
+    disk too.
+    """
+    causes = [failed]
+    failures = getattr(failed, "failures", None)
+    if isinstance(failures, dict):
+        causes += [w[0] if isinstance(w, tuple) else w for w in failures.values()]
+    for cause in causes:
+        code = no_space_errno(cause) if isinstance(cause, BaseException) else None
+        if code is not None:
+            return code
+    if needed:
+        try:
+            free = shutil.disk_usage(folder if folder.exists() else folder.parent).free
+        except OSError:
+            return 1
+        if free < needed:
+            return errno.ENOSPC
+    return 1
 
 
 @contextlib.contextmanager
@@ -261,6 +313,7 @@ class CheckpointManager:
         """
         import torch
         import torch.distributed.checkpoint as dcp
+        from torch.distributed.checkpoint.api import CheckpointException
         from torch.distributed.checkpoint.state_dict import (
             get_model_state_dict,
             get_optimizer_state_dict,
@@ -271,13 +324,17 @@ class CheckpointManager:
         if (final / COMMIT_FILE).is_file():
             # Already committed (a rerun that ends exactly on a saved step).
             return final
+        failed: BaseException | None = None
         if self.rank == 0:
-            if final.exists():
-                shutil.rmtree(final)  # a folder without COMMITTED.json is not ours to keep
-            if partial.exists():
-                shutil.rmtree(partial)
-            partial.mkdir(parents=True, exist_ok=True)
-        _barrier()
+            try:
+                if final.exists():
+                    shutil.rmtree(final)  # a folder without COMMITTED.json is not ours to keep
+                if partial.exists():
+                    shutil.rmtree(partial)
+                partial.mkdir(parents=True, exist_ok=True)
+            except Exception as exc:
+                failed = exc
+        self._settle(failed, final, partial)
 
         payload: dict[str, Any] = {"model": get_model_state_dict(model)}
         skeleton: dict[str, Any] = {}
@@ -289,32 +346,56 @@ class CheckpointManager:
                 raise TypeError(f"rank state {key!r} must be a tensor")
         payload[f"rank{self.rank}"] = dict(rank_state or {})
         rank_keys = sorted(rank_state or {})
+        state = {
+            "format": STATE_FORMAT,
+            "step": step,
+            "world_size": self.world_size,
+            "skeleton": skeleton,
+            "scheduler": scheduler.state_dict() if scheduler is not None else None,
+            "rank_keys": rank_keys,
+            "extra": extra or {},
+        }
 
+        # Each write phase ends in `_settle`, where every rank learns whether any failed,
+        # so a rank whose write failed never leaves the others waiting in a collective.
+        try:
+            with _quiet_single_process():
+                dcp.save(payload, checkpoint_id=str(partial), no_dist=_dist() is None)
+        except (Exception, CheckpointException) as exc:
+            failed = exc
+        self._settle(failed, final, partial, needed=_local_bytes(payload))
         if self.rank == 0:
-            state = {
-                "format": STATE_FORMAT,
-                "step": step,
-                "world_size": self.world_size,
-                "skeleton": skeleton,
-                "scheduler": scheduler.state_dict() if scheduler is not None else None,
-                "rank_keys": rank_keys,
-                "extra": extra or {},
-            }
-            write_json(partial / STATE_FILE, state)
-        with _quiet_single_process():
-            dcp.save(payload, checkpoint_id=str(partial), no_dist=_dist() is None)
-        _barrier()
-        if self.rank == 0:
-            fsync_tree(partial)
-            write_json(
-                partial / COMMIT_FILE,
-                {"step": step, "world_size": self.world_size, "time": time.time()},
-            )
-            partial.rename(final)
-            fsync_dir(self.dir)
-            self._retire()
-        _barrier()
+            try:
+                write_json(partial / STATE_FILE, state)
+                fsync_tree(partial)
+                write_json(
+                    partial / COMMIT_FILE,
+                    {"step": step, "world_size": self.world_size, "time": time.time()},
+                )
+                partial.rename(final)
+                fsync_dir(self.dir)
+                self._retire()
+            except Exception as exc:
+                failed = exc
+        self._settle(failed, final, partial)
         return final
+
+    def _settle(self, failed: BaseException | None, final: Path, partial: Path, needed: int = 0) -> None:
+        """Collective end of a write phase: when any rank failed, remove the partial folder
+        (the space it holds is what the next write needs) and raise on every rank.  A full
+        disk (or spent quota) on any rank raises the same one-line `DiskFullError` on all."""
+        code = _failure_code(failed, partial, needed) if failed is not None else 0
+        code = _max_over_ranks(code)
+        if code == 0:
+            return
+        if self.rank == 0:
+            shutil.rmtree(partial, ignore_errors=True)
+        _barrier()  # the free space below is measured once the partial folder is gone
+        if code in NO_SPACE:
+            raise disk_full(final, code, what="checkpoint") from failed
+        if failed is not None:
+            raise failed
+        raise RunError(f"{final}: checkpoint not written, another rank failed (see its error)")
 
     def load(
         self,

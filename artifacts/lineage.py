@@ -53,3 +53,66 @@ def to_dot(graph: dict) -> str:
         lines.append(f'  "{e["from"]}" -> "{e["to"]}" [label="{e["input"]}"];')
     lines.append("}")
     return "\n".join(lines) + "\n"
+
+
+def derived_ids(manifests: list[dict], root_id: str) -> dict[str, int]:
+    """Id -> depth (shortest input path from `root_id`) of every artifact among
+    `manifests` derived from it, at any depth; the root itself is not included."""
+    children: dict[str, list[str]] = {}
+    for m in manifests:
+        for inp in m.get("inputs", []):
+            children.setdefault(inp["id"], []).append(m["id"])
+    depth: dict[str, int] = {}
+    frontier, d = [root_id], 0
+    while frontier:  # breadth first, so the first visit is the shortest path
+        d += 1
+        nxt = []
+        for aid in frontier:
+            for child in children.get(aid, ()):
+                if child not in depth and child != root_id:
+                    depth[child] = d
+                    nxt.append(child)
+        frontier = nxt
+    return depth
+
+
+def downstream(store: Store, ref: str) -> dict:
+    """Every artifact derived from `ref`, with the edges among them.
+
+    Each artifact's `check` is "ok" or "corrupt" (the store's cached check: stats, and a
+    re-hash only of files whose stat changed); `latest` says whether it is the highest
+    version of its stage; `status` is "corrupt" when the check fails, else "current"
+    (latest) or "superseded" (a newer version of its stage exists).
+    """
+    root = store.get(ref)
+    manifests = store.all()
+    depth = derived_ids(manifests, root["id"])
+    newest: dict[str, int] = {}
+    for m in manifests:
+        newest[m["stage"]] = max(newest.get(m["stage"], 0), m["version"])
+    nodes: dict[str, dict] = {}
+    edges: list[dict] = []
+    chosen = sorted(
+        (m for m in manifests if m["id"] in depth), key=lambda m: (depth[m["id"]], m["stage"], m["version"])
+    )
+    for m in chosen:
+        check = "corrupt" if store.check(m) else "ok"
+        latest = m["version"] == newest[m["stage"]]
+        nodes[m["id"]] = {
+            "id": m["id"],
+            "ref": f"{m['stage']}:v{m['version']}",
+            "kind": m["kind"],
+            "stage": m["stage"],
+            "version": m["version"],
+            "digest": m["digest"],
+            "depth": depth[m["id"]],
+            "step": m.get("step"),
+            "created": m.get("created"),
+            "check": check,
+            "latest": latest,
+            "status": "corrupt" if check == "corrupt" else "current" if latest else "superseded",
+        }
+        for inp in m.get("inputs", []):
+            if inp["id"] in depth or inp["id"] == root["id"]:
+                edges.append({"from": inp["id"], "to": m["id"], "input": inp["name"]})
+    return {"root": root["id"], "ref": f"{root['stage']}:v{root['version']}", "artifacts": nodes, "edges": edges}

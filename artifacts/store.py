@@ -17,6 +17,7 @@ the same result twice is a no-op.  Versions `vN` count per stage in commit order
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -27,7 +28,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from artifacts.atomic import fsync_dir, fsync_tree, write_json
+from artifacts.atomic import disk_full, fsync_dir, fsync_tree, no_space_errno, write_json
 from artifacts.hashing import DigestCache
 from artifacts.locks import FileLock
 from artifacts.manifest import (
@@ -38,7 +39,7 @@ from artifacts.manifest import (
     hash_files,
     payload_digest,
 )
-from base.errors import CorruptArtifactError, UserError
+from base.errors import CorruptArtifactError, DiskFullError, UserError
 
 DEFAULT_STORE = "brainwam-store"
 REF_RE = re.compile(r"^(?P<stage>[A-Za-z0-9_.\-]+):(?P<alias>latest|v(?P<n>\d+))$")
@@ -179,8 +180,13 @@ class Store:
         """Problems with an artifact's files; `full` re-reads every byte."""
         problems = check_files(self.path_of(manifest["id"]), manifest["files"], None if full else self.digests)
         if not full:
-            self.digests.save()
+            self._save_digests()
         return problems
+
+    def _save_digests(self) -> None:
+        # An optimisation: on a full disk the digests are computed again next time.
+        with contextlib.suppress(DiskFullError):
+            self.digests.save()
 
     def _damaged(self, artifact_id: str) -> bool:
         try:
@@ -202,6 +208,7 @@ class Store:
         files = hash_files(src, self.digests)
         digest = payload_digest(files)
         aid = artifact_id(kind, stage, fingerprint, digest)
+        final = self.path_of(aid)
         tmp = self.artifacts_dir / f".tmp-{aid}-{uuid.uuid4().hex[:8]}"
         try:
             if link:
@@ -209,7 +216,6 @@ class Store:
             else:
                 os.rename(src, tmp)
             with self.locked():
-                final = self.path_of(aid)
                 if final.is_dir():
                     if not self._damaged(aid):
                         shutil.rmtree(tmp) if link else os.rename(tmp, src)
@@ -236,19 +242,39 @@ class Store:
                 fsync_tree(tmp)
                 os.rename(tmp, final)
                 fsync_dir(self.artifacts_dir)
+                # Committed.  The digest cache and the index are derived from the
+                # manifests, so a full disk from here on costs only their upkeep.
                 for rel in files:
                     self.digests.remember(final / rel, files[rel]["sha256"])
-                self.digests.save()
-                db = self._db()
-                with db:
-                    db.execute(
-                        "INSERT OR REPLACE INTO artifacts VALUES (?,?,?,?,?,?,?)",
-                        (aid, stage, version, kind, fingerprint, digest, manifest["created"]),
-                    )
-                db.close()
+                self._save_digests()
+                try:
+                    db = self._db()
+                    try:
+                        with db:
+                            db.execute(
+                                "INSERT OR REPLACE INTO artifacts VALUES (?,?,?,?,?,?,?)",
+                                (aid, stage, version, kind, fingerprint, digest, manifest["created"]),
+                            )
+                    finally:
+                        db.close()
+                except sqlite3.OperationalError as exc:
+                    if getattr(exc, "sqlite_errorcode", None) != sqlite3.SQLITE_FULL:
+                        raise
+                    self._index_synced = False  # the next query re-reads the manifests
                 return manifest, True
+        except (OSError, DiskFullError) as exc:
+            code = no_space_errno(exc)
+            if code is None:
+                raise
+            raise disk_full(final, code, what=f"artifact {stage}") from exc
         finally:
-            if tmp.exists():
+            if tmp.exists() and not link and not src.exists():
+                # Moved in but not committed: the stage's output goes back where it
+                # was, so a failed commit loses nothing (a rerun commits it).
+                (tmp / MANIFEST).unlink(missing_ok=True)
+                with contextlib.suppress(OSError):
+                    os.rename(tmp, src)
+            elif tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
 
     def delete(self, artifact_id: str) -> None:

@@ -25,3 +25,8 @@ class RunError(Exception):
     """A stage or command failed while running."""
 
     exit_code = 1
+
+
+class DiskFullError(RunError):
+    """A write that found its filesystem full (ENOSPC) or its quota spent (EDQUOT).  The
+    message is one line naming the path written and the free space where it lives."""

@@ -97,6 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     spec_args(p)
     p = sub.add_parser("artifacts", parents=[common], help="list artifacts")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--derived-from", metavar="REF", help="only artifacts derived from REF, at any depth")
     p = sub.add_parser("show", parents=[common], help="one artifact's manifest")
     p.add_argument("ref")
     p.add_argument("--json", action="store_true")
@@ -105,6 +106,16 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--json", action="store_true")
     g.add_argument("--dot", action="store_true")
+    g.add_argument(
+        "--openlineage", type=Path, metavar="PATH", help="write OpenLineage run events (one JSON a line) to PATH"
+    )
+    p.add_argument(
+        "--downstream", action="store_true", help="list what was derived from REF instead (any depth), with status"
+    )
+    p = sub.add_parser("diff", parents=[common], help="what differs between two artifacts' histories")
+    p.add_argument("a", metavar="A")
+    p.add_argument("b", metavar="B")
+    p.add_argument("--json", action="store_true")
     p = sub.add_parser("verify", parents=[common], help="re-hash artifacts (exit 1 if corrupt)")
     p.add_argument("ref", nargs="?")
     p = sub.add_parser("gc", parents=[common], help="drop abandoned work and old checkpoints")
@@ -340,7 +351,13 @@ def _summary_row(m: dict) -> str:
 
 
 def cmd_artifacts(args) -> int:
-    manifests = _store(args).all()
+    store = _store(args)
+    manifests = store.all()
+    if args.derived_from:
+        from artifacts.lineage import derived_ids
+
+        derived = derived_ids(manifests, store.get(args.derived_from)["id"])
+        manifests = [m for m in manifests if m["id"] in derived]
     if args.json:
         print(
             json.dumps(
@@ -378,6 +395,18 @@ def cmd_show(args) -> int:
 def cmd_lineage(args) -> int:
     from artifacts.lineage import lineage, to_dot
 
+    if args.openlineage is not None:
+        from pipeline.openlineage import export
+
+        if args.downstream:
+            raise UserError("lineage: --openlineage exports the upstream graph and does not combine with --downstream")
+        events, artifacts = export(_store(args), args.ref, args.openlineage)
+        print(f"wrote {events} OpenLineage events ({artifacts} artifacts) to {args.openlineage}")
+        return 0
+    if args.downstream:
+        if args.dot:
+            raise UserError("lineage: --dot draws the upstream graph and does not combine with --downstream")
+        return _print_downstream(args)
     graph = lineage(_store(args), args.ref)
     if args.json:
         print(json.dumps(graph, indent=2, sort_keys=True))
@@ -388,6 +417,56 @@ def cmd_lineage(args) -> int:
             ups = [e for e in graph["edges"] if e["to"] == node["id"]]
             src = ", ".join(f"{e['input']}={graph['artifacts'][e['from']]['ref']}" for e in ups)
             print(f"{node['ref']:<22} {node['kind']:<13} {node['digest'][:12]}  {src}")
+    return 0
+
+
+def _print_downstream(args) -> int:
+    from artifacts.lineage import downstream
+
+    graph = downstream(_store(args), args.ref)
+    if args.json:
+        print(json.dumps(graph, indent=2))  # artifacts stay in (depth, stage, version) order
+        return 0
+    nodes = graph["artifacts"]
+    print(f"derived from {graph['ref']} ({graph['root']}): {len(nodes)} artifact(s)")
+    if nodes:
+        print(f"{'REF':<22} {'KIND':<13} {'DIGEST':<12}  {'STATUS':<10} {'DEPTH':>5}  INPUTS")
+    for node in nodes.values():
+        ups = [e for e in graph["edges"] if e["to"] == node["id"]]
+        src = ", ".join(f"{e['input']}={nodes[e['from']]['ref'] if e['from'] in nodes else graph['ref']}" for e in ups)
+        print(
+            f"{node['ref']:<22} {node['kind']:<13} {node['digest'][:12]}  {node['status']:<10} {node['depth']:>5}  {src}"
+        )
+    return 0
+
+
+def _diff_value(value) -> str:
+    if isinstance(value, str):
+        return value[:12] if len(value) == 64 and all(c in "0123456789abcdef" for c in value) else value
+    return "-" if value is None else json.dumps(value, sort_keys=True)
+
+
+def cmd_diff(args) -> int:
+    """Exit 0 whether or not the two differ (`same` in --json says which); 2 for a bad ref."""
+    from artifacts.diff import diff, rows
+
+    result = diff(_store(args), args.a, args.b)
+    flat = rows(result)
+    if args.json:
+        print(json.dumps({**result, "rows": flat}, indent=2))
+        return 0
+    for side in ("a", "b"):
+        s = result[side]
+        print(f"{side}: {s['ref']:<22} {s['id']}  {s['kind']:<13} digest {s['digest'][:12]}")
+    if result["same"]:
+        print("no differences")
+        return 0
+    table = [("WHERE", "SECTION", "KEY", "OLD", "NEW")]
+    for r in flat:
+        table.append(("/".join(r["path"]) or ".", r["section"], r["key"], _diff_value(r["old"]), _diff_value(r["new"])))
+    widths = [max(len(row[i]) for row in table) for i in range(4)]
+    for row in table:
+        print("  ".join(cell.ljust(w) for cell, w in zip(row[:4], widths)) + "  " + row[4])
     return 0
 
 
@@ -422,6 +501,7 @@ COMMANDS = {
     "artifacts": cmd_artifacts,
     "show": cmd_show,
     "lineage": cmd_lineage,
+    "diff": cmd_diff,
     "verify": cmd_verify,
     "gc": cmd_gc,
     "status": cmd_status,

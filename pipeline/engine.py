@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shutil
 import socket
 import threading
@@ -20,17 +19,13 @@ from pathlib import Path
 from artifacts.atomic import write_json
 from artifacts.checkpoint import complete_steps, step_dir
 from artifacts.store import Store
-from base.errors import UserError
+from base.errors import RunError, UserError
 from pipeline.bind import BoundStage
 from pipeline.executors.base import Executor, StageJob
+from pipeline.failures import diagnose
+from pipeline.openlineage import emit_failed_attempt, emit_stage
 from pipeline.plan import Decision, decide, observed_source, select, unselected_input
-from pipeline.program import (
-    EXIT_BAD_INPUT,
-    EXIT_NONFINITE,
-    EXIT_PREEMPTED,
-    InputArtifact,
-    StageContext,
-)
+from pipeline.program import EXIT_BAD_INPUT, InputArtifact, StageContext
 from pipeline.provenance import environment, git_state
 from pipeline.report import Reporter
 from pipeline.skips import from_metrics as skipped_of
@@ -189,8 +184,8 @@ class Engine:
         scheduling loop does for each stage, and what a Slurm job does for its own."""
         lock = self.store.stage_lock(b.name, d.fingerprint)
         lock.acquire(
-            on_wait=lambda owner: self.reporter.note(
-                b.name, f"waiting: another run (pid {owner.get('pid')} on {owner.get('host')}) holds this stage"
+            on_wait=lambda _owner: self.reporter.note(
+                b.name, f"waiting: another run holds this stage ({_holders(lock.processes())})"
             )
         )
         try:
@@ -231,7 +226,13 @@ class Engine:
             work,
             out,
             ckpt,
-            extra={"run_id": self.run_id, "fingerprint": d.fingerprint},
+            # Each rank lists itself in the stage lock (pipeline/entry.py).
+            extra={
+                "run_id": self.run_id,
+                "fingerprint": d.fingerprint,
+                "lock": str(lock.path),
+                "lock_token": lock.token,
+            },
         )
         write_json(work / "context.json", ctx.to_json())
         attempt = len(list(logs.glob("attempt-*.log"))) + 1
@@ -268,21 +269,47 @@ class Engine:
             self.reporter.unwatch(b.name)
         ended = time.time()
         if rc != 0:
-            rc = _worker_exit_code(job.log_path, work / "progress.json", rc)
-        _append_jsonl(work / "attempts.jsonl", {**record, "ended": ended, "exit_code": rc})
-        if rc != 0:
+            failure = diagnose(
+                rc, job.log_path, work / "progress.json", launcher=self.executor.launcher, stopping=self.stop.is_set()
+            )
+            _append_jsonl(
+                work / "attempts.jsonl",
+                {**record, "ended": ended, "exit_code": failure.exit_code, "failure": failure.to_json()},
+            )
+            emit_failed_attempt(self.store, self.spec, b, d, _read_attempts(work / "attempts.jsonl"))
             return StageResult(
                 "failed",
-                reason=_failure_reason(rc, job.log_path, work / "progress.json"),
-                bad_input=rc == EXIT_BAD_INPUT,
+                reason=failure.reason(),
+                bad_input=failure.exit_code == EXIT_BAD_INPUT,
                 checkpoints=watcher.registered,
-                exit_code=rc,
+                exit_code=failure.exit_code,
             )
+        _append_jsonl(work / "attempts.jsonl", {**record, "ended": ended, "exit_code": rc})
+        try:
+            manifest, _ = self._commit_output(b, d, out, ended, watcher)
+        except RunError as exc:  # a full disk: nothing committed; the rerun resumes from the last checkpoint
+            _append_jsonl(work / "attempts.jsonl", {**record, "ended": ended, "exit_code": 0, "commit_error": str(exc)})
+            return StageResult("failed", reason=str(exc), checkpoints=watcher.registered)
+        emit_stage(self.store, manifest, _read_attempts(work / "attempts.jsonl"))
+        status = "resumed" if manifest.get("resumed_from") else "ran"
+        resumed_from = (manifest.get("resumed_from") or {}).get("step")
+        reason = f"from step {resumed_from}" if resumed_from else "; ".join(d.reasons)
+        return StageResult(
+            status,
+            manifest["id"],
+            reason,
+            resumed_from,
+            checkpoints=watcher.registered,
+            skipped=skipped_of(manifest.get("metrics")),
+        )
+
+    def _commit_output(self, b: BoundStage, d: Decision, out: Path, ended: float, watcher) -> tuple[dict, bool]:
+        work = out.parent
         summary = _read_json(out / "run" / "summary.json")
         env_record = _read_json(out / "run" / "environment.json")
         attempts = _read_attempts(work / "attempts.jsonl")
         resumed_from = summary.get("resumed_from_step")
-        manifest, _ = self.store.commit(
+        return self.store.commit(
             out,
             kind=b.program.output_kind,
             stage=b.name,
@@ -303,16 +330,6 @@ class Engine:
                 "resumed_from": watcher.checkpoint_for(resumed_from) if resumed_from else None,
                 "checkpoints": watcher.registered,
             },
-        )
-        status = "resumed" if resumed_from else "ran"
-        reason = f"from step {resumed_from}" if resumed_from else "; ".join(d.reasons)
-        return StageResult(
-            status,
-            manifest["id"],
-            reason,
-            resumed_from,
-            checkpoints=watcher.registered,
-            skipped=skipped_of(manifest.get("metrics")),
         )
 
     def _lineage_record(self, b: BoundStage, d: Decision) -> dict:
@@ -374,6 +391,9 @@ class _CheckpointWatcher:
         ]
 
     def start(self) -> None:
+        # Checkpoints committed while no engine watched (ranks that outlived a killed
+        # engine) are registered before the new attempt's retention can remove them.
+        self._sweep()
         self._thread.start()
 
     def finish(self) -> None:
@@ -403,9 +423,16 @@ class _CheckpointWatcher:
                 )
             except FileNotFoundError:
                 continue  # removed by retention while we looked; a newer one exists
+            except RunError as exc:  # a full disk: the next sweep tries again
+                self.reporter.note(self.b.name, f"checkpoint step {step} not registered yet: {exc}")
+                return
             self._by_step[step] = manifest["id"]
             self.registered.append(manifest["id"])
             self.reporter.note(self.b.name, f"checkpoint step {step} -> {self.b.name}.ckpt:v{manifest['version']}")
+
+
+def _holders(procs: list[dict]) -> str:
+    return ", ".join(f"{p.get('role')} pid {p.get('pid')} on {p.get('host')}" for p in procs) or "none left"
 
 
 def _read_json(path: Path) -> dict:
@@ -433,46 +460,3 @@ def _read_attempts(path: Path) -> list[dict]:
             continue  # a torn last line from a crash
         by_attempt[rec["attempt"]] = rec
     return [by_attempt[k] for k in sorted(by_attempt)]
-
-
-def _worker_exit_code(log_path: Path, progress_path: Path, agent_rc: int) -> int:
-    """How the stage ended.  torchrun exits 1 whatever its worker returned: the
-    root-cause exit code is in its failure summary, or — when the agent itself was
-    signalled and printed none — in the final state rank 0 left in progress.json."""
-    final = _read_json(progress_path)
-    if final.get("exit_code") is not None and final.get("state") != "running":
-        return int(final["exit_code"])
-    try:
-        text = log_path.read_text(errors="replace")
-    except FileNotFoundError:
-        return agent_rc
-    codes = re.findall(r"exitcode\s*:\s*(-?\d+)", text)
-    return int(codes[-1]) if codes else agent_rc
-
-
-def _failure_reason(rc: int, log_path: Path, progress_path: Path) -> str:
-    try:
-        lines = log_path.read_text(errors="replace").splitlines()
-    except FileNotFoundError:
-        lines = []
-    errors = [ln for ln in lines if ln.startswith("error:")]
-    detail = errors[-1][len("error:") :].strip() if errors else ""
-    message = _read_json(progress_path).get("message")
-    if rc == EXIT_PREEMPTED:
-        return f"preempted: {message or 'saved a checkpoint'}; rerun to resume"
-    if rc == EXIT_NONFINITE:
-        return message or detail or "non-finite loss; last good checkpoint kept"
-    tail = detail or _last_exception(lines) or (lines[-1].strip() if lines else "")
-    return f"exit code {rc}: {tail} (log: {log_path})"
-
-
-_EXCEPTION_RE = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception|Interrupt): \S")
-
-
-def _last_exception(lines: list[str]) -> str:
-    """The worker's own exception line ("RuntimeError: ..."), not the launcher's
-    (torchrun's ChildFailedError, srun's step messages) printed after it."""
-    for line in reversed(lines):
-        if _EXCEPTION_RE.match(line) and "ChildFailedError" not in line:
-            return line.strip()
-    return ""

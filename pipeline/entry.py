@@ -4,18 +4,51 @@ It sets up torch.distributed when there is more than one rank (gloo on CPU, NCCL
 CUDA), builds the `StageContext`, runs the program's `main`, and on rank 0 writes the
 returned summary to `out/run/summary.json` for the engine.  User errors become exit 2
 with their one-line message; nothing else is swallowed.
+
+A rank never outlives the torchrun agent that started it: it asks the kernel for
+SIGKILL when its parent dies (an OOM-killed agent would otherwise leave ranks that go
+on committing checkpoints nobody registers, racing the rerun), and it lists itself in
+the stage lock so a rerun waits for it rather than racing it.
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
-from base.errors import UserError
+from artifacts.locks import register_worker
+from base.errors import RunError, UserError
 from pipeline.program import EXIT_BAD_INPUT, StageContext, load_program
+
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+PARENT_POLL_S = 1.0
+
+
+def die_with_parent() -> None:
+    """SIGKILL this process when its parent (the torchrun agent) dies.  Linux's
+    parent-death signal where there is one, a watchdog thread elsewhere; a parent
+    that died before the signal was armed is caught by comparing parent pids."""
+    parent = os.getppid()
+    armed = False
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        armed = libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0
+    if os.getppid() != parent:
+        os.kill(os.getpid(), signal.SIGKILL)
+    if not armed:
+
+        def watch() -> None:
+            while os.getppid() == parent:
+                threading.Event().wait(PARENT_POLL_S)
+            os.kill(os.getpid(), signal.SIGKILL)
+
+        threading.Thread(target=watch, daemon=True, name="parent-watchdog").start()
 
 
 def _init_distributed(world_size: int) -> None:
@@ -64,6 +97,8 @@ def _environment(world_size: int) -> dict:
 def run(context_path: Path) -> int:
     data = json.loads(Path(context_path).read_text())
     ctx = StageContext.from_json(data)
+    if ctx.extra.get("lock"):
+        register_worker(Path(ctx.extra["lock"]), ctx.extra["lock_token"], role=f"rank {ctx.rank}")
     loaded = load_program(ctx.program, f"stage {ctx.stage}")
     _init_distributed(ctx.world_size)
     clean = False
@@ -73,6 +108,9 @@ def run(context_path: Path) -> int:
     except UserError as exc:
         print(f"error: stage {ctx.stage}: {exc}", file=sys.stderr, flush=True)
         return EXIT_BAD_INPUT
+    except RunError as exc:  # a failure with a one-line message of its own (a full disk)
+        print(f"error: stage {ctx.stage}: {exc}", file=sys.stderr, flush=True)
+        return exc.exit_code
     finally:
         _shutdown_distributed(clean)
     if ctx.is_rank0:
@@ -87,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="pipeline.entry")
     parser.add_argument("--context", required=True, type=Path)
     args = parser.parse_args(argv)
+    if "TORCHELASTIC_RUN_ID" in os.environ:  # started by a torchrun agent
+        die_with_parent()
     return run(args.context)
 
 

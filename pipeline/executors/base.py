@@ -36,6 +36,7 @@ class StageJob:
 
 class Executor(ABC):
     name: str = "?"
+    launcher: str = "launcher"  # what starts the ranks, as failure reasons name it
 
     @abstractmethod
     def run(self, job: StageJob, stop: threading.Event) -> int:

@@ -12,6 +12,7 @@ from pipeline.executors.base import FORWARDED_SIGNALS, Executor, StageJob, run_l
 
 class LocalExecutor(Executor):
     name = "local"
+    launcher = "torchrun agent"
 
     def __init__(self, slots: int | None = None):
         env_slots = os.environ.get("BRAINWAM_LOCAL_SLOTS")
