@@ -8,6 +8,8 @@ reuses complete shards.
 
 from __future__ import annotations
 
+import time
+
 from pipeline.program import Input, Param, Program, StageContext
 
 PROGRAM = Program(
@@ -98,6 +100,7 @@ def main(ctx: StageContext) -> dict:
     )
     logs_input = ctx.inputs["logs"]
     log_set = open_log_set(logs_input.path)  # every rank: a bad set fails before any work
+    start = time.perf_counter()
     summary = build_cache(
         log_set,
         ctx.out_dir,
@@ -111,4 +114,9 @@ def main(ctx: StageContext) -> dict:
         progress=lambda done, total: ctx.progress(done, total, "shards"),
         local_rank=ctx.local_rank,
     )
-    return summary or {}
+    if not summary:
+        return {}
+    wall = time.perf_counter() - start  # rank 0's, merge included: every rank builds at once
+    samples = summary["samples"]
+    summary["throughput"] = {"samples_per_s": round(samples / wall, 3) if wall > 0 else 0.0, "wall_s": round(wall, 3)}
+    return summary

@@ -186,6 +186,7 @@ def plan_scenes(
     plans = np.zeros((len(rows), len(ks), net.cfg.horizon, net.cfg.data.pose_dim))
     mine = sum(1 for b in range(sum(len(groups) for groups in rounds)) if b % ranks.world_size == rank)
     done = 0
+    progress(0, mine)  # starts the phase's clock before the first batch
     b = 0
     for groups in rounds:
         part, error = np.zeros_like(plans), None
@@ -224,48 +225,6 @@ def plan_scenes(
         plans += ranks.sum(part)  # every rank holds every plan of this round before the next
         b += len(groups)
     return plans
-
-
-def score_scenes(metric, scenes, plans, ks: list[int], methods, positions: list[int], human_filter: bool):
-    """Scores [N, M, S] of the scenes at `positions` (zeros elsewhere)."""
-    import numpy as np
-
-    from drive.report.metrics import SCORE_KEYS
-    from drive.report.score import RolloutCache, baseline_plans, score_scene_methods
-
-    index = {s.token: i for i, s in enumerate(scenes)}
-    rollouts = RolloutCache()  # EC reuses the previous frame's simulated plans
-    out = np.zeros((len(scenes), len(methods), len(SCORE_KEYS)))
-    loaded: dict[str, object] = {}
-
-    def inputs_of(token: str):
-        if token not in loaded:
-            loaded[token] = metric.load(token)
-        return loaded[token]
-
-    def plans_of(token: str):
-        i = index[token]
-        own = {("brainwam", k): plans[i, j] for j, k in enumerate(ks)}
-        return {**own, **baseline_plans(inputs_of(token))}
-
-    for i in positions:
-        s = scenes[i]
-        prev_inputs = inputs_of(s.previous) if s.previous else None
-        prev_plans = plans_of(s.previous) if s.previous else None
-        rows = score_scene_methods(
-            inputs_of(s.token),
-            plans_of(s.token),
-            previous=prev_inputs,
-            previous_plans=prev_plans,
-            human_filter=human_filter,
-            rollouts=rollouts,
-        )
-        for m, method in enumerate(methods):
-            if method not in rows:
-                out[i, m] = np.nan
-                continue
-            out[i, m] = [rows[method][k] for k in SCORE_KEYS]
-    return out
 
 
 def pick_plot_scenes(n: int, count: int) -> list[int]:
@@ -338,14 +297,42 @@ def write_report(ctx: StageContext, metric, scenes, plans, scores, ks, methods, 
     return report
 
 
+def _rate(items: float, seconds: float) -> float:
+    return round(items / seconds, 3) if seconds > 0 else 0.0
+
+
+def throughput(scenes: int, plan_s: float, score_s: float, per_rank) -> dict:
+    """Scenes per second of planning and of scoring: the stage's (every scene over the
+    phase's wall time on rank 0) and each rank's (its scenes over its own busy time);
+    `per_rank` rows are (scenes, plan seconds, score seconds)."""
+    return {
+        "plan_scenes_per_s": _rate(scenes, plan_s),
+        "score_scenes_per_s": _rate(scenes, score_s),
+        "plan_s": round(plan_s, 6),
+        "score_s": round(score_s, 6),
+        "per_rank": [
+            {
+                "rank": r,
+                "scenes": int(n),
+                "plan_s": round(float(tp), 6),
+                "score_s": round(float(ts), 6),
+                "plan_scenes_per_s": _rate(n, tp),
+                "score_scenes_per_s": _rate(n, ts),
+            }
+            for r, (n, tp, ts) in enumerate(per_rank)
+        ],
+    }
+
+
 def main(ctx: StageContext) -> dict:
+    import numpy as np
     import torch
 
     from base.errors import UserError
     from base.ranks import Ranks
     from drive.cache.store import LatentCache
     from drive.pdm.metric_cache import MetricCache
-    from drive.report.score import BASELINES
+    from drive.report.score import BASELINES, score_scenes
     from drive.report.summary import json_safe
     from stages.model_io import load_model, pick_device, read_model_json
 
@@ -374,6 +361,17 @@ def main(ctx: StageContext) -> dict:
     except UserError as exc:
         error = exc
     ranks.raise_together(error, "eval_async")
+    marks: dict[str, list[float]] = {}  # phase -> this rank's first and last progress call
+
+    def tracked(phase: str, unit: str):
+        def report(done: int, total: int) -> None:
+            now = time.perf_counter()
+            marks.setdefault(phase, [now, now])[1] = now
+            ctx.progress(done, total, unit)
+
+        return report
+
+    t_phase = time.perf_counter()
     plans = plan_scenes(
         net,
         latent,
@@ -389,20 +387,28 @@ def main(ctx: StageContext) -> dict:
         device,
         p["dtype"],
         p["warm_start_steps"],
-        progress=lambda done, total: ctx.progress(done, total, "batches"),
+        progress=tracked("plan", "batches"),
     )
     t_plan = time.perf_counter() - t0
+    t_plan_phase = time.perf_counter() - t_phase
     methods = [("brainwam", k) for k in ks] + [(b, None) for b in BASELINES]
     flat = [idx for groups in rounds for idx in groups]
     positions = [i for b, idx in enumerate(flat) if b % ctx.world_size == ctx.rank for i in idx]
     t1 = time.perf_counter()
     try:
-        scores = score_scenes(metric, scenes, plans, ks, methods, positions, p["human_filter"])
+        scores = score_scenes(
+            metric, scenes, plans, ks, methods, positions, p["human_filter"], on_progress=tracked("score", "scenes")
+        )
     except UserError as exc:
         error = exc
     ranks.raise_together(error, "eval_async")
     scores = ranks.sum(scores)
     t_score = time.perf_counter() - t1
+    # Each rank's own scenes and busy seconds per phase (first to last progress call),
+    # gathered for rank 0: per-rank throughput, beside the stage's over its wall time.
+    own = np.zeros((ctx.world_size, 3))
+    own[ctx.rank] = [len(positions), *(marks[k][1] - marks[k][0] if k in marks else 0.0 for k in ("plan", "score"))]
+    own = ranks.sum(own)
     if not ctx.is_rank0:
         return {}
     facts = {
@@ -430,6 +436,7 @@ def main(ctx: StageContext) -> dict:
         "seconds": {"plan": t_plan, "score": t_score},
         "world_size": ctx.world_size,
         "torch_threads": torch.get_num_threads(),
+        "throughput": throughput(len(scenes), t_plan_phase, t_score, own),
     }
     for row in report["rows"]:
         label = row["method"] if row["video_steps"] is None else f"{row['method']}@{row['video_steps']}"

@@ -166,6 +166,7 @@ def main(ctx: StageContext) -> dict:
     )
     frames = sum(s["frames"] for s in all_stats.values())
     busy = sum(m["seconds"] for m in merged)
+    wall = time.perf_counter() - start  # rank 0's: every rank converts at once
     totals = {k: round(sum(s[k] for s in all_stats.values()), 3) for k in TIMES}
     totals["map_read_s"] = round(sum(m["map_read_s"] for m in merged), 3)
     missing: dict[str, int] = {}
@@ -183,6 +184,11 @@ def main(ctx: StageContext) -> dict:
         "images_skipped": missing,
         "dropped_source_frames": sum(s["dropped_source_frames"] for s in all_stats.values()),
         "frames_per_s": round(frames / busy, 2) if busy > 0 else 0.0,
+        "throughput": {
+            "logs_per_s": round(len(all_entries) / wall, 3) if wall > 0 else 0.0,
+            "frames_per_s": round(frames / wall, 3) if wall > 0 else 0.0,
+            "wall_s": round(wall, 3),
+        },
         "seconds": totals,
         "world_size": ctx.world_size,
         "per_log": all_stats,

@@ -6,6 +6,8 @@ writes the index by scene token.
 
 from __future__ import annotations
 
+import time
+
 from pipeline.program import Input, Param, Program, StageContext
 
 PROGRAM = Program(
@@ -52,6 +54,7 @@ def main(ctx: StageContext) -> dict:
         max_skipped=p["max_skipped"],
     )
     log_set = open_log_set(ctx.inputs["logs"].path)  # every rank: a bad set fails before any work
+    start = time.perf_counter()
     summary = build_metric_cache(
         log_set,
         ctx.out_dir,
@@ -63,4 +66,10 @@ def main(ctx: StageContext) -> dict:
         echo=ctx.log,
         progress=lambda done, total: ctx.progress(done, total, "logs"),
     )
-    return summary or {}
+    if not summary:
+        return {}
+    # `scenes_per_s` is per rank-second of work; this is the stage's, over rank 0's wall time.
+    wall = time.perf_counter() - start
+    scenes = summary["scenes"]
+    summary["throughput"] = {"scenes_per_s": round(scenes / wall, 3) if wall > 0 else 0.0, "wall_s": round(wall, 3)}
+    return summary

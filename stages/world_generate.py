@@ -7,6 +7,9 @@ byte-identical logs.
 
 from __future__ import annotations
 
+import threading
+import time
+
 from pipeline.program import Param, Program, StageContext
 
 PROGRAM = Program(
@@ -25,23 +28,42 @@ PROGRAM = Program(
 )
 
 
+def _watch_logs(ctx: StageContext, total: int, stop: threading.Event) -> None:
+    """Progress while `generate` runs: it reports nothing itself, but each log lands in
+    the payload whole (written to a dot-named temporary, then renamed), so count them."""
+    while not stop.wait(1.0):
+        done = sum(1 for f in ctx.out_dir.glob("*.mcap") if not f.name.startswith("."))
+        ctx.progress(min(done, total), total, "logs")
+
+
 def main(ctx: StageContext) -> dict:
     from drive.world.writer import generate
 
     p = ctx.params
     if not ctx.is_rank0:
         return {}
-    manifest = generate(
-        ctx.out_dir,
-        logs=p["logs"],
-        seconds=p["seconds"],
-        seed=ctx.seed,
-        workers=p["workers"],
-        width=p["camera_width"],
-        height=p["camera_height"],
-        views=p["views"],
-        jpeg_quality=p["jpeg_quality"],
-    )
+    ctx.progress(0, p["logs"], "logs")  # the phase's clock starts here
+    stop = threading.Event()
+    watcher = threading.Thread(target=_watch_logs, args=(ctx, p["logs"], stop), daemon=True)
+    watcher.start()
+    start = time.perf_counter()
+    try:
+        manifest = generate(
+            ctx.out_dir,
+            logs=p["logs"],
+            seconds=p["seconds"],
+            seed=ctx.seed,
+            workers=p["workers"],
+            width=p["camera_width"],
+            height=p["camera_height"],
+            views=p["views"],
+            jpeg_quality=p["jpeg_quality"],
+        )
+    finally:
+        stop.set()
+        watcher.join()
+    wall = time.perf_counter() - start
+    ctx.progress(len(manifest["logs"]), p["logs"], "logs")
     layouts: dict[str, int] = {}
     for e in manifest["logs"]:
         layouts[e["layout"]] = layouts.get(e["layout"], 0) + 1
@@ -50,4 +72,5 @@ def main(ctx: StageContext) -> dict:
         "bytes": sum(e["bytes"] for e in manifest["logs"]),
         "layouts": layouts,
         "seed": ctx.seed,
+        "throughput": {"logs_per_s": round(len(manifest["logs"]) / wall, 3) if wall else 0.0, "wall_s": round(wall, 3)},
     }

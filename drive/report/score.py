@@ -8,6 +8,7 @@ same log, when that scene is evaluated too.
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -125,3 +126,52 @@ def score_scene_methods(
     use_filter = bool(human_filter) and inputs.human_future is not None
     rows = scorer.score_versions(states, ("v1", "v2"), previous=prev, human_filter=use_filter)
     return {m: flat_row(rows["v1"][i], rows["v2"][i]) for i, m in enumerate(methods)}
+
+
+def score_scenes(
+    metric,
+    scenes: list[EvalScene],
+    plans: np.ndarray,
+    ks: list[int],
+    methods: list[Method],
+    positions: list[int],
+    human_filter: bool,
+    on_progress: Callable[[int, int], None] | None = None,
+) -> np.ndarray:
+    """Scores [N, M, S] of the scenes at `positions` (zeros elsewhere, NaN where a method
+    has no plan): the model's plans [N, K, 8, 3] for each k in `ks` and the baselines,
+    from the metric cache's inputs. `on_progress(done, len(positions))` is called before
+    the first scene and after each one (the caller throttles what it writes)."""
+    from drive.report.metrics import SCORE_KEYS
+
+    index = {s.token: i for i, s in enumerate(scenes)}
+    rollouts = RolloutCache()  # EC reuses the previous frame's simulated plans
+    out = np.zeros((len(scenes), len(methods), len(SCORE_KEYS)))
+    loaded: dict[str, object] = {}
+    report = on_progress or (lambda done, total: None)
+
+    def inputs_of(token: str):
+        if token not in loaded:
+            loaded[token] = metric.load(token)
+        return loaded[token]
+
+    def plans_of(token: str):
+        i = index[token]
+        own = {("brainwam", k): plans[i, j] for j, k in enumerate(ks)}
+        return {**own, **baseline_plans(inputs_of(token))}
+
+    report(0, len(positions))
+    for done, i in enumerate(positions, 1):
+        s = scenes[i]
+        rows = score_scene_methods(
+            inputs_of(s.token),
+            plans_of(s.token),
+            previous=inputs_of(s.previous) if s.previous else None,
+            previous_plans=plans_of(s.previous) if s.previous else None,
+            human_filter=human_filter,
+            rollouts=rollouts,
+        )
+        for m, method in enumerate(methods):
+            out[i, m] = [rows[method][k] for k in SCORE_KEYS] if method in rows else np.nan
+        report(done, len(positions))
+    return out

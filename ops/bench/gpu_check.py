@@ -166,29 +166,61 @@ def paper_slice(device, dry: bool) -> dict:
 
 
 def planning(device, dry: bool) -> dict:
-    import torch
-
-    from base.timing import paired
-    from model import build, random_batch
+    """bench_latency's measurement (stages/bench_latency.benchmark) on the slice: every
+    async k cached and recomputed, the floor pieces (model.sampler.plan_pieces) and a
+    matmul, paired and interleaved; per k the cached plan's latency against its floor."""
+    from model import build
+    from stages.bench_latency import GOAL_FLOOR, BenchConfig, benchmark
 
     cfg = paper_slice_config(1 if dry else 4, dry)
     net = build(cfg, seed=0).to(device).eval()
-    batch = {k: v.to(device) for k, v in random_batch(cfg, 1, torch.Generator().manual_seed(0)).items()}
-    steps = cfg.action_steps
+    bench = BenchConfig(
+        video_steps=(0, 1, 2, 3),
+        action_steps=cfg.action_steps,
+        joint=False,
+        warmup=1 if dry else 3,
+        repeats=2 if dry else 30,
+        dtype="float32" if dry else "bfloat16",  # bf16 autocast on a CPU only adds casts
+    )
+    record = benchmark(net, bench, device)
+    per_k = {}
+    for row in record["rows"]:
+        if row["cache"]:
+            per_k[f"k={row['video_steps']}"] = {
+                "ms": round(row["p50_ms"], 2),
+                "floor_ms": round(row["floor_ms"], 2),
+                "latency/floor": round(row["latency_over_floor"]["median"], 3),
+                "latency/floor IQR": [
+                    round(row["latency_over_floor"]["q1"], 3),
+                    round(row["latency_over_floor"]["q3"], 3),
+                ],
+                "cached/recomputed": round(row["vs_other_cache"]["median"], 3),
+            }
+    return {
+        "dtype": bench.dtype,
+        "action_steps": bench.action_steps,
+        "pairs": bench.repeats,
+        "per_k": per_k,
+        "goal": f"latency/floor <= {GOAL_FLOOR}",
+        "met": all(v["latency/floor"] <= GOAL_FLOOR for v in per_k.values()),
+        "load": f"{record['load_avg_1min'] or float('nan'):.2f} on {record['cores']} cores",
+    }
 
-    def plan(k):
-        def run():
-            with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16):
-                net.plan(
-                    batch, video_steps=k, action_steps=steps, cache=True, generator=torch.Generator().manual_seed(0)
-                )
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
 
-        return run
-
-    result = paired({f"k={k}": plan(k) for k in range(4)}, pairs=2 if dry else 30, warmup=1 if dry else 3)
-    return {"ms": {name: round(1e3 * result.median(name), 2) for name in result.names}, "load": result.load.text()}
+def floor_table(row: dict) -> list[str]:
+    """The planning section's latency / floor per k, one line each."""
+    if not row.get("ok") or "per_k" not in row:
+        return []
+    lines = [f"  planning at {row['dtype']}, {row['action_steps']} action steps, {row['pairs']} paired rounds:"]
+    lines.append(f"    {'k':<4} {'ms':>9} {'floor ms':>9} {'latency/floor':>14} {'IQR':>13} {'cached/recomp':>14}")
+    for k, v in row["per_k"].items():
+        q1, q3 = v["latency/floor IQR"]
+        lines.append(
+            f"    {k[2:]:<4} {v['ms']:>9.2f} {v['floor_ms']:>9.2f} {v['latency/floor']:>14.3f} "
+            f"{f'{q1:.3f}-{q3:.3f}':>13} {v['cached/recomputed']:>14.3f}"
+        )
+    lines.append(f"    goal {row['goal']}: {'met' if row['met'] else 'NOT met'}")
+    return lines
 
 
 def main() -> None:
@@ -213,8 +245,11 @@ def main() -> None:
     )
     for row in rows:
         status = "ok" if row["ok"] else "FAILED"
-        rest = {k: v for k, v in row.items() if k not in ("section", "ok", "seconds")}
+        rest = {k: v for k, v in row.items() if k not in ("section", "ok", "seconds", "per_k")}
         print(f"  {row['section']:<20} {status:<7} {row['seconds']:>6.1f} s  {json.dumps(rest)}")
+    for row in rows:
+        for line in floor_table(row):
+            print(line)
     if args.json:
         args.json.write_text(json.dumps({"device": name, "rows": rows}, indent=2))
     sys.exit(0 if all(r["ok"] for r in rows) else 1)

@@ -7,6 +7,8 @@ import io
 import json
 from types import SimpleNamespace
 
+import pytest
+
 from pipeline.program import StageContext
 from pipeline.report import Reporter
 
@@ -69,3 +71,67 @@ def test_run_output_shows_items_and_eta_and_ends_with_a_summary_table(tmp_path, 
     rows = [line.split() for line in table.splitlines() if line.strip() and not set(line.strip()) <= {"─", " "}]
     assert rows[0] == ["stage", "status", "wall", "artifact"]
     assert rows[1:] == [["cache", "ran", "12.3", "s", "0123456789abcdef"], ["train", "cached", "-", "fedcba9876543210"]]
+
+
+def test_world_generate_shows_logs_done_and_a_rerun_at_another_speed_is_the_same_artifact(tmp_path):
+    from artifacts.atomic import write_json
+    from artifacts.store import Store
+    from stages.world_generate import PROGRAM, main
+
+    params = PROGRAM.resolve_params({"logs": 2, "seconds": 7.0, "workers": 1}, "stage world")
+    store = Store(tmp_path / "store")
+    ids = []
+    for run in ("a", "b"):
+        root = tmp_path / run
+        ctx = StageContext("world", "world_generate", params, 3, {}, root / "work", root / "out", root / "ckpt")
+        metrics = main(ctx)
+        progress = json.loads((root / "work" / "progress.json").read_text())
+        assert (progress["done"], progress["total"], progress["unit"]) == (2, 2, "logs")
+        assert metrics["throughput"]["logs_per_s"] > 0 and metrics["throughput"]["wall_s"] > 0
+        if run == "b":  # a rerun at another speed: its run records differ for certain
+            metrics["throughput"] = {"logs_per_s": 0.001, "wall_s": 2000.0}
+        write_json(ctx.run_dir / "summary.json", metrics)  # where pipeline.entry puts them
+        manifest, created = store.commit(
+            ctx.out_dir, kind="log-set", stage="world", fingerprint="f" * 64, record={"metrics": metrics}
+        )
+        assert "run/summary.json" in manifest["files"]
+        ids.append((manifest["id"], manifest["digest"], created))
+    assert ids[0][:2] == ids[1][:2] and ids[0][2] and not ids[1][2]  # recognised as the same result
+    # The artifact keeps the first run's records: the rerun's committed nothing.
+    kept = json.loads((store.path_of(ids[0][0]) / "MANIFEST.json").read_text())["metrics"]
+    assert kept["throughput"]["logs_per_s"] > 0.001
+
+
+def test_caching_stages_show_progress_and_carry_throughput_outside_the_digest(tmp_path):
+    from artifacts.atomic import write_json
+    from artifacts.store import Store
+    from drive.world import generate
+    from pipeline.program import InputArtifact
+    from stages import cache_latents, metric_cache
+
+    generate(tmp_path / "logs", 4, 8.0, 0, 1)
+    logs = InputArtifact("logs", "logset-1", "log-set", "world", 1, "digest-logs", tmp_path / "logs", {})
+    store = Store(tmp_path / "store")
+
+    def run(program, name: str) -> tuple[dict, dict]:
+        root = tmp_path / name
+        params = program.PROGRAM.resolve_params({}, f"stage {name}")
+        ctx = StageContext(name, program.PROGRAM.name, params, 29, {"logs": logs}, root, root / "out", root / "ckpt")
+        metrics = program.main(ctx)
+        write_json(ctx.run_dir / "summary.json", metrics)
+        manifest, _ = store.commit(
+            ctx.out_dir, kind=program.PROGRAM.output_kind, stage="s", fingerprint=name[:5], record={"metrics": metrics}
+        )
+        return metrics, {**json.loads((root / "progress.json").read_text()), "id": manifest["id"]}
+
+    for program, unit, key, count in (
+        (cache_latents, "shards", "samples_per_s", "samples"),
+        (metric_cache, "logs", "scenes_per_s", "scenes"),
+    ):
+        name = program.PROGRAM.name
+        metrics, progress = run(program, f"{name[:5]}-a")
+        assert (progress["done"], progress["total"], progress["unit"]) == (4, 4, unit)  # a shard a log
+        t = metrics["throughput"]
+        assert t[key] == pytest.approx(metrics[count] / t["wall_s"], rel=1e-2) and t[key] > 0
+        again, second = run(program, f"{name[:5]}-b")
+        assert set(again["throughput"]) == set(t) and second["id"] == progress["id"]  # the same artifact
