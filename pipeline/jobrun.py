@@ -13,7 +13,9 @@ Each stage job's batch script execs this.  It
    `scontrol requeue`, so the next attempt resumes from that checkpoint; time-outs
    (the warning came close to the time limit) are bounded by `max_timeouts`, other
    preemptions by `max_preemptions`;
-5. on any other failure records it, cancels the jobs downstream and exits non-zero
+5. when Slurm requeued the job itself while the stage ran (a node of the allocation
+   failed), records that requeue and leaves the outcome to the next attempt;
+6. on any other failure records it, cancels the jobs downstream and exits non-zero
    (their `afterok` can then never be satisfied).
 """
 
@@ -107,6 +109,56 @@ def try_requeue(sub: Submission, stage: str, result: StageResult, executor, note
     return None
 
 
+def requeued_by_slurm(sub: Submission, stage: str, result: StageResult, executor, note=lambda text: None) -> bool:
+    """True when Slurm itself has requeued this job while the stage ran: a node of the
+    allocation failed (NODE_FAIL with --requeue: the survivors get SIGTERM), or an
+    operator ran `scontrol requeue`.  The job's restart count has then moved past ours.
+    The requeue is recorded, with the failed nodes, for `brainwam status`."""
+    if not executor.job_id:
+        return False
+    state = slurm.job_states([executor.job_id])[executor.job_id]
+    if state.restarts <= executor.restart:
+        return False
+    try:
+        lost = slurm.failed_nodes(slurm.allocation_hosts())
+    except RunError:
+        lost = {}  # requeued all the same; only which node is unknown
+    kind = "node_fail" if lost else "requeued"
+    sub.add_requeue(
+        stage,
+        {
+            "kind": kind,
+            "job_id": executor.job_id,
+            "restart": executor.restart,
+            "time": time.time(),
+            "nodes": lost,
+            "reason": result.reason,
+        },
+    )
+    what = ", ".join(f"node {n} failed ({s})" for n, s in sorted(lost.items())) or "no failed node"
+    note(f"Slurm requeued job {executor.job_id} ({what}): the next attempt resumes from the last checkpoint")
+    return True
+
+
+def record_silent_requeue(sub: Submission, stage: str, executor) -> None:
+    """A restarted job whose attempt before left no requeue record died with it (its
+    batch node failed, or it was killed before it could write): say so for `status`."""
+    before = executor.restart - 1
+    if before < 0 or any(r.get("restart") == before for r in sub.requeues(stage)):
+        return
+    sub.add_requeue(
+        stage,
+        {
+            "kind": "lost",
+            "job_id": executor.job_id,
+            "restart": before,
+            "time": time.time(),
+            "nodes": {},
+            "reason": "it left no record (its batch node failed, or it was killed)",
+        },
+    )
+
+
 def run(store_root: Path, run_dir: Path, stage: str) -> int:
     store = Store(store_root)
     sub = Submission.load(run_dir)
@@ -152,6 +204,7 @@ def run(store_root: Path, run_dir: Path, stage: str) -> int:
 
     if sub.cancelled:
         return finish(StageResult("skipped", reason="cancelled (brainwam cancel)"), 1)
+    record_silent_requeue(sub, stage, executor)
     b = bound[stage]
     try:
         inputs = resolve_inputs(store, spec, bound, stage, sub.selected(spec))
@@ -187,6 +240,9 @@ def run(store_root: Path, run_dir: Path, stage: str) -> int:
         result = engine.execute(b, d)
     if result.status != "failed":
         return finish(result, 0)
+    if requeued_by_slurm(sub, stage, result, executor, note=lambda text: reporter.note(stage, text)):
+        # Not this attempt's outcome to report: the next attempt resumes and reports.
+        return EXIT_PREEMPTED
     if result.exit_code == EXIT_PREEMPTED:
         why_not = try_requeue(sub, stage, result, executor, note=lambda text: reporter.note(stage, text))
         if why_not is None:

@@ -17,7 +17,8 @@ follow, inspect or cancel the run:
     STORE/slurm/<run-id>/logs/<stage>.out    the job's own log, appended across requeues
     STORE/slurm/<run-id>/stages/<stage>.json what the job decided (fingerprint, work dir)
     STORE/slurm/<run-id>/results/<stage>.json the stage's outcome, written by its job
-    STORE/slurm/<run-id>/requeues/<stage>.jsonl one line per requeue (preempt|timeout)
+    STORE/slurm/<run-id>/requeues/<stage>.jsonl one line per requeue (preempt|timeout;
+                                             node_fail|requeued: by Slurm; lost: unreported)
     STORE/slurm/<run-id>/CANCELLED           `brainwam cancel` was here: no requeues
 """
 
@@ -476,15 +477,19 @@ def status(store: Store, key: str) -> dict:
         st = states.get(name)
         res = known.get(name)
         info = sub.stage_state(name) or {}
+        requeues = sub.requeues(name)
+        history = [requeue_text(r) for r in requeues]
         stages[name] = {
             "job_id": rec.get("job_id"),
             "state": st.state if st else ("DONE" if rec.get("job_id") else None),
             "slurm_reason": st.reason if st else None,
             "status": res.status if res else ("running" if st and st.state == "RUNNING" else "pending"),
             "artifact": res.artifact if res else None,
-            "reason": res.reason if res else rec.get("reason", ""),
+            # What happened on the way, after the outcome's reason: the text form shows it.
+            "reason": "; ".join(t for t in [res.reason if res else rec.get("reason", ""), *history] if t),
             "fingerprint": info.get("fingerprint"),
-            "requeues": len(sub.requeues(name)),
+            "requeues": len(requeues),
+            "requeue_history": requeues,
             "log": str(sub.log_path(name)) if rec.get("job_id") else None,
         }
     return {
@@ -494,6 +499,20 @@ def status(store: Store, key: str) -> dict:
         "cancelled": sub.cancelled,
         "stages": stages,
     }
+
+
+def requeue_text(record: dict) -> str:
+    """One requeue as `brainwam status` tells it: why, and which job attempt."""
+    kind = record.get("kind")
+    where = f"job {record.get('job_id')} restart {record.get('restart')}"
+    if kind == "node_fail":
+        nodes = ", ".join(f"{n} {s}" for n, s in sorted((record.get("nodes") or {}).items()))
+        return f"requeued by Slurm after node failure ({nodes}; {where})"
+    if kind == "requeued":
+        return f"requeued by Slurm ({where})"
+    if kind == "lost":
+        return f"restarted by Slurm; {where}: {record.get('reason')}"
+    return f"requeued after a {'time-limit warning' if kind == 'timeout' else 'preemption'} ({where})"
 
 
 def cancel(store: Store, key: str, timeout_s: float = 300.0) -> dict[str, str]:

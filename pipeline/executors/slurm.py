@@ -271,6 +271,25 @@ def allocation_hosts() -> list[str]:
     return _run(["scontrol", "show", "hostnames", nodelist], "scontrol show hostnames").split()
 
 
+def failed_nodes(nodes: list[str]) -> dict[str, str]:
+    """Which of these nodes the controller holds DOWN, failed or not responding, each
+    with its state and reason (`down*: Not responding`); {} when it cannot say."""
+    if not nodes:
+        return {}
+    try:
+        text = _run(["sinfo", "-h", "-N", "-n", ",".join(nodes), "-o", "%N|%T|%E"], "sinfo -n")
+    except SlurmError:
+        return {}
+    out = {}
+    for line in text.splitlines():
+        name, _, rest = line.partition("|")
+        state, _, reason = rest.partition("|")
+        # A trailing * is "not responding"; DOWN and FAIL(ING) take the node's jobs.
+        if state.endswith("*") or state.rstrip("*").startswith(("down", "fail")):
+            out[name] = state + (f": {reason}" if reason and reason != "none" else "")
+    return out
+
+
 def free_port() -> int:
     """A free TCP port on this host (the job script runs on the allocation's first
     node, which is where the c10d rendezvous store listens)."""
@@ -294,6 +313,7 @@ class SrunExecutor(Executor):
     """
 
     name = "slurm"
+    launcher = "srun step"
 
     def __init__(self, head: str | None = None, port: int | None = None):
         self.head = head
@@ -304,6 +324,7 @@ class SrunExecutor(Executor):
 
     def command(self, job: StageJob) -> list[str]:
         r = job.resources
+        # By name: every node must resolve it to an address the others reach.
         head = self.head or allocation_hosts()[0]
         port = self.port or free_port()
         return [

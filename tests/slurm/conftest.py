@@ -92,3 +92,72 @@ def job_id_of(name: str) -> str | None:
     out = subprocess.run(["squeue", "-h", "-n", name, "-o", "%i"], capture_output=True, text=True, timeout=30)
     ids = out.stdout.split()
     return ids[0] if ids else None
+
+
+# -- the multi-node cluster ---------------------------------------------------------------
+
+LOCAL_CONF2 = Path(os.environ.get("BRAINWAM_SLURM2_DIR", "/tmp/brainwam-slurm2")) / "slurm.conf"
+LOCAL_SLURM = REPO / "ops" / "slurm" / "local-slurm.sh"
+
+
+class Cluster:
+    """The multi-node Slurm of `local-slurm.sh --nodes N`: its config, its nodes (network
+    namespaces of the same names), and the script's node-loss commands."""
+
+    def __init__(self, conf: Path, nodes: list[str]):
+        self.conf = conf
+        self.nodes = nodes
+        # Its jobs source the cluster's site setup file (gloo on the nodes' interface).
+        self.env = {"SLURM_CONF": str(conf), "BRAINWAM_SLURM_SETUP": str(conf.parent / "site-setup.sh")}
+
+    def slurm(self, *cmd: str) -> str:
+        """A Slurm command against this cluster; its stdout."""
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=30, env={**os.environ, **self.env})
+        assert out.returncode == 0, f"{' '.join(cmd)}: {out.stderr}"
+        return out.stdout
+
+    def script(self, *args: str) -> str:
+        env = {**os.environ, "BRAINWAM_SLURM2_DIR": str(self.conf.parent)}
+        cmd = ["bash", str(LOCAL_SLURM), "--nodes", str(len(self.nodes)), *args]
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=60, env=env)
+        assert out.returncode == 0, f"local-slurm.sh {' '.join(args)}: {out.stderr}"
+        return out.stdout
+
+    def up_nodes(self) -> list[str]:
+        states = self.slurm("sinfo", "-h", "-N", "-o", "%N %T").split()
+        return sorted(n for n, s in zip(states[::2], states[1::2]) if s in ("idle", "mixed", "allocated"))
+
+
+def cluster2_unavailable(conf: Path) -> str | None:
+    """Why the 2-node cluster at `conf` cannot run the multi-node tests, or None."""
+    if not conf.is_file():
+        return f"no multi-node Slurm config at {conf}"
+    if not (conf.parent / "site-setup.sh").is_file():
+        return f"{conf.parent}/site-setup.sh missing (not a local-slurm.sh --nodes cluster?)"
+    env = {**os.environ, "SLURM_CONF": str(conf)}
+    try:
+        out = subprocess.run(["sinfo", "-h", "-N", "-o", "%N %T"], capture_output=True, text=True, timeout=20, env=env)
+    except (FileNotFoundError, subprocess.TimeoutExpired) as exc:
+        return f"sinfo against {conf}: {exc}"
+    if out.returncode != 0:
+        return f"no controller answers for {conf} (sinfo: {(out.stderr.strip().splitlines() or ['?'])[-1]})"
+    states = out.stdout.split()
+    up = [n for n, s in zip(states[::2], states[1::2]) if s in ("idle", "mixed", "allocated")]
+    if len(up) < 2:
+        return f"{conf}: {len(up)} node(s) up, 2 needed (sinfo: {' '.join(states) or 'no nodes'})"
+    return None
+
+
+@pytest.fixture(scope="session")
+def slurm2() -> Cluster:
+    """The 2-node local Slurm ($BRAINWAM_SLURM2_CONF, else /tmp/brainwam-slurm2), or a
+    skip (a failure when BRAINWAM_REQUIRE_SLURM=1)."""
+    conf = Path(os.environ.get("BRAINWAM_SLURM2_CONF") or LOCAL_CONF2)
+    why = cluster2_unavailable(conf)
+    if why:
+        if os.environ.get("BRAINWAM_REQUIRE_SLURM") == "1":
+            pytest.fail(f"BRAINWAM_REQUIRE_SLURM=1 but {why}")
+        pytest.skip(f"{why} (start one: bash ops/slurm/local-slurm.sh --nodes 2 start)")
+    env = {**os.environ, "SLURM_CONF": str(conf)}
+    nodes = subprocess.run(["sinfo", "-h", "-N", "-o", "%N"], capture_output=True, text=True, timeout=20, env=env)
+    return Cluster(conf, sorted(set(nodes.stdout.split())))

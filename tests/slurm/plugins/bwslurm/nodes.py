@@ -1,0 +1,18 @@
+"""t_gated_train that first prints, from every rank, the host it runs on: the multi-node
+tests read in the attempt log that the ranks really ran on different nodes."""
+
+from __future__ import annotations
+
+import dataclasses
+import socket
+
+from pipeline.program import StageContext
+
+from . import gated
+
+PROGRAM = dataclasses.replace(gated.PROGRAM, name="t_node_train")
+
+
+def main(ctx: StageContext) -> dict:
+    print(f"rank {ctx.rank} of {ctx.world_size} on host {socket.gethostname()}", flush=True)
+    return gated.main(ctx)
