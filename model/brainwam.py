@@ -8,6 +8,7 @@ trajectories (see model/sampler.py).
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -85,6 +86,11 @@ def vla_geometry(cfg: ModelConfig) -> ExpertGeometry:
 
 
 class BrainWAM(nn.Module):
+    # Stage 3 with frozen branches keeps out of the autograd graph what no trainable
+    # parameter feeds (`forward_pass(frozen=True)`); False runs the plain graph (tests
+    # compare the two).
+    skip_frozen_graph: bool = True
+
     def __init__(
         self, cfg: ModelConfig, dit: nn.Module | None, vlm: nn.Module | None, tokenizer, seed: int = 0
     ) -> None:
@@ -214,12 +220,22 @@ class BrainWAM(nn.Module):
         couple: bool = True,
         want_video: bool = False,
         keep_weights: bool = False,
+        readouts: bool = True,
+        frozen: bool = False,
     ) -> dict:
         """Runs the requested streams layer by layer. Backbones run unless a cache is given.
 
         Outputs nothing reads are not computed: without `want_video` the video's last layer
         stops at its keys/values, and so does the VLM prefix's (its final states are never
-        read); neither changes a value that is returned."""
+        read); neither changes a value that is returned.  `readouts=False` skips the two
+        experts' own velocities (`wam_v`, `vla_v`: stage 3 reads only `fuse_v`).
+
+        `frozen` (stage 3 with both branches frozen, see `_branches_frozen`): what no
+        trainable parameter feeds runs without autograd — the backbones' inputs, the
+        experts' embeddings and every layer up to the first CAB (with the prefix mask the
+        backbones never read the action tokens, so `loss_fuse` runs them apart, under
+        inference mode).  The later layers stay in the graph: they carry CAB's output to
+        the fusion (their weights get no gradient, being frozen).  Values are unchanged."""
         if self.cfg.variant == "tri-mot":
             return self._trimot_pass(
                 enc,
@@ -235,26 +251,37 @@ class BrainWAM(nn.Module):
                 keep_weights,
             )
         runs: dict[str, object] = {}
-        if "wam" in streams:
-            vt = None
-            if video_cache is None:
-                vt = self.video.video_tokens(x_v, self.token_times(t_v, x_v.shape), enc.text)
-            a, temb, mods = self.video.expert.embed(x_a, enc.ego, t_a)
-            runs["wam"] = WanRun(
-                self.video, vt, video_cache, (a, temb, mods), self.cfg.mask, record_video, kv_only_last=not want_video
-            )
-        if "vla" in streams:
-            prefix = None if prefix_cache is not None else self.prefix_inputs(enc)
-            a, temb, mods = self.vlm.expert.embed(x_a, enc.ego, t_a)
-            runs["vla"] = QwenRun(
-                self.vlm, prefix, prefix_cache, (a, temb, mods), self.cfg.mask, record_prefix, kv_only_last=True
-            )
+        with torch.no_grad() if frozen else contextlib.nullcontext():
+            if "wam" in streams:
+                vt = None
+                if video_cache is None:
+                    vt = self.video.video_tokens(x_v, self.token_times(t_v, x_v.shape), enc.text)
+                a, temb, mods = self.video.expert.embed(x_a, enc.ego, t_a)
+                runs["wam"] = WanRun(
+                    self.video,
+                    vt,
+                    video_cache,
+                    (a, temb, mods),
+                    self.cfg.mask,
+                    record_video,
+                    kv_only_last=not want_video,
+                )
+            if "vla" in streams:
+                prefix = None if prefix_cache is not None else self.prefix_inputs(enc)
+                a, temb, mods = self.vlm.expert.embed(x_a, enc.ego, t_a)
+                runs["vla"] = QwenRun(
+                    self.vlm, prefix, prefix_cache, (a, temb, mods), self.cfg.mask, record_prefix, kv_only_last=True
+                )
         coupled = couple and self.cab is not None and len(runs) == 2
+        # With frozen branches, the layers up to the first CAB read no trainable parameter.
+        first_cab = min((int(k) for k in self.cab), default=None) if coupled else None
         depth = max(r.depth for r in runs.values())
         for i in range(depth):
-            for r in runs.values():
-                if i < r.depth:
-                    r.layer(i)
+            before_cab = frozen and (first_cab is None or i <= first_cab)
+            with torch.no_grad() if before_cab else contextlib.nullcontext():
+                for r in runs.values():
+                    if i < r.depth:
+                        r.layer(i)
             if coupled and str(i) in self.cab:
                 rw, rv = runs["wam"].expert, runs["vla"].expert
                 lw, lv = self.video.expert.lead, self.vlm.expert.lead  # CAB reads the action tokens only
@@ -263,10 +290,11 @@ class BrainWAM(nn.Module):
                 rv.a = torch.cat([rv.a[:, :lv], av], 1)
         out: dict = {}
         if "wam" in runs:
-            out["wam_v"] = runs["wam"].action_velocity()
+            if readouts:
+                out["wam_v"] = runs["wam"].action_velocity()
             if want_video:
                 out["video_v"] = runs["wam"].video_velocity()
-        if "vla" in runs:
+        if "vla" in runs and readouts:
             out["vla_v"] = runs["vla"].action_velocity()
         if couple and self.fusion is not None and len(runs) == 2:
             aw = self.video.expert.norm_out(runs["wam"].expert.a[:, self.video.expert.lead :])
@@ -398,9 +426,42 @@ class BrainWAM(nn.Module):
             l_vid = F.mse_loss(out["video_v"][:, :, 1:], u_v[:, :, 1:])
             l_pred = F.mse_loss(out["tri_v"], u_a)
             return {"loss": l_vid + self.cfg.flow.lambda_pred * l_pred, "vid": l_vid, "pred": l_pred}
-        out = self.forward_pass(enc, x_a, t_a, x_v=x_v, t_v=t_v)
+        frozen = self._branches_frozen()
+        if frozen and self.cfg.mask == "prefix":
+            # The backbones never read the action tokens: their keys/values, computed
+            # apart (as a cached plan does), are the ones the joint pass would compute.
+            # Inference mode, unless FSDP2 shards them (it gathers and frees a parameter in
+            # place, which an inference tensor refuses).
+            video = VideoKV()
+            with torch.no_grad() if frozen == "sharded" else torch.inference_mode():
+                self.video_pass(enc, x_v, t_v, record=video, want_video=False)
+                prefix = self.prefix_pass(enc)
+            out = self.forward_pass(enc, x_a, t_a, video_cache=video, prefix_cache=prefix, readouts=False, frozen=True)
+        else:
+            out = self.forward_pass(enc, x_a, t_a, x_v=x_v, t_v=t_v, readouts=False, frozen=bool(frozen))
         l_fuse = F.mse_loss(out["fuse_v"], u_a)
         return {"loss": l_fuse, "fuse": l_fuse}
+
+    def _branches_frozen(self) -> str | None:
+        """Stage 3's frozen mode in effect — autograd on, `skip_frozen_graph` set, and not one
+        parameter of either branch (backbone or expert) requires grad: "sharded" where a
+        branch parameter is a DTensor (FSDP2), else "plain"; None when not in effect.
+
+        Read from the modules' own parameter slots on every call (a parameter may be
+        replaced, as FSDP2 does, or unfrozen); the list of modules is collected once."""
+        if not (self.skip_frozen_graph and torch.is_grad_enabled()) or self.video is None or self.vlm is None:
+            return None
+        mods = getattr(self, "_branch_mods", None)
+        if mods is None:
+            mods = self._branch_mods = [m for branch in (self.video, self.vlm) for m in branch.modules()]
+        sharded = False
+        for m in mods:
+            for p in m._parameters.values():
+                if p is not None:
+                    if p.requires_grad:
+                        return None
+                    sharded = sharded or hasattr(p, "placements")
+        return "sharded" if sharded else "plain"
 
     def loss(self, stage: str, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         fns = {"wam": self.loss_wam, "vla": self.loss_vla, "fuse": self.loss_fuse}

@@ -24,18 +24,40 @@ def attention_flops(query_shape, key_shape, value_shape) -> int:
     return 2 * b * h * s * t * d + 2 * b * h * s * t * dv
 
 
+def attention_backward_flops(query_shape, key_shape, value_shape) -> int:
+    """Multiply-adds x 2 of the attention's backward, as a flash kernel runs it: the scores
+    recomputed (2 B H S T D), then dP = dO v^T and dV = P^T dO (2 B H S T Dv each), then
+    dQ = dS k and dK = dS^T q (2 B H S T D each)."""
+    b, h, s, d = query_shape
+    t, dv = key_shape[-2], value_shape[-1]
+    return 2 * b * h * s * t * (3 * d + 2 * dv)
+
+
 def _cpu_flash_attention_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
     return attention_flops(query_shape, key_shape, value_shape)
 
 
+def _cpu_flash_attention_backward_flops(
+    grad_out_shape, query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs
+) -> int:
+    return attention_backward_flops(query_shape, key_shape, value_shape)
+
+
 def _attention_mapping() -> dict:
     """FLOP formulas `FlopCounterMode` lacks: torch 2.13 has none for the CPU flash-attention
-    kernel that `scaled_dot_product_attention` dispatches to on the CPU, and drops its
-    FLOPs silently (15-19 % of a tiny or small plan's FLOPs)."""
+    kernels that `scaled_dot_product_attention` dispatches to on the CPU, forward and
+    backward, and drops their FLOPs silently (15-19 % of a tiny or small plan's FLOPs)."""
     import torch
 
-    op = getattr(torch.ops.aten, "_scaled_dot_product_flash_attention_for_cpu", None)
-    return {} if op is None else {op: _cpu_flash_attention_flops}
+    out = {}
+    for name, formula in (
+        ("_scaled_dot_product_flash_attention_for_cpu", _cpu_flash_attention_flops),
+        ("_scaled_dot_product_flash_attention_for_cpu_backward", _cpu_flash_attention_backward_flops),
+    ):
+        op = getattr(torch.ops.aten, name, None)
+        if op is not None:
+            out[op] = formula
+    return out
 
 
 def count_flops(fn: Callable[[], Any]) -> tuple[Any, int, dict[str, int]]:

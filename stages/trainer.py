@@ -523,6 +523,7 @@ def train(ctx: StageContext, cfg: TrainConfig, task: TrainTask) -> dict[str, Any
             reporter.close()
     finally:
         flag.restore()
+    rate = (run.step - (run.resumed_from or 0)) / run.train_s if run.train_s > 0 else None  # this attempt's steps/s
     return {
         "step": run.step,
         "resumed_from_step": run.resumed_from,
@@ -533,6 +534,12 @@ def train(ctx: StageContext, cfg: TrainConfig, task: TrainTask) -> dict[str, Any
         "checkpoints_saved": run.saved,
         "validation_s": round(run.val_s, 3),
         "wall_s": round(time.monotonic() - wall0, 3),
+        # This attempt's steps (a run record, outside every digest); validation and saves excluded.
+        "throughput": {
+            "samples_per_s": None if rate is None else rate * run.samples_per_step,
+            "steps_per_s": rate,
+            "train_s": round(run.train_s, 6),
+        },
         **extra,
     }
 
@@ -549,8 +556,10 @@ def _loop(run: _Run, reporter: _Reporter, flag: _PreemptFlag) -> None:
         if nonfinite:
             raise run.stop_nonfinite(reporter, float(sums["loss"]), float(grad_norm))
         lr = run.optimizer_step()
+        dt = time.perf_counter() - t0
+        run.train_s += dt
         if run.step % cfg.log_every == 0 or run.step == cfg.steps:
-            reporter.record(run.record(sums, grad_norm, lr, time.perf_counter() - t0, waited))
+            reporter.record(run.record(sums, grad_norm, lr, dt, waited))
         loss = run.last_terms.get("loss", float(sums["loss"]))
         if run.manager.due(run.step) or run.step == cfg.steps or signum:
             run.save()
@@ -585,6 +594,7 @@ class _Run:
         self.saved: list[int] = []
         self.last_terms: dict[str, float] = {}
         self.val_s = 0.0
+        self.train_s = 0.0  # in this attempt's steps (forward, backward, optimizer), for the throughput
         self.resumed_from = self._resume()
         self.step = self.resumed_from or 0
 
