@@ -50,8 +50,10 @@ def brainwam(*args, **kw):
 
 
 def kill_everything_under(store: Path) -> int:
-    """SIGKILL every process whose command line names the store (engine, agent, ranks)."""
-    killed = 0
+    """SIGKILL every process whose command line names the store (engine, agent, ranks);
+    returns how many there were.  All are found before any is killed: once the agent
+    dies its ranks die with it (pipeline/entry.py), possibly before their turn here."""
+    found = []
     for pid in os.listdir("/proc"):
         if not pid.isdigit() or int(pid) == os.getpid():
             continue
@@ -60,12 +62,13 @@ def kill_everything_under(store: Path) -> int:
         except OSError:
             continue
         if str(store) in cmdline:
-            try:
-                os.kill(int(pid), signal.SIGKILL)
-                killed += 1
-            except ProcessLookupError:
-                pass
-    return killed
+            found.append(int(pid))
+    for pid in found:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    return len(found)
 
 
 def final(store: Path) -> dict:
@@ -113,7 +116,7 @@ def test_sigkill_whole_run_then_rerun_resumes_bit_identical(tmp_path):
     ref = brainwam("run", spec, "--store", clean, "--json")
     victim = brainwam("run", held, "--store", killed, "--json")
     wait_for_hold(events, victim)
-    assert kill_everything_under(killed) >= 3
+    assert kill_everything_under(killed) == 4  # engine, torchrun agent, two ranks
     victim.wait()
     out, err = ref.communicate(timeout=240)
     assert ref.returncode == 0, err

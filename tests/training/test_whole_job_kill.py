@@ -119,7 +119,7 @@ def test_sigkilled_whole_stage_job_reruns_from_its_checkpoint_bit_identical(stag
     try:
         wait_held(events, stage, HOLD, 2, proc=victim, timeout=150, describe=lambda: log_tail(store, stage))
         assert committed_steps(store, stage) == [SAVE_EVERY]
-        assert kill_everything_under(store) >= 4  # engine, torchrun agent, two ranks
+        assert kill_everything_under(store) == 4  # engine, torchrun agent, two ranks
         victim.communicate(timeout=30)
         assert victim.returncode == -9, "the run was not killed (it had finished or failed)\n" + log_tail(store, stage)
     finally:
