@@ -38,30 +38,20 @@ die() { echo "local-slurm: $*" >&2; exit 1; }
 pid_alive() { [ -n "${1:-}" ] && kill -0 "$1" 2>/dev/null; }
 pid_of() { [ -f "$1" ] && cat "$1" || true; }
 
-write_conf() {
-  mkdir -p "$DIR/state" "$DIR/spool" "$DIR/log"
-  local host cpus mem
-  host="$(hostname -s)"
-  # Real CPU count and memory of this machine, as slurmd itself reports them.
-  cpus="$(slurmd -C | sed -n 's/.*CPUs=\([0-9]*\).*/\1/p' | head -1)"
-  mem="$(slurmd -C | sed -n 's/.*RealMemory=\([0-9]*\).*/\1/p' | head -1)"
-  [ -n "$cpus" ] || cpus="$(nproc)"
-  mem=$(( ${mem:-4000} * 9 / 10 ))
-  cat > "$CONF.tmp" <<EOF
-ClusterName=brainwam-local
-SlurmctldHost=localhost
-SlurmctldPort=$CTLD_PORT
-SlurmdPort=$SLURMD_PORT
+# The settings both modes share: daemons as root, munge, state under $DIR, no
+# accounting, quick scheduling and requeues.  $1: slurmd's spool, $2: its pid/log name.
+conf_common() {
+  cat <<EOF
 SlurmUser=root
 SlurmdUser=root
 AuthType=auth/munge
 AuthInfo=cred_expire=10
 StateSaveLocation=$DIR/state
-SlurmdSpoolDir=$DIR/spool
+SlurmdSpoolDir=$1
 SlurmctldPidFile=$DIR/slurmctld.pid
-SlurmdPidFile=$DIR/slurmd.pid
+SlurmdPidFile=$DIR/$2.pid
 SlurmctldLogFile=$DIR/log/slurmctld.log
-SlurmdLogFile=$DIR/log/slurmd.log
+SlurmdLogFile=$DIR/log/$2.log
 ProctrackType=proctrack/linuxproc
 TaskPlugin=task/none
 JobAcctGatherType=jobacct_gather/none
@@ -78,6 +68,26 @@ ReturnToService=2
 JobRequeue=1
 MinJobAge=600
 KillWait=10
+EOF
+}
+
+write_conf() {
+  mkdir -p "$DIR/state" "$DIR/spool" "$DIR/log"
+  local host cpus mem
+  host="$(hostname -s)"
+  # Real CPU count and memory of this machine, as slurmd itself reports them.
+  cpus="$(slurmd -C | sed -n 's/.*CPUs=\([0-9]*\).*/\1/p' | head -1)"
+  mem="$(slurmd -C | sed -n 's/.*RealMemory=\([0-9]*\).*/\1/p' | head -1)"
+  [ -n "$cpus" ] || cpus="$(nproc)"
+  mem=$(( ${mem:-4000} * 9 / 10 ))
+  cat > "$CONF.tmp" <<EOF
+ClusterName=brainwam-local
+SlurmctldHost=localhost
+SlurmctldPort=$CTLD_PORT
+SlurmdPort=$SLURMD_PORT
+EOF
+  conf_common "$DIR/spool" slurmd >> "$CONF.tmp"
+  cat >> "$CONF.tmp" <<EOF
 NodeName=localhost NodeHostname=$host CPUs=$cpus RealMemory=$mem State=UNKNOWN
 PartitionName=debug Nodes=localhost Default=YES MaxTime=INFINITE State=UP
 EOF
@@ -194,34 +204,11 @@ ClusterName=brainwam-local$NODES
 SlurmctldHost=$host($NET.1)
 SlurmctldPort=$CTLD_PORT
 SlurmdPort=$SLURMD_PORT
-SlurmUser=root
-SlurmdUser=root
-AuthType=auth/munge
-AuthInfo=cred_expire=10
-StateSaveLocation=$DIR/state
-SlurmdSpoolDir=$DIR/spool/%n
-SlurmctldPidFile=$DIR/slurmctld.pid
-SlurmdPidFile=$DIR/slurmd.%n.pid
-SlurmctldLogFile=$DIR/log/slurmctld.log
-SlurmdLogFile=$DIR/log/slurmd.%n.log
-ProctrackType=proctrack/linuxproc
-TaskPlugin=task/none
-JobAcctGatherType=jobacct_gather/none
-AccountingStorageType=accounting_storage/none
-MpiDefault=none
-MailProg=/bin/true
-SchedulerType=sched/backfill
-SchedulerParameters=bf_interval=2,sched_interval=2
-SelectType=select/cons_tres
-SelectTypeParameters=CR_Core
-# A node whose slurmd stops answering is DOWN after 10 s and its jobs are requeued
-# (NODE_FAIL); it returns to service when its slurmd registers again.
-SlurmdTimeout=10
-ReturnToService=2
-JobRequeue=1
-MinJobAge=600
-KillWait=10
 CONF
+    conf_common "$DIR/spool/%n" "slurmd.%n"
+    # A node whose slurmd stops answering is DOWN after 10 s and its jobs are requeued
+    # (NODE_FAIL); it returns to service when its slurmd registers again.
+    echo "SlurmdTimeout=10"
     for n in $(node_names); do
       echo "NodeName=$n NodeAddr=$(node_addr "$n") NodeHostname=$n CPUs=$cpus RealMemory=$mem State=UNKNOWN"
     done
