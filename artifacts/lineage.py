@@ -8,6 +8,18 @@ from artifacts.store import Store
 RAW_KINDS = ("log-set", "dataset")
 
 
+def _identity(m: dict) -> dict:
+    """What names an artifact in every graph listing."""
+    return {
+        "id": m["id"],
+        "ref": f"{m['stage']}:v{m['version']}",
+        "kind": m["kind"],
+        "stage": m["stage"],
+        "version": m["version"],
+        "digest": m["digest"],
+    }
+
+
 def lineage(store: Store, ref: str) -> dict:
     root = store.get(ref)
     nodes: dict[str, dict] = {}
@@ -18,12 +30,7 @@ def lineage(store: Store, ref: str) -> dict:
         if m["id"] in nodes:
             continue
         node = {
-            "id": m["id"],
-            "ref": f"{m['stage']}:v{m['version']}",
-            "kind": m["kind"],
-            "stage": m["stage"],
-            "version": m["version"],
-            "digest": m["digest"],
+            **_identity(m),
             "fingerprint": m["fingerprint"],
             "program": m.get("program"),
             "params": m.get("params", {}),
@@ -99,12 +106,7 @@ def downstream(store: Store, ref: str) -> dict:
         check = "corrupt" if store.check(m) else "ok"
         latest = m["version"] == newest[m["stage"]]
         nodes[m["id"]] = {
-            "id": m["id"],
-            "ref": f"{m['stage']}:v{m['version']}",
-            "kind": m["kind"],
-            "stage": m["stage"],
-            "version": m["version"],
-            "digest": m["digest"],
+            **_identity(m),
             "depth": depth[m["id"]],
             "step": m.get("step"),
             "created": m.get("created"),
