@@ -70,10 +70,35 @@ def run_cli_process(args: list[str], env: dict | None = None, timeout: float = 3
     return Result(proc.returncode, proc.stdout, proc.stderr)
 
 
-def pytest_collection_modifyitems(items):
+def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.get_closest_marker("process") is None:
             item.add_marker(pytest.mark.unit)
+    if hasattr(config, "workerinput"):  # a pytest-xdist worker (ops/test.sh runs -n auto)
+        schedule_for_workers(items)
+
+
+def shared_scope(item: pytest.Item) -> str:
+    """The folder whose session fixture the test uses (the Slurm clusters, the training
+    run, the caches): its tests run in one worker, so each fixture is built once and the
+    Slurm tests never overlap.  Otherwise its module: module fixtures are built once too."""
+    for defs in item._fixtureinfo.name2fixturedefs.values():
+        for fixturedef in defs:
+            if fixturedef.scope == "session" and fixturedef.baseid:
+                return fixturedef.baseid
+    return item.nodeid.split("::")[0]
+
+
+def schedule_for_workers(items: list[pytest.Item]) -> None:
+    """Group the tests for `--dist loadgroup` and put the groups with the most process
+    tests (by far the slowest) first, so no long group starts last."""
+    scope = {item: shared_scope(item) for item in items}
+    weight: dict[str, int] = {}
+    for item in items:
+        weight[scope[item]] = weight.get(scope[item], 0) + (item.get_closest_marker("process") is not None)
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(scope[item]))
+    items.sort(key=lambda item: -weight[scope[item]])  # stable: the order within a group holds
 
 
 @pytest.fixture(autouse=True)

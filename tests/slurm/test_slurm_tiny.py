@@ -43,6 +43,8 @@ SETS = {
     "world_generate.logs": 4,
     "world_generate.seconds": 7.0,
     **{f"{stage}.{k}": v for stage in TRAINING for k, v in TRAIN.items()},
+    # The latent cache on one rank: its 2-rank split is checked in tests/cache.
+    "cache_latents.resources.nproc_per_node": 1,
     "eval_async.max_scenes": 2,
     "eval_async.video_steps": "[0, 1]",
     "eval_async.plots": 1,

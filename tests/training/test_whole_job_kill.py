@@ -99,7 +99,9 @@ def manifest(store: Path, artifact: str) -> dict:
     return json.loads((store / "artifacts" / artifact / "MANIFEST.json").read_text())
 
 
-@pytest.mark.parametrize("stage", ["wam", "vla", "coord"])
+# A branch stage and the stage that joins them.  train_wam shares train_vla's trainer and
+# engine path; its own resume is checked by the rank kill in test_stages_engine.py.
+@pytest.mark.parametrize("stage", ["vla", "coord"])
 def test_sigkilled_whole_stage_job_reruns_from_its_checkpoint_bit_identical(stage, engine_run, tmp_path):
     ref_store, store = tmp_path / "reference" / "store", tmp_path / "victim" / "store"
     pinned = store_with_upstream(engine_run, stage, ref_store)
