@@ -20,6 +20,11 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 
+# The test workers and every process they start share the machine's cores: one intra-op
+# thread each, as torchrun gives its ranks when it starts more than one.  Set before any
+# test module imports torch.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 
 @dataclass
 class Result:

@@ -186,6 +186,31 @@ def stage3(config: str, batch_size: int, pairs: int, warmup: int) -> dict:
 # -- 2. trainer overhead ---------------------------------------------------------------
 
 
+def overhead_figures(r, short: int, long: int) -> dict:
+    """Per-step costs from the paired runs of `short` and `long` steps: each pair's extra
+    time over the extra steps, trainer and bare loop, and their ratio."""
+    extra = long - short
+
+    def per_step(who: str) -> list[float]:
+        t = r.times
+        return [(t[f"{who}/{long}"][i] - t[f"{who}/{short}"][i]) / extra for i in range(r.pairs)]
+
+    tr, ba = per_step("trainer"), per_step("bare")
+    t = r.times
+    fixed = [(t[f"trainer/{short}"][i] - t[f"bare/{short}"][i]) - short * (tr[i] - ba[i]) for i in range(r.pairs)]
+    # A pair whose longer bare run was not slower resolved no step: noise exceeded it.
+    ratios = [a / b for a, b in zip(tr, ba) if b > 0]
+    return {
+        "per_step_ratio": _spread(ratios) if ratios else None,
+        "per_step_pairs_resolved": len(ratios),
+        "whole_run_ratio": r.ratio(f"trainer/{long}", f"bare/{long}").as_dict(),
+        "trainer_step_ms": statistics.median(tr) * 1e3,
+        "bare_step_ms": statistics.median(ba) * 1e3,
+        "trainer_fixed_ms": statistics.median(fixed) * 1e3,
+        "medians_s": {n: r.median(n) for n in r.names},
+    }
+
+
 def overhead(cache_dir: Path, batch_size: int, steps: tuple[int, int], pairs: int, warmup: int) -> dict:
     """Our trainer vs a bare loop, runs of `steps` = (N1, N2) steps, paired (see module doc)."""
     import torch
@@ -279,25 +304,6 @@ def overhead(cache_dir: Path, batch_size: int, steps: tuple[int, int], pairs: in
         res = paired(calls, pairs=pairs, warmup=warmup)
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    extra = long - short
-
-    def per_step(r, who: str) -> list[float]:
-        t = r.times
-        return [(t[f"{who}/{long}"][i] - t[f"{who}/{short}"][i]) / extra for i in range(r.pairs)]
-
-    def figures(r) -> dict:
-        tr, ba = per_step(r, "trainer"), per_step(r, "bare")
-        t = r.times
-        fixed = [(t[f"trainer/{short}"][i] - t[f"bare/{short}"][i]) - short * (tr[i] - ba[i]) for i in range(r.pairs)]
-        return {
-            "per_step_ratio": _spread([a / b for a, b in zip(tr, ba) if b > 0]),
-            "whole_run_ratio": r.ratio(f"trainer/{long}", f"bare/{long}").as_dict(),
-            "trainer_step_ms": statistics.median(tr) * 1e3,
-            "bare_step_ms": statistics.median(ba) * 1e3,
-            "trainer_fixed_ms": statistics.median(fixed) * 1e3,
-            "medians_s": {n: r.median(n) for n in r.names},
-        }
-
     return {
         "config": config,
         "stage": "train_coord (frozen)",
@@ -308,8 +314,8 @@ def overhead(cache_dir: Path, batch_size: int, steps: tuple[int, int], pairs: in
         "load_before": res.load_before.as_dict(),
         "load_after": res.load_after.as_dict(),
         "load_text": res.load.text(),
-        "wall": figures(res),
-        "cpu": figures(res.cpu()),
+        "wall": overhead_figures(res, short, long),
+        "cpu": overhead_figures(res.cpu(), short, long),
         "goal_per_step_max": GOAL_OVERHEAD,
     }
 
@@ -396,10 +402,14 @@ def report(out: dict) -> str:
         ]
         goal = o["goal_per_step_max"]
         for clock, f in (("wall clock", w), ("CPU time", c)):
-            r = f["per_step_ratio"]
+            r, resolved = f["per_step_ratio"], f"{f['per_step_pairs_resolved']} of {o['pairs']} pairs"
             lines.append(
-                f"  trainer / bare, per step, paired ({clock}): {_ratio_text(r)}"
-                f"   goal <= {goal:.2f}: {_verdict(r['median'], goal, True)}"
+                f"  trainer / bare, per step, paired ({clock}): "
+                + (
+                    f"{_ratio_text(r)} over {resolved}   goal <= {goal:.2f}: {_verdict(r['median'], goal, True)}"
+                    if r
+                    else f"unmeasured: no pair timed the extra step above the noise   goal <= {goal:.2f}"
+                )
             )
         for clock, f in (("wall clock", w), ("CPU time", c)):
             lines.append(

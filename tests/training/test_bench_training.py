@@ -44,3 +44,34 @@ def test_bench_reports_paired_ratios_flops_and_goals(cache_dir, capsys):
     assert "frozen / full, paired (wall clock):" in text and "goal <= 0.50" in text
     assert "trainer / bare, per step, paired (CPU time):" in text and "goal <= 1.05" in text
     assert "load average" in text
+
+
+def overhead_report(times: dict[str, list[float]]) -> tuple[dict, str]:
+    """The overhead figures of paired runs of 1 and 2 steps with these times, and the report."""
+    from base.timing import LoadNote, PairedResult
+
+    load = LoadNote(1.0, 2)
+    wall = bench_training.overhead_figures(PairedResult(times, 0, "interleaved", load, load), 1, 2)
+    o = {"config": "tiny", "stage": "train_coord (frozen)", "batch": 4, "steps": [1, 2], "pairs": 2}
+    o |= {"load_text": "load", "wall": wall, "cpu": wall, "goal_per_step_max": 1.05}
+    out = {"torch": "x", "threads": 1, "batch": 4, "pairs": 2, "warmup": 0, "cpu": "", "overhead": o}
+    return wall, bench_training.report(out)
+
+
+def test_overhead_ratio_uses_only_the_pairs_that_resolved_a_step():
+    # Pair 0: the extra step cost the bare loop 0.1 s and the trainer 0.2 s.  Pair 1: the
+    # longer bare run was faster (noise), so it resolves no step and is left out.
+    wall, text = overhead_report(
+        {"trainer/1": [1.0, 1.0], "trainer/2": [1.2, 1.3], "bare/1": [0.9, 0.9], "bare/2": [1.0, 0.8]}
+    )
+    assert wall["per_step_pairs_resolved"] == 1
+    assert wall["per_step_ratio"]["n"] == 1 and abs(wall["per_step_ratio"]["median"] - 2.0) < 1e-9
+    assert "per step, paired (wall clock): 2.000 (IQR 2.000-2.000, 2.000-2.000) over 1 of 2 pairs" in text
+
+
+def test_overhead_without_a_resolved_pair_is_reported_unmeasured_not_a_crash():
+    wall, text = overhead_report(
+        {"trainer/1": [1.0, 1.0], "trainer/2": [1.2, 1.3], "bare/1": [0.9, 0.9], "bare/2": [0.9, 0.8]}
+    )
+    assert wall["per_step_ratio"] is None and wall["per_step_pairs_resolved"] == 0
+    assert "per step, paired (wall clock): unmeasured: no pair timed the extra step above the noise" in text
