@@ -13,6 +13,7 @@ import os
 import signal
 import subprocess
 import sys
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -86,7 +87,8 @@ def pytest_collection_modifyitems(config, items):
 def shared_scope(item: pytest.Item) -> str:
     """The folder whose session fixture the test uses (the Slurm clusters, the training
     run, the caches): its tests run in one worker, so each fixture is built once and the
-    Slurm tests never overlap.  Otherwise its module: module fixtures are built once too."""
+    Slurm tests never overlap.  Otherwise its module: module fixtures are built once too.
+    (`_fixtureinfo` is pytest's; pytest is pinned in pyproject.toml.)"""
     for defs in item._fixtureinfo.name2fixturedefs.values():
         for fixturedef in defs:
             if fixturedef.scope == "session" and fixturedef.baseid:
@@ -98,9 +100,7 @@ def schedule_for_workers(items: list[pytest.Item]) -> None:
     """Group the tests for `--dist loadgroup` and put the groups with the most process
     tests (by far the slowest) first, so no long group starts last."""
     scope = {item: shared_scope(item) for item in items}
-    weight: dict[str, int] = {}
-    for item in items:
-        weight[scope[item]] = weight.get(scope[item], 0) + (item.get_closest_marker("process") is not None)
+    weight = Counter(scope[item] for item in items if item.get_closest_marker("process"))
     for item in items:
         item.add_marker(pytest.mark.xdist_group(scope[item]))
     items.sort(key=lambda item: -weight[scope[item]])  # stable: the order within a group holds
