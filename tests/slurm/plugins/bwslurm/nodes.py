@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import socket
+import sys
 
 from pipeline.program import StageContext
 
@@ -14,5 +15,8 @@ PROGRAM = dataclasses.replace(gated.PROGRAM, name="t_node_train")
 
 
 def main(ctx: StageContext) -> dict:
-    print(f"rank {ctx.rank} of {ctx.world_size} on host {socket.gethostname()}", flush=True)
+    # One write, newline included: both ranks' output reaches one log through srun, and
+    # print's separate write of the newline let another rank's line land in between.
+    sys.stdout.write(f"rank {ctx.rank} of {ctx.world_size} on host {socket.gethostname()}\n")
+    sys.stdout.flush()
     return gated.main(ctx)
