@@ -189,14 +189,12 @@ def stage3(config: str, batch_size: int, pairs: int, warmup: int) -> dict:
 def overhead_figures(r, short: int, long: int) -> dict:
     """Per-step costs from the paired runs of `short` and `long` steps: each pair's extra
     time over the extra steps, trainer and bare loop, and their ratio."""
-    extra = long - short
+    t, extra = r.times, long - short
 
     def per_step(who: str) -> list[float]:
-        t = r.times
         return [(t[f"{who}/{long}"][i] - t[f"{who}/{short}"][i]) / extra for i in range(r.pairs)]
 
     tr, ba = per_step("trainer"), per_step("bare")
-    t = r.times
     fixed = [(t[f"trainer/{short}"][i] - t[f"bare/{short}"][i]) - short * (tr[i] - ba[i]) for i in range(r.pairs)]
     # A pair whose longer bare run was not slower resolved no step: noise exceeded it.
     ratios = [a / b for a, b in zip(tr, ba) if b > 0]
