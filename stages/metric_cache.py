@@ -25,6 +25,13 @@ PROGRAM = Program(
             "a log that fails the log contract: skip it (recorded) or fail the stage",
             choices=("skip", "fail"),
         ),
+        "simulation": Param(
+            str,
+            "navsim",
+            "how plans become states: NAVSIM's simulator as it is (its tracker's jerk-matrix "
+            "quirk included), or with nuPlan's true jerk differences (docs/scoring.md)",
+            choices=("navsim", "nuplan_lqr"),
+        ),
         "max_skipped": Param(
             str,
             "any",
@@ -52,6 +59,7 @@ def main(ctx: StageContext) -> dict:
         stride=p["stride"],
         on_bad_log=p["on_bad_log"],
         max_skipped=p["max_skipped"],
+        simulation=p["simulation"],
     )
     log_set = open_log_set(ctx.inputs["logs"].path)  # every rank: a bad set fails before any work
     start = time.perf_counter()

@@ -31,8 +31,10 @@ class VehicleParams:
 
     @property
     def rear_axle_to_center(self) -> float:
-        # Box centre ahead of the rear axle (1.461 m for the Pacifica).
-        return (self.rear_axle_to_front - self.rear_axle_to_rear) / 2.0
+        # Box centre ahead of the rear axle, as nuPlan computes it (half_length - rear_length):
+        # 1.461 for the Pacifica, where (front - rear) / 2 gives 1.4610000000000003, which
+        # flips DDC and DAC on boundary scenes.
+        return self.length / 2.0 - self.rear_axle_to_rear
 
     def to_json(self) -> dict:
         return {**asdict(self), "length": self.length}

@@ -146,8 +146,8 @@ def pdm_closed(
     poses, _ = idm_proposals(inputs, geo, cfg)
     origin = inputs.ego.to_array()[:3]
     local = global_to_local(poses, origin)  # (P, 40, 3) at 0.1 s
-    refs = np.stack([reference_states(p, SIM_DT_S, inputs.ego) for p in local])
-    states = simulate(refs, inputs.ego, inputs.vehicle)
+    refs = np.stack([reference_states(p, SIM_DT_S, inputs.ego, inputs.time_us) for p in local])
+    states = simulate(refs, inputs.ego, inputs.vehicle, simulation=inputs.simulation)
     sub = score_states(states, geo, "v1", None)
     mult = sub["nc"] * sub["dac"] * sub["ddc"]
     ep = normalize_progress(sub["progress_m"], mult, "v1")

@@ -34,21 +34,23 @@ def global_to_local(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
 
 
 def box_points(center: np.ndarray, length: np.ndarray | float, width: np.ndarray | float) -> np.ndarray:
-    """(..., 3) centre poses -> (..., 5, 2): four corners (FL, RL, RR, FR) and the centre."""
-    c, s = np.cos(center[..., 2]), np.sin(center[..., 2])
-    hl, hw = np.asarray(length) / 2.0, np.asarray(width) / 2.0
-    fwd = np.stack([c, s], -1)
-    left = np.stack([-s, c], -1)
+    """(..., 3) centre poses -> (..., 5, 2): four corners (FL, RL, RR, FR) and the centre.
+
+    Each corner is nuPlan's `translate_longitudinally_and_laterally` (NAVSIM's
+    `translate_lon_and_lat`): xy + (lat cos(h + pi/2) + lon cos h, lat sin(h + pi/2) +
+    lon sin h), which rounds differently from xy + lon fwd + lat left; on boundary scenes
+    the last bit decides DAC and DDC."""
+    h = center[..., 2]
+    cos, sin = np.cos(h), np.sin(h)
+    cos_left, sin_left = np.cos(h + np.pi / 2.0), np.sin(h + np.pi / 2.0)
+    hl = np.broadcast_to(np.asarray(length) / 2.0, h.shape)
+    hw = np.broadcast_to(np.asarray(width) / 2.0, h.shape)
     xy = center[..., :2]
-    hl, hw = np.broadcast_to(hl, c.shape)[..., None], np.broadcast_to(hw, c.shape)[..., None]
-    pts = [
-        xy + hl * fwd + hw * left,
-        xy - hl * fwd + hw * left,
-        xy - hl * fwd - hw * left,
-        xy + hl * fwd - hw * left,
-        xy,
-    ]
-    return np.stack(pts, axis=-2)
+
+    def corner(lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
+        return xy + np.stack([lat * cos_left + lon * cos, lat * sin_left + lon * sin], -1)
+
+    return np.stack([corner(hl, hw), corner(-hl, hw), corner(-hl, -hw), corner(hl, -hw), xy], axis=-2)
 
 
 def ego_points(states: np.ndarray, vehicle: VehicleParams) -> np.ndarray:

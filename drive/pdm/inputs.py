@@ -66,7 +66,10 @@ SIM_DT_S = 0.1
 SIM_STEPS = 41
 # 2: the simulated states of PDM-Closed's and the human's plans (`pdm_closed_states`,
 # `human_states`), so that the scorer simulates neither again for every plan it scores.
-FORMAT_VERSION = 2
+# 3: NAVSIM's simulation (`simulation`; its zero initial steering and yaw rate).
+FORMAT_VERSION = 3
+# drive/pdm/simulate.py: "navsim" (the default) or "nuplan_lqr".
+SIMULATIONS: tuple[str, ...] = ("navsim", "nuplan_lqr")
 
 
 class SceneInputError(UserError):
@@ -353,8 +356,13 @@ class SceneInputs:
     # drive.pdm.scorer.simulate_plan gives them), each only with its plan.
     pdm_closed_states: np.ndarray | None = None
     human_states: np.ndarray | None = None
+    # How plans are simulated (drive/pdm/simulate.py SIMULATIONS): the cached states above
+    # were simulated so, and every plan scored against them is.
+    simulation: str = "navsim"
 
     def __post_init__(self) -> None:
+        if self.simulation not in SIMULATIONS:
+            raise SceneInputError(f"simulation: {self.simulation!r} is not one of {', '.join(SIMULATIONS)}")
         if self.human_future is not None:
             object.__setattr__(self, "human_future", _plan(self.human_future, "human_future"))
         if self.pdm_closed_trajectory is not None:
@@ -379,6 +387,12 @@ class SceneInputs:
                 if i not in known:
                     raise SceneInputError(f"traffic_lights: step {step} names unknown lane connector {i!r}")
 
+    @property
+    def time_us(self) -> int:
+        """t0 as NAVSIM's microsecond time point (log timestamps are whole microseconds;
+        a float of seconds holds them to well under half of one)."""
+        return round(self.timestamp_s * 1e6)
+
     def with_pdm_closed(self, trajectory: np.ndarray, states: np.ndarray | None = None) -> SceneInputs:
         """A new PDM-Closed plan; its simulated states (if given) must be that plan's."""
         return replace(self, pdm_closed_trajectory=np.asarray(trajectory, dtype=np.float64), pdm_closed_states=states)
@@ -391,6 +405,7 @@ class SceneInputs:
             "token": self.token,
             "timestamp_s": float(self.timestamp_s),
             "plan_interval_s": float(self.plan_interval_s),
+            "simulation": self.simulation,
             "vehicle": asdict(self.vehicle),
             "state_fields": list(STATE_FIELDS),
         }
@@ -466,6 +481,7 @@ class SceneInputs:
         return cls(
             token=str(header["token"]),
             timestamp_s=float(header["timestamp_s"]),
+            simulation=str(header["simulation"]),
             ego=EgoState.from_array(arrays["ego.state"]),
             vehicle=VehicleParams.from_json(dict(header["vehicle"])),
             map=MapData(

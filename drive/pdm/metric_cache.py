@@ -56,6 +56,7 @@ from drive.pdm.inputs import (
     CATEGORIES,
     FORMAT_VERSION,
     N_STATE,
+    SIMULATIONS,
     Agents,
     EgoHistory,
     EgoState,
@@ -138,17 +139,19 @@ def _past_states(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     return times, states
 
 
-def scene_inputs(scene: Scene, with_pdm_closed: bool = True, where: str = ""):
+def scene_inputs(scene: Scene, with_pdm_closed: bool = True, where: str = "", simulation: str = "navsim"):
     """A `drive.pdm.SceneInputs` from a scene (with its PDM-Closed reference plan and the
-    simulated states of that plan and of the human's: `drive.pdm.scorer.with_reference_states`)."""
+    simulated states of that plan and of the human's: `drive.pdm.scorer.with_reference_states`).
+
+    The ego starts as NAVSIM's metric cache starts it (`ego_status_to_ego_state`): pose,
+    velocity and acceleration from the log, steering angle and rate, yaw rate and yaw
+    acceleration 0, even when the ego is already turning."""
 
     where = where or f"scene {scene.token}"
     v = scene.vehicle
     x, y, heading = (float(a) for a in scene.ego_pose)
     vx, vy = (float(a) for a in scene.ego_velocity)
     ax, ay = (float(a) for a in scene.ego_acceleration)
-    yaw_rate = float(scene.ego_states_10hz[0, 6]) if scene.ego_states_10hz is not None else 0.0
-    steering = float(np.arctan(v.wheelbase * yaw_rate / vx)) if abs(vx) > 0.1 else 0.0
     elements = scene.map_elements
     connectors = _lanes(elements, "lane_connector", where)
     known = set(connectors.ids)
@@ -164,7 +167,8 @@ def scene_inputs(scene: Scene, with_pdm_closed: bool = True, where: str = ""):
     inputs = SceneInputs(
         token=scene.token,
         timestamp_s=scene.timestamp_ns / 1e9,
-        ego=EgoState(x, y, heading, vx, vy, ax, ay, steering_angle=steering, yaw_rate=yaw_rate),
+        ego=EgoState(x, y, heading, vx, vy, ax, ay),
+        simulation=simulation,
         map=MapData(
             _polygons(elements, "drivable_area"),
             _lanes(elements, "lane", where),
@@ -233,6 +237,7 @@ class MetricCacheConfig:
     on_bad_log: str = "skip"
     required_splits: tuple[str, ...] = ()  # splits that must come out non-empty (the stage: all of `splits`)
     max_skipped: str = skips.ANY  # pipeline/skips.py: "any", a count or "P%"
+    simulation: str = "navsim"  # drive/pdm/simulate.py
 
     def __post_init__(self) -> None:
         if self.on_bad_log not in ("skip", "fail"):
@@ -247,6 +252,8 @@ class MetricCacheConfig:
                 f"metric_cache: required splits {list(self.required_splits)} are not all cached ({list(self.splits)})"
             )
         skips.parse_budget(self.max_skipped, "metric_cache.max_skipped")
+        if self.simulation not in SIMULATIONS:
+            raise UserError(f"metric_cache: simulation {self.simulation!r} is not one of {list(SIMULATIONS)}")
 
 
 def _log_scenes(
@@ -262,7 +269,14 @@ def _log_scenes(
         if "front" not in scene.images:
             raise UserError(f"{name}: scene {scene.token} at log time {scene.timestamp_ns} ns has no front camera")
         out.append(
-            (scene, scene_inputs(scene, where=f"{name}: scene {scene.token} at log time {scene.timestamp_ns} ns"))
+            (
+                scene,
+                scene_inputs(
+                    scene,
+                    where=f"{name}: scene {scene.token} at log time {scene.timestamp_ns} ns",
+                    simulation=config.simulation,
+                ),
+            )
         )
     return out
 

@@ -35,6 +35,7 @@ from drive.pdm.motion import BicycleConfig, propagate
 from drive.pdm.rollouts import normalized_scores
 from drive.pdm.scene_geometry import SceneGeometry
 from drive.pdm.scorer import ordered_row
+from drive.pdm.simulate import BICYCLE_STEP_S, tracker_config
 from drive.pdm.tracker import BatchLQRTracker, TrackerConfig
 from drive.pdm.trajectory import reference_states
 
@@ -70,18 +71,20 @@ def simulate(
     reference: np.ndarray,
     ego: EgoState,
     vehicle: VehicleParams,
-    tracker: TrackerConfig = TrackerConfig(),
+    tracker: TrackerConfig | None = None,
     bicycle: BicycleConfig = BicycleConfig(),
+    *,
+    simulation: str = "navsim",
 ) -> np.ndarray:
     """reference (B, T, 11) -> (B, T, 11): one batched numpy step after the other."""
     reference = np.asarray(reference, dtype=np.float64)
     b, t, _ = reference.shape
-    lqr = BatchLQRTracker(reference, vehicle.wheelbase, tracker)
+    lqr = BatchLQRTracker(reference, vehicle.wheelbase, tracker or tracker_config(simulation))
     out = np.empty_like(reference)
     out[:, 0] = ego.to_array()
     for step in range(1, t):
         accel, steer_rate = lqr.command(step - 1, out[:, step - 1])
-        out[:, step] = propagate(out[:, step - 1], accel, steer_rate, SIM_DT_S, vehicle.wheelbase, bicycle)
+        out[:, step] = propagate(out[:, step - 1], accel, steer_rate, BICYCLE_STEP_S, vehicle.wheelbase, bicycle)
     return out
 
 
@@ -225,8 +228,8 @@ def pdm_closed(
     poses, _ = idm_proposals(inputs, geo, cfg)
     origin = inputs.ego.to_array()[:3]
     local = global_to_local(poses, origin)
-    refs = np.stack([reference_states(p, SIM_DT_S, inputs.ego) for p in local])
-    states = simulate(refs, inputs.ego, inputs.vehicle)
+    refs = np.stack([reference_states(p, SIM_DT_S, inputs.ego, inputs.time_us) for p in local])
+    states = simulate(refs, inputs.ego, inputs.vehicle, simulation=inputs.simulation)
     sub = score_states(states, geo, "v1", None)
     mult = sub["nc"] * sub["dac"] * sub["ddc"]
     ep = normalize_progress(sub["progress_m"], mult, "v1")
@@ -237,8 +240,8 @@ def pdm_closed(
 
 
 def simulate_plan(inputs: SceneInputs, trajectory: np.ndarray, interval_s: float = 0.5) -> np.ndarray:
-    ref = reference_states(trajectory, interval_s, inputs.ego)
-    return simulate(ref[None], inputs.ego, inputs.vehicle)[0]
+    ref = reference_states(trajectory, interval_s, inputs.ego, inputs.time_us)
+    return simulate(ref[None], inputs.ego, inputs.vehicle, simulation=inputs.simulation)[0]
 
 
 def score_scene(
@@ -258,8 +261,8 @@ def score_scene(
     if ref_plan is None:
         ref_plan = pdm_closed(inputs, geometry=geo)
     refs = [
-        reference_states(ref_plan, inputs.plan_interval_s, inputs.ego),
-        reference_states(trajectory, interval_s, inputs.ego),
+        reference_states(ref_plan, inputs.plan_interval_s, inputs.ego, inputs.time_us),
+        reference_states(trajectory, interval_s, inputs.ego, inputs.time_us),
     ]
     if version == "v1":
         use_filter = False
@@ -270,8 +273,8 @@ def score_scene(
     if use_filter:
         if inputs.human_future is None:
             raise UserError(f"scene {inputs.token}: human filter requested but the scene has no human_future")
-        refs.append(reference_states(inputs.human_future, inputs.plan_interval_s, inputs.ego))
-    states = simulate(np.stack(refs), inputs.ego, inputs.vehicle)
+        refs.append(reference_states(inputs.human_future, inputs.plan_interval_s, inputs.ego, inputs.time_us))
+    states = simulate(np.stack(refs), inputs.ego, inputs.vehicle, simulation=inputs.simulation)
 
     sub = score_states(states[:2], geo, version, inputs.human_past)
     agent = normalized_scores(sub, version)[1]

@@ -45,8 +45,8 @@ def ordered_row(row: dict[str, float], version: str) -> dict[str, float]:
 
 def simulate_plan(inputs: SceneInputs, trajectory: np.ndarray, interval_s: float = 0.5) -> np.ndarray:
     """The (41, 11) simulated states of a rear-axle-frame plan."""
-    ref = reference_states(trajectory, interval_s, inputs.ego)
-    return simulate(ref[None], inputs.ego, inputs.vehicle)[0]
+    ref = reference_states(trajectory, interval_s, inputs.ego, inputs.time_us)
+    return simulate(ref[None], inputs.ego, inputs.vehicle, simulation=inputs.simulation)[0]
 
 
 def with_reference_states(inputs: SceneInputs, geometry: SceneGeometry | None = None) -> SceneInputs:
@@ -138,9 +138,11 @@ class SceneScorer:
                 out[i] = known
             else:
                 todo.append(i)
-                refs.append(reference_states(plan, interval_s, self.inputs.ego))
+                refs.append(reference_states(plan, interval_s, self.inputs.ego, self.inputs.time_us))
         if todo:
-            out[todo] = simulate(np.stack(refs), self.inputs.ego, self.inputs.vehicle)
+            out[todo] = simulate(
+                np.stack(refs), self.inputs.ego, self.inputs.vehicle, simulation=self.inputs.simulation
+            )
         return out
 
     def _known_states(self, plan: np.ndarray, interval_s: float) -> np.ndarray | None:

@@ -13,6 +13,10 @@ operation, in the same order, so every state is bit-identical to the batched num
 (tests/pdm/test_exactness.py): IEEE +, -, *, / and `%` give the same double in Python
 and numpy; sin, cos and tan are numpy's own (called on the float); the horizon sums use
 numpy's pairwise summation order (`_hsum`) and its cumulative sums.
+
+As NAVSIM's PDM simulator: the tracker's discretisation is the 0.1 s of the sampling,
+while the bicycle integrates over the difference of two microsecond time points in
+seconds, `TimePoint(100000).time_s` = 0.09999999999999999 s (`BICYCLE_STEP_S`).
 """
 
 from __future__ import annotations
@@ -21,22 +25,38 @@ import math
 
 import numpy as np
 
-from drive.pdm.inputs import SIM_DT_S, EgoState, VehicleParams
+from base.errors import UserError
+from drive.pdm.inputs import SIM_DT_S, SIMULATIONS, EgoState, VehicleParams
 from drive.pdm.motion import BicycleConfig
 from drive.pdm.tracker import BatchLQRTracker, TrackerConfig
 
 _PI = math.pi
 _TWO_PI = 2 * math.pi
 
+BICYCLE_STEP_S = int(SIM_DT_S * 1e6) * 1e-6
+
+
+def tracker_config(simulation: str) -> TrackerConfig:
+    """SIMULATIONS (drive/pdm/inputs.py): "navsim", NAVSIM's simulation with its tracker's
+    least-squares fit (the default: scores comparable with NAVSIM's leaderboards), or
+    "nuplan_lqr", the same with the fit as nuPlan meant it (drive/pdm/tracker.py)."""
+    if simulation not in SIMULATIONS:
+        raise UserError(f"simulation: {simulation!r} is not one of {', '.join(SIMULATIONS)}")
+    return TrackerConfig(fit="navsim" if simulation == "navsim" else "nuplan")
+
 
 def simulate(
     reference: np.ndarray,
     ego: EgoState,
     vehicle: VehicleParams,
-    tracker: TrackerConfig = TrackerConfig(),
+    tracker: TrackerConfig | None = None,
     bicycle: BicycleConfig = BicycleConfig(),
+    *,
+    simulation: str = "navsim",
+    step_s: float = BICYCLE_STEP_S,
 ) -> np.ndarray:
-    """reference (B, T, 11) global reference states -> (B, T, 11) simulated states.
+    """reference (B, T, 11) global reference states -> (B, T, 11) simulated states, with
+    the tracker of `simulation` unless `tracker` is given.
 
     Rollouts are independent: a row's states do not depend on the other rows.
     """
@@ -46,10 +66,11 @@ def simulate(
     out[:, 0] = ego.to_array()
     if t < 2 or b == 0:
         return out
+    tracker = tracker or tracker_config(simulation)
     lqr = BatchLQRTracker(reference, vehicle.wheelbase, tracker)
     start = out[0, 0].tolist()
     for i, schedule in enumerate(lqr.schedule()):
-        out[i] = _rollout(start, schedule, tracker, bicycle, vehicle.wheelbase)
+        out[i] = _rollout(start, schedule, tracker, bicycle, vehicle.wheelbase, step_s)
     return out
 
 
@@ -99,7 +120,7 @@ def _hsum(a: list[float]) -> float:
 
 
 def _rollout(
-    start: list[float], schedule: tuple, cfg: TrackerConfig, bicycle: BicycleConfig, wheelbase: float
+    start: list[float], schedule: tuple, cfg: TrackerConfig, bicycle: BicycleConfig, wheelbase: float, dt: float
 ) -> list[list[float]]:
     """One rollout: the states at every step, as lists of the 11 state fields."""
     ref_x, ref_y, ref_h, ref_sin, ref_cos, v_ref, kappa, ref_stops = schedule
@@ -114,7 +135,6 @@ def _rollout(
     b2q2b2 = b2q2 * b2
     r_lat = cfg.r_lateral
     stop_v, stop_gain = cfg.stopping_velocity, -cfg.stopping_gain
-    dt = SIM_DT_S
     k_acc = dt / (dt + bicycle.accel_time_constant)
     k_steer = dt / (dt + bicycle.steering_time_constant)
     s_max = bicycle.max_steering_angle

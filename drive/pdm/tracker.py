@@ -5,6 +5,16 @@ squares (jerk and curvature-rate penalties). Each step then solves two one-step 
 problems over a 10-step horizon: longitudinal (state: speed; input: acceleration) and
 lateral (state: lateral error, heading error, steering angle; input: steering rate).
 Below 0.2 m/s a proportional controller brings the vehicle to rest.
+
+Two fits of the profiles (`TrackerConfig.fit`):
+- "navsim" (the default): NAVSIM's least squares as its `batch_lqr_utils` computes them.
+  Its jerk regulariser is not a difference matrix: NAVSIM fills the banded matrix with
+  +1 above the diagonal and then writes -1 on the diagonal block `[:, :-1]`, which also
+  zeroes those +1 entries, so only the last row keeps its +1. It penalises the squared
+  accelerations a_1 .. a_{M-2} rather than their differences (and (a_{M-1} - a_{M-2})
+  once). The systems are solved with a pseudo-inverse.
+- "nuplan": nuPlan's tracker as meant, true first differences of the accelerations,
+  solved with `np.linalg.solve`.
 """
 
 from __future__ import annotations
@@ -19,6 +29,7 @@ from drive.pdm.geometry import principal_value
 
 @dataclass(frozen=True)
 class TrackerConfig:
+    fit: str = "navsim"  # "navsim" | "nuplan": see the module docstring
     q_longitudinal: float = 10.0
     r_longitudinal: float = 1.0
     q_lateral: tuple[float, float, float] = (1.0, 10.0, 0.0)
@@ -62,8 +73,35 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     return a
 
 
+@lru_cache(maxsize=16)
+def _navsim_jerk_matrix(m: int) -> np.ndarray:
+    """NAVSIM's jerk regulariser R for M displacements, (M-2, M): a zero column for v0,
+    then its (M-2, M-1) banded matrix, which after its two assignments is -1 on the
+    diagonal and +1 only at the last row's last column."""
+    n = m - 2
+    banded = np.zeros((n, n + 1))
+    banded[np.arange(n), np.arange(n)] = -1.0
+    if n:
+        banded[n - 1, n] = 1.0
+    return _frozen(np.concatenate([np.zeros((n, 1)), banded], axis=1))
+
+
+def _batch_matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.einsum("bij, bjk -> bik", a, b)
+
+
+def _navsim_least_squares(a: np.ndarray, reg: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """argmin |y - A x|^2 + x' reg x as NAVSIM evaluates it: pinv(A'A + reg) A' y, in
+    its order of operations (the fits are ill-conditioned at rest; a different order
+    moves the states by more than rounding)."""
+    a_t = np.transpose(a, (0, 2, 1))
+    return np.einsum("bij, bj -> bi", _batch_matmul(np.linalg.pinv(_batch_matmul(a_t, a) + reg), a_t), y)
+
+
 def fit_velocity_profile(poses: np.ndarray, cfg: TrackerConfig) -> np.ndarray:
     """(B, N, 3) poses -> (B, N-1) speeds, one per displacement."""
+    if cfg.fit == "navsim":
+        return _navsim_velocity_profile(poses, cfg)
     dt = cfg.dt
     disp = np.diff(poses[..., :2], axis=1)  # (B, M, 2)
     b, m, _ = disp.shape
@@ -81,8 +119,46 @@ def fit_velocity_profile(poses: np.ndarray, cfg: TrackerConfig) -> np.ndarray:
     return _profile(x[:, 0], x[:, 1:], dt)
 
 
+def _navsim_velocity_profile(poses: np.ndarray, cfg: TrackerConfig) -> np.ndarray:
+    dt = cfg.dt
+    disp = np.diff(poses, axis=1)[..., :2]
+    b, m, _ = disp.shape
+    y = disp.reshape(b, -1)
+    column = np.empty(y.shape)
+    column[:, 0::2] = np.cos(poses[:, :-1, 2])
+    column[:, 1::2] = np.sin(poses[:, :-1, 2])
+    a = np.repeat(column[..., None] * dt**2, m, axis=2)
+    a[..., 0] = column * dt
+    # Displacement k depends on the accelerations before it only.
+    a[:, np.repeat(np.triu(np.ones((m, m), dtype=bool), k=1), 2, axis=0)] = 0.0
+    r = np.repeat(_navsim_jerk_matrix(m)[None], b, axis=0)
+    reg = cfg.jerk_penalty * _batch_matmul(np.transpose(r, (0, 2, 1)), r)
+    x = _navsim_least_squares(a, reg, y)
+    return _profile(x[:, 0], x[:, 1:], dt)
+
+
+def _navsim_curvature_profile(poses: np.ndarray, velocity: np.ndarray, cfg: TrackerConfig) -> np.ndarray:
+    dt = cfg.dt
+    dh = _wrap(np.diff(poses, axis=1)[..., 2])
+    b, m = dh.shape
+    a = np.repeat(np.tri(m)[None], b, axis=0)
+    a[:, :, 0] = velocity * dt
+    a[:, 1:, 1:] *= (velocity * dt**2)[:, 1:, None]
+    reg = cfg.curvature_rate_penalty * np.eye(m)
+    reg[0, 0] = cfg.initial_curvature_penalty
+    x = _navsim_least_squares(a, reg, dh)
+    return _profile(x[:, 0], x[:, 1:], dt)
+
+
+def _wrap(angle: np.ndarray) -> np.ndarray:
+    # NAVSIM's normalize_angle.
+    return np.arctan2(np.sin(angle), np.cos(angle))
+
+
 def fit_curvature_profile(poses: np.ndarray, velocity: np.ndarray, cfg: TrackerConfig) -> np.ndarray:
     """(B, N, 3) poses and (B, N-1) speeds -> (B, N-1) curvatures."""
+    if cfg.fit == "navsim":
+        return _navsim_curvature_profile(poses, velocity, cfg)
     dt = cfg.dt
     dh = principal_value(np.diff(poses[..., 2], axis=1))  # (B, M)
     b, m = dh.shape

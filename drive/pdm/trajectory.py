@@ -1,33 +1,45 @@
 """A planned trajectory -> the 41 global reference states the tracker follows.
 
-As NAVSIM: the rear-axle-frame poses are made global at t0 + k*interval, the true
-current state is prepended, and the result is sampled every 0.1 s over 0..4 s by linear
-interpolation (heading unwrapped), holding the last pose if the plan is shorter.
+As NAVSIM (`transform_trajectory`, `get_trajectory_as_array`), on microsecond time
+points: the rear-axle-frame poses are made global and stamped
+`int((t0_s + interval + k * interval) * 1e6)` with t0_s = t0_us * 1e-6, the true current
+state is prepended at t0_us, and the states are interpolated linearly (heading
+unwrapped, then wrapped) at `int((t0_s + k * 0.1) * 1e6)`, clipped to the plan's span
+(the last pose is held if the plan is shorter than 4 s). The float arithmetic on
+absolute seconds and the truncation move a time point by a microsecond now and then, as
+they do in NAVSIM.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy.interpolate import interp1d
 
 from drive.pdm.geometry import local_to_global, principal_value
 from drive.pdm.inputs import N_STATE, SIM_DT_S, SIM_STEPS, EgoState, SceneInputError
 
 
-def reference_states(plan: np.ndarray, interval_s: float, ego: EgoState, steps: int = SIM_STEPS) -> np.ndarray:
+def reference_states(
+    plan: np.ndarray, interval_s: float, ego: EgoState, t0_us: int = 0, steps: int = SIM_STEPS
+) -> np.ndarray:
+    """(N, 3) rear-axle-frame poses at interval_s, 2 interval_s, ... -> (steps, 11)."""
     plan = np.asarray(plan, dtype=np.float64)
     if plan.ndim != 2 or plan.shape[1] != 3 or len(plan) < 1:
         raise SceneInputError(f"trajectory: expected an (N, 3) array of (x, y, heading), got shape {plan.shape}")
     if not np.isfinite(plan).all():
         raise SceneInputError("trajectory: contains NaN or infinite values")
     start = ego.to_array()
-    poses = np.concatenate([start[None, :3], local_to_global(plan, start[:3])], axis=0)
-    knots = np.arange(len(poses)) * float(interval_s)
-    times = np.minimum(np.arange(steps) * SIM_DT_S, knots[-1])
-    heading = np.unwrap(poses[:, 2])
+    interval_s = float(interval_s)
+    t0_s = t0_us * 1e-6
+    stamps = (np.arange(0.0, len(plan) * interval_s, interval_s) + interval_s + t0_s).tolist()
+    knots_us = [t0_us] + [int(t * 1e6) for t in stamps][: len(plan)]
+    poses = np.concatenate([start[None, :3], local_to_global(plan, start[:3])], axis=0)[: len(knots_us)]
+    horizon_s = (steps - 1) * SIM_DT_S
+    query_s = np.arange(0.0, horizon_s + SIM_DT_S, SIM_DT_S)[:steps] + t0_s
+    query_us = np.clip([int(t * 1e6) for t in query_s.tolist()], knots_us[0], knots_us[-1])
     out = np.zeros((steps, N_STATE))
-    out[:, 0] = np.interp(times, knots, poses[:, 0])
-    out[:, 1] = np.interp(times, knots, poses[:, 1])
-    out[:, 2] = principal_value(np.interp(times, knots, heading))
-    # Dynamics of the reference are not used: the tracker fits them from the poses.
-    out[0] = start
+    out[:, :2] = interp1d(knots_us, poses[:, :2], axis=0)(query_us)
+    out[:, 2] = principal_value(interp1d(knots_us, np.unwrap(poses[:, 2]), axis=0)(query_us))
+    # The t0 row holds the current dynamics; the tracker reads only the poses of the rest.
+    out[0, 3:] = start[3:]
     return out
