@@ -115,9 +115,19 @@ def test_pipeline_runs_eval_on_two_ranks_with_lineage(eval_data, tmp_path, cli, 
     for a, b in zip(warm["rows"], read_report(tmp_path / "single_warm")["rows"]):
         for key in ("pdms", "epdms", "v2_ec"):
             assert (math.isnan(a[key]) and math.isnan(b[key])) or a[key] == pytest.approx(b[key], abs=1e-6), key
-    cold_plan = next(r for r in report["rows"] if r["method"] == "brainwam" and r["video_steps"] == 2)
-    warm_plan = next(r for r in warm["rows"] if r["method"] == "brainwam")
-    assert warm_plan["ep"] != cold_plan["ep"]  # the plans changed
+
+    def brainwam_scenes(folder, k):
+        rows = json.loads((folder / "scenes.json").read_text())
+        rows = rows["records"]
+        return [
+            (r["token"], r["progress_m"], r["ep"], r["pdms"])
+            for r in rows
+            if r["method"] == "brainwam" and r["video_steps"] == k
+        ]
+
+    k_warm = next(r for r in warm["rows"] if r["method"] == "brainwam")["video_steps"]
+    cold, warmed = brainwam_scenes(path["eval"], k_warm), brainwam_scenes(path["eval_warm"], k_warm)
+    assert len(cold) == len(warmed) > 0 and cold != warmed  # the plans changed
 
     comp = json.loads((path["compare"] / "comparison.json").read_text())
     k2 = next(r for r in report["rows"] if r["method"] == "brainwam" and r["video_steps"] == 2)
