@@ -9,9 +9,14 @@ checkpoint as an artifact):
         __0_0.distcp ...        one DCP shard file per rank
         .metadata               DCP's index
         state.json              rank 0: step, world size, scheduler, optimizer groups
-        COMMITTED.json          {"step", "world_size", "time"}; written last, atomically
+        COMMITTED.json          {"step", "world_size", "time", "files"}; written last, atomically
+      step-000000900.damaged/   set aside at resume: its files do not match their digests
 
-Only `step-{N:09d}` folders holding COMMITTED.json count.  The DCP payload holds
+Only `step-{N:09d}` folders holding COMMITTED.json count. COMMITTED.json carries the
+sha256 and size of every other file of the folder (`files`), hashed after they were
+written and synced: a resume re-reads them before loading (`CheckpointManager.
+resume_step`), and the engine checks them before registering the folder, so a damaged
+checkpoint is never resumed from or registered silently.  The DCP payload holds
 tensors only (model, optimizer tensors, per-rank state under `rank{r}.` keys); every
 non-tensor value goes to state.json, so loading never unpickles a stored value.
 Retention deletes the oldest complete folders only after a newer one has committed,
@@ -38,7 +43,8 @@ from base.errors import RunError, UserError
 COMMIT_FILE = "COMMITTED.json"
 STATE_FILE = "state.json"
 STEP_DIR_RE = re.compile(r"^step-(\d{9})$")
-LEFTOVER_SUFFIXES = (".partial", ".deleting")
+LEFTOVER_SUFFIXES = (".partial", ".deleting", ".damaged")
+DAMAGED_SUFFIX = ".damaged"
 STATE_FORMAT = 1
 
 
@@ -67,6 +73,24 @@ def complete_steps(checkpoint_dir: Path | str) -> list[int]:
         if match and child.is_dir() and (child / COMMIT_FILE).is_file():
             steps.append(int(match.group(1)))
     return sorted(steps)
+
+
+def checkpoint_problems(folder: Path | str) -> list[str]:
+    """What is wrong with a committed checkpoint folder's files, against the digests its
+    COMMITTED.json records (every file re-read); [] when it is intact."""
+    from artifacts.manifest import check_files
+
+    folder = Path(folder)
+    try:
+        commit = json.loads((folder / COMMIT_FILE).read_text())
+        files = commit["files"]
+        if not isinstance(files, dict):
+            raise TypeError("files is not an object")
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        return [f"{folder / COMMIT_FILE}: no file digests ({type(exc).__name__}: {exc})"]
+    problems = check_files(folder, files, None)
+    # COMMITTED.json itself is not in its own list.
+    return [p for p in problems if not p.startswith(f"{folder / COMMIT_FILE}:")]
 
 
 def _dist():
@@ -247,6 +271,33 @@ class CheckpointManager:
         steps = self.complete_steps()
         return steps[-1] if steps else None
 
+    def resume_step(self, log=print) -> int | None:
+        """The newest intact checkpoint (collective; rank 0 checks, every rank gets its
+        answer). A damaged one is renamed `step-N.damaged`, named in one line, and the
+        next older one is tried; None, said so, when none is left."""
+        chosen = -1
+        if self.rank == 0:
+            set_aside = []
+            for step in reversed(self.complete_steps()):
+                problems = checkpoint_problems(self.step_dir(step))
+                if not problems:
+                    chosen = step
+                    break
+                folder = self.step_dir(step)
+                folder.rename(folder.with_name(folder.name + DAMAGED_SUFFIX))
+                fsync_dir(self.dir)
+                more = f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""
+                log(f"checkpoint {folder} is damaged: {problems[0]}{more}; set aside as {folder.name}{DAMAGED_SUFFIX}")
+                set_aside.append(step)
+            if set_aside:
+                log(
+                    f"resuming from step {chosen}, the newest intact checkpoint"
+                    if chosen >= 0
+                    else "no intact checkpoint left: starting from step 0"
+                )
+        chosen = _max_over_ranks(chosen)
+        return chosen if chosen >= 0 else None
+
     def due(self, step: int) -> bool:
         return step > 0 and step % self.save_every == 0
 
@@ -366,11 +417,13 @@ class CheckpointManager:
         self._settle(failed, final, partial, needed=_local_bytes(payload))
         if self.rank == 0:
             try:
+                from artifacts.manifest import hash_files
+
                 write_json(partial / STATE_FILE, state)
                 fsync_tree(partial)
                 write_json(
                     partial / COMMIT_FILE,
-                    {"step": step, "world_size": self.world_size, "time": time.time()},
+                    {"step": step, "world_size": self.world_size, "time": time.time(), "files": hash_files(partial)},
                 )
                 partial.rename(final)
                 fsync_dir(self.dir)

@@ -8,6 +8,16 @@ from artifacts.store import Store
 RAW_KINDS = ("log-set", "dataset")
 
 
+def parents(m: dict) -> list[tuple[str, str]]:
+    """(id, edge name) of what an artifact was built from: its inputs, and the checkpoint
+    its stage resumed from (edge "resumed_from")."""
+    out = [(inp["id"], inp["name"]) for inp in m.get("inputs", [])]
+    resumed = (m.get("resumed_from") or {}).get("checkpoint")
+    if resumed:
+        out.append((resumed, "resumed_from"))
+    return out
+
+
 def _identity(m: dict) -> dict:
     """What names an artifact in every graph listing."""
     return {
@@ -44,9 +54,11 @@ def lineage(store: Store, ref: str) -> dict:
         if m["kind"] in RAW_KINDS:
             node["files"] = {rel: f["sha256"] for rel, f in m["files"].items() if not rel.startswith("run/")}
         nodes[m["id"]] = node
-        for inp in m.get("inputs", []):
-            edges.append({"from": inp["id"], "to": m["id"], "input": inp["name"], "digest": inp["digest"]})
-            frontier.append(store.get(inp["id"]))
+        digests = {inp["id"]: inp["digest"] for inp in m.get("inputs", [])}
+        for pid, name in parents(m):
+            parent = store.get(pid)
+            edges.append({"from": pid, "to": m["id"], "input": name, "digest": digests.get(pid, parent["digest"])})
+            frontier.append(parent)
     return {"root": root["id"], "artifacts": nodes, "edges": edges}
 
 
@@ -67,8 +79,8 @@ def derived_ids(manifests: list[dict], root_id: str) -> dict[str, int]:
     `manifests` derived from it, at any depth; the root itself is not included."""
     children: dict[str, list[str]] = {}
     for m in manifests:
-        for inp in m.get("inputs", []):
-            children.setdefault(inp["id"], []).append(m["id"])
+        for pid, _ in parents(m):
+            children.setdefault(pid, []).append(m["id"])
     depth: dict[str, int] = {}
     frontier, d = [root_id], 0
     while frontier:  # breadth first, so the first visit is the shortest path
@@ -114,7 +126,7 @@ def downstream(store: Store, ref: str) -> dict:
             "latest": latest,
             "status": "corrupt" if check == "corrupt" else "current" if latest else "superseded",
         }
-        for inp in m.get("inputs", []):
-            if inp["id"] in depth or inp["id"] == root["id"]:
-                edges.append({"from": inp["id"], "to": m["id"], "input": inp["name"]})
+        for pid, name in parents(m):
+            if pid in depth or pid == root["id"]:
+                edges.append({"from": pid, "to": m["id"], "input": name})
     return {"root": root["id"], "ref": f"{root['stage']}:v{root['version']}", "artifacts": nodes, "edges": edges}

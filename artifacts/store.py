@@ -24,7 +24,7 @@ import re
 import shutil
 import sqlite3
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -41,6 +41,12 @@ from artifacts.manifest import (
 )
 from base.errors import CorruptArtifactError, DiskFullError, UserError
 
+
+class DamagedSourceError(UserError):
+    """What was to be committed failed its `check` (a checkpoint whose files do not match
+    their recorded digests)."""
+
+
 DEFAULT_STORE = "brainwam-store"
 REF_RE = re.compile(r"^(?P<stage>[A-Za-z0-9_.\-@=,+]+):(?P<alias>latest|v(?P<n>\d+))$")
 ID_RE = re.compile(r"^[0-9a-f]{16}$")
@@ -51,8 +57,14 @@ def default_store_path() -> Path:
 
 
 class Store:
-    def __init__(self, root: Path | str | None = None):
+    def __init__(self, root: Path | str | None = None, *, create: bool = True):
+        """`create`: make the store's folders if missing (commands that write); a
+        read-only command passes False and is refused a store that does not exist."""
         self.root = Path(root) if root is not None else default_store_path()
+        if self.root.exists() and not self.root.is_dir():
+            raise UserError(f"--store {self.root}: not a folder")
+        if not create and not (self.root / "artifacts").is_dir():
+            raise UserError(f"--store {self.root}: no artifact store there (nothing has run with it)")
         self.artifacts_dir = self.root / "artifacts"
         self.work_root = self.root / "work"
         self.locks_dir = self.root / "locks"
@@ -140,8 +152,10 @@ class Store:
 
     def get(self, ref: str) -> dict:
         """Resolve an artifact id, `STAGE:latest` or `STAGE:vN` to its manifest."""
-        if ID_RE.match(ref) and self.path_of(ref).is_dir():
-            return self._read_manifest(ref)
+        if ID_RE.match(ref):
+            if self.path_of(ref).is_dir():
+                return self._read_manifest(ref)
+            raise UserError(f"no artifact {ref} in the store {self.root}")
         m = REF_RE.match(ref)
         if not m:
             raise UserError(f"{ref!r} is not an artifact id, STAGE:latest or STAGE:vN")
@@ -196,29 +210,43 @@ class Store:
 
     # -- writing -----------------------------------------------------------------------
     def commit(
-        self, src: Path, *, kind: str, stage: str, fingerprint: str, record: dict, link: bool = False
+        self,
+        src: Path,
+        *,
+        kind: str,
+        stage: str,
+        fingerprint: str,
+        record: dict,
+        copy: bool = False,
+        check: Callable[[Path], list[str]] | None = None,
     ) -> tuple[dict, bool]:
         """Make `src` an artifact.  Returns (manifest, created).
 
-        `src` is moved into the store (or hard-linked, with `link`, for checkpoints the
-        trainer still owns).  `record` carries the lineage fields (params, inputs, code,
-        environment, times, metrics, attempts...).
+        `src` is moved into the store, or copied with `copy` (checkpoints the trainer
+        still owns: bytes, never a hard link, so damage to the work folder cannot reach
+        the store).  `check`, given, looks at what arrived (the copy) first; a problem
+        raises `DamagedSourceError` and nothing is committed.  `record` carries the
+        lineage fields (params, inputs, code, environment, times, metrics, attempts...).
         """
         src = Path(src)
-        files = hash_files(src, self.digests)
-        digest = payload_digest(files)
-        aid = artifact_id(kind, stage, fingerprint, digest)
-        final = self.path_of(aid)
-        tmp = self.artifacts_dir / f".tmp-{aid}-{uuid.uuid4().hex[:8]}"
+        final: Path | None = None
+        tmp = self.artifacts_dir / f".tmp-{uuid.uuid4().hex[:16]}"
         try:
-            if link:
-                _link_tree(src, tmp)
+            if copy:
+                _copy_tree(src, tmp)
             else:
                 os.rename(src, tmp)
+            problems = check(tmp) if check is not None else []
+            if problems:
+                raise DamagedSourceError(problems[0].replace(str(tmp), str(src)))
+            files = hash_files(tmp, self.digests)
+            digest = payload_digest(files)
+            aid = artifact_id(kind, stage, fingerprint, digest)
+            final = self.path_of(aid)
             with self.locked():
                 if final.is_dir():
                     if not self._damaged(aid):
-                        shutil.rmtree(tmp) if link else os.rename(tmp, src)
+                        shutil.rmtree(tmp) if copy else os.rename(tmp, src)
                         return self._read_manifest(aid), False
                     # Same result, but the stored copy is damaged: set it aside (gc
                     # removes it) and commit the fresh bytes as a new version.
@@ -266,9 +294,9 @@ class Store:
             code = no_space_errno(exc)
             if code is None:
                 raise
-            raise disk_full(final, code, what=f"artifact {stage}") from exc
+            raise disk_full(final or src, code, what=f"artifact {stage}") from exc
         finally:
-            if tmp.exists() and not link and not src.exists():
+            if tmp.exists() and not copy and not src.exists():
                 # Moved in but not committed: the stage's output goes back where it
                 # was, so a failed commit loses nothing (a rerun commits it).
                 (tmp / MANIFEST).unlink(missing_ok=True)
@@ -294,8 +322,8 @@ class Store:
         return self.work_root / stage / fingerprint[:16]
 
 
-def _link_tree(src: Path, dst: Path) -> None:
-    """Hard-link every file of `src` into `dst` (copy where links are not possible)."""
+def _copy_tree(src: Path, dst: Path) -> None:
+    """Copy every file of `src` into `dst` (bytes, not links)."""
     for dirpath, _dirs, files in os.walk(src):
         rel = os.path.relpath(dirpath, src)
         target = dst / rel if rel != "." else dst
@@ -303,10 +331,7 @@ def _link_tree(src: Path, dst: Path) -> None:
         for name in files:
             if name == MANIFEST:
                 continue
-            try:
-                os.link(os.path.join(dirpath, name), target / name)
-            except OSError:
-                shutil.copy2(os.path.join(dirpath, name), target / name)
+            shutil.copyfile(os.path.join(dirpath, name), target / name)
 
 
 def _now() -> float:

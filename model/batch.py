@@ -1,14 +1,7 @@
 """The training/inference batch: a dict of tensors with a leading batch dimension.
 
-| key            | dtype   | shape per sample     | meaning |
-|----------------|---------|----------------------|---------|
-| video_latents  | float32 | [48, T, h, w]        | normalised Wan2.2-VAE latents, frame 0 = current (clean) |
-| images         | uint8   | [V, 3, Hv, Wv]       | current camera views (front, left, right) for the VLM |
-| instruction    | uint8   | [64]                 | UTF-8 navigation instruction, zero padded |
-| text_features  | float32 | [Lt, text_dim]       | umT5 features of the instruction (the DiT's cross-attention input), zero past its tokens |
-| ego_history    | float32 | [4, 3]               | past poses (x, y, heading) at -2.0 .. -0.5 s, rear-axle frame |
-| ego_status     | float32 | [8]                  | vx, vy, ax, ay, command one-hot (left, straight, right, unknown) |
-| target         | float32 | [8, 3]               | future poses at 0.5 .. 4.0 s (training only) |
+Its keys, dtypes and per-sample shapes are the sample contract (`base/sample.py`, the
+table there), at the sizes of the config's `data`; `target` is needed for training only.
 """
 
 from __future__ import annotations
@@ -18,6 +11,7 @@ import math
 import torch
 
 from base.errors import UserError
+from base.sample import SampleContract
 
 from .configs import ModelConfig
 
@@ -31,29 +25,22 @@ INSTRUCTIONS = (
 )
 
 
-def batch_spec(cfg: ModelConfig) -> dict[str, tuple[torch.dtype, tuple[int, ...]]]:
-    d = cfg.data
-    return {
-        "video_latents": (torch.float32, d.latent_shape),
-        "images": (torch.uint8, (d.views, 3, *d.image_hw)),
-        "instruction": (torch.uint8, (d.instruction_len,)),
-        "text_features": (torch.float32, (d.text_len, cfg.video.text_dim)),
-        "ego_history": (torch.float32, (d.history, d.pose_dim)),
-        "ego_status": (torch.float32, (d.status_dim,)),
-        "target": (torch.float32, (d.waypoints, d.pose_dim)),
-    }
+def batch_spec(cfg: ModelConfig) -> SampleContract:
+    """The sample contract the model reads: `cfg.data` itself, the object a latent cache
+    for this config is built with (`.shapes()`: key -> (per-sample shape, dtype))."""
+    return cfg.data
 
 
 def validate_batch(batch: dict, cfg: ModelConfig, *, need_target: bool = True, where: str = "batch") -> int:
     """Check keys, dtypes, shapes and finiteness; returns the batch size."""
     if not isinstance(batch, dict):
         raise UserError(f"{where}: expected a dict of tensors, got {type(batch).__name__}")
-    spec = batch_spec(cfg)
+    spec = batch_spec(cfg).shapes()
     unknown = sorted(set(batch) - set(spec))
     if unknown:
         raise UserError(f"{where}: unknown key {unknown[0]!r} (expected {', '.join(spec)})")
     size = None
-    for key, (dtype, shape) in spec.items():
+    for key, (shape, dtype) in spec.items():
         if key not in batch:
             if key == "target" and not need_target:
                 continue
@@ -119,7 +106,7 @@ def random_batch(
     instr = torch.stack([encode_instruction(INSTRUCTIONS[int(i)], d.instruction_len) for i in which])
     batch = {
         "video_latents": torch.randn(b, *d.latent_shape, generator=g),
-        "images": torch.randint(0, 256, (b, d.views, 3, *d.image_hw), generator=g, dtype=torch.uint8),
+        "images": torch.randint(0, 256, (b, d.num_views, 3, *d.image_hw), generator=g, dtype=torch.uint8),
         "instruction": instr,
         "ego_history": poses(t_past),
         "ego_status": status,
@@ -127,7 +114,7 @@ def random_batch(
     if with_target:
         batch["target"] = poses(t_fut)
     # Drawn last, so the other keys are what they were before text features existed.
-    table = torch.randn(len(INSTRUCTIONS), d.text_len, cfg.video.text_dim, generator=g)
+    table = torch.randn(len(INSTRUCTIONS), d.text_len, d.text_dim, generator=g)
     for k, text in enumerate(INSTRUCTIONS):
         table[k, min(len(text.encode("utf-8")) + 1, d.text_len) :] = 0.0
     batch["text_features"] = table[which]

@@ -1,7 +1,8 @@
 """Named model configurations (`tiny`, `small`, `paper`) and the variant switches.
 
-A config fixes both the networks' sizes and the shapes the data side must produce
-(`DataShape`), so the latent cache and the model agree on one contract.
+A config fixes both the networks' sizes and the sample the data side must produce: its
+`data` is its entry of `base.sample.SAMPLES`, the very object the latent cache for this
+config is built with, checked here against the networks (`ModelConfig.check_sample`).
 """
 
 from __future__ import annotations
@@ -10,6 +11,19 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from base.errors import UserError
+from base.sample import (
+    EGO_STATUS_DIM,
+    FUTURE_STEPS,
+    HISTORY_STEPS,
+    INSTRUCTION_BYTES,
+    LATENT_CHANNELS,
+    POSE_DIM,
+    SPATIAL_FACTOR,
+    STEP_S,
+    VIEW_ORDER,
+    SampleContract,
+    sample_contract,
+)
 
 VARIANTS = ("brainwam", "wam-only", "vla-only", "tri-mot", "cab-only", "cif-only")
 FUSIONS = ("cif", "mlp", "gated", "mean")
@@ -149,37 +163,6 @@ class ExpertConfig:
 
 
 @dataclass(frozen=True)
-class DataShape:
-    """What one cached sample holds for this config (the data-side contract)."""
-
-    frame_hw: tuple[int, int] = (704, 1280)  # camera frames fed to the Wan VAE (H, W)
-    future_frames: int = 8  # F future frames at 2 Hz after the current one
-    views: int = 3  # VLM camera views: front, left, right
-    image_hw: tuple[int, int] = (384, 768)  # VLM image size per view (H, W)
-    instruction_len: int = 64  # UTF-8 bytes, zero padded
-    text_len: int = 512  # umT5 tokens of the cached text features (Wan pads to 512)
-    history: int = 4  # past poses at -2.0 ... -0.5 s
-    status_dim: int = 8  # vx, vy, ax, ay, command one-hot (4)
-    waypoints: int = 8  # future poses at 0.5 ... 4.0 s
-    waypoint_interval_s: float = 0.5
-    pose_dim: int = 3  # x, y, heading
-    latent_channels: int = 48
-
-    @property
-    def latent_frames(self) -> int:
-        return 1 + self.future_frames // 4
-
-    @property
-    def latent_shape(self) -> tuple[int, int, int, int]:
-        h, w = self.frame_hw
-        return (self.latent_channels, self.latent_frames, h // 16, w // 16)
-
-    @property
-    def ego_dim(self) -> int:
-        return self.history * self.pose_dim + self.status_dim
-
-
-@dataclass(frozen=True)
 class FlowConfig:
     """Rectified flow: x_t = (1 - t) x0 + t eps, target eps - x0, noise at t = 1."""
 
@@ -202,7 +185,7 @@ class ModelConfig:
     video: VideoBackboneConfig
     vlm: VLMBackboneConfig
     expert: ExpertConfig
-    data: DataShape
+    data: SampleContract  # the sample it reads = what its latent cache holds (base/sample.py)
     flow: FlowConfig = field(default_factory=FlowConfig)
     variant: str = "brainwam"  # brainwam | wam-only | vla-only | tri-mot
     cab_layers: tuple[int, ...] = (9, 18)  # 0-based expert layer indices; CAB runs after them
@@ -275,6 +258,29 @@ class ModelConfig:
             raise UserError(f"model config {self.name}: video head_dim {self.video.head_dim} has no t/h/w RoPE split")
         if sum(self.vlm.mrope_section) * 2 != self.vlm.head_dim:
             raise UserError(f"model config {self.name}: vlm mrope_section must sum to head_dim/2")
+        self.check_sample(self.data)
+
+    def check_sample(self, data: SampleContract) -> None:
+        """The sample's sizes fit these networks: a frame side is a whole number of DiT
+        tokens (VAE stride x patch), an image side a whole number of merged Qwen3-VL
+        patches, the text features the DiT's width, the latents the DiT's channels."""
+        where = f"model config {self.name}"
+        if data.text_dim != self.video.text_dim:
+            raise UserError(f"{where}: data.text_dim {data.text_dim} is not the DiT's text_dim {self.video.text_dim}")
+        if self.video.in_channels != LATENT_CHANNELS:
+            raise UserError(f"{where}: video in_channels {self.video.in_channels}, the VAE gives {LATENT_CHANNELS}")
+        token = (SPATIAL_FACTOR * self.video.patch_size[1], SPATIAL_FACTOR * self.video.patch_size[2])
+        if data.frame_hw[0] % token[0] or data.frame_hw[1] % token[1]:
+            raise UserError(
+                f"{where}: frame size {data.frame_hw[0]}x{data.frame_hw[1]} is not a multiple of "
+                f"{token[0]}x{token[1]} (VAE stride {SPATIAL_FACTOR} x DiT patch)"
+            )
+        merged = self.vlm.patch_size * self.vlm.spatial_merge_size
+        if data.image_hw[0] % merged or data.image_hw[1] % merged:
+            raise UserError(
+                f"{where}: image size {data.image_hw[0]}x{data.image_hw[1]} is not a multiple of {merged} "
+                f"(Qwen3-VL patch {self.vlm.patch_size} x {self.vlm.spatial_merge_size}x{self.vlm.spatial_merge_size} merge)"
+            )
 
     @property
     def uses_video(self) -> bool:
@@ -311,11 +317,13 @@ def variant_name(cfg: ModelConfig) -> str:
 
 
 def _tiny() -> ModelConfig:
+    data = sample_contract("tiny")
+    video = VideoBackboneConfig(
+        num_layers=2, num_heads=2, head_dim=16, ffn_dim=64, text_dim=data.text_dim, freq_dim=32, rope_max_seq_len=64
+    )
     return ModelConfig(
         name="tiny",
-        video=VideoBackboneConfig(
-            num_layers=2, num_heads=2, head_dim=16, ffn_dim=64, text_dim=32, freq_dim=32, rope_max_seq_len=64
-        ),
+        video=video,
         vlm=VLMBackboneConfig(
             hidden=32,
             num_layers=2,
@@ -342,7 +350,7 @@ def _tiny() -> ModelConfig:
             vision_end_token_id=6,
         ),
         expert=ExpertConfig(width=32, ffn_dim=64, freq_dim=32),
-        data=DataShape(frame_hw=(64, 128), views=1, image_hw=(64, 128), text_len=64),
+        data=data,
         cab_layers=(0, 1),
         cab_heads=2,
         cab_head_dim=16,
@@ -354,11 +362,13 @@ def _tiny() -> ModelConfig:
 
 
 def _small() -> ModelConfig:
+    data = sample_contract("small")
+    video = VideoBackboneConfig(
+        num_layers=4, num_heads=4, head_dim=32, ffn_dim=256, text_dim=data.text_dim, freq_dim=64, rope_max_seq_len=128
+    )
     return ModelConfig(
         name="small",
-        video=VideoBackboneConfig(
-            num_layers=4, num_heads=4, head_dim=32, ffn_dim=256, text_dim=64, freq_dim=64, rope_max_seq_len=128
-        ),
+        video=video,
         vlm=VLMBackboneConfig(
             hidden=128,
             num_layers=4,
@@ -385,7 +395,7 @@ def _small() -> ModelConfig:
             vision_end_token_id=6,
         ),
         expert=ExpertConfig(width=128, ffn_dim=256, freq_dim=64),
-        data=DataShape(frame_hw=(128, 256), views=3, image_hw=(128, 256), text_len=64),
+        data=data,
         cab_layers=(1, 2),
         cab_heads=4,
         cab_head_dim=32,
@@ -397,8 +407,13 @@ def _small() -> ModelConfig:
 
 
 def _paper() -> ModelConfig:
+    # Wan2.2-TI2V-5B and Qwen3-VL-4B at their own sizes; the sample's sizes and why: base/sample.py.
     return ModelConfig(
-        name="paper", video=VideoBackboneConfig(), vlm=VLMBackboneConfig(), expert=ExpertConfig(), data=DataShape()
+        name="paper",
+        video=VideoBackboneConfig(),
+        vlm=VLMBackboneConfig(),
+        expert=ExpertConfig(),
+        data=sample_contract("paper"),
     )
 
 
@@ -418,6 +433,17 @@ def get_config(name: str) -> ModelConfig:
 # statistics among its tensors). Fill these in before building the config.
 LEGACY_FIELDS = {"action_norm": "global", "ego_token": "both", "cif_time": "mlp", "ego_norm": "none"}
 LEGACY_FLOW_FIELDS = {"video_shift": 1.0}
+# `data` recorded before the sample contract (base/sample.py) was DataShape's: a view
+# count, and NAVSIM's fixed sizes as fields, which the contract now holds as constants.
+LEGACY_DATA_FIXED = {
+    "instruction_len": INSTRUCTION_BYTES,
+    "history": HISTORY_STEPS,
+    "status_dim": EGO_STATUS_DIM,
+    "waypoints": FUTURE_STEPS,
+    "waypoint_interval_s": STEP_S,
+    "pose_dim": POSE_DIM,
+    "latent_channels": LATENT_CHANNELS,
+}
 
 
 def with_legacy_fields(data: dict) -> dict:
@@ -426,4 +452,22 @@ def with_legacy_fields(data: dict) -> dict:
     flow = out.get("flow", {})
     if isinstance(flow, dict):
         out["flow"] = {**LEGACY_FLOW_FIELDS, **flow}
+    shape = out.get("data")
+    if isinstance(shape, dict) and "name" not in shape:
+        out["data"] = _legacy_data(shape, out)
     return out
+
+
+def _legacy_data(shape: dict, config: dict) -> dict:
+    """A DataShape dict as the SampleContract it was."""
+    new = dict(shape)
+    for key, fixed in LEGACY_DATA_FIXED.items():
+        if key in new and new.pop(key) != fixed:
+            raise UserError(f"model_config.data.{key}: recorded {shape[key]!r}, the sample contract fixes {fixed!r}")
+    if isinstance(new.get("views"), int):
+        new["views"] = list(VIEW_ORDER[: new["views"]])
+    new["name"] = config.get("name")
+    video = config.get("video")
+    if isinstance(video, dict) and "text_dim" in video:
+        new.setdefault("text_dim", video["text_dim"])
+    return new

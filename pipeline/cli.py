@@ -7,10 +7,12 @@ line saying what and where.  `--debug` shows tracebacks.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import signal
 import sys
+import tempfile
 from pathlib import Path
 
 from base.errors import RunError, SpecError, UserError
@@ -41,7 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     def spec_args(p):
-        p.add_argument("spec", help="a spec file, or a built-in spec name (tiny, navsim, ablations)")
+        p.add_argument(
+            "spec", help="a spec file, or a built-in spec name (tiny, navsim_tiny, navsim, smoke, ablations)"
+        )
         p.add_argument(
             "--set",
             dest="overrides",
@@ -129,10 +133,12 @@ def build_parser() -> argparse.ArgumentParser:
 # -- commands --------------------------------------------------------------------------------
 
 
-def _store(args):
+def _store(args, create: bool = False):
+    """The store of `--store`; only `run` creates one (a read-only command is refused
+    one that does not exist)."""
     from artifacts.store import Store
 
-    return Store(getattr(args, "store", None))
+    return Store(getattr(args, "store", None), create=create)
 
 
 def _load(args):
@@ -145,11 +151,26 @@ def _load(args):
     return spec, bind(spec)
 
 
+@contextlib.contextmanager
+def _store_or_empty(args):
+    """The store, or, where none exists yet, an empty one in a temporary folder: a plan
+    against nothing says that everything runs, and creates no store."""
+    from artifacts.store import Store, default_store_path
+
+    root = Path(getattr(args, "store", None) or default_store_path())
+    if (root / "artifacts").is_dir() or (root.exists() and not root.is_dir()):
+        yield _store(args)
+        return
+    with tempfile.TemporaryDirectory(prefix="brainwam-plan-") as tmp:
+        yield Store(Path(tmp) / "store")
+
+
 def cmd_plan(args) -> int:
     from pipeline.plan import plan
 
     spec, bound = _load(args)
-    decisions = plan(_store(args), spec, bound, force=args.force, only=args.only, downstream=args.downstream)
+    with _store_or_empty(args) as store:
+        decisions = plan(store, spec, bound, force=args.force, only=args.only, downstream=args.downstream)
     if args.json:
         stages = {
             k: {
@@ -185,7 +206,7 @@ def cmd_run(args) -> int:
         return cmd_run_slurm(args)
     spec, bound = _load(args)
     engine = Engine(
-        _store(args),
+        _store(args, create=True),
         spec,
         bound,
         make_executor(args.executor),
@@ -247,7 +268,7 @@ def cmd_run_slurm(args) -> int:
     apply_overrides(spec, args.overrides)
     args.force = spec.resolve_names(args.force, "--force {name}: ")
     bound = bind(spec)
-    store = _store(args)
+    store = _store(args, create=True)
     reporter = Reporter(quiet=args.quiet)
     options = SlurmOptions(wait=not args.no_wait, signal_lead=args.signal_lead, max_timeouts=args.max_timeouts)
     sub, known = submit(

@@ -17,18 +17,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from artifacts.atomic import write_json
-from artifacts.checkpoint import complete_steps, step_dir
-from artifacts.store import Store
+from artifacts.checkpoint import DAMAGED_SUFFIX, checkpoint_problems, complete_steps, step_dir
+from artifacts.store import DamagedSourceError, Store
 from base.errors import RunError, UserError
 from pipeline.bind import BoundStage
 from pipeline.executors.base import Executor, StageJob
 from pipeline.failures import diagnose
 from pipeline.openlineage import emit_failed_attempt, emit_stage
-from pipeline.plan import Decision, decide, observed_source, select, unselected_input
+from pipeline.plan import Decision, decide, observed_source, plan, select, unselected_input
 from pipeline.program import EXIT_BAD_INPUT, InputArtifact, StageContext
 from pipeline.provenance import environment, git_state
 from pipeline.report import Reporter
 from pipeline.skips import from_metrics as skipped_of
+from pipeline.skips import left_out_of
 from pipeline.spec import PipelineSpec
 
 CHECKPOINT_POLL_S = 0.5
@@ -46,6 +47,9 @@ class StageResult:
     # What the stage left out ({item, reason} records, see pipeline/skips.py); None for
     # stages that do not report skips, so their JSON has no `skipped` key.
     skipped: list[dict] | None = None
+    # Parts of kept inputs it left out ({what, count, detail, first, more}, see
+    # pipeline/skips.py); None for stages that report none.
+    left_out: list[dict] | None = None
     wall_s: float | None = None  # seconds this run spent on it (None: not run)
 
     def to_json(self) -> dict:
@@ -58,6 +62,8 @@ class StageResult:
         }
         if self.skipped is not None:
             out["skipped"] = self.skipped
+        if self.left_out is not None:
+            out["left_out"] = self.left_out
         return out
 
 
@@ -87,6 +93,17 @@ class Engine:
 
     # -- the scheduling loop -------------------------------------------------------------
     def run(self) -> dict[str, StageResult]:
+        # What every stage that may run needs outside the store is there (a SpecError,
+        # exit 2, otherwise), checked before anything starts or the ledger is written.
+        plan(
+            self.store,
+            self.spec,
+            self.bound,
+            force=sorted(self.force),
+            only=self.only,
+            downstream=self.downstream,
+            strict=False,
+        )
         selected = select(self.spec, self.only, self.downstream)
         results: dict[str, StageResult] = {}
         done: dict[str, dict] = {}
@@ -127,7 +144,7 @@ class Engine:
                             "cached",
                             latest["id"],
                             "not selected: using its latest artifact",
-                            skipped=skipped_of(latest.get("metrics")),
+                            **noted(latest),
                         )
                         done[name] = latest
                         self.reporter.done(name, results[name])
@@ -145,7 +162,7 @@ class Engine:
                             "cached",
                             d.artifact["id"],
                             "; ".join(d.reasons),
-                            skipped=skipped_of(d.artifact.get("metrics")),
+                            **noted(d.artifact),
                         )
                         done[name] = d.artifact
                         self.reporter.done(name, results[name])
@@ -195,7 +212,7 @@ class Engine:
                     "cached",
                     existing["id"],
                     "committed by a concurrent run",
-                    skipped=skipped_of(existing.get("metrics")),
+                    **noted(existing),
                 )
             for name, manifest in d.inputs.items():
                 problems = self.store.check(manifest)
@@ -300,7 +317,7 @@ class Engine:
             reason,
             resumed_from,
             checkpoints=watcher.registered,
-            skipped=skipped_of(manifest.get("metrics")),
+            **noted(manifest),
         )
 
     def _commit_output(self, b: BoundStage, d: Decision, out: Path, ended: float, watcher) -> tuple[dict, bool]:
@@ -378,6 +395,8 @@ class _CheckpointWatcher:
         self.engine, self.b, self.d, self.ckpt, self.reporter = engine, b, d, ckpt, reporter
         self.registered: list[str] = []
         self._by_step: dict[int, str] = {}
+        self._damaged: set[int] = set()  # named once; the trainer sets them aside at resume
+        self._set_aside: set[str] = set()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, daemon=True)
         for manifest in self._known():
@@ -401,6 +420,16 @@ class _CheckpointWatcher:
         self._thread.join()
         self._sweep()
 
+    def _name_set_aside(self) -> None:
+        """One line for each checkpoint the stage's resume set aside as damaged."""
+        for folder in sorted(self.ckpt.glob(f"step-*{DAMAGED_SUFFIX}")):
+            if folder.name in self._set_aside:
+                continue
+            self._set_aside.add(folder.name)
+            problems = checkpoint_problems(folder)
+            why = problems[0] if problems else "its files no longer match their digests"
+            self.reporter.note(self.b.name, f"damaged checkpoint set aside as {folder.name}, not resumed from: {why}")
+
     def checkpoint_for(self, step: int) -> dict:
         return {"step": step, "checkpoint": self._by_step.get(step)}
 
@@ -409,26 +438,41 @@ class _CheckpointWatcher:
             self._sweep()
 
     def _sweep(self) -> None:
+        self._name_set_aside()
         for step in complete_steps(self.ckpt):
-            if step in self._by_step:
+            if step in self._by_step or step in self._damaged:
                 continue
+            folder = step_dir(self.ckpt, step)
             try:
                 manifest, _ = self.engine.store.commit(
-                    step_dir(self.ckpt, step),
+                    folder,
                     kind="checkpoint",
                     stage=f"{self.b.name}.ckpt",
                     fingerprint=self.d.fingerprint,
-                    link=True,
+                    copy=True,
+                    check=checkpoint_problems,  # on the copy: what the store would hold
                     record={**self.engine._lineage_record(self.b, self.d), "step": step, "environment": environment()},
                 )
             except FileNotFoundError:
                 continue  # removed by retention while we looked; a newer one exists
+            except DamagedSourceError as exc:
+                if folder.is_dir():  # else retention removed it mid-copy
+                    self._damaged.add(step)
+                    self.reporter.note(self.b.name, f"checkpoint step {step} not registered, damaged: {exc}")
+                continue
             except RunError as exc:  # a full disk: the next sweep tries again
                 self.reporter.note(self.b.name, f"checkpoint step {step} not registered yet: {exc}")
                 return
             self._by_step[step] = manifest["id"]
             self.registered.append(manifest["id"])
             self.reporter.note(self.b.name, f"checkpoint step {step} -> {self.b.name}.ckpt:v{manifest['version']}")
+
+
+def noted(manifest: dict) -> dict:
+    """A committed stage's skip and left_out records (from its metrics), as StageResult
+    keywords."""
+    metrics = manifest.get("metrics")
+    return {"skipped": skipped_of(metrics), "left_out": left_out_of(metrics)}
 
 
 def _holders(procs: list[dict]) -> str:

@@ -30,12 +30,11 @@ from pathlib import Path
 from artifacts.store import Store
 from base.errors import RunError, UserError
 from pipeline.bind import BoundStage, bind
-from pipeline.engine import Engine, StageResult
+from pipeline.engine import Engine, StageResult, noted
 from pipeline.executors import slurm
 from pipeline.plan import Decision, decide, unselected_input
 from pipeline.program import EXIT_PREEMPTED
 from pipeline.report import Reporter
-from pipeline.skips import from_metrics as skipped_of
 from pipeline.spec import PipelineSpec
 from pipeline.submission import Submission
 
@@ -227,9 +226,7 @@ def run(store_root: Path, run_dir: Path, stage: str) -> int:
     )
     if d.action == "cached":
         return finish(
-            StageResult(
-                "cached", d.artifact["id"], "; ".join(d.reasons), skipped=skipped_of(d.artifact.get("metrics"))
-            ),
+            StageResult("cached", d.artifact["id"], "; ".join(d.reasons), **noted(d.artifact)),
             0,
         )
     if engine.stop.is_set():

@@ -6,6 +6,12 @@ seed (the stage's own, else the pipeline's: `PipelineSpec.seed_of`), and the pay
 digests of its input artifacts.  A stage is cached when an artifact with its fingerprint
 exists and its files are intact; otherwise the reasons compare it with the stage's latest
 artifact.
+
+Before anything runs, every stage that may run (`run`, or `wait` on one that runs) has
+its program's `preflight` checked: the paths it needs outside the store (a dataset root,
+a pretrained folder).  A missing one is one line naming the spec, the stage, the param
+and the path (exit 2), from `plan` and from `run` alike.  Cached stages are not checked:
+they will not read those paths again.
 """
 
 from __future__ import annotations
@@ -26,7 +32,9 @@ from pipeline.spec import PipelineSpec
 @dataclass
 class Decision:
     stage: str
-    action: str  # "cached" | "run" | "wait" (on an upstream that runs)
+    # "cached" | "run" | "wait" (on an upstream that runs); "failed" (cannot be decided:
+    # reasons[0] says why) only in a lenient plan (`plan(strict=False)`).
+    action: str
     reasons: list[str] = field(default_factory=list)
     fingerprint: str | None = None
     artifact: dict | None = None  # the cached (or frozen) artifact's manifest
@@ -238,11 +246,15 @@ def plan(
     force: list[str] = (),
     only: list[str] = (),
     downstream: list[str] = (),
+    strict: bool = True,
 ) -> dict[str, Decision]:
-    """What a run would do, without side effects.
+    """What a run would do, without side effects; then `check_preflight` of it.
 
     A stage below one that runs cannot know its input digests yet: it is reported as
     `wait`; at run time it reruns only if that upstream's output actually changed.
+    `strict=False` (the engine's check before it starts) records a stage that cannot be
+    decided as `failed` instead of raising: the run reports it in its place, and the
+    stages below it are `wait`, so they are still checked.
     """
     selected = select(spec, list(only), list(downstream))
     force = set(spec.resolve_names(force, "--force {name}: "))
@@ -251,22 +263,46 @@ def plan(
     needed = spec.upstream_of(selected)
     for name in [n for n in spec.topo_order() if n in needed]:
         b = bound[name]
-        if name not in selected:
-            latest = unselected_input(store, name)
-            decisions[name] = Decision(
-                name, "cached", ["not selected: using its latest artifact"], latest["fingerprint"], latest
-            )
-            done[name] = latest
+        try:
+            if name not in selected:
+                latest = unselected_input(store, name)
+                decisions[name] = Decision(
+                    name, "cached", ["not selected: using its latest artifact"], latest["fingerprint"], latest
+                )
+                done[name] = latest
+                continue
+            # Each upstream once, however many inputs it feeds (a gather and a plain input).
+            pending = [up for up in dict.fromkeys(b.upstream.values()) if up not in done]
+            if pending:
+                decisions[name] = Decision(
+                    name, "wait", [f"waits for {', '.join(pending)}; reruns only if their output changes"]
+                )
+                continue
+            d = decide(store, spec, b, done, forced=name in force)
+        except UserError as exc:
+            if strict:
+                raise
+            decisions[name] = Decision(name, "failed", [str(exc)])
             continue
-        # Each upstream once, however many inputs it feeds (a gather and a plain input).
-        pending = [up for up in dict.fromkeys(b.upstream.values()) if up not in done]
-        if pending:
-            decisions[name] = Decision(
-                name, "wait", [f"waits for {', '.join(pending)}; reruns only if their output changes"]
-            )
-            continue
-        d = decide(store, spec, b, done, forced=name in force)
         decisions[name] = d
         if d.action == "cached":
             done[name] = d.artifact
+    check_preflight(spec, bound, decisions)
     return decisions
+
+
+def check_preflight(spec: PipelineSpec, bound: dict[str, BoundStage], decisions: dict[str, Decision]) -> None:
+    """Every path a stage that may run needs (its program's `preflight`), in topological
+    order: the first missing one is a SpecError (exit 2) naming the spec, the stage, the
+    param and the path, with the other stage.params that miss theirs after it."""
+    problems = [
+        (name, param, text)
+        for name in spec.topo_order()
+        if name in decisions and decisions[name].action in ("run", "wait") and bound[name].program.preflight
+        for param, text in bound[name].program.preflight(bound[name].params)
+    ]
+    if not problems:
+        return
+    (stage, param, text), rest = problems[0], problems[1:]
+    also = f" (also missing: {', '.join(f'{s}.{p}' for s, p, _ in rest)})" if rest else ""
+    raise SpecError(f"{spec.source}: stages.{stage}.params.{param}: {text}{also}")

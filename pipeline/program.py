@@ -11,6 +11,11 @@ A stage program is a module under `stages/` that defines, at module level:
 
     def main(ctx: StageContext) -> dict: ...   # returns a metrics summary
 
+A program that needs things outside the store (a dataset root, a pretrained folder) may
+also declare `preflight=`: params -> one `(param, problem)` pair per path that is not
+there (`need_folder`, `need_file` below), stat calls only.  Planning runs it for every
+stage that may run, before any stage starts (pipeline/plan.py: `check_preflight`).
+
 Modules keep their heavy imports (torch, model code) inside functions so that planning,
 which imports every program's declaration, stays fast.  The engine launches `main`
 under torchrun through `pipeline.entry`; `main` reads inputs only through
@@ -98,6 +103,10 @@ class Program:
     # version of what they would read (e.g. file names, sizes, mtimes).  It enters the
     # fingerprint, so new or changed source files make the stage run again.
     observe: Callable[[dict[str, Any]], Any] | None = None
+    # params -> [(param, problem)], one per path the stage needs that is not there
+    # (`need_folder`, `need_file`); cheap (stat calls, nothing read), because `plan`
+    # runs it for every stage that may run before any stage starts.
+    preflight: Callable[[dict[str, Any]], list[tuple[str, str]]] | None = None
 
     def resolve_params(self, given: dict[str, Any], where: str) -> dict[str, Any]:
         """Defaults overlaid with `given`, each checked; unknown keys suggest the closest."""
@@ -109,6 +118,27 @@ class Program:
                 raise unknown_key_error(f"{where}.{key}", key, self.params)
             resolved[key] = self.params[key].check(value, f"{where}.{key}")
         return resolved
+
+
+def need_folder(param: str, path: str | Path, *, required: str = "") -> list[tuple[str, str]]:
+    """`[(param, problem)]` unless `path` is a folder; [] when it is.  An empty `path` is
+    fine (the param is optional) unless `required` says what it should name."""
+    if not str(path):
+        return [(param, f"not set: give {required}")] if required else []
+    p = Path(path)
+    if p.is_dir():
+        return []
+    return [(param, f"{p}: not a folder" if p.exists() else f"{p}: no such folder")]
+
+
+def need_file(param: str, path: str | Path) -> list[tuple[str, str]]:
+    """`[(param, problem)]` unless `path` is a file; [] when it is or `path` is empty."""
+    if not str(path):
+        return []
+    p = Path(path)
+    if p.is_file():
+        return []
+    return [(param, f"{p}: not a file" if p.exists() else f"{p}: no such file")]
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from pipeline.skips import left_out_lines
 from pipeline.skips import lines as skip_lines
 
 STATUS_STYLE = {"ran": "green", "resumed": "green", "cached": "cyan", "failed": "bold red", "skipped": "yellow"}
@@ -62,6 +63,13 @@ class Reporter:
             # Every skipped item, also when the stage is cached: skipping is never silent.
             self._print(f"  {stage}: skipped {len(skipped)}:")
             for line in skip_lines(skipped):
+                self._print(f"    {escape(line)}")
+        # Parts of kept inputs left out (missing images, frames the source lacks): the
+        # count and the first few, also when cached.
+        for rec in getattr(result, "left_out", None) or ():
+            head, *rest = left_out_lines(rec)
+            self._print(f"  {stage}: {escape(head)}")
+            for line in rest:
                 self._print(f"    {escape(line)}")
 
     def watch(self, stage: str, progress_file: Path) -> None:

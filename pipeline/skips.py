@@ -14,6 +14,12 @@ The budget is the stage param `max_skipped`, a string:
 
 Whatever the budget, a stage whose every input was skipped fails: an empty artifact is
 never committed.  Nothing here knows what the items are.
+
+Parts of inputs a stage kept but could not use whole (a log's missing camera images, the
+frames its source lacks) are not skips: they are counted in `left_out` records
+(`LEFT_OUT_KEY`, `left_out()`), `{what, count, detail, first, more}`, which `brainwam run`
+prints with the count and the first few, live and when the stage is cached, as it
+prints skips.
 """
 
 from __future__ import annotations
@@ -26,7 +32,9 @@ from dataclasses import dataclass
 from base.errors import UserError
 
 METRICS_KEY = "skipped"
+LEFT_OUT_KEY = "left_out"
 ANY = "any"
+FIRST = 5  # examples a left_out record keeps
 
 _COUNT = re.compile(r"\d+")
 _PERCENT = re.compile(r"(\d+(?:\.\d+)?)%")
@@ -112,3 +120,54 @@ def lines(records: Iterable[dict]) -> list[str]:
         item, reason = rec["item"], rec["reason"]
         out.append(reason if reason.startswith(f"{item}:") else f"{item}: {reason}")
     return out
+
+
+def _one_line(text: object) -> str:
+    lines_ = str(text).strip().splitlines()
+    return lines_[0].strip() if lines_ else ""
+
+
+def left_out(what: str, count: int, first: Iterable[str], *, examples: int | None = None, detail: str = "") -> dict:
+    """A record of `count` `what` ("camera images") a stage left out of inputs it kept:
+    `detail` one phrase (counts by reason), `first` the first few one-line examples (at
+    most FIRST kept) out of `examples` in all (default `count`)."""
+    first = [line for line in map(_one_line, first) if line][:FIRST]
+    total = count if examples is None else examples
+    return {
+        "what": what,
+        "count": int(count),
+        "detail": detail,
+        "first": first,
+        "more": max(int(total) - len(first), 0),
+    }
+
+
+def left_out_of(metrics: dict | None) -> list[dict] | None:
+    """The left_out records a stage's metrics carry; None when it reports none."""
+    value = metrics.get(LEFT_OUT_KEY) if isinstance(metrics, dict) else None
+    if not isinstance(value, list):
+        return None
+    out = []
+    for rec in value:
+        if isinstance(rec, dict) and "what" in rec and "count" in rec:
+            first = [line for line in map(_one_line, rec.get("first") or []) if line]
+            out.append(
+                {
+                    "what": str(rec["what"]),
+                    "count": int(rec["count"]),
+                    "detail": _one_line(rec.get("detail", "")),
+                    "first": first,
+                    "more": int(rec.get("more", 0)),
+                }
+            )
+    return out
+
+
+def left_out_lines(rec: dict) -> list[str]:
+    """The heading (`3 camera images left out (missing blob 3); first 2:`), then one line
+    per example and `... and N more` when some were not listed."""
+    detail = f" ({rec['detail']})" if rec.get("detail") else ""
+    first = rec.get("first") or []
+    head = f"{rec['count']} {rec['what']} left out{detail}" + (f"; first {len(first)}:" if first else "")
+    more = [f"... and {rec['more']} more"] if first and rec.get("more") else []
+    return [head, *first, *more]

@@ -39,7 +39,7 @@ from base.errors import RunError, UserError
 from pipeline.bind import BoundStage
 from pipeline.engine import StageResult
 from pipeline.executors import slurm
-from pipeline.plan import decide, select, unselected_input
+from pipeline.plan import decide, plan, select, unselected_input
 from pipeline.report import Reporter
 from pipeline.spec import PipelineSpec, apply_overrides, parse_spec
 
@@ -248,6 +248,9 @@ def submit(
             f"(run {previous.run_id}: {jobs}); follow them with `brainwam status`, "
             f"or stop them with `brainwam cancel`"
         )
+    # What every stage that may run needs outside the store is there, checked on this
+    # host (a shared filesystem's paths) before a job is submitted or anything written.
+    plan(store, spec, bound, force=list(force), only=list(only), downstream=list(downstream), strict=False)
     selected = select(spec, list(only), list(downstream))
     needed = spec.upstream_of(selected)
     sub = Submission.create(
@@ -384,6 +387,7 @@ def outcome(
             bad_input=res.get("bad_input", False),
             exit_code=res.get("exit_code"),
             skipped=res.get("skipped"),
+            left_out=res.get("left_out"),
         )
     bad_up = [u for u in rec.get("depends_on", []) if u in known and known[u].status in ("failed", "skipped")]
     if state is not None and state.live and not (bad_up and state.reason == DEPENDENCY_NEVER):

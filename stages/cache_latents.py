@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 
-from pipeline.program import Input, Param, Program, StageContext
+from pipeline.program import Input, Param, Program, StageContext, need_folder
 
 PROGRAM = Program(
     name="cache_latents",
@@ -61,28 +61,40 @@ PROGRAM = Program(
         "splits": Param(list, ["train", "val", "test"], "scene splits to cache (by log); each must come out non-empty"),
     },
     doc="Decode, resize and VAE-encode scenes of a log set into a memory-mapped latent cache.",
+    preflight=lambda p: (
+        need_folder("vae_path", p["vae_path"]) + need_folder("text_encoder_path", p["text_encoder_path"])
+    ),
 )
 
 SHARD_DIR = "latent-shards"
 
 
+def writes_samples(p: dict):
+    """The sample contract the cache is built with: the model config's (`base.sample.SAMPLES`,
+    the very object `ModelConfig.data` is and its training stages read), with the sizes the
+    params override.  No import of model/ here: it would put the networks' code into this
+    stage's code version.  tests/layers/test_spec_contracts.py checks every built-in spec's
+    readers against it."""
+    from base.sample import sample_contract
+
+    return sample_contract(p["model"]).resized(
+        frame_hw=(p["frame_height"], p["frame_width"]) if p["frame_height"] and p["frame_width"] else None,
+        image_hw=(p["image_height"], p["image_width"]) if p["image_height"] and p["image_width"] else None,
+        views=p["views"] or None,
+        text_len=p["text_len"] or None,
+    )
+
+
 def main(ctx: StageContext) -> dict:
     from base.ranks import Ranks
     from drive.cache.build import BuildConfig, build_cache
-    from drive.cache.contract import layout_for
     from drive.cache.frames import configure_threads
     from drive.logs.logset import open_log_set
     from stages.model_io import pick_device
 
     configure_threads()
     p = ctx.params
-    layout = layout_for(
-        p["model"],
-        frame_hw=(p["frame_height"], p["frame_width"]) if p["frame_height"] and p["frame_width"] else None,
-        image_hw=(p["image_height"], p["image_width"]) if p["image_height"] and p["image_width"] else None,
-        views=p["views"] or None,
-        text_len=p["text_len"] or None,
-    )
+    layout = writes_samples(p)
     config = BuildConfig(
         layout,
         vae_path=p["vae_path"],

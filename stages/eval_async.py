@@ -72,6 +72,11 @@ PROGRAM = Program(
     doc="Asynchronous-denoising evaluation: PDMS/EPDMS tables, per-scene scores, baselines, BEV plots.",
 )
 
+# The samples it reads from `latent_cache` are those of the model it evaluates: the sample
+# contract of the model artifact behind input `model` (checked at run time by `check_layout`;
+# for the built-in specs before any run by tests/layers/test_spec_contracts.py).
+SAMPLES_FROM_INPUT = "model"
+
 
 def _check_video_steps(values: list, action_steps: int) -> list[int]:
     from base.errors import UserError
@@ -116,7 +121,7 @@ def check_layout(latent, cfg) -> None:
     from base.errors import UserError
     from model import batch_spec
 
-    for key, (dtype, shape) in batch_spec(cfg).items():
+    for key, (shape, dtype) in batch_spec(cfg).shapes().items():
         arr = latent.arrays.get(key)
         if arr is None:
             raise UserError(f"latent cache {latent.path}: no key {key!r}")

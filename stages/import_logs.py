@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from base.errors import UserError
-from pipeline.program import Param, Program, StageContext
+from pipeline.program import Param, Program, StageContext, need_folder
 
 # The log-set manifest; drive/logs/logset.py is its reader.  Kept free of drive imports so
 # that edits to the log reader or the scene cutter do not make imports run again.
@@ -50,6 +50,7 @@ PROGRAM = Program(
     params={"path": Param(str, "", "folder holding the recorded .mcap logs (searched recursively)")},
     doc="Imports recorded MCAP logs as a log-set artifact.",
     observe=observe,
+    preflight=lambda params: need_folder("path", params["path"], required="the folder of recorded .mcap logs"),
 )
 
 

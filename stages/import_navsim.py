@@ -15,7 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from base.errors import UserError
-from pipeline.program import Param, Program, StageContext
+from pipeline import skips
+from pipeline.program import Param, Program, StageContext, need_file, need_folder
 
 LOG_SET_FILE = "log_set.json"
 PARTS_DIR = "import-parts"
@@ -45,6 +46,19 @@ def observe(params: dict[str, Any]) -> dict:
     return seen
 
 
+def preflight(params: dict[str, Any]) -> list[tuple[str, str]]:
+    """The paths the import reads, checked before any stage starts: the root, its split
+    folders (named as `split`'s), the maps root and the scene filter when given."""
+    root = Path(params["root"])
+    problems = need_folder("root", params["root"], required="the dataset root (navsim_logs/, sensor_blobs/, maps/)")
+    below_root = [] if problems else [root / top / params["split"] for top in ("navsim_logs", "sensor_blobs")]
+    for folder in below_root:  # the folders below a missing root would only repeat it
+        problems += need_folder("split", folder)
+    if params["maps_root"] or below_root:
+        problems += need_folder("maps_root", _maps_root(params))
+    return problems + need_file("scene_filter", params["scene_filter"])
+
+
 PROGRAM = Program(
     name="import_navsim",
     output_kind="log-set",
@@ -65,6 +79,7 @@ PROGRAM = Program(
     },
     doc="Converts a NAVSIM / OpenScene split (log pickles, sensor blobs, nuPlan maps) into MCAP logs.",
     observe=observe,
+    preflight=preflight,
 )
 
 
@@ -89,7 +104,6 @@ def main(ctx: StageContext) -> dict:
     from drive.navsim.convert import TIMES
     from drive.navsim.heap import keep_large_buffers_on_heap
     from drive.navsim.importer import Importer, Layout, plan_import
-    from pipeline import skips
 
     _check(ctx)
     keep_large_buffers_on_heap()
@@ -122,7 +136,12 @@ def main(ctx: StageContext) -> dict:
                 entry["split"] = p["assign_split"]
             entries.append(entry)
             stats[entry["log_id"]] = log_stats
-            ctx.log(f"{entry['log_id']}: {log_stats['frames']} frames, {log_stats['images']} images")
+            lost = sum(log_stats["skipped_images"].values())
+            ctx.log(
+                f"{entry['log_id']}: {log_stats['frames']} frames, {log_stats['images']} images"
+                + (f", {lost} images left out" if lost else "")
+                + (f", {log_stats['dropped_source_frames']} source frames missing" if log_stats["gaps"] else "")
+            )
         ctx.progress(len(mine), len(mine), "logs")
     except UserError as exc:
         error = exc
@@ -173,6 +192,7 @@ def main(ctx: StageContext) -> dict:
     for s in all_stats.values():
         for reason, n in s["skipped_images"].items():
             missing[reason] = missing.get(reason, 0) + n
+    dropped = sum(s["dropped_source_frames"] for s in all_stats.values())
     return {
         "logs": len(all_entries),
         "frames": frames,
@@ -182,7 +202,8 @@ def main(ctx: StageContext) -> dict:
         "filtered_out_logs": sorted(n for m in merged for n in m["filtered"]),
         "left_out_by_max_logs": plan.left_out,
         "images_skipped": missing,
-        "dropped_source_frames": sum(s["dropped_source_frames"] for s in all_stats.values()),
+        "dropped_source_frames": dropped,
+        skips.LEFT_OUT_KEY: _left_out(all_stats, missing, dropped),
         "frames_per_s": round(frames / busy, 2) if busy > 0 else 0.0,
         "throughput": {
             "logs_per_s": round(len(all_entries) / wall, 3) if wall > 0 else 0.0,
@@ -193,3 +214,36 @@ def main(ctx: StageContext) -> dict:
         "world_size": ctx.world_size,
         "per_log": all_stats,
     }
+
+
+def _left_out(stats: dict[str, dict], missing: dict[str, int], dropped: int) -> list[dict]:
+    """What `brainwam run` prints of the kept logs' losses: the camera images left out
+    (by reason) and the frames their pickles lack (time gaps), with the first few of each."""
+    out = []
+    logs = sorted(stats)  # the examples in log order
+    if missing:
+        out.append(
+            skips.left_out(
+                "camera images",
+                sum(missing.values()),
+                [e for log in logs for e in stats[log]["examples"]],
+                detail=", ".join(f"{reason} {n}" for reason, n in sorted(missing.items())),
+            )
+        )
+    if dropped:
+        gaps = sum(stats[log]["gaps"] for log in logs)
+        with_gaps = sum(1 for log in logs if stats[log]["gaps"])
+        out.append(
+            skips.left_out(
+                "source frames",
+                dropped,
+                [e for log in logs for e in stats[log]["gap_examples"]],
+                examples=gaps,
+                detail=f"absent from the pickles: {_n(gaps, 'time gap')} in {_n(with_gaps, 'log')}; no scene crosses a gap",
+            )
+        )
+    return out
+
+
+def _n(count: int, noun: str) -> str:
+    return f"{count} {noun}" + ("" if count == 1 else "s")

@@ -105,9 +105,18 @@ def check_ego_stats(net, name: str, artifact, stats, cache_path) -> None:
         )
 
 
-def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
-    import dataclasses
+def _config(p: dict):
+    from stages.training_common import stage_config
 
+    return stage_config(p, p["variant"])
+
+
+def reads_samples(p: dict):
+    """The sample contract this stage reads from its cache (and its exported model reads)."""
+    return _config(p).data
+
+
+def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
     import model
     from base.errors import UserError
     from model.freeze import trainable_parameters
@@ -115,7 +124,7 @@ def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
 
     p = ctx.params
     check_params(p, ctx.stage)
-    cfg = dataclasses.replace(model.with_variant(model.get_config(p["model"]), p["variant"]), ego_token=p["ego_token"])
+    cfg = _config(p)
     # Recomputed from this stage's cache; the branches' experts were trained with the same.
     ego_stats = train_ego_statistics(open_cache(ctx.inputs["cache"], cfg))
     branches = {}

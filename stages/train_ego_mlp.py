@@ -60,6 +60,9 @@ PROGRAM = Program(
     doc="NAVSIM's ego-status MLP baseline (velocity, acceleration, command -> 8 poses, L1) on the latent cache.",
 )
 
+# It reads no fixed sample contract: the MLP takes its sizes from the cache (EgoRows.config).
+SAMPLES_FROM_CACHE = True
+
 
 class EgoRows:
     """The ego keys of every cache row, in memory.  Cache-like (`path`, `rows_of`,

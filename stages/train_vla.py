@@ -8,7 +8,7 @@ in train_wam (val plans, having no video branch, take no video steps).
 
 from __future__ import annotations
 
-from pipeline.program import Input, Param, Program, StageContext
+from pipeline.program import Input, Param, Program, StageContext, need_folder
 from stages.training_common import WrapTask, common_params, metric_cache_input
 
 PROGRAM = Program(
@@ -31,7 +31,15 @@ PROGRAM = Program(
         ),
     },
     doc="Stage 2: train the VLA branch (L_sem) on the latent cache.",
+    preflight=lambda p: need_folder("pretrained_vlm", p["pretrained_vlm"]),
 )
+
+
+def reads_samples(p: dict):
+    """The sample contract this stage reads from its cache (and its exported model reads)."""
+    from stages.training_common import stage_config
+
+    return stage_config(p, "vla-only").data
 
 
 def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:

@@ -12,7 +12,7 @@ learning_curve.png); the DCP training state lives in the checkpoints.
 
 from __future__ import annotations
 
-from pipeline.program import Input, Param, Program, StageContext
+from pipeline.program import Input, Param, Program, StageContext, need_folder
 from stages.training_common import WrapTask, common_params, metric_cache_input, scoring_params
 
 PROGRAM = Program(
@@ -39,7 +39,15 @@ PROGRAM = Program(
         "pretrained_video": Param(str, "", "diffusers Wan2.2-TI2V-5B folder to start from; empty: random init"),
     },
     doc="Stage 1: train the WAM branch (L_vid + lambda * L_pred) on the latent cache.",
+    preflight=lambda p: need_folder("pretrained_video", p["pretrained_video"]),
 )
+
+
+def reads_samples(p: dict):
+    """The sample contract this stage reads from its cache (and its exported model reads)."""
+    from stages.training_common import stage_config
+
+    return stage_config(p, "wam-only").data
 
 
 def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:

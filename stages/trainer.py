@@ -743,7 +743,7 @@ class _Run:
             self.best.prune(self._needed_snapshots())
 
     def _resume(self) -> int | None:
-        latest = self.manager.latest_step()
+        latest = self.manager.resume_step(log=self.ctx.log)
         if latest is None:
             return None
         ctx, where = self.ctx, self.where

@@ -500,6 +500,18 @@ class StagePlan:
 WrapTask = Callable[[Any], Any]
 
 
+def stage_config(p: dict[str, Any], variant: str):
+    """The ModelConfig a BrainWAM training stage trains for its params: the named config
+    as `variant`, with the params' ego token.  Its `data` is the sample contract the stage
+    reads from its cache and the exported model reads ever after."""
+    import model
+
+    cfg = model.with_variant(model.get_config(p["model"]), variant)
+    if "ego_token" in p:
+        cfg = dataclasses.replace(cfg, ego_token=p["ego_token"])
+    return cfg
+
+
 def run_branch_stage(
     ctx: StageContext, *, stage: str, variant: str, pretrained_key: str, wrap_task: WrapTask | None = None
 ) -> dict[str, Any]:
@@ -509,9 +521,7 @@ def run_branch_stage(
 
     p = ctx.params
     check_params(p, ctx.stage)
-    cfg = model.with_variant(model.get_config(p["model"]), variant)
-    if "ego_token" in p:
-        cfg = dataclasses.replace(cfg, ego_token=p["ego_token"])
+    cfg = stage_config(p, variant)
     kwargs = {"seed": ctx.seed, pretrained_key: p[pretrained_key] or None}
     plan = StagePlan(
         stage=stage,

@@ -34,7 +34,8 @@ import numpy as np
 from artifacts.atomic import write_json
 from base.errors import UserError
 from base.ranks import Ranks
-from drive.cache.contract import ROW_KEYS, CacheLayout
+from base.sample import SampleContract
+from drive.cache.contract import ROW_KEYS
 from drive.cache.samples import decode_scene
 from drive.cache.shards import (
     SHARD_META,
@@ -72,7 +73,7 @@ LOGS_FILE = "logs.json"  # per-log records (split, scenes, drops, skip) in a sha
 class BuildConfig:
     """Everything that determines the cache's bytes (besides the logs themselves)."""
 
-    layout: CacheLayout
+    layout: SampleContract
     vae_path: str = ""
     text_encoder_path: str = ""  # local umT5 folder (diffusers Wan2.2 layout); "": the seeded random one
     split_seed: int = 0

@@ -1,9 +1,12 @@
-"""The cached training sample: its keys, shapes, dtypes and value bounds.
+"""The cached sample's storage and its checks: keys per row, value bounds, the torchrl spec.
 
-One sample is one NAVSIM-style scene.  The model reads exactly these keys; the torchrl
-`Composite` spec built here is checked whenever a cache is opened, so a cache written
-for another layout (or damaged) fails with the offending key named instead of a shape
-error deep inside a training step.
+What one sample holds (keys, shapes, dtypes, sizes per model config) is the sample
+contract, `base.sample.SampleContract`; a cache is built for the contract of a model
+config (`ModelConfig.data`, which stages/cache_latents.py hands to the builder) and
+records it in its index.  The torchrl `Composite` spec built here from a contract adds
+value bounds and is checked whenever a cache is opened, so a cache written for another
+contract (or damaged) fails with the offending key named instead of a shape error deep
+inside a training step.
 
 Six keys are stored per row (`ROW_KEYS`).  The seventh, `text_features` (the umT5
 features of the instruction, Wan's cross-attention input), is stored once per distinct
@@ -13,20 +16,11 @@ text in a table; a row's value is the table entry its text index names (`TextRow
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 
 from base.errors import UserError
-
-LATENT_CHANNELS = 48
-SPATIAL_FACTOR = 16
-TEMPORAL_FACTOR = 4
-INSTRUCTION_BYTES = 64
-HISTORY_STEPS = 4
-FUTURE_STEPS = 8
-EGO_STATUS_DIM = 8
-VIEW_ORDER = ("front", "left", "right")
+from base.sample import FUTURE_STEPS, HISTORY_STEPS, SAMPLE_KEYS, SampleContract
 
 # Value bounds: generous physical limits.  They exist to catch garbage (NaN/inf,
 # unit mix-ups such as degrees or centimetres), not to clip real driving.
@@ -36,9 +30,8 @@ ACCEL_MAX = 50.0  # m/s^2
 LATENT_ABS_MAX = 1.0e4  # normalised latents; finite and sane
 TEXT_ABS_MAX = 1.0e4  # umT5 features; finite and sane
 
-ROW_KEYS = ("video_latents", "images", "instruction", "ego_history", "ego_status", "target")
-TEXT_KEY = "text_features"
-SAMPLE_KEYS = ROW_KEYS + (TEXT_KEY,)
+TEXT_KEY = "text_features"  # stored once per distinct text; the other keys once per row
+ROW_KEYS = tuple(k for k in SAMPLE_KEYS if k != TEXT_KEY)
 
 
 class TextRows:
@@ -73,122 +66,12 @@ class TextRows:
         return self.table.element_size()
 
 
-@dataclass(frozen=True)
-class CacheLayout:
-    """Sizes of one cached sample for a model config."""
-
-    name: str
-    frame_hw: tuple[int, int]  # VAE input frames (H, W)
-    image_hw: tuple[int, int]  # VLM images (Hv, Wv)
-    views: tuple[str, ...]  # camera views stored in `images`, in VIEW_ORDER
-    future_frames: int = 8  # F future front frames at 2 Hz after the current one
-    text_dim: int = 4096  # umT5 feature width = the DiT's text_dim
-    text_len: int = 512  # umT5 tokens per text (Wan pads to 512)
-
-    def __post_init__(self) -> None:
-        h, w = self.frame_hw
-        if h % SPATIAL_FACTOR or w % SPATIAL_FACTOR:
-            raise UserError(f"cache layout {self.name!r}: frame size {h}x{w} is not a multiple of {SPATIAL_FACTOR}")
-        if self.future_frames % TEMPORAL_FACTOR:
-            raise UserError(
-                f"cache layout {self.name!r}: future_frames={self.future_frames} is not a multiple of {TEMPORAL_FACTOR}"
-            )
-        unknown = [v for v in self.views if v not in VIEW_ORDER]
-        if unknown or not self.views:
-            raise UserError(f"cache layout {self.name!r}: views {list(self.views)} not a subset of {list(VIEW_ORDER)}")
-        if self.text_dim < 1 or self.text_len < 1:
-            raise UserError(
-                f"cache layout {self.name!r}: text_dim {self.text_dim} and text_len {self.text_len} must be >= 1"
-            )
-
-    @property
-    def latent_frames(self) -> int:
-        return 1 + self.future_frames // TEMPORAL_FACTOR
-
-    @property
-    def clip_frames(self) -> int:
-        return 1 + self.future_frames
-
-    def shapes(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
-        h, w = self.frame_hw
-        hv, wv = self.image_hw
-        return {
-            "video_latents": (
-                (LATENT_CHANNELS, self.latent_frames, h // SPATIAL_FACTOR, w // SPATIAL_FACTOR),
-                torch.float32,
-            ),
-            "images": ((len(self.views), 3, hv, wv), torch.uint8),
-            "instruction": ((INSTRUCTION_BYTES,), torch.uint8),
-            "ego_history": ((HISTORY_STEPS, 3), torch.float32),
-            "ego_status": ((EGO_STATUS_DIM,), torch.float32),
-            "target": ((FUTURE_STEPS, 3), torch.float32),
-            TEXT_KEY: ((self.text_len, self.text_dim), torch.float32),
-        }
-
-    def to_json(self) -> dict:
-        return {
-            "name": self.name,
-            "frame_hw": list(self.frame_hw),
-            "image_hw": list(self.image_hw),
-            "views": list(self.views),
-            "future_frames": self.future_frames,
-            "text_dim": self.text_dim,
-            "text_len": self.text_len,
-        }
-
-    @classmethod
-    def from_json(cls, data: dict) -> CacheLayout:
-        return cls(
-            name=str(data["name"]),
-            frame_hw=tuple(int(x) for x in data["frame_hw"]),
-            image_hw=tuple(int(x) for x in data["image_hw"]),
-            views=tuple(str(v) for v in data["views"]),
-            future_frames=int(data["future_frames"]),
-            text_dim=int(data["text_dim"]),
-            text_len=int(data["text_len"]),
-        )
-
-
-LAYOUTS: dict[str, CacheLayout] = {
-    # text_dim / text_len: the model config's video.text_dim and data.text_len.
-    "tiny": CacheLayout("tiny", (64, 128), (64, 128), ("front",), text_dim=32, text_len=64),
-    "small": CacheLayout("small", (128, 256), (128, 256), VIEW_ORDER, text_dim=64, text_len=64),
-    # Wan2.2 TI2V's 704x1280 video; VLM views at 448x800 (multiples of Qwen3-VL's
-    # 32-pixel merged patch).  Override with the stage params when the model says otherwise.
-    "paper": CacheLayout("paper", (704, 1280), (448, 800), VIEW_ORDER),
-}
-
-
-def layout_for(
-    config: str,
-    frame_hw: tuple[int, int] | None = None,
-    image_hw: tuple[int, int] | None = None,
-    views: int | None = None,
-    text_len: int | None = None,
-) -> CacheLayout:
-    """The layout of a model config, with optional size overrides."""
-    base = LAYOUTS.get(config)
-    if base is None:
-        raise UserError(f"cache layout: unknown model config {config!r}; known: {sorted(LAYOUTS)}")
-    if views is not None and not 1 <= views <= len(VIEW_ORDER):
-        raise UserError(f"cache layout {config!r}: views={views} must be 1..{len(VIEW_ORDER)}")
-    return CacheLayout(
-        name=config,
-        frame_hw=tuple(frame_hw) if frame_hw else base.frame_hw,
-        image_hw=tuple(image_hw) if image_hw else base.image_hw,
-        views=VIEW_ORDER[:views] if views else base.views,
-        future_frames=base.future_frames,
-        text_dim=base.text_dim,
-        text_len=text_len or base.text_len,
-    )
-
-
 def _pose_bounds(steps: int) -> tuple[torch.Tensor, torch.Tensor]:
     high = torch.tensor([POSE_XY_MAX, POSE_XY_MAX, math.pi + 1e-3]).expand(steps, 3).clone()
     return -high, high
 
 
-def sample_spec(layout: CacheLayout):
+def sample_spec(layout: SampleContract):
     """The torchrl spec of one sample (add a leading batch with `.expand(N, ...)`)."""
     from torchrl.data import Bounded, Composite
 
@@ -208,7 +91,7 @@ def sample_spec(layout: CacheLayout):
     )
 
 
-def check_layout(arrays: dict[str, torch.Tensor], layout: CacheLayout, where: str) -> None:
+def check_layout(arrays: dict[str, torch.Tensor], layout: SampleContract, where: str) -> None:
     """Every key present with the layout's per-sample shape and dtype (leading dim free)."""
     spec = sample_spec(layout)
     for key in SAMPLE_KEYS:
@@ -227,7 +110,7 @@ def check_layout(arrays: dict[str, torch.Tensor], layout: CacheLayout, where: st
 
 
 def check_values(
-    arrays: dict[str, torch.Tensor], layout: CacheLayout, where: str, rows: torch.Tensor | None = None
+    arrays: dict[str, torch.Tensor], layout: SampleContract, where: str, rows: torch.Tensor | None = None
 ) -> None:
     """Values inside the spec's bounds (on `rows`, or all rows), plus one-hot commands."""
     spec = sample_spec(layout)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from base.errors import UserError
-from drive.cache.contract import FUTURE_STEPS, HISTORY_STEPS, CacheLayout
+from base.sample import FUTURE_STEPS, HISTORY_STEPS, SampleContract
 from drive.cache.frames import decode_resized
 from drive.logs.scenes import Scene
 
@@ -29,7 +29,7 @@ def _where(scene: Scene, source: str, camera: str, offset: str) -> str:
     return f"{source}: scene {scene.token} camera {camera} at log time {scene.timestamp_ns} ns{offset}"
 
 
-def decode_scene(scene: Scene, layout: CacheLayout, source: str) -> DecodedScene:
+def decode_scene(scene: Scene, layout: SampleContract, source: str) -> DecodedScene:
     """Decode and resize what the sample needs; UserError naming log, camera and time."""
     if "front" not in scene.images:
         raise UserError(f"{source}: scene {scene.token} at log time {scene.timestamp_ns} ns has no front camera")

@@ -21,7 +21,8 @@ import numpy as np
 
 from artifacts.atomic import fsync_dir, fsync_tree, write_json
 from artifacts.hashing import sha256_file
-from drive.cache.contract import ROW_KEYS, CacheLayout
+from base.sample import SampleContract
+from drive.cache.contract import ROW_KEYS
 
 SHARD_META = "shard.json"
 
@@ -62,7 +63,7 @@ class ShardWriter:
 
     root: Path
     index: int
-    layout: CacheLayout
+    layout: SampleContract
     fingerprint: str
     logs: list[str]
     _tmp: Path = field(init=False)
@@ -130,7 +131,7 @@ def clean_partials(root: Path, index: int) -> None:
             shutil.rmtree(leftover, ignore_errors=True)
 
 
-def complete_shard(root: Path, index: int, fingerprint: str, layout: CacheLayout) -> dict | None:
+def complete_shard(root: Path, index: int, fingerprint: str, layout: SampleContract) -> dict | None:
     """The shard's metadata if it is complete, matches `fingerprint` and its files verify."""
     folder = root / shard_name(index)
     try:

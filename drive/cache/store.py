@@ -31,11 +31,11 @@ import torch
 from artifacts.atomic import fsync_dir, tmp_name, write_json
 from artifacts.hashing import CHUNK
 from base.errors import CorruptArtifactError, UserError
+from base.sample import SampleContract
 from drive.cache.contract import (
     ROW_KEYS,
     SAMPLE_KEYS,
     TEXT_KEY,
-    CacheLayout,
     TextRows,
     check_layout,
     check_values,
@@ -74,7 +74,7 @@ def _write_array(path: Path, array: np.ndarray) -> dict:
     }
 
 
-def write_text_table(out_dir: Path, layout: CacheLayout, encoder: FrozenTextEncoder) -> dict:
+def write_text_table(out_dir: Path, layout: SampleContract, encoder: FrozenTextEncoder) -> dict:
     """Encode every distinct instruction of the merged rows once; the index's `text` section.
 
     Texts are the rows' instructions, cleaned as Wan cleans a prompt; the table holds them
@@ -112,7 +112,7 @@ def merge_shards(
     shard_root: Path,
     metas: list[dict],
     out_dir: Path,
-    layout: CacheLayout,
+    layout: SampleContract,
     header: dict,
     text_encoder: FrozenTextEncoder | None = None,
 ) -> dict:
@@ -190,7 +190,7 @@ class LatentCache:
 
     path: Path
     index: dict
-    layout: CacheLayout
+    layout: SampleContract
     arrays: dict[str, torch.Tensor]  # row keys: memory maps; `text_features`: a TextRows view
 
     @classmethod
@@ -216,7 +216,7 @@ class LatentCache:
                 f"expected {FORMAT!r} v{VERSION}"
             )
         try:
-            layout = CacheLayout.from_json(index["layout"])
+            layout = SampleContract.from_json(index["layout"])
             count = int(index["count"])
             keys = index["keys"]
         except (KeyError, TypeError, ValueError) as exc:

@@ -33,7 +33,7 @@ import torch
 
 from artifacts.hashing import sha256_file
 from base.errors import UserError
-from drive.cache.contract import CacheLayout
+from base.sample import SampleContract
 from drive.cache.threads import cpu_threads
 
 RANDOM_TEXT_SEED = 51_200
@@ -175,7 +175,7 @@ def text_encoder_folders(path: str | Path) -> tuple[Path, Path]:
     return enc, tok
 
 
-def check_text_encoder_path(path: str | Path, layout: CacheLayout) -> None:
+def check_text_encoder_path(path: str | Path, layout: SampleContract) -> None:
     """Cheap checks of a pretrained folder (no weights read), so a bad path fails before any work."""
     enc, _ = text_encoder_folders(path)
     try:
@@ -194,7 +194,7 @@ def check_text_encoder_path(path: str | Path, layout: CacheLayout) -> None:
 
 
 def load_text_encoder(
-    path: str | None, layout: CacheLayout, device: str | torch.device = "cpu", threads: int = DEFAULT_CPU_THREADS
+    path: str | None, layout: SampleContract, device: str | torch.device = "cpu", threads: int = DEFAULT_CPU_THREADS
 ) -> FrozenTextEncoder:
     """The local pretrained umT5 at `path`, or the seeded random one when it is empty."""
     device = torch.device(device)

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from base.errors import UserError
-from drive.cache.contract import LATENT_CHANNELS, SPATIAL_FACTOR, TEMPORAL_FACTOR, CacheLayout
+from base.sample import LATENT_CHANNELS, SPATIAL_FACTOR, TEMPORAL_FACTOR, SampleContract
 from drive.cache.threads import cpu_threads
 
 RANDOM_VAE_SEED = 22_050
@@ -92,7 +92,7 @@ def random_vae_config() -> dict:
 
 
 def load_vae(
-    vae_path: str | None, layout: CacheLayout, device: str | torch.device = "cpu", threads: int = DEFAULT_CPU_THREADS
+    vae_path: str | None, layout: SampleContract, device: str | torch.device = "cpu", threads: int = DEFAULT_CPU_THREADS
 ) -> FrozenVae:
     """The local pretrained VAE at `vae_path`, or the seeded random one when it is empty."""
     from diffusers import AutoencoderKLWan
@@ -138,7 +138,9 @@ def _load_pretrained(cls, path: Path):
 
 
 @torch.no_grad()
-def _calibrate(model: torch.nn.Module, layout: CacheLayout, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+def _calibrate(
+    model: torch.nn.Module, layout: SampleContract, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-channel latent mean/std on seeded smooth random clips at the layout's size."""
     gen = torch.Generator().manual_seed(RANDOM_VAE_SEED)
     h, w = layout.frame_hw

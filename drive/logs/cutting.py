@@ -292,7 +292,12 @@ def cut_scenes(
         if t > last_ok:
             drop(FUTURE_MISSING)
             continue
-        if len(gaps) and np.any((gaps[:, 0] < t + WINDOW_NS[1]) & (gaps[:, 1] > t + WINDOW_NS[0])):
+        # The window crosses a gap when it overlaps the gap by more than MATCH_NS, the
+        # tolerance the log-end checks above give: a frame a few ms off its slot at a
+        # gap's edge does not drop the scene, as it would not at the log's ends.
+        if len(gaps) and np.any(
+            (gaps[:, 0] < t + WINDOW_NS[1] - MATCH_NS) & (gaps[:, 1] > t + WINDOW_NS[0] + MATCH_NS)
+        ):
             drop(TIME_GAP)
             continue
         fut = [_nearest(front, t + int(s * SEC)) for s in FUTURE_S]

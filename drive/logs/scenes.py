@@ -15,17 +15,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from base.sample import FUTURE_STEPS, HISTORY_STEPS, INSTRUCTION_BYTES
+from base.sample import STEP_S as SAMPLE_STEP_S
 from drive.logs.vehicle import VehicleParams
 
 COMMANDS = ("left", "straight", "right", "unknown")  # NAVSIM's one-hot order
 SPLITS = ("train", "val", "test")
 SPLIT_FRACTIONS = (0.8, 0.1, 0.1)
 
-HISTORY_S = (-2.0, -1.5, -1.0, -0.5)
-FUTURE_S = tuple(0.5 * (k + 1) for k in range(8))
+# The sample contract's poses (base/sample.py): 4 past at -2.0 ... -0.5 s, 8 future at 0.5 ... 4.0 s.
+HISTORY_S = tuple(-SAMPLE_STEP_S * k for k in range(HISTORY_STEPS, 0, -1))
+FUTURE_S = tuple(SAMPLE_STEP_S * (k + 1) for k in range(FUTURE_STEPS))
 HORIZON_STEPS = 41  # 0.0 ... 4.0 s at 10 Hz
 STEP_S = 0.1
-INSTRUCTION_BYTES = 64
 
 LIGHT_STATES = ("green", "yellow", "red", "unknown")  # codes 0..3 in TrafficLights.states
 

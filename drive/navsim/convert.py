@@ -94,6 +94,7 @@ class ConvertStats:
     skipped_images: dict = field(default_factory=dict)  # reason -> count
     skipped_boxes: dict = field(default_factory=dict)  # reason -> count
     examples: list = field(default_factory=list)  # first few skipped blobs, one line each
+    gap_examples: list = field(default_factory=list)  # first few time gaps, one line each
     frames_without_route: int = 0
     map_elements: dict = field(default_factory=dict)
     # seconds, by phase (TIMES); the location's map read is the importer's, once per process
@@ -195,6 +196,12 @@ def convert_log(
     gaps = steps > 1.5 * FRAME_PERIOD_US
     stats.gaps = int(gaps.sum())
     stats.dropped_source_frames = int(sum(round(d / FRAME_PERIOD_US) - 1 for d in steps[gaps]))
+    for i in np.nonzero(gaps)[0][:5]:
+        a, b = frames[i], frames[i + 1]
+        stats.gap_examples.append(
+            f"{a.log_name}: {round(steps[i] / FRAME_PERIOD_US) - 1} frames missing between frame {a.index} "
+            f"(token {a.token}) and frame {b.index}, {steps[i] / 1e6:.2f} s apart"
+        )
 
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_path.with_name(f".{out_path.name}.partial")

@@ -1,8 +1,12 @@
 """NAVSIM scene-filter YAML (navtrain / navtest style), read with yaml.safe_load.
 
 Of its fields the import uses `log_names` (which logs) and `tokens` (which current
-frames are scenes); the window sizes are read and checked against what our scenes
-need, the Hydra keys (`_target_`, `_convert_`) are ignored.
+frames are scenes).  The window sizes are read and checked against ours: a filter's
+tokens are the current frames of its windows, and the import is built for NAVSIM's
+one-stage window (`num_history_frames` 4, `num_future_frames` 10: navtrain, navtest,
+all_scenes; docs/navsim.md says what our scenes cut from it).  Another window is a
+different benchmark split (the two-stage filters' 16 future frames), refused in one
+line.  The Hydra keys (`_target_`, `_convert_`) are ignored.
 """
 
 from __future__ import annotations
@@ -11,6 +15,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from drive.navsim.source import NavsimError
+
+# NAVSIM's one-stage window, the one our scenes are cut against (SceneFilter's defaults).
+NUM_HISTORY_FRAMES = 4  # the current frame is the 4th: 1.5 s of history
+NUM_FUTURE_FRAMES = 10  # 5 s at 0.5 s; our scenes use the first 4 s (8 poses)
 
 _KNOWN = {
     "_target_",
@@ -72,6 +80,14 @@ def read_scene_filter(path: Path) -> SceneFilter:
 
     if data.get("include_synthetic_scenes"):
         raise NavsimError(f"{path}: include_synthetic_scenes: synthetic (two-stage) scenes are not imported")
+    window = {}
+    for key, ours in (("num_history_frames", NUM_HISTORY_FRAMES), ("num_future_frames", NUM_FUTURE_FRAMES)):
+        window[key] = count(key, ours)
+        if window[key] != ours:
+            raise NavsimError(
+                f"{path}: {key}: {window[key]}, but ours is {ours} (NAVSIM's one-stage window of "
+                f"{NUM_HISTORY_FRAMES} history and {NUM_FUTURE_FRAMES} future frames, as in navtrain and navtest)"
+            )
     return SceneFilter(
-        Path(path), names("log_names"), names("tokens"), count("num_history_frames", 4), count("num_future_frames", 10)
+        Path(path), names("log_names"), names("tokens"), window["num_history_frames"], window["num_future_frames"]
     )

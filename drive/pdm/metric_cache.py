@@ -22,8 +22,8 @@ disjoint logs (round-robin over the sorted names); rank 0 writes the index.
 A scene's `events` are the names of its log's event windows (`LogEntry.event_windows`:
 (event, start_ns, end_ns) on the scenes' clock) that overlap its future horizon
 [t0, t0 + 4 s], both ends included; `stratum` is the log's.  Both are optional in the
-index: a cache written before they existed reads as no events and no stratum, so the
-version stays 2.
+index: a cache written before they existed reads as no events and no stratum.
+Version 3: scenes simulated as NAVSIM simulates them (scene-inputs format 3).
 """
 
 from __future__ import annotations
@@ -71,7 +71,7 @@ from drive.pdm.scorer import with_reference_states
 from pipeline import skips
 
 FORMAT = "brainwam-metric-cache"
-VERSION = 2  # 2: scenes hold the simulated states of PDM-Closed's and the human's plans
+VERSION = 3  # 2: scenes hold the simulated states of PDM-Closed's and the human's plans; 3: NAVSIM's simulation
 INDEX = "index.json"
 SKIPPED = "skipped.json"
 SCENES = "scenes"

@@ -30,14 +30,14 @@ def _machine() -> str:
 
 
 def bench_build(root: Path, logs: int, seconds: float, model: str, encode_batch: int, threads: int) -> dict:
+    from base.sample import sample_contract
     from drive.cache.build import BuildConfig, build_cache
-    from drive.cache.contract import layout_for
     from drive.cache.frames import configure_threads
     from drive.logs.logset import find_logs
     from drive.world import generate
 
     configure_threads()
-    layout = layout_for(model)
+    layout = sample_contract(model)
     t = time.perf_counter()
     generate(
         root / "logs", logs, seconds, 0, 1, width=layout.frame_hw[1], height=layout.frame_hw[0], views=len(layout.views)
@@ -67,11 +67,11 @@ def bench_build(root: Path, logs: int, seconds: float, model: str, encode_batch:
 
 
 def write_random_cache(root: Path, rows: int, model: str) -> Path:
-    from drive.cache.contract import layout_for
+    from base.sample import sample_contract
     from drive.cache.shards import LogSamples, ShardWriter
     from drive.cache.store import merge_shards
 
-    layout = layout_for(model)
+    layout = sample_contract(model)
     rng = np.random.default_rng(0)
     arrays = {}
     for key, (shape, dtype) in layout.shapes().items():

@@ -141,10 +141,10 @@ def build_inputs(root: Path, logs: int) -> dict:
     import model
     from artifacts.store import Store
     from drive.cache.build import BuildConfig, build_cache
-    from drive.cache.contract import LAYOUTS
     from drive.logs.logset import find_logs
     from drive.pdm.metric_cache import MetricCacheConfig, build_metric_cache
     from drive.world.writer import generate
+    from model import get_config
     from pipeline.program import InputArtifact
     from stages.model_io import save_model
 
@@ -152,7 +152,12 @@ def build_inputs(root: Path, logs: int) -> dict:
     generate(root / "logs", logs=logs, seconds=7.5, seed=0)
     found = find_logs(root / "logs")
     build_cache(
-        found, root / "latent", root / "latent-shards", BuildConfig(LAYOUTS["tiny"]), input_digest="b", echo=quiet
+        found,
+        root / "latent",
+        root / "latent-shards",
+        BuildConfig(get_config("tiny").data),
+        input_digest="b",
+        echo=quiet,
     )
     build_metric_cache(
         found, root / "metric", root / "metric-parts", MetricCacheConfig(splits=("train", "val", "test")), echo=quiet

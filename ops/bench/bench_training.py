@@ -90,16 +90,16 @@ def build(config: str, stage: str, mode: str | None = None):
 
 def make_cache(root: Path) -> Path:
     from drive.cache.build import BuildConfig, build_cache
-    from drive.cache.contract import LAYOUTS
     from drive.logs.logset import find_logs
     from drive.world.writer import generate
+    from model import get_config
 
     generate(root / "logs", logs=4, seconds=12.0, seed=0)
     build_cache(
         find_logs(root / "logs"),
         root / "latent",
         root / "shards",
-        BuildConfig(LAYOUTS["tiny"]),
+        BuildConfig(get_config("tiny").data),
         input_digest="bench",
         echo=lambda msg: None,
     )

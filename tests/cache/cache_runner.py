@@ -16,8 +16,8 @@ from cache_scenes import FixtureReader  # noqa: E402
 
 from base.errors import UserError  # noqa: E402
 from drive.cache.build import BuildConfig, build_cache  # noqa: E402
-from drive.cache.contract import LAYOUTS  # noqa: E402
 from drive.cache.frames import configure_threads  # noqa: E402
+from model import get_config  # noqa: E402
 
 
 def main() -> int:
@@ -35,7 +35,7 @@ def main() -> int:
             logs,
             args.out,
             args.shards,
-            BuildConfig(LAYOUTS["tiny"], on_bad_log=args.mode),
+            BuildConfig(get_config("tiny").data, on_bad_log=args.mode),
             input_digest="fixture",
             reader=FixtureReader(die_at=args.die_at),
         )

@@ -15,17 +15,18 @@ import torch
 
 from base.errors import UserError
 from drive.cache.build import BuildConfig, build_cache
-from drive.cache.contract import LAYOUTS, check_layout, decode_instruction
+from drive.cache.contract import check_layout, decode_instruction
 from drive.cache.frames import decode_resized
 from drive.cache.shards import shard_name
 from drive.cache.store import LatentCache
 from drive.cache.vae import load_vae
 from drive.logs.logset import LogSet
+from model import get_config
 from tests.cache.cache_scenes import SCENES_PER_LOG, FixtureReader, make_scene, write_logs
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent.parent
-TINY = LAYOUTS["tiny"]
+TINY = get_config("tiny").data
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +83,7 @@ def test_build_stores_every_contract_key_from_the_scenes(tmp_path, vae):
 
 
 def test_small_layout_keeps_three_views_in_order(tmp_path):
-    layout = LAYOUTS["small"]
+    layout = get_config("small").data
     small_vae = load_vae(None, layout)
     logs = write_logs(tmp_path / "logs", ["log-a"])
     build_cache(
@@ -107,7 +108,7 @@ def test_small_layout_keeps_three_views_in_order(tmp_path):
 def test_missing_view_is_an_error_naming_the_camera_in_either_mode(tmp_path, vae, mode):
     # The log passed the shared contract: skipping it here alone would make the caches disagree.
     logs = write_logs(tmp_path / "logs", ["log-a", "log-b"])
-    config = BuildConfig(LAYOUTS["small"], on_bad_log=mode)
+    config = BuildConfig(get_config("small").data, on_bad_log=mode)
     with pytest.raises(UserError, match="log-a.mcap: scene .* has no left camera"):
         build_cache(
             logs,

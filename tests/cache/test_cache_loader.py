@@ -9,12 +9,13 @@ import pytest
 import torch
 
 from base.errors import UserError
-from drive.cache.contract import LAYOUTS, ROW_KEYS, SAMPLE_KEYS
+from drive.cache.contract import ROW_KEYS, SAMPLE_KEYS
 from drive.cache.loader import CacheLoader, epoch_seed
 from drive.cache.shards import LogSamples, ShardWriter
 from drive.cache.store import LatentCache, merge_shards
+from model import get_config
 
-TINY = LAYOUTS["tiny"]
+TINY = get_config("tiny").data
 ROWS = 24
 
 

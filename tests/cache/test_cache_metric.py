@@ -143,13 +143,14 @@ def test_corrupt_or_unknown_scene_files_name_the_file(tmp_path):
     with pytest.raises(UserError, match="no scene with token 'nope'"):
         cache.load("nope")
     (out / "index.json").write_text(json.dumps({"format": "other", "version": 1}))
-    with pytest.raises(UserError, match="format 'other' v1, expected 'brainwam-metric-cache' v2$"):
+    with pytest.raises(UserError, match="format 'other' v1, expected 'brainwam-metric-cache' v3$"):
         MetricCache(out)
 
 
 def test_an_older_cache_is_refused_in_one_line(tmp_path):
-    # Version 1 held no simulated reference states: its index and its scene files are
-    # both refused, each with one line saying what to do.
+    # Version 1 held no simulated reference states (and version 2 not NAVSIM's
+    # simulation): its index and its scene files are both refused, each with one line
+    # saying what to do.
     _, out = build(tmp_path, [VAL])
     cache = MetricCache(out)
     token = cache.tokens[0]
@@ -161,13 +162,13 @@ def test_an_older_cache_is_refused_in_one_line(tmp_path):
     with pytest.raises(
         UserError,
         match=r"^x\.safetensors: header\.format: scene inputs of format 1, this scorer "
-        r"reads format 2: rebuild the metric cache$",
+        r"reads format 3: rebuild the metric cache$",
     ) as err:
         SceneInputs.from_arrays(arrays, {**header, "format": 1}, where="x.safetensors")
     assert "\n" not in str(err.value)
     index = json.loads((out / "index.json").read_text())
     (out / "index.json").write_text(json.dumps({**index, "version": 1}))
-    with pytest.raises(UserError, match=r"v1, expected 'brainwam-metric-cache' v2 \(an older cache: rebuild it") as err:
+    with pytest.raises(UserError, match=r"v1, expected 'brainwam-metric-cache' v3 \(an older cache: rebuild it") as err:
         MetricCache(out)
     assert "\n" not in str(err.value) and path.exists()
 

@@ -14,7 +14,7 @@ import torch
 
 from base.errors import UserError
 from drive.cache.build import BuildConfig, build_cache
-from drive.cache.contract import LAYOUTS, ROW_KEYS, TEXT_KEY
+from drive.cache.contract import ROW_KEYS, TEXT_KEY
 from drive.cache.shards import LogSamples, ShardWriter
 from drive.cache.store import TEXT_FEATURES, TEXT_INDEX, LatentCache, merge_shards
 from drive.cache.text import (
@@ -26,9 +26,10 @@ from drive.cache.text import (
     text_digest,
 )
 from drive.logs.scenes import instruction_bytes
+from model import get_config
 from tests.cache.cache_scenes import FixtureReader, write_logs
 
-TINY = LAYOUTS["tiny"]
+TINY = get_config("tiny").data
 TEXTS = ["turn left at the next junction", "go straight", "turn right after the crosswalk"]
 
 
@@ -138,7 +139,7 @@ def test_bad_text_encoder_folders_are_one_line_errors(tmp_path, encoder):
         check_text_encoder_path(tmp_path / "empty", TINY)
     root = save_text_encoder(encoder, tmp_path / "wan")
     with pytest.raises(UserError, match="d_model is 32, the small model's text_dim is 64"):
-        check_text_encoder_path(root, LAYOUTS["small"])
+        check_text_encoder_path(root, get_config("small").data)
     shutil.rmtree(root / "tokenizer")
     with pytest.raises(UserError, match="no tokenizer files"):
         check_text_encoder_path(root, TINY)
@@ -228,13 +229,12 @@ def test_another_text_encoder_reuses_every_shard_and_changes_only_the_text_table
     assert "text_encoder_path" not in b.index["build"]  # a path is no part of the bytes
 
 
-def test_layout_text_sizes_are_the_model_configs():
-    from model import get_config
-
+def test_the_cached_text_sizes_are_the_dits():
     for name in ("tiny", "small", "paper"):
         cfg = get_config(name)
-        assert (LAYOUTS[name].text_dim, LAYOUTS[name].text_len) == (cfg.video.text_dim, cfg.data.text_len), name
-    assert (LAYOUTS["paper"].text_dim, LAYOUTS["paper"].text_len) == (4096, 512)  # umT5-xxl, Wan's 512
+        assert cfg.data.text_dim == cfg.video.text_dim, name
+    paper = get_config("paper").data
+    assert (paper.text_dim, paper.text_len) == (4096, 512)  # umT5-xxl, Wan's 512
 
 
 # ------------------------------------------------------------------------ through the engine

@@ -49,10 +49,10 @@ def make_ctx(program, params: dict, inputs: dict[str, InputArtifact], out: Path,
 def eval_data(tmp_path_factory) -> EvalData:
     import model
     from drive.cache.build import BuildConfig, build_cache
-    from drive.cache.contract import LAYOUTS
     from drive.logs.logset import find_logs
     from drive.pdm.metric_cache import MetricCacheConfig, build_metric_cache
     from drive.world.writer import generate
+    from model import get_config
     from stages.model_io import save_model
 
     root = tmp_path_factory.mktemp("evaldata")
@@ -60,7 +60,12 @@ def eval_data(tmp_path_factory) -> EvalData:
     logs = find_logs(root / "logs")
     quiet = lambda msg: None  # noqa: E731
     build_cache(
-        logs, root / "latent", root / "latent-shards", BuildConfig(LAYOUTS["tiny"]), input_digest="t", echo=quiet
+        logs,
+        root / "latent",
+        root / "latent-shards",
+        BuildConfig(get_config("tiny").data),
+        input_digest="t",
+        echo=quiet,
     )
     build_metric_cache(
         logs, root / "metric", root / "metric-parts", MetricCacheConfig(splits=("train", "val", "test")), echo=quiet

@@ -102,6 +102,27 @@ def test_no_import_cycle():
     assert not cycles, "import cycles:\n" + "\n".join(cycles)
 
 
+# base/sample.py, the sample contract, sits on the ground floor so that model/ and drive/
+# can both import it (neither may import the other); it is the domain's, so the
+# domain-free floors never import it.
+SAMPLE_CONTRACT = "base.sample"
+DOMAIN_FREE = {"base", "artifacts", "pipeline"}
+
+
+def test_only_the_domain_imports_the_sample_contract():
+    known = modules()
+    wrong = sorted(
+        f"{path.relative_to(ROOT)}:{line}: {module} imports {target}"
+        for module, path in known.items()
+        if unit(module) in DOMAIN_FREE and module != SAMPLE_CONTRACT
+        for target, line in imports(path, known)
+        if target == SAMPLE_CONTRACT
+    )
+    assert not wrong, "domain-free modules import the sample contract:\n" + "\n".join(wrong)
+    importers = {unit(m) for m, p in known.items() for t, _ in imports(p, known) if t == SAMPLE_CONTRACT}
+    assert {"model", "drive.cache"} <= importers  # the two sides it is shared between
+
+
 @pytest.mark.parametrize("package", PACKAGES)
 def test_every_module_belongs_to_a_documented_unit(package):
     assert all(unit(m) in ALLOWED for m in modules() if m.split(".")[0] == package)

@@ -9,7 +9,7 @@ from model.batch import encode_instruction
 def test_random_batch_matches_spec(tiny_cfg):
     b = random_batch(tiny_cfg, 3, torch.Generator().manual_seed(1))
     assert validate_batch(b, tiny_cfg) == 3
-    for key, (dtype, shape) in batch_spec(tiny_cfg).items():
+    for key, (shape, dtype) in batch_spec(tiny_cfg).shapes().items():
         assert b[key].dtype == dtype and tuple(b[key].shape) == (3, *shape)
     # physically sensible: the future path moves forward, 4 s at >= 5 m/s
     assert (b["target"][:, -1, 0] > 15).all()

@@ -64,9 +64,9 @@ def decoder_count(cfg) -> int:
 
 def test_data_shapes_per_config():
     tiny, small, paper = (get_config(n).data for n in ("tiny", "small", "paper"))
-    assert tiny.latent_shape == (48, 3, 4, 8) and tiny.views == 1 and tiny.image_hw == (64, 128)
-    assert small.latent_shape == (48, 3, 8, 16) and small.views == 3 and small.image_hw == (128, 256)
-    assert paper.latent_shape == (48, 3, 44, 80)
+    assert tiny.latent_shape == (48, 3, 4, 8) and tiny.views == ("front",) and tiny.image_hw == (64, 128)
+    assert small.latent_shape == (48, 3, 8, 16) and small.num_views == 3 and small.image_hw == (128, 256)
+    assert paper.latent_shape == (48, 3, 44, 80) and paper.num_views == 3 and paper.image_hw == (448, 800)
     assert tiny.ego_dim == 4 * 3 + 8 and tiny.instruction_len == 64
 
 
@@ -163,3 +163,63 @@ def test_bad_config_values_are_user_errors():
     with pytest.raises(UserError, match="video_shift"):
         tiny = get_config("tiny")
         dataclasses.replace(tiny, flow=dataclasses.replace(tiny.flow, video_shift=0.0))
+
+
+def test_the_paper_sample_sizes_follow_the_patch_rules():
+    """Frames: whole DiT tokens (VAE stride 16 x patch 2 = 32 px).  VLM views: whole merged
+    Qwen3-VL patches (16 px x 2 x 2 = 32 px) at a NAVSIM camera's 16:9, the size Qwen3-VL's
+    own processor gives a 1920 x 1080 frame at 350 tokens, and one it leaves as it is."""
+    from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import smart_resize
+
+    cfg = get_config("paper")
+    d = cfg.data
+    assert (d.frame_hw, d.image_hw, d.views) == ((704, 1280), (448, 800), ("front", "left", "right"))
+    token = 16 * cfg.video.patch_size[1]
+    merged = cfg.vlm.patch_size * cfg.vlm.spatial_merge_size
+    assert (token, merged) == (32, 32)
+    assert (d.frame_hw[0] // token, d.frame_hw[1] // token) == (22, 40)  # DiT tokens per latent frame
+    assert (d.image_hw[0] // merged, d.image_hw[1] // merged) == (14, 25)  # 350 VLM tokens per view
+    assert smart_resize(1080, 1920, factor=merged, max_pixels=360_000) == d.image_hw
+    assert smart_resize(*d.image_hw, factor=merged, min_pixels=65_536, max_pixels=16_777_216) == d.image_hw
+    assert abs((d.image_hw[1] / d.image_hw[0]) / (1920 / 1080) - 1) < 0.005  # the camera's aspect, within 0.5 %
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (dict(image_hw=(432, 800)), "image size 432x800 is not a multiple of 32"),
+        (dict(frame_hw=(704, 1264)), r"frame size 704x1264 is not a multiple of 32x32"),
+        (dict(text_dim=2048), "data.text_dim 2048 is not the DiT's text_dim 4096"),
+    ],
+)
+def test_a_sample_that_does_not_fit_the_networks_is_refused(change, message):
+    cfg = get_config("paper")
+    with pytest.raises(UserError, match=message):
+        dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, **change))
+
+
+def test_a_recorded_data_shape_is_rebuilt_as_its_sample_contract():
+    """model.json written before base/sample.py recorded DataShape: a view count and
+    NAVSIM's fixed sizes as fields."""
+    from stages.model_io import _plain, config_from_dict
+
+    cfg = get_config("tiny")
+    old = _plain(cfg)
+    old["data"] = {
+        "frame_hw": [64, 128],
+        "future_frames": 8,
+        "views": 1,
+        "image_hw": [64, 128],
+        "instruction_len": 64,
+        "text_len": 64,
+        "history": 4,
+        "status_dim": 8,
+        "waypoints": 8,
+        "waypoint_interval_s": 0.5,
+        "pose_dim": 3,
+        "latent_channels": 48,
+    }
+    assert config_from_dict(with_legacy_fields(old), type(cfg), "model_config") == cfg
+    old["data"]["waypoints"] = 6
+    with pytest.raises(UserError, match=r"model_config.data.waypoints: recorded 6, the sample contract fixes 8"):
+        with_legacy_fields(old)

@@ -4,7 +4,6 @@ import pytest
 import torch
 
 from base.errors import UserError
-from drive.cache.contract import LAYOUTS
 from drive.cache.text import load_text_encoder
 from model import build, get_config, random_batch, validate_batch
 from model.batch import INSTRUCTIONS, encode_instruction
@@ -70,7 +69,7 @@ def test_the_features_are_part_of_the_batch_contract(tiny_cfg, tiny_batch):
 
 def test_the_cache_encoder_feeds_the_dit_and_the_stage_loss_trains_its_text_projection(tiny_cfg, tiny_batch):
     """Features from the umT5 the latent cache uses (drive/cache/text.py) fit the model."""
-    encoder = load_text_encoder(None, LAYOUTS["tiny"])
+    encoder = load_text_encoder(None, get_config("tiny").data)
     texts = [bytes(r.tolist()).rstrip(b"\0").decode() for r in tiny_batch["instruction"]]
     feats, _ = encoder.encode(texts)
     batch = {**tiny_batch, "text_features": feats}

@@ -144,6 +144,10 @@ def test_skipped_logs_are_printed_and_all_bad_exits_2(tmp_path, cli):
 
 def test_builtin_navsim_spec_plans_on_the_fixture(dataset, tmp_path, cli):
     filt = F.write_scene_filter(tmp_path / "navtest.yaml", list(dataset.logs.values()))
+    # planning checks that the pretrained folders exist (not what they hold)
+    folders = ("cache_latents.vae_path", "cache_latents.text_encoder_path")
+    folders += ("train_wam.pretrained_video", "train_vla.pretrained_vlm")
+    pretrained = [arg for key in folders for arg in ("--set", f"{key}={tmp_path}")]
     res = cli(
         "plan",
         "navsim",
@@ -153,6 +157,7 @@ def test_builtin_navsim_spec_plans_on_the_fixture(dataset, tmp_path, cli):
         "navsim_logs.split=mini",
         "--set",
         f"navsim_logs.scene_filter={filt}",
+        *pretrained,
         "--json",
     )
     assert res.rc == 0, res.err

@@ -80,8 +80,9 @@ def test_two_files_of_one_log_and_a_missing_folder_are_bad_input(tmp_path, cli):
     assert cli("artifacts", "--json").json() == []
 
     missing = _spec(tmp_path, tmp_path / "x", "nope.toml")
-    res = cli("run", missing, "--json")
-    assert res.rc == 2 and "is not a folder of logs" in res.json()["stages"]["logs"]["reason"]
+    res = cli("run", missing, "--json")  # refused before the stage starts (pipeline/plan.py: check_preflight)
+    assert res.rc == 2 and res.out == ""
+    assert res.err.strip() == f"error: {missing}: stages.logs.params.path: {tmp_path / 'x'}: no such folder"
 
 
 def test_a_source_that_changes_during_the_copy_is_an_error(tmp_path, monkeypatch):

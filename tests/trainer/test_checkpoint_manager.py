@@ -170,3 +170,79 @@ def test_split_and_join_keep_non_tensor_values_out_of_dcp():
     assert torch.equal(back["state"]["w"]["buf"], torch.ones(2))
     with pytest.raises(TypeError):
         split_tensors({"x": object()})
+
+
+def _flip_byte(path, offset=None):
+    data = bytearray(path.read_bytes())
+    i = len(data) // 2 if offset is None else offset
+    data[i] ^= 0x01
+    path.write_bytes(bytes(data))
+
+
+def test_commit_records_every_files_digest(tmp_path):
+    from artifacts.checkpoint import checkpoint_problems
+    from artifacts.hashing import sha256_file
+
+    model, opt, sched = make()
+    folder = CheckpointManager(tmp_path, save_every=5).save(5, model=model, optimizer=opt, scheduler=sched)
+    files = json.loads((folder / COMMIT_FILE).read_text())["files"]
+    assert set(files) == {".metadata", "__0_0.distcp", STATE_FILE}
+    for name, meta in files.items():
+        assert meta == {"sha256": sha256_file(folder / name), "size": (folder / name).stat().st_size}
+    assert checkpoint_problems(folder) == []
+    _flip_byte(folder / "__0_0.distcp")
+    assert checkpoint_problems(folder) == [f"{folder / '__0_0.distcp'}: sha256 mismatch (content changed)"]
+
+
+def test_resume_step_sets_damaged_checkpoints_aside_and_falls_back(tmp_path):
+    model, opt, sched = make()
+    mgr = CheckpointManager(tmp_path, save_every=5, keep_last=3)
+    for step in (5, 10, 15):
+        mgr.save(step, model=model, optimizer=opt, scheduler=sched)
+    _flip_byte(mgr.step_dir(15) / "__0_0.distcp")
+    meta = mgr.step_dir(10) / ".metadata"
+    meta.write_bytes(meta.read_bytes()[:-7])  # truncated
+    size = meta.stat().st_size
+    lines: list[str] = []
+    assert mgr.resume_step(log=lines.append) == 5
+    assert lines == [
+        f"checkpoint {mgr.step_dir(15)} is damaged: {mgr.step_dir(15) / '__0_0.distcp'}: sha256 mismatch "
+        "(content changed); set aside as step-000000015.damaged",
+        f"checkpoint {mgr.step_dir(10)} is damaged: {meta}: size {size} != recorded {size + 7}; "
+        "set aside as step-000000010.damaged",
+        "resuming from step 5, the newest intact checkpoint",
+    ]
+    assert mgr.complete_steps() == [5]
+    assert (tmp_path / "step-000000015.damaged").is_dir()
+    # The restored state is step 5's, exactly.
+    model2, opt2, sched2 = fresh()
+    mgr.load(5, model=model2, optimizer=opt2, scheduler=sched2)
+    for a, b in zip(model.parameters(), model2.parameters()):
+        assert torch.equal(a, b)
+    # The next start clears what was set aside.
+    mgr.prepare()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["step-000000005"]
+
+
+def test_resume_step_without_an_intact_checkpoint_starts_from_scratch(tmp_path):
+    model, opt, sched = make()
+    mgr = CheckpointManager(tmp_path, save_every=5)
+    mgr.save(5, model=model, optimizer=opt, scheduler=sched)
+    (mgr.step_dir(5) / STATE_FILE).unlink()
+    lines: list[str] = []
+    assert mgr.resume_step(log=lines.append) is None
+    assert lines[0].endswith(f"{mgr.step_dir(5) / STATE_FILE}: missing; set aside as step-000000005.damaged")
+    assert lines[1] == "no intact checkpoint left: starting from step 0"
+    assert CheckpointManager(tmp_path / "empty").resume_step(log=lines.append) is None and len(lines) == 2
+
+
+def test_a_checkpoint_without_digests_is_not_resumed_from(tmp_path):
+    model, opt, sched = make()
+    mgr = CheckpointManager(tmp_path, save_every=5)
+    folder = mgr.save(5, model=model, optimizer=opt, scheduler=sched)
+    commit = json.loads((folder / COMMIT_FILE).read_text())
+    del commit["files"]
+    (folder / COMMIT_FILE).write_text(json.dumps(commit))
+    lines: list[str] = []
+    assert mgr.resume_step(log=lines.append) is None
+    assert "no file digests" in lines[0]

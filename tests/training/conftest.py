@@ -96,10 +96,10 @@ def cache_dir(tmp_path_factory) -> Path:
     """4 generated logs of 7.5 s (12 train and 4 val scenes) cached for the tiny model;
     beside it (`metric_dir`) the metric cache of the 4 val scenes."""
     from drive.cache.build import BuildConfig, build_cache
-    from drive.cache.contract import LAYOUTS
     from drive.logs.logset import LogSet, find_logs
     from drive.pdm.metric_cache import MetricCacheConfig, build_metric_cache
     from drive.world.writer import generate
+    from model import get_config
 
     root = tmp_path_factory.mktemp("trainingdata")
     generate(root / "logs", logs=4, seconds=7.5, seed=0)
@@ -111,7 +111,12 @@ def cache_dir(tmp_path_factory) -> Path:
         {n: found[n] for n in names}, splits={n: ("val" if n == names[-1] else "train") for n in names}
     )
     build_cache(
-        logs, root / "latent", root / "shards", BuildConfig(LAYOUTS["tiny"]), input_digest="t", echo=lambda msg: None
+        logs,
+        root / "latent",
+        root / "shards",
+        BuildConfig(get_config("tiny").data),
+        input_digest="t",
+        echo=lambda msg: None,
     )
     build_metric_cache(
         logs, root / "metric", root / "metric-parts", MetricCacheConfig(splits=("val",)), echo=lambda m: None

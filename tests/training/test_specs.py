@@ -69,9 +69,18 @@ def test_tiny_spec_runs_the_whole_pipeline_with_two_rank_training(cli):
     assert res.rc == 0, res.err
 
 
-def test_navsim_spec_validates_and_carries_the_paper_recipe(cli):
-    res = cli("plan", "navsim", "--json")  # a fresh store: the logs are imported first
-    assert res.rc == 0, res.err
+def test_navsim_spec_validates_and_carries_the_paper_recipe(cli, tmp_path):
+    # The cluster's paths, here: planning checks they exist (tests/pipeline/test_preflight.py).
+    root = tmp_path / "navsim"
+    for sub in ("navsim_logs/trainval", "sensor_blobs/trainval", "maps"):
+        (root / sub).mkdir(parents=True)
+    (tmp_path / "navtrain.yaml").write_text("tokens: null\n")
+    here = [f"navsim_logs.root={root}", f"navsim_logs.scene_filter={tmp_path / 'navtrain.yaml'}"]
+    for key in ("vae_path", "text_encoder_path"):
+        here.append(f"cache_latents.{key}={tmp_path}")
+    here += [f"train_wam.pretrained_video={tmp_path}", f"train_vla.pretrained_vlm={tmp_path}"]
+    res = cli("plan", "navsim", "--json", *(arg for item in here for arg in ("--set", item)))
+    assert res.rc == 0, res.err  # a fresh store: the logs are imported first
     planned = res.json()["stages"]
     assert planned["navsim_logs"]["action"] == "run"
     for name in TRAINING:
