@@ -13,7 +13,6 @@ they do in NAVSIM.
 from __future__ import annotations
 
 import numpy as np
-from scipy.interpolate import interp1d
 
 from drive.pdm.geometry import local_to_global, principal_value
 from drive.pdm.inputs import N_STATE, SIM_DT_S, SIM_STEPS, EgoState, SceneInputError
@@ -31,15 +30,30 @@ def reference_states(
     start = ego.to_array()
     interval_s = float(interval_s)
     t0_s = t0_us * 1e-6
-    stamps = (np.arange(0.0, len(plan) * interval_s, interval_s) + interval_s + t0_s).tolist()
-    knots_us = [t0_us] + [int(t * 1e6) for t in stamps][: len(plan)]
+    stamps = np.arange(0.0, len(plan) * interval_s, interval_s) + interval_s + t0_s
+    knots_us = np.concatenate([[t0_us], _truncated_us(stamps)[: len(plan)]]).astype(np.float64)
     poses = np.concatenate([start[None, :3], local_to_global(plan, start[:3])], axis=0)[: len(knots_us)]
-    horizon_s = (steps - 1) * SIM_DT_S
-    query_s = np.arange(0.0, horizon_s + SIM_DT_S, SIM_DT_S)[:steps] + t0_s
-    query_us = np.clip([int(t * 1e6) for t in query_s.tolist()], knots_us[0], knots_us[-1])
+    poses[:, 2] = np.unwrap(poses[:, 2])
+    query_s = np.arange(0.0, (steps - 1) * SIM_DT_S + SIM_DT_S, SIM_DT_S)[:steps] + t0_s
+    query_us = np.clip(_truncated_us(query_s), knots_us[0], knots_us[-1])
     out = np.zeros((steps, N_STATE))
-    out[:, :2] = interp1d(knots_us, poses[:, :2], axis=0)(query_us)
-    out[:, 2] = principal_value(interp1d(knots_us, np.unwrap(poses[:, 2]), axis=0)(query_us))
+    out[:, :3] = _linear(knots_us, poses, query_us)
+    out[:, 2] = principal_value(out[:, 2])
     # The t0 row holds the current dynamics; the tracker reads only the poses of the rest.
     out[0, 3:] = start[3:]
     return out
+
+
+def _truncated_us(times_s: np.ndarray) -> np.ndarray:
+    """`int(t * 1e6)` of each time (truncation toward zero), as float64 microseconds."""
+    return np.trunc(times_s * 1e6)
+
+
+def _linear(x: np.ndarray, y: np.ndarray, x_new: np.ndarray) -> np.ndarray:
+    """scipy's `interp1d(x, y, axis=0)(x_new)` (linear), operation for operation: the
+    segment from a left-sided search, slope (y_hi - y_lo) / (x_hi - x_lo) times
+    (x_new - x_lo) plus y_lo (tests/pdm/test_navsim_simulation.py checks the bits)."""
+    hi = np.clip(np.searchsorted(x, x_new), 1, len(x) - 1)
+    lo = hi - 1
+    slope = (y[hi] - y[lo]) / (x[hi] - x[lo])[:, None]
+    return slope * (x_new - x[lo])[:, None] + y[lo]

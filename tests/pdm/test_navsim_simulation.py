@@ -114,3 +114,19 @@ def test_footprint_rounds_as_nuplan():
     # The plain rotation rounds differently for some of these poses: the test can tell.
     fwd_left = center + hl * np.stack([np.cos(h), np.sin(h)], -1) + hw * np.stack([-np.sin(h), np.cos(h)], -1)
     assert (fwd_left != pts[:, 0]).any()
+
+
+def test_interpolation_is_scipys_to_the_bit():
+    from scipy.interpolate import interp1d
+
+    from drive.pdm.trajectory import _linear
+
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        knots = np.concatenate([[0.0], np.cumsum(rng.integers(1, 600_000, 8))]).astype(float) + 1.7e15
+        y = rng.normal(0, 50, (9, 3))
+        query = np.clip(np.sort(rng.uniform(knots[0], knots[-1], 41)).round(), knots[0], knots[-1])
+        query[0], query[-1] = knots[0], knots[-1]
+        np.testing.assert_array_equal(_linear(knots, y, query), interp1d(knots, y, axis=0)(query))
+        ints = knots.astype(np.int64)
+        np.testing.assert_array_equal(_linear(knots, y, query), interp1d(ints, y, axis=0)(query.astype(np.int64)))
