@@ -21,7 +21,10 @@ tensors only (model, optimizer tensors, per-rank state under `rank{r}.` keys); e
 non-tensor value goes to state.json, so loading never unpickles a stored value.
 Retention deletes the oldest complete folders only after a newer one has committed,
 renaming each to `.deleting` first so a crash mid-delete never leaves a folder that
-looks complete but is missing files.
+looks complete but is missing files.  Under an engine (`registered_by_engine`) it deletes
+only folders the engine has registered, as said by `registered/step-N.json` beside them
+(written by the engine after the store holds the copy, naming the digest of the
+folder's COMMITTED.json); an unregistered one is kept, however many that makes.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ import errno
 import json
 import re
 import shutil
+import sys
 import time
 import warnings
 from dataclasses import dataclass
@@ -46,6 +50,7 @@ STEP_DIR_RE = re.compile(r"^step-(\d{9})$")
 LEFTOVER_SUFFIXES = (".partial", ".deleting", ".damaged")
 DAMAGED_SUFFIX = ".damaged"
 STATE_FORMAT = 1
+REGISTERED_DIR = "registered"  # beside the step folders: files inside one would change its digests
 
 
 class CheckpointError(UserError):
@@ -91,6 +96,51 @@ def checkpoint_problems(folder: Path | str) -> list[str]:
     problems = check_files(folder, files, None)
     # COMMITTED.json itself is not in its own list.
     return [p for p in problems if not p.startswith(f"{folder / COMMIT_FILE}:")]
+
+
+def _registration_path(checkpoint_dir: Path | str, step: int) -> Path:
+    return Path(checkpoint_dir) / REGISTERED_DIR / f"{step_name(step)}.json"
+
+
+def _commit_digest(folder: Path) -> str | None:
+    import hashlib
+
+    try:
+        return hashlib.sha256((folder / COMMIT_FILE).read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def mark_registered(checkpoint_dir: Path | str, step: int, artifact_id: str | None, damaged: str | None = None) -> bool:
+    """The engine's word that it is done with `step-N` (registered as `artifact_id`, or
+    found damaged and never to be registered): retention may delete it.  The marker names
+    the digest of the folder's COMMITTED.json, so it never speaks for a later folder of
+    the same step.  A no-op when the folder is gone or already marked; False when the
+    marker could not be written (a full disk): the folder is kept, the engine tries again."""
+    folder = step_dir(checkpoint_dir, step)
+    commit = _commit_digest(folder)
+    if commit is None or is_registered(checkpoint_dir, step):
+        return True
+    record = {"step": step, "commit": commit, "id": artifact_id}
+    if damaged is not None:
+        record["damaged"] = damaged
+    path = _registration_path(checkpoint_dir, step)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_json(path, record)
+    except OSError:
+        return False
+    return True
+
+
+def is_registered(checkpoint_dir: Path | str, step: int) -> bool:
+    """Whether the engine has marked this very `step-N` folder (see `mark_registered`)."""
+    try:
+        record = json.loads(_registration_path(checkpoint_dir, step).read_text())
+    except (OSError, ValueError):
+        return False
+    commit = _commit_digest(step_dir(checkpoint_dir, step))
+    return isinstance(record, dict) and commit is not None and record.get("commit") == commit
 
 
 def _dist():
@@ -246,7 +296,15 @@ class CheckpointManager:
     it works as a single rank.
     """
 
-    def __init__(self, checkpoint_dir: Path | str, save_every: int = 3000, keep_last: int = 2):
+    def __init__(
+        self,
+        checkpoint_dir: Path | str,
+        save_every: int = 3000,
+        keep_last: int = 2,
+        *,
+        registered_by_engine: bool = False,
+        log=None,
+    ):
         if int(save_every) < 1:
             raise UserError(f"checkpoint save_every must be >= 1, got {save_every}")
         if int(keep_last) < 2:
@@ -255,6 +313,10 @@ class CheckpointManager:
         self.dir = Path(checkpoint_dir)
         self.save_every = int(save_every)
         self.keep_last = int(keep_last)
+        # An engine registers each checkpoint: retention then deletes only registered ones.
+        self.registered_by_engine = bool(registered_by_engine)
+        self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
+        self._kept_most = 0  # the most unregistered folders retention has kept at once
         dist = _dist()
         self.rank = dist.get_rank() if dist else 0
         self.world_size = dist.get_world_size() if dist else 1
@@ -333,13 +395,24 @@ class CheckpointManager:
         return removed
 
     def _retire(self) -> list[int]:
-        """Delete the oldest complete checkpoints beyond keep_last (rank 0)."""
+        """Delete the oldest complete checkpoints beyond keep_last (rank 0); under an
+        engine only those it has registered, saying so in one line when that keeps more."""
         steps = self.complete_steps()
-        retired = steps[: max(0, len(steps) - self.keep_last)]
+        beyond = steps[: max(0, len(steps) - self.keep_last)]
+        retired = [s for s in beyond if not self.registered_by_engine or is_registered(self.dir, s)]
+        kept = [s for s in beyond if s not in retired]
+        if len(kept) > self._kept_most:  # said when it grows: not at each save a watcher is behind
+            self._kept_most = len(kept)
+            names = ", ".join(step_name(s) for s in kept)
+            self.log(
+                f"retention: keeping {len(steps) - len(retired)} checkpoints (keep_last={self.keep_last}): "
+                f"{names} not registered yet, deleted only once the engine has registered them"
+            )
         for step in retired:
             src = self.step_dir(step)
             doomed = src.with_name(src.name + ".deleting")
             src.rename(doomed)
+            _registration_path(self.dir, step).unlink(missing_ok=True)
             shutil.rmtree(doomed, ignore_errors=True)
         if retired:
             fsync_dir(self.dir)

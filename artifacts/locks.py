@@ -4,9 +4,12 @@ A lock is a file created with O_CREAT|O_EXCL holding its owner (host, pid, token
 owner refreshes its mtime from a heartbeat thread.  Every other process working under
 the lock (a launcher, each rank, on any host) registers in a folder beside it named by
 the owner's token, one file per process, which that process refreshes itself.  A lock
-is stale when none of its processes is live: on this host, the pid is gone; on another
-host, its heartbeat stopped for `stale_after` seconds.  Breaking a stale lock renames
-it away first, so two breakers cannot both win.
+is stale when none of its processes is live: on this host, the process is gone (its
+pid, the kernel's boot id and the process's start time must all still match, so a pid
+reused after a restart is not taken for the holder); on another host, its heartbeat
+stopped for `stale_after` seconds.  A record written before identities were kept (no
+boot id or start time) falls back to the pid alone.  Breaking a stale lock renames it
+away first, so two breakers cannot both win.
 """
 
 from __future__ import annotations
@@ -27,12 +30,68 @@ STALE_AFTER_S = 120.0
 
 
 def _pid_alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
         return True
+    return True
+
+
+def boot_id() -> str | None:
+    """This boot of this host's kernel (Linux); None where the system has none."""
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip() or None
+    except OSError:
+        return None
+
+
+def start_time(pid: int) -> int | None:
+    """When process `pid` started, in clock ticks since boot (field 22 of
+    /proc/PID/stat); None when it is gone or the system has no /proc."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except (OSError, ValueError):
+        return None
+    # Field 2, the command name, is in parentheses and may hold spaces or ")".
+    fields = stat[stat.rfind(")") + 2 :].split()
+    try:
+        return int(fields[19])  # field 22 counted from the pid, 20 after the name
+    except (IndexError, ValueError):
+        return None
+
+
+def identity(pid: int | None = None) -> dict:
+    """Who process `pid` (default: this one) is, for as long as it lives: host, boot
+    id, pid and start time.  A lock records this for each of its holders."""
+    pid = pid or os.getpid()
+    return {"host": socket.gethostname(), "boot_id": boot_id(), "pid": pid, "start_time": start_time(pid)}
+
+
+def process_alive(record: dict) -> bool:
+    """Whether the process a record names (see `identity`) still runs on this host:
+    its pid is live, and where the record has them, the boot id and the start time
+    still match (a reboot, or a pid reused by another process, is a dead holder).
+    Only for records of this host; another host's are judged by their heartbeat."""
+    try:
+        pid = int(record.get("pid") or -1)
+    except (TypeError, ValueError):
+        return False
+    if not _pid_alive(pid):
+        return False
+    recorded_boot = record.get("boot_id")
+    if recorded_boot is not None:
+        here = boot_id()
+        if here is not None and here != recorded_boot:
+            return False
+    recorded_start = record.get("start_time")
+    if recorded_start is not None:
+        now = start_time(pid)
+        if now is not None and now != int(recorded_start):
+            return False
     return True
 
 
@@ -68,7 +127,8 @@ class FileLock:
             beat = self.path.stat().st_mtime
         except FileNotFoundError:
             return []
-        procs = [{"host": owner.get("host"), "pid": owner.get("pid"), "role": "engine", "beat": beat}]
+        who = {k: owner.get(k) for k in ("host", "pid", "boot_id", "start_time")}
+        procs = [{**who, "role": "engine", "beat": beat}]
         folder = self.workers_dir(owner.get("token", ""))
         for entry in sorted(folder.glob("*.json")) if folder.is_dir() else []:
             try:
@@ -76,10 +136,20 @@ class FileLock:
                 procs.append({**record, "beat": entry.stat().st_mtime})
             except (FileNotFoundError, ValueError):
                 continue  # a worker leaving as we look
+        now = time.time()
+        for p in procs:
+            p["alive"] = self._alive(p, now)
         return procs
 
+    def _alive(self, proc: dict, now: float) -> bool:
+        """On this host: the process itself (see `process_alive`); on another host:
+        its heartbeat within `stale_after` seconds."""
+        if proc.get("host") == socket.gethostname():
+            return process_alive(proc)
+        return now - proc["beat"] <= self.stale_after
+
     def _is_stale(self) -> bool:
-        here, now = socket.gethostname(), time.time()
+        now = time.time()
         procs = self.processes()
         if not procs:
             # Released while we looked (try again), or a torn owner record left by a
@@ -88,13 +158,7 @@ class FileLock:
                 return now - self.path.stat().st_mtime > self.stale_after
             except FileNotFoundError:
                 return False
-        for p in procs:
-            if p.get("host") == here:
-                if _pid_alive(int(p.get("pid") or -1)):
-                    return False
-            elif now - p["beat"] <= self.stale_after:
-                return False
-        return True
+        return not any(p["alive"] for p in procs)
 
     def _try_create(self) -> bool:
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -103,8 +167,7 @@ class FileLock:
         except FileExistsError:
             return False
         record = {
-            "host": socket.gethostname(),
-            "pid": os.getpid(),
+            **identity(),
             "token": self.token,
             "since": time.time(),
             "what": self.what,
@@ -140,8 +203,12 @@ class FileLock:
                 self._break_stale()
                 continue
             if deadline is not None and time.monotonic() >= deadline:
-                owner = self.owner() or {}
-                raise LockHeld(f"{self.what} is held by pid {owner.get('pid')} on {owner.get('host')} ({self.path})")
+                procs = self.processes()
+                owner = procs[0] if procs else (self.owner() or {})
+                dead = " (dead; processes working under it still run)" if owner.get("alive") is False else ""
+                raise LockHeld(
+                    f"{self.what} is held by pid {owner.get('pid')} on {owner.get('host')}{dead} ({self.path})"
+                )
             if on_wait and not told:
                 on_wait(self.owner() or {})
                 told = True
@@ -190,7 +257,8 @@ class WorkerBeat:
     def __init__(self, path: Path):
         self.path = path
         self._stop = threading.Event()
-        threading.Thread(target=self._beat, daemon=True).start()
+        self._thread = threading.Thread(target=self._beat, daemon=True, name="lock-heartbeat")
+        self._thread.start()
 
     def _beat(self) -> None:
         while not self._stop.wait(HEARTBEAT_S):
@@ -201,18 +269,18 @@ class WorkerBeat:
 
     def leave(self) -> None:
         self._stop.set()
+        self._thread.join()  # no thread of ours is left running at exit
         self.path.unlink(missing_ok=True)
 
 
 def register_worker(lock_path: Path, token: str, *, pid: int | None = None, role: str) -> WorkerBeat:
     """List process `pid` (default: this one) among the holders of the lock at
     `lock_path` taken with `token`.  The file is written whole, then renamed in."""
-    pid = pid or os.getpid()
-    host = socket.gethostname()
+    who = identity(pid)
     folder = FileLock(lock_path, what="").workers_dir(token)
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"{host}-{pid}.json"
+    path = folder / f"{who['host']}-{who['pid']}.json"
     tmp = folder / f".{path.name}.{uuid.uuid4().hex[:6]}"
-    tmp.write_text(json.dumps({"host": host, "pid": pid, "role": role, "since": time.time()}))
+    tmp.write_text(json.dumps({**who, "role": role, "since": time.time()}))
     os.replace(tmp, path)
     return WorkerBeat(path)

@@ -1,7 +1,9 @@
 """The `brainwam` command line.
 
 Exit codes: 0 ok; 1 a failure at run time; 2 bad input (spec, flags, data) with one
-line saying what and where.  `--debug` shows tracebacks.
+line saying what and where; 75 a run stopped on a signal (Ctrl-C's SIGINT, SIGTERM,
+SIGUSR2), its stages saved, "stopped at step N (SIGINT); rerun to resume"; 130 a
+command interrupted by Ctrl-C before a run started.  `--debug` shows tracebacks.
 """
 
 from __future__ import annotations
@@ -17,6 +19,9 @@ from pathlib import Path
 
 from base.errors import RunError, SpecError, UserError
 from pipeline import site
+
+EXIT_STOPPED = 75  # a run stopped on a signal; a rerun resumes (EX_TEMPFAIL, as the stages use)
+EXIT_INTERRUPTED = 130  # Ctrl-C before a run started: nothing ran (128 + SIGINT, as shells say)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -90,7 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="slurm: requeues after a time-limit save, per stage (default 3)",
     )
     p = sub.add_parser(
-        "status", parents=[common], help="each stage's Slurm job and state for the latest submission of SPEC"
+        "status",
+        parents=[common],
+        help="each stage's state and result for the latest run of SPEC (local, or its Slurm jobs)",
     )
     p.add_argument("spec")
     p.add_argument("--json", action="store_true")
@@ -218,7 +225,7 @@ def cmd_run(args) -> int:
     )
 
     def on_signal(signum, _frame):
-        engine.stop.set()
+        engine.request_stop(signal.Signals(signum).name)
 
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR2):
         signal.signal(sig, on_signal)
@@ -228,10 +235,21 @@ def cmd_run(args) -> int:
     engine.reporter.summary(engine.spec.topo_order(), results)
     if args.json:
         print(json.dumps({"stages": {k: r.to_json() for k, r in results.items()}}, indent=2))
-    failed = [r for r in results.values() if r.status == "failed"]
-    if not failed:
-        return 0
-    return 2 if all(r.bad_input for r in failed) else 1
+    code = _exit_code(results)
+    if code == 0 and (engine.stop.is_set() or any(r.status == "stopped" for r in results.values())):
+        for name in engine.spec.topo_order():
+            if name in results and results[name].status == "stopped":
+                print(f"{name}: {results[name].reason}", file=sys.stderr)
+        if not any(r.status == "stopped" for r in results.values()):
+            left = [n for n in engine.spec.topo_order() if n in results and results[n].status == "skipped"]
+            if not left:
+                return 0  # the signal came after the last stage ended: nothing was stopped
+            print(
+                f"run stopped ({engine.stop_signal}) before {', '.join(left)} started; rerun to resume",
+                file=sys.stderr,
+            )
+        return EXIT_STOPPED
+    return code
 
 
 def _show_outputs(store, spec, bound, results) -> None:
@@ -335,9 +353,16 @@ def _spec_key(spec: str) -> str:
 
 
 def cmd_status(args) -> int:
-    from pipeline.submission import status
+    from pipeline.ledger import latest_run, local_status
+    from pipeline.submission import Submission, status
 
-    report = status(_store(args), _spec_key(args.spec))
+    store, key = _store(args), _spec_key(args.spec)
+    sub, local = Submission.latest(store, key), latest_run(store.runs_dir, key)
+    if local is not None and (sub is None or local["_started"] >= sub.data.get("created", 0)):
+        return _print_local_status(local_status(local), args.json)
+    if sub is None:
+        raise UserError(f"{key}: no Slurm submission of this spec, nor a local run of it, in store {store.root}")
+    report = status(store, key)
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
@@ -348,6 +373,17 @@ def cmd_status(args) -> int:
             state += f" ({s['slurm_reason']})"
         requeues = f" requeued {s['requeues']}x" if s["requeues"] else ""
         print(f"{name:<16} job {s['job_id'] or '-':<8} {state:<24} {s['status']:<8} {s['reason']}{requeues}")
+    return 0
+
+
+def _print_local_status(report: dict, as_json: bool) -> int:
+    """The latest local run of a spec, from its ledger: the run, then one row a stage."""
+    if as_json:
+        print(json.dumps(report, indent=2))
+        return 0
+    print(f"run {report['run_id']} (local, pid {report['pid']} on {report['host']}): {report['state']}")
+    for name, s in report["stages"].items():
+        print(f"{name:<16} {s['state']:<8} {s['status']:<8} {s['artifact'] or '-':<22} {s['reason']}".rstrip())
     return 0
 
 
@@ -560,7 +596,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
-        return 130
+        return EXIT_INTERRUPTED
     except BrokenPipeError:  # `brainwam ... | head`
         sys.stderr.close()
         return 0

@@ -5,8 +5,10 @@ artifacts, register checkpoints as they complete, and record the run in the ledg
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
+import re
 import shutil
 import socket
 import threading
@@ -17,15 +19,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from artifacts.atomic import write_json
-from artifacts.checkpoint import DAMAGED_SUFFIX, checkpoint_problems, complete_steps, step_dir
+from artifacts.checkpoint import DAMAGED_SUFFIX, checkpoint_problems, complete_steps, mark_registered, step_dir
+from artifacts.locks import identity
 from artifacts.store import DamagedSourceError, Store
 from base.errors import RunError, UserError
 from pipeline.bind import BoundStage
 from pipeline.executors.base import Executor, StageJob
 from pipeline.failures import diagnose
+from pipeline.ledger import spec_key
 from pipeline.openlineage import emit_failed_attempt, emit_stage
 from pipeline.plan import Decision, decide, observed_source, plan, select, unselected_input
-from pipeline.program import EXIT_BAD_INPUT, InputArtifact, StageContext
+from pipeline.program import EXIT_BAD_INPUT, EXIT_NONFINITE, EXIT_PREEMPTED, InputArtifact, StageContext
 from pipeline.provenance import environment, git_state
 from pipeline.report import Reporter
 from pipeline.skips import from_metrics as skipped_of
@@ -33,11 +37,13 @@ from pipeline.skips import left_out_of
 from pipeline.spec import PipelineSpec
 
 CHECKPOINT_POLL_S = 0.5
+# How the trainer names the signal it saved on (stages/trainer.py, stop_preempted).
+_TRAINER_SIGNAL = re.compile(r"preempted by (SIG[A-Z0-9]+)")
 
 
 @dataclass
 class StageResult:
-    status: str  # ran | cached | resumed | failed | skipped
+    status: str  # ran | cached | resumed | failed | stopped | skipped
     artifact: str | None = None
     reason: str = ""
     resumed_from_step: int | None = None
@@ -51,6 +57,9 @@ class StageResult:
     # pipeline/skips.py); None for stages that report none.
     left_out: list[dict] | None = None
     wall_s: float | None = None  # seconds this run spent on it (None: not run)
+    # The step its last attempt ended at (progress.json), when the attempt failed: a
+    # stage stopped on a signal saved there and resumes from it.
+    stop_step: int | None = None
 
     def to_json(self) -> dict:
         out = {
@@ -64,6 +73,8 @@ class StageResult:
             out["skipped"] = self.skipped
         if self.left_out is not None:
             out["left_out"] = self.left_out
+        if self.status == "stopped":
+            out["stopped_at_step"] = self.stop_step
         return out
 
 
@@ -86,10 +97,35 @@ class Engine:
         self.force, self.only, self.downstream = set(force), list(only), list(downstream)
         self.reporter = reporter or Reporter()
         self.stop = threading.Event()
+        self.stop_signal: str | None = None  # the signal that stopped the run (see request_stop)
         self.run_id = (
             run_id or time.strftime("%Y%m%d-%H%M%S") + f"-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
         )
         self.argv = argv or []
+        self.started = time.time()
+        self._planned: list[str] = []  # the stages this run covers, in order (the ledger)
+        self._running: set[str] = set()
+
+    def request_stop(self, signal_name: str) -> None:
+        """Stop the run on `signal_name` (SIGINT, SIGTERM, ...): running stages are
+        asked to save and exit, nothing new starts; a rerun resumes."""
+        self.stop_signal = self.stop_signal or signal_name
+        self.stop.set()
+
+    def _as_stopped(self, result: StageResult) -> StageResult:
+        """A stage that ended because it was stopped on a signal (the run's own stop,
+        or its ranks saved on one sent to them) is "stopped", not "failed"."""
+        if result.status != "failed" or result.bad_input or result.exit_code in (None, EXIT_NONFINITE):
+            return result
+        if result.exit_code != EXIT_PREEMPTED and not self.stop.is_set():
+            return result
+        said = _TRAINER_SIGNAL.search(result.reason)
+        sig = self.stop_signal or (said.group(1) if said else "a signal")
+        if result.exit_code == EXIT_PREEMPTED and result.stop_step is not None:
+            reason = f"stopped at step {result.stop_step} ({sig}); rerun to resume"
+        else:
+            reason = f"stopped ({sig}) before it finished; rerun to run it again"
+        return dataclasses.replace(result, status="stopped", reason=reason)
 
     # -- the scheduling loop -------------------------------------------------------------
     def run(self) -> dict[str, StageResult]:
@@ -109,6 +145,7 @@ class Engine:
         done: dict[str, dict] = {}
         needed = self.spec.upstream_of(selected)
         pending = [n for n in self.spec.topo_order() if n in needed]
+        self._planned = list(pending)
         running: dict[Future, tuple[str, int]] = {}
         started: dict[str, float] = {}
         used = 0
@@ -118,13 +155,15 @@ class Engine:
                 for name in list(pending):
                     b = self.bound[name]
                     failed_up = [
-                        u for u in b.upstream.values() if u in results and results[u].status in ("failed", "skipped")
+                        u
+                        for u in b.upstream.values()
+                        if u in results and results[u].status in ("failed", "stopped", "skipped")
                     ]
                     if failed_up or (self.stop.is_set() and name in selected):
                         why = (
                             f"upstream {failed_up[0]} {results[failed_up[0]].status}"
                             if failed_up
-                            else "run interrupted"
+                            else f"not started: run stopped ({self.stop_signal or 'a signal'})"
                         )
                         results[name] = StageResult("skipped", reason=why)
                         self.reporter.done(name, results[name])
@@ -176,6 +215,8 @@ class Engine:
                     self.reporter.started(name, d)
                     started[name] = time.monotonic()
                     running[pool.submit(self.execute, b, d)] = (name, need)
+                    self._running.add(name)
+                    self._ledger(results, final=False)
                 if not running:
                     if pending and not self.stop.is_set():
                         continue
@@ -184,8 +225,9 @@ class Engine:
                 self.reporter.tick()
                 for fut in finished:
                     name, need = running.pop(fut)
+                    self._running.discard(name)
                     used -= need
-                    result = fut.result()
+                    result = self._as_stopped(fut.result())
                     result.wall_s = round(time.monotonic() - started[name], 3)
                     results[name] = result
                     if result.status in ("ran", "resumed", "cached"):
@@ -249,6 +291,8 @@ class Engine:
                 "fingerprint": d.fingerprint,
                 "lock": str(lock.path),
                 "lock_token": lock.token,
+                # The watcher below registers every checkpoint; retention waits for it.
+                "registers_checkpoints": True,
             },
         )
         write_json(work / "context.json", ctx.to_json())
@@ -300,6 +344,7 @@ class Engine:
                 bad_input=failure.exit_code == EXIT_BAD_INPUT,
                 checkpoints=watcher.registered,
                 exit_code=failure.exit_code,
+                stop_step=_read_json(work / "progress.json").get("step"),
             )
         _append_jsonl(work / "attempts.jsonl", {**record, "ended": ended, "exit_code": rc})
         try:
@@ -377,12 +422,16 @@ class Engine:
             {
                 "run_id": self.run_id,
                 "spec": self.spec.source,
+                "spec_key": spec_key(self.spec.source),
                 "argv": self.argv,
                 "executor": self.executor.name,
-                "host": socket.gethostname(),
-                "pid": os.getpid(),
+                **identity(),  # host, boot id, pid, start time: whether the run still runs
                 "finished": final,
+                "started": self.started,
                 "time": time.time(),
+                "stop_signal": self.stop_signal,
+                "planned": self._planned,
+                "running": sorted(self._running),
                 "stages": {k: v.to_json() for k, v in results.items()},
             },
         )
@@ -441,6 +490,8 @@ class _CheckpointWatcher:
         self._name_set_aside()
         for step in complete_steps(self.ckpt):
             if step in self._by_step or step in self._damaged:
+                if step in self._by_step:  # registered by an earlier engine: retention may go on
+                    mark_registered(self.ckpt, step, self._by_step[step])
                 continue
             folder = step_dir(self.ckpt, step)
             try:
@@ -458,12 +509,14 @@ class _CheckpointWatcher:
             except DamagedSourceError as exc:
                 if folder.is_dir():  # else retention removed it mid-copy
                     self._damaged.add(step)
+                    mark_registered(self.ckpt, step, None, damaged=str(exc))  # never to be registered
                     self.reporter.note(self.b.name, f"checkpoint step {step} not registered, damaged: {exc}")
                 continue
             except RunError as exc:  # a full disk: the next sweep tries again
                 self.reporter.note(self.b.name, f"checkpoint step {step} not registered yet: {exc}")
                 return
             self._by_step[step] = manifest["id"]
+            mark_registered(self.ckpt, step, manifest["id"])  # the store holds it: retention may delete it
             self.registered.append(manifest["id"])
             self.reporter.note(self.b.name, f"checkpoint step {step} -> {self.b.name}.ckpt:v{manifest['version']}")
 
@@ -476,7 +529,15 @@ def noted(manifest: dict) -> dict:
 
 
 def _holders(procs: list[dict]) -> str:
-    return ", ".join(f"{p.get('role')} pid {p.get('pid')} on {p.get('host')}" for p in procs) or "none left"
+    """The processes holding a lock, a dead one named as dead (an engine killed while
+    its ranks run on keeps the lock through them)."""
+    return (
+        ", ".join(
+            f"{p.get('role')} pid {p.get('pid')} on {p.get('host')}{' (dead)' if p.get('alive') is False else ''}"
+            for p in procs
+        )
+        or "none left"
+    )
 
 
 def _read_json(path: Path) -> dict:

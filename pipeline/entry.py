@@ -28,6 +28,7 @@ from pipeline.program import EXIT_BAD_INPUT, StageContext, load_program
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 PARENT_POLL_S = 1.0
+_BEATS: list = []  # this rank's registrations in the stage lock (WorkerBeat), left at exit
 
 
 def die_with_parent() -> None:
@@ -94,11 +95,18 @@ def _environment(world_size: int) -> dict:
     return record
 
 
+def stage_said(stage: str, exc: Exception) -> str:
+    """A stage's error, once prefixed with its name: many stages already say
+    "stage NAME: ..." (or "stage NAME.params...") themselves."""
+    text = str(exc)
+    return text if text.startswith((f"stage {stage}:", f"stage {stage}.")) else f"stage {stage}: {text}"
+
+
 def run(context_path: Path) -> int:
     data = json.loads(Path(context_path).read_text())
     ctx = StageContext.from_json(data)
     if ctx.extra.get("lock"):
-        register_worker(Path(ctx.extra["lock"]), ctx.extra["lock_token"], role=f"rank {ctx.rank}")
+        _BEATS.append(register_worker(Path(ctx.extra["lock"]), ctx.extra["lock_token"], role=f"rank {ctx.rank}"))
     loaded = load_program(ctx.program, f"stage {ctx.stage}")
     _init_distributed(ctx.world_size)
     clean = False
@@ -106,10 +114,10 @@ def run(context_path: Path) -> int:
         summary = loaded.main(ctx) or {}
         clean = True
     except UserError as exc:
-        print(f"error: stage {ctx.stage}: {exc}", file=sys.stderr, flush=True)
+        print(f"error: {stage_said(ctx.stage, exc)}", file=sys.stderr, flush=True)
         return EXIT_BAD_INPUT
     except RunError as exc:  # a failure with a one-line message of its own (a full disk)
-        print(f"error: stage {ctx.stage}: {exc}", file=sys.stderr, flush=True)
+        print(f"error: {stage_said(ctx.stage, exc)}", file=sys.stderr, flush=True)
         return exc.exit_code
     finally:
         _shutdown_distributed(clean)
@@ -130,5 +138,31 @@ def main(argv: list[str] | None = None) -> int:
     return run(args.context)
 
 
+def exit_now(code: int) -> None:
+    """End the rank once its work is committed and its process group destroyed: join our
+    own threads (the lock heartbeat), flush, and leave without interpreter finalization.
+
+    Why not a plain return: after a DistributedDataParallel model existed,
+    `destroy_process_group` no longer frees the gloo backend (a reference torch keeps in
+    C++ outlives the Python objects), so its worker threads (pt_gloo_runloop,
+    gloo_tcp_loop) are still running at exit and cannot be joined from Python.  Tearing
+    them down in the interpreter's and the C++ runtime's exit sequence is the likely way
+    a finished rank aborted ("terminate called without an active exception", SIGABRT);
+    `os._exit` skips that sequence.  Nothing is left to write by then: rank 0 wrote
+    summary.json, checkpoints are committed, the process group is destroyed."""
+    for beat in _BEATS:
+        beat.leave()
+    _BEATS.clear()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    import faulthandler
+
+    faulthandler.enable(all_threads=True)  # a crash on a rank prints every thread's stack
+    exit_now(main())

@@ -19,7 +19,14 @@ from rich.table import Table
 from pipeline.skips import left_out_lines
 from pipeline.skips import lines as skip_lines
 
-STATUS_STYLE = {"ran": "green", "resumed": "green", "cached": "cyan", "failed": "bold red", "skipped": "yellow"}
+STATUS_STYLE = {
+    "ran": "green",
+    "resumed": "green",
+    "cached": "cyan",
+    "failed": "bold red",
+    "stopped": "yellow",
+    "skipped": "yellow",
+}
 PROGRESS_EVERY_S = 5.0
 
 
@@ -56,8 +63,11 @@ class Reporter:
     def done(self, stage: str, result) -> None:
         style = STATUS_STYLE.get(result.status, "")
         art = f" → {result.artifact}" if result.artifact else ""
-        reason = f" ({result.reason})" if result.reason else ""
-        self._print(f"[{style}]● {stage}: {result.status}[/{style}]{art}{reason}")
+        if (result.reason or "").startswith(f"{result.status} "):  # "stopped at step 9 (SIGINT); ..."
+            head, reason = result.reason, ""
+        else:
+            head, reason = result.status, f" ({result.reason})" if result.reason else ""
+        self._print(f"[{style}]● {stage}: {escape(head)}[/{style}]{art}{reason}")
         skipped = getattr(result, "skipped", None)
         if skipped:
             # Every skipped item, also when the stage is cached: skipping is never silent.

@@ -721,7 +721,14 @@ class _Run:
         self.data = task.build_data(DataSpec(ctx.seed, where.rank, where.world_size))
         self.samples_per_step = self.data.global_batch * cfg.grad_accum
         self.params = [p for p in self.model.parameters() if p.requires_grad]
-        self.manager = CheckpointManager(ctx.checkpoint_dir, cfg.save_every, cfg.keep_last)
+        self.manager = CheckpointManager(
+            ctx.checkpoint_dir,
+            cfg.save_every,
+            cfg.keep_last,
+            # Under an engine, retention deletes only what it has registered (docs/checkpoints.md).
+            registered_by_engine=bool(ctx.extra.get("registers_checkpoints")),
+            log=ctx.log,
+        )
         self.manager.prepare()
         self.saved: list[int] = []
         self.last_terms: dict[str, float] = {}

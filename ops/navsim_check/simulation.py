@@ -125,7 +125,12 @@ def compare(plans: int, seed: int) -> None:
 
 GOLDEN_CASES = {
     # name: (plan, interval, ego, t0_us); t0 1700000000050000 us puts step 1 at 99999 us.
-    "straight": (np.stack([8.0 * T8, 0 * T8, 0 * T8], 1), 0.5, EgoState(10.0, -4.0, 0.3, 7.5, ax=0.4), 1700000000050000),
+    "straight": (
+        np.stack([8.0 * T8, 0 * T8, 0 * T8], 1),
+        0.5,
+        EgoState(10.0, -4.0, 0.3, 7.5, ax=0.4),
+        1700000000050000,
+    ),
     "curve": (
         np.stack([6 * np.sin(0.12 * T8) / 0.12, 6 * (1 - np.cos(0.12 * T8)) / 0.12, 0.12 * T8], 1),
         0.5,

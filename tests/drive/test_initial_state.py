@@ -23,9 +23,7 @@ def test_a_turning_ego_starts_without_steering_or_yaw_rate(log_paths):
     inputs = scene_inputs(scene)
     ego = inputs.ego
     assert (ego.x, ego.y, ego.heading) == tuple(float(a) for a in scene.ego_pose)
-    assert (ego.vx, ego.vy, ego.ax, ego.ay) == tuple(
-        float(a) for a in (*scene.ego_velocity, *scene.ego_acceleration)
-    )
+    assert (ego.vx, ego.vy, ego.ax, ego.ay) == tuple(float(a) for a in (*scene.ego_velocity, *scene.ego_acceleration))
     assert (ego.steering_angle, ego.steering_rate, ego.yaw_rate, ego.yaw_acceleration) == (0.0, 0.0, 0.0, 0.0)
     # The human's rollout starts there: its first yaw acceleration is measured from 0.
     states = inputs.human_states

@@ -157,7 +157,7 @@ def test_checkpoint_on_a_full_disk_fails_in_one_line_keeps_the_last_and_resumes(
     )
     assert check.returncode == 0 and "1 checked, 0 corrupt" in check.stdout, check.stdout + check.stderr
     assert complete_steps(ckpt) == [8]
-    assert sorted(p.name for p in ckpt.iterdir()) == ["metrics.jsonl", "step-000000008"]
+    assert sorted(p.name for p in ckpt.iterdir()) == ["metrics.jsonl", "registered", "step-000000008"]
     assert leftovers(store) == []
     assert show(store, "train.ckpt:latest")["id"] == first["id"]
 

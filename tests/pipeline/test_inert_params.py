@@ -48,7 +48,9 @@ def test_preempted_run_resumes_after_save_every_changes(tmp_path):
     wait_for_hold(events, polite, ranks=1)  # in step 9, step 8 committed (one rank: no resources)
     polite.send_signal(signal.SIGTERM)  # a preemption: save at the end of the step, stop
     out, err = polite.communicate(timeout=120)
-    assert polite.returncode == 1 and "preempted" in json.loads(out)["stages"]["train"]["reason"], err
+    assert polite.returncode == 75, err  # stopped on a signal, not failed
+    stage = json.loads(out)["stages"]["train"]
+    assert (stage["status"], stage["reason"]) == ("stopped", f"stopped at step {HOLD} (SIGTERM); rerun to resume")
     out, err = ref.communicate(timeout=240)
     assert ref.returncode == 0, err
 

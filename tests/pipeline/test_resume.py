@@ -137,18 +137,23 @@ def test_sigkill_whole_run_then_rerun_resumes_bit_identical(tmp_path):
     assert len(b["attempts"]) == 2 and b["resumed_from"]["checkpoint"]
     assert b["resumed_from"]["step"] == result["resumed_from_step"]
 
-    # SIGTERM to `brainwam run` (a local preemption) while the ranks hold in step 9: the
-    # stage saves at the end of that step and stops "preempted"; plan says where a rerun
-    # resumes; it does.
+    # Ctrl-C (SIGINT) to `brainwam run` while the ranks hold in step 9: the engine asks
+    # the ranks to save (it sends them SIGTERM), the stage saves at the end of that step
+    # and the run says "stopped", naming the signal it got, not the one it forwarded,
+    # with its own exit code (75, not a failure's 1); plan says where a rerun resumes; it does.
     stop_spec = tmp_path / "stop.toml"
     stop_spec.write_text(SPEC.format(hold=hold(stop_events)))
     polite = brainwam("run", stop_spec, "--store", stopped, "--json")
     wait_for_hold(stop_events, polite)
-    polite.send_signal(signal.SIGTERM)
+    polite.send_signal(signal.SIGINT)
     out, err = polite.communicate(timeout=120)
-    assert polite.returncode == 1, err
+    assert polite.returncode == 75, err
     stage = json.loads(out)["stages"]["train"]
-    assert stage["status"] == "failed" and "preempted" in stage["reason"], stage
+    said = f"stopped at step {HOLD} (SIGINT); rerun to resume"
+    assert stage["status"] == "stopped" and stage["reason"] == said, stage
+    assert stage["stopped_at_step"] == HOLD
+    assert err.rstrip().splitlines()[-1] == f"train: {said}", err
+    assert "SIGTERM" not in err and "failed" not in err, err
     step = plan_json(stop_spec, stopped)["resume_step"]
     assert step == HOLD
     rerun = brainwam("run", stop_spec, "--store", stopped, "--json")

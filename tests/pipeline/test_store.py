@@ -114,4 +114,7 @@ def test_console_script_exit_codes(tmp_path):
     res = run_cli_process(["plan", str(bad), "--store", str(tmp_path / "s")])
     assert res.rc == 2 and res.err.count("\n") == 1 and "did you mean 'smoke_data'" in res.err
     res = run_cli_process(["show", "nope:latest", "--store", str(tmp_path / "s")])
+    assert res.rc == 2 and "no artifact store there" in res.err and not (tmp_path / "s").exists()
+    (tmp_path / "s" / "artifacts").mkdir(parents=True)
+    res = run_cli_process(["show", "nope:latest", "--store", str(tmp_path / "s")])
     assert res.rc == 2 and "no artifact nope:latest" in res.err

@@ -155,6 +155,9 @@ def test_a_rerun_waits_for_orphaned_ranks_and_registers_what_they_committed(refe
     ids = {m["id"] for m in json.loads(listing.stdout) if m["stage"] == "train.ckpt"}
     steps = {json.loads((store / "artifacts" / i / "MANIFEST.json").read_text())["step"]: i for i in ids}
     assert set(orphan_steps) <= set(steps), (orphan_steps, steps)
+    # Every checkpoint the stage saved is registered: the orphans' retention deleted none
+    # that no engine had registered yet (steps 8, 16, 24 of 24 at save_every 8).
+    assert sorted(steps) == [8, 16, 24], steps
     m = final(store)
     assert m["resumed_from"] == {"step": max(orphan_steps), "checkpoint": steps[max(orphan_steps)]}
     assert m["digest"] == reference["digest"]

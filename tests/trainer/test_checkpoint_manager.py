@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 import torch
@@ -246,3 +247,41 @@ def test_a_checkpoint_without_digests_is_not_resumed_from(tmp_path):
     lines: list[str] = []
     assert mgr.resume_step(log=lines.append) is None
     assert "no file digests" in lines[0]
+
+
+def test_under_an_engine_retention_deletes_only_registered_checkpoints(tmp_path):
+    from artifacts.checkpoint import REGISTERED_DIR, checkpoint_problems, is_registered, mark_registered
+
+    model, opt, sched = make()
+    lines: list[str] = []
+    mgr = CheckpointManager(tmp_path, save_every=1, keep_last=2, registered_by_engine=True, log=lines.append)
+    for step in (1, 2, 3, 4):  # no engine registers them (one killed while its ranks go on)
+        mgr.save(step, model=model, optimizer=opt, scheduler=sched)
+    assert mgr.complete_steps() == [1, 2, 3, 4]
+    assert lines == [
+        "retention: keeping 3 checkpoints (keep_last=2): step-000000001 not registered yet, "
+        "deleted only once the engine has registered them",
+        "retention: keeping 4 checkpoints (keep_last=2): step-000000001, step-000000002 not registered yet, "
+        "deleted only once the engine has registered them",
+    ]
+    # The engine registers 1 and 2 (and 3): the next save retires the registered ones
+    # beyond keep_last, with their markers; the marker lives beside the folder, which
+    # stays exactly as its digests say.
+    for step in (1, 2, 3):
+        mark_registered(tmp_path, step, f"ckpt-{step}")
+    assert is_registered(tmp_path, 2) and checkpoint_problems(mgr.step_dir(2)) == []
+    mgr.save(5, model=model, optimizer=opt, scheduler=sched)
+    assert mgr.complete_steps() == [4, 5] and len(lines) == 2
+    assert sorted(p.name for p in (tmp_path / REGISTERED_DIR).iterdir()) == []
+    # A marker speaks for one folder only: a later save of the same step is not registered by it.
+    mark_registered(tmp_path, 4, "ckpt-4")
+    marker = (tmp_path / REGISTERED_DIR / "step-000000004.json").read_text()
+    shutil.rmtree(mgr.step_dir(4))
+    (tmp_path / REGISTERED_DIR / "step-000000004.json").write_text(marker)
+    mgr.save(4, model=model, optimizer=opt, scheduler=sched)
+    assert not is_registered(tmp_path, 4)
+    # Without an engine (the trainer called directly) keep_last is all there is.
+    plain = CheckpointManager(tmp_path / "plain", save_every=1, keep_last=2)
+    for step in (1, 2, 3):
+        plain.save(step, model=model, optimizer=opt, scheduler=sched)
+    assert plain.complete_steps() == [2, 3]
