@@ -67,9 +67,13 @@ SIM_STEPS = 41
 # 2: the simulated states of PDM-Closed's and the human's plans (`pdm_closed_states`,
 # `human_states`), so that the scorer simulates neither again for every plan it scores.
 # 3: NAVSIM's simulation (`simulation`; its zero initial steering and yaw rate).
-FORMAT_VERSION = 3
+# 4: NAVSIM's PDM-Closed (drive/pdm/closed.py): its plan, and the rollout of its reference
+# per scoring version that EP is normalised with (`pdm_closed_reference_states`).
+FORMAT_VERSION = 4
 # drive/pdm/simulate.py: "navsim" (the default) or "nuplan_lqr".
 SIMULATIONS: tuple[str, ...] = ("navsim", "nuplan_lqr")
+# Scoring versions with a PDM-Closed reference of their own (drive/pdm/closed.py).
+PDM_CLOSED_VERSIONS: tuple[str, ...] = ("v1", "v2")
 
 
 class SceneInputError(UserError):
@@ -356,6 +360,10 @@ class SceneInputs:
     # drive.pdm.scorer.simulate_plan gives them), each only with its plan.
     pdm_closed_states: np.ndarray | None = None
     human_states: np.ndarray | None = None
+    # What EP is normalised with, per version ("v1", "v2"): the (41, 11) simulated states
+    # of NAVSIM's PDM-Closed reference (its 0.1 s trajectory, drive/pdm/closed.py) planned
+    # with that version's rules. Without them, the states of pdm_closed_trajectory.
+    pdm_closed_reference_states: dict[str, np.ndarray] | None = None
     # How plans are simulated (drive/pdm/simulate.py SIMULATIONS): the cached states above
     # were simulated so, and every plan scored against them is.
     simulation: str = "navsim"
@@ -379,6 +387,17 @@ class SceneInputs:
             if not np.array_equal(states[0], self.ego.to_array()):
                 raise SceneInputError(f"{name}: the first state is not the ego state")
             object.__setattr__(self, name, states)
+        if self.pdm_closed_reference_states is not None:
+            refs = {}
+            for version, states in dict(self.pdm_closed_reference_states).items():
+                name = f"pdm_closed_reference_states.{version}"
+                if version not in PDM_CLOSED_VERSIONS:
+                    raise SceneInputError(f"{name}: not a scoring version ({', '.join(PDM_CLOSED_VERSIONS)})")
+                states = _as_float(states, (SIM_STEPS, N_STATE), name)
+                if not np.array_equal(states[0], self.ego.to_array()):
+                    raise SceneInputError(f"{name}: the first state is not the ego state")
+                refs[version] = states
+            object.__setattr__(self, "pdm_closed_reference_states", refs)
         if not (math.isfinite(self.plan_interval_s) and self.plan_interval_s > 0):
             raise SceneInputError(f"plan_interval_s: must be positive, got {self.plan_interval_s}")
         known = set(self.map.lane_connectors.ids)
@@ -394,8 +413,14 @@ class SceneInputs:
         return round(self.timestamp_s * 1e6)
 
     def with_pdm_closed(self, trajectory: np.ndarray, states: np.ndarray | None = None) -> SceneInputs:
-        """A new PDM-Closed plan; its simulated states (if given) must be that plan's."""
-        return replace(self, pdm_closed_trajectory=np.asarray(trajectory, dtype=np.float64), pdm_closed_states=states)
+        """A new PDM-Closed plan; its simulated states (if given) must be that plan's. The
+        plan then normalises EP (NAVSIM's reference states are dropped)."""
+        return replace(
+            self,
+            pdm_closed_trajectory=np.asarray(trajectory, dtype=np.float64),
+            pdm_closed_states=states,
+            pdm_closed_reference_states=None,
+        )
 
     # ---- storage -------------------------------------------------------------------
     def to_arrays(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -441,6 +466,8 @@ class SceneInputs:
         for name in ("pdm_closed_states", "human_states"):
             if getattr(self, name) is not None:
                 arrays[name] = getattr(self, name).copy()
+        for version, states in (self.pdm_closed_reference_states or {}).items():
+            arrays[f"pdm_closed_reference_states.{version}"] = states.copy()
         return arrays, header
 
     @classmethod
@@ -507,6 +534,12 @@ class SceneInputs:
             plan_interval_s=float(header["plan_interval_s"]),
             pdm_closed_states=arrays.get("pdm_closed_states"),
             human_states=arrays.get("human_states"),
+            pdm_closed_reference_states={
+                v: arrays[f"pdm_closed_reference_states.{v}"]
+                for v in PDM_CLOSED_VERSIONS
+                if f"pdm_closed_reference_states.{v}" in arrays
+            }
+            or None,
         )
 
     def save(self, path: str | Path) -> None:

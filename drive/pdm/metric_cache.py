@@ -24,6 +24,7 @@ A scene's `events` are the names of its log's event windows (`LogEntry.event_win
 [t0, t0 + 4 s], both ends included; `stratum` is the log's.  Both are optional in the
 index: a cache written before they existed reads as no events and no stratum.
 Version 3: scenes simulated as NAVSIM simulates them (scene-inputs format 3).
+Version 4: NAVSIM's PDM-Closed, its reference per scoring version (scene-inputs format 4).
 """
 
 from __future__ import annotations
@@ -71,7 +72,9 @@ from drive.pdm.scorer import with_reference_states
 from pipeline import skips
 
 FORMAT = "brainwam-metric-cache"
-VERSION = 3  # 2: scenes hold the simulated states of PDM-Closed's and the human's plans; 3: NAVSIM's simulation
+# 2: scenes hold the simulated states of PDM-Closed's and the human's plans; 3: NAVSIM's
+# simulation; 4: NAVSIM's PDM-Closed and its reference rollout per scoring version
+VERSION = 4
 INDEX = "index.json"
 SKIPPED = "skipped.json"
 SCENES = "scenes"

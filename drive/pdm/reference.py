@@ -15,12 +15,12 @@ import numpy as np
 import shapely
 
 from base.errors import UserError
-from drive.pdm.closed import PDMClosedConfig, idm_proposals
-from drive.pdm.combine import check_version, normalize_progress
+from drive.pdm.closed import PDMClosedConfig, plan_pdm_closed
+from drive.pdm.combine import check_version
 from drive.pdm.combine import human_filter as apply_human_filter
 from drive.pdm.comfort import comfort_v1, extended_comfort, history_comfort
-from drive.pdm.geometry import CENTER, FRONT_LEFT, FRONT_RIGHT, ego_points, global_to_local, polygons_from_points
-from drive.pdm.inputs import SIM_DT_S, SIM_STEPS, EgoHistory, EgoState, SceneInputs, VehicleParams
+from drive.pdm.geometry import CENTER, FRONT_LEFT, FRONT_RIGHT, ego_points, polygons_from_points
+from drive.pdm.inputs import SIM_STEPS, EgoHistory, EgoState, SceneInputs, VehicleParams
 from drive.pdm.metrics import (
     EgoAreas,
     MetricConfig,
@@ -221,22 +221,29 @@ def score_states(
     return out
 
 
+def _sub_metrics(states: np.ndarray, geo: SceneGeometry, versions: tuple[str, ...]) -> dict[str, dict]:
+    return {v: score_states(states, geo, v, None) for v in versions}
+
+
 def pdm_closed(
-    inputs: SceneInputs, geometry: SceneGeometry | None = None, cfg: PDMClosedConfig = PDMClosedConfig()
+    inputs: SceneInputs,
+    geometry: SceneGeometry | None = None,
+    cfg: PDMClosedConfig = PDMClosedConfig(),
+    version: str = "v2",
 ) -> np.ndarray:
-    geo = geometry if geometry is not None else StepwiseGeometry.of(inputs)
-    poses, _ = idm_proposals(inputs, geo, cfg)
-    origin = inputs.ego.to_array()[:3]
-    local = global_to_local(poses, origin)
-    refs = np.stack([reference_states(p, SIM_DT_S, inputs.ego, inputs.time_us) for p in local])
-    states = simulate(refs, inputs.ego, inputs.vehicle, simulation=inputs.simulation)
-    sub = score_states(states, geo, "v1", None)
-    mult = sub["nc"] * sub["dac"] * sub["ddc"]
-    ep = normalize_progress(sub["progress_m"], mult, "v1")
-    score = mult * (5.0 * ep + 5.0 * sub["ttc"] + 2.0 * sub["c"]) / 12.0
-    best = int(np.argmax(score))
-    stride = int(round(cfg.plan_interval_s / SIM_DT_S))
-    return local[best, stride - 1 :: stride][: cfg.plan_steps].copy()
+    """NAVSIM's PDM-Closed (drive/pdm/closed.py) with this module's simulation and
+    metrics: the proposals stepped as batched numpy calls, scored with STRtree predicates."""
+    return _plan(inputs, version, cfg).trajectory
+
+
+def _plan(inputs: SceneInputs, version: str, cfg: PDMClosedConfig = PDMClosedConfig()):
+    return plan_pdm_closed(
+        inputs,
+        version,
+        cfg=cfg,
+        simulator=simulate,
+        sub_metrics=lambda states, scene, versions: _sub_metrics(states, StepwiseGeometry.of(scene), versions),
+    )
 
 
 def simulate_plan(inputs: SceneInputs, trajectory: np.ndarray, interval_s: float = 0.5) -> np.ndarray:
@@ -257,13 +264,18 @@ def score_scene(
     """drive.pdm.score_scene as it was: the references re-simulated on every call."""
     check_version(version)
     geo = geometry if geometry is not None else StepwiseGeometry.of(inputs)
+    # EP's normaliser: NAVSIM's PDM-Closed reference of this version (the scene's, else
+    # planned here), or the scene's PDM-Closed plan simulated along with the agent's.
     ref_plan = inputs.pdm_closed_trajectory
-    if ref_plan is None:
-        ref_plan = pdm_closed(inputs, geometry=geo)
-    refs = [
-        reference_states(ref_plan, inputs.plan_interval_s, inputs.ego, inputs.time_us),
-        reference_states(trajectory, interval_s, inputs.ego, inputs.time_us),
-    ]
+    normaliser = (inputs.pdm_closed_reference_states or {}).get(version)
+    if normaliser is None and ref_plan is None:
+        normaliser = _plan(inputs, version).states
+    refs = (
+        []
+        if normaliser is not None
+        else [reference_states(ref_plan, inputs.plan_interval_s, inputs.ego, inputs.time_us)]
+    )
+    refs.append(reference_states(trajectory, interval_s, inputs.ego, inputs.time_us))
     if version == "v1":
         use_filter = False
     elif human_filter is None:
@@ -275,6 +287,8 @@ def score_scene(
             raise UserError(f"scene {inputs.token}: human filter requested but the scene has no human_future")
         refs.append(reference_states(inputs.human_future, inputs.plan_interval_s, inputs.ego, inputs.time_us))
     states = simulate(np.stack(refs), inputs.ego, inputs.vehicle, simulation=inputs.simulation)
+    if normaliser is not None:
+        states = np.concatenate([normaliser[None], states])
 
     sub = score_states(states[:2], geo, version, inputs.human_past)
     agent = normalized_scores(sub, version)[1]

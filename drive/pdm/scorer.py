@@ -19,11 +19,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from base.errors import UserError
-from drive.pdm.closed import pdm_closed
+from drive.pdm.closed import PDMClosedPlan, plan_pdm_closed_versions
 from drive.pdm.combine import HUMAN_FILTERED, check_version, combine
 from drive.pdm.combine import human_filter as apply_human_filter
 from drive.pdm.comfort import extended_comfort
-from drive.pdm.inputs import N_STATE, SIM_STEPS, SceneInputs
+from drive.pdm.inputs import N_STATE, PDM_CLOSED_VERSIONS, SIM_STEPS, SceneInputs
 from drive.pdm.rollouts import normalized_with_reference, reference_part, score_rows
 from drive.pdm.scene_geometry import SceneGeometry
 from drive.pdm.simulate import simulate
@@ -51,15 +51,19 @@ def simulate_plan(inputs: SceneInputs, trajectory: np.ndarray, interval_s: float
 
 def with_reference_states(inputs: SceneInputs, geometry: SceneGeometry | None = None) -> SceneInputs:
     """The scene with PDM-Closed's plan (planned if missing) and the human's plan
-    simulated once and kept (`pdm_closed_states`, `human_states`): what the metric cache
-    stores, so that no scoring simulates them again."""
-    bare = replace(inputs, pdm_closed_states=None, human_states=None)
+    simulated once and kept (`pdm_closed_states`, `human_states`), and, where PDM-Closed
+    is planned here, its reference per version (`pdm_closed_reference_states`, what EP is
+    normalised with): what the metric cache stores, so that no scoring simulates them
+    again."""
+    planned = inputs.pdm_closed_trajectory is None
+    bare = replace(inputs, pdm_closed_states=None, human_states=None, pdm_closed_reference_states=None)
     scorer = SceneScorer(bare, geometry)
     return replace(
         bare,
         pdm_closed_trajectory=scorer.reference_plan(),
         pdm_closed_states=scorer.reference_states(),
         human_states=scorer.human_states() if bare.human_future is not None else None,
+        pdm_closed_reference_states={v: scorer.normaliser_states(v) for v in PDM_CLOSED_VERSIONS} if planned else None,
     )
 
 
@@ -84,6 +88,7 @@ class SceneScorer:
         self.inputs = inputs
         self._geometry = geometry
         self._plan: np.ndarray | None = inputs.pdm_closed_trajectory
+        self._planned: dict[str, PDMClosedPlan] | None = None
         self._states: dict[str, np.ndarray] = {}
         self._reference: dict[str, tuple[float, float]] = {}
         self._human: dict[str, dict[str, float]] = {}
@@ -97,10 +102,26 @@ class SceneScorer:
 
     # ---- the two reference plans -----------------------------------------------------
     def reference_plan(self) -> np.ndarray:
-        """PDM-Closed's plan: the scene's, else planned here (once)."""
+        """PDM-Closed's plan: the scene's, else planned here (once; v2's rules)."""
         if self._plan is None:
-            self._plan = pdm_closed(self.inputs, geometry=self.geometry)
+            self._plan = self._pdm_closed()["v2"].trajectory
         return self._plan
+
+    def _pdm_closed(self) -> dict[str, PDMClosedPlan]:
+        if self._planned is None:
+            self._planned = plan_pdm_closed_versions(self.inputs, PDM_CLOSED_VERSIONS)
+        return self._planned
+
+    def normaliser_states(self, version: str) -> np.ndarray:
+        """(41, 11) states of the PDM-Closed rollout that EP is normalised with: NAVSIM's
+        reference for `version` (the scene's, else planned here), or, for a scene that
+        gives a PDM-Closed plan without references, that plan's."""
+        refs = self.inputs.pdm_closed_reference_states
+        if refs is not None and version in refs:
+            return refs[version]
+        if self.inputs.pdm_closed_trajectory is not None:
+            return self.reference_states()
+        return self._pdm_closed()[check_version(version)].states
 
     def reference_states(self) -> np.ndarray:
         """(41, 11) simulated states of PDM-Closed's plan."""
@@ -186,29 +207,33 @@ class SceneScorer:
         states = np.asarray(states, dtype=np.float64)
         filters = {v: self._use_filter(check_version(v), human_filter) for v in versions}
         inputs, ref = self.inputs, self.reference_states()
-        # PDM-Closed's and the human's rows, while not known yet, are scored along with
-        # the plans (every sub-metric but C and HC is per row; those are the plans' only).
-        extra: list[str] = []
-        if any(v not in self._reference for v in versions):
-            extra.append("pdm_closed")
+        # PDM-Closed's rows (the rollout each version normalises EP with) and the human's,
+        # while not known yet, are scored along with the plans (every sub-metric but C and
+        # HC is per row; those are the plans' only).
+        extra: list[np.ndarray] = []
+        norm_row: dict[str, int] = {}
+        for v in versions:
+            if v not in self._reference:
+                rollout = self.normaliser_states(v)
+                same = [j for j, r in enumerate(extra) if r is rollout]
+                norm_row[v] = same[0] if same else len(extra)
+                if not same:
+                    extra.append(rollout)
+        human_row = None
         if any(filters[v] and v not in self._human for v in versions):
-            extra.append("human")
-        rows_in = (
-            np.concatenate([np.stack([ref if e == "pdm_closed" else self.human_states() for e in extra]), states])
-            if extra
-            else states
-        )
+            human_row = len(extra)
+            extra.append(self.human_states())
+        rows_in = np.concatenate([np.stack(extra), states]) if extra else states
         k = len(extra)
         subs = score_rows(rows_in, self.geometry, versions, inputs.human_past, comfort_from=k, scored_with=ref)
         out: dict[str, list[dict[str, float]]] = {}
         for v in versions:
             sub = subs[v]
-            if "pdm_closed" in extra and v not in self._reference:
-                self._reference[v] = reference_part(sub, extra.index("pdm_closed"), v)
-            if "human" in extra and filters[v] and v not in self._human:
+            if v in norm_row:
+                self._reference[v] = reference_part(sub, norm_row[v], v)
+            if human_row is not None and filters[v] and v not in self._human:
                 # The human alone, without history: the filter reads its per-row scores.
-                h = extra.index("human")
-                self._human[v] = {key: float(sub[key][h]) for key in HUMAN_FILTERED if key in sub}
+                self._human[v] = {key: float(sub[key][human_row]) for key in HUMAN_FILTERED if key in sub}
             rows = normalized_with_reference({key: val[k:] for key, val in sub.items()}, self._reference[v], v)
             if v == "v2":
                 for i, row in enumerate(rows):

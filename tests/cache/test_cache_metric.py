@@ -143,7 +143,7 @@ def test_corrupt_or_unknown_scene_files_name_the_file(tmp_path):
     with pytest.raises(UserError, match="no scene with token 'nope'"):
         cache.load("nope")
     (out / "index.json").write_text(json.dumps({"format": "other", "version": 1}))
-    with pytest.raises(UserError, match="format 'other' v1, expected 'brainwam-metric-cache' v3$"):
+    with pytest.raises(UserError, match="format 'other' v1, expected 'brainwam-metric-cache' v4$"):
         MetricCache(out)
 
 
@@ -162,13 +162,13 @@ def test_an_older_cache_is_refused_in_one_line(tmp_path):
     with pytest.raises(
         UserError,
         match=r"^x\.safetensors: header\.format: scene inputs of format 1, this scorer "
-        r"reads format 3: rebuild the metric cache$",
+        r"reads format 4: rebuild the metric cache$",
     ) as err:
         SceneInputs.from_arrays(arrays, {**header, "format": 1}, where="x.safetensors")
     assert "\n" not in str(err.value)
     index = json.loads((out / "index.json").read_text())
     (out / "index.json").write_text(json.dumps({**index, "version": 1}))
-    with pytest.raises(UserError, match=r"v1, expected 'brainwam-metric-cache' v3 \(an older cache: rebuild it") as err:
+    with pytest.raises(UserError, match=r"v1, expected 'brainwam-metric-cache' v4 \(an older cache: rebuild it") as err:
         MetricCache(out)
     assert "\n" not in str(err.value) and path.exists()
 
