@@ -165,9 +165,9 @@ def make_world(seed: int) -> dict:
             bot = spine.at(ss, np.full_like(ss, dmin - m))[:, :2]
             inters[f"I{si}"] = np.concatenate([top, bot[::-1]])
 
-    # lane graph: same-direction lanes continue into the next section
-    for si in range(len(sections) - 1):
-        a, b = f"B{si}", f"B{si + 1}"
+    def link(a: str, b: str) -> None:
+        """Block a leads into block b; each lane of a continues into the lane of b that
+        starts where it ends."""
         blocks[a]["out"].append(b)
         blocks[b]["inc"].append(a)
         for lid in blocks[a]["lanes"]:
@@ -176,16 +176,12 @@ def make_world(seed: int) -> dict:
                 if np.allclose(lanes[nid]["centerline"][0], end, atol=1e-9):
                     lanes[lid]["succ"].append(nid)
                     lanes[nid]["pred"].append(lid)
+
+    # lane graph: same-direction lanes continue into the next section
+    for si in range(len(sections) - 1):
+        link(f"B{si}", f"B{si + 1}")
         if n_opp:
-            a, b = f"O{si + 1}", f"O{si}"
-            blocks[a]["out"].append(b)
-            blocks[b]["inc"].append(a)
-            for lid in blocks[a]["lanes"]:
-                end = lanes[lid]["centerline"][-1]
-                for nid in blocks[b]["lanes"]:
-                    if np.allclose(lanes[nid]["centerline"][0], end, atol=1e-9):
-                        lanes[lid]["succ"].append(nid)
-                        lanes[nid]["pred"].append(lid)
+            link(f"O{si + 1}", f"O{si}")
     route = [f"B{si}" for si in range(len(sections))]
 
     # ego
