@@ -307,23 +307,25 @@ class Engine:
             attempt,
             on_spawn=lock.add_worker,
         )
-        (work / "progress.json").unlink(missing_ok=True)  # it speaks for this attempt only
-        started = time.time()
-        record = {
-            "attempt": attempt,
-            "executor": self.executor.name,
-            "run_id": self.run_id,
-            "started": started,
-            "ended": None,
-            "exit_code": None,
-            "log": str(job.log_path.relative_to(self.store.root)),
-            **self.executor.attempt_info(),
-        }
-        _append_jsonl(work / "attempts.jsonl", record)  # a killed attempt leaves this much
         watcher = _CheckpointWatcher(self, b, d, ckpt, self.reporter)
+        # Before progress.json goes: checkpoints a previous attempt committed while no
+        # engine watched are registered with the resume step that attempt reported.
         watcher.start()
-        self.reporter.watch(b.name, work / "progress.json")
         try:
+            (work / "progress.json").unlink(missing_ok=True)  # it speaks for this attempt only
+            started = time.time()
+            record = {
+                "attempt": attempt,
+                "executor": self.executor.name,
+                "run_id": self.run_id,
+                "started": started,
+                "ended": None,
+                "exit_code": None,
+                "log": str(job.log_path.relative_to(self.store.root)),
+                **self.executor.attempt_info(),
+            }
+            _append_jsonl(work / "attempts.jsonl", record)  # a killed attempt leaves this much
+            self.reporter.watch(b.name, work / "progress.json")
             rc = self.executor.run(job, self.stop)
         finally:
             watcher.finish()
@@ -482,6 +484,14 @@ class _CheckpointWatcher:
     def checkpoint_for(self, step: int) -> dict:
         return {"step": step, "checkpoint": self._by_step.get(step)}
 
+    def _resumed_from(self, step: int) -> dict | None:
+        """The checkpoint the attempt that wrote `step` resumed from, as its progress
+        record says (None for a fresh start, or a record from no such attempt)."""
+        start = _read_json(self.ckpt.parent / "progress.json").get("resumed_from")
+        if not isinstance(start, int) or not 0 < start < step:
+            return None
+        return self.checkpoint_for(start)
+
     def _loop(self) -> None:
         while not self._stop.wait(CHECKPOINT_POLL_S):
             self._sweep()
@@ -502,7 +512,12 @@ class _CheckpointWatcher:
                     fingerprint=self.d.fingerprint,
                     copy=True,
                     check=checkpoint_problems,  # on the copy: what the store would hold
-                    record={**self.engine._lineage_record(self.b, self.d), "step": step, "environment": environment()},
+                    record={
+                        **self.engine._lineage_record(self.b, self.d),
+                        "step": step,
+                        "environment": environment(),
+                        "resumed_from": self._resumed_from(step),
+                    },
                 )
             except FileNotFoundError:
                 continue  # removed by retention while we looked; a newer one exists

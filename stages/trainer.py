@@ -482,6 +482,9 @@ class _Reporter:
                 "loss": finite_loss,
                 "eta_s": round(eta, 1) if math.isfinite(eta) else None,
                 "state": state,
+                # the checkpoint step this attempt resumed from: the engine's lineage edge
+                # for every checkpoint the attempt commits
+                "resumed_from": self.start or None,
                 **more,
             },
         )

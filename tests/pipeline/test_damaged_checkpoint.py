@@ -94,3 +94,9 @@ def test_damaged_checkpoints_are_set_aside_and_the_rerun_ends_bit_identical(tmp_
     graph = json.loads(down.stdout)
     assert b["id"] in graph["artifacts"]
     assert {"from": start, "to": b["id"], "input": "resumed_from"} in graph["edges"]
+    # So is the checkpoint the resumed attempt committed (steps 12 and 18 were registered
+    # before the damage, from the same bytes; step 24 is new).
+    shown = cli("show", "train.ckpt:latest", "--json", "--store", killed)
+    newest = json.loads(shown.stdout)
+    assert newest["step"] == 24 and newest["resumed_from"] == {"step": 6, "checkpoint": start}, newest
+    assert {"from": start, "to": newest["id"], "input": "resumed_from"} in graph["edges"]
