@@ -51,6 +51,21 @@ def ego_statistics(ego_history: torch.Tensor, ego_status: torch.Tensor) -> tuple
     return feature_statistics(ego, slice(ego.shape[1] - EGO_COMMANDS, None), "ego statistics")
 
 
+def waypoint_times(cfg: ModelConfig) -> torch.Tensor:
+    """[L]: each waypoint's time ahead of the current frame, in seconds."""
+    return torch.arange(1, cfg.horizon + 1, dtype=torch.float32) * cfg.data.waypoint_interval_s
+
+
+def action_statistics(cfg: ModelConfig, target: torch.Tensor, ego_status: torch.Tensor) -> torch.Tensor:
+    """[L, 3] float32: per waypoint and coordinate, the population std over N samples of
+    the offset from the constant-velocity rollout (`action_norm = "train"`), by the rule of
+    `model.standardise` (exactly rounded sums; a std below its floor becomes 1)."""
+    offset = target.detach().to(torch.float64).clone()
+    offset[..., 0] -= ego_status[:, :1].to(torch.float64) * waypoint_times(cfg).to(torch.float64)
+    _, std = feature_statistics(offset.flatten(1), slice(0, 0), "action statistics")
+    return std.view(cfg.horizon, cfg.data.pose_dim)
+
+
 @dataclass
 class Encoded:
     batch: dict
@@ -161,7 +176,11 @@ class BrainWAM(nn.Module):
             self.register_buffer("ego_mean", torch.zeros(cfg.data.ego_dim))
             self.register_buffer("ego_std", torch.ones(cfg.data.ego_dim))
         self.register_buffer("action_offset", torch.zeros(cfg.horizon, cfg.data.pose_dim), persistent=False)
-        self.register_buffer("action_scale", torch.ones(cfg.horizon, cfg.data.pose_dim), persistent=False)
+        # Saved with the weights only where it is data (train-split statistics); the other
+        # norms recompute it from the config.
+        self.register_buffer(
+            "action_scale", torch.ones(cfg.horizon, cfg.data.pose_dim), persistent=cfg.action_norm == "train"
+        )
         self.register_buffer("action_times", torch.zeros(cfg.horizon), persistent=False)
         self._init_action_norm()
         self._frozen = False
@@ -186,17 +205,36 @@ class BrainWAM(nn.Module):
             self.action_offset.copy_(((lo + hi) / 2).expand_as(self.action_offset))
             self.action_scale.copy_(((hi - lo) / 2).expand_as(self.action_scale))
             return
+        self.action_times.copy_(waypoint_times(cfg))
+        if cfg.action_norm == "train":
+            return  # unit scale until a training stage sets the train split's statistics
         frac = torch.arange(1, cfg.horizon + 1, dtype=torch.float32) / cfg.horizon
         power = torch.tensor([2.0, 2.0, 1.0])[: cfg.data.pose_dim]
         self.action_scale.copy_(torch.tensor(cfg.action_reach)[: cfg.data.pose_dim] * frac[:, None] ** power)
-        self.action_times.copy_(frac * cfg.horizon * cfg.data.waypoint_interval_s)
 
     def _action_origin(self, ego_status: torch.Tensor) -> torch.Tensor:
         """[B, L, 3]: where the actions are measured from (the constant-velocity rollout)."""
         origin = self.action_offset.expand(ego_status.shape[0], -1, -1).clone()
-        if self.cfg.action_norm == "residual":
+        if self.cfg.action_norm in ("train", "residual"):
             origin[..., 0] = ego_status[:, :1] * self.action_times
         return origin
+
+    def set_action_stats(self, std: torch.Tensor) -> None:
+        """Set the action standardisation (from `action_statistics` of the train split)."""
+        if self.cfg.action_norm != "train":
+            raise UserError(
+                f"model config {self.cfg.name}: action_norm is {self.cfg.action_norm!r}, it keeps no action statistics"
+            )
+        shape = tuple(self.action_scale.shape)
+        if tuple(std.shape) != shape or not torch.isfinite(std).all() or not (std > 0).all():
+            raise UserError(f"action statistics: std must be {shape} finite values > 0, got {tuple(std.shape)}")
+        self.action_scale.copy_(std)
+
+    def action_stats(self) -> torch.Tensor | None:
+        """The action standardisation's std [L, 3], None for a config-derived scale."""
+        if self.cfg.action_norm != "train":
+            return None
+        return self.action_scale.detach().cpu().clone()
 
     def normalize_actions(self, poses: torch.Tensor, ego_status: torch.Tensor) -> torch.Tensor:
         return (poses - self._action_origin(ego_status)) / self.action_scale

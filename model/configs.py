@@ -29,7 +29,7 @@ VARIANTS = ("brainwam", "wam-only", "vla-only", "tri-mot", "cab-only", "cif-only
 FUSIONS = ("cif", "mlp", "gated", "mean")
 MASKS = ("prefix", "bidirectional")
 SAMPLERS = ("uniform", "logit_normal", "beta")
-ACTION_NORMS = ("residual", "global")
+ACTION_NORMS = ("train", "residual", "global")
 EGO_TOKENS = ("vla", "both")
 EGO_NORMS = ("train", "none")
 CIF_TIMES = ("linear", "mlp")
@@ -212,11 +212,15 @@ class ModelConfig:
     action_steps: int = 3
     video_steps: int = 2
     # How waypoints (x, y, heading) become the flow's actions.
-    # "residual": the offset from the constant-velocity rollout of the current speed,
-    #   divided by action_reach scaled to each waypoint's time t (x, y by (t / T)^2, as
-    #   a bounded acceleration moves a car a t^2 / 2 off that rollout; heading by t / T).
+    # "train": the offset from the constant-velocity rollout of the current speed, divided
+    #   per waypoint and coordinate by that offset's std over the training stage's train
+    #   split (the `action_scale` buffer, set with `set_action_stats`, travels with the
+    #   weights), so the flow's targets have unit spread like its Gaussian source.
+    # "residual": the same offset divided by action_reach scaled to each waypoint's time
+    #   t (x, y by (t / T)^2, as a bounded acceleration moves a car a t^2 / 2 off that
+    #   rollout; heading by t / T).
     # "global": every waypoint min-max mapped from [action_low, action_high] to [-1, 1].
-    action_norm: str = "residual"
+    action_norm: str = "train"
     action_reach: tuple[float, float, float] = (20.0, 20.0, 1.8)  # at the last waypoint
     action_low: tuple[float, float, float] = (-1.57, -19.68, -1.67)
     action_high: tuple[float, float, float] = (65.17, 22.32, 1.86)

@@ -105,6 +105,23 @@ def check_ego_stats(net, name: str, artifact, stats, cache_path) -> None:
         )
 
 
+def check_action_stats(net, name: str, artifact, std, cache_path) -> None:
+    """A branch's action expert must have learnt the flow on the actions stage 3 plans in:
+    the same action standardisation (the std of the cache's train split, bit for bit)."""
+    import torch
+
+    from base.errors import UserError
+
+    held = net.action_stats()
+    if (held is None) != (std is None) or (held is not None and not torch.equal(held, std)):
+        where = f"input {name} ({artifact.stage}:v{artifact.version}, {artifact.path})"
+        said = "a config-derived scale" if held is None else "other statistics"
+        raise UserError(
+            f"{where}: its actions were standardised with {said} than this stage's "
+            f"(action_norm {net.cfg.action_norm!r}, train split of latent cache {cache_path}): retrain the branch"
+        )
+
+
 def _config(p: dict):
     from stages.training_common import stage_config
 
@@ -120,19 +137,29 @@ def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
     import model
     from base.errors import UserError
     from model.freeze import trainable_parameters
-    from stages.training_common import StagePlan, check_params, open_cache, run_stage, train_ego_statistics
+    from stages.training_common import (
+        StagePlan,
+        check_params,
+        open_cache,
+        run_stage,
+        train_action_statistics,
+        train_ego_statistics,
+    )
 
     p = ctx.params
     check_params(p, ctx.stage)
     cfg = _config(p)
     # Recomputed from this stage's cache; the branches' experts were trained with the same.
-    ego_stats = train_ego_statistics(open_cache(ctx.inputs["cache"], cfg))
+    cache = open_cache(ctx.inputs["cache"], cfg)
+    ego_stats = train_ego_statistics(cache)
+    action_std = train_action_statistics(cache, cfg)
     branches = {}
     for name, variant, attr in BRANCHES:
         meta, net = load_branch(ctx.inputs[name], name, variant, p["model"])
         if p["variant"] != "tri-mot":
             check_ego_token(net, name, ctx.inputs[name], p["ego_token"])
             check_ego_stats(net, name, ctx.inputs[name], ego_stats, ctx.inputs["cache"].path)
+            check_action_stats(net, name, ctx.inputs[name], action_std, ctx.inputs["cache"].path)
         branches[name] = (meta, getattr(net, attr).state_dict())
     video = branches["wam"][0]["build"].get("pretrained_video")
     vlm = branches["vla"][0]["build"].get("pretrained_vlm")

@@ -27,7 +27,9 @@ Pieces, each small:
   so successive values compare the weights and nothing else; with a `metric_cache`
   input, `stages.val_scoring.ValScorer` adds val PDMS, ADE and FDE of planned scenes.
 * `train_ego_statistics` — the ego inputs' mean and std over the cache's train split,
-  set into the model's buffers at build time (every rank and attempt alike).
+  set into the model's buffers at build time (every rank and attempt alike);
+  `train_action_statistics` likewise the std of the flow's action offsets
+  (`action_norm = "train"`).
 * `write_learning_curves` — the validation table (`learning.md`, shown by brainwam) and
   the learning-curve plot (`run/learning_curve.png`).
 """
@@ -247,6 +249,20 @@ def open_cache(artifact, cfg) -> Any:
     except UserError as exc:
         raise UserError(f"latent cache {artifact.path} does not fit model config {cfg.name!r}: {exc}") from None
     return cache
+
+
+def train_action_statistics(cache, cfg) -> Any:
+    """The action standardisation's std over the cache's train split
+    (model.brainwam.action_statistics), or None where `cfg.action_norm` keeps none."""
+    from model.brainwam import action_statistics
+
+    if cfg.action_norm != "train":
+        return None
+    rows = cache.rows_of("train")
+    if len(rows) == 0:
+        raise UserError(f"latent cache {cache.path}: the train split is empty (the action statistics come from it)")
+    batch = cache.gather(rows, ("target", "ego_status"))
+    return action_statistics(cfg, batch["target"], batch["ego_status"])
 
 
 def train_ego_statistics(cache) -> tuple[Any, Any]:
@@ -548,8 +564,11 @@ def run_stage(ctx: StageContext, plan: StagePlan, cache_artifact, wrap_task: Wra
     )
     scorer = val_scorer(ctx, plan, cache, where)
     ego_stats = plan.ego_stats or train_ego_statistics(cache)
+    action_stats = train_action_statistics(cache, plan.config)
     val_log = ValLog(ctx)
-    task = stage_task(ctx, plan, cache, validator, val_log, scorer, ego_stats, selection_for(scorer))
+    task = stage_task(
+        ctx, plan, cache, validator, val_log, scorer, ego_stats, selection_for(scorer), action_stats=action_stats
+    )
     if wrap_task is not None:
         task = wrap_task(task)
     summary, history = train_and_record(ctx, task, val_log, scorer)
@@ -665,6 +684,7 @@ def stage_task(
     scorer=None,
     ego_stats: tuple[Any, Any] | None = None,
     selection=None,
+    action_stats: Any = None,
 ):
     """The trainer's hooks for one stage; with a `selection` (run_stage gives one) the best
     validation's weights are exported, else the final ones."""
@@ -680,6 +700,8 @@ def stage_task(
         net = plan.build_net()
         if ego_stats is not None and net.cfg.ego_norm == "train":
             net.set_ego_stats(*ego_stats)
+        if action_stats is not None:
+            net.set_action_stats(action_stats)
         frozen_modules = plan.prepare(net) if plan.prepare is not None else []
         objective = make_objective(net, plan.stage).to(device)
         objective.frozen_modules = frozen_modules

@@ -50,7 +50,7 @@ def test_an_overridden_config_is_rebuilt_exactly(tmp_path):
 def test_an_artifact_from_before_action_norm_loads_with_global_min_max(tmp_path):
     save_model(tmp_path, model.build("tiny", seed=0), "tiny", "brainwam", seed=0)
     meta = json.loads((tmp_path / MODEL_JSON).read_text())
-    assert meta["model_config"]["action_norm"] == "residual"
+    assert meta["model_config"]["action_norm"] == "train"
     del meta["model_config"]["action_norm"]
     (tmp_path / MODEL_JSON).write_text(json.dumps(meta))
     assert model_config(tmp_path).action_norm == "global"

@@ -1,4 +1,5 @@
-"""How waypoints become the flow's actions: residual over constant velocity, or global min-max."""
+"""How waypoints become the flow's actions: the offset from constant velocity standardised
+by train-split statistics (the default), scaled by a fixed reach, or global min-max."""
 
 import dataclasses
 
@@ -7,6 +8,7 @@ import torch
 
 from base.errors import UserError
 from model import build
+from model.brainwam import action_statistics
 
 
 def _status(speeds):
@@ -15,7 +17,8 @@ def _status(speeds):
     return s
 
 
-def test_residual_measures_from_the_constant_velocity_rollout(tiny_model):
+def test_residual_measures_from_the_constant_velocity_rollout(tiny_cfg):
+    tiny_model = build(dataclasses.replace(tiny_cfg, action_norm="residual"), seed=0)
     status = _status([0.0, 10.0])
     t = 0.5 * torch.arange(1, 9)
     cv = torch.zeros(2, 8, 3)
@@ -44,3 +47,54 @@ def test_global_min_max_maps_the_range_to_unit_interval(tiny_cfg):
 def test_unknown_action_norm_is_one_line(tiny_cfg):
     with pytest.raises(UserError, match="action_norm 'minmax'"):
         dataclasses.replace(tiny_cfg, action_norm="minmax")
+
+
+def _offsets_of(cfg, n=64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    status = _status((torch.rand(n, generator=g) * 12).tolist())
+    t = 0.5 * torch.arange(1, 9)
+    offset = torch.randn(n, 8, 3, generator=g) * torch.tensor([0.5, 2.0, 0.1]) * t[:, None]
+    target = offset.clone()
+    target[..., 0] += status[:, :1] * t
+    return target, status, offset
+
+
+def test_train_statistics_are_the_std_of_the_offset_from_constant_velocity(tiny_cfg):
+    assert tiny_cfg.action_norm == "train"
+    target, status, offset = _offsets_of(tiny_cfg)
+    std = action_statistics(tiny_cfg, target, status)
+    assert std.shape == (8, 3) and std.dtype == torch.float32
+    want = offset.double().std(dim=0, unbiased=False).float()  # the offsets, not the poses
+    assert torch.allclose(std, want, rtol=1e-5, atol=0)
+    # the same rows in another order give the same bits (exactly rounded sums)
+    perm = torch.randperm(len(target), generator=torch.Generator().manual_seed(1))
+    assert torch.equal(action_statistics(tiny_cfg, target[perm], status[perm]), std)
+
+
+def test_train_norm_gives_unit_spread_and_round_trips(tiny_cfg):
+    net = build(tiny_cfg, seed=0)
+    target, status, _ = _offsets_of(tiny_cfg)
+    assert torch.equal(net.action_stats(), torch.ones(8, 3))  # identity until a stage sets them
+    net.set_action_stats(action_statistics(tiny_cfg, target, status))
+    x = net.normalize_actions(target, status)
+    assert torch.allclose(x.double().std(dim=0, unbiased=False), torch.ones(8, 3, dtype=torch.float64), atol=1e-5)
+    assert torch.allclose(net.denormalize_actions(x, status), target, atol=1e-4)
+    # constant velocity is the origin: the prior's mean plans the rollout
+    cv = torch.zeros(2, 8, 3)
+    cv[..., 0] = status[:2, :1] * 0.5 * torch.arange(1, 9)
+    assert torch.equal(net.normalize_actions(cv, status[:2]), torch.zeros(2, 8, 3))
+    # the statistics travel with the weights; the config-derived norms save no scale
+    assert "action_scale" in net.state_dict()
+    assert "action_scale" not in build(dataclasses.replace(tiny_cfg, action_norm="residual"), seed=0).state_dict()
+
+
+def test_bad_action_statistics_are_one_line(tiny_cfg):
+    net = build(tiny_cfg, seed=0)
+    with pytest.raises(UserError, match=r"action statistics: std must be \(8, 3\)"):
+        net.set_action_stats(torch.ones(8, 2))
+    with pytest.raises(UserError, match="finite values > 0"):
+        net.set_action_stats(torch.zeros(8, 3))
+    other = build(dataclasses.replace(tiny_cfg, action_norm="residual"), seed=0)
+    with pytest.raises(UserError, match="keeps no action statistics"):
+        other.set_action_stats(torch.ones(8, 3))
+    assert other.action_stats() is None

@@ -92,12 +92,12 @@ def test_after_stage_three_every_frozen_tensor_equals_its_branch_checkpoint(engi
     import model
     from model import param_counts
     from pipeline.program import InputArtifact
-    from stages.training_common import open_cache, train_ego_statistics
+    from stages.training_common import open_cache, train_action_statistics, train_ego_statistics
 
     final = load_file(str(engine_run.path("coord") / "model.safetensors"))
     wam = load_file(str(engine_run.path("wam") / "model.safetensors"))
     vla = load_file(str(engine_run.path("vla") / "model.safetensors"))
-    ego = {"ego_mean", "ego_std"}  # the ego standardisation, the same in all three
+    ego = {"ego_mean", "ego_std", "action_scale"}  # the ego and action standardisations, the same in all three
     assert set(wam) - ego == {k for k in final if k.startswith("video.")}
     assert set(vla) - ego == {k for k in final if k.startswith("vlm.")}
     for branch in (wam, vla):
@@ -107,8 +107,12 @@ def test_after_stage_three_every_frozen_tensor_equals_its_branch_checkpoint(engi
     # ... and equal to the statistics of the cache's train split.
     cache = engine_run.path("cache")
     art = InputArtifact("cache", "c", "latent-cache", "cache", 1, "d", cache, {})
-    mean, std = train_ego_statistics(open_cache(art, model.get_config("tiny")))
+    cfg = model.get_config("tiny")
+    mean, std = train_ego_statistics(open_cache(art, cfg))
     assert torch.equal(final["ego_mean"], mean) and torch.equal(final["ego_std"], std)
+    action_std = train_action_statistics(open_cache(art, cfg), cfg)
+    for net in (final, wam, vla):
+        assert torch.equal(net["action_scale"], action_std)
     # Only CAB, the fusion and the decoder trained (and they did move).
     counts = param_counts("tiny")
     metrics = engine_run.final("coord")["metrics"]
