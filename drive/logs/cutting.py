@@ -91,11 +91,18 @@ def _centerline(m: L.MapData, lane_ids: tuple[str, ...]) -> np.ndarray:
     return np.c_[xy, np.r_[h, h[-1:]]]
 
 
+ROUTE_RULES = ("navsim", "lanes")
+
+
 class _LogIndex:
     """Per-log data computed once for all its scenes."""
 
-    def __init__(self, log: L.LogReader) -> None:
+    def __init__(self, log: L.LogReader, route_rule: str = "navsim") -> None:
+        if route_rule not in ROUTE_RULES:
+            raise UserError(f"{log.path}: route rule {route_rule!r} is not one of {list(ROUTE_RULES)}")
         self.log = log
+        self.route_rule = route_rule
+        self._graph = None
         m = log.map
         elems: list[MapElement] = []
         for lid, lane in m.lanes.items():
@@ -184,10 +191,42 @@ class _LogIndex:
         }
         return tuple(dict.fromkeys(route.lane_ids)) + tuple(sorted(inside - set(route.lane_ids)))
 
-    def route_at(self, t0: int) -> tuple[tuple[str, ...], np.ndarray]:
-        """On-route ids and centreline of the latest route at or before t0 (the first before it)."""
+    def graph(self):
+        from drive.logs.route import graph_from_map
+
+        if self._graph is None:
+            m = self.log.map
+            self._graph = graph_from_map(
+                list(m.lanes.values()),
+                list(m.lane_connectors.values()),
+                [{"id": k, "polygon": v, "type": m.drivable_area_types.get(k)} for k, v in m.drivable_areas.items()],
+                [{"id": k, "polygon": v} for k, v in m.roadblock_connectors.items()],
+                [{"id": k, "polygon": v} for k, v in m.intersections.items()],
+                f"{self.log.path}: map",
+            )
+        return self._graph
+
+    def route_at(self, t0: int, pose: np.ndarray | None = None) -> tuple[tuple[str, ...], np.ndarray]:
+        """On-route ids and centreline of the latest route at or before t0 (the first before it).
+
+        Rule "navsim" (a route with roadblocks, an ego `pose`): NAVSIM's PDM-Closed route for
+        the ego at t0 (drive/logs/route.py `navsim_route`): the corrected roadblocks'
+        lanes and the Dijkstra's baseline paths concatenated, each vertex with its lane's
+        heading. Rule "lanes", or a route of lane ids only: the route's lanes and the
+        centreline of its lane ids resampled to <= 1 m."""
         i = _latest(self.route_times, t0)
-        return self.routes[0 if i is None else i]
+        i = 0 if i is None else i
+        roadblocks = self.log.routes[i][1].roadblock_ids
+        if self.route_rule != "navsim" or not roadblocks or pose is None:
+            return self.routes[i]
+        from drive.logs.route import RouteError, navsim_route
+
+        v = self.log.vehicle
+        try:
+            route = navsim_route(self.graph(), roadblocks, pose, (v.length, v.width, v.rear_axle_to_center))
+        except RouteError as exc:
+            raise self.log.error(L.ROUTE_TOPIC, t0, f"route centreline: {exc}") from None
+        return route.lane_ids, np.column_stack([route.centerline, route.headings])
 
     def near(self, xy: np.ndarray, radius: float) -> tuple[MapElement, ...]:
         b = self.bbox
@@ -265,10 +304,13 @@ def cut_scenes(
     tokens: Collection[str] | None = None,
     stats: dict[str, int] | None = None,
     scene_rate_hz: float | None = 2.0,
+    route_rule: str = "navsim",
 ) -> Iterator[Scene]:
     """Scenes of one log, labelled `split`.  `tokens`: keep only these scene tokens.
-    `stats`: counts added to it (anchors, scenes, and one key per drop reason)."""
-    idx = _LogIndex(log)
+    `stats`: counts added to it (anchors, scenes, and one key per drop reason).
+    `route_rule`: "navsim" (NAVSIM's PDM-Closed route per scene, `_LogIndex.route_at`) or
+    "lanes" (the centreline of the log's route lane ids, the rule before)."""
+    idx = _LogIndex(log, route_rule)
     front = log.front_frames
     gaps = _gap_windows(log)
     # The model's views (CAMERA_ORDER) must be at every anchor; the others join when present.
@@ -343,7 +385,7 @@ def cut_scenes(
         v10 = np.interp(q, dt, np.hypot(log.velocity[:, 0], log.velocity[:, 1]))
         a10 = np.interp(q, dt, log.acceleration[:, 0])
         w10 = np.interp(q, dt, log.yaw_rate)
-        route_ids, route_line = idx.route_at(t)
+        route_ids, route_line = idx.route_at(t, origin)
         if stats is not None:
             stats["scenes"] += 1
         yield Scene(
@@ -386,6 +428,7 @@ def scenes_from_log(
     tokens: Collection[str] | None = None,
     stats: dict[str, int] | None = None,
     scene_rate_hz: float | None = 2.0,
+    route_rule: str = "navsim",
 ) -> Iterator[Scene]:
     """Yield every scene of a log (a path or an open `drive.logs.reader.LogReader`).
 
@@ -394,8 +437,8 @@ def scenes_from_log(
     labelled `log_split`, or `split_of(log_id, split_seed)` when it is None; when `split`
     is given, a log of another split yields nothing.  `tokens` keeps only scenes whose
     token is in it.  `stats`, when given, gets counts added: `anchors`, `scenes` and one
-    key per drop reason.  Raises `drive.logs.reader.LogError` (a UserError) naming file, topic
-    and log time on bad input.
+    key per drop reason.  `route_rule`: the route centreline's rule (`cut_scenes`).  Raises
+    `drive.logs.reader.LogError` (a UserError) naming file, topic and log time on bad input.
     """
     for name, value in (("split", split), ("log_split", log_split)):
         if value is not None and value not in SPLITS:
@@ -417,5 +460,12 @@ def scenes_from_log(
     if tokens is not None and not isinstance(tokens, (set, frozenset)):
         tokens = frozenset(tokens)  # one hash lookup per anchor
     yield from cut_scenes(
-        log, label, stride=stride, map_radius=map_radius, tokens=tokens, stats=stats, scene_rate_hz=scene_rate_hz
+        log,
+        label,
+        stride=stride,
+        map_radius=map_radius,
+        tokens=tokens,
+        stats=stats,
+        scene_rate_hz=scene_rate_hz,
+        route_rule=route_rule,
     )

@@ -116,8 +116,12 @@ class Scene:
     ego_acceleration: np.ndarray  # [2] rear-axle frame
     vehicle: VehicleParams
     map_elements: tuple[MapElement, ...]  # within map_radius of the ego
-    route_lane_ids: tuple[str, ...]  # on-route lanes and connectors (a set; driving order first)
-    route_centerline: np.ndarray  # [M, 3] x, y, heading along the route's lane ids
+    # On-route lanes and connectors and the route centreline, by NAVSIM's rule for a route
+    # of roadblocks (drive/logs/route.py `navsim_route`: the corrected roadblocks' lanes
+    # block by block; the Dijkstra lanes' vertices, each with its lane's heading), else (or
+    # with route_rule="lanes") the route's lane ids first and their centreline resampled
+    route_lane_ids: tuple[str, ...]
+    route_centerline: np.ndarray  # [M, 3] x, y, heading
     agents: AgentBoxes
     traffic_lights: TrafficLights
     human_trajectory: np.ndarray  # [8, 3] global poses at t0 + 0.5 ... 4.0 s

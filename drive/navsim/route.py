@@ -1,10 +1,19 @@
-"""A NAVSIM route (roadblock ids) as a lane path in driving order.
+"""A NAVSIM route (roadblock ids) as a lane path in driving order: the lane ids an
+imported log's /route message names.
 
 NAVSIM's route is a list of roadblocks; its centreline is the lane path through them
-from the ego's lane.  Here: start at the route lane (or connector) that holds the ego
-and points its way (else the nearest such), then the shortest path by centreline length
-through lanes and connectors of the route's roadblocks that reaches the furthest
-roadblock along the route.
+from the ego's lane.  Two rules (`RULES`):
+
+- "navsim" (the default): NAVSIM's own, as its PDM-Closed builds it (roadblock
+  correction, starting lane, Dijkstra to the last roadblock; drive/logs/route.py
+  `navsim_route`), for the Pacifica NAVSIM's metric cache gives the planner;
+- "shortest" (the rule before): start at the route lane (or connector) that holds the ego
+  and points its way (else the nearest such), then the shortest path by centreline length
+  through lanes and connectors of the route's roadblocks that reaches the furthest
+  roadblock along the route.
+
+Scenes cut from the log take their centreline per scene by NAVSIM's rule from the
+roadblocks (drive/logs/cutting.py); these lane ids serve the log's own route.
 """
 
 from __future__ import annotations
@@ -27,9 +36,51 @@ def _heading_at(center: np.ndarray, xy: np.ndarray) -> tuple[float, float]:
     return float(dist[k]), float(np.arctan2(d[k, 1], d[k, 0]))
 
 
+RULES = ("navsim", "shortest")
+
+
 def lane_path(
-    map_obj: dict, roadblock_ids: tuple[str, ...], ego_xy: np.ndarray, ego_yaw: float, where: str
+    map_obj: dict,
+    roadblock_ids: tuple[str, ...],
+    ego_xy: np.ndarray,
+    ego_yaw: float,
+    where: str,
+    rule: str = "navsim",
 ) -> list[str]:
+    """The route's lanes from the ego at rear-axle (ego_xy, ego_yaw), by `rule`."""
+    if rule == "navsim":
+        return _navsim_lanes(map_obj, roadblock_ids, ego_xy, ego_yaw, where)
+    if rule != "shortest":
+        raise NavsimError(f"{where}: route rule {rule!r} is not one of {list(RULES)}")
+    return _shortest_lanes(map_obj, roadblock_ids, ego_xy, ego_yaw, where)
+
+
+def _navsim_lanes(map_obj: dict, roadblock_ids, ego_xy, ego_yaw: float, where: str) -> list[str]:
+    from drive.logs.route import RouteError, graph_from_map, navsim_route
+    from drive.logs.vehicle import VehicleParams
+
+    v = VehicleParams()  # NAVSIM's metric cache plans for the Pacifica
+    try:
+        graph = graph_from_map(
+            map_obj["lanes"],
+            map_obj["lane_connectors"],
+            map_obj.get("drivable_areas", []),
+            map_obj.get("roadblock_connectors", []),
+            map_obj.get("intersections", []),
+            where,
+        )
+        route = navsim_route(
+            graph,
+            tuple(roadblock_ids),
+            np.array([float(ego_xy[0]), float(ego_xy[1]), float(ego_yaw)]),
+            (v.length, v.width, v.rear_axle_to_center),
+        )
+    except RouteError as exc:
+        raise NavsimError(str(exc)) from None
+    return list(route.lane_path)
+
+
+def _shortest_lanes(map_obj: dict, roadblock_ids, ego_xy, ego_yaw: float, where: str) -> list[str]:
     from shapely.geometry import Point, Polygon
 
     order: dict[str, int] = {}

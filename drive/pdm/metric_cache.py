@@ -25,6 +25,10 @@ A scene's `events` are the names of its log's event windows (`LogEntry.event_win
 index: a cache written before they existed reads as no events and no stratum.
 Version 3: scenes simulated as NAVSIM simulates them (scene-inputs format 3).
 Version 4: NAVSIM's PDM-Closed, its reference per scoring version (scene-inputs format 4).
+The route (`Route`: on-route ids, the centreline) is the scene's, which the cutter builds by
+NAVSIM's rule from the route's roadblocks (drive/logs/route.py `navsim_route`,
+docs/scoring.md "The route centreline"); that changed what a v4 file holds, not its format,
+so the version stays and a cache built before is rebuilt through the stage's code version.
 """
 
 from __future__ import annotations

@@ -18,32 +18,10 @@ import numpy as np
 import shapely
 from scipy.interpolate import interp1d
 
+from drive.logs.route import normalize_angle, vertex_headings
+
 # NAVSIM clips arc lengths to at least this before interpolating (PDMPath.interpolate).
 MIN_PROGRESS_M = 1e-5
-
-
-def vertex_headings(xy: np.ndarray) -> np.ndarray:
-    """(M, 2) centreline -> (M,) nuPlan headings, per run between repeated vertices."""
-    xy = np.asarray(xy, dtype=np.float64)
-    out = np.zeros(len(xy))
-    same = np.all(xy[1:] == xy[:-1], axis=1)
-    starts = np.concatenate([[0], np.flatnonzero(same) + 1])
-    ends = np.concatenate([np.flatnonzero(same) + 1, [len(xy)]])
-    last = 0.0
-    for a, b in zip(starts, ends):
-        if b - a < 2:  # a lone vertex (a run of repeats): the heading before it
-            out[a:b] = last
-            continue
-        d = np.diff(xy[a:b], axis=0)
-        angles = np.arctan2(d.T[1], d.T[0])
-        out[a:b] = np.append(angles, angles[-1])
-        last = out[b - 1]
-    return out
-
-
-def normalize_angle(angle: np.ndarray | float) -> np.ndarray:
-    """NAVSIM's `normalize_angle`: arctan2(sin, cos)."""
-    return np.arctan2(np.sin(angle), np.cos(angle))
 
 
 class RoutePath:

@@ -37,6 +37,7 @@ class Lane:
     arm: int | None = None  # junction lanes: arm index
     direction: str = ""  # "in" | "out" | "fwd" | "bwd"
     index: int = 0  # 0 inner, 1 outer
+    roadblock: str | None = None  # lanes: their roadblock; connectors: their roadblock connector
 
     def boundaries(self) -> tuple[np.ndarray, np.ndarray]:
         return self.path.offset(LANE_W / 2).xy, self.path.offset(-LANE_W / 2).xy
@@ -69,6 +70,12 @@ class WorldMap:
     stop_lines: list[np.ndarray]
     signal_heads: list[SignalHead]
     n_groups: int = 0
+    # NAVSIM's lane groups: each road's two directions are roadblocks (their halves of the
+    # road's drivable area, which the map carries in its place); the connectors from one
+    # arm to another a roadblock connector (their polygons joined).
+    roadblocks: dict[str, np.ndarray] = field(default_factory=dict)
+    roadblocks_of_area: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    roadblock_connectors: dict[str, np.ndarray] = field(default_factory=dict)
 
     def connectors_from(self, lane_id: str) -> list[Lane]:
         return [self.lanes[s] for s in self.lanes[lane_id].successors]
@@ -94,6 +101,8 @@ class WorldMap:
                 "right_boundary": pts(right),
                 "speed_limit": lane.speed_limit,
             }
+            if lane.roadblock is not None:
+                entry["roadblock_id"] = lane.roadblock
             if lane.kind == "lane":
                 entry["predecessors"] = list(lane.predecessors)
                 entry["successors"] = list(lane.successors)
@@ -115,12 +124,17 @@ class WorldMap:
             "lanes": lanes,
             "lane_connectors": conns,
             "intersections": [{"id": k, "polygon": pts(v, True)} for k, v in self.intersections.items()],
-            # Road surfaces are roadblocks (NAVSIM's DAC set); the junction box is its intersection.
+            # Road surfaces are roadblocks (NAVSIM's DAC set), one per direction where the
+            # road has them; the junction box is its intersection.
             "drivable_areas": [
-                {"id": k, "polygon": pts(v, True), "type": "generic" if k in self.intersections else "roadblock"}
+                {"id": r, "polygon": pts(self.roadblocks[r], True), "type": "roadblock"}
+                if k in self.roadblocks_of_area
+                else {"id": k, "polygon": pts(v, True), "type": "generic" if k in self.intersections else "roadblock"}
                 for k, v in self.drivable_areas.items()
+                for r in self.roadblocks_of_area.get(k, (k,))
             ],
             "crosswalks": [{"id": k, "polygon": pts(c.polygon, True)} for k, c in self.crosswalks.items()],
+            "roadblock_connectors": [{"id": k, "polygon": pts(v, True)} for k, v in self.roadblock_connectors.items()],
         }
 
 
@@ -128,6 +142,24 @@ def _road_polygon(ref: Path) -> np.ndarray:
     edge = HALF_ROAD + SHOULDER
     left, right = ref.offset(edge).xy, ref.offset(-edge).xy
     return np.concatenate([left, right[::-1]])
+
+
+def _road_halves(ref: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The road's right half (the side `ref` drives on) and its left half."""
+    edge = HALF_ROAD + SHOULDER
+    mid, right, left = ref.xy, ref.offset(-edge).xy, ref.offset(edge).xy
+    return np.concatenate([mid, right[::-1]]), np.concatenate([left, mid[::-1]])
+
+
+def _joined(polygons: list[np.ndarray]) -> np.ndarray:
+    """The outline of lane polygons joined (their convex hull where they do not touch)."""
+    from shapely.geometry import Polygon
+    from shapely.ops import unary_union
+
+    union = unary_union([Polygon(p).buffer(0) for p in polygons])
+    if union.geom_type != "Polygon":
+        union = union.convex_hull
+    return np.asarray(union.exterior.coords)[:-1]
 
 
 def _road_markings(ref: Path) -> list[tuple[np.ndarray, str]]:
@@ -172,8 +204,13 @@ def road_layout(rng: np.random.Generator, length: float, curved: bool, bend_to: 
     ref = build((0.0, 0.0), 0.0, segs)
     lanes = {}
     for k, o in enumerate((LANE_W / 2, 1.5 * LANE_W)):
-        lanes[f"fwd_{k}"] = Lane(f"fwd_{k}", ref.offset(-o), LANE_SPEED, direction="fwd", index=k)
-        lanes[f"bwd_{k}"] = Lane(f"bwd_{k}", ref.offset(o).reversed(), LANE_SPEED, direction="bwd", index=k)
+        lanes[f"fwd_{k}"] = Lane(
+            f"fwd_{k}", ref.offset(-o), LANE_SPEED, direction="fwd", index=k, roadblock="road_0_fwd"
+        )
+        lanes[f"bwd_{k}"] = Lane(
+            f"bwd_{k}", ref.offset(o).reversed(), LANE_SPEED, direction="bwd", index=k, roadblock="road_0_bwd"
+        )
+    fwd_half, bwd_half = _road_halves(ref)
     crosswalks = {}
     stop_lines = []
     if rng.random() < 0.5:
@@ -190,6 +227,8 @@ def road_layout(rng: np.random.Generator, length: float, curved: bool, bend_to: 
         markings=_road_markings(ref),
         stop_lines=stop_lines,
         signal_heads=[],
+        roadblocks={"road_0_fwd": fwd_half, "road_0_bwd": bwd_half},
+        roadblocks_of_area={"road_0": ("road_0_fwd", "road_0_bwd")},
     )
 
 
@@ -201,17 +240,29 @@ def junction_layout(rng: np.random.Generator, arm_length: float, arms: tuple[int
     drivable: dict[str, np.ndarray] = {}
     crosswalks: dict[str, Crosswalk] = {}
     stop_lines, heads = [], []
+    roadblocks: dict[str, np.ndarray] = {}
+    halves: dict[str, tuple[str, ...]] = {}
     for a in arms:
         phi = a * np.pi / 2
         u = np.array([np.cos(phi), np.sin(phi)])
         ref = build((J * u[0], J * u[1]), phi, [("straight", arm_length)])
         for k, o in enumerate((LANE_W / 2, 1.5 * LANE_W)):
-            lanes[f"out_{a}_{k}"] = Lane(f"out_{a}_{k}", ref.offset(-o), LANE_SPEED, arm=a, direction="out", index=k)
+            lanes[f"out_{a}_{k}"] = Lane(
+                f"out_{a}_{k}", ref.offset(-o), LANE_SPEED, arm=a, direction="out", index=k, roadblock=f"road_{a}_out"
+            )
             lanes[f"in_{a}_{k}"] = Lane(
-                f"in_{a}_{k}", ref.offset(o).reversed(), LANE_SPEED, arm=a, direction="in", index=k
+                f"in_{a}_{k}",
+                ref.offset(o).reversed(),
+                LANE_SPEED,
+                arm=a,
+                direction="in",
+                index=k,
+                roadblock=f"road_{a}_in",
             )
         markings += _road_markings(ref)
         drivable[f"road_{a}"] = _road_polygon(ref)
+        roadblocks[f"road_{a}_out"], roadblocks[f"road_{a}_in"] = _road_halves(ref)
+        halves[f"road_{a}"] = (f"road_{a}_out", f"road_{a}_in")
         n = np.array([-u[1], u[0]])
         stop_lines.append(np.array([J * u, J * u + HALF_ROAD * n]))
         crosswalks[f"crosswalk_{a}"] = _crosswalk(f"crosswalk_{a}", np.zeros(2), phi, J - 4.0, J - 1.0)
@@ -244,10 +295,17 @@ def junction_layout(rng: np.random.Generator, arm_length: float, arms: tuple[int
                     intersection_id="junction_0",
                     signal_group=groups.index(a),
                     arm=a,
+                    roadblock=f"rbc_{a}_{b}",
                 )
                 src.successors.append(cid)
                 dst.predecessors.append(cid)
     box = np.array([[-J, -J], [J, -J], [J, J], [-J, J]], dtype=np.float64)
+    members: dict[str, list[np.ndarray]] = {}
+    for lane in lanes.values():
+        if lane.kind == "lane_connector":
+            left, right = lane.boundaries()
+            members.setdefault(lane.roadblock, []).append(np.concatenate([left, right[::-1]]))
+    connectors = {k: _joined(v) for k, v in members.items()}
     drivable["junction_0"] = box
     for h in heads:
         h.group = groups.index(h.group)
@@ -263,6 +321,9 @@ def junction_layout(rng: np.random.Generator, arm_length: float, arms: tuple[int
         stop_lines=stop_lines,
         signal_heads=heads,
         n_groups=len(groups),
+        roadblocks=roadblocks,
+        roadblocks_of_area=halves,
+        roadblock_connectors=connectors,
     )
 
 

@@ -212,7 +212,14 @@ def generate_log(seed: int, index: int, cfg: WorldConfig) -> tuple[bytes, dict]:
     )
     t0 = BASE_TIME_NS
     w.json(L.MAP_TOPIC, "brainwam.Map", world_map.to_json(), t0)
-    w.json(L.ROUTE_TOPIC, "brainwam.Route", {"timestamp_ns": t0, "lane_ids": scn.ego_lanes}, t0)
+    # the route as NAVSIM gives it too: the roadblocks of the ego's lanes, in order
+    blocks = list(dict.fromkeys(world_map.lanes[k].roadblock for k in scn.ego_lanes))
+    w.json(
+        L.ROUTE_TOPIC,
+        "brainwam.Route",
+        {"timestamp_ns": t0, "lane_ids": scn.ego_lanes, "roadblock_ids": blocks},
+        t0,
+    )
     rig = camera_rig(cfg.views, cfg.width, cfg.height)
     renderers = [Renderer(spec) for spec in rig]
     for spec in rig:

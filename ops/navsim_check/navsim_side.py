@@ -252,6 +252,7 @@ def run(world: dict) -> dict:
     planner.initialize(
         PlannerInitialization(route_roadblock_ids=list(world["route"]), mission_goal=None, map_api=StandInMap(world))
     )
+    searches = _watch_route_search()
     history = SimulationHistoryBuffer.initialize_from_list(
         buffer_size=1, ego_states=[ego], observations=[_detections(world, 0)]
     )
@@ -270,7 +271,61 @@ def run(world: dict) -> dict:
         drivable_tokens=list(drivable.tokens),
         drivable_types=[t.name for t in drivable.map_types],
         centerline=np.array([[s.x, s.y, s.heading] for s in planner._centerline.discrete_path]),
+        route_roadblock_ids=list(planner._route_roadblock_dict.keys()),
+        **searches[0],
         ep_norm=ep_normaliser(world, planner, trajectory, ego, v2),
+    )
+
+
+def _watch_route_search() -> list[dict]:
+    """Records each lane search PDM-Closed runs (its start lane, lanes and whether it
+    reached the target roadblock): a subclass of NAVSIM's `Dijkstra` put where the planner
+    looks it up, its search itself untouched."""
+    from navsim.planning.simulation.planner.pdm_planner import abstract_pdm_planner
+    from navsim.planning.simulation.planner.pdm_planner.utils.graph_search.dijkstra import Dijkstra
+
+    seen: list[dict] = []
+
+    class Watched(Dijkstra):
+        def search(self, target_roadblock):
+            start = self._queue[0].id
+            plan, found = super().search(target_roadblock)
+            seen.append(
+                dict(
+                    start_lane=start,
+                    lane_path=[lane.id for lane in plan],
+                    path_found=bool(found),
+                    target_roadblock=target_roadblock.id,
+                )
+            )
+            return plan, found
+
+    abstract_pdm_planner.Dijkstra = Watched
+    return seen
+
+
+def route(world: dict) -> dict:
+    """Only the route part of NAVSIM's PDM-Closed on `world` (the planner's own methods, in
+    its order: roadblock correction, drivable map, starting lane, Dijkstra centreline)."""
+    from navsim.planning.simulation.planner.pdm_planner.observation.pdm_occupancy_map import PDMDrivableMap
+    from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization
+
+    ego = _ego(world)
+    planner = _planner()
+    map_api = StandInMap(world)
+    planner.initialize(
+        PlannerInitialization(route_roadblock_ids=list(world["route"]), mission_goal=None, map_api=map_api)
+    )
+    searches = _watch_route_search()
+    planner._route_roadblock_correction(ego)
+    planner._drivable_area_map = PDMDrivableMap.from_simulation(map_api, ego, planner._map_radius)
+    lane = planner._get_starting_lane(ego)
+    path = planner._get_discrete_centerline(lane)
+    return dict(
+        route_roadblock_ids=list(planner._route_roadblock_dict.keys()),
+        route_lane_ids=list(planner._route_lane_dict.keys()),
+        centerline=np.array([[s.x, s.y, s.heading] for s in path]),
+        **searches[0],
     )
 
 

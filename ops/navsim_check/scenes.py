@@ -319,3 +319,128 @@ def make_world(seed: int) -> dict:
         agents=agents,
         timestamp_us=int(1_600_000_000_000_000 + rng.integers(0, 10**12)),
     )
+
+
+# ----------------------------------------------------------------- crafted lane graphs
+
+
+class _Graph:
+    """A small world of straight lanes (each a rectangle 3.5 m wide around its centreline),
+    block polygons given as boxes; block links derived from the lane successors."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self.lanes: dict[str, dict] = {}
+        self.blocks: dict[str, dict] = {}
+
+    def block(self, bid: str, kind: str, x0: float, y0: float, x1: float, y1: float) -> None:
+        poly = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], float)
+        self.blocks[bid] = dict(id=bid, kind=kind, polygon=poly, lanes=[], inc=[], out=[])
+
+    def lane(self, lid: str, block: str, p0, p1, vertices: int = 5, succ: tuple[str, ...] = ()) -> None:
+        p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+        u = np.linspace(0.0, 1.0, vertices)[:, None]
+        c = p0 + u * (p1 - p0)
+        d = (p1 - p0) / np.linalg.norm(p1 - p0)
+        n = np.array([-d[1], d[0]]) * LANE_W / 2
+        poly = np.array([p0 + n, p1 + n, p1 - n, p0 - n])
+        kind = "connector" if self.blocks[block]["kind"] == "connector" else "lane"
+        self.lanes[lid] = dict(
+            id=lid, kind=kind, block=block, centerline=c, polygon=poly, speed_limit=10.0, succ=list(succ), pred=[]
+        )
+        self.blocks[block]["lanes"].append(lid)
+
+    def world(self, route: list[str], x: float, y: float, h: float) -> dict:
+        for lane in self.lanes.values():
+            for s in lane["succ"]:
+                self.lanes[s]["pred"].append(lane["id"])
+                a, b = lane["block"], self.lanes[s]["block"]
+                if a != b and b not in self.blocks[a]["out"]:
+                    self.blocks[a]["out"].append(b)
+                    self.blocks[b]["inc"].append(a)
+        return dict(
+            seed=self.name,
+            lanes=self.lanes,
+            blocks=self.blocks,
+            intersections={},
+            route=route,
+            ego=dict(x=x, y=y, h=h, vx=5.0, ax=0.0),
+            red=[[] for _ in range(STEPS)],
+            agents=[],
+            timestamp_us=1_600_000_000_000_000,
+        )
+
+
+def _chain(name: str, n: int, length: float = 40.0) -> _Graph:
+    """Roadblocks R0 .. R(n-1) east along y = 0, one lane each (a0, a1, ...), linked."""
+    g = _Graph(name)
+    for i in range(n):
+        g.block(f"R{i}", "roadblock", i * length, -2.0, (i + 1) * length, 2.0)
+    for i in range(n):
+        succ = (f"a{i + 1}",) if i + 1 < n else ()
+        g.lane(f"a{i}", f"R{i}", (i * length, 0.0), ((i + 1) * length, 0.0), succ=succ)
+    return g
+
+
+def crafted_route_worlds() -> list[dict]:
+    """Lane graphs that take each branch of NAVSIM's route rule (names say which)."""
+    out = []
+    # the starting lane: two overlapping lanes, the ego heads more like the diagonal one
+    g = _Graph("start lane by heading")
+    g.block("R0", "roadblock", 0.0, -2.0, 40.0, 6.0)
+    g.block("R1", "roadblock", 40.0, -2.0, 80.0, 6.0)
+    g.lane("a0", "R0", (0.0, 0.0), (40.0, 0.0), succ=("a1",))
+    g.lane("b0", "R0", (0.0, 0.0), (40.0, 3.5), succ=("b1",))
+    g.lane("a1", "R1", (40.0, 0.0), (80.0, 0.0))
+    g.lane("b1", "R1", (40.0, 3.5), (80.0, 3.5), vertices=3)
+    out.append(g.world(["R0", "R1"], 5.0, 0.3, 0.06))
+    # off route behind the first roadblock: the backward search prepends R0
+    out.append(_chain("backward search", 4).world(["R1", "R2", "R3"], 20.0, 0.2, 0.01))
+    # off route on a side road: not behind R1, so the forward search joins it at R2
+    g = _chain("forward search", 4)
+    g.block("S", "roadblock", 40.0, -30.0, 80.0, -2.0)
+    g.lane("s0", "S", (45.0, -25.0), (80.0, 0.0), succ=("a2",))
+    out.append(g.world(["R1", "R2", "R3"], 52.0, -20.0, float(np.arctan2(25.0, 35.0))))
+    # a roadblock missing between two of the route's: filled in
+    out.append(_chain("gap filled", 4).world(["R0", "R2", "R3"], 10.0, 0.0, 0.0))
+    # a loop: the second connector overlaps the first, the route is cut before it
+    g = _Graph("loop cut")
+    g.block("R0", "roadblock", 0.0, -2.0, 40.0, 2.0)
+    g.block("C0", "connector", 40.0, -10.0, 60.0, 10.0)
+    g.block("R1", "roadblock", 60.0, -2.0, 100.0, 2.0)
+    g.block("C1", "connector", 42.0, -8.0, 58.0, 8.0)
+    g.block("R2", "roadblock", 40.0, 10.0, 60.0, 50.0)
+    g.lane("a0", "R0", (0.0, 0.0), (40.0, 0.0), succ=("c0",))
+    g.lane("c0", "C0", (40.0, 0.0), (60.0, 0.0), succ=("a1",))
+    g.lane("a1", "R1", (60.0, 0.0), (100.0, 0.0), succ=("c1",))
+    g.lane("c1", "C1", (50.0, -8.0), (50.0, 10.0), succ=("a2",))
+    g.lane("a2", "R2", (50.0, 10.0), (50.0, 50.0))
+    out.append(g.world(["R0", "C0", "R1", "C1", "R2"], 10.0, 0.0, 0.0))
+    # no path to the last roadblock: the cheapest of the deepest lanes reached
+    g = _Graph("no path found")
+    for i in range(3):
+        g.block(f"R{i}", "roadblock", i * 40.0, -2.0, (i + 1) * 40.0, 9.0)
+    g.lane("a0", "R0", (0.0, 0.0), (40.0, 0.0), succ=("a1", "b1"))
+    g.lane("a1", "R1", (40.0, 0.0), (80.0, 0.0))
+    g.lane("b1", "R1", (40.0, 0.0), (80.0, 7.0))
+    g.lane("a2", "R2", (80.0, 0.0), (120.0, 0.0))
+    out.append(g.world(["R0", "R1", "R2"], 10.0, 0.0, 0.0))
+    # the rear axle between two lanes, the footprint on both: the one holding the box centre,
+    # though the other comes first and touches the footprint too
+    g = _Graph("start lane holds the centre")
+    g.block("R0", "roadblock", 0.0, -2.0, 40.0, 9.0)
+    g.lane("b0", "R0", (0.0, 4.0), (40.0, 4.0))
+    g.lane("a0", "R0", (0.0, 0.0), (40.0, 0.0))
+    out.append(g.world(["R0"], 10.0, 2.0, -0.6))
+    # the ego beside the road: the lane nearest its footprint
+    g = _Graph("start lane nearest the footprint")
+    g.block("R0", "roadblock", 0.0, -2.0, 40.0, 9.0)
+    g.lane("b0", "R0", (0.0, 7.0), (40.0, 7.0))
+    g.lane("a0", "R0", (0.0, 0.0), (40.0, 0.0))
+    out.append(g.world(["R0"], 10.0, -6.0, 0.3))
+    # off route on a road that reaches no route roadblock: the route stays as it is
+    g = _chain("off route, unconnected", 3)
+    g.block("O", "roadblock", 0.0, 20.0, 40.0, 24.0)
+    g.lane("o0", "O", (0.0, 22.0), (40.0, 22.0))
+    out.append(g.world(["R0", "R1", "R2"], 10.0, 22.0, 0.0))
+    return out

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import shapely
 
 from base.errors import UserError
 from drive.logs import reader as L
@@ -105,26 +106,40 @@ def originals(log_paths) -> dict[int, list]:
 # Computed with the code before the contract was extended (commit c614e54): count, first
 # token and a digest of every scene of the log. Recomputed when the world was redesigned
 # (scenario cycle, stratified splits), by running that commit's scenes_from_log on the
-# new world's logs; the current reader gives the same values.
+# new world's logs; the current reader gives the same values. Recomputed again when the
+# world's map gained NAVSIM's roadblocks (each road's directions, the junction's roadblock
+# connectors) and its route their ids: the commit before (a106f08) cutting the new logs,
+# which the current cutter matches with route_rule="lanes"; by NAVSIM's rule (the default)
+# only the route differs (NAVSIM_ROUTE).
 BEFORE = {
-    0: (9, "e914e6eba7781bb0", "2034dcad9a15f7c2"),
-    1: (9, "8ea8ed342fa1df8a", "ced54f2109572f67"),
-    2: (9, "bc2015f97403e651", "3547bc488db4f041"),
+    0: (9, "e914e6eba7781bb0", "be416633c5b608f0"),
+    1: (9, "8ea8ed342fa1df8a", "6d280b2e5a32b6dc"),
+    2: (9, "bc2015f97403e651", "fd1fee8410fefae0"),
 }
-BEFORE_THREE_VIEW = (3, "887fe33bc16b79c9", "577c1eab7a11dcf3")
+BEFORE_THREE_VIEW = (3, "887fe33bc16b79c9", "1860bec8651a9ffd")
+NAVSIM_ROUTE = {0: "de81818f12620c4a", 1: "bfe1e5566624c24a", 2: "4aac99107d5e8451", "three": "d0bf300c7fabdb45"}
 
 
 def test_synthetic_scenes_are_unchanged(log_paths, three_view):
     for i, expected in BEFORE.items():
         stats: dict[str, int] = {}
-        sc = list(scenes_from_log(log_paths[i], stats=stats))
+        sc = list(scenes_from_log(log_paths[i], stats=stats, route_rule="lanes"))
         assert (len(sc), sc[0].token, _log_digest(sc)) == expected, log_paths[i].name
         assert stats == {"anchors": 21, "scenes": 9, "history before log start": 4, "future past log end": 8}
-    sc = list(scenes_from_log(three_view))
+        navsim = list(scenes_from_log(log_paths[i]))
+        assert _log_digest(navsim) == NAVSIM_ROUTE[i]
+        for a, b in zip(navsim, sc):  # all but the route as before
+            same = dataclasses.replace(a, route_lane_ids=b.route_lane_ids, route_centerline=b.route_centerline)
+            assert scene_digest(same) == scene_digest(b)
+    sc = list(scenes_from_log(three_view, route_rule="lanes"))
     assert (len(sc), sc[0].token, _log_digest(sc)) == BEFORE_THREE_VIEW
+    assert _log_digest(list(scenes_from_log(three_view))) == NAVSIM_ROUTE["three"]
     log = open_log(log_paths[0])
     assert log.gaps == [] and log.frame_tokens == {} and len(log.routes) == 1
-    assert log.routes[0][1].roadblock_ids == () and log.route_lane_ids == log.routes[0][1].lane_ids
+    blocks = tuple(
+        dict.fromkeys(log.map.lanes.get(k, log.map.lane_connectors.get(k))["roadblock_id"] for k in log.route_lane_ids)
+    )
+    assert log.routes[0][1].roadblock_ids == blocks and log.route_lane_ids == log.routes[0][1].lane_ids
 
 
 # ---------------------------------------------------------------------- agents
@@ -334,9 +349,22 @@ def _rich_map(obj: dict) -> dict:
         c["roadblock_id"] = f"rbc_{a}_{b}"
         c["stop_line_ids"] = [f"stop_{a}"]
     junction = next(i["polygon"] for i in obj["intersections"])
+    # one roadblock per arm, both directions: the world's two halves of each arm joined
+    halves: dict[str, list] = {}
+    areas = []
     for area in obj["drivable_areas"]:
         if area["id"].startswith("road_"):
-            area["type"] = "roadblock"
+            arm_id = "_".join(area["id"].split("_")[:2])
+            if arm_id not in halves:
+                areas.append({"id": arm_id, "type": "roadblock"})
+            halves.setdefault(arm_id, []).append(shapely.Polygon(area["polygon"]))
+        else:
+            areas.append(area)
+    for area in areas:
+        if area["id"] in halves:
+            joined = shapely.unary_union(halves[area["id"]])
+            area["polygon"] = [list(p) for p in joined.exterior.coords[:-1]]
+    obj["drivable_areas"] = areas
     obj["drivable_areas"].append(
         {"id": "park_0", "polygon": [[20, 20], [40, 20], [40, 40], [20, 40]], "type": "car_park"}
     )
@@ -363,7 +391,9 @@ def _with_map_and_routes(src: Path, dst: Path, change_map=_rich_map, route_b: di
         elif m[0] == L.ROUTE_TOPIC:
             obj = json.loads(m[6])
             assert obj["lane_ids"] == ROUTE_A
-            m = json_message(L.ROUTE_TOPIC, "brainwam.Route", {**obj, "timestamp_ns": T0 + 3 * SEC}, T0 + 3 * SEC)
+            # route A names lanes only (the world's roadblocks are not the rich map's)
+            route_a = {"lane_ids": obj["lane_ids"], "timestamp_ns": T0 + 3 * SEC}
+            m = json_message(L.ROUTE_TOPIC, "brainwam.Route", route_a, T0 + 3 * SEC)
         out.append(m)
     t = T0 + 45 * SEC // 10
     out.append(json_message(L.ROUTE_TOPIC, "brainwam.Route", {"timestamp_ns": t, **route_b}, t))
@@ -399,20 +429,31 @@ def test_map_layers_and_changing_routes(log_paths, tmp_path, originals):
     ]
     assert log.route_lane_ids == tuple(ROUTE_A)
 
-    scenes = list(scenes_from_log(log))
     before = originals[JUNCTION]
-    assert [s.timestamp_ns for s in scenes] == [s.timestamp_ns for s in before]
     on_route_b = ("conn_0_3_0", "out_3_0", "in_0_0", "in_0_1", "in_3_0", "in_3_1", "out_0_0", "out_0_1", "out_3_1")
-    for s, b in zip(scenes, before):
+    # the rule before (route_rule="lanes"): route B's lane ids first, its centreline theirs
+    lanes_rule = list(scenes_from_log(log, route_rule="lanes"))
+    # NAVSIM's (the default): its roadblocks' lanes block by block, the centreline its
+    # Dijkstra's from the ego's lane (in_0_0), the baseline paths concatenated
+    scenes = list(scenes_from_log(log))
+    assert [s.timestamp_ns for s in scenes] == [s.timestamp_ns for s in before]
+    navsim_lanes = ("out_0_0", "in_0_0", "out_0_1", "in_0_1", "conn_0_3_0", "out_3_0", "in_3_0", "out_3_1", "in_3_1")
+    navsim_line = np.concatenate([m.centerline(k) for k in ("in_0_0", "conn_0_3_0", "out_3_0")])
+    before_lanes = list(scenes_from_log(log_paths[JUNCTION], route_rule="lanes"))
+    for s, old, b, bl in zip(scenes, lanes_rule, before, before_lanes):
         assert np.array_equal(s.target, b.target) and s.token == b.token
         if s.timestamp_ns < T0 + 45 * SEC // 10:
-            # the first route holds from the log start, though its message is at 3 s
-            assert s.route_lane_ids == tuple(ROUTE_A)
-            assert np.array_equal(s.route_centerline, b.route_centerline)
+            # the first route holds from the log start, though its message is at 3 s; it
+            # names no roadblocks, so both rules take its lane ids
+            for r in (s, old):
+                assert r.route_lane_ids == tuple(ROUTE_A)
+                assert np.array_equal(r.route_centerline, bl.route_centerline)
         else:
-            assert s.route_lane_ids == on_route_b
-            assert np.allclose(s.route_centerline[0, :2], m.lane_connectors["conn_0_3_0"]["centerline"][0])
-            assert len(s.route_centerline) < len(b.route_centerline)
+            assert old.route_lane_ids == on_route_b
+            assert np.allclose(old.route_centerline[0, :2], m.lane_connectors["conn_0_3_0"]["centerline"][0])
+            assert len(old.route_centerline) < len(bl.route_centerline)
+            assert s.route_lane_ids == navsim_lanes
+            assert np.array_equal(s.route_centerline[:, :2], navsim_line)
     s = scenes[-1]
     kinds = {e.kind for e in s.map_elements}
     assert kinds == {
@@ -485,7 +526,7 @@ def _bad_area_type(obj):
 @pytest.mark.parametrize(
     "change, expect",
     [
-        (_dup_area, "drivable_areas id 'road_0' appears twice"),
+        (_dup_area, "drivable_areas id 'road_0_out' appears twice"),
         (_clash, "is both a lane and a lane connector"),
         (_bad_stop, "stop_lines/0/type"),
         (_bad_area_type, "drivable_areas/0/type"),

@@ -255,16 +255,24 @@ def test_drivable_area_types_are_checked_and_stored():
 
 @pytest.mark.parametrize("layout", ["straight", "curve", "intersection", "t_junction"])
 def test_synthetic_world_types_its_road_areas_as_roadblocks(layout):
-    # The world generator's map message types each road surface `roadblock`; the junction
-    # box, which is also its intersection polygon, stays `generic`. So NAVSIM's set
-    # (roadblocks + intersections) covers exactly the world's drivable surface.
+    # The world generator's map message carries each road surface as its two directions'
+    # roadblocks (NAVSIM's lane groups, typed `roadblock`, in the road's place); the
+    # junction box, which is also its intersection polygon, stays `generic`. So NAVSIM's
+    # set (roadblocks + intersections) covers exactly the world's drivable surface.
     from drive.world.layout import make_layout
 
     m = make_layout(layout, np.random.default_rng(0), 120.0)
     areas = {a["id"]: a.get("type", "generic") for a in m.to_json()["drivable_areas"]}
-    assert areas == {k: "generic" if k in m.intersections else "roadblock" for k in m.drivable_areas}
+    expected = {}
+    for k in m.drivable_areas:
+        if k in m.intersections:
+            expected[k] = "generic"
+        else:
+            expected.update({r: "roadblock" for r in m.roadblocks_of_area[k]})
+    assert areas == expected
+    assert {lane.roadblock for lane in m.lanes.values() if lane.kind == "lane"} == set(m.roadblocks)
     navsim_set = shapely.unary_union(
-        [shapely.Polygon(m.drivable_areas[k]) for k, t in areas.items() if t == "roadblock"]
+        [shapely.Polygon(m.roadblocks[k]) for k, t in areas.items() if t == "roadblock"]
         + [shapely.Polygon(p) for p in m.intersections.values()]
     )
     everything = shapely.unary_union([shapely.Polygon(p) for p in m.drivable_areas.values()])
