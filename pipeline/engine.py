@@ -439,6 +439,10 @@ class Engine:
         )
 
 
+# The fields a store commit writes itself; the rest of a manifest is the caller's record.
+_STORE_FIELDS = ("schema", "id", "kind", "stage", "version", "fingerprint", "digest", "created", "files")
+
+
 class _CheckpointWatcher:
     """Registers each complete checkpoint of a running stage as an artifact."""
 
@@ -463,8 +467,42 @@ class _CheckpointWatcher:
     def start(self) -> None:
         # Checkpoints committed while no engine watched (ranks that outlived a killed
         # engine) are registered before the new attempt's retention can remove them.
+        self._repair_stored()
         self._sweep()
         self._thread.start()
+
+    def _repair_stored(self) -> None:
+        """A registered checkpoint whose stored copy is damaged is committed again from
+        the work folder while an intact folder of that step is there (the store sets the
+        damaged copy aside; the bytes, hence the id, are the same, and so is the record);
+        otherwise it is named, and `verify` names it too."""
+        store = self.engine.store
+        for step, aid in sorted(self._by_step.items()):
+            old = store.get(aid)
+            problems = store.check(old)
+            if not problems:
+                continue
+            folder = step_dir(self.ckpt, step)
+            what = f"stored checkpoint step {step} is damaged: {problems[0]}"
+            if not folder.is_dir() or checkpoint_problems(folder):
+                self.reporter.note(self.b.name, f"{what}; no intact copy left to repair it from")
+                continue
+            try:
+                manifest, _ = store.commit(
+                    folder,
+                    kind="checkpoint",
+                    stage=old["stage"],
+                    fingerprint=old["fingerprint"],
+                    copy=True,
+                    check=checkpoint_problems,
+                    record={k: v for k, v in old.items() if k not in _STORE_FIELDS},
+                )
+            except (FileNotFoundError, DamagedSourceError, RunError) as exc:
+                self.reporter.note(self.b.name, f"{what}; not repaired: {exc}")
+                continue
+            self.reporter.note(
+                self.b.name, f"{what}; repaired from {folder.name} as {manifest['stage']}:v{manifest['version']}"
+            )
 
     def finish(self) -> None:
         self._stop.set()
