@@ -570,8 +570,10 @@ class BrainWAM(nn.Module):
         generator: torch.Generator | None = None,
         schedule: str = "async",
         warm_start=None,
+        zero_noise: bool = False,
     ) -> dict:
-        """`warm_start`: a `model.warm_start.WarmStart` (the previous frame's plans)."""
+        """`warm_start`: a `model.warm_start.WarmStart` (the previous frame's plans);
+        `zero_noise`: start from the prior's mean, not a draw (`model.sampler.sample`)."""
         from .sampler import sample
 
         return sample(
@@ -583,6 +585,7 @@ class BrainWAM(nn.Module):
             generator=generator,
             schedule=schedule,
             warm_start=warm_start,
+            zero_noise=zero_noise,
         )
 
     def joint(self, batch: dict, steps: int = 10, cache: bool = True, generator: torch.Generator | None = None) -> dict:

@@ -202,6 +202,7 @@ def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
         build_replica=replica,
         extra={"mode": p["mode"], "branches": {n: ctx.inputs[n].digest for n, _, _ in BRANCHES}},
         ego_stats=ego_stats,
+        action_stats=action_std,
     )
     summary = run_stage(ctx, plan, ctx.inputs["cache"], wrap_task)
     summary["mode"] = p["mode"]

@@ -141,13 +141,23 @@ def common_params(**defaults: Any) -> dict[str, Param]:
     }
 
 
-def scoring_params(video_steps: int = 2) -> dict[str, Param]:
-    """The param of a stage with a video branch: video steps when it plans val scenes."""
-    return {
-        "score_video_steps": Param(
-            int, video_steps, "with a metric_cache input: video denoising steps of the val plans (0..action steps)"
+def scoring_params(video_steps: int | None = 2) -> dict[str, Param]:
+    """How a BrainWAM stage plans its val scenes: the start noise (as eval_async's `noise`:
+    select with the sampling the report will use) and, with a video branch
+    (`video_steps` not None), the video denoising steps."""
+    params = {
+        "score_noise": Param(
+            str,
+            "draw",
+            "with a metric_cache input: start of the val plans, a draw per batch or the prior's mean (eval's noise)",
+            choices=("draw", "zero"),
         )
     }
+    if video_steps is not None:
+        params["score_video_steps"] = Param(
+            int, video_steps, "with a metric_cache input: video denoising steps of the val plans (0..action steps)"
+        )
+    return params
 
 
 def metric_cache_input() -> dict[str, Input]:
@@ -509,6 +519,7 @@ class StagePlan:
     extra: dict[str, Any] = field(default_factory=dict)  # recorded in model.json
     build_replica: Callable[[], Any] | None = None  # a net to receive final weights (default build_net)
     ego_stats: tuple[Any, Any] | None = None  # (mean, std) checked by the stage; default: from the cache
+    action_stats: Any = None  # the action std checked by the stage; default: from the cache
 
 
 # Receives a stage's TrainTask and returns the one to train: the seam through which test
@@ -564,7 +575,7 @@ def run_stage(ctx: StageContext, plan: StagePlan, cache_artifact, wrap_task: Wra
     )
     scorer = val_scorer(ctx, plan, cache, where)
     ego_stats = plan.ego_stats or train_ego_statistics(cache)
-    action_stats = train_action_statistics(cache, plan.config)
+    action_stats = plan.action_stats if plan.action_stats is not None else train_action_statistics(cache, plan.config)
     val_log = ValLog(ctx)
     task = stage_task(
         ctx, plan, cache, validator, val_log, scorer, ego_stats, selection_for(scorer), action_stats=action_stats
@@ -608,6 +619,7 @@ def val_scorer(ctx: StageContext, plan: StagePlan, cache, where):
         scenes=p["score_scenes"],
         video_steps=video_steps,
         action_steps=plan.config.action_steps,
+        zero_noise=p["score_noise"] == "zero",
         seed=ctx.seed,
         rank=where.rank,
         world_size=where.world_size,

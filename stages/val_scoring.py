@@ -3,8 +3,9 @@
 A training stage given a metric cache (`metric_cache` input) scores its model at every
 validation point with `ValScorer`: a fixed set of val scenes (at most `score_scenes`,
 spread evenly over the metric cache's val scenes sorted by (log, time)), each planned
-from its latent-cache row with a fixed number of video and action steps and fixed noise,
-and scored with NAVSIM v1 (PDMS, `drive.pdm.SceneScorer`) and by its distance to the
+from its latent-cache row with a fixed number of video and action steps and fixed noise
+(a draw per batch, or the prior's mean with `zero_noise`, as eval_async's `noise`), and
+scored with NAVSIM v1 (PDMS, `drive.pdm.SceneScorer`) and by its distance to the
 human trajectory (the cached `target`): ADE, the mean over the waypoints, and FDE, at
 the last one, both in metres.  Only val scenes are read, never test ones.
 
@@ -76,6 +77,7 @@ class ValScorer:
         scenes: int,
         video_steps: int,
         action_steps: int,
+        zero_noise: bool = False,
         seed: int,
         rank: int,
         world_size: int,
@@ -85,7 +87,7 @@ class ValScorer:
         self.metric = MetricCache(metric_path)
         self.latent = latent
         self.tokens, self.rows = select_val_scenes(self.metric, latent, scenes)
-        self.video_steps, self.action_steps = video_steps, action_steps
+        self.video_steps, self.action_steps, self.zero_noise = video_steps, action_steps, zero_noise
         self.seed, self.rank, self.world_size = seed, rank, world_size
         self.batches = [list(range(i, min(i + BATCH, len(self.tokens)))) for i in range(0, len(self.tokens), BATCH)]
         self._scorers: dict[str, Any] = {}  # this rank's scenes: the scorer keeps what no plan changes
@@ -121,7 +123,13 @@ class ValScorer:
                 batch = {k: v.to(device) for k, v in self.latent.gather(rows, KEYS).items()}
                 target = self.latent.gather(rows, ("target",))["target"].double().numpy()
                 gen = torch.Generator().manual_seed(derive_seed(self.seed, "val_score", b))
-                out = net.plan(batch, video_steps=self.video_steps, action_steps=self.action_steps, generator=gen)
+                out = net.plan(
+                    batch,
+                    video_steps=self.video_steps,
+                    action_steps=self.action_steps,
+                    generator=gen,
+                    zero_noise=self.zero_noise,
+                )
                 plans = out["trajectory"].detach().double().cpu().numpy()
                 for j, i in enumerate(idx):
                     scorer = self._scorer(self.tokens[i])

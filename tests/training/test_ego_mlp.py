@@ -343,6 +343,11 @@ def test_sampler_zero_noise_reads_no_generator_and_gives_one_plan():
         assert torch.equal(gen.get_state(), before)
     drawn = sample(net, batch, video_steps=1, action_steps=2, generator=torch.Generator().manual_seed(1))
     assert torch.equal(plans[0], plans[1]) and not torch.equal(plans[0], drawn["trajectory"])
+    # BrainWAM.plan (what val scoring calls) passes zero_noise to the sampler.
+    via_plan = net.plan(
+        batch, video_steps=1, action_steps=2, generator=torch.Generator().manual_seed(7), zero_noise=True
+    )
+    assert torch.equal(via_plan["trajectory"], plans[0])
 
 
 def test_zero_noise_plans_do_not_depend_on_the_seed(eval_data):  # noqa: F811

@@ -136,7 +136,7 @@ def test_val_scenes_are_spread_over_the_val_split_in_log_time_order(cache_dir, m
 
 class HumanPlanner:
     """Plans the logged human trajectory (the cached target) of each row, by its ego status,
-    plus `noise` metres of noise drawn from the generator it is given."""
+    plus `noise` metres of noise drawn from the generator it is given (none with zero_noise)."""
 
     def __init__(self, latent, noise: float = 0.0):
         self.noise = noise
@@ -148,9 +148,11 @@ class HumanPlanner:
             self.by_status[status.numpy().tobytes()] = target
         self.calls = []
 
-    def plan(self, batch, video_steps, action_steps, generator):
-        self.calls.append((video_steps, action_steps, generator.initial_seed()))
+    def plan(self, batch, video_steps, action_steps, generator, zero_noise):
+        self.calls.append((video_steps, action_steps, generator.initial_seed(), zero_noise))
         plans = torch.stack([self.by_status[s.numpy().tobytes()] for s in batch["ego_status"]])
+        if zero_noise:
+            return {"trajectory": plans}
         return {"trajectory": plans + self.noise * torch.randn(plans.shape, generator=generator)}
 
 
@@ -167,9 +169,17 @@ def test_scores_are_the_scorer_s_and_the_distance_to_the_human_and_do_not_depend
 
     latent, metric = LatentCache.open(cache_dir), MetricCache(metric_dir)
 
-    def scorer(rank=0, world=1):
+    def scorer(rank=0, world=1, zero_noise=False):
         return ValScorer(
-            metric_dir, latent, scenes=0, video_steps=2, action_steps=3, seed=5, rank=rank, world_size=world
+            metric_dir,
+            latent,
+            scenes=0,
+            video_steps=2,
+            action_steps=3,
+            zero_noise=zero_noise,
+            seed=5,
+            rank=rank,
+            world_size=world,
         )
 
     planner = HumanPlanner(latent)
@@ -182,7 +192,7 @@ def test_scores_are_the_scorer_s_and_the_distance_to_the_human_and_do_not_depend
         s = SceneScorer(inputs)
         want.append(s.score_versions(s.simulate([plan]), ("v1",))["v1"][0]["pdms"])
     assert got["val_pdms"] == pytest.approx(float(np.mean(want)), abs=1e-6)  # float32 cache vs float64 log
-    assert {(v, a) for v, a, _ in planner.calls} == {(2, 3)}
+    assert {(v, a, z) for v, a, _, z in planner.calls} == {(2, 3, False)}
     # Noisy plans: two ranks split the batches, each drawing a batch's noise from (seed,
     # batch); their sums (the all-reduce, here done by hand) give the one-rank figures.
     import stages.val_scoring
@@ -195,6 +205,10 @@ def test_scores_are_the_scorer_s_and_the_distance_to_the_human_and_do_not_depend
     assert all(0.0 < part["val_ade"] < noisy["val_ade"] for part in parts)  # each rank scored some
     for key in noisy:
         assert parts[0][key] + parts[1][key] == pytest.approx(noisy[key], abs=1e-12)
+    # score_noise = "zero": the planner is told to start from the prior's mean.
+    quiet = HumanPlanner(latent, noise=0.5)
+    assert scorer(zero_noise=True).evaluate(quiet, "cpu")["val_ade"] == 0.0
+    assert {z for *_, z in quiet.calls} == {True}
 
 
 def test_the_learning_table_lists_every_validation_and_ticks_the_exported_one():
@@ -232,5 +246,6 @@ def test_training_params_that_choose_the_export_are_in_the_fingerprint():
         assert params["score_scenes"].default == 64
         assert program.inputs["metric_cache"].optional and program.inputs["metric_cache"].kind_set == ("metric-cache",)
         assert program.show == ("learning.md",)
+        assert params["score_noise"].default == "draw" and params["score_noise"].choices == ("draw", "zero")
     assert load_program("train_wam", "test").program.params["score_video_steps"].default == 2
     assert "score_video_steps" not in load_program("train_vla", "test").program.params
