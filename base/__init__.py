@@ -1,2 +1,2 @@
-"""The ground floor: what every layer may import (errors, rank agreement, timing) and the
-sample contract model/ and drive/ share (sample.py); imports nothing of the project."""
+"""The ground floor: what every layer may import (errors, rank agreement, timing, seeds)
+and the sample contract model/ and drive/ share (sample.py); imports nothing of the project."""

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import torch
 
 from base.errors import UserError
 
 from .flow import interpolate
-from .trimot import attention_shares, plot_attention_shares
+from .trimot import attention_shares
 
 
 def trimot_attention_shares(
@@ -31,11 +29,3 @@ def trimot_attention_shares(
         out = model.forward_pass(enc, x_a, tt, x_v=x_v, t_v=tt, keep_weights=True)
     run = out["run"]
     return attention_shares(run.weights, run.sizes)
-
-
-def save_attention_figure(
-    model, batch: dict, path: str | Path, t: float = 0.5, generator: torch.Generator | None = None
-) -> dict[str, list[float]]:
-    shares = trimot_attention_shares(model, batch, t, generator)
-    plot_attention_shares(shares, path)
-    return shares

@@ -38,8 +38,6 @@ from typing import Any
 from base.errors import SpecError
 from pipeline import site
 
-# Name -> module of every built-in program.  Kept as strings so nothing is imported
-# until a spec actually names the program.
 PARAM_TYPES = (int, float, str, bool, list)
 
 # Exit codes a stage process uses to tell the engine how it ended.
@@ -96,7 +94,6 @@ class Program:
     inputs: dict[str, Input] = field(default_factory=dict)
     params: dict[str, Param] = field(default_factory=dict)
     doc: str = ""
-    # True for programs that train with the checkpoint manager (resume applies).
     # Payload files (text) printed at the end of `brainwam run`: a report's tables.
     show: tuple[str, ...] = ()
     # For programs that read from outside the store (an import): params -> a JSON-able

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import time
 
+from base.seeds import derive_seed
 from pipeline.program import Input, Param, Program, StageContext
 
 NOISES = ("draw", "zero")
@@ -130,14 +131,6 @@ def check_layout(latent, cfg) -> None:
                 f"latent cache {latent.path}: key {key!r} is {arr.dtype} {list(arr.shape[1:])}, "
                 f"model config {cfg.name} wants {dtype} {list(shape)}"
             )
-
-
-def stream_seed(seed: int, *parts) -> int:
-    """A 63-bit generator seed for one named stream of the spec's seed."""
-    import hashlib
-
-    digest = hashlib.sha256(repr((int(seed),) + parts).encode()).digest()
-    return int.from_bytes(digest[:8], "little") & ((1 << 63) - 1)
 
 
 def batches(n: int, size: int) -> list[range]:
@@ -260,8 +253,8 @@ def draw_seed(seed: int, batch: int, draw: int) -> int:
     (seed, batch, draw) alone, so plans do not depend on the rank count.  Draw 0 is the
     stream a single-draw evaluation has always used."""
     if draw == 0:
-        return stream_seed(seed, "eval_async", batch)
-    return stream_seed(seed, "eval_async", batch, draw)
+        return derive_seed(seed, "eval_async", batch)
+    return derive_seed(seed, "eval_async", batch, draw)
 
 
 def mean_plan(plans):

@@ -45,7 +45,7 @@ def synthetic_data(seed: int, samples: int):
     """A fixed nonlinear target with noise, drawn from a generator seeded by `seed`."""
     import torch
 
-    from stages.trainer import derive_seed
+    from base.seeds import derive_seed
 
     gen = torch.Generator().manual_seed(derive_seed(seed, "smoke-data"))
     x = torch.randn(samples, SYNTH_IN, generator=gen)

@@ -45,7 +45,6 @@ killed-and-resumed run ends bit-identical to an uninterrupted one.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import math
 import random
@@ -59,17 +58,12 @@ from typing import Any, Protocol
 
 from artifacts.atomic import write_json, write_text
 from base.errors import UserError
+from base.seeds import derive_seed
 from pipeline.program import EXIT_NONFINITE, EXIT_PREEMPTED, StageContext
 from stages.model_io import pick_device
 from stages.optim import AdamW, Constant, Schedule, build_optimizer, build_schedule
 
 PREEMPT_SIGNALS = (signal.SIGTERM, signal.SIGUSR2)
-
-
-def derive_seed(seed: int, *parts: Any) -> int:
-    """A 63-bit seed for one named stream, stable across runs and machines."""
-    digest = hashlib.sha256(repr((int(seed),) + parts).encode()).digest()
-    return int.from_bytes(digest[:8], "little") & ((1 << 63) - 1)
 
 
 class TrainingStopped(SystemExit):

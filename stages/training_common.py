@@ -418,7 +418,7 @@ class Validator:
         import torch
         import torch.distributed as dist
 
-        from stages.trainer import derive_seed
+        from base.seeds import derive_seed
 
         sums: dict[str, float] = {}
         count = 0

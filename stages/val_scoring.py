@@ -110,7 +110,7 @@ class ValScorer:
         import torch
 
         from base.ranks import Ranks
-        from stages.trainer import derive_seed
+        from base.seeds import derive_seed
 
         ranks = Ranks(self.world_size)
         per_scene = np.zeros((len(self.tokens), 3))

@@ -304,11 +304,3 @@ class LatentCache:
         if "instruction" in keys and TEXT_KEY not in keys:
             keys += (TEXT_KEY,)
         return {k: self.arrays[k][rows] for k in keys}
-
-    def as_tensordict(self):
-        """The row arrays and each row's text index (`text_index`; the table is `arrays[TEXT_KEY].table`)."""
-        from tensordict import TensorDict
-
-        text = self.arrays[TEXT_KEY]
-        rows = {k: v for k, v in self.arrays.items() if k != TEXT_KEY}
-        return TensorDict({**rows, "text_index": text.index}, batch_size=[len(self)])

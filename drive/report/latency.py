@@ -40,10 +40,6 @@ def _spread(d: dict | None) -> dict | None:
     return d if isinstance(d, dict) and d.get("median") is not None else None
 
 
-def _nan(d: dict | None, key: str = "median") -> float:
-    return float("nan") if d is None or d.get(key) is None else float(d[key])
-
-
 def _num(row: dict | None, key: str) -> float:
     value = None if row is None else row.get(key)
     return float("nan") if value is None else float(value)

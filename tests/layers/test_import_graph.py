@@ -1,6 +1,7 @@
 """The layers of docs/architecture.md, checked on the source: every import (module level or
 inside a function) points down an allowed arrow, and no two modules import each other,
-however indirectly."""
+however indirectly.  tests/ is part of the graph: its modules may import every package,
+and the one arrow into it (OPS_TEST_FIXTURES) is declared, so no edge is left out."""
 
 from __future__ import annotations
 
@@ -11,6 +12,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = ("base", "artifacts", "pipeline", "model", "drive", "stages", "ops")
+# Every package whose modules are nodes of the graph: the project's, and its tests.
+SCANNED = (*PACKAGES, "tests")
 
 # Each unit and the units it may import (besides itself).  Ground floor first.
 ALLOWED: dict[str, set[str]] = {
@@ -29,6 +32,12 @@ ALLOWED: dict[str, set[str]] = {
 DOMAIN = {"model", "drive.logs", "drive.world", "drive.navsim", "drive.cache", "drive.pdm", "drive.report"}
 ALLOWED["stages"] = {"base", "artifacts", "pipeline", *DOMAIN}
 ALLOWED["ops"] = {"base", "artifacts", "pipeline", "stages", *DOMAIN}
+ALLOWED["tests"] = set(ALLOWED)  # the tests may import everything
+
+# The only modules of tests/ a package may import: ops/ benchmarks that build their input
+# with a test fixture's writer (bench_navsim_import: a fabricated NAVSIM dataset).  No
+# other package imports tests/.
+OPS_TEST_FIXTURES = {"tests.navsim.fixture"}
 
 
 def unit(module: str) -> str:
@@ -36,9 +45,18 @@ def unit(module: str) -> str:
     return ".".join(parts[:2]) if parts[0] == "drive" and len(parts) > 1 else parts[0]
 
 
+def allowed(module: str, target: str) -> bool:
+    a, b = unit(module), unit(target)
+    if a == b:
+        return True
+    if b == "tests":
+        return a == "ops" and target in OPS_TEST_FIXTURES
+    return b in ALLOWED[a]
+
+
 def modules() -> dict[str, Path]:
     out = {}
-    for package in PACKAGES:
+    for package in SCANNED:
         for path in sorted((ROOT / package).rglob("*.py")):
             parts = path.relative_to(ROOT).with_suffix("").parts
             out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
@@ -61,7 +79,7 @@ def imports(path: Path, known: dict[str, Path]) -> list[tuple[str, int]]:
             names = [f"{source}.{a.name}" if f"{source}.{a.name}" in known else source for a in node.names]
         else:
             continue
-        found += [(n, node.lineno) for n in names if n.split(".")[0] in PACKAGES]
+        found += [(n, node.lineno) for n in names if n.split(".")[0] in SCANNED]
     return found
 
 
@@ -75,9 +93,8 @@ def test_every_import_points_down_an_allowed_arrow():
     wrong = []
     for module, path in known.items():
         for target, line in imports(path, known):
-            a, b = unit(module), unit(target)
-            if a != b and b not in ALLOWED[a]:
-                wrong.append(f"{path.relative_to(ROOT)}:{line}: {a} imports {b} ({target})")
+            if not allowed(module, target):
+                wrong.append(f"{path.relative_to(ROOT)}:{line}: {unit(module)} imports {unit(target)} ({target})")
     wrong = sorted(set(wrong))
     assert not wrong, "upward or sideways imports:\n" + "\n".join(wrong)
 
@@ -123,6 +140,13 @@ def test_only_the_domain_imports_the_sample_contract():
     assert {"model", "drive.cache"} <= importers  # the two sides it is shared between
 
 
-@pytest.mark.parametrize("package", PACKAGES)
+def test_the_declared_test_fixtures_exist_and_are_used():
+    known = modules()
+    assert OPS_TEST_FIXTURES <= set(known)
+    used = {t for m, p in known.items() if unit(m) == "ops" for t, _ in imports(p, known) if unit(t) == "tests"}
+    assert used == OPS_TEST_FIXTURES, f"ops imports of tests/: {sorted(used)}; declared {sorted(OPS_TEST_FIXTURES)}"
+
+
+@pytest.mark.parametrize("package", SCANNED)
 def test_every_module_belongs_to_a_documented_unit(package):
     assert all(unit(m) in ALLOWED for m in modules() if m.split(".")[0] == package)

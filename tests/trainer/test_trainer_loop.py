@@ -12,9 +12,10 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from base.errors import UserError
+from base.seeds import derive_seed
 from pipeline.program import EXIT_PREEMPTED, InputArtifact
 from stages import smoke_train
-from stages.trainer import DataSpec, ShuffledSource, TrainConfig, TrainingStopped, derive_seed, train
+from stages.trainer import DataSpec, ShuffledSource, TrainConfig, TrainingStopped, train
 
 from .jobs import BASE, Job
 

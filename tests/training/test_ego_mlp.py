@@ -17,6 +17,7 @@ import torch
 
 import stages.eval_async as ev
 from base.errors import UserError
+from base.seeds import derive_seed
 from model.ego_mlp import EgoMLPConfig, EgoStatusMLP, build_ego_mlp
 from model.standardise import MIN_STD
 from stages.model_io import EGO_MLP, MODEL_JSON, ego_mlp_config, load_model, read_model_json, save_ego_mlp
@@ -361,7 +362,7 @@ def test_draws_average_plans_from_seed_batch_and_draw_whatever_the_rank_count(ev
     net, latent, rows, rounds, plan = planning(eval_data)
     (groups,) = rounds
     # One draw is the stream eval has always used: (seed, batch index).
-    assert all(ev.draw_seed(7, b, 0) == ev.stream_seed(7, "eval_async", b) for b in range(len(groups)))
+    assert all(ev.draw_seed(7, b, 0) == derive_seed(7, "eval_async", b) for b in range(len(groups)))
     three = plan(seed=7, draws=3)
     want = np.zeros_like(three)
     for b, idx in enumerate(groups):
