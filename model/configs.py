@@ -8,6 +8,7 @@ config is built with, checked here against the networks (`ModelConfig.check_samp
 from __future__ import annotations
 
 import dataclasses
+import typing
 from dataclasses import dataclass, field
 
 from base.errors import UserError
@@ -246,6 +247,8 @@ class ModelConfig:
             raise UserError(
                 f"model config {self.name}: unknown cif_time {self.cif_time!r} (use {', '.join(CIF_TIMES)})"
             )
+        if not self.flow.lambda_pred >= 0:
+            raise UserError(f"model config {self.name}: flow.lambda_pred must be >= 0, got {self.flow.lambda_pred}")
         if not self.flow.video_shift > 0:
             raise UserError(f"model config {self.name}: flow.video_shift must be > 0, got {self.flow.video_shift}")
         if self.mask not in MASKS:
@@ -318,6 +321,132 @@ def variant_name(cfg: ModelConfig) -> str:
     if not cfg.cab_layers and cfg.fusion != "mean":
         return "cif-only"
     return "brainwam"
+
+
+# -- fields a spec sets (`model.FIELD` params of the training stages) ---------------------
+
+# Fields no spec sets, and why: the stage's own params choose them, or they are the sample
+# contract the latent cache was built with.
+FIXED_FIELDS = {
+    "name": "it names the config; choose the config with the stage's `model` param",
+    "variant": "the stage's `variant` param chooses it",
+    "ego_token": "the stage's `ego_token` param sets it",
+    "data": "it is the sample contract the latent cache holds (base/sample.py); choose it with `model`",
+}
+# The values a str field takes (checked when the spec is read).
+FIELD_CHOICES = {
+    "fusion": FUSIONS,
+    "mask": MASKS,
+    "cif_time": CIF_TIMES,
+    "ego_norm": EGO_NORMS,
+    "action_norm": ACTION_NORMS,
+    "flow.video_sampler": SAMPLERS,
+    "flow.action_sampler": SAMPLERS,
+}
+SCALARS = (bool, int, float, str)
+
+
+@dataclass(frozen=True)
+class FieldKind:
+    """A settable field: a scalar `type`, or a tuple of `item`s (`length` None: any length)."""
+
+    type: type
+    item: type | None = None
+    length: int | None = None
+
+
+class FieldError(UserError):
+    """A value a field cannot take: `key` (dotted, below ModelConfig) and the `problem`."""
+
+    def __init__(self, key: str, problem: str) -> None:
+        super().__init__(f"model.{key}: {problem}")
+        self.key, self.problem = key, problem
+
+
+def _kind(hint) -> FieldKind | None:
+    if hint in SCALARS:
+        return FieldKind(hint)
+    args = typing.get_args(hint)
+    if typing.get_origin(hint) is tuple and args and all(a in SCALARS for a in args if a is not Ellipsis):
+        if len(args) == 2 and args[1] is Ellipsis:
+            return FieldKind(tuple, args[0])
+        if len(set(args)) == 1:
+            return FieldKind(tuple, args[0], len(args))
+    return None
+
+
+def _fields_of(cls, prefix: str = "") -> dict[str, FieldKind]:
+    out: dict[str, FieldKind] = {}
+    for name, hint in typing.get_type_hints(cls).items():
+        key = prefix + name
+        if key in FIXED_FIELDS:
+            continue
+        if dataclasses.is_dataclass(hint):
+            out.update(_fields_of(hint, key + "."))
+        elif (kind := _kind(hint)) is not None:
+            out[key] = kind
+    return out
+
+
+def settable_fields() -> dict[str, FieldKind]:
+    """Every field of the ModelConfig tree a spec may set, by dotted path (`flow.lambda_pred`,
+    `cab_layers`, `expert.width`): the scalars and tuples of scalars, less FIXED_FIELDS."""
+    return _fields_of(ModelConfig)
+
+
+def field_refusal(key: str) -> str | None:
+    """Why the dotted `key` cannot be set (a FIXED_FIELDS entry or below one), else None."""
+    head = key.partition(".")[0]
+    return FIXED_FIELDS.get(key) or FIXED_FIELDS.get(head)
+
+
+def _field_value(key: str, kind: FieldKind, value):
+    """`value` as the field holds it (a list as a tuple), or a FieldError."""
+
+    def one(v, want, at):
+        if want is float and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        if not isinstance(v, want) or (want in (int, float) and isinstance(v, bool)):
+            raise FieldError(at, f"expected {want.__name__}, got {type(v).__name__} {v!r}")
+        if want is int and v < 0:
+            raise FieldError(at, f"must be >= 0, got {v}")
+        return v
+
+    if kind.item is None:
+        value = one(value, kind.type, key)
+        if key in FIELD_CHOICES and value not in FIELD_CHOICES[key]:
+            raise FieldError(key, f"{value!r} is not one of {list(FIELD_CHOICES[key])}")
+        return value
+    if not isinstance(value, (list, tuple)):
+        raise FieldError(key, f"expected a list of {kind.item.__name__}, got {type(value).__name__} {value!r}")
+    if kind.length is not None and len(value) != kind.length:
+        raise FieldError(key, f"expected {kind.length} values, got {len(value)}")
+    return tuple(one(v, kind.item, f"{key}[{i}]") for i, v in enumerate(value))
+
+
+def with_fields(cfg: ModelConfig, values: dict[str, object]) -> ModelConfig:
+    """`cfg` with the dotted fields of `values` replaced (`{"flow.lambda_pred": 0.5}`):
+    each checked against its field's type, then the whole config's own checks.  A
+    FieldError names the key; a value the config refuses raises its UserError."""
+    known = settable_fields()
+    tree: dict = {}
+    for key, value in values.items():
+        if (why := field_refusal(key)) is not None:
+            raise FieldError(key, f"cannot be set: {why}")
+        if key not in known:
+            raise FieldError(key, "no such field of the model config")
+        *path, leaf = key.split(".")
+        node = tree
+        for part in path:
+            node = node.setdefault(part, {})
+        node[leaf] = _field_value(key, known[key], value)
+
+    def apply(obj, changes: dict):
+        return dataclasses.replace(
+            obj, **{k: apply(getattr(obj, k), v) if isinstance(v, dict) else v for k, v in changes.items()}
+        )
+
+    return apply(cfg, tree) if tree else cfg
 
 
 def _tiny() -> ModelConfig:

@@ -28,9 +28,7 @@ def _given_params(stage: StageSpec, program: Program, where: str) -> dict[str, A
     given = {}
     for key, value in stage.params.items():
         if isinstance(value, tuple) and len(value) == 3 and value[0] == "__raw__":
-            declared = program.params.get(key)
-            if declared is None:
-                raise unknown_key_error(f"--set {stage.name}.{key}", key, program.params)
+            declared = program.declared(key, f"--set {stage.name}.{key}")
             value = value[1] if declared.type is str else value[2]
         given[key] = value
     return given
@@ -44,6 +42,7 @@ def bind(spec: PipelineSpec) -> dict[str, BoundStage]:
         loaded = load_program(stage.program, f"{where}.program")
         program = loaded.program
         params = program.resolve_params(_given_params(stage, program, where), f"{where}.params")
+        program = program.bound_to(params)  # a space key given (`model.flow.lambda_pred`): a param of this stage
         for input_name in stage.inputs:
             if input_name not in program.inputs:
                 raise unknown_key_error(f"{where}.inputs", input_name, program.inputs)

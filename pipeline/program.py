@@ -25,12 +25,13 @@ artifact) and `ctx.checkpoint_dir` (persistent across attempts, for resume).
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -88,11 +89,27 @@ class Input:
 
 
 @dataclass(frozen=True)
+class ParamSpace:
+    """A family of dotted params `PREFIX.KEY` whose keys the program knows, not the pipeline.
+
+    Declared in a program's `params` as `"PREFIX.*": ParamSpace(...)`.  A stage that gives
+    `PREFIX.KEY` gets the Param `resolve(KEY)` returns, checked like any other; a key no
+    stage gives is absent from its params, so declaring a space changes no fingerprint."""
+
+    resolve: Callable[[str], Param | str | None]  # KEY -> its Param; None: unknown; a str: why it cannot be set
+    keys: Callable[[], Iterable[str]]  # every settable KEY, for "did you mean"
+    # resolved params -> [(param, problem)]: what one key's type cannot say (a range, a
+    # combination); run at bind time, only for a stage that gives a key of this space.
+    check: Callable[[dict[str, Any]], list[tuple[str, str]]] | None = None
+    doc: str = ""
+
+
+@dataclass(frozen=True)
 class Program:
     name: str
     output_kind: str
     inputs: dict[str, Input] = field(default_factory=dict)
-    params: dict[str, Param] = field(default_factory=dict)
+    params: dict[str, Param] = field(default_factory=dict)  # and "PREFIX.*": ParamSpace entries
     doc: str = ""
     # Payload files (text) printed at the end of `brainwam run`: a report's tables.
     show: tuple[str, ...] = ()
@@ -105,16 +122,59 @@ class Program:
     # runs it for every stage that may run before any stage starts.
     preflight: Callable[[dict[str, Any]], list[tuple[str, str]]] | None = None
 
-    def resolve_params(self, given: dict[str, Any], where: str) -> dict[str, Any]:
-        """Defaults overlaid with `given`, each checked; unknown keys suggest the closest."""
+    # The ParamSpaces, by prefix (taken out of `params` at construction).
+    spaces: dict[str, ParamSpace] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        params, spaces = {}, dict(self.spaces)
+        for key, value in self.params.items():
+            if isinstance(value, ParamSpace):
+                if not key.endswith(".*"):
+                    raise TypeError(f"program {self.name}: a ParamSpace is declared as 'PREFIX.*', not {key!r}")
+                spaces[key[:-2]] = value
+            else:
+                params[key] = value
+        object.__setattr__(self, "params", params)
+        object.__setattr__(self, "spaces", spaces)
+
+    def declared(self, key: str, where: str) -> Param:
+        """The Param of `key`, a plain param or `PREFIX.KEY` of a space; else a SpecError
+        naming `where` (the closest known key, or why the key cannot be set)."""
         from pipeline.spec import unknown_key_error
 
+        if key in self.params:
+            return self.params[key]
+        prefix, dot, sub = key.partition(".")
+        space = self.spaces.get(prefix) if dot else None
+        if space is None:
+            raise unknown_key_error(where, key, [*self.params, *(f"{p}.*" for p in self.spaces)])
+        found = space.resolve(sub)
+        if isinstance(found, str):
+            raise SpecError(f"{where}: {key!r} cannot be set: {found}")
+        if found is None:
+            raise unknown_key_error(where, key, [f"{prefix}.{k}" for k in space.keys()])
+        return found
+
+    def resolve_params(self, given: dict[str, Any], where: str) -> dict[str, Any]:
+        """Defaults overlaid with `given`, each checked; unknown keys suggest the closest.
+        Keys of a space are present only when given."""
         resolved = {k: p.default for k, p in self.params.items()}
+        used = set()
         for key, value in given.items():
+            resolved[key] = self.declared(key, f"{where}.{key}").check(value, f"{where}.{key}")
             if key not in self.params:
-                raise unknown_key_error(f"{where}.{key}", key, self.params)
-            resolved[key] = self.params[key].check(value, f"{where}.{key}")
+                used.add(key.partition(".")[0])
+        for prefix in sorted(used):
+            check = self.spaces[prefix].check
+            for key, problem in check(resolved) if check else []:
+                raise SpecError(f"{where}.{key}: {problem}")
         return resolved
+
+    def bound_to(self, params: dict[str, Any]) -> Program:
+        """This program with the Param of each space key in `params` declared as a plain
+        param (what the planner reads a bound stage's params against)."""
+        spaced = {k: self.declared(k, k) for k in params if k not in self.params}
+        return dataclasses.replace(self, params={**self.params, **spaced}) if spaced else self
 
 
 def need_folder(param: str, path: str | Path, *, required: str = "") -> list[tuple[str, str]]:

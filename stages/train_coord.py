@@ -20,7 +20,7 @@ Outputs as in train_wam.
 from __future__ import annotations
 
 from pipeline.program import Input, Param, Program, StageContext
-from stages.training_common import WrapTask, common_params, metric_cache_input, scoring_params
+from stages.training_common import WrapTask, common_params, metric_cache_input, model_fields, scoring_params
 
 PROGRAM = Program(
     name="train_coord",
@@ -34,6 +34,7 @@ PROGRAM = Program(
     },
     params={
         **common_params(),
+        **model_fields(),
         **scoring_params(),
         "variant": Param(
             str, "brainwam", "model variant trained in stage 3", choices=("brainwam", "cab-only", "cif-only", "tri-mot")
@@ -67,6 +68,33 @@ def load_branch(artifact, name: str, want_variant: str, config_name: str):
     if meta["config"] != config_name:
         raise UserError(f"{where}: model config is {meta['config']!r}, this stage trains {config_name!r}")
     return meta, load_model(artifact)
+
+
+# The ModelConfig fields (dotted paths) a branch's weights were trained under and stage 3
+# runs them under: each must agree. Loss weights, timestep samplers and stage-3-only
+# switches (CAB, fusion) are not among them: they shape no branch computation.
+BRANCH_FIELDS = {
+    "common": ("expert", "mask", "ego_norm", "action_norm", "action_reach", "action_low", "action_high"),
+    "wam": ("video", "flow.video_shift"),
+    "vla": ("vlm",),
+}
+
+
+def check_branch_fields(net, name: str, artifact, cfg) -> None:
+    """The branch was trained with the model fields stage 3 builds (`model.FIELD` params
+    included): one line naming the first field that differs."""
+    import operator
+
+    from base.errors import UserError
+
+    for key in BRANCH_FIELDS["common"] + BRANCH_FIELDS[name]:
+        get = operator.attrgetter(key)
+        held, want = get(net.cfg), get(cfg)
+        if held != want:
+            shown = "differs" if hasattr(held, "__dataclass_fields__") else f"is {held!r}, this stage builds {want!r}"
+            raise UserError(
+                f"input {name} ({artifact.stage}:v{artifact.version}, {artifact.path}): its model field {key} {shown}"
+            )
 
 
 def check_ego_token(net, name: str, artifact, want: str) -> None:
@@ -158,6 +186,7 @@ def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
         meta, net = load_branch(ctx.inputs[name], name, variant, p["model"])
         if p["variant"] != "tri-mot":
             check_ego_token(net, name, ctx.inputs[name], p["ego_token"])
+            check_branch_fields(net, name, ctx.inputs[name], cfg)
             check_ego_stats(net, name, ctx.inputs[name], ego_stats, ctx.inputs["cache"].path)
             check_action_stats(net, name, ctx.inputs[name], action_std, ctx.inputs["cache"].path)
         branches[name] = (meta, getattr(net, attr).state_dict())

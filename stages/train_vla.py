@@ -9,7 +9,7 @@ in train_wam (val plans, having no video branch, take no video steps).
 from __future__ import annotations
 
 from pipeline.program import Input, Param, Program, StageContext, need_folder
-from stages.training_common import WrapTask, common_params, metric_cache_input, scoring_params
+from stages.training_common import WrapTask, common_params, metric_cache_input, model_fields, scoring_params
 
 PROGRAM = Program(
     name="train_vla",
@@ -18,6 +18,7 @@ PROGRAM = Program(
     inputs={"cache": Input("latent-cache", "cached training samples (train and val splits)"), **metric_cache_input()},
     params={
         **common_params(),
+        **model_fields(),
         **scoring_params(video_steps=None),
         "variant": Param(
             str,

@@ -13,7 +13,7 @@ learning_curve.png); the DCP training state lives in the checkpoints.
 from __future__ import annotations
 
 from pipeline.program import Input, Param, Program, StageContext, need_folder
-from stages.training_common import WrapTask, common_params, metric_cache_input, scoring_params
+from stages.training_common import WrapTask, common_params, metric_cache_input, model_fields, scoring_params
 
 PROGRAM = Program(
     name="train_wam",
@@ -22,6 +22,7 @@ PROGRAM = Program(
     inputs={"cache": Input("latent-cache", "cached training samples (train and val splits)"), **metric_cache_input()},
     params={
         **common_params(),
+        **model_fields(),
         **scoring_params(),
         "variant": Param(
             str,

@@ -45,7 +45,7 @@ from pathlib import Path
 from typing import Any
 
 from base.errors import UserError
-from pipeline.program import Input, Param, StageContext
+from pipeline.program import Input, Param, ParamSpace, StageContext
 from stages.optim import SCHEDULES, AdamW, schedule_named
 from stages.trainer import DataSpec, EpochSource, TrainConfig
 
@@ -151,13 +151,67 @@ def scoring_params(video_steps: int | None = 2) -> dict[str, Param]:
             "draw",
             "with a metric_cache input: start of the val plans, a draw per batch or the prior's mean (eval's noise)",
             choices=("draw", "zero"),
-        )
+        ),
     }
     if video_steps is not None:
         params["score_video_steps"] = Param(
             int, video_steps, "with a metric_cache input: video denoising steps of the val plans (0..action steps)"
         )
     return params
+
+
+MODEL_FIELDS = "model"  # `model.flow.lambda_pred`: a field of the ModelConfig the stage trains
+
+
+def model_fields() -> dict[str, ParamSpace]:
+    """`model.FIELD`: any scalar or tuple field of the stage's ModelConfig, by its dotted
+    path (`model.flow.lambda_pred`, `model.cab_layers`, `model.expert.width`), over the
+    config `model` names.  A stage that sets none has the params (and fingerprint) it had."""
+    return {
+        f"{MODEL_FIELDS}.*": ParamSpace(
+            _model_field,
+            _model_field_keys,
+            check=_check_model_fields,
+            doc="a ModelConfig field by its dotted path (model/configs.py)",
+        )
+    }
+
+
+def _model_field(key: str) -> Param | str | None:
+    from model.configs import FIELD_CHOICES, field_refusal, settable_fields
+
+    if (why := field_refusal(key)) is not None:
+        return why
+    kind = settable_fields().get(key)
+    if kind is None:
+        return None
+    if kind.item is not None:
+        return Param(list, None, f"ModelConfig.{key} (a list of {kind.item.__name__})")
+    return Param(kind.type, None, f"ModelConfig.{key}", choices=FIELD_CHOICES.get(key))
+
+
+def _model_field_keys() -> list[str]:
+    from model.configs import settable_fields
+
+    return list(settable_fields())
+
+
+def _check_model_fields(p: dict[str, Any]) -> list[tuple[str, str]]:
+    """The config `stage_config` builds from these params, or the key it refuses."""
+    from model.configs import FieldError
+
+    try:
+        stage_config(p, p["variant"])
+    except FieldError as exc:
+        return [(f"{MODEL_FIELDS}.{exc.key.partition('[')[0]}", exc.problem)]
+    except UserError as exc:
+        return [(model_field_params(p)[0], str(exc))]
+    return []
+
+
+def model_field_params(p: dict[str, Any]) -> list[str]:
+    """The `model.FIELD` params among `p` (sorted)."""
+    return sorted(k for k in p if k.startswith(MODEL_FIELDS + "."))
 
 
 def metric_cache_input() -> dict[str, Input]:
@@ -529,13 +583,24 @@ WrapTask = Callable[[Any], Any]
 
 def stage_config(p: dict[str, Any], variant: str):
     """The ModelConfig a BrainWAM training stage trains for its params: the named config
-    as `variant`, with the params' ego token.  Its `data` is the sample contract the stage
-    reads from its cache and the exported model reads ever after."""
+    as `variant`, with the params' ego token and `model.FIELD` values (which must leave it
+    that variant).  Its `data` is the sample contract the stage reads from its cache and
+    the exported model reads ever after."""
     import model
+    from model.configs import FieldError, variant_name, with_fields
 
     cfg = model.with_variant(model.get_config(p["model"]), variant)
     if "ego_token" in p:
         cfg = dataclasses.replace(cfg, ego_token=p["ego_token"])
+    keys = model_field_params(p)
+    if keys:
+        cfg = with_fields(cfg, {k[len(MODEL_FIELDS) + 1 :]: p[k] for k in keys})
+        if variant_name(cfg) != variant:
+            switch = next((k for k in keys if k.endswith((".fusion", ".cab_layers"))), keys[0])
+            raise FieldError(
+                switch[len(MODEL_FIELDS) + 1 :],
+                f"makes the model {variant_name(cfg)!r}, this stage trains {variant!r} (set the variant instead)",
+            )
     return cfg
 
 

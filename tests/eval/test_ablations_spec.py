@@ -22,6 +22,7 @@ ROW_EVALS = {
     "cif_only": ("eval_cif_only", "cif-only"),
     "full_finetune": ("eval_full_finetune", "brainwam"),
     "ego_both": ("eval_ego_both", "brainwam"),
+    "other_1": ("eval_lambda_half", "brainwam"),  # BrainWAM over a WAM branch with λ = 0.5
 }
 SHARED = ("world", "latents", "metric_cache")
 
@@ -62,16 +63,18 @@ def test_the_world_and_caches_are_shared_and_every_seed_pairs_its_own_checkpoint
     assert [n for n, s in spec.stages.items() if s.program == "cache_latents"] == ["latents"]
     assert [n for n, s in spec.stages.items() if s.program == "metric_cache"] == ["metric_cache"]
     evals = [n for n, s in spec.stages.items() if s.program == "eval_async"]
-    assert len(evals) == 8 * len(SEEDS)
+    assert len(evals) == 9 * len(SEEDS)
     assert {spec.stages[e].inputs["metric_cache"] for e in evals} == {"metric_cache"}
     assert {spec.stages[e].inputs["latent_cache"] for e in evals} == {"latents"}
     # every trained stage chose its export on val scenes, so every row is scored on test ones
     assert {spec.stages[e].params["split"] for e in evals} == {"test"}
     coords = [n for n, s in spec.stages.items() if s.program == "train_coord"]
-    assert len(coords) == 6 * len(SEEDS)
+    assert len(coords) == 7 * len(SEEDS)
     for c in coords:
         s = spec.seed_of(c)
-        wam = "wam_ego_both" if c.startswith("coord_ego_both@") else "wam"
+        wam = {"coord_ego_both": "wam_ego_both", "coord_lambda_half": "wam_lambda_half"}.get(
+            spec.stages[c].table, "wam"
+        )
         assert spec.stages[c].inputs == {
             "cache": "latents",
             "wam": f"{wam}@{s}",
@@ -79,7 +82,7 @@ def test_the_world_and_caches_are_shared_and_every_seed_pairs_its_own_checkpoint
             "metric_cache": "metric_cache",
         }, c
     branches = [n for n, s in spec.stages.items() if s.program in ("train_wam", "train_vla")]
-    assert branches == [f"{g}@{s}" for g in ("wam", "vla", "wam_ego_both") for s in SEEDS]
+    assert branches == [f"{g}@{s}" for g in ("wam", "vla", "wam_ego_both", "wam_lambda_half") for s in SEEDS]
     # Apart from its seed, every expansion of a trained stage is the same stage.
     for group in ("wam", "vla", "wam_ego_both", "ego_mlp", "coord_brainwam", "coord_tri_mot"):
         members = [spec.stages[n] for n in spec.groups[group]]
@@ -104,6 +107,26 @@ def test_the_ego_token_row_differs_from_brainwam_in_the_ego_token_alone(spec):
     assert others and all("ego_token" not in st.params for st in others)  # the paper's placement, the default
 
 
+def test_the_lambda_row_differs_from_brainwam_in_its_wam_branch_lambda_alone(spec):
+    """λ = 0.5 is a model config field the spec sets (no code): one stage 1 per seed with
+    it, one stage 3 and one eval over that branch; the VLA branch and the rest shared."""
+    from pipeline.bind import bind
+    from stages.training_common import stage_config
+
+    bound = bind(spec)
+    for s in SEEDS:
+        lam, wam = spec.stages[f"wam_lambda_half@{s}"], spec.stages[f"wam@{s}"]
+        lam_params = dict(lam.params)
+        assert lam_params.pop("model.flow.lambda_pred") == 0.5 and lam_params == wam.params
+        assert lam.inputs == wam.inputs
+        coord, base = spec.stages[f"coord_lambda_half@{s}"], spec.stages[f"coord_brainwam@{s}"]
+        assert coord.params == base.params and coord.inputs == {**base.inputs, "wam": f"wam_lambda_half@{s}"}
+        assert stage_config(bound[lam.name].params, "wam-only").flow.lambda_pred == 0.5
+        assert stage_config(bound[wam.name].params, "wam-only").flow.lambda_pred == 1.0
+    others = [n for n, b in bound.items() if not n.startswith("wam_lambda_half@")]
+    assert all(not k.startswith("model.") for n in others for k in bound[n].params)
+
+
 def test_the_spec_binds_and_plans_with_one_shared_upstream(spec, cli):
     from pipeline.bind import bind
 
@@ -117,7 +140,7 @@ def test_the_spec_binds_and_plans_with_one_shared_upstream(spec, cli):
         pytest.skip(f"programs not registered yet: {missing}")
     bound = bind(spec)
     assert bound["ablation_table"].program.output_kind == "comparison"
-    assert len(bound["ablation_table"].upstream) == 9 * len(SEEDS)
+    assert len(bound["ablation_table"].upstream) == 10 * len(SEEDS)
     res = cli("plan", "ablations", "--json")
     assert res.rc == 0, res.err
     planned = res.json()["stages"]
