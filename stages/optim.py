@@ -101,7 +101,12 @@ def build_optimizer(model, cfg: AdamW):
     import torch
 
     cfg.check()
-    return torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps)
+    # foreach: the multi-tensor update, which torch picks by itself on GPUs only. It does
+    # the per-tensor loop's arithmetic element for element (the same bits), in a third
+    # less time on CPU, where the loop's per-tensor dispatch dominates small models.
+    return torch.optim.AdamW(
+        param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps, foreach=True
+    )
 
 
 def build_schedule(optimizer, schedule: Schedule, steps: int):

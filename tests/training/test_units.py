@@ -60,6 +60,31 @@ def test_stage_params_become_adamw_and_schedule_configs_with_no_decay_groups():
     json.dumps(sched.state_dict())  # the checkpoint stores it as JSON
 
 
+def test_the_multi_tensor_adamw_makes_the_per_tensor_loop_s_bits():
+    from stages.optim import AdamW, build_optimizer
+
+    def train(make):
+        torch.manual_seed(0)
+        net = torch.nn.Sequential(torch.nn.Linear(5, 7), torch.nn.LayerNorm(7), torch.nn.Linear(7, 2))
+        opt = make(net)
+        for k in range(6):
+            x = torch.randn(9, 5, generator=torch.Generator().manual_seed(k))
+            net(x).square().mean().backward()
+            opt.step()
+            opt.zero_grad()
+        return opt, [q.detach().clone() for q in net.parameters()]
+
+    cfg = AdamW(lr=3e-2, betas=(0.9, 0.95), eps=1e-8, weight_decay=0.1)
+    opt, ours = train(lambda net: build_optimizer(net, cfg))
+    assert all(g["foreach"] is True for g in opt.param_groups)
+    from stages.optim import param_groups
+
+    _, loop = train(
+        lambda net: torch.optim.AdamW(param_groups(net, 0.1), lr=3e-2, betas=(0.9, 0.95), eps=1e-8, foreach=False)
+    )
+    assert all(torch.equal(a, b) for a, b in zip(ours, loop))
+
+
 def test_data_position_follows_the_sample_count_across_world_sizes(cache_dir):
     from stages.training_common import CacheSource
 
