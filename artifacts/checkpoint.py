@@ -41,8 +41,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from artifacts.atomic import NO_SPACE, disk_full, fsync_dir, fsync_tree, no_space_errno, write_json
 from base.errors import RunError, UserError
+from base.ranks import Ranks
 
 COMMIT_FILE = "COMMITTED.json"
 STATE_FILE = "state.json"
@@ -151,22 +154,11 @@ def _dist():
 
 
 def _barrier() -> None:
-    dist = _dist()
-    if dist is not None:
-        dist.barrier()
+    Ranks.current().barrier()
 
 
 def _max_over_ranks(value: int) -> int:
-    dist = _dist()
-    if dist is None:
-        return value
-    import torch
-
-    t = torch.tensor([value], dtype=torch.int64)
-    if dist.get_backend() == "nccl":
-        t = t.cuda()
-    dist.all_reduce(t, op=dist.ReduceOp.MAX)
-    return int(t.item())
+    return int(Ranks.current().max(np.array([value], dtype=np.int64))[0])
 
 
 def _local_bytes(tree: Any) -> int:

@@ -1,4 +1,7 @@
-"""Agreement across the ranks of one stage: did any rank fail, and sums of counts.
+"""Collectives across the ranks of one stage: agreement on failure, sums, maxima, means.
+
+The one home of the project's collectives (all_reduce, broadcast, all_gather, barrier):
+every other module calls these instead of torch.distributed.
 
 A stage whose ranks meet bad input at different places must still reach every
 collective together: each rank reports whether it failed, all learn whether any did, and
@@ -6,6 +9,8 @@ all raise.  With one rank (or no process group) every call is a no-op.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 
@@ -15,6 +20,12 @@ from base.errors import UserError
 class Ranks:
     def __init__(self, world_size: int = 1) -> None:
         self.world_size = world_size
+
+    @classmethod
+    def current(cls) -> Ranks:
+        """The ranks of the process group when one is up, else one rank."""
+        dist = _dist()
+        return cls(dist.get_world_size() if dist is not None else 1)
 
     def any_failed(self, failed: bool) -> bool:
         if self.world_size == 1:
@@ -26,6 +37,41 @@ class Ranks:
             return array
         return self._all_reduce(array, "sum")
 
+    def max(self, array: np.ndarray) -> np.ndarray:
+        if self.world_size == 1:
+            return array
+        return self._all_reduce(array, "max")
+
+    def mean(self, array: np.ndarray) -> np.ndarray:
+        """The mean over ranks (the sum, then divided by the world size)."""
+        if self.world_size == 1:
+            return array
+        return self._all_reduce(array, "sum") / self.world_size
+
+    def agree(self, array: np.ndarray) -> np.ndarray:
+        """Rank 0's values on every rank (a broadcast)."""
+        if self.world_size == 1:
+            return array
+        import torch.distributed as dist
+
+        t = _tensor(array)
+        dist.broadcast(t, src=0)
+        return t.cpu().numpy()
+
+    def gather(self, obj: Any) -> list[Any]:
+        """Every rank's `obj` (picklable), in rank order, on every rank."""
+        if self.world_size == 1:
+            return [obj]
+        import torch.distributed as dist
+
+        gathered: list[Any] = [None] * self.world_size
+        dist.all_gather_object(gathered, obj)
+        return gathered
+
+    def barrier(self) -> None:
+        if self.world_size > 1:
+            _dist().barrier()
+
     def raise_together(self, error: UserError | None, who: str) -> None:
         """Raise on every rank when any rank has an error: its own, else a pointer to the
         rank whose line says what went wrong."""
@@ -34,12 +80,25 @@ class Ranks:
 
     @staticmethod
     def _all_reduce(array: np.ndarray, op: str) -> np.ndarray:
-        # torch is imported here, not at the top: planning and one-rank stages never need it.
-        import torch
         import torch.distributed as dist
 
-        t = torch.from_numpy(np.ascontiguousarray(array).copy())
-        if dist.get_backend() == "nccl":
-            t = t.cuda()
+        t = _tensor(array)
         dist.all_reduce(t, op=dist.ReduceOp.MAX if op == "max" else dist.ReduceOp.SUM)
         return t.cpu().numpy()
+
+
+def _dist():
+    """torch.distributed when a process group is up, else None (single process)."""
+    # torch is imported here, not at the top: planning and one-rank stages never need it.
+    import torch.distributed as dist
+
+    return dist if dist.is_available() and dist.is_initialized() else None
+
+
+def _tensor(array: np.ndarray):
+    """A copy of `array` as a tensor on the device the backend reduces on."""
+    import torch
+    import torch.distributed as dist
+
+    t = torch.from_numpy(np.ascontiguousarray(array).copy())
+    return t.cuda() if dist.get_backend() == "nccl" else t

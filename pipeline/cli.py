@@ -47,10 +47,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="brainwam", description=__doc__.splitlines()[0], parents=[common])
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
+    from pipeline.spec import builtin_specs
+
+    builtin = ", ".join(builtin_specs())  # the site's (pipeline.site), not pipeline's
+
     def spec_args(p):
-        p.add_argument(
-            "spec", help="a spec file, or a built-in spec name (tiny, navsim_tiny, navsim, smoke, ablations)"
-        )
+        p.add_argument("spec", help=f"a spec file, or a built-in spec name ({builtin})")
         p.add_argument(
             "--set",
             dest="overrides",

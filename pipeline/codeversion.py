@@ -2,8 +2,10 @@
 
 The closure is found statically (AST), following every `import` in the program's
 module and, transitively, in the project modules it reaches, including imports inside
-functions.  Only project packages count; `pipeline/` is the orchestrator and never
-part of a stage's code version, so editing the engine does not invalidate results.
+functions.  Only the packages the site declares count (`brainwam.packages` entry
+points, see pipeline.site), plus the program's own top-level package; `pipeline/` is the
+orchestrator and never part of a stage's code version, so editing the engine does not
+invalidate results.
 
 Parsing every file of every closure is most of what a fully cached rerun costs, so each
 file's imports and digest are remembered in a `CodeIndex` (a JSON file in the store)
@@ -14,6 +16,7 @@ the moment it was read is never remembered, since it could change again unseen.
 from __future__ import annotations
 
 import ast
+import functools
 import hashlib
 import importlib.util
 import json
@@ -21,20 +24,41 @@ import os
 import time
 from pathlib import Path
 
+from base.errors import UserError
+from pipeline import site
+
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
-PROJECT_PACKAGES = ("stages", "artifacts", "model", "drive", "ops", "base")
 INDEX_FORMAT = 1
 RACY_S = 2.0
 
 
 def _root_of(package: str) -> Path | None:
     """The folder holding top-level `package`: the project, or a plugin's site."""
-    if package in PROJECT_PACKAGES:
-        return PROJECT_ROOT
     spec = importlib.util.find_spec(package)
     if spec is None or not spec.submodule_search_locations:
         return None
     return Path(list(spec.submodule_search_locations)[0]).parent
+
+
+@functools.cache
+def declared_roots() -> dict[str, Path]:
+    """Top-level package -> the folder holding it, for every package the site declares
+    part of a stage's code version (entry point group `brainwam.packages`)."""
+    declared = site.declared(site.PACKAGES).values()
+    if not declared and site.declared(site.PROGRAMS):
+        # Programs registered but no packages: metadata installed before the group existed.
+        # Going on would leave most files out of every code version, so cached results
+        # would survive code changes.
+        raise UserError(
+            f"no packages declared under the entry point group {site.PACKAGES!r} while programs are: "
+            "the installed package metadata is stale; reinstall (bash ops/setup.sh, or pip install -e .)"
+        )
+    roots = {}
+    for package in declared:
+        root = _root_of(package)
+        if root is not None:
+            roots[package] = root
+    return roots
 
 
 def _module_file(module: str, roots: dict[str, Path]) -> Path | None:
@@ -138,7 +162,7 @@ def _with_parents(module: str) -> list[str]:
 
 def _closure(module: str, index: CodeIndex) -> dict[str, Path]:
     """Module name -> source file of everything `module` imports, transitively."""
-    roots = {p: PROJECT_ROOT for p in PROJECT_PACKAGES}
+    roots = dict(declared_roots())
     top = module.split(".")[0]
     if top not in roots and top != "pipeline":
         root = _root_of(top)
@@ -165,8 +189,8 @@ def _closure(module: str, index: CodeIndex) -> dict[str, Path]:
 def closure(module: str, index: CodeIndex | None = None) -> list[Path]:
     """Project source files `module` imports, transitively, itself included.
 
-    Followed packages: the project's own, plus the program's top-level package when it
-    is a plugin living outside the project."""
+    Followed packages: those the site declares, plus the program's top-level package
+    when it is a plugin that declares none."""
     return sorted(set(_closure(module, index if index is not None else CodeIndex()).values()))
 
 

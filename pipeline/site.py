@@ -1,9 +1,11 @@
-"""What a domain plugs into the pipeline: stage programs, built-in specs, CLI commands.
+"""What a domain plugs into the pipeline: stage programs, the packages of their code
+version, built-in specs, CLI commands.
 
 pipeline/ names none of its own.  A distribution declares them as package entry points
 (this project's are in pyproject.toml):
 
     [project.entry-points."brainwam.programs"]   NAME = "module"          PROGRAM + main()
+    [project.entry-points."brainwam.packages"]   NAME = "package"         code versions follow it
     [project.entry-points."brainwam.specs"]      NAME = "package"         holds SPEC.toml files
     [project.entry-points."brainwam.commands"]   NAME = "module:OBJECT"   a `Command`
 
@@ -20,6 +22,7 @@ from dataclasses import dataclass
 from importlib.metadata import entry_points
 
 PROGRAMS = "brainwam.programs"
+PACKAGES = "brainwam.packages"
 SPECS = "brainwam.specs"
 COMMANDS = "brainwam.commands"
 

@@ -31,7 +31,9 @@ loop owns what every program needs alike:
   another world size when the data source can `seek`;
 * preemption: SIGTERM/SIGUSR2 only set a flag; at the next step boundary all ranks
   agree through all_reduce(MAX), save together and exit with EXIT_PREEMPTED;
-* NaN/inf detection: stop with one line naming the step, exit EXIT_NONFINITE, save
+* NaN/inf detection: a device-side record of the first non-finite loss or grad norm,
+  read (no extra host sync) at the next log step, save or validation; stop with one
+  line naming the step, the rank and loss or gradient, exit EXIT_NONFINITE, save
   nothing after it;
 * metrics (run/metrics.jsonl, TensorBoard under run/tb/), a progress line on rank 0
   and `progress.json` in the work directory for the engine;
@@ -56,8 +58,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+import numpy as np
+
 from artifacts.atomic import write_json, write_text
 from base.errors import UserError
+from base.ranks import Ranks
 from base.seeds import derive_seed
 from pipeline.program import EXIT_NONFINITE, EXIT_PREEMPTED, StageContext
 from stages.model_io import pick_device
@@ -459,7 +464,16 @@ class _Reporter:
             if key != "step" and isinstance(value, (int, float)):
                 self.tb.add_scalar(key.replace(".", "/"), value, record["step"])
 
-    def progress(self, step: int, loss: float | None, state: str = "running", force: bool = False, **more: Any) -> None:
+    def progress(
+        self,
+        step: int,
+        loss: float | None,
+        state: str = "running",
+        force: bool = False,
+        loss_step: int | None = None,
+        **more: Any,
+    ) -> None:
+        """`loss_step`: the step `loss` was logged at, when an earlier one (log_every > 1)."""
         if not self.active:
             return
         now = time.monotonic()
@@ -483,6 +497,8 @@ class _Reporter:
             },
         )
         loss_text = f"{loss:.5g}" if loss is not None else "-"
+        if loss is not None and loss_step is not None and loss_step != step:
+            loss_text += f" (step {loss_step})"
         if self.bar is not None:
             self.bar.update(self.task, completed=step, loss=loss_text, rate=f"{rate:.2f}")
         elif step != self.printed:
@@ -604,17 +620,6 @@ def _build_model(task: TrainTask, seed: int):
         return task.build_model(torch.Generator().manual_seed(init_seed))
 
 
-def _reduce_mean(values: list[float], device) -> list[float]:
-    import torch
-
-    dist = _dist()
-    if dist is None:
-        return values
-    t = torch.tensor(values, dtype=torch.float64, device=device)
-    dist.all_reduce(t, op=dist.ReduceOp.SUM)
-    return (t / dist.get_world_size()).tolist()
-
-
 def export_weights(ctx: StageContext, model) -> dict[str, Any]:
     """The default `export`: the full state dict as `model.safetensors` (deterministic bytes)."""
     from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict
@@ -678,23 +683,93 @@ def _loop(run: _Run, reporter: _Reporter, flag: _PreemptFlag) -> None:
     reporter.progress(run.step, None, force=True)
     while run.step < cfg.steps:
         if cfg.val_every and run.step % cfg.val_every == 0:
+            run.check_finite(reporter)
             run.validate()  # the weights after `step` steps (step 0: the start; again after a resume)
         t0 = time.perf_counter()
         sums, grad_norm, waited = run.forward_backward()
-        nonfinite, signum = run.agree(sums["loss"], grad_norm, flag)
-        if nonfinite:
-            raise run.stop_nonfinite(reporter, float(sums["loss"]), float(grad_norm))
+        signum = run.agree_signal(flag)
+        run.watch.note(run.step + 1, sums["loss"], grad_norm)
         lr = run.optimizer_step()
         dt = time.perf_counter() - t0
         run.train_s += dt
-        if run.step % cfg.log_every == 0 or run.step == cfg.steps:
+        log = run.step % cfg.log_every == 0 or run.step == cfg.steps
+        save = run.manager.due(run.step) or run.step == cfg.steps or bool(signum)
+        if log or save:
+            run.check_finite(reporter)  # before anything is logged or saved
+        if log:
             reporter.record(run.record(sums, grad_norm, lr, dt, waited))
-        loss = run.last_terms.get("loss", float(sums["loss"]))
-        if run.manager.due(run.step) or run.step == cfg.steps or signum:
+        loss = run.last_terms.get("loss")
+        if save:
             run.save()
-        reporter.progress(run.step, loss)
+        reporter.progress(run.step, loss, loss_step=run.logged_step)
         if signum and run.step < cfg.steps:
             raise run.stop_preempted(reporter, signum, loss)
+
+
+@dataclass(frozen=True)
+class _NonFinite:
+    """The first step whose loss or gradient norm was not finite, and the rank that saw it."""
+
+    step: int
+    rank: int
+    loss_bad: bool
+    grad_bad: bool
+    loss: float
+    grad_norm: float
+
+    def describe(self) -> str:
+        # "non-finite loss at step N" whenever the loss was: the words the stage's readers know.
+        what = "loss" if self.loss_bad else "gradient"
+        finite = "" if self.loss_bad else "; the loss was finite"
+        return (
+            f"non-finite {what} at step {self.step} on rank {self.rank} "
+            f"(loss {self.loss}, grad norm {self.grad_norm}{finite})"
+        )
+
+
+class _FiniteWatch:
+    """Which step first had a non-finite loss or grad norm on this rank, kept on the device.
+
+    Noting a step is a few device ops and no host sync; `check` reads the record where the
+    host waits anyway (a log step, a save, a validation), so a non-finite step is reported
+    at the next of those, before anything is logged or saved.
+    """
+
+    LOSS, GRAD = 1.0, 2.0
+
+    def __init__(self, device) -> None:
+        import torch
+
+        # step, kind (LOSS + GRAD bits; 0: all finite so far), loss, grad norm
+        self.first = torch.zeros(4, dtype=torch.float64, device=device)
+        self.pending = False  # steps noted since the last check
+
+    def note(self, step: int, loss, grad_norm) -> None:
+        import torch
+
+        loss = loss.detach().to(self.first.device, torch.float64)
+        grad_norm = grad_norm.detach().to(self.first.device, torch.float64)
+        kind = (~torch.isfinite(loss)).to(torch.float64) * self.LOSS + (~torch.isfinite(grad_norm)).to(
+            torch.float64
+        ) * self.GRAD
+        new = torch.stack([torch.full_like(kind, float(step)), kind, loss, grad_norm])
+        self.first = torch.where((self.first[1] == 0) & (kind > 0), new, self.first)
+        self.pending = True
+
+    def check(self, ranks: Ranks, rank: int) -> _NonFinite | None:
+        """All ranks together: the earliest non-finite step, on the lowest rank that saw it."""
+        if not self.pending:
+            return None
+        self.pending = False
+        rows = np.zeros((ranks.world_size, 4), dtype=np.float64)
+        rows[rank] = self.first.cpu().numpy()
+        rows = ranks.sum(rows.ravel()).reshape(ranks.world_size, 4)  # each rank fills its own row
+        seen = [(int(row[0]), r) for r, row in enumerate(rows) if row[1] > 0]
+        if not seen:
+            return None
+        step, r = min(seen)
+        kind = int(rows[r][1])
+        return _NonFinite(step, r, bool(kind & 1), bool(kind & 2), float(rows[r][2]), float(rows[r][3]))
 
 
 class _Run:
@@ -728,7 +803,10 @@ class _Run:
         )
         self.manager.prepare()
         self.saved: list[int] = []
+        self.ranks = Ranks(where.world_size)
+        self.watch = _FiniteWatch(where.device)
         self.last_terms: dict[str, float] = {}
+        self.logged_step: int | None = None  # the step of last_terms
         self.val_s = 0.0
         self.train_s = 0.0  # in this attempt's steps (forward, backward, optimizer), for the throughput
         self.selection = task.selection
@@ -830,16 +908,16 @@ class _Run:
             grad_norm = grad_norm.full_tensor()
         return sums, grad_norm, waited
 
-    def agree(self, loss, grad_norm, flag: _PreemptFlag) -> tuple[bool, int]:
-        """All ranks together: did any see a non-finite loss or norm, did any get a signal?"""
-        import torch
+    def agree_signal(self, flag: _PreemptFlag) -> int:
+        """All ranks together: the signal any rank got (0: none), so that all stop at one step."""
+        return int(self.ranks.max(np.array([flag.signum], dtype=np.int64))[0])
 
-        bad = not (math.isfinite(float(loss)) and math.isfinite(float(grad_norm)))
-        flags = torch.tensor([float(bad), float(flag.signum)], device=self.where.device)
-        dist = _dist()
-        if dist is not None:
-            dist.all_reduce(flags, op=dist.ReduceOp.MAX)
-        return flags[0].item() > 0, int(flags[1].item())
+    def check_finite(self, reporter: _Reporter) -> None:
+        """All ranks together: raise when any rank saw a non-finite loss or grad norm since
+        the last check (the first such step, on the lowest rank that saw it)."""
+        bad = self.watch.check(self.ranks, self.where.rank)
+        if bad is not None:
+            raise self.stop_nonfinite(reporter, bad)
 
     def optimizer_step(self) -> float:
         """Apply the step; returns the lr it used."""
@@ -851,7 +929,9 @@ class _Run:
 
     def record(self, sums: dict[str, Any], grad_norm, lr: float, dt: float, waited: float) -> dict[str, Any]:
         keys = sorted(sums)
-        self.last_terms = dict(zip(keys, _reduce_mean([float(sums[k]) for k in keys], self.where.device)))
+        means = self.ranks.mean(np.array([float(sums[k]) for k in keys], dtype=np.float64))
+        self.last_terms = dict(zip(keys, means.tolist()))
+        self.logged_step = self.step
         record = {
             "step": self.step,
             "lr": lr,
@@ -905,16 +985,9 @@ class _Run:
 
     def _agreed(self, values: dict[str, float]) -> dict[str, float]:
         """Rank 0's figures on every rank, so that all ranks choose alike."""
-        import torch
-
         keys = sorted(values)
-        numbers = [float(values[k]) for k in keys]
-        dist = _dist()
-        if dist is not None:
-            t = torch.tensor(numbers, dtype=torch.float64, device=self.where.device)
-            dist.broadcast(t, src=0)
-            numbers = t.tolist()
-        return dict(zip(keys, numbers))
+        numbers = self.ranks.agree(np.array([float(values[k]) for k in keys], dtype=np.float64))
+        return dict(zip(keys, numbers.tolist()))
 
     def _needed_snapshots(self) -> set[int]:
         """Steps whose best-validation weights a resume or the export may still load: the
@@ -949,18 +1022,15 @@ class _Run:
             write_json(self.ctx.out_dir / "train_state.json", state)
         return extra
 
-    def stop_nonfinite(self, reporter: _Reporter, loss: float, grad_norm: float) -> TrainingStopped:
+    def stop_nonfinite(self, reporter: _Reporter, bad: _NonFinite) -> TrainingStopped:
         from artifacts.checkpoint import step_name
 
         last = self.saved[-1] if self.saved else self.manager.latest_step()
         kept = step_name(last) if last is not None else "none"
-        message = (
-            f"non-finite loss at step {self.step + 1} (loss {loss}, grad norm {grad_norm} on rank "
-            f"{self.where.rank}); stopped without saving, last checkpoint {kept} kept"
-        )
+        message = f"{bad.describe()}; stopped without saving, last checkpoint {kept} kept"
         if self.where.rank == 0:
             print(f"error: {self.ctx.stage}: {message}", file=sys.stderr, flush=True)
-        reporter.progress(self.step, None, state="nonfinite", force=True, exit_code=EXIT_NONFINITE, message=message)
+        reporter.progress(bad.step - 1, None, state="nonfinite", force=True, exit_code=EXIT_NONFINITE, message=message)
         return TrainingStopped(EXIT_NONFINITE, message)
 
     def stop_preempted(self, reporter: _Reporter, signum: int, loss: float | None) -> TrainingStopped:

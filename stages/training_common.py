@@ -469,9 +469,10 @@ class Validator:
 
     def evaluate(self, objective, device) -> dict[str, float]:
         """All ranks call this together; returns the global mean of every loss term."""
+        import numpy as np
         import torch
-        import torch.distributed as dist
 
+        from base.ranks import Ranks
         from base.seeds import derive_seed
 
         sums: dict[str, float] = {}
@@ -486,24 +487,15 @@ class Validator:
                     sums[key] = sums.get(key, 0.0) + float(value.detach().float()) * n
                 count += n
         keys = sorted(sums) if sums else []
-        if dist.is_available() and dist.is_initialized():
+        ranks = Ranks.current()
+        if ranks.world_size > 1:
             # A rank without a val batch has no term names; it takes them from the others.
-            keys = _agree_keys(keys)
-            vec = torch.tensor([sums.get(k, 0.0) for k in keys] + [float(count)], dtype=torch.float64)
-            dist.all_reduce(vec)
-            values, count = vec[:-1].tolist(), int(vec[-1].item())
+            keys = sorted({k for ks in ranks.gather(keys) for k in ks})
+            vec = ranks.sum(np.array([sums.get(k, 0.0) for k in keys] + [float(count)], dtype=np.float64))
+            values, count = vec[:-1].tolist(), int(vec[-1])
         else:
             values = [sums[k] for k in keys]
         return {k: v / max(1, count) for k, v in zip(keys, values)}
-
-
-def _agree_keys(keys: list[str]) -> list[str]:
-    """The union of term names across ranks (ranks with no val batch have none)."""
-    import torch.distributed as dist
-
-    gathered: list[Any] = [None] * dist.get_world_size()
-    dist.all_gather_object(gathered, keys)
-    return sorted({k for ks in gathered for k in ks})
 
 
 @dataclass

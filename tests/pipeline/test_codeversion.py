@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from pipeline.codeversion import PROJECT_ROOT, closure, code_version
 
 
@@ -73,3 +75,42 @@ def test_the_code_index_remembers_files_by_stat_and_sees_every_edit(tmp_path, mo
     remembered = json.loads(index_file.read_text())["files"]
     assert str(pkg / "helper.py") not in remembered  # edited just now: not remembered yet
     assert all(entry["stamp"][2] == old for path, entry in remembered.items() if path != str(pkg / "helper.py"))
+
+
+def test_the_packages_code_versions_follow_are_the_sites():
+    from pipeline import codeversion, site
+
+    # Declared in pyproject.toml's brainwam.packages; stale install metadata shows up here.
+    declared = set(site.declared(site.PACKAGES).values())
+    assert declared == {"stages", "artifacts", "model", "drive", "ops", "base"}
+    assert {p: codeversion.declared_roots()[p] for p in declared} == {p: PROJECT_ROOT for p in declared}
+    assert not hasattr(codeversion, "PROJECT_PACKAGES")  # pipeline/ names none of them
+
+
+def test_the_cli_lists_the_sites_built_in_specs(capsys):
+    import pytest
+
+    from pipeline.cli import build_parser
+    from pipeline.spec import builtin_specs
+
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["plan", "--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert f"a built-in spec name ({', '.join(builtin_specs())})" in help_text
+    assert "tiny" in builtin_specs()
+
+
+def test_stale_metadata_without_the_packages_group_is_an_error_not_a_short_code_version(monkeypatch):
+    from base.errors import UserError
+    from pipeline import codeversion, site
+
+    real = site.declared
+    monkeypatch.setattr(site, "declared", lambda group: {} if group == site.PACKAGES else real(group))
+    codeversion.declared_roots.cache_clear()
+    try:
+        with pytest.raises(UserError, match="installed package metadata is stale; reinstall"):
+            codeversion.declared_roots()
+    finally:
+        monkeypatch.setattr(site, "declared", real)
+        codeversion.declared_roots.cache_clear()
+    assert "model" in codeversion.declared_roots()

@@ -13,7 +13,7 @@ from safetensors.torch import load_file, save_file
 
 from base.errors import UserError
 from base.seeds import derive_seed
-from pipeline.program import EXIT_PREEMPTED, InputArtifact
+from pipeline.program import EXIT_NONFINITE, EXIT_PREEMPTED, InputArtifact
 from stages import smoke_train
 from stages.trainer import DataSpec, ShuffledSource, TrainConfig, TrainingStopped, train
 
@@ -338,3 +338,54 @@ def test_a_validation_without_the_selected_figure_is_refused(tmp_path):
         train(ctx, select_config(), bad)
     with pytest.raises(UserError, match="selection needs a validate hook"):
         train(ctx, select_config(), replace(task, selection=Selection(by=(("score", "max"),))))
+
+
+def test_non_finite_gradient_is_named_with_its_step_when_the_check_waits_for_a_log_step(tmp_path):
+    job = Job(tmp_path)
+    ctx, task = task_for(job, {})
+    inner = task.step
+
+    def step(model, batch, info):
+        terms = inner(model, batch, info)
+        if info.step == 4:  # a finite loss whose gradient is NaN: d sqrt(y)/dy at y = 0, times 0
+            terms = {**terms, "loss": terms["loss"] + torch.sqrt(0.0 * next(model.parameters()).sum())}
+        return terms
+
+    with pytest.raises(TrainingStopped) as stop:
+        # checked at step 6 (the next log and save), reported as step 4
+        train(ctx, replace(config({}), log_every=3), replace(task, step=step))
+    assert stop.value.code == EXIT_NONFINITE
+    message = stop.value.message
+    assert message.startswith("non-finite gradient at step 4 on rank 0 (loss ") and "the loss was finite" in message
+    assert "last checkpoint step-000000003 kept" in message
+    assert job.steps() == [3]  # nothing saved after the bad step
+    assert [json.loads(x)["step"] for x in (ctx.run_dir / "metrics.jsonl").read_text().splitlines()] == [3]
+    progress = job.progress()
+    assert progress["state"] == "nonfinite" and progress["step"] == 3 and progress["message"] == message
+
+
+def test_the_non_finite_check_names_the_earliest_step_and_the_rank_that_saw_it():
+    import numpy as np
+
+    from base.ranks import Ranks
+    from stages.trainer import _FiniteWatch
+
+    class TwoRanks(Ranks):
+        """Rank 0's view of a 2-rank sum: rank 1 saw a NaN loss at step 2."""
+
+        def sum(self, array):
+            other = np.zeros((2, 4))
+            other[1] = [2, _FiniteWatch.LOSS + _FiniteWatch.GRAD, float("nan"), float("nan")]
+            return array + other.ravel()
+
+    watch = _FiniteWatch(torch.device("cpu"))
+    watch.note(1, torch.tensor(0.5), torch.tensor(1.0))
+    assert watch.check(Ranks(1), 0) is None
+    watch.note(2, torch.tensor(0.5), torch.tensor(1.0))
+    watch.note(3, torch.tensor(0.5), torch.tensor(float("inf")))  # rank 0: the gradient, a step later
+    watch.note(4, torch.tensor(float("nan")), torch.tensor(1.0))  # not the first: ignored
+    assert watch.check(Ranks(1), 0).describe().startswith("non-finite gradient at step 3 on rank 0 (loss 0.5, grad")
+    watch.pending = True
+    bad = watch.check(TwoRanks(2), 0)
+    assert (bad.step, bad.rank, bad.loss_bad, bad.grad_bad) == (2, 1, True, True)
+    assert bad.describe() == "non-finite loss at step 2 on rank 1 (loss nan, grad norm nan)"
