@@ -71,6 +71,11 @@ PROGRAM = Program(
     params={
         "video_steps": Param(int, 2, "take each model's row at this many video steps"),
         "title": Param(str, "Ablations", "table title"),
+        "labels": Param(
+            list,
+            [],
+            'row labels the spec gives, "ROW=LABEL" (an other_* row is else named by its variant)',
+        ),
     },
     doc="One comparison table (PDMS, EPDMS and sub-metrics; mean over seeds, 95 % intervals) over eval reports.",
 )
@@ -170,12 +175,31 @@ def _row_stats(model: list[dict], reference: list[dict] | None, tokens: list[str
     return out
 
 
+def row_labels(items: list, where: str) -> dict[str, str]:
+    """The `labels` param ("ROW=LABEL" strings) as row -> label; a one-line error naming
+    the bad item."""
+    from base.errors import UserError
+
+    out = {}
+    for item in items:
+        row, sep, label = item.partition("=") if isinstance(item, str) else ("", "", "")
+        if not sep or row.strip() not in ROWS or not label.strip():
+            raise UserError(f'{where}: {item!r} is not "ROW=LABEL" with ROW one of {", ".join(ROWS)}')
+        out[row.strip()] = label.strip()
+    return out
+
+
 def compare(
-    reports: dict[str, dict], video_steps: int, where: dict[str, str], scenes: dict[str, dict] | None = None
+    reports: dict[str, dict],
+    video_steps: int,
+    where: dict[str, str],
+    scenes: dict[str, dict] | None = None,
+    row_names: dict[str, str] | None = None,
 ) -> dict:
     """Rows of the comparison: one per row of inputs (in ROWS order, each over its seeds),
     then the first report's reference planners.  `scenes[input]` is the input's
-    `read_scene_scores`; `where[input]` names its artifact in errors."""
+    `read_scene_scores`; `where[input]` names its artifact in errors; `row_names[row]`
+    overrides a row's label."""
     from base.errors import UserError
     from drive.report.summary import find_row
     from drive.report.tables import VARIANT_NAMES
@@ -236,7 +260,7 @@ def compare(
             labels.append(row_of(name)[1])
         reference = None if any(r is None for r in refs) else refs
         variant = reports[families[row_name][0]].get("variant") if spec.method == "brainwam" else None
-        label = spec.label or VARIANT_NAMES.get(variant, str(variant))
+        label = (row_names or {}).get(row_name) or spec.label or VARIANT_NAMES.get(variant, str(variant))
         rows.append(
             {
                 "kind": "row",
@@ -348,7 +372,8 @@ def main(ctx: StageContext) -> dict:
     reports = {name: read_report(a.path) for name, a in ctx.inputs.items()}
     where = {name: f"{a.stage}:v{a.version}" for name, a in ctx.inputs.items()}
     scenes = {name: read_scene_scores(Path(a.path), f"input {name} ({where[name]})") for name, a in ctx.inputs.items()}
-    comp = compare(reports, ctx.params["video_steps"], where, scenes)
+    labels = row_labels(ctx.params["labels"], f"stage {ctx.stage}.params.labels")
+    comp = compare(reports, ctx.params["video_steps"], where, scenes, labels)
     comp["inputs"] = {k: {"id": a.id, "stage": a.stage, "version": a.version} for k, a in ctx.inputs.items()}
     md = comparison_markdown(comp, ctx.params["title"])
     write_json(ctx.out_dir / "comparison.json", json_safe(comp))

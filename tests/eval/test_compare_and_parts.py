@@ -288,6 +288,25 @@ def test_the_ego_mlp_row_takes_the_baseline_row_of_its_reports(tmp_path):
         cr.main(make_ctx(cr.PROGRAM, {}, plain, tmp_path / "o"))
 
 
+def test_a_spec_labels_an_extra_row_and_a_bad_label_is_one_line(tmp_path):
+    inputs = {
+        "other_1": artifact(
+            "eval_l",
+            "report",
+            crafted_report(tmp_path, "l", {("brainwam", 2): MODEL[0], ("constant_velocity", None): CV}),
+        ),
+    }
+    cr.main(make_ctx(cr.PROGRAM, {"labels": ["other_1=BrainWAM, λ = 0.5"]}, inputs, tmp_path / "out"))
+    rows = json.loads((tmp_path / "out" / "comparison.json").read_text())["rows"]
+    assert rows[0]["label"] == "BrainWAM, λ = 0.5"
+    cr.main(make_ctx(cr.PROGRAM, {}, inputs, tmp_path / "plain"))
+    plain = json.loads((tmp_path / "plain" / "comparison.json").read_text())["rows"]
+    assert plain[0]["label"] == "BrainWAM"  # no label given: its variant's name
+    for bad in (["other_9=x"], ["other_1"], ["other_1="]):
+        with pytest.raises(UserError, match='labels: .* is not "ROW=LABEL"'):
+            cr.main(make_ctx(cr.PROGRAM, {"labels": bad}, inputs, tmp_path / "bad"))
+
+
 def test_compare_reports_refuses_seeds_it_cannot_pair(tmp_path):
     def run(inputs, out):
         cr.main(make_ctx(cr.PROGRAM, {}, inputs, tmp_path / out))
