@@ -45,7 +45,7 @@ import numpy as np
 
 from artifacts.atomic import NO_SPACE, disk_full, fsync_dir, fsync_tree, no_space_errno, write_json
 from base.errors import RunError, UserError
-from base.ranks import Ranks
+from base.ranks import Ranks, distributed
 
 COMMIT_FILE = "COMMITTED.json"
 STATE_FILE = "state.json"
@@ -144,13 +144,6 @@ def is_registered(checkpoint_dir: Path | str, step: int) -> bool:
         return False
     commit = _commit_digest(step_dir(checkpoint_dir, step))
     return isinstance(record, dict) and commit is not None and record.get("commit") == commit
-
-
-def _dist():
-    """torch.distributed when a process group is up, else None (single process)."""
-    import torch.distributed as dist
-
-    return dist if dist.is_available() and dist.is_initialized() else None
 
 
 def _barrier() -> None:
@@ -309,7 +302,7 @@ class CheckpointManager:
         self.registered_by_engine = bool(registered_by_engine)
         self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         self._kept_most = 0  # the most unregistered folders retention has kept at once
-        dist = _dist()
+        dist = distributed()
         self.rank = dist.get_rank() if dist else 0
         self.world_size = dist.get_world_size() if dist else 1
 
@@ -476,7 +469,7 @@ class CheckpointManager:
         # so a rank whose write failed never leaves the others waiting in a collective.
         try:
             with _quiet_single_process():
-                dcp.save(payload, checkpoint_id=str(partial), no_dist=_dist() is None)
+                dcp.save(payload, checkpoint_id=str(partial), no_dist=distributed() is None)
         except (Exception, CheckpointException) as exc:
             failed = exc
         self._settle(failed, final, partial, needed=_local_bytes(payload))
@@ -572,7 +565,7 @@ class CheckpointManager:
 
         try:
             with _quiet_single_process():
-                dcp.load(payload, checkpoint_id=str(folder), no_dist=_dist() is None)
+                dcp.load(payload, checkpoint_id=str(folder), no_dist=distributed() is None)
         except (Exception, CheckpointException) as exc:
             raise CheckpointError(f"{folder}: cannot load ({_root_cause(exc)})") from exc
 

@@ -24,7 +24,7 @@ class Ranks:
     @classmethod
     def current(cls) -> Ranks:
         """The ranks of the process group when one is up, else one rank."""
-        dist = _dist()
+        dist = distributed()
         return cls(dist.get_world_size() if dist is not None else 1)
 
     def any_failed(self, failed: bool) -> bool:
@@ -70,7 +70,7 @@ class Ranks:
 
     def barrier(self) -> None:
         if self.world_size > 1:
-            _dist().barrier()
+            distributed().barrier()
 
     def raise_together(self, error: UserError | None, who: str) -> None:
         """Raise on every rank when any rank has an error: its own, else a pointer to the
@@ -87,7 +87,7 @@ class Ranks:
         return t.cpu().numpy()
 
 
-def _dist():
+def distributed():
     """torch.distributed when a process group is up, else None (single process)."""
     # torch is imported here, not at the top: planning and one-rank stages never need it.
     import torch.distributed as dist

@@ -62,7 +62,7 @@ import numpy as np
 
 from artifacts.atomic import write_json, write_text
 from base.errors import UserError
-from base.ranks import Ranks
+from base.ranks import Ranks, distributed
 from base.seeds import derive_seed
 from pipeline.program import EXIT_NONFINITE, EXIT_PREEMPTED, StageContext
 from stages.model_io import pick_device
@@ -138,7 +138,7 @@ class Placement:
 
 def placement(ctx: StageContext) -> Placement:
     """This process's rank, the world size and its device (this rank's GPU, else the CPU)."""
-    dist = _dist()
+    dist = distributed()
     rank, world = (dist.get_rank(), dist.get_world_size()) if dist else (0, 1)
     return Placement(rank, world, pick_device("auto", ctx.local_rank))
 
@@ -600,12 +600,6 @@ class BestSnapshots:
 
 
 # -- the loop ------------------------------------------------------------------------
-
-
-def _dist():
-    import torch.distributed as dist
-
-    return dist if dist.is_available() and dist.is_initialized() else None
 
 
 def _build_model(task: TrainTask, seed: int):
