@@ -1,5 +1,6 @@
 """A damaged checkpoint is never resumed from: a flipped byte in the newest one's shard
-and a truncated `.metadata` in the one before are named, set aside, and the rerun
+and a truncated `.metadata` in the one before are named (as unregistrable, when the
+killed run's engine had not registered them yet), set aside, and the rerun
 resumes from the newest intact checkpoint and ends bit-identical to an uninterrupted run.
 The store's registered copies were copied, not linked, so they stay clean; the final
 artifact's lineage has the checkpoint it resumed from as an edge."""
@@ -13,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+from artifacts.store import Store
 from tests.conftest import REPO
 from tests.pipeline.test_resume import brainwam, final, kill_everything_under, wait_for_hold
 from tests.plugins.bwfault import programs_env, release
@@ -69,6 +71,12 @@ def test_damaged_checkpoints_are_set_aside_and_the_rerun_ends_bit_identical(tmp_
     meta = ckpt / "step-000000012" / ".metadata"
     meta.write_bytes(meta.read_bytes()[:-5])
 
+    # The killed engine polled its checkpoints; how many it registered before the kill
+    # depends on timing. A registered one has a clean copy in the store; only an
+    # unregistered one is named as it is refused.
+    registered = {m["step"] for m in Store(killed).all() if m["stage"] == "train.ckpt"}
+    assert 24 not in registered, registered
+
     release(events)
     rerun = brainwam("run", held, "--store", killed, "--json")
     out, err = rerun.communicate(timeout=300)
@@ -76,10 +84,11 @@ def test_damaged_checkpoints_are_set_aside_and_the_rerun_ends_bit_identical(tmp_
     result = json.loads(out)["stages"]["train"]
     assert result["status"] == "resumed" and result["resumed_from_step"] == 6, result
     # Named by the engine as it refused to register them, and again once set aside.
-    for step, what in (("18", "__1_0.distcp: sha256 mismatch"), ("12", ".metadata: size")):
-        lines = [line for line in err.splitlines() if f"step-0000000{step}" in line and what in line]
-        assert any("not registered, damaged" in line for line in lines), err
-        assert any(f"set aside as step-0000000{step}.damaged, not resumed from" in line for line in lines), err
+    for step, what in ((18, "__1_0.distcp: sha256 mismatch"), (12, ".metadata: size")):
+        lines = [line for line in err.splitlines() if f"step-{step:09d}" in line and what in line]
+        refused = any(f"checkpoint step {step} not registered, damaged" in line for line in lines)
+        assert refused == (step not in registered), err
+        assert any(f"set aside as step-{step:09d}.damaged, not resumed from" in line for line in lines), err
     assert "(from step 6)" in err
 
     a, b = final(clean), final(killed)
