@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from artifacts.atomic import write_json
+from artifacts.rank_parts import build_by_rank
 from base.errors import UserError
 from base.ranks import Ranks
 from base.sample import SampleContract
@@ -315,28 +316,27 @@ def build_cache(
     sizes = {name: path.stat().st_size for name, path in log_set.items()}
     prints = [shard_fingerprint(config, vae, input_digest, group, sizes, log_set, splits) for group in shards]
     report = RankReport(rank, world_size)
-    error: UserError | None = None
-    mine = shards_of_rank(len(shards), rank, world_size)
-    progress = progress or (lambda done, total: None)
-    try:
-        for done, i in enumerate(mine):
-            progress(done, len(mine))
-            if _complete(shard_root, i, prints[i], config) is not None:
-                report.reused.append(i)
-                echo(f"{shard_name(i)} reused ({', '.join(shards[i])})")
-                continue
-            build_shard(i, shards[i], log_set, splits, shard_root, prints[i], vae, config, reader, report.timings, echo)
-            report.computed.append(i)
-            echo(f"{shard_name(i)} computed ({', '.join(shards[i])})")
-        progress(len(mine), len(mine))
-    except UserError as exc:
-        error = exc
-    if error is None:
-        write_json(
-            shard_root / REPORTS / f"rank-{rank}-of-{world_size}.json",
-            {"rank": rank, "reused": report.reused, "computed": report.computed, "timings": asdict(report.timings)},
-        )
-    ranks.raise_together(error, "cache_latents")
+
+    def build(i: int) -> None:
+        if _complete(shard_root, i, prints[i], config) is not None:
+            report.reused.append(i)
+            echo(f"{shard_name(i)} reused ({', '.join(shards[i])})")
+            return
+        build_shard(i, shards[i], log_set, splits, shard_root, prints[i], vae, config, reader, report.timings, echo)
+        report.computed.append(i)
+        echo(f"{shard_name(i)} computed ({', '.join(shards[i])})")
+
+    parts = build_by_rank(
+        shards_of_rank(len(shards), rank, world_size),
+        build,
+        lambda: {"rank": rank, "reused": report.reused, "computed": report.computed, "timings": asdict(report.timings)},
+        shard_root / REPORTS,
+        rank=rank,
+        world_size=world_size,
+        ranks=ranks,
+        who="cache_latents",
+        progress=progress,
+    )
     # Every rank reads every shard's records, so all of them stop alike on a bad outcome
     # (the merge re-hashes the files; no rank needs to here).
     metas, records = [], []
@@ -365,10 +365,11 @@ def build_cache(
         text_encoder = load_text_encoder(config.text_encoder_path or None, config.layout, device, config.cpu_threads)
         if not config.text_encoder_path:
             echo("text features from the seeded random umT5 stand-in (no text_encoder_path)")
-    return _merge(metas, records, skipped, shards, shard_root, out_dir, config, vae, text_encoder, world_size)
+    return _merge(parts, metas, records, skipped, shards, shard_root, out_dir, config, vae, text_encoder)
 
 
 def _merge(
+    parts: list[dict],
     metas: list[dict],
     records: list[dict],
     skipped: list[dict],
@@ -378,13 +379,11 @@ def _merge(
     config: BuildConfig,
     vae: FrozenVae,
     text_encoder: FrozenTextEncoder,
-    world_size: int,
 ) -> dict:
     total = Timings()
     reused: list[int] = []
     computed: list[int] = []
-    for r in range(world_size):
-        rep = json.loads((shard_root / REPORTS / f"rank-{r}-of-{world_size}.json").read_text())
+    for rep in parts:
         reused += rep["reused"]
         computed += rep["computed"]
         total.add(Timings(**rep["timings"]))
@@ -418,5 +417,5 @@ def _merge(
         "text_features_sha256": index["text"]["features"]["sha256"],
         "text_encoder": index["text"]["encoder"]["digest"],
         "text_encode_s": index["text_encode_s"],
-        "world_size": world_size,
+        "world_size": len(parts),
     }

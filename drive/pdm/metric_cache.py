@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from artifacts.atomic import write_bytes, write_json
+from artifacts.rank_parts import build_by_rank
 from base.errors import CorruptArtifactError, UserError
 from base.ranks import Ranks
 from drive.logs.logset import (
@@ -315,46 +316,44 @@ def build_metric_cache(
     entries: dict[str, dict] = {}
     skipped: list[dict] = []
     records: list[dict] = []
-    error: UserError | None = None
     start = time.perf_counter()
-    mine = names[rank::world_size]
-    progress = progress or (lambda done, total: None)
-    try:
-        for done, name in enumerate(mine):
-            progress(done, len(mine))
-            stats: dict = {}
-            try:
-                scenes = _log_scenes(log_set, name, assigned[name], config, reader, stats)
-            except LogError as exc:
-                if config.on_bad_log == "fail":
-                    raise
-                reason = str(exc)  # one line naming the log (accept_log)
-                skipped.append({"log": name, "reason": reason})
-                records.append(log_record(log_set.entry(name), assigned[name], 0, stats, reason))
-                echo(f"skipped log {name}: {reason}")
-                continue
-            records.append(log_record(log_set.entry(name), assigned[name], len(scenes), stats))
-            for scene, inputs in scenes:
-                inputs.save(out_dir / SCENES / f"{scene.token}.safetensors")
-                write_bytes(out_dir / SCENES / f"{scene.token}.front.jpg", scene.images["front"])
-                entries[scene.token] = scene_entry(name, log_set.entry(name), scene)
-            echo(f"{name}: {len(scenes)} scenes")
-        progress(len(mine), len(mine))
-    except UserError as exc:
-        error = exc
-    if error is None:
-        write_json(
-            parts_dir / f"rank-{rank}-of-{world_size}.json",
-            {"scenes": entries, "skipped": skipped, "logs": records, "seconds": time.perf_counter() - start},
-        )
-    ranks.raise_together(error, "metric_cache")
+
+    def cut(name: str) -> None:
+        stats: dict = {}
+        try:
+            scenes = _log_scenes(log_set, name, assigned[name], config, reader, stats)
+        except LogError as exc:
+            if config.on_bad_log == "fail":
+                raise
+            reason = str(exc)  # one line naming the log (accept_log)
+            skipped.append({"log": name, "reason": reason})
+            records.append(log_record(log_set.entry(name), assigned[name], 0, stats, reason))
+            echo(f"skipped log {name}: {reason}")
+            return
+        records.append(log_record(log_set.entry(name), assigned[name], len(scenes), stats))
+        for scene, inputs in scenes:
+            inputs.save(out_dir / SCENES / f"{scene.token}.safetensors")
+            write_bytes(out_dir / SCENES / f"{scene.token}.front.jpg", scene.images["front"])
+            entries[scene.token] = scene_entry(name, log_set.entry(name), scene)
+        echo(f"{name}: {len(scenes)} scenes")
+
+    parts = build_by_rank(
+        names[rank::world_size],
+        cut,
+        lambda: {"scenes": entries, "skipped": skipped, "logs": records, "seconds": time.perf_counter() - start},
+        parts_dir,
+        rank=rank,
+        world_size=world_size,
+        ranks=ranks,
+        who="metric_cache",
+        progress=progress,
+    )
     # Every rank reads every part, so all of them stop alike on a bad outcome.
     all_scenes: dict[str, dict] = {}
     all_skipped: list[dict] = []
     all_records: list[dict] = []
     busy = 0.0
-    for r in range(world_size):
-        part = json.loads((parts_dir / f"rank-{r}-of-{world_size}.json").read_text())
+    for part in parts:
         for token, entry in part["scenes"].items():
             if token in all_scenes:
                 raise UserError(
