@@ -326,7 +326,7 @@ def plan_pdm_closed_versions(
     """PDM-Closed for each version: the forecast, proposals and their simulation are the
     same for all, only the scoring rules differ. simulator, sub_metrics: how proposals
     are simulated (as drive.pdm.simulate.simulate) and scored in the forecast scene
-    (`_sub_metrics`); drive/pdm/reference.py passes its own."""
+    (`_sub_metrics`); tests/pdm/old_scorer.py passes its own."""
     for v in versions:
         check_version(v)
     fc = forecast(inputs)

@@ -9,7 +9,7 @@ scene 0.5 s earlier with its plan, extended comfort.
 depend on the plan: the references' simulation (kept in the metric cache,
 `with_reference_states`), PDM-Closed's sub-scores and the human filter's row. Its rows
 are bit-identical to scoring each plan alone with the references re-simulated
-(drive/pdm/reference.py, tests/pdm/test_exactness.py).
+(tests/pdm/old_scorer.py, tests/pdm/test_exactness.py).
 """
 
 from __future__ import annotations

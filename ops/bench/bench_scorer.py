@@ -13,7 +13,7 @@ process with one BLAS thread (per core):
 
 - `score_scene v1`, `score_scene v2`: one constant-velocity plan per scene, the scene's
   geometry given. v2 with the human filter and, where the scene has a frame 0.5 s
-  earlier, EC. Old: drive/pdm/reference.py, which re-simulates PDM-Closed's (and the
+  earlier, EC. Old: tests/pdm/old_scorer.py, which re-simulates PDM-Closed's (and the
   human's, and the previous) plan on every call. New: the references' states from the
   metric cache, the previous plan's states handed on from the frame before.
 - `eval scoring`: what eval_async does per scene: 7 methods (4 planner plans, constant
@@ -47,7 +47,6 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from base.timing import MIN_PAIRS, load_note, paired  # noqa: E402
-from drive.pdm import reference as old  # noqa: E402
 from drive.pdm.closed import constant_velocity  # noqa: E402
 from drive.pdm.crafted import AgentSpec, straight_road  # noqa: E402
 from drive.pdm.inputs import SceneInputs  # noqa: E402
@@ -55,6 +54,7 @@ from drive.pdm.scene_geometry import SceneGeometry  # noqa: E402
 from drive.pdm.scorer import Rollout, SceneScorer, with_reference_states  # noqa: E402
 from drive.report.metrics import flat_row  # noqa: E402
 from drive.report.score import RolloutCache, link_previous, score_scene_methods  # noqa: E402
+from tests.pdm import old_scorer as old  # noqa: E402
 
 BASELINE = {"v1": 27.7, "v2": 13.9}  # scenes/s per core, issue 13
 GOAL_X = 3.0

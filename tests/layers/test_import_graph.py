@@ -35,9 +35,9 @@ ALLOWED["ops"] = {"base", "artifacts", "pipeline", "stages", *DOMAIN}
 ALLOWED["tests"] = set(ALLOWED)  # the tests may import everything
 
 # The only modules of tests/ a package may import: ops/ benchmarks that build their input
-# with a test fixture's writer (bench_navsim_import: a fabricated NAVSIM dataset).  No
-# other package imports tests/.
-OPS_TEST_FIXTURES = {"tests.navsim.fixture"}
+# with a test fixture's writer (bench_navsim_import: a fabricated NAVSIM dataset) or time
+# against a test oracle (bench_scorer: the old scorer).  No other package imports tests/.
+OPS_TEST_FIXTURES = {"tests.navsim.fixture", "tests.pdm.old_scorer"}
 
 
 def unit(module: str) -> str:

@@ -1,4 +1,4 @@
-"""The fast scorer is bit-identical to the scorer as it was (drive/pdm/reference.py).
+"""The fast scorer is bit-identical to the scorer as it was (tests/pdm/old_scorer.py).
 
 The old path re-simulates PDM-Closed's plan (and the human's, and the previous frame's)
 on every `score_scene` call, steps the tracker and bicycle as batched numpy calls, and
@@ -17,7 +17,6 @@ import numpy as np
 import pytest
 
 from drive.pdm import SceneGeometry, SceneInputError, SceneInputs, constant_velocity, pdm_closed, score_scene
-from drive.pdm import reference as old
 from drive.pdm.crafted import LANE_WIDTH, AgentSpec, _rect, straight_road
 from drive.pdm.inputs import SIM_DT_S, EgoState, VehicleParams
 from drive.pdm.scorer import SceneScorer, simulate_plan, with_reference_states
@@ -25,6 +24,7 @@ from drive.pdm.simulate import simulate
 from drive.pdm.trajectory import reference_states
 from drive.report.metrics import flat_row
 from drive.report.score import RolloutCache, link_previous, score_scene_methods
+from tests.pdm import old_scorer as old
 
 T = 0.5 * np.arange(1, 9)
 

@@ -1,4 +1,5 @@
-"""The scorer as it was before the throughput work of issue 13, kept as an oracle.
+"""The scorer as it was before its batched fast path, kept here as the oracle that path
+must match bit for bit.
 
 Every `score_scene` call here re-simulates PDM-Closed's plan (and, for v2, the human's
 and the previous frame's plan); the tracker and the bicycle step as batched numpy calls
