@@ -37,7 +37,7 @@ from pipeline.skips import left_out_of
 from pipeline.spec import PipelineSpec
 
 CHECKPOINT_POLL_S = 0.5
-# How the trainer names the signal it saved on (stages/trainer.py, stop_preempted).
+# How the trainer names the signal it saved on (training/loop.py, stop_preempted).
 _TRAINER_SIGNAL = re.compile(r"preempted by (SIG[A-Z0-9]+)")
 
 

@@ -188,7 +188,7 @@ def benchmark(net, cfg: BenchConfig, device) -> dict:
     from model import random_batch
     from model.counters import count_flops
     from model.sampler import plan_pieces
-    from stages.model_io import autocast
+    from training.device import autocast
 
     cfg.check()
     batch = random_batch(net.cfg, cfg.batch_size, torch.Generator().manual_seed(cfg.seed), with_target=False)
@@ -367,7 +367,8 @@ def main(ctx: StageContext) -> dict:
     import torch
 
     from drive.report.summary import json_safe, read_report
-    from stages.model_io import load_model, pick_device
+    from model.persist import load_model
+    from training.device import pick_device
 
     if not ctx.is_rank0:
         return {}
@@ -420,7 +421,7 @@ def cli(argv: list[str] | None = None) -> int:
     import torch
 
     import model as model_pkg
-    from stages.model_io import pick_device
+    from training.device import pick_device
 
     ap = argparse.ArgumentParser(prog="python -m stages.bench_latency")
     ap.add_argument("--config", default="small", choices=("tiny", "small", "paper"))

@@ -90,7 +90,7 @@ def main(ctx: StageContext) -> dict:
     from drive.cache.build import BuildConfig, build_cache
     from drive.cache.frames import configure_threads
     from drive.logs.logset import open_log_set
-    from stages.model_io import pick_device
+    from training.device import pick_device
 
     configure_threads()
     p = ctx.params

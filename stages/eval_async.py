@@ -279,7 +279,7 @@ def plan_draws(net, batch, *, video_steps, action_steps, cache, seeds, zero_nois
     import torch
 
     from model.sampler import sample
-    from stages.model_io import autocast
+    from training.device import autocast
 
     out = []
     for s in seeds:
@@ -460,8 +460,9 @@ def main(ctx: StageContext) -> dict:
     from drive.pdm.metric_cache import MetricCache
     from drive.report.score import BASELINES, EGO_MLP, score_scenes
     from drive.report.summary import json_safe
-    from stages.model_io import BRAINWAM, load_model, pick_device, read_model_json
-    from stages.model_io import EGO_MLP as MLP_NETWORK
+    from model.persist import BRAINWAM, load_model, read_model_json
+    from model.persist import EGO_MLP as MLP_NETWORK
+    from training.device import pick_device
 
     p = ctx.params
     ks = _check_video_steps(list(p["video_steps"]), p["action_steps"])

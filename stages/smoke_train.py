@@ -80,7 +80,8 @@ def build_task(ctx: StageContext):
     """The training hooks: an MLP on x -> y, batches shuffled per epoch, MSE."""
     from torch import nn
 
-    from stages.trainer import ShuffledSource, TrainTask
+    from training.data import ShuffledSource
+    from training.task import TrainTask
 
     p = ctx.params
     if "dataset" in ctx.inputs:
@@ -112,8 +113,8 @@ def build_task(ctx: StageContext):
 
 def train_config(p: dict[str, Any]):
     """AdamW (weight decay 0.01), linear warmup over 10 % of the steps, cosine to 10 %."""
-    from stages.optim import AdamW, WarmupCosine
-    from stages.trainer import TrainConfig
+    from training.config import TrainConfig
+    from training.optim import AdamW, WarmupCosine
 
     return TrainConfig(
         steps=p["steps"],
@@ -130,10 +131,11 @@ def train_config(p: dict[str, Any]):
 
 def main(ctx: StageContext, wrap_task: Callable[[Any], Any] | None = None) -> dict:
     """Train; `wrap_task` (tests) receives the TrainTask and returns the one to train."""
-    from stages.trainer import train
+    from stages.train_env import run_env
+    from training.loop import train
 
     ctx.params = PROGRAM.resolve_params(ctx.params, f"stage {ctx.stage}.params")
     task = build_task(ctx)
     if wrap_task is not None:
         task = wrap_task(task)
-    return train(ctx, train_config(ctx.params), task)
+    return train(run_env(ctx), train_config(ctx.params), task)

@@ -20,7 +20,8 @@ Outputs as in train_wam.
 from __future__ import annotations
 
 from pipeline.program import Input, Param, Program, StageContext
-from stages.training_common import WrapTask, common_params, metric_cache_input, model_fields, scoring_params
+from stages.training_common import WrapTask
+from stages.training_params import common_params, metric_cache_input, model_fields, scoring_params
 
 PROGRAM = Program(
     name="train_coord",
@@ -59,7 +60,7 @@ BRANCHES = (("wam", "wam-only", "video"), ("vla", "vla-only", "vlm"))
 def load_branch(artifact, name: str, want_variant: str, config_name: str):
     """The branch model of an input artifact, checked against what stage 3 needs."""
     from base.errors import UserError
-    from stages.model_io import load_model, read_model_json
+    from model.persist import load_model, read_model_json
 
     meta = read_model_json(artifact)
     where = f"input {name} ({artifact.stage}:v{artifact.version}, {artifact.path})"
@@ -151,7 +152,7 @@ def check_action_stats(net, name: str, artifact, std, cache_path) -> None:
 
 
 def _config(p: dict):
-    from stages.training_common import stage_config
+    from stages.training_params import stage_config
 
     return stage_config(p, p["variant"])
 
@@ -165,14 +166,8 @@ def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
     import model
     from base.errors import UserError
     from model.freeze import trainable_parameters
-    from stages.training_common import (
-        StagePlan,
-        check_params,
-        open_cache,
-        run_stage,
-        train_action_statistics,
-        train_ego_statistics,
-    )
+    from stages.training_common import StagePlan, open_cache, run_stage, train_action_statistics, train_ego_statistics
+    from stages.training_params import check_params
 
     p = ctx.params
     check_params(p, ctx.stage)

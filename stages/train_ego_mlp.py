@@ -4,17 +4,17 @@ The network (`model.ego_mlp`) maps the ego status (velocity, acceleration, drivi
 command; with `history = true` also the 4 past poses) to the 8 future poses, with
 NAVSIM's width, depth and L1 loss.  Its inputs are standardised with the mean and std of
 the cache's train split, stored as buffers in the weights.  It trains on the train split
-with the shared trainer (`stages/trainer.py`: checkpoints, bit-identical resume,
+with the shared trainer (`training.loop`: checkpoints, bit-identical resume,
 validation on the val split, metrics) and exports the best validation's weights (with a
 `metric_cache` input: the best val PDMS, as the BrainWAM stages choose; else the best val
 loss) as a model artifact that
-`stages.model_io.load_model(..., network="ego_status_mlp")` rebuilds; eval_async scores it
+`model.persist.load_model(..., network="ego_status_mlp")` rebuilds; eval_async scores it
 as the method `ego_status_mlp` (its input `ego_mlp`).
 
 Training reads only the three ego keys of the cache, once, into memory (44 floats a row);
 val scoring reads the rows of its few scored scenes.
 
-Output (kind checkpoint), `out/`: model.json + model.safetensors (stages.model_io),
+Output (kind checkpoint), `out/`: model.json + model.safetensors (model.persist),
 train_state.json, run/ (metrics.jsonl with loss, loss.xy, loss.heading; val.jsonl;
 TensorBoard; summary.json).
 """
@@ -25,8 +25,9 @@ from typing import Any
 
 from base.errors import UserError
 from pipeline.program import Input, Param, Program, StageContext
-from stages.trainer import EpochSource
-from stages.training_common import WrapTask, common_params, metric_cache_input
+from stages.training_common import WrapTask
+from stages.training_params import common_params, metric_cache_input
+from training.data import EpochSource
 
 EGO_KEYS = ("ego_status", "ego_history", "target")
 # common_params entries that mean nothing for a 0.5M-parameter MLP: no model config, no
@@ -66,7 +67,7 @@ SAMPLES_FROM_CACHE = True
 
 class EgoRows:
     """The ego keys of every cache row, in memory.  Cache-like (`path`, `rows_of`,
-    `gather`) for the trainer's data source and for training_common's Validator."""
+    `gather`) for the trainer's data source and for the Validator (training.validation)."""
 
     def __init__(self, cache) -> None:
         import torch
@@ -125,7 +126,7 @@ class EgoSource(EpochSource):
 
 def make_objective(net):
     """The MLP and its L1 loss as one module call (`forward(batch, generator)` -> terms),
-    the form DDP wraps and training_common's Validator evaluates."""
+    the form DDP wraps and the Validator (training.validation) evaluates."""
     import torch.nn as nn
 
     class _Objective(nn.Module):
@@ -143,9 +144,12 @@ def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
     """Train; `wrap_task` (tests) receives the TrainTask and returns the one to train."""
     from drive.cache.store import LatentCache
     from model.ego_mlp import build_ego_mlp
-    from stages.model_io import save_ego_mlp
-    from stages.trainer import TrainTask, placement
-    from stages.training_common import Validator, ValLog, check_params, selection_for, train_and_record
+    from model.persist import save_ego_mlp
+    from stages.train_env import run_env
+    from stages.training_common import selection_for, train_and_record
+    from stages.training_params import check_params
+    from training.task import TrainTask
+    from training.validation import Validator, ValLog
 
     p = ctx.params
     # The training stages' range checks; the common keys this stage drops take their
@@ -160,13 +164,14 @@ def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
     if len(train_rows) == 0:
         raise UserError(f"{where}: latent cache {cache.path} has an empty train split")
     fit = rows.gather(train_rows)  # the standardisation's statistics: the train split
-    at = placement(ctx)
+    env = run_env(ctx)
+    at = env.placement
     val_batch = max(1, p["batch_size"] // at.world_size)
     validator = Validator(rows, ctx.seed, p["val_samples"], val_batch, at.rank, at.world_size)
-    val_log = ValLog(ctx)
+    val_log = ValLog(env)
     scorer = None
     if "metric_cache" in ctx.inputs:
-        from stages.val_scoring import ValScorer
+        from drive.pdm.validation import ValScorer
 
         # The MLP plans without noise or denoising steps: the step counts are not read.
         scorer = ValScorer(
@@ -236,7 +241,7 @@ def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
     )
     if wrap_task is not None:
         task = wrap_task(task)
-    summary, history = train_and_record(ctx, task, val_log, scorer)
+    summary, history = train_and_record(ctx, env, task, val_log, scorer)
     first, last = history[0], history[-1]
     summary.update(
         stage_loss="l1",

@@ -9,7 +9,8 @@ in train_wam (val plans, having no video branch, take no video steps).
 from __future__ import annotations
 
 from pipeline.program import Input, Param, Program, StageContext, need_folder
-from stages.training_common import WrapTask, common_params, metric_cache_input, model_fields, scoring_params
+from stages.training_common import WrapTask
+from stages.training_params import common_params, metric_cache_input, model_fields, scoring_params
 
 PROGRAM = Program(
     name="train_vla",
@@ -39,7 +40,7 @@ PROGRAM = Program(
 
 def reads_samples(p: dict):
     """The sample contract this stage reads from its cache (and its exported model reads)."""
-    from stages.training_common import stage_config
+    from stages.training_params import stage_config
 
     return stage_config(p, "vla-only").data
 

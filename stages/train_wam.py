@@ -4,7 +4,7 @@ Loss L_WAM = L_vid + lambda * L_pred with independent video and action timesteps
 (`model.loss_wam`).  The network is the `wam-only` variant of the chosen model config:
 the stage-1 checkpoint is both the WAM branch that stage 3 loads and the WAM-only
 model of the paper's ablation.  Output (kind checkpoint): model.json +
-model.safetensors (stages.model_io) of the best validation (by val PDMS with a
+model.safetensors (model.persist) of the best validation (by val PDMS with a
 `metric_cache` input, else by val loss), learning.md (the validation table),
 train_state.json, run/ (metrics.jsonl, val.jsonl, TensorBoard events,
 learning_curve.png); the DCP training state lives in the checkpoints.
@@ -13,7 +13,8 @@ learning_curve.png); the DCP training state lives in the checkpoints.
 from __future__ import annotations
 
 from pipeline.program import Input, Param, Program, StageContext, need_folder
-from stages.training_common import WrapTask, common_params, metric_cache_input, model_fields, scoring_params
+from stages.training_common import WrapTask
+from stages.training_params import common_params, metric_cache_input, model_fields, scoring_params
 
 PROGRAM = Program(
     name="train_wam",
@@ -46,7 +47,7 @@ PROGRAM = Program(
 
 def reads_samples(p: dict):
     """The sample contract this stage reads from its cache (and its exported model reads)."""
-    from stages.training_common import stage_config
+    from stages.training_params import stage_config
 
     return stage_config(p, "wam-only").data
 

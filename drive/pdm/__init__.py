@@ -4,7 +4,8 @@
     row = score_scene(inputs, plan, version="v2")   # every sub-metric + "epdms"
     summary = aggregate(rows)                        # per-key mean over scenes
 
-Many plans of one scene: `SceneScorer` (the references simulated and scored once).
+Many plans of one scene: `SceneScorer` (the references simulated and scored once).  A
+planner in training, on a fixed set of val scenes: `drive.pdm.validation.ValScorer`.
 """
 
 from drive.pdm.closed import constant_velocity, pdm_closed

@@ -78,7 +78,7 @@ def main(ctx: StageContext) -> dict:
     from drive.cache.store import LatentCache
     from drive.pdm.metric_cache import MetricCache
     from drive.report.score import BASELINES, score_scenes
-    from stages.model_io import load_model
+    from model.persist import load_model
 
     if ctx.world_size != 2:
         raise RuntimeError(f"{WORKER}: runs on 2 ranks, got {ctx.world_size}")
@@ -145,8 +145,8 @@ def build_inputs(root: Path, logs: int) -> dict:
     from drive.pdm.metric_cache import MetricCacheConfig, build_metric_cache
     from drive.world.writer import generate
     from model import get_config
+    from model.persist import save_model
     from pipeline.program import InputArtifact
-    from stages.model_io import save_model
 
     quiet = lambda msg: None  # noqa: E731
     generate(root / "logs", logs=logs, seconds=7.5, seed=0)

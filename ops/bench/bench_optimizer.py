@@ -2,7 +2,7 @@
 
     python -m ops.bench.bench_optimizer [--configs tiny,small] [--variant vla-only] [--pairs 30]
 
-The trainer builds AdamW with `foreach=True` (stages/optim.py), which makes the
+The trainer builds AdamW with `foreach=True` (training/optim.py), which makes the
 per-tensor loop's bits (tests/training/test_units.py) and which torch picks by itself on
 GPUs only. Each round times one `optimizer.step()` over the trainable parameters of the
 named variant (gradients fixed, random) with the loop (`foreach=False`, torch's CPU
@@ -25,7 +25,7 @@ def bench(name: str, variant: str, pairs: int) -> str:
 
     import model
     from base.timing import paired
-    from stages.optim import param_groups
+    from training.optim import param_groups
 
     cfg = model.with_variant(model.get_config(name), variant)
     net = model.build(cfg, seed=0)

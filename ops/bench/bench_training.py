@@ -13,7 +13,7 @@
    counted once under `FlopCounterMode`, attention forward and backward by
    `model.counters`; goal >= 40 % for `small`).
 2. Trainer overhead (`tiny`, train_coord frozen, batches from a latent cache): our trainer
-   (`stages.trainer.train` with the stage's own hooks: data through `CacheSource`,
+   (`training.loop.train` with the stage's own hooks: data through `CacheSource`,
    metrics.jsonl, TensorBoard and progress as the stage logs them, a checkpoint at the
    end) against a bare loop over the same batches held in memory (forward, backward, the
    same gradient clipping, AdamW), each from model build to its last step.  Runs of N1 and
@@ -73,8 +73,8 @@ def timed_steps(objective, optimizer, batches, steps: int, warmup: int = 3) -> d
 def build(config: str, stage: str, mode: str | None = None):
     import model
     from model.freeze import trainable_parameters
-    from stages.optim import AdamW, build_optimizer
-    from stages.training_common import freeze_unreached, make_objective
+    from model.objective import freeze_unreached, make_objective
+    from training.optim import AdamW, build_optimizer
 
     variant = {"wam": "wam-only", "vla": "vla-only", "fuse": "brainwam"}[stage]
     cfg = model.with_variant(model.get_config(config), variant)
@@ -217,20 +217,15 @@ def overhead(cache_dir: Path, batch_size: int, steps: tuple[int, int], pairs: in
     from base.timing import paired
     from drive.cache.store import LatentCache
     from model.freeze import trainable_parameters
+    from model.objective import freeze_unreached, make_objective
     from pipeline.program import StageContext
     from stages import train_coord
-    from stages.optim import build_optimizer
-    from stages.trainer import train
-    from stages.training_common import (
-        CacheSource,
-        StagePlan,
-        Validator,
-        ValLog,
-        freeze_unreached,
-        make_objective,
-        stage_task,
-        train_config,
-    )
+    from stages.train_env import run_env
+    from stages.training_common import CacheSource, StagePlan, stage_task
+    from stages.training_params import train_config
+    from training.loop import train
+    from training.optim import build_optimizer
+    from training.validation import Validator, ValLog
 
     config = "tiny"
     short, long = steps
@@ -268,10 +263,11 @@ def overhead(cache_dir: Path, batch_size: int, steps: tuple[int, int], pairs: in
             runs[0] += 1
             work = root / f"run-{runs[0]}"
             ctx = StageContext("bench", "train_coord", params, 0, {}, work, work / "out", work / "checkpoints")
-            task = stage_task(ctx, plan, cache, Validator(cache, 0, batch_size, batch_size, 0, 1), ValLog(ctx))
+            env = run_env(ctx)
+            task = stage_task(ctx, env, plan, cache, Validator(cache, 0, batch_size, batch_size, 0, 1), ValLog(env))
             task = dataclasses.replace(task, validate=None, export=lambda objective: {})
             with contextlib.redirect_stdout(io.StringIO()):  # the progress lines
-                train(ctx, tcfg, task)
+                train(env, tcfg, task)
 
         return run, tcfg
 

@@ -53,7 +53,7 @@ def eval_data(tmp_path_factory) -> EvalData:
     from drive.pdm.metric_cache import MetricCacheConfig, build_metric_cache
     from drive.world.writer import generate
     from model import get_config
-    from stages.model_io import save_model
+    from model.persist import save_model
 
     root = tmp_path_factory.mktemp("evaldata")
     generate(root / "logs", logs=LOGS, seconds=SECONDS, seed=0)

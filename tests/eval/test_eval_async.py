@@ -178,7 +178,7 @@ def test_cached_features_give_the_same_plans_and_reruns_are_identical(eval_data,
 
 def test_bad_params_and_mismatched_inputs_are_refused(eval_data, tmp_path):
     import model
-    from stages.model_io import save_model
+    from model.persist import save_model
 
     inputs = eval_inputs(eval_data)
     with pytest.raises(UserError, match=r"video_steps: 4 is not an integer in 0\.\.3"):

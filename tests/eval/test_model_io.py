@@ -10,7 +10,7 @@ import torch
 
 import model
 from base.errors import UserError
-from stages.model_io import MODEL_JSON, MODEL_WEIGHTS, load_model, model_config, read_model_json, save_model
+from model.persist import MODEL_JSON, MODEL_WEIGHTS, load_model, model_config, read_model_json, save_model
 
 
 def plan(net, seed=0):

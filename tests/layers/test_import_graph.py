@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-PACKAGES = ("base", "artifacts", "pipeline", "model", "drive", "stages", "ops")
+PACKAGES = ("base", "artifacts", "pipeline", "model", "training", "drive", "stages", "ops")
 # Every package whose modules are nodes of the graph: the project's, and its tests.
 SCANNED = (*PACKAGES, "tests")
 
@@ -21,6 +21,8 @@ ALLOWED: dict[str, set[str]] = {
     "artifacts": {"base"},
     "pipeline": {"base", "artifacts"},
     "model": {"base", "artifacts"},  # knows nothing of the pipeline
+    # The training loop and its parts: nothing of the pipeline, the model or driving data.
+    "training": {"base", "artifacts"},
     "drive.logs": {"base", "artifacts"},
     "drive.world": {"base", "artifacts", "drive.logs"},
     "drive.navsim": {"base", "artifacts", "pipeline", "drive.logs"},
@@ -30,8 +32,8 @@ ALLOWED: dict[str, set[str]] = {
     "drive": set(),
 }
 DOMAIN = {"model", "drive.logs", "drive.world", "drive.navsim", "drive.cache", "drive.pdm", "drive.report"}
-ALLOWED["stages"] = {"base", "artifacts", "pipeline", *DOMAIN}
-ALLOWED["ops"] = {"base", "artifacts", "pipeline", "stages", *DOMAIN}
+ALLOWED["stages"] = {"base", "artifacts", "pipeline", "training", *DOMAIN}
+ALLOWED["ops"] = {"base", "artifacts", "pipeline", "training", "stages", *DOMAIN}
 ALLOWED["tests"] = set(ALLOWED)  # the tests may import everything
 
 # The only modules of tests/ a package may import: ops/ benchmarks that build their input

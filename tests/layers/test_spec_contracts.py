@@ -138,15 +138,15 @@ def test_the_writers_image_size_changed_fails(monkeypatch):
 
 
 def test_the_readers_image_size_changed_fails(monkeypatch):
-    import stages.training_common as training_common
+    import stages.training_params as training_params
 
-    original = training_common.stage_config
+    original = training_params.stage_config
 
     def smaller(p, variant):
         cfg = original(p, variant)
         return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, image_hw=SMALLER))
 
-    monkeypatch.setattr(training_common, "stage_config", smaller)
+    monkeypatch.setattr(training_params, "stage_config", smaller)
     found = mismatches(NAVSIM)
     assert len(found) == 4 and all("image_hw: (448, 800) vs (384, 768)" in m for m in found), found
 

@@ -113,7 +113,7 @@ def test_legacy_model_config_fills_what_older_artifacts_were_trained_with():
     """A model_config recorded before ego_token / cif_time / ego_norm / flow.video_shift: E
     in both experts, the 2-layer-MLP CIF time embedding, raw ego inputs, no video shift
     (the counts of that time)."""
-    from stages.model_io import _plain, config_from_dict
+    from model.persist import _plain, config_from_dict
 
     cfg = get_config("paper")
     old = _plain(cfg)
@@ -201,7 +201,7 @@ def test_a_sample_that_does_not_fit_the_networks_is_refused(change, message):
 def test_a_recorded_data_shape_is_rebuilt_as_its_sample_contract():
     """model.json written before base/sample.py recorded DataShape: a view count and
     NAVSIM's fixed sizes as fields."""
-    from stages.model_io import _plain, config_from_dict
+    from model.persist import _plain, config_from_dict
 
     cfg = get_config("tiny")
     old = _plain(cfg)

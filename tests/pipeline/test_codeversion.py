@@ -18,13 +18,15 @@ def test_stage_closures_of_the_real_programs():
     wam = rel(closure("stages.train_wam"))
     evaluation = rel(closure("stages.eval_async"))
     # Stage 3 depends on CAB; a training stage scores val PDMS to choose its export, so it
-    # depends on the scorer, but editing the eval stage or its report touches none.
-    assert "model/cab.py" in coord and "stages/trainer.py" in coord
+    # depends on the scorer, but editing the eval stage or its report touches none (of
+    # drive/report/ they hold the markdown helper and their own learning curves).
+    assert "model/cab.py" in coord and "training/loop.py" in coord
     assert "artifacts/checkpoint.py" in wam
-    assert "drive/pdm/scorer.py" in coord and "stages/val_scoring.py" in wam
+    assert "drive/pdm/scorer.py" in coord and "drive/pdm/validation.py" in wam
     assert "stages/eval_async.py" not in wam | coord
     assert {f for f in wam | coord if f.startswith("drive/report/")} == {
         "drive/report/__init__.py",
+        "drive/report/learning.py",
         "drive/report/markdown.py",
     }
     assert "stages/eval_async.py" in evaluation and "drive/pdm/scorer.py" in evaluation
@@ -82,7 +84,7 @@ def test_the_packages_code_versions_follow_are_the_sites():
 
     # Declared in pyproject.toml's brainwam.packages; stale install metadata shows up here.
     declared = set(site.declared(site.PACKAGES).values())
-    assert declared == {"stages", "artifacts", "model", "drive", "ops", "base"}
+    assert declared == {"stages", "artifacts", "model", "training", "drive", "ops", "base"}
     assert {p: codeversion.declared_roots()[p] for p in declared} == {p: PROJECT_ROOT for p in declared}
     assert not hasattr(codeversion, "PROJECT_PACKAGES")  # pipeline/ names none of them
 

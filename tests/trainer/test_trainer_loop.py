@@ -15,7 +15,11 @@ from base.errors import UserError
 from base.seeds import derive_seed
 from pipeline.program import EXIT_NONFINITE, EXIT_PREEMPTED, InputArtifact
 from stages import smoke_train
-from stages.trainer import DataSpec, ShuffledSource, TrainConfig, TrainingStopped, train
+from stages.train_env import run_env
+from training.config import DataSpec, TrainConfig
+from training.data import ShuffledSource
+from training.loop import train
+from training.stops import TrainingStopped
 
 from .jobs import BASE, Job
 
@@ -79,7 +83,7 @@ def test_signal_in_process_saves_exits_75_and_resume_is_bit_identical(tmp_path):
 
     before = signal.getsignal(signal.SIGUSR2)
     with pytest.raises(TrainingStopped) as stop:
-        train(ctx, config({}), replace(task, step=step))
+        train(run_env(ctx), config({}), replace(task, step=step))
     assert stop.value.code == EXIT_PREEMPTED and "at step 5" in stop.value.message
     assert job.steps() == [3, 5]
     assert signal.getsignal(signal.SIGUSR2) is before  # handlers restored
@@ -133,7 +137,7 @@ def test_reshard_without_seekable_data_stops_clearly(tmp_path, killed: Job):
             self.load_state_dict = src.load_state_dict
 
     with pytest.raises(UserError, match="saved with 2 ranks.*cannot be repositioned") as err:
-        train(ctx, config({}), replace(task, build_data=lambda spec: NoSeek(build(spec))))
+        train(run_env(ctx), config({}), replace(task, build_data=lambda spec: NoSeek(build(spec))))
     assert "\n" not in str(err.value)
 
 
@@ -223,7 +227,7 @@ def test_program_declaration_imports_without_torch():
     import sys
 
     code = (
-        "import sys, stages.smoke_train as m, stages.trainer, artifacts.checkpoint; "
+        "import sys, stages.smoke_train as m, training.loop, artifacts.checkpoint; "
         "assert 'torch' not in sys.modules, 'torch imported'; "
         "assert m.PROGRAM.inputs['dataset'].optional; "
         "assert m.PROGRAM.output_kind == 'checkpoint'"
@@ -239,7 +243,7 @@ PEAK = 6  # the synthetic validation figure is best after this many steps
 def selecting(task, weights: dict | None = None):
     """The smoke task validated by a figure that peaks at step PEAK (every 2 steps); each
     validated step's weights are recorded in `weights`."""
-    from stages.trainer import Selection
+    from training.selection import Selection
 
     def validate(model, k):
         if weights is not None:
@@ -261,7 +265,7 @@ def test_the_best_validation_is_exported_bit_identically_after_retention_removed
     job = Job(tmp_path)
     ctx, task = task_for(job, {})
     weights: dict = {}
-    summary = train(ctx, select_config(), selecting(task, weights))
+    summary = train(run_env(ctx), select_config(), selecting(task, weights))
     assert job.steps() == [9, 12]  # keep_last 2: the checkpoint of step 6 is gone
     exported = load_file(str(job.out / "model.safetensors"))
     assert exported.keys() == weights[PEAK].keys()
@@ -283,7 +287,7 @@ def test_a_stopped_run_resumes_to_the_same_choice_and_bytes(tmp_path, stop, at):
     from step 6, whose curve ends at step 4; the killed attempt's later snapshot is stale)."""
     ref = Job(tmp_path / "ref")
     ctx, task = task_for(ref, {})
-    want = train(ctx, select_config(), selecting(task))
+    want = train(run_env(ctx), select_config(), selecting(task))
     job = Job(tmp_path / "job")
     ctx, task = task_for(job, {})
     inner = task.step
@@ -296,11 +300,11 @@ def test_a_stopped_run_resumes_to_the_same_choice_and_bytes(tmp_path, stop, at):
         return inner(model, batch, info)
 
     with pytest.raises(TrainingStopped if stop == "preempt" else RuntimeError):
-        train(ctx, select_config(), selecting(replace(task, step=step)))
+        train(run_env(ctx), select_config(), selecting(replace(task, step=step)))
     resumed_from = at if stop == "preempt" else 6
     assert job.steps()[-1] == resumed_from
     ctx, task = task_for(job, {})
-    got = train(ctx, select_config(), selecting(task))
+    got = train(run_env(ctx), select_config(), selecting(task))
     assert got["resumed_from_step"] == resumed_from
     assert got["selection"] == want["selection"]
     assert job.model_bytes() == ref.model_bytes()
@@ -308,7 +312,7 @@ def test_a_stopped_run_resumes_to_the_same_choice_and_bytes(tmp_path, stop, at):
 
 
 def test_selection_ranks_by_each_figure_in_turn_then_the_earliest_step():
-    from stages.trainer import Selection
+    from training.selection import Selection
 
     nan = float("nan")
     curve = [
@@ -329,15 +333,15 @@ def test_selection_ranks_by_each_figure_in_turn_then_the_earliest_step():
 
 
 def test_a_validation_without_the_selected_figure_is_refused(tmp_path):
-    from stages.trainer import Selection
+    from training.selection import Selection
 
     job = Job(tmp_path)
     ctx, task = task_for(job, {})
     bad = replace(task, validate=lambda model, k: {"other": 1.0}, selection=Selection(by=(("score", "max"),)))
     with pytest.raises(KeyError, match="validate returned no 'score'"):
-        train(ctx, select_config(), bad)
+        train(run_env(ctx), select_config(), bad)
     with pytest.raises(UserError, match="selection needs a validate hook"):
-        train(ctx, select_config(), replace(task, selection=Selection(by=(("score", "max"),))))
+        train(run_env(ctx), select_config(), replace(task, selection=Selection(by=(("score", "max"),))))
 
 
 def test_non_finite_gradient_is_named_with_its_step_when_the_check_waits_for_a_log_step(tmp_path):
@@ -353,7 +357,7 @@ def test_non_finite_gradient_is_named_with_its_step_when_the_check_waits_for_a_l
 
     with pytest.raises(TrainingStopped) as stop:
         # checked at step 6 (the next log and save), reported as step 4
-        train(ctx, replace(config({}), log_every=3), replace(task, step=step))
+        train(run_env(ctx), replace(config({}), log_every=3), replace(task, step=step))
     assert stop.value.code == EXIT_NONFINITE
     message = stop.value.message
     assert message.startswith("non-finite gradient at step 4 on rank 0 (loss ") and "the loss was finite" in message
@@ -368,17 +372,17 @@ def test_the_non_finite_check_names_the_earliest_step_and_the_rank_that_saw_it()
     import numpy as np
 
     from base.ranks import Ranks
-    from stages.trainer import _FiniteWatch
+    from training.stops import FiniteWatch
 
     class TwoRanks(Ranks):
         """Rank 0's view of a 2-rank sum: rank 1 saw a NaN loss at step 2."""
 
         def sum(self, array):
             other = np.zeros((2, 4))
-            other[1] = [2, _FiniteWatch.LOSS + _FiniteWatch.GRAD, float("nan"), float("nan")]
+            other[1] = [2, FiniteWatch.LOSS + FiniteWatch.GRAD, float("nan"), float("nan")]
             return array + other.ravel()
 
-    watch = _FiniteWatch(torch.device("cpu"))
+    watch = FiniteWatch(torch.device("cpu"))
     watch.note(1, torch.tensor(0.5), torch.tensor(1.0))
     assert watch.check(Ranks(1), 0) is None
     watch.note(2, torch.tensor(0.5), torch.tensor(1.0))

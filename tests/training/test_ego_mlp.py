@@ -19,8 +19,8 @@ import stages.eval_async as ev
 from base.errors import UserError
 from base.seeds import derive_seed
 from model.ego_mlp import EgoMLPConfig, EgoStatusMLP, build_ego_mlp
+from model.persist import EGO_MLP, MODEL_JSON, ego_mlp_config, load_model, read_model_json, save_ego_mlp
 from model.standardise import MIN_STD
-from stages.model_io import EGO_MLP, MODEL_JSON, ego_mlp_config, load_model, read_model_json, save_ego_mlp
 from tests.eval.conftest import eval_data, eval_inputs, make_ctx  # noqa: F401  (eval_data: a fixture)
 
 from .conftest import engine_env, toml_table

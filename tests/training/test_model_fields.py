@@ -11,7 +11,7 @@ from pipeline.bind import bind
 from pipeline.plan import fingerprint, result_params
 from pipeline.program import load_program
 from pipeline.spec import load_spec
-from stages.training_common import stage_config
+from stages.training_params import stage_config
 from tests.pipeline.test_spec import one_line_error
 
 LAMBDA = "model.flow.lambda_pred"
@@ -80,7 +80,7 @@ def test_bad_model_fields_are_one_line_naming_stage_and_key(cli, item, fragment)
 
 def test_an_exported_model_is_rebuilt_with_its_set_fields(tmp_path):
     import model
-    from stages.model_io import model_config, save_model
+    from model.persist import model_config, save_model
 
     program = load_program("train_wam", "test").program
     cfg = stage_config(program.resolve_params({LAMBDA: 0.5, "model.flow.video_shift": 3.0}, "test"), "wam-only")

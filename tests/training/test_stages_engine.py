@@ -122,8 +122,8 @@ def test_after_stage_three_every_frozen_tensor_equals_its_branch_checkpoint(engi
     assert meta["extra"]["frozen_modules"] == ["video", "vlm"]
 
 
-def test_stage_outputs_load_through_model_io(engine_run):
-    from stages.model_io import load_model
+def test_stage_outputs_load_through_model_persist(engine_run):
+    from model.persist import load_model
 
     variants = {"wam": "wam-only", "vla": "vla-only", "coord": "brainwam"}
     for stage, variant in variants.items():

@@ -21,7 +21,7 @@ def artifact(name: str, kind: str, path: Path) -> InputArtifact:
 
 
 def test_lr_warms_up_linearly_then_decays_by_cosine_to_the_floor():
-    from stages.optim import Constant, WarmupCosine
+    from training.optim import Constant, WarmupCosine
 
     cosine = WarmupCosine(warmup=4, min_lr_ratio=0.1)
     f = [cosine.factor(k, steps=10) for k in range(10)]
@@ -33,8 +33,8 @@ def test_lr_warms_up_linearly_then_decays_by_cosine_to_the_floor():
 
 def test_stage_params_become_adamw_and_schedule_configs_with_no_decay_groups():
     import stages.train_vla as vla
-    from stages.optim import AdamW, Constant, WarmupCosine, build_optimizer, build_schedule
-    from stages.training_common import train_config
+    from stages.training_params import train_config
+    from training.optim import AdamW, Constant, WarmupCosine, build_optimizer, build_schedule
 
     p = vla.PROGRAM.resolve_params({**PARAMS, "weight_decay": 0.05, "adam_beta2": 0.95}, "t")
     cfg = train_config(p)
@@ -60,8 +60,35 @@ def test_stage_params_become_adamw_and_schedule_configs_with_no_decay_groups():
     json.dumps(sched.state_dict())  # the checkpoint stores it as JSON
 
 
+def test_optimizers_and_schedules_are_one_registry_entry_each():
+    import stages.train_vla as vla
+    from training.optim import (
+        OPTIMIZERS,
+        SCHEDULES,
+        AdamW,
+        Constant,
+        WarmupCosine,
+        optimizer_named,
+        schedule_named,
+    )
+
+    assert optimizer_named("adamw", lr=2e-3, weight_decay=0.1) == AdamW(lr=2e-3, weight_decay=0.1)
+    assert schedule_named("warmup-cosine", 5, 0.2) == WarmupCosine(5, 0.2)
+    assert schedule_named("constant", 5, 0.2) == Constant(5)  # a schedule ignores what it has not
+    for name, build in SCHEDULES.items():
+        build(3, 0.5).check(name)
+    for name, config in OPTIMIZERS.items():
+        config().check(name)
+    # The stages' `schedule` param offers every entry, and nothing else.
+    assert vla.PROGRAM.params["schedule"].choices == tuple(SCHEDULES)
+    with pytest.raises(UserError, match=r"schedule 'linear' is not one of \['warmup-cosine', 'constant'\]"):
+        schedule_named("linear", 0)
+    with pytest.raises(UserError, match=r"optimizer 'sgd' is not one of \['adamw'\]"):
+        optimizer_named("sgd")
+
+
 def test_the_multi_tensor_adamw_makes_the_per_tensor_loop_s_bits():
-    from stages.optim import AdamW, build_optimizer
+    from training.optim import AdamW, build_optimizer
 
     def train(make):
         torch.manual_seed(0)
@@ -77,7 +104,7 @@ def test_the_multi_tensor_adamw_makes_the_per_tensor_loop_s_bits():
     cfg = AdamW(lr=3e-2, betas=(0.9, 0.95), eps=1e-8, weight_decay=0.1)
     opt, ours = train(lambda net: build_optimizer(net, cfg))
     assert all(g["foreach"] is True for g in opt.param_groups)
-    from stages.optim import param_groups
+    from training.optim import param_groups
 
     _, loop = train(
         lambda net: torch.optim.AdamW(param_groups(net, 0.1), lr=3e-2, betas=(0.9, 0.95), eps=1e-8, foreach=False)
@@ -104,7 +131,8 @@ def test_data_position_follows_the_sample_count_across_world_sizes(cache_dir):
 
 def test_activation_checkpointing_recomputes_ffns_with_the_same_loss_and_gradients():
     import model
-    from stages.training_common import apply_activation_checkpointing, make_objective
+    from model.objective import make_objective
+    from training.parallel import apply_activation_checkpointing
 
     cfg = model.get_config("tiny")
     batch = model.random_batch(cfg, 2, torch.Generator().manual_seed(0))
@@ -125,8 +153,8 @@ def test_activation_checkpointing_recomputes_ffns_with_the_same_loss_and_gradien
 
 def test_nan_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint(cache_dir, tmp_path, capsys):
     from artifacts.checkpoint import CheckpointManager
-    from stages.trainer import TrainingStopped
     from tests.plugins.bwfault import train_wam as faulty_wam  # train_wam with a NaN at step 3
+    from training.stops import TrainingStopped
 
     params = faulty_wam.PROGRAM.resolve_params({**PARAMS, "nan_at_step": 3}, "stage wam.params")
     ctx = StageContext(

@@ -52,7 +52,7 @@ def test_ego_statistics_standardise_continuous_features_and_leave_the_command_al
 
 
 def test_the_ego_token_reads_standardised_inputs_and_the_statistics_travel_with_the_weights(tmp_path):
-    from stages.model_io import MODEL_JSON, MODEL_WEIGHTS, load_model, save_model
+    from model.persist import MODEL_JSON, MODEL_WEIGHTS, load_model, save_model
 
     cfg = model.get_config("tiny")
     batch = model.random_batch(cfg, 3, torch.Generator().manual_seed(1), with_target=False)
@@ -115,7 +115,7 @@ def test_stage_three_refuses_a_branch_trained_with_other_ego_statistics(cache_di
 def test_val_scenes_are_spread_over_the_val_split_in_log_time_order(cache_dir, metric_dir, tmp_path):
     from drive.cache.store import LatentCache
     from drive.pdm.metric_cache import MetricCache
-    from stages.val_scoring import select_val_scenes, spread
+    from drive.pdm.validation import select_val_scenes, spread
 
     assert spread(10, 4) == [0, 3, 6, 9] and spread(3, 0) == [0, 1, 2] and spread(3, 5) == [0, 1, 2]
     assert spread(5, 1) == [0]
@@ -165,7 +165,7 @@ def test_scores_are_the_scorer_s_and_the_distance_to_the_human_and_do_not_depend
     from drive.cache.store import LatentCache
     from drive.pdm import SceneScorer
     from drive.pdm.metric_cache import MetricCache
-    from stages.val_scoring import ValScorer
+    from drive.pdm.validation import ValScorer
 
     latent, metric = LatentCache.open(cache_dir), MetricCache(metric_dir)
 
@@ -195,9 +195,9 @@ def test_scores_are_the_scorer_s_and_the_distance_to_the_human_and_do_not_depend
     assert {(v, a, z) for v, a, _, z in planner.calls} == {(2, 3, False)}
     # Noisy plans: two ranks split the batches, each drawing a batch's noise from (seed,
     # batch); their sums (the all-reduce, here done by hand) give the one-rank figures.
-    import stages.val_scoring
+    import drive.pdm.validation
 
-    monkeypatch.setattr(stages.val_scoring, "BATCH", 1)  # 4 batches of the 4 scenes: 2 per rank
+    monkeypatch.setattr(drive.pdm.validation, "BATCH", 1)  # 4 batches of the 4 scenes: 2 per rank
     noisy = scorer().evaluate(HumanPlanner(latent, noise=0.5), "cpu")
     assert noisy["val_ade"] > 0.1
     monkeypatch.setattr(Ranks, "_all_reduce", staticmethod(lambda array, op: array))
@@ -212,7 +212,7 @@ def test_scores_are_the_scorer_s_and_the_distance_to_the_human_and_do_not_depend
 
 
 def test_the_learning_table_lists_every_validation_and_ticks_the_exported_one():
-    from stages.val_scoring import learning_table
+    from drive.report.learning import learning_table
 
     records = [
         {"step": 0, "val_loss": 1.5, "val_pdms": 0.0, "val_ade": 9.5, "val_fde": 19.25},

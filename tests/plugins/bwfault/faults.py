@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.program import Param, Program, StageContext
-from stages.trainer import PREEMPT_SIGNALS
+from training.stops import PREEMPT_SIGNALS
 
 from . import RELEASE, held_marker
 

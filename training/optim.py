@@ -1,9 +1,12 @@
-"""Optimizer and learning-rate schedule as config objects, built in one place.
+"""Optimizers and learning-rate schedules: config objects, one registry each.
 
-Every training program (smoke_train and the three BrainWAM stages) describes its
-optimizer as an `AdamW` config and its schedule as a `WarmupCosine` or `Constant`
-config inside its `TrainConfig`; the trainer calls `build_optimizer` and
-`build_schedule` once, after the model is parallelized.
+A program's `TrainConfig` holds an optimizer config (`AdamW`) and a schedule config
+(`WarmupCosine`, `Constant`); the trainer calls `build_optimizer` and `build_schedule`
+once, after the model is parallelized.  `OPTIMIZERS` and `SCHEDULES` map a name to its
+config: adding an optimizer is a frozen dataclass with `check(where)` and
+`build(param_groups)` and its entry in `OPTIMIZERS`; adding a schedule is one with
+`factor(k, steps)` and `check(where)` and its entry in `SCHEDULES` (the training stages'
+`schedule` param offers every entry).
 
 Weight decay applies to matrices (tensors of rank >= 2) only: biases and norm weights
 (rank 0 and 1) form a second group with weight decay 0.
@@ -12,11 +15,10 @@ Weight decay applies to matrices (tensors of rank >= 2) only: biases and norm we
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from base.errors import UserError
-
-SCHEDULES = ("warmup-cosine", "constant")
 
 
 @dataclass(frozen=True)
@@ -35,6 +37,20 @@ class AdamW:
             raise UserError(f"{where}.eps: must be > 0, got {self.eps}")
         if self.weight_decay < 0:
             raise UserError(f"{where}.weight_decay: must be >= 0, got {self.weight_decay}")
+
+    def build(self, groups: list[dict]):
+        import torch
+
+        # foreach: the multi-tensor update, which torch picks by itself on GPUs only. It does
+        # the per-tensor loop's arithmetic element for element (the same bits), in a third
+        # less time on CPU, where the loop's per-tensor dispatch dominates small models.
+        return torch.optim.AdamW(groups, lr=self.lr, betas=tuple(self.betas), eps=self.eps, foreach=True)
+
+
+Optimizer = AdamW
+
+# name -> the optimizer's config class (its `build` makes the torch optimizer)
+OPTIMIZERS: dict[str, type[Optimizer]] = {"adamw": AdamW}
 
 
 @dataclass(frozen=True)
@@ -75,14 +91,25 @@ class Constant:
 
 Schedule = WarmupCosine | Constant
 
+# name -> (warmup, min_lr_ratio) -> the schedule's config (a schedule ignores what it has not)
+SCHEDULES: dict[str, Callable[[int, float], Schedule]] = {
+    "warmup-cosine": lambda warmup, min_lr_ratio: WarmupCosine(warmup, min_lr_ratio),
+    "constant": lambda warmup, min_lr_ratio: Constant(warmup),
+}
+
+
+def optimizer_named(name: str, **settings) -> Optimizer:
+    """The optimizer config of an `OPTIMIZERS` name with these settings."""
+    if name not in OPTIMIZERS:
+        raise UserError(f"optimizer {name!r} is not one of {list(OPTIMIZERS)}")
+    return OPTIMIZERS[name](**settings)
+
 
 def schedule_named(name: str, warmup: int, min_lr_ratio: float = 0.0) -> Schedule:
-    """The schedule a stage param names (`warmup-cosine` or `constant`)."""
-    if name == "warmup-cosine":
-        return WarmupCosine(warmup, min_lr_ratio)
-    if name == "constant":
-        return Constant(warmup)
-    raise UserError(f"schedule {name!r} is not one of {list(SCHEDULES)}")
+    """The schedule a stage param names (a key of `SCHEDULES`)."""
+    if name not in SCHEDULES:
+        raise UserError(f"schedule {name!r} is not one of {list(SCHEDULES)}")
+    return SCHEDULES[name](warmup, min_lr_ratio)
 
 
 def param_groups(model, weight_decay: float) -> list[dict]:
@@ -97,16 +124,10 @@ def param_groups(model, weight_decay: float) -> list[dict]:
     return [g for g in groups if g["params"]]
 
 
-def build_optimizer(model, cfg: AdamW):
-    import torch
-
+def build_optimizer(model, cfg: Optimizer):
+    """The torch optimizer of `cfg` over the model's trainable parameters (`param_groups`)."""
     cfg.check()
-    # foreach: the multi-tensor update, which torch picks by itself on GPUs only. It does
-    # the per-tensor loop's arithmetic element for element (the same bits), in a third
-    # less time on CPU, where the loop's per-tensor dispatch dominates small models.
-    return torch.optim.AdamW(
-        param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps, foreach=True
-    )
+    return cfg.build(param_groups(model, cfg.weight_decay))
 
 
 def build_schedule(optimizer, schedule: Schedule, steps: int):

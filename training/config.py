@@ -1,0 +1,61 @@
+"""The trainer's plain data: its config, a data source's spec, a step's info.
+
+`TrainConfig` is what a program sets of the loop (steps, the optimizer and schedule
+config objects of `training.optim`, cadence, switches); the others are what the loop
+hands to the program's hooks (`training.task.TrainTask`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from base.errors import UserError
+from training.optim import AdamW, Constant, Schedule
+
+
+@dataclass
+class TrainConfig:
+    """What a program sets of the loop; `validate` checks it before anything is built."""
+
+    steps: int
+    optimizer: AdamW = field(default_factory=AdamW)
+    schedule: Schedule = field(default_factory=Constant)
+    save_every: int = 3000
+    keep_last: int = 2
+    grad_clip: float = 1.0  # max global grad norm; <= 0 disables clipping
+    grad_accum: int = 1  # micro-batches per optimizer step
+    bf16: bool = False  # autocast the step (and validation) to bfloat16
+    log_every: int = 1  # metrics.jsonl / TensorBoard every N steps
+    val_every: int = 0  # validate after every N-th step (0: after the last only)
+    progress_every_s: float = 5.0  # progress line and progress.json cadence
+
+    def validate(self) -> None:
+        for name in ("steps", "grad_accum", "log_every"):
+            if getattr(self, name) < 1:
+                raise UserError(f"trainer {name} must be >= 1, got {getattr(self, name)}")
+        if self.val_every < 0:
+            raise UserError(f"trainer val_every must be >= 0, got {self.val_every}")
+        self.optimizer.check("trainer optimizer")
+        self.schedule.check("trainer schedule")
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """What `build_data` gets: the run's seed and this rank's place."""
+
+    seed: int
+    rank: int
+    world_size: int
+
+
+@dataclass
+class StepInfo:
+    """What `step` gets besides the module and the batch."""
+
+    step: int  # 1-based index of the optimizer step being computed
+    micro: int  # micro-batch index within the step
+    rank: int
+    world_size: int
+    device: Any
+    generator: Any  # this rank's torch.Generator (noise, timesteps, dropout masks)
