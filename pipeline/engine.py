@@ -8,7 +8,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import re
 import shutil
 import socket
 import threading
@@ -29,7 +28,7 @@ from pipeline.failures import diagnose
 from pipeline.ledger import spec_key
 from pipeline.openlineage import emit_failed_attempt, emit_stage
 from pipeline.plan import Decision, decide, observed_source, plan, select, unselected_input
-from pipeline.program import EXIT_BAD_INPUT, EXIT_NONFINITE, EXIT_PREEMPTED, InputArtifact, StageContext
+from pipeline.program import EXIT_BAD_INPUT, EXIT_HALTED, EXIT_PREEMPTED, InputArtifact, StageContext
 from pipeline.provenance import environment, git_state
 from pipeline.report import Reporter
 from pipeline.skips import from_metrics as skipped_of
@@ -37,8 +36,6 @@ from pipeline.skips import left_out_of
 from pipeline.spec import PipelineSpec
 
 CHECKPOINT_POLL_S = 0.5
-# How the trainer names the signal it saved on (training/loop.py, stop_preempted).
-_TRAINER_SIGNAL = re.compile(r"preempted by (SIG[A-Z0-9]+)")
 
 
 @dataclass
@@ -57,9 +54,10 @@ class StageResult:
     # pipeline/skips.py); None for stages that report none.
     left_out: list[dict] | None = None
     wall_s: float | None = None  # seconds this run spent on it (None: not run)
-    # The step its last attempt ended at (progress.json), when the attempt failed: a
-    # stage stopped on a signal saved there and resumes from it.
+    # The step its last attempt ended at and the signal it saved on (its progress record),
+    # when the attempt failed: a stage stopped on a signal saved there and resumes from it.
     stop_step: int | None = None
+    stop_signal: str | None = None
 
     def to_json(self) -> dict:
         out = {
@@ -115,12 +113,11 @@ class Engine:
     def _as_stopped(self, result: StageResult) -> StageResult:
         """A stage that ended because it was stopped on a signal (the run's own stop,
         or its ranks saved on one sent to them) is "stopped", not "failed"."""
-        if result.status != "failed" or result.bad_input or result.exit_code in (None, EXIT_NONFINITE):
+        if result.status != "failed" or result.bad_input or result.exit_code in (None, EXIT_HALTED):
             return result
         if result.exit_code != EXIT_PREEMPTED and not self.stop.is_set():
             return result
-        said = _TRAINER_SIGNAL.search(result.reason)
-        sig = self.stop_signal or (said.group(1) if said else "a signal")
+        sig = self.stop_signal or result.stop_signal or "a signal"
         if result.exit_code == EXIT_PREEMPTED and result.stop_step is not None:
             reason = f"stopped at step {result.stop_step} ({sig}); rerun to resume"
         else:
@@ -340,13 +337,15 @@ class Engine:
                 {**record, "ended": ended, "exit_code": failure.exit_code, "failure": failure.to_json()},
             )
             emit_failed_attempt(self.store, self.spec, b, d, _read_attempts(work / "attempts.jsonl"))
+            progress = _read_json(work / "progress.json")
             return StageResult(
                 "failed",
                 reason=failure.reason(),
                 bad_input=failure.exit_code == EXIT_BAD_INPUT,
                 checkpoints=watcher.registered,
                 exit_code=failure.exit_code,
-                stop_step=_read_json(work / "progress.json").get("step"),
+                stop_step=progress.get("done") if progress.get("unit") == "steps" else None,
+                stop_signal=progress.get("signal"),
             )
         _append_jsonl(work / "attempts.jsonl", {**record, "ended": ended, "exit_code": rc})
         try:

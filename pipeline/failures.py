@@ -15,7 +15,7 @@ import signal
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.program import EXIT_NONFINITE, EXIT_PREEMPTED
+from pipeline.program import EXIT_HALTED, EXIT_PREEMPTED
 
 # A worker's own exception line, possibly behind torch's "[rank1]: " prefix.
 _RANK_PREFIX = re.compile(r"^\[rank(\d+)\]:\s?")
@@ -39,8 +39,8 @@ class Failure:
     def reason(self) -> str:
         if self.exit_code == EXIT_PREEMPTED:
             return f"preempted: {self.detail or 'saved a checkpoint'}; rerun to resume"
-        if self.exit_code == EXIT_NONFINITE:
-            return self.detail or "non-finite loss; last good checkpoint kept"
+        if self.exit_code == EXIT_HALTED:
+            return self.detail or "the stage halted itself; last good checkpoint kept"
         where = ""
         if self.who == "rank" and self.rank is not None:
             where = f"rank {self.rank}" + (f" on {self.host}" if self.host else "") + ": "
@@ -87,7 +87,7 @@ def diagnose(launcher_rc: int, log_path: Path, progress_path: Path, *, launcher:
 
     if final_code is not None:  # rank 0 said how it ended (preempted, non-finite, failed)
         failure = Failure(int(final_code), log_path, rank=0, detail=progress.get("message") or "")
-        if failure.exit_code not in (EXIT_PREEMPTED, EXIT_NONFINITE) and not failure.detail:
+        if failure.exit_code not in (EXIT_PREEMPTED, EXIT_HALTED) and not failure.detail:
             failure.detail = _exception(lines, 0)
         return failure
     if root:

@@ -45,7 +45,7 @@ from typing import TYPE_CHECKING, Any
 
 from artifacts.store import Store
 from base.errors import UserError
-from pipeline.program import EXIT_BAD_INPUT, EXIT_NONFINITE, EXIT_PREEMPTED
+from pipeline.program import EXIT_BAD_INPUT, EXIT_HALTED, EXIT_PREEMPTED
 
 if TYPE_CHECKING:
     from pipeline.bind import BoundStage
@@ -59,7 +59,7 @@ PRODUCER = "urn:brainwam:pipeline"
 ENV_FILE = "BRAINWAM_OPENLINEAGE"
 _RUN_IDS = uuid.uuid5(uuid.NAMESPACE_URL, "urn:brainwam:openlineage:run")
 _IMPORT = threading.Lock()
-_EXIT_NAMES = {EXIT_BAD_INPUT: "bad input", EXIT_NONFINITE: "non-finite loss", EXIT_PREEMPTED: "preempted"}
+_EXIT_NAMES = {EXIT_BAD_INPUT: "bad input", EXIT_HALTED: "halted", EXIT_PREEMPTED: "preempted"}
 
 # The JSON Schemas of our own facets (each a facet of the spec's kind: RunFacet, ...).
 _SPEC = "https://openlineage.io/spec/2-0-2/OpenLineage.json#/$defs/"

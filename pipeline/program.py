@@ -45,7 +45,10 @@ PARAM_TYPES = (int, float, str, bool, list)
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2  # a UserError inside the stage (corrupt input, bad data)
-EXIT_NONFINITE = 65  # NaN/inf loss: stopped, last good checkpoint kept
+# The stage stopped itself on a condition a restart would meet again (its progress
+# record's message says which, e.g. a training run's non-finite loss); it kept its last
+# good checkpoint, and the engine does not restart it.
+EXIT_HALTED = 65
 EXIT_PREEMPTED = 75  # saved on a signal; rerun resumes (EX_TEMPFAIL)
 
 
@@ -291,17 +294,34 @@ class StageContext:
         who = f"{self.stage}: rank {self.rank}" if self.world_size > 1 else self.stage
         print(f"{who}: {message}", file=sys.stderr, flush=True)
 
-    def progress(self, done: int, total: int, unit: str, *, every_s: float = 1.0) -> dict[str, float]:
-        """Rank 0's items done of its `total` (`unit`: "logs", "scenes"...), with the rate
-        and an ETA, in `progress.json` for the engine's progress lines (at most once per
-        `every_s`, and always at the end).  A new unit starts a new phase and its clock.
-        Returns the phase's rate and elapsed seconds, which belong in the metrics."""
+    def progress(
+        self,
+        done: int,
+        total: int,
+        unit: str,
+        *,
+        every_s: float = 1.0,
+        state: str = "running",
+        force: bool = False,
+        **fields: Any,
+    ) -> dict[str, float]:
+        """Rank 0's items done of its `total` (`unit`: "logs", "scenes", "steps"...), with
+        the rate and an ETA, in `progress.json` for the engine (at most once per `every_s`,
+        and always at the end or when `force`d).  A new unit starts a new phase and its
+        clock.  Returns the phase's rate and elapsed seconds, which belong in the metrics.
+
+        The one schema of progress.json: `done`, `total`, `unit`, `rate` (items/s),
+        `eta_s` (None when unknown), `state` ("running", "done", or how the stage stopped:
+        "preempted", "halted"...), and the `fields` a stage adds, which win over the
+        computed ones.  The engine reads `exit_code` and `message` (how a stopped stage
+        ended and why, one line), `signal` (the signal a preempted stage saved on) and
+        `resumed_from` (the checkpoint step the attempt resumed from)."""
         now = time.monotonic()
         if self._progress.get("unit") != unit:  # a new phase: its own clock
             self._progress.update(unit=unit, start=now, last=float("-inf"))
         elapsed = now - self._progress["start"]
         rate = done / elapsed if done and elapsed > 0 else 0.0
-        if self.is_rank0 and (done >= total or now - self._progress["last"] >= every_s):
+        if self.is_rank0 and (force or done >= total or now - self._progress["last"] >= every_s):
             self._progress["last"] = now
             eta = (total - done) / rate if rate > 0 else None
             record = {
@@ -310,7 +330,8 @@ class StageContext:
                 "unit": unit,
                 "rate": round(rate, 3),
                 "eta_s": None if eta is None else round(eta, 1),
-                "state": "running",
+                "state": state,
+                **fields,
             }
             self.work_dir.mkdir(parents=True, exist_ok=True)
             tmp = self.work_dir / "progress.json.tmp"

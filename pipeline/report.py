@@ -102,20 +102,18 @@ class Reporter:
                 p = json.loads(path.read_text())
             except (FileNotFoundError, ValueError):
                 continue
-            key = (p.get("step", p.get("done")), p.get("total"))
+            key = (p.get("done"), p.get("total"))
             if self._last.get(stage) == key:
                 continue
             self._last[stage] = key
-            if "done" in p:
-                rate = p.get("rate") or 0.0
-                self._print(
-                    f"  {stage}: {p['done']}/{p.get('total')} {p.get('unit', 'items')} "
-                    f"({rate:.3g}/s) eta {_fmt_eta(p.get('eta_s'))}"
-                )
-                continue
             loss = p.get("loss")
-            loss_txt = f"loss {loss:.4g}" if isinstance(loss, (int, float)) else ""
-            self._print(f"  {stage}: step {p.get('step')}/{p.get('total')} {loss_txt} eta {_fmt_eta(p.get('eta_s'))}")
+            loss_txt = f" loss {loss:.4g}" if isinstance(loss, (int, float)) else ""
+            if p.get("unit") == "steps":
+                what = f"step {p.get('done')}/{p.get('total')}{loss_txt}"
+            else:
+                rate = p.get("rate") or 0.0
+                what = f"{p.get('done')}/{p.get('total')} {p.get('unit', 'items')} ({rate:.3g}/s){loss_txt}"
+            self._print(f"  {stage}: {what} eta {_fmt_eta(p.get('eta_s'))}")
 
     def summary(self, order: list[str], results: dict) -> None:
         """One row per stage of the run: status, wall time in this run, artifact."""

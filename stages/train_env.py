@@ -6,7 +6,7 @@ Every training program builds it once from its StageContext and hands it to
 
 from __future__ import annotations
 
-from pipeline.program import EXIT_NONFINITE, EXIT_PREEMPTED, StageContext
+from pipeline.program import EXIT_HALTED, EXIT_PREEMPTED, StageContext
 
 
 def run_env(ctx: StageContext):
@@ -22,8 +22,9 @@ def run_env(ctx: StageContext):
         work_dir=ctx.work_dir,
         placement=placement(ctx.local_rank),
         log=ctx.log,
+        progress=ctx.progress,
         exit_preempted=EXIT_PREEMPTED,
-        exit_nonfinite=EXIT_NONFINITE,
+        exit_nonfinite=EXIT_HALTED,  # the pipeline's word for a stage that stopped itself
         # Under an engine, retention deletes only what it has registered (docs/checkpoints.md).
         registers_checkpoints=bool(ctx.extra.get("registers_checkpoints")),
     )

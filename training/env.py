@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from training.device import Placement
 
@@ -20,9 +21,12 @@ class RunEnv:
     seed: int  # every generator of the run derives from it
     out_dir: Path  # the exported weights, train_state.json, run/ (metrics, TensorBoard)
     checkpoint_dir: Path  # checkpoints, the metrics history and best-validation weights
-    work_dir: Path  # progress.json, for whoever watches the run
+    work_dir: Path  # the run's scratch folder (its progress record lives there)
     placement: Placement  # this process's rank, the world size, its device
     log: Callable[[str], None]  # one line of the run's own output
+    # The run's progress record for whoever watches it: (done, total, unit, *, state,
+    # force, **fields), as pipeline.program.StageContext.progress writes it.
+    progress: Callable[..., Any]
     exit_preempted: int  # the exit code of a run saved on a signal (resumable)
     exit_nonfinite: int  # the exit code of a run stopped on a non-finite loss or gradient
     # Retention deletes only the checkpoints the runner has registered (docs/checkpoints.md).

@@ -414,6 +414,12 @@ class _Run:
         if self.where.rank == 0:
             self.env.log(message)
         reporter.progress(
-            self.step, loss, state="preempted", force=True, exit_code=self.env.exit_preempted, message=message
+            self.step,
+            loss,
+            state="preempted",
+            force=True,
+            exit_code=self.env.exit_preempted,
+            message=message,
+            signal=signal.Signals(signum).name,
         )
         return TrainingStopped(self.env.exit_preempted, message)

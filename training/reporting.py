@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from artifacts.atomic import write_json, write_text
+from artifacts.atomic import write_text
 from training.config import TrainConfig
 from training.env import RunEnv
 
@@ -105,19 +105,19 @@ class Reporter:
         self.last_emit = now
         rate, eta = self.rate_eta(step)
         finite_loss = loss if loss is not None and math.isfinite(loss) else None
-        write_json(
-            self.env.work_dir / "progress.json",
-            {
-                "step": step,
-                "total": self.cfg.steps,
-                "loss": finite_loss,
-                "eta_s": round(eta, 1) if math.isfinite(eta) else None,
-                "state": state,
-                # the checkpoint step this attempt resumed from: the engine's lineage edge
-                # for every checkpoint the attempt commits
-                "resumed_from": self.start or None,
-                **more,
-            },
+        self.env.progress(
+            step,
+            self.cfg.steps,
+            "steps",
+            state=state,
+            force=True,  # the cadence is this reporter's own
+            rate=round(rate, 3),
+            eta_s=round(eta, 1) if math.isfinite(eta) else None,
+            loss=finite_loss,
+            # the checkpoint step this attempt resumed from: the engine's lineage edge
+            # for every checkpoint the attempt commits
+            resumed_from=self.start or None,
+            **more,
         )
         loss_text = f"{loss:.5g}" if loss is not None else "-"
         if loss is not None and loss_step is not None and loss_step != step:

@@ -55,7 +55,9 @@ def test_run_output_shows_items_and_eta_and_ends_with_a_summary_table(tmp_path, 
     stream = io.StringIO()
     reporter = Reporter(stream=stream)
     (tmp_path / "a.json").write_text(json.dumps({"done": 3, "total": 8, "unit": "logs", "rate": 1.5, "eta_s": 75}))
-    (tmp_path / "b.json").write_text(json.dumps({"step": 40, "total": 100, "loss": 0.25, "eta_s": 3700}))
+    (tmp_path / "b.json").write_text(
+        json.dumps({"done": 40, "total": 100, "unit": "steps", "loss": 0.25, "eta_s": 3700})
+    )
     reporter.watch("cache", tmp_path / "a.json")
     reporter.watch("train", tmp_path / "b.json")
     reporter.tick()

@@ -11,7 +11,7 @@ import threading
 from pipeline import entry
 from pipeline.cli import EXIT_INTERRUPTED, EXIT_STOPPED
 from pipeline.engine import Engine, StageResult
-from pipeline.program import EXIT_BAD_INPUT, EXIT_NONFINITE, EXIT_PREEMPTED, StageContext
+from pipeline.program import EXIT_BAD_INPUT, EXIT_HALTED, EXIT_PREEMPTED, StageContext
 from pipeline.report import Reporter
 
 PREEMPTED = "preempted: preempted by SIGTERM at step 9; saved step-000009; rerun to resume"
@@ -46,11 +46,16 @@ def test_sigterm_to_the_run_is_named_sigterm():
     assert r.reason == "stopped at step 9 (SIGTERM); rerun to resume"
 
 
-def test_ranks_signalled_directly_are_named_by_the_trainer():
-    # Not the engine's stop (a SIGUSR2 sent to the ranks): the trainer's own word counts.
-    said = "preempted: preempted by SIGUSR2 at step 4; saved step-000004; rerun to resume"
-    r = fresh()._as_stopped(StageResult("failed", reason=said, exit_code=EXIT_PREEMPTED, stop_step=4))
+def test_ranks_signalled_directly_are_named_by_their_progress_record():
+    # Not the engine's stop (a SIGUSR2 sent to the ranks): the signal the stage's progress
+    # record names counts, not words in its message.
+    said = "preempted: saved step-000004; rerun to resume"
+    r = fresh()._as_stopped(
+        StageResult("failed", reason=said, exit_code=EXIT_PREEMPTED, stop_step=4, stop_signal="SIGUSR2")
+    )
     assert r.reason == "stopped at step 4 (SIGUSR2); rerun to resume"
+    unnamed = fresh()._as_stopped(StageResult("failed", reason=said, exit_code=EXIT_PREEMPTED, stop_step=4))
+    assert unnamed.reason == "stopped at step 4 (a signal); rerun to resume"
 
 
 def test_a_stage_without_steps_stopped_by_the_run():
@@ -67,7 +72,7 @@ def test_failures_stay_failures():
     e.request_stop("SIGINT")
     for r in (
         StageResult("failed", reason="bad", exit_code=EXIT_BAD_INPUT, bad_input=True),
-        StageResult("failed", reason="nan", exit_code=EXIT_NONFINITE),
+        StageResult("failed", reason="nan", exit_code=EXIT_HALTED),
         StageResult("failed", reason="disk full"),  # the commit's RunError: no exit code
         StageResult("ran", "x:1"),
     ):

@@ -13,7 +13,7 @@ from safetensors.torch import load_file, save_file
 
 from base.errors import UserError
 from base.seeds import derive_seed
-from pipeline.program import EXIT_NONFINITE, EXIT_PREEMPTED, InputArtifact
+from pipeline.program import EXIT_HALTED, EXIT_PREEMPTED, InputArtifact
 from stages import smoke_train
 from stages.train_env import run_env
 from training.config import DataSpec, TrainConfig
@@ -56,7 +56,7 @@ def test_outputs_metrics_and_progress(tmp_path):
     assert 0.0 <= records[0]["data_wait_frac"] <= 1.0
     assert list((job.out / "run" / "tb").glob("events.out.tfevents.*"))
     progress = job.progress()
-    assert progress["step"] == progress["total"] == 12 and progress["state"] == "done"
+    assert progress["done"] == progress["total"] == 12 and progress["unit"] == "steps" and progress["state"] == "done"
     assert progress["eta_s"] == 0.0 and progress["loss"] == pytest.approx(summary["final_loss"])
 
 
@@ -358,14 +358,15 @@ def test_non_finite_gradient_is_named_with_its_step_when_the_check_waits_for_a_l
     with pytest.raises(TrainingStopped) as stop:
         # checked at step 6 (the next log and save), reported as step 4
         train(run_env(ctx), replace(config({}), log_every=3), replace(task, step=step))
-    assert stop.value.code == EXIT_NONFINITE
+    assert stop.value.code == EXIT_HALTED
     message = stop.value.message
     assert message.startswith("non-finite gradient at step 4 on rank 0 (loss ") and "the loss was finite" in message
     assert "last checkpoint step-000000003 kept" in message
     assert job.steps() == [3]  # nothing saved after the bad step
     assert [json.loads(x)["step"] for x in (ctx.run_dir / "metrics.jsonl").read_text().splitlines()] == [3]
     progress = job.progress()
-    assert progress["state"] == "nonfinite" and progress["step"] == 3 and progress["message"] == message
+    assert progress["state"] == "nonfinite" and progress["done"] == 3 and progress["unit"] == "steps"
+    assert progress["message"] == message
 
 
 def test_the_non_finite_check_names_the_earliest_step_and_the_rank_that_saw_it():

@@ -14,7 +14,7 @@ import torch
 from safetensors.torch import load_file
 
 from artifacts.checkpoint import COMMIT_FILE
-from pipeline.program import EXIT_NONFINITE, EXIT_PREEMPTED
+from pipeline.program import EXIT_HALTED, EXIT_PREEMPTED
 from tests.plugins.bwfault import programs_env
 
 from .jobs import BASE, Job
@@ -93,7 +93,7 @@ def test_sigusr2_saves_at_step_boundary_and_resumes_bit_identical(reference: Job
     assert rc != 0  # torchrun itself exits 1 after forwarding a signal
     progress = job.progress()
     assert progress["state"] == "preempted" and progress["exit_code"] == EXIT_PREEMPTED
-    assert progress["step"] == 5
+    assert progress["done"] == 5 and progress["unit"] == "steps" and progress["signal"] == "SIGUSR2"
     assert "preempted by SIGUSR2 at step 5" in job.log_text()
     assert job.steps() == [3, 5]
     assert job.run({}) == 0, job.log_text()[-3000:]
@@ -113,12 +113,12 @@ def test_nan_exits_65_names_the_step_and_keeps_earlier_checkpoints(tmp_path):
         env=env,
         timeout=120,
     )
-    assert proc.returncode == EXIT_NONFINITE, proc.stderr[-2000:]
+    assert proc.returncode == EXIT_HALTED, proc.stderr[-2000:]
     errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
     assert len(errors) == 1 and "non-finite loss at step 5" in errors[0], proc.stderr[-2000:]
     assert "last checkpoint step-000000004 kept" in errors[0]
     assert job.steps() == [2, 4]
-    assert job.progress()["state"] == "nonfinite" and job.progress()["exit_code"] == EXIT_NONFINITE
+    assert job.progress()["state"] == "nonfinite" and job.progress()["exit_code"] == EXIT_HALTED
     assert not (job.out / "model.safetensors").exists()
 
 

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from base.errors import UserError
-from pipeline.program import EXIT_NONFINITE, InputArtifact, StageContext
+from pipeline.program import EXIT_HALTED, InputArtifact, StageContext
 
 from .conftest import PARAMS
 
@@ -169,12 +169,12 @@ def test_nan_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint(cache_d
     )
     with pytest.raises(TrainingStopped) as stop:
         faulty_wam.main(ctx)
-    assert stop.value.code == EXIT_NONFINITE
+    assert stop.value.code == EXIT_HALTED
     assert "non-finite loss at step 3" in stop.value.message and "step-000000002 kept" in stop.value.message
     assert CheckpointManager(tmp_path / "checkpoints").complete_steps() == [2]
     assert not (tmp_path / "out" / "model.safetensors").exists()
     progress = json.loads((tmp_path / "progress.json").read_text())
-    assert progress["state"] == "nonfinite" and progress["exit_code"] == EXIT_NONFINITE
+    assert progress["state"] == "nonfinite" and progress["exit_code"] == EXIT_HALTED
 
 
 def test_stage_three_refuses_a_branch_of_the_wrong_kind(engine_run):
