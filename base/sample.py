@@ -230,6 +230,8 @@ SAMPLES: dict[str, SampleContract] = {
         text_len=512,  # Wan pads its prompts to 512 tokens
     ),
 }
+# The model configs' names (model/configs.py makes one config of each).
+CONFIG_NAMES: tuple[str, ...] = tuple(SAMPLES)
 
 
 def sample_contract(config: str) -> SampleContract:

@@ -35,6 +35,7 @@ import json
 import sys
 from dataclasses import dataclass
 
+from base.sample import CONFIG_NAMES
 from base.timing import MIN_PAIRS
 from pipeline.program import Input, Param, Program, StageContext
 
@@ -424,7 +425,7 @@ def cli(argv: list[str] | None = None) -> int:
     from training.device import pick_device
 
     ap = argparse.ArgumentParser(prog="python -m stages.bench_latency")
-    ap.add_argument("--config", default="small", choices=("tiny", "small", "paper"))
+    ap.add_argument("--config", default="small", choices=CONFIG_NAMES)
     ap.add_argument("--variant", default="brainwam")
     ap.add_argument("--video-steps", default="0,1,2,3")
     ap.add_argument("--action-steps", type=int, default=3)

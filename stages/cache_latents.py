@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 
+from base.sample import CONFIG_NAMES
 from pipeline.program import Input, Param, Program, StageContext, need_folder
 
 PROGRAM = Program(
@@ -17,9 +18,7 @@ PROGRAM = Program(
     output_kind="latent-cache",
     inputs={"logs": Input("log-set", "a folder of MCAP driving logs with a manifest")},
     params={
-        "model": Param(
-            str, "tiny", "model config whose sample sizes the cache follows", choices=("tiny", "small", "paper")
-        ),
+        "model": Param(str, "tiny", "model config whose sample sizes the cache follows", choices=CONFIG_NAMES),
         "frame_height": Param(int, 0, "VAE frame height (0: the model config's)"),
         "frame_width": Param(int, 0, "VAE frame width (0: the model config's)"),
         "image_height": Param(int, 0, "VLM image height (0: the model config's)"),

@@ -8,6 +8,7 @@ import json
 import os
 from pathlib import Path
 
+from base.sample import CONFIG_NAMES
 from pipeline.site import Command
 
 
@@ -35,7 +36,7 @@ def _world(args: argparse.Namespace) -> int:
 
 
 def _params_arguments(p: argparse.ArgumentParser, _common: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", default="paper", choices=["tiny", "small", "paper"])
+    p.add_argument("--model", default="paper", choices=CONFIG_NAMES)
     p.add_argument("--json", action="store_true")
 
 

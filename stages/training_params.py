@@ -14,6 +14,7 @@ import dataclasses
 from typing import Any
 
 from base.errors import UserError
+from base.sample import CONFIG_NAMES
 from pipeline.program import Input, Param, ParamSpace
 from training.config import TrainConfig
 from training.optim import SCHEDULES, AdamW, schedule_named
@@ -53,7 +54,7 @@ def common_params(**defaults: Any) -> dict[str, Param]:
         raise KeyError(f"common_params: unknown default {sorted(unknown)[0]!r}")
     d.update(defaults)
     return {
-        "model": Param(str, d["model"], "model config", choices=("tiny", "small", "paper")),
+        "model": Param(str, d["model"], "model config", choices=CONFIG_NAMES),
         "steps": Param(int, d["steps"], "optimizer steps"),
         "batch_size": Param(
             int,

@@ -3,9 +3,10 @@ import dataclasses
 import pytest
 
 from base.errors import UserError
+from base.sample import CONFIG_NAMES, SAMPLES
 from model import get_config, param_counts, with_variant
 from model.brainwam import vla_geometry, wam_geometry
-from model.configs import LEGACY_FIELDS, variant_name, with_legacy_fields
+from model.configs import CONFIGS, LEGACY_FIELDS, variant_name, with_legacy_fields
 from model.expert import ExpertGeometry
 
 
@@ -60,6 +61,11 @@ def cab_count(cfg) -> int:
 def decoder_count(cfg) -> int:
     d = cfg.fusion_dim
     return time_mlp(cfg.expert.freq_dim, d) + linear(d, 2 * d) + linear(d, d) + linear(d, cfg.data.pose_dim)
+
+
+def test_the_config_names_every_choice_offers_are_the_configs_and_their_samples():
+    assert tuple(CONFIGS) == CONFIG_NAMES
+    assert all(get_config(name).data is SAMPLES[name] for name in CONFIG_NAMES)
 
 
 def test_data_shapes_per_config():
