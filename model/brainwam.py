@@ -556,10 +556,6 @@ class BrainWAM(nn.Module):
             raise UserError(f"model stage {stage!r} unknown (use wam, vla, fuse)")
         return fns[stage](batch, generator)
 
-    def forward(self, batch: dict, stage: str = "fuse", generator: torch.Generator | None = None):
-        """`model(batch, stage=...)` is `model.loss(stage, batch)`, so DDP/FSDP wrappers see the call."""
-        return self.loss(stage, batch, generator)
-
     # ----- inference -------------------------------------------------------------------
     def plan(
         self,

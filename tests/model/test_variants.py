@@ -92,12 +92,12 @@ def test_stage_not_in_variant_is_user_error(tiny_batch):
         freeze_branches(build("tiny", variant="vla-only"))
 
 
-def test_call_is_the_stage_loss(tiny_model, tiny_batch):
-    a = tiny_model(tiny_batch, stage="vla", generator=torch.Generator().manual_seed(3))["loss"]
+def test_loss_by_stage_name_is_the_stage_loss(tiny_model, tiny_batch):
+    a = tiny_model.loss("vla", tiny_batch, torch.Generator().manual_seed(3))["loss"]
     b = tiny_model.loss_vla(tiny_batch, torch.Generator().manual_seed(3))["loss"]
     assert a.item() == b.item()
     with pytest.raises(UserError, match="stage 'pre'"):
-        tiny_model(tiny_batch, stage="pre")
+        tiny_model.loss("pre", tiny_batch)
 
 
 def test_losses_deterministic_per_generator(tiny_model, tiny_batch):
