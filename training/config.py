@@ -30,7 +30,8 @@ class TrainConfig:
     val_every: int = 0  # validate after every N-th step (0: after the last only)
     progress_every_s: float = 5.0  # progress line and progress.json cadence
 
-    def validate(self) -> None:
+    def check(self) -> None:
+        """Range checks (the optimizer's and schedule's too); a UserError names the field."""
         for name in ("steps", "grad_accum", "log_every"):
             if getattr(self, name) < 1:
                 raise UserError(f"trainer {name} must be >= 1, got {getattr(self, name)}")

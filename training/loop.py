@@ -77,7 +77,7 @@ def train(env: RunEnv, cfg: TrainConfig, task: TrainTask) -> dict[str, Any]:
     Raises TrainingStopped(env.exit_preempted) after a signal-triggered save and
     TrainingStopped(env.exit_nonfinite) on a NaN/inf loss or gradient norm.
     """
-    cfg.validate()
+    cfg.check()
     wall0 = time.monotonic()
     # Installed first so a signal during setup or load is acted on at the first step
     # boundary instead of killing the process.
