@@ -7,9 +7,9 @@ import importlib.util
 
 import pytest
 
+from drive.report.compare import ROWS
 from pipeline.program import registered_programs
 from pipeline.spec import load_spec
-from stages.compare_reports import ROWS
 
 SEEDS = (0, 1, 2)
 # Table row -> (eval stage, variant of the model it evaluates).
