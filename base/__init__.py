@@ -1,2 +1,3 @@
-"""The ground floor: what every layer may import (errors, rank agreement, timing, seeds)
+"""The ground floor: what every layer may import (errors, rank agreement, timing, seeds,
+the torch device choice)
 and the sample contract model/ and drive/ share (sample.py); imports nothing of the project."""

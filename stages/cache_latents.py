@@ -85,11 +85,11 @@ def writes_samples(p: dict):
 
 
 def main(ctx: StageContext) -> dict:
+    from base.device import pick_device
     from base.ranks import Ranks
     from drive.cache.build import BuildConfig, build_cache
     from drive.cache.frames import configure_threads
     from drive.logs.logset import open_log_set
-    from training.device import pick_device
 
     configure_threads()
     p = ctx.params

@@ -278,8 +278,8 @@ def plan_draws(net, batch, *, video_steps, action_steps, cache, seeds, zero_nois
     from the prior's mean."""
     import torch
 
+    from base.device import autocast
     from model.sampler import sample
-    from training.device import autocast
 
     out = []
     for s in seeds:
@@ -454,6 +454,7 @@ def main(ctx: StageContext) -> dict:
     import numpy as np
     import torch
 
+    from base.device import pick_device
     from base.errors import UserError
     from base.ranks import Ranks
     from drive.cache.store import LatentCache
@@ -462,7 +463,6 @@ def main(ctx: StageContext) -> dict:
     from drive.report.summary import json_safe
     from model.persist import BRAINWAM, load_model, read_model_json
     from model.persist import EGO_MLP as MLP_NETWORK
-    from training.device import pick_device
 
     p = ctx.params
     ks = _check_video_steps(list(p["video_steps"]), p["action_steps"])

@@ -12,7 +12,7 @@
     optim.py       optimizers and schedules: config objects, a registry each
     parallel.py    activation checkpointing, FSDP2 ZeRO-2 sharding
     validation.py  Validator (a fixed val loss), ValLog (val.jsonl)
-    device.py      Placement, placement, pick_device, autocast
+    device.py      Placement, placement (the device: base.device)
 
 It imports base, artifacts, torch and third-party packages only: nothing of the
 pipeline, the model or the driving data.  A stage program builds its RunEnv from its

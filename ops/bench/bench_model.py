@@ -6,7 +6,7 @@ without feature caching.
 
 Both parts are timed paired and interleaved (`base/timing.py`): the training steps of
 every variant and stage take turns round by round; the sampling part is
-`stages.bench_latency.benchmark` itself (settings, floor pieces and the matmul peak in
+`model.latency.benchmark` itself (settings, floor pieces and the matmul peak in
 one run), so the two benchmarks cannot drift apart.
 """
 
@@ -21,7 +21,7 @@ import torch
 
 from base.timing import LoadNote, load_note, paired, usable_cores
 from model import build, get_config, random_batch
-from stages.bench_latency import BenchConfig, benchmark
+from model.latency import BenchConfig, benchmark
 
 VARIANTS = ("brainwam", "cab-only", "cif-only", "wam-only", "vla-only", "tri-mot")
 
@@ -52,7 +52,7 @@ def bench_training(config: str, batch: dict, repeats: int, warmup: int = 1) -> l
 def bench_sampling(
     config: str, batch_size: int, repeats: int, action_steps: int, joint_steps: int, warmup: int = 1
 ) -> tuple[list[dict], dict]:
-    """`stages.bench_latency.benchmark` on a random-weight model: its rows, and its record."""
+    """`model.latency.benchmark` on a random-weight model: its rows, and its record."""
     model = build(config, seed=0).eval()
     cfg = BenchConfig(
         video_steps=(0, 1, 2, 3),

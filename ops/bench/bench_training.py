@@ -126,7 +126,7 @@ def stage3(config: str, batch_size: int, pairs: int, warmup: int) -> dict:
     import model
     from base.timing import paired
     from model.counters import count_flops
-    from stages.bench_latency import PEAK_N
+    from model.latency import PEAK_N
 
     cfg = model.get_config(config)
     batch = model.random_batch(cfg, batch_size, torch.Generator().manual_seed(0))
@@ -456,7 +456,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from stages.bench_latency import cpu_name
+    from model.latency import cpu_name
 
     torch.set_num_threads(args.threads)
     out: dict = {

@@ -166,11 +166,11 @@ def paper_slice(device, dry: bool) -> dict:
 
 
 def planning(device, dry: bool) -> dict:
-    """bench_latency's measurement (stages/bench_latency.benchmark) on the slice: every
+    """bench_latency's measurement (model/latency.benchmark) on the slice: every
     async k cached and recomputed, the floor pieces (model.sampler.plan_pieces) and a
     matmul, paired and interleaved; per k the cached plan's latency against its floor."""
     from model import build
-    from stages.bench_latency import GOAL_FLOOR, BenchConfig, benchmark
+    from model.latency import GOAL_FLOOR, BenchConfig, benchmark
 
     cfg = paper_slice_config(1 if dry else 4, dry)
     net = build(cfg, seed=0).to(device).eval()

@@ -7,6 +7,7 @@ import json
 
 import pytest
 
+import model.latency as latency
 import stages.bench_latency as bl
 from base.errors import UserError
 from drive.report.latency import table_lines
@@ -101,7 +102,7 @@ def test_rounds_are_paired_and_the_load_is_recorded(bench):
     assert (timing["method"], timing["order"], timing["pairs"], timing["warmup"]) == ("paired", "rotate", 3, 1)
     # every setting, the three floor pieces and the matmul peak share the rounds
     assert timing["variants"] == [
-        bl.setting_name(r["schedule"], r["video_steps"], r["cache"]) for r in data["rows"]
+        latency.setting_name(r["schedule"], r["video_steps"], r["cache"]) for r in data["rows"]
     ] + ["piece/wam_pass", "piece/vlm_prefix", "piece/expert_step", "peak/matmul"]
     for key in ("load_before", "load_after"):
         assert set(timing[key]) == {"load_avg_1min", "cores", "overloaded"}
@@ -141,7 +142,7 @@ def test_the_floor_is_the_passes_times_the_pieces_of_the_same_round(bench):
         assert cpu["latency_over_floor"]["median"] == pytest.approx(
             sorted(t / f for t, f in zip(cpu["times_ms"], cpu_floors))[1]
         )
-        tag = bl.setting_name(row["schedule"], row["video_steps"], row["cache"])
+        tag = latency.setting_name(row["schedule"], row["video_steps"], row["cache"])
         assert summary[f"{tag}/latency_over_floor"] == row["latency_over_floor"]["median"]
 
 
@@ -226,6 +227,6 @@ def test_bad_settings_are_refused(eval_data, tmp_path):
 
 
 def test_percentile_interpolates():
-    assert bl.percentile([4.0, 1.0, 3.0, 2.0], 50) == 2.5
-    assert bl.percentile([1.0, 2.0, 3.0, 4.0, 5.0], 90) == pytest.approx(4.6)
-    assert bl.percentile([7.0], 90) == 7.0
+    assert latency.percentile([4.0, 1.0, 3.0, 2.0], 50) == 2.5
+    assert latency.percentile([1.0, 2.0, 3.0, 4.0, 5.0], 90) == pytest.approx(4.6)
+    assert latency.percentile([7.0], 90) == 7.0
