@@ -57,98 +57,22 @@ PROGRAM = Program(
 BRANCHES = (("wam", "wam-only", "video"), ("vla", "vla-only", "vlm"))
 
 
+def _where(artifact, name: str) -> str:
+    return f"input {name} ({artifact.stage}:v{artifact.version}, {artifact.path})"
+
+
 def load_branch(artifact, name: str, want_variant: str, config_name: str):
     """The branch model of an input artifact, checked against what stage 3 needs."""
     from base.errors import UserError
     from model.persist import load_model, read_model_json
 
     meta = read_model_json(artifact)
-    where = f"input {name} ({artifact.stage}:v{artifact.version}, {artifact.path})"
+    where = _where(artifact, name)
     if meta["variant"] != want_variant:
         raise UserError(f"{where}: model variant is {meta['variant']!r}, stage 3 needs {want_variant!r}")
     if meta["config"] != config_name:
         raise UserError(f"{where}: model config is {meta['config']!r}, this stage trains {config_name!r}")
     return meta, load_model(artifact)
-
-
-# The ModelConfig fields (dotted paths) a branch's weights were trained under and stage 3
-# runs them under: each must agree. Loss weights, timestep samplers and stage-3-only
-# switches (CAB, fusion) are not among them: they shape no branch computation.
-BRANCH_FIELDS = {
-    "common": ("expert", "mask", "ego_norm", "action_norm", "action_reach", "action_low", "action_high"),
-    "wam": ("video", "flow.video_shift"),
-    "vla": ("vlm",),
-}
-
-
-def check_branch_fields(net, name: str, artifact, cfg) -> None:
-    """The branch was trained with the model fields stage 3 builds (`model.FIELD` params
-    included): one line naming the first field that differs."""
-    import operator
-
-    from base.errors import UserError
-
-    for key in BRANCH_FIELDS["common"] + BRANCH_FIELDS[name]:
-        get = operator.attrgetter(key)
-        held, want = get(net.cfg), get(cfg)
-        if held != want:
-            shown = "differs" if hasattr(held, "__dataclass_fields__") else f"is {held!r}, this stage builds {want!r}"
-            raise UserError(
-                f"input {name} ({artifact.stage}:v{artifact.version}, {artifact.path}): its model field {key} {shown}"
-            )
-
-
-def check_ego_token(net, name: str, artifact, want: str) -> None:
-    """The WAM checkpoint's expert must carry the ego token the stage-3 model expects."""
-    from base.errors import UserError
-
-    if name == "wam" and net.cfg.ego_token != want:
-        raise UserError(
-            f"input wam ({artifact.stage}:v{artifact.version}, {artifact.path}): its WAM expert was "
-            f"trained with ego_token {net.cfg.ego_token!r}, this stage builds {want!r}"
-        )
-
-
-def check_ego_stats(net, name: str, artifact, stats, cache_path) -> None:
-    """A branch whose expert reads the ego token must have been trained with the ego
-    standardisation stage 3 uses: the statistics of the cache's train split, bit for bit."""
-    import torch
-
-    from base.errors import UserError
-
-    reads_ego = name == "vla" or net.cfg.ego_token == "both"
-    if not reads_ego:
-        return
-    where = f"input {name} ({artifact.stage}:v{artifact.version}, {artifact.path})"
-    held = net.ego_stats()
-    if held is None:
-        raise UserError(
-            f"{where}: its expert reads raw ego inputs (ego_norm 'none', from before ego standardisation); "
-            "stage 3 standardises them: retrain the branch"
-        )
-    if not all(torch.equal(a, b) for a, b in zip(held, stats)):
-        diff = max(float((a - b).abs().max()) for a, b in zip(held, stats))
-        raise UserError(
-            f"{where}: its ego statistics differ from the train split of latent cache {cache_path} "
-            f"(by up to {diff:.3g}): the branch was trained on another cache"
-        )
-
-
-def check_action_stats(net, name: str, artifact, std, cache_path) -> None:
-    """A branch's action expert must have learnt the flow on the actions stage 3 plans in:
-    the same action standardisation (the std of the cache's train split, bit for bit)."""
-    import torch
-
-    from base.errors import UserError
-
-    held = net.action_stats()
-    if (held is None) != (std is None) or (held is not None and not torch.equal(held, std)):
-        where = f"input {name} ({artifact.stage}:v{artifact.version}, {artifact.path})"
-        said = "a config-derived scale" if held is None else "other statistics"
-        raise UserError(
-            f"{where}: its actions were standardised with {said} than this stage's "
-            f"(action_norm {net.cfg.action_norm!r}, train split of latent cache {cache_path}): retrain the branch"
-        )
 
 
 def _config(p: dict):
@@ -165,6 +89,7 @@ def reads_samples(p: dict):
 def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
     import model
     from base.errors import UserError
+    from model.branches import check_action_stats, check_branch_fields, check_ego_stats, check_ego_token
     from model.freeze import trainable_parameters
     from stages.training_common import StagePlan, open_cache, run_stage, train_action_statistics, train_ego_statistics
     from stages.training_params import check_params
@@ -180,10 +105,11 @@ def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
     for name, variant, attr in BRANCHES:
         meta, net = load_branch(ctx.inputs[name], name, variant, p["model"])
         if p["variant"] != "tri-mot":
-            check_ego_token(net, name, ctx.inputs[name], p["ego_token"])
-            check_branch_fields(net, name, ctx.inputs[name], cfg)
-            check_ego_stats(net, name, ctx.inputs[name], ego_stats, ctx.inputs["cache"].path)
-            check_action_stats(net, name, ctx.inputs[name], action_std, ctx.inputs["cache"].path)
+            where = _where(ctx.inputs[name], name)
+            check_ego_token(net, name, where, p["ego_token"])
+            check_branch_fields(net, name, where, cfg)
+            check_ego_stats(net, name, where, ego_stats, ctx.inputs["cache"].path)
+            check_action_stats(net, name, where, action_std, ctx.inputs["cache"].path)
         branches[name] = (meta, getattr(net, attr).state_dict())
     video = branches["wam"][0]["build"].get("pretrained_video")
     vlm = branches["vla"][0]["build"].get("pretrained_vlm")

@@ -94,13 +94,12 @@ def test_stage_three_refuses_a_branch_trained_under_other_model_fields():
 
     import model
     from base.errors import UserError
-    from pipeline.program import InputArtifact
-    from stages.train_coord import check_branch_fields
+    from model.branches import check_branch_fields
 
     cfg = stage_config(load_program("train_coord", "test").program.resolve_params({}, "test"), "brainwam")
     wam = model.with_variant(cfg, "wam-only")
     shifted = dataclasses.replace(wam, flow=dataclasses.replace(wam.flow, video_shift=1.0))
-    art = InputArtifact("wam", "wam-id", "checkpoint", "train_wam", 3, "digest", "/store/wam", {})
+    art = "input wam (train_wam:v3, /store/wam)"
 
     class Net:
         def __init__(self, c):

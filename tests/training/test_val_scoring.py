@@ -89,13 +89,13 @@ def test_the_ego_token_reads_standardised_inputs_and_the_statistics_travel_with_
 
 
 def test_stage_three_refuses_a_branch_trained_with_other_ego_statistics(cache_dir, tmp_path):
-    from stages.train_coord import check_ego_stats
+    from model.branches import check_ego_stats
     from stages.training_common import open_cache, train_ego_statistics
 
     stats = train_ego_statistics(open_cache(artifact("cache", "latent-cache", cache_dir), model.get_config("tiny")))
     vla = model.build("tiny", variant="vla-only", seed=0)
     vla.set_ego_stats(*stats)
-    art = artifact("vla", "checkpoint", tmp_path)
+    art = f"input vla (train_vla:v1, {tmp_path})"
     check_ego_stats(vla, "vla", art, stats, cache_dir)  # trained on this cache: accepted
     vla.set_ego_stats(stats[0] + 0.5, stats[1])
     with pytest.raises(UserError, match=r"input vla .*ego statistics differ .*by up to 0\.5.*another cache") as err:
