@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-PACKAGES = ("base", "artifacts", "pipeline", "model", "training", "drive", "stages", "ops")
+PACKAGES = ("base", "artifacts", "pipeline", "model", "training", "drive", "tasks", "stages", "ops")
 # Every package whose modules are nodes of the graph: the project's, and its tests.
 SCANNED = (*PACKAGES, "tests")
 
@@ -32,8 +32,10 @@ ALLOWED: dict[str, set[str]] = {
     "drive": set(),
 }
 DOMAIN = {"model", "drive.logs", "drive.world", "drive.navsim", "drive.cache", "drive.pdm", "drive.report"}
-ALLOWED["stages"] = {"base", "artifacts", "pipeline", "training", *DOMAIN}
-ALLOWED["ops"] = {"base", "artifacts", "pipeline", "training", "stages", *DOMAIN}
+# The joins of the domain (training tasks, params, planning) above every library.
+ALLOWED["tasks"] = {"base", "artifacts", "pipeline", "training", *DOMAIN}
+ALLOWED["stages"] = {"base", "artifacts", "pipeline", "training", "tasks", *DOMAIN}
+ALLOWED["ops"] = {"base", "artifacts", "pipeline", "training", "tasks", "stages", *DOMAIN}
 ALLOWED["tests"] = set(ALLOWED)  # the tests may import everything
 
 # The only modules of tests/ a package may import: ops/ benchmarks that build their input
