@@ -131,7 +131,7 @@ def train_config(p: dict[str, Any]):
 
 def main(ctx: StageContext, wrap_task: Callable[[Any], Any] | None = None) -> dict:
     """Train; `wrap_task` (tests) receives the TrainTask and returns the one to train."""
-    from stages.train_env import run_env
+    from tasks.env import run_env
     from training.loop import train
 
     ctx.params = PROGRAM.resolve_params(ctx.params, f"stage {ctx.stage}.params")

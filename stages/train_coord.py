@@ -20,8 +20,8 @@ Outputs as in train_wam.
 from __future__ import annotations
 
 from pipeline.program import Input, Param, Program, StageContext
-from stages.training_common import WrapTask
-from stages.training_params import common_params, metric_cache_input, model_fields, scoring_params
+from tasks.params import common_params, metric_cache_input, model_fields, scoring_params
+from tasks.run import WrapTask
 
 PROGRAM = Program(
     name="train_coord",
@@ -54,29 +54,9 @@ PROGRAM = Program(
     doc="Stage 3: load both branch checkpoints, freeze them, train CAB + CIF + decoder on L_fuse.",
 )
 
-BRANCHES = (("wam", "wam-only", "video"), ("vla", "vla-only", "vlm"))
-
-
-def _where(artifact, name: str) -> str:
-    return f"input {name} ({artifact.stage}:v{artifact.version}, {artifact.path})"
-
-
-def load_branch(artifact, name: str, want_variant: str, config_name: str):
-    """The branch model of an input artifact, checked against what stage 3 needs."""
-    from base.errors import UserError
-    from model.persist import load_model, read_model_json
-
-    meta = read_model_json(artifact)
-    where = _where(artifact, name)
-    if meta["variant"] != want_variant:
-        raise UserError(f"{where}: model variant is {meta['variant']!r}, stage 3 needs {want_variant!r}")
-    if meta["config"] != config_name:
-        raise UserError(f"{where}: model config is {meta['config']!r}, this stage trains {config_name!r}")
-    return meta, load_model(artifact)
-
 
 def _config(p: dict):
-    from stages.training_params import stage_config
+    from tasks.params import stage_config
 
     return stage_config(p, p["variant"])
 
@@ -88,11 +68,11 @@ def reads_samples(p: dict):
 
 def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
     import model
-    from base.errors import UserError
-    from model.branches import check_action_stats, check_branch_fields, check_ego_stats, check_ego_token
     from model.freeze import trainable_parameters
-    from stages.training_common import StagePlan, open_cache, run_stage, train_action_statistics, train_ego_statistics
-    from stages.training_params import check_params
+    from tasks.brainwam import StagePlan, run_stage
+    from tasks.cache_data import open_cache, train_action_statistics, train_ego_statistics
+    from tasks.coordination import BRANCHES, load_branch_weights, load_branches
+    from tasks.params import check_params
 
     p = ctx.params
     check_params(p, ctx.stage)
@@ -101,16 +81,7 @@ def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
     cache = open_cache(ctx.inputs["cache"], cfg)
     ego_stats = train_ego_statistics(cache)
     action_std = train_action_statistics(cache, cfg)
-    branches = {}
-    for name, variant, attr in BRANCHES:
-        meta, net = load_branch(ctx.inputs[name], name, variant, p["model"])
-        if p["variant"] != "tri-mot":
-            where = _where(ctx.inputs[name], name)
-            check_ego_token(net, name, where, p["ego_token"])
-            check_branch_fields(net, name, where, cfg)
-            check_ego_stats(net, name, where, ego_stats, ctx.inputs["cache"].path)
-            check_action_stats(net, name, where, action_std, ctx.inputs["cache"].path)
-        branches[name] = (meta, getattr(net, attr).state_dict())
+    branches = load_branches(ctx.inputs, p, cfg, ego_stats, action_std)
     video = branches["wam"][0]["build"].get("pretrained_video")
     vlm = branches["vla"][0]["build"].get("pretrained_vlm")
     build_kwargs = {"seed": ctx.seed, "pretrained_video": video, "pretrained_vlm": vlm}
@@ -120,21 +91,7 @@ def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
 
     def build_net():
         net = replica()
-        for name, _, attr in BRANCHES:
-            target = getattr(net, attr)
-            source = branches[name][1]
-            if p["variant"] == "tri-mot":
-                # Tri-MoT's branches are the backbones alone: take those tensors, not the experts'.
-                source = {k: v for k, v in source.items() if k in target.state_dict()}
-            try:
-                target.load_state_dict(source, strict=True)
-            except RuntimeError as exc:
-                first = str(exc).strip().splitlines()
-                detail = first[1].strip() if len(first) > 1 else first[0]
-                raise UserError(
-                    f"input {name} ({ctx.inputs[name].path}): its {attr} weights do not fit "
-                    f"the {p['variant']} model: {detail}"
-                ) from None
+        load_branch_weights(net, branches, p["variant"], ctx.inputs)
         return net
 
     def prepare(net) -> list[str]:

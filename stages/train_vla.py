@@ -9,8 +9,8 @@ in train_wam (val plans, having no video branch, take no video steps).
 from __future__ import annotations
 
 from pipeline.program import Input, Param, Program, StageContext, need_folder
-from stages.training_common import WrapTask
-from stages.training_params import common_params, metric_cache_input, model_fields, scoring_params
+from tasks.params import common_params, metric_cache_input, model_fields, scoring_params
+from tasks.run import WrapTask
 
 PROGRAM = Program(
     name="train_vla",
@@ -40,12 +40,12 @@ PROGRAM = Program(
 
 def reads_samples(p: dict):
     """The sample contract this stage reads from its cache (and its exported model reads)."""
-    from stages.training_params import stage_config
+    from tasks.params import stage_config
 
     return stage_config(p, "vla-only").data
 
 
 def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
-    from stages.training_common import run_branch_stage
+    from tasks.brainwam import run_branch_stage
 
     return run_branch_stage(ctx, stage="vla", variant="vla-only", pretrained_key="pretrained_vlm", wrap_task=wrap_task)

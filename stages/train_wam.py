@@ -13,8 +13,8 @@ learning_curve.png); the DCP training state lives in the checkpoints.
 from __future__ import annotations
 
 from pipeline.program import Input, Param, Program, StageContext, need_folder
-from stages.training_common import WrapTask
-from stages.training_params import common_params, metric_cache_input, model_fields, scoring_params
+from tasks.params import common_params, metric_cache_input, model_fields, scoring_params
+from tasks.run import WrapTask
 
 PROGRAM = Program(
     name="train_wam",
@@ -47,13 +47,13 @@ PROGRAM = Program(
 
 def reads_samples(p: dict):
     """The sample contract this stage reads from its cache (and its exported model reads)."""
-    from stages.training_params import stage_config
+    from tasks.params import stage_config
 
     return stage_config(p, "wam-only").data
 
 
 def main(ctx: StageContext, wrap_task: WrapTask | None = None) -> dict:
-    from stages.training_common import run_branch_stage
+    from tasks.brainwam import run_branch_stage
 
     return run_branch_stage(
         ctx, stage="wam", variant="wam-only", pretrained_key="pretrained_video", wrap_task=wrap_task

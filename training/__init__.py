@@ -16,5 +16,5 @@
 
 It imports base, artifacts, torch and third-party packages only: nothing of the
 pipeline, the model or the driving data.  A stage program builds its RunEnv from its
-StageContext (`stages/train_env.py`).
+StageContext (`tasks/env.py`).
 """

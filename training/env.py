@@ -1,7 +1,7 @@
 """What the training loop needs of the process it runs in: `RunEnv`.
 
 The loop knows nothing of the pipeline that starts it.  A stage program builds its
-RunEnv from its StageContext (`stages/train_env.py`) and calls `train(env, config,
+RunEnv from its StageContext (`tasks/env.py`) and calls `train(env, config,
 task)`; a test or a script can build one directly.
 """
 

@@ -220,9 +220,10 @@ def overhead(cache_dir: Path, batch_size: int, steps: tuple[int, int], pairs: in
     from model.objective import freeze_unreached, make_objective
     from pipeline.program import StageContext
     from stages import train_coord
-    from stages.train_env import run_env
-    from stages.training_common import CacheSource, StagePlan, stage_task
-    from stages.training_params import train_config
+    from tasks.brainwam import StagePlan, stage_task
+    from tasks.cache_data import CacheSource
+    from tasks.env import run_env
+    from tasks.params import train_config
     from training.loop import train
     from training.optim import build_optimizer
     from training.validation import Validator, ValLog
@@ -319,7 +320,7 @@ def overhead(cache_dir: Path, batch_size: int, steps: tuple[int, int], pairs: in
 
 def per_stage(cache_dir: Path, batch_size: int, steps: int) -> dict:
     from drive.cache.store import LatentCache
-    from stages.training_common import CacheSource
+    from tasks.cache_data import CacheSource
 
     out = {}
     for name, stage, mode in (

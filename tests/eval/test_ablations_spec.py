@@ -111,7 +111,7 @@ def test_the_lambda_row_differs_from_brainwam_in_its_wam_branch_lambda_alone(spe
     """λ = 0.5 is a model config field the spec sets (no code): one stage 1 per seed with
     it, one stage 3 and one eval over that branch; the VLA branch and the rest shared."""
     from pipeline.bind import bind
-    from stages.training_params import stage_config
+    from tasks.params import stage_config
 
     bound = bind(spec)
     for s in SEEDS:

@@ -138,7 +138,7 @@ def test_the_writers_image_size_changed_fails(monkeypatch):
 
 
 def test_the_readers_image_size_changed_fails(monkeypatch):
-    import stages.training_params as training_params
+    import tasks.params as training_params
 
     original = training_params.stage_config
 

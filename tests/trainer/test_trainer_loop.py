@@ -15,7 +15,7 @@ from base.errors import UserError
 from base.seeds import derive_seed
 from pipeline.program import EXIT_HALTED, EXIT_PREEMPTED, InputArtifact
 from stages import smoke_train
-from stages.train_env import run_env
+from tasks.env import run_env
 from training.config import DataSpec, TrainConfig
 from training.data import ShuffledSource
 from training.loop import train

@@ -11,7 +11,7 @@ from pipeline.bind import bind
 from pipeline.plan import fingerprint, result_params
 from pipeline.program import load_program
 from pipeline.spec import load_spec
-from stages.training_params import stage_config
+from tasks.params import stage_config
 from tests.pipeline.test_spec import one_line_error
 
 LAMBDA = "model.flow.lambda_pred"

@@ -92,7 +92,7 @@ def test_after_stage_three_every_frozen_tensor_equals_its_branch_checkpoint(engi
     import model
     from model import param_counts
     from pipeline.program import InputArtifact
-    from stages.training_common import open_cache, train_action_statistics, train_ego_statistics
+    from tasks.cache_data import open_cache, train_action_statistics, train_ego_statistics
 
     final = load_file(str(engine_run.path("coord") / "model.safetensors"))
     wam = load_file(str(engine_run.path("wam") / "model.safetensors"))

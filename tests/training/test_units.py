@@ -33,7 +33,7 @@ def test_lr_warms_up_linearly_then_decays_by_cosine_to_the_floor():
 
 def test_stage_params_become_adamw_and_schedule_configs_with_no_decay_groups():
     import stages.train_vla as vla
-    from stages.training_params import train_config
+    from tasks.params import train_config
     from training.optim import AdamW, Constant, WarmupCosine, build_optimizer, build_schedule
 
     p = vla.PROGRAM.resolve_params({**PARAMS, "weight_decay": 0.05, "adam_beta2": 0.95}, "t")
@@ -113,7 +113,7 @@ def test_the_multi_tensor_adamw_makes_the_per_tensor_loop_s_bits():
 
 
 def test_data_position_follows_the_sample_count_across_world_sizes(cache_dir):
-    from stages.training_common import CacheSource
+    from tasks.cache_data import CacheSource
 
     two = [CacheSource(cache_dir, 4, seed=1, rank=r, world_size=2) for r in range(2)]
     for _ in range(5):  # crosses an epoch boundary (3 global batches of 4 per epoch)
@@ -178,7 +178,7 @@ def test_nan_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint(cache_d
 
 
 def test_stage_three_refuses_a_branch_of_the_wrong_kind(engine_run):
-    from stages.train_coord import load_branch
+    from tasks.coordination import load_branch
 
     wam = engine_run.final("wam")
     art = InputArtifact(
@@ -193,7 +193,7 @@ def test_stage_three_refuses_a_branch_of_the_wrong_kind(engine_run):
 
 def test_a_cache_for_another_model_config_is_refused_in_one_line(cache_dir):
     import model
-    from stages.training_common import open_cache
+    from tasks.cache_data import open_cache
 
     with pytest.raises(UserError, match="does not fit model config 'small'") as err:
         open_cache(artifact("cache", "latent-cache", cache_dir), model.get_config("small"))

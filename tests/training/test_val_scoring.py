@@ -90,7 +90,7 @@ def test_the_ego_token_reads_standardised_inputs_and_the_statistics_travel_with_
 
 def test_stage_three_refuses_a_branch_trained_with_other_ego_statistics(cache_dir, tmp_path):
     from model.branches import check_ego_stats
-    from stages.training_common import open_cache, train_ego_statistics
+    from tasks.cache_data import open_cache, train_ego_statistics
 
     stats = train_ego_statistics(open_cache(artifact("cache", "latent-cache", cache_dir), model.get_config("tiny")))
     vla = model.build("tiny", variant="vla-only", seed=0)

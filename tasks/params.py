@@ -1,4 +1,4 @@
-"""The params every BrainWAM training stage declares, and what they become.
+"""The params every training stage declares, and the configs they become.
 
 * `common_params` — the recipe (AdamW, the schedule of `training.optim.SCHEDULES`),
   cadence and switches every training stage declares; `check_params` their ranges;
