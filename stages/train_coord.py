@@ -20,7 +20,7 @@ Outputs as in train_wam.
 from __future__ import annotations
 
 from pipeline.program import Input, Param, Program, StageContext
-from tasks.params import common_params, metric_cache_input, model_fields, scoring_params
+from tasks.params import common_params, ego_token_param, metric_cache_input, model_fields, scoring_params
 from tasks.run import WrapTask
 
 PROGRAM = Program(
@@ -40,13 +40,7 @@ PROGRAM = Program(
         "variant": Param(
             str, "brainwam", "model variant trained in stage 3", choices=("brainwam", "cab-only", "cif-only", "tri-mot")
         ),
-        "ego_token": Param(
-            str,
-            "vla",
-            "which action experts carry the ego-state token E: vla (the VLA "
-            "expert only, the paper) or both (the WAM expert too)",
-            choices=("vla", "both"),
-        ),
+        **ego_token_param(),
         "mode": Param(
             str, "frozen", "frozen: only CAB, fusion and decoder train; full: everything", choices=("frozen", "full")
         ),

@@ -13,7 +13,7 @@ learning_curve.png); the DCP training state lives in the checkpoints.
 from __future__ import annotations
 
 from pipeline.program import Input, Param, Program, StageContext, need_folder
-from tasks.params import common_params, metric_cache_input, model_fields, scoring_params
+from tasks.params import common_params, ego_token_param, metric_cache_input, model_fields, scoring_params
 from tasks.run import WrapTask
 
 PROGRAM = Program(
@@ -31,13 +31,7 @@ PROGRAM = Program(
             "the model this stage trains: the WAM branch alone (also the paper's wam-only row)",
             choices=("wam-only",),
         ),
-        "ego_token": Param(
-            str,
-            "vla",
-            "which action experts carry the ego-state token E: vla (the VLA "
-            "expert only, the paper) or both (the WAM expert too)",
-            choices=("vla", "both"),
-        ),
+        **ego_token_param(),
         "pretrained_video": Param(str, "", "diffusers Wan2.2-TI2V-5B folder to start from; empty: random init"),
     },
     doc="Stage 1: train the WAM branch (L_vid + lambda * L_pred) on the latent cache.",

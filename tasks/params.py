@@ -129,6 +129,19 @@ def scoring_params(video_steps: int | None = 2) -> dict[str, Param]:
     return params
 
 
+def ego_token_param() -> dict[str, Param]:
+    """Which action experts carry the ego-state token: a stage whose model has a WAM expert."""
+    return {
+        "ego_token": Param(
+            str,
+            "vla",
+            "which action experts carry the ego-state token E: vla (the VLA "
+            "expert only, the paper) or both (the WAM expert too)",
+            choices=("vla", "both"),
+        )
+    }
+
+
 MODEL_FIELDS = "model"  # `model.flow.lambda_pred`: a field of the ModelConfig the stage trains
 
 
