@@ -16,7 +16,7 @@ from training.optim import AdamW, Constant, Schedule
 
 @dataclass
 class TrainConfig:
-    """What a program sets of the loop; `validate` checks it before anything is built."""
+    """What a program sets of the loop; `check` checks it before anything is built."""
 
     steps: int
     optimizer: AdamW = field(default_factory=AdamW)
