@@ -15,7 +15,7 @@ two world sizes take turns, interleaved (base/timing.paired: 1 2, 2 1, 1 2, ...)
 `--warmup` untimed rounds: "1 rank" is rank 0 planning and scoring every scene alone (as
 eval_async does with world size 1) while rank 1 waits; "2 ranks" is the stage's own
 dealing, batches of `--batch-size` scenes round-robin, plans and scores summed across the
-ranks. Planning is stages.eval_async.plan_scenes (video steps 0..3, the `tiny` spec's),
+ranks. Planning is tasks.planning.plan_scenes (video steps 0..3, the `tiny` spec's),
 scoring drive.report.score.score_scenes, each timed on rank 0 (for 2 ranks, until both
 ranks hold every result). One intra-op thread per rank (torchrun's default for 2 ranks).
 Process start-up (imports, model load) is left out: on a loaded 2-core machine it takes
@@ -72,13 +72,13 @@ def main(ctx: StageContext) -> dict:
     import numpy as np
     import torch
 
-    import stages.eval_async as ev
     from base.ranks import Ranks
     from base.timing import paired
     from drive.cache.store import LatentCache
     from drive.pdm.metric_cache import MetricCache
     from drive.report.score import BASELINES, score_scenes
     from model.persist import load_model
+    from tasks.planning import plan_batches, plan_scenes, select_scenes
 
     if ctx.world_size != 2:
         raise RuntimeError(f"{WORKER}: runs on 2 ranks, got {ctx.world_size}")
@@ -87,8 +87,8 @@ def main(ctx: StageContext) -> dict:
     net = load_model(ctx.inputs["model"].path, device=device)
     metric = MetricCache(ctx.inputs["metric_cache"].path)
     latent = LatentCache.open(ctx.inputs["latent_cache"].path)
-    scenes, rows = ev.select_scenes(metric, latent, "all", 0)
-    rounds = ev.plan_batches(scenes, p["batch_size"], False)
+    scenes, rows = select_scenes(metric, latent, "all", 0)
+    rounds = plan_batches(scenes, p["batch_size"], False)
     flat = [idx for groups in rounds for idx in groups]
     ks = VIDEO_STEPS
     methods = [("brainwam", k) for k in ks] + [(b, None) for b in BASELINES]
@@ -98,7 +98,7 @@ def main(ctx: StageContext) -> dict:
 
     def plan_and_score(world: str, rank: int, ranks: Ranks) -> None:
         t0 = time.perf_counter()
-        plans = ev.plan_scenes(
+        plans = plan_scenes(
             net, latent, scenes, rows, rounds, rank, ranks, ks, ACTION_STEPS, True, ctx.seed, device, "float32"
         )
         t1 = time.perf_counter()

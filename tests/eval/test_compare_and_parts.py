@@ -10,11 +10,12 @@ import pytest
 
 import stages.compare_reports as cr
 from base.errors import UserError
+from drive.report.eval_report import pick_plot_scenes
 from drive.report.metrics import SCORE_KEYS, V1_KEYS, V2_KEYS, flat_row, mean_rows
 from drive.report.score import link_previous
 from drive.report.summary import build_report, json_safe, read_report, scene_matrix
 from drive.report.tables import paper_tables, pct
-from stages.eval_async import batches, pick_plot_scenes
+from tasks.planning import batches
 from tests.eval.conftest import artifact, make_ctx
 
 

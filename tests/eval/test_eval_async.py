@@ -12,6 +12,7 @@ import stages.eval_async as ev
 from base.errors import UserError
 from drive.report.metrics import SCORE_KEYS
 from drive.report.summary import read_report
+from tasks.planning import plan_batches, waves
 from tests.eval.conftest import EVAL_KS as KS
 from tests.eval.conftest import LOGS, eval_inputs, make_ctx
 
@@ -217,9 +218,9 @@ def test_waves_put_every_scene_after_its_previous_frame():
         EvalScene("b1", "b", 0.5, "b0"),
         EvalScene("b5", "b", 3.0),
     ]
-    assert ev.waves(scenes) == [[0, 3, 5], [1, 4], [2]]
-    assert ev.plan_batches(scenes, 2, warm=True) == [[[0, 3], [5]], [[1, 4]], [[2]]]
-    assert ev.plan_batches(scenes, 4, warm=False) == [[[0, 1, 2, 3], [4, 5]]]
+    assert waves(scenes) == [[0, 3, 5], [1, 4], [2]]
+    assert plan_batches(scenes, 2, warm=True) == [[[0, 3], [5]], [[1, 4]], [[2]]]
+    assert plan_batches(scenes, 4, warm=False) == [[[0, 1, 2, 3], [4, 5]]]
 
 
 def test_warm_start_steps_are_checked(eval_data, tmp_path):

@@ -84,7 +84,7 @@ def test_the_packages_code_versions_follow_are_the_sites():
 
     # Declared in pyproject.toml's brainwam.packages; stale install metadata shows up here.
     declared = set(site.declared(site.PACKAGES).values())
-    assert declared == {"stages", "artifacts", "model", "training", "drive", "ops", "base"}
+    assert declared == {"stages", "tasks", "artifacts", "model", "training", "drive", "ops", "base"}
     assert {p: codeversion.declared_roots()[p] for p in declared} == {p: PROJECT_ROOT for p in declared}
     assert not hasattr(codeversion, "PROJECT_PACKAGES")  # pipeline/ names none of them
 

@@ -21,6 +21,7 @@ from base.seeds import derive_seed
 from model.ego_mlp import EgoMLPConfig, EgoStatusMLP, build_ego_mlp
 from model.persist import EGO_MLP, MODEL_JSON, ego_mlp_config, load_model, read_model_json, save_ego_mlp
 from model.standardise import MIN_STD
+from tasks.planning import draw_seed, mean_plan, plan_batches, plan_scenes, select_scenes
 from tests.eval.conftest import eval_data, eval_inputs, make_ctx  # noqa: F401  (eval_data: a fixture)
 
 from .conftest import engine_env, toml_table
@@ -258,7 +259,7 @@ def test_eval_scores_the_ego_mlp_beside_the_baselines(eval_data, tmp_path):  # n
 
     # The scores are those of the MLP's own plans (planned and scored here, apart).
     metric, latent = MetricCache(eval_data.metric), LatentCache.open(eval_data.latent)
-    scenes, cache_rows = ev.select_scenes(metric, latent, "all", 4)
+    scenes, cache_rows = select_scenes(metric, latent, "all", 4)
     # One batch of the 4 scenes, as main planned them (batch_size 4): the same float32 bits.
     batch = latent.gather(torch.tensor(cache_rows), ("ego_status", "ego_history"))
     own = net.plan(batch)["trajectory"].double().numpy()
@@ -317,13 +318,13 @@ def planning(data):
     from drive.pdm.metric_cache import MetricCache
 
     latent = LatentCache.open(data.latent)
-    scenes, rows = ev.select_scenes(MetricCache(data.metric), latent, "all", 4)
+    scenes, rows = select_scenes(MetricCache(data.metric), latent, "all", 4)
     net = load_model(data.model)
-    rounds = ev.plan_batches(scenes, 2, warm=False)
+    rounds = plan_batches(scenes, 2, warm=False)
 
     def plan(seed=0, ranks=None, rank=0, **kw):
         ranks = ranks or OneRankOf(1)
-        return ev.plan_scenes(
+        return plan_scenes(
             net, latent, scenes, rows, rounds, rank, ranks, [0, 1], 2, True, seed, "cpu", "float32", **kw
         )
 
@@ -362,7 +363,7 @@ def test_draws_average_plans_from_seed_batch_and_draw_whatever_the_rank_count(ev
     net, latent, rows, rounds, plan = planning(eval_data)
     (groups,) = rounds
     # One draw is the stream eval has always used: (seed, batch index).
-    assert all(ev.draw_seed(7, b, 0) == derive_seed(7, "eval_async", b) for b in range(len(groups)))
+    assert all(draw_seed(7, b, 0) == derive_seed(7, "eval_async", b) for b in range(len(groups)))
     three = plan(seed=7, draws=3)
     want = np.zeros_like(three)
     for b, idx in enumerate(groups):
@@ -374,7 +375,7 @@ def test_draws_average_plans_from_seed_batch_and_draw_whatever_the_rank_count(ev
                         batch,
                         video_steps=k,
                         action_steps=2,
-                        generator=torch.Generator().manual_seed(ev.draw_seed(7, b, d)),
+                        generator=torch.Generator().manual_seed(draw_seed(7, b, d)),
                     )["trajectory"]
                     .double()
                     .numpy()
@@ -394,7 +395,7 @@ def test_the_mean_of_headings_is_taken_on_the_circle():
     plans = np.zeros((2, 1, 8, 3))
     plans[0, ..., 0], plans[1, ..., 0] = 1.0, 3.0
     plans[0, ..., 2], plans[1, ..., 2] = math.pi - 0.1, -math.pi + 0.1  # both nearly backwards
-    mean = ev.mean_plan(plans)
+    mean = mean_plan(plans)
     assert np.array_equal(mean[..., 0], np.full((1, 8), 2.0))
     np.testing.assert_allclose(np.abs(mean[..., 2]), math.pi, rtol=0, atol=1e-12)
-    assert np.array_equal(ev.mean_plan(plans[:1]), plans[0])
+    assert np.array_equal(mean_plan(plans[:1]), plans[0])
