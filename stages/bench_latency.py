@@ -22,20 +22,12 @@ setting's backbone passes. On a GPU the clock is read after `torch.cuda.synchron
 
 Only rank 0 measures (a latency is one process's figure). Artifact: latency.json,
 latency.md (the paper's "video steps / latency / PDMS / EPDMS" table when an eval report
-is given), latency_vs_score.png.
-
-Also a benchmark script: `python -m stages.bench_latency --config small` builds a
-random-weight model and prints the table.
+is given), latency_vs_score.png.  The same measurement on a random-weight model, outside
+a pipeline run, is the benchmark script ops/bench/bench_latency.py.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
-
-from base.sample import CONFIG_NAMES
-from base.timing import MIN_PAIRS
 from model.latency import BenchConfig, benchmark, setting_name
 from pipeline.program import Input, Param, Program, StageContext
 
@@ -128,57 +120,3 @@ def main(ctx: StageContext) -> dict:
         if row["cache"]:
             summary[f"{tag}/over_recomputed"] = row["vs_other_cache"]["median"]
     return json_safe(summary)
-
-
-def cli(argv: list[str] | None = None) -> int:
-    """Benchmark a random-weight model of a named config and print the table (and JSON)."""
-    import tempfile
-    from pathlib import Path
-
-    import torch
-
-    import model as model_pkg
-    from base.device import pick_device
-
-    ap = argparse.ArgumentParser(prog="python -m stages.bench_latency")
-    ap.add_argument("--config", default="small", choices=CONFIG_NAMES)
-    ap.add_argument("--variant", default="brainwam")
-    ap.add_argument("--video-steps", default="0,1,2,3")
-    ap.add_argument("--action-steps", type=int, default=3)
-    ap.add_argument("--joint-steps", type=int, default=10)
-    ap.add_argument("--batch-size", type=int, default=1)
-    ap.add_argument("--warmup", type=int, default=3, help="untimed interleaved rounds")
-    ap.add_argument("--repeats", type=int, default=MIN_PAIRS, help="timed interleaved rounds (pairs)")
-    ap.add_argument("--device", default="auto")
-    ap.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
-    ap.add_argument("--threads", type=int, default=0)
-    ap.add_argument("--report", help="an eval report folder or report.json to join")
-    ap.add_argument("--out", help="folder for latency.json/.md/.png (default: a temporary one)")
-    ap.add_argument("--json", action="store_true")
-    args = ap.parse_args(argv)
-    from base.errors import UserError
-    from drive.report.summary import read_report
-
-    try:
-        if args.threads:
-            torch.set_num_threads(args.threads)
-        device = pick_device(args.device, 0, "--device")
-        ks = tuple(int(k) for k in args.video_steps.split(",") if k.strip())
-        cfg = BenchConfig(
-            ks, args.action_steps, True, args.joint_steps, args.batch_size, args.warmup, args.repeats, args.dtype
-        )
-        net = model_pkg.build(args.config, variant=args.variant, seed=0, device=device)
-        report = read_report(args.report) if args.report else None
-        bench = benchmark(net, cfg, device)
-        out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-latency-"))
-        md = write_outputs(out, bench, report)
-    except UserError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(json.dumps(bench, indent=2) if args.json else md)
-    print(f"written: {out}", file=sys.stderr)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(cli())

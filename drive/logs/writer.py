@@ -69,7 +69,9 @@ class LogWriter:
         self.json(L.FRAME_TOKEN_TOPIC, "brainwam.FrameToken", {"timestamp_ns": int(t_ns), "token": token}, t_ns)
 
     def json(self, topic: str, schema: str, obj: dict, t_ns: int) -> None:
-        cid = self._channel(topic, schema, "jsonschema", schema_bytes(schema), "json")
+        cid = self._channels.get(topic)
+        if cid is None:  # the schema's bytes are built once per log, not per message
+            cid = self._channel(topic, schema, "jsonschema", schema_bytes(schema), "json")
         data = json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
         self._w.add_message(channel_id=cid, log_time=int(t_ns), publish_time=int(t_ns), data=data)
 

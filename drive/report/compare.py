@@ -11,7 +11,6 @@ the reports and writes what `compare` and `comparison_markdown` return.
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from dataclasses import dataclass
@@ -56,15 +55,11 @@ def read_scene_scores(path: Path, where: str) -> dict[tuple[str, int | None], di
     integer or null video_steps, and numbers or null for the headline scores; other
     columns may come and go between report versions (a missing score reads as NaN)."""
     from base.errors import UserError
+    from drive.report.jsonfile import read_json
     from drive.report.metrics import SCORE_KEYS
 
     file = path / "scenes.json"
-    try:
-        data = json.loads(file.read_text())
-    except FileNotFoundError:
-        raise UserError(f"compare_reports: {where}: {file}: missing (the intervals need per-scene scores)") from None
-    except (ValueError, UnicodeDecodeError) as e:
-        raise UserError(f"compare_reports: {where}: {file}: not valid JSON ({str(e).splitlines()[0]})") from None
+    data = read_json(file, f"compare_reports: {where}: {file}", "missing (the intervals need per-scene scores)")
     records = data.get("records") if isinstance(data, dict) else None
     if not isinstance(records, list):
         raise UserError(f"compare_reports: {where}: {file}: key 'records' missing or not a list")

@@ -27,7 +27,6 @@ intervals, no subsets) are still read.  Sub-metric keys are listed in `drive.rep
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -37,6 +36,7 @@ import numpy as np
 
 from base.errors import UserError
 from drive.report.filter import CAMERA_EVENTS, THRESHOLD, FilterResult, event_mask, event_names, navsim_filter
+from drive.report.jsonfile import read_json
 from drive.report.metrics import HEADLINE_KEYS, SCORE_KEYS, V1_KEYS, V2_KEYS, mean_rows
 from drive.report.score import BASELINES, Method
 from drive.report.stats import DRAWS, LEVEL, bootstrap, paired_difference
@@ -316,12 +316,7 @@ def read_report(path: str | Path) -> dict:
     path = Path(path)
     if path.is_dir():
         path = path / REPORT_JSON
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise UserError(f"{path}: no such report") from None
-    except (ValueError, UnicodeDecodeError) as e:
-        raise UserError(f"{path}: not valid JSON ({str(e).splitlines()[0]})") from None
+    data = read_json(path, str(path), "no such report")
     if not isinstance(data, dict) or data.get("format") != FORMAT or data.get("version") not in READABLE:
         raise UserError(f"{path}: not a {FORMAT} report of version {' or '.join(map(str, READABLE))}")
     version = data["version"]

@@ -1,5 +1,6 @@
 """bench_latency: timed settings, backbone pass counts, paired ratios, floors, FLOPs, the
-joined table, the plot.  Nothing here asserts a duration: only how the figures are made."""
+joined table, the plot; the benchmark script (ops/bench/bench_latency.py) writes the
+stage's outputs.  Nothing here asserts a duration: only how the figures are made."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import stages.bench_latency as bl
 from base.errors import UserError
 from drive.report.latency import table_lines
 from drive.report.summary import read_report
+from ops.bench import bench_latency as script
 from tests.eval.conftest import artifact, make_ctx
 
 KS = [0, 1, 3]
@@ -230,3 +232,28 @@ def test_percentile_interpolates():
     assert latency.percentile([4.0, 1.0, 3.0, 2.0], 50) == 2.5
     assert latency.percentile([1.0, 2.0, 3.0, 4.0, 5.0], 90) == pytest.approx(4.6)
     assert latency.percentile([7.0], 90) == 7.0
+
+
+def test_the_script_times_a_random_weight_model_and_writes_the_stage_outputs(eval_report, tmp_path, capsys):
+    import torch
+
+    report_dir, _ = eval_report
+    args = ["--config", "tiny", "--video-steps", "0", "--joint-steps", "1", "--warmup", "0", "--repeats", "1"]
+    threads = torch.get_num_threads()
+    try:
+        rc = script.main([*args, "--threads", "1", "--report", str(report_dir), "--out", str(tmp_path)])
+    finally:
+        torch.set_num_threads(threads)  # the script sets it for its whole process
+    out, err = capsys.readouterr()
+    assert rc == 0 and err.strip() == f"written: {tmp_path}"
+    assert out.strip() == (tmp_path / "latency.md").read_text().strip() and "| async | 0 |" in out
+    data = json.loads((tmp_path / "latency.json").read_text())
+    assert [(r["schedule"], r["video_steps"], r["cache"]) for r in data["rows"]] == [
+        ("async", 0, True),
+        ("async", 0, False),
+        ("joint", 1, True),
+        ("joint", 1, False),
+    ]
+    assert (tmp_path / "latency_vs_score.png").read_bytes()[:4] == b"\x89PNG"
+    assert script.main([*args, "--report", str(tmp_path / "none")]) == 2
+    assert "no such report" in capsys.readouterr().err
