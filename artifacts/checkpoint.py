@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from artifacts.atomic import NO_SPACE, disk_full, fsync_dir, fsync_tree, no_space_errno, write_json
-from base.errors import RunError, UserError
+from base.errors import FieldError, RunError, UserError
 from base.ranks import Ranks, distributed
 
 COMMIT_FILE = "COMMITTED.json"
@@ -274,6 +274,15 @@ class Restored:
         return self.rank_state is None
 
 
+def check_cadence(save_every: int, keep_last: int, root: str = "checkpoint") -> None:
+    """A save every `save_every` (>= 1) steps, `keep_last` (>= 2) kept: the newest folder
+    may still be registering while the next save runs."""
+    if int(save_every) < 1:
+        raise FieldError(root, "save_every", f"must be >= 1, got {save_every}")
+    if int(keep_last) < 2:
+        raise FieldError(root, "keep_last", f"must be >= 2, got {keep_last}")
+
+
 class CheckpointManager:
     """Collective DCP saves every `save_every` steps with atomic commit and retention.
 
@@ -290,11 +299,7 @@ class CheckpointManager:
         registered_by_engine: bool = False,
         log=None,
     ):
-        if int(save_every) < 1:
-            raise UserError(f"checkpoint save_every must be >= 1, got {save_every}")
-        if int(keep_last) < 2:
-            # The newest folder may still be registering while the next save runs.
-            raise UserError(f"checkpoint keep_last must be >= 2, got {keep_last}")
+        check_cadence(save_every, keep_last)
         self.dir = Path(checkpoint_dir)
         self.save_every = int(save_every)
         self.keep_last = int(keep_last)

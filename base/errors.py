@@ -13,6 +13,16 @@ class UserError(Exception):
     exit_code = 2
 
 
+class FieldError(UserError):
+    """A value a config field cannot take: `key`, its dotted path below the config named
+    `root`, and the `problem`.  The message is `root.key: problem`; a caller that knows the
+    field by another name (a stage param) reads `key` and `problem`."""
+
+    def __init__(self, root: str, key: str, problem: str) -> None:
+        super().__init__(f"{root}.{key}: {problem}")
+        self.root, self.key, self.problem = root, key, problem
+
+
 class SpecError(UserError):
     """A pipeline spec that cannot be run as written."""
 

@@ -11,6 +11,7 @@ import dataclasses
 import typing
 from dataclasses import dataclass, field
 
+from base import errors
 from base.errors import UserError
 from base.sample import (
     EGO_STATUS_DIM,
@@ -355,12 +356,11 @@ class FieldKind:
     length: int | None = None
 
 
-class FieldError(UserError):
-    """A value a field cannot take: `key` (dotted, below ModelConfig) and the `problem`."""
+class FieldError(errors.FieldError):
+    """A value a ModelConfig field cannot take: `key` (dotted, below ModelConfig) and the `problem`."""
 
     def __init__(self, key: str, problem: str) -> None:
-        super().__init__(f"model.{key}: {problem}")
-        self.key, self.problem = key, problem
+        super().__init__("model", key, problem)
 
 
 def _kind(hint) -> FieldKind | None:

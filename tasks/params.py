@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from base.errors import UserError
+from base.errors import FieldError, UserError
 from base.sample import CONFIG_NAMES
 from pipeline.program import Input, Param, ParamSpace
 from training.config import TrainConfig
@@ -207,26 +207,36 @@ def metric_cache_input() -> dict[str, Input]:
     }
 
 
+# The common params named otherwise than the TrainConfig field they set (by its path).
+PARAM_OF_FIELD = {
+    "optimizer.lr": "lr",
+    "optimizer.betas[0]": "adam_beta1",
+    "optimizer.betas[1]": "adam_beta2",
+    "optimizer.eps": "adam_eps",
+    "optimizer.weight_decay": "weight_decay",
+    "schedule.warmup": "warmup",
+    "schedule.min_lr_ratio": "min_lr_ratio",
+}
+
+
 def check_params(p: dict[str, Any], stage: str) -> None:
-    """Range checks the types alone cannot express; one line naming the key."""
+    """The ranges of a training stage's params; one line naming the key.  The trainer's
+    settings are checked by `TrainConfig.check` (the one home of those rules), under the
+    names of the params that set them; here only what the loop does not know."""
     where = f"stage {stage}.params"
-    for key in ("steps", "batch_size", "grad_accum", "val_every", "log_every", "save_every"):
+    # A stage's validations are the candidates for its exported weights: it validates
+    # periodically, where the loop alone may validate only at the end (val_every = 0).
+    for key in ("batch_size", "val_every"):
         if p[key] < 1:
             raise UserError(f"{where}.{key}: must be >= 1, got {p[key]}")
-    for key in ("warmup", "val_samples", "score_scenes", "progress_every_s"):
+    for key in ("val_samples", "score_scenes"):
         if p[key] < 0:
             raise UserError(f"{where}.{key}: must be >= 0, got {p[key]}")
-    if not p["lr"] > 0:
-        raise UserError(f"{where}.lr: must be > 0, got {p['lr']}")
-    if not 0.0 <= p["min_lr_ratio"] <= 1.0:
-        raise UserError(f"{where}.min_lr_ratio: must be in [0, 1], got {p['min_lr_ratio']}")
-    if p["weight_decay"] < 0:
-        raise UserError(f"{where}.weight_decay: must be >= 0, got {p['weight_decay']}")
-    for key in ("adam_beta1", "adam_beta2"):
-        if not 0.0 <= p[key] < 1.0:
-            raise UserError(f"{where}.{key}: must be in [0, 1), got {p[key]}")
-    if not p["adam_eps"] > 0:
-        raise UserError(f"{where}.adam_eps: must be > 0, got {p['adam_eps']}")
+    try:
+        train_config(p).check("trainer")
+    except FieldError as exc:
+        field = f"{exc.root}.{exc.key}".removeprefix("trainer.")
+        raise UserError(f"{where}.{PARAM_OF_FIELD.get(field, field)}: {exc.problem}") from None
 
 
 def resolve_sharding(p: dict[str, Any]) -> str:

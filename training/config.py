@@ -10,7 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from base.errors import UserError
+from artifacts.checkpoint import check_cadence
+from base.errors import FieldError
 from training.optim import AdamW, Constant, Schedule
 
 
@@ -30,15 +31,18 @@ class TrainConfig:
     val_every: int = 0  # validate after every N-th step (0: after the last only)
     progress_every_s: float = 5.0  # progress line and progress.json cadence
 
-    def check(self) -> None:
-        """Range checks (the optimizer's and schedule's too); a UserError names the field."""
+    def check(self, root: str = "trainer") -> None:
+        """Every range check of the loop's settings, before anything is built: a FieldError
+        names the field by its path below `root` (`optimizer.lr`, `save_every`)."""
         for name in ("steps", "grad_accum", "log_every"):
             if getattr(self, name) < 1:
-                raise UserError(f"trainer {name} must be >= 1, got {getattr(self, name)}")
-        if self.val_every < 0:
-            raise UserError(f"trainer val_every must be >= 0, got {self.val_every}")
-        self.optimizer.check("trainer optimizer")
-        self.schedule.check("trainer schedule")
+                raise FieldError(root, name, f"must be >= 1, got {getattr(self, name)}")
+        for name in ("val_every", "progress_every_s"):
+            if getattr(self, name) < 0:
+                raise FieldError(root, name, f"must be >= 0, got {getattr(self, name)}")
+        check_cadence(self.save_every, self.keep_last, root)
+        self.optimizer.check(f"{root}.optimizer")
+        self.schedule.check(f"{root}.schedule")
 
 
 @dataclass(frozen=True)

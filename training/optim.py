@@ -3,9 +3,9 @@
 A program's `TrainConfig` holds an optimizer config (`AdamW`) and a schedule config
 (`WarmupCosine`, `Constant`); the trainer calls `build_optimizer` and `build_schedule`
 once, after the model is parallelized.  `OPTIMIZERS` and `SCHEDULES` map a name to its
-config: adding an optimizer is a frozen dataclass with `check(where)` and
-`build(param_groups)` and its entry in `OPTIMIZERS`; adding a schedule is one with
-`factor(k, steps)` and `check(where)` and its entry in `SCHEDULES` (the training stages'
+config: adding an optimizer is a frozen dataclass with `check(root)` (a `FieldError` per
+field out of range) and `build(param_groups)` and its entry in `OPTIMIZERS`; adding a
+schedule is one with `factor(k, steps)` and `check(root)` and its entry in `SCHEDULES` (the training stages'
 `schedule` param offers every entry).
 
 Weight decay applies to matrices (tensors of rank >= 2) only: biases and norm weights
@@ -18,7 +18,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from base.errors import UserError
+from base.errors import FieldError, UserError
 
 
 @dataclass(frozen=True)
@@ -28,15 +28,18 @@ class AdamW:
     eps: float = 1e-8
     weight_decay: float = 0.0
 
-    def check(self, where: str = "optimizer") -> None:
+    def check(self, root: str = "optimizer") -> None:
         if not self.lr > 0:
-            raise UserError(f"{where}.lr: must be > 0, got {self.lr}")
-        if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
-            raise UserError(f"{where}.betas: must be two numbers in [0, 1), got {list(self.betas)}")
+            raise FieldError(root, "lr", f"must be > 0, got {self.lr}")
+        if len(self.betas) != 2:
+            raise FieldError(root, "betas", f"must be two numbers, got {list(self.betas)}")
+        for i, beta in enumerate(self.betas):
+            if not 0.0 <= beta < 1.0:
+                raise FieldError(root, f"betas[{i}]", f"must be in [0, 1), got {beta}")
         if not self.eps > 0:
-            raise UserError(f"{where}.eps: must be > 0, got {self.eps}")
+            raise FieldError(root, "eps", f"must be > 0, got {self.eps}")
         if self.weight_decay < 0:
-            raise UserError(f"{where}.weight_decay: must be >= 0, got {self.weight_decay}")
+            raise FieldError(root, "weight_decay", f"must be >= 0, got {self.weight_decay}")
 
     def build(self, groups: list[dict]):
         import torch
@@ -68,11 +71,11 @@ class WarmupCosine:
         floor = self.min_lr_ratio
         return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * frac))
 
-    def check(self, where: str = "schedule") -> None:
+    def check(self, root: str = "schedule") -> None:
         if self.warmup < 0:
-            raise UserError(f"{where}.warmup: must be >= 0, got {self.warmup}")
+            raise FieldError(root, "warmup", f"must be >= 0, got {self.warmup}")
         if not 0.0 <= self.min_lr_ratio <= 1.0:
-            raise UserError(f"{where}.min_lr_ratio: must be in [0, 1], got {self.min_lr_ratio}")
+            raise FieldError(root, "min_lr_ratio", f"must be in [0, 1], got {self.min_lr_ratio}")
 
 
 @dataclass(frozen=True)
@@ -84,9 +87,9 @@ class Constant:
     def factor(self, k: int, steps: int) -> float:
         return (k + 1) / self.warmup if k < self.warmup else 1.0
 
-    def check(self, where: str = "schedule") -> None:
+    def check(self, root: str = "schedule") -> None:
         if self.warmup < 0:
-            raise UserError(f"{where}.warmup: must be >= 0, got {self.warmup}")
+            raise FieldError(root, "warmup", f"must be >= 0, got {self.warmup}")
 
 
 Schedule = WarmupCosine | Constant

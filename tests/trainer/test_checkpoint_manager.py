@@ -118,7 +118,7 @@ def test_retention_keeps_last_and_deletes_only_after_a_newer_commit(tmp_path):
 
 @pytest.mark.parametrize("keep", [0, 1])
 def test_keep_last_below_two_is_rejected(tmp_path, keep):
-    with pytest.raises(UserError, match="keep_last must be >= 2"):
+    with pytest.raises(UserError, match="keep_last: must be >= 2"):
         CheckpointManager(tmp_path, keep_last=keep)
     with pytest.raises(UserError, match="save_every"):
         CheckpointManager(tmp_path, save_every=0)

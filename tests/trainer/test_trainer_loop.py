@@ -215,9 +215,9 @@ def test_derive_seed_is_stable_and_distinct():
 
 def test_invalid_config_is_refused(tmp_path):
     job = Job(tmp_path)
-    with pytest.raises(UserError, match="grad_accum must be >= 1"):
+    with pytest.raises(UserError, match="grad_accum: must be >= 1"):
         job.run_here({"grad_accum": 0})
-    with pytest.raises(UserError, match="keep_last must be >= 2"):
+    with pytest.raises(UserError, match="keep_last: must be >= 2"):
         job.run_here({"keep_last": 1})
 
 

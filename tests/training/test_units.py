@@ -216,3 +216,32 @@ def test_bad_params_are_one_line_errors(cache_dir, tmp_path):
     )
     with pytest.raises(UserError, match=r"stage vla.params.warmup: must be >= 0, got -1"):
         vla.main(ctx)
+
+
+@pytest.mark.parametrize(
+    ("bad", "line"),
+    [
+        ({"lr": 0.0}, "lr: must be > 0, got 0.0"),
+        ({"adam_beta1": 1.0}, "adam_beta1: must be in [0, 1), got 1.0"),
+        ({"adam_beta2": -0.1}, "adam_beta2: must be in [0, 1), got -0.1"),
+        ({"adam_eps": 0.0}, "adam_eps: must be > 0, got 0.0"),
+        ({"weight_decay": -1.0}, "weight_decay: must be >= 0, got -1.0"),
+        ({"warmup": -1}, "warmup: must be >= 0, got -1"),
+        ({"min_lr_ratio": 2.0}, "min_lr_ratio: must be in [0, 1], got 2.0"),
+        ({"steps": 0}, "steps: must be >= 1, got 0"),
+        ({"save_every": 0}, "save_every: must be >= 1, got 0"),
+        ({"keep_last": 1}, "keep_last: must be >= 2, got 1"),
+        ({"progress_every_s": -1.0}, "progress_every_s: must be >= 0, got -1.0"),
+        ({"val_every": 0}, "val_every: must be >= 1, got 0"),
+        ({"batch_size": 0}, "batch_size: must be >= 1, got 0"),
+    ],
+)
+def test_a_stage_param_out_of_range_is_named_by_its_key(bad, line):
+    # The trainer's rules live in TrainConfig.check; a stage reports them by its params' names.
+    import stages.train_wam as wam
+    from tasks.params import check_params
+
+    p = wam.PROGRAM.resolve_params(bad, "t")
+    with pytest.raises(UserError) as exc:
+        check_params(p, "train_wam")
+    assert str(exc.value) == f"stage train_wam.params.{line}"
