@@ -9,6 +9,7 @@ input names down to what changed.
 
 from __future__ import annotations
 
+from artifacts.manifest import identity
 from artifacts.store import Store
 from base.errors import UserError
 
@@ -42,17 +43,6 @@ def _code(a: dict, b: dict) -> dict:
     return out
 
 
-def summary(m: dict) -> dict:
-    return {
-        "id": m["id"],
-        "ref": f"{m['stage']}:v{m['version']}",
-        "stage": m["stage"],
-        "version": m["version"],
-        "kind": m["kind"],
-        "digest": m["digest"],
-    }
-
-
 def _get(store: Store, inp: dict) -> dict | None:
     try:
         return store.get(inp["id"])
@@ -73,7 +63,7 @@ def diff_manifests(store: Store, a: dict, b: dict, _memo: dict | None = None) ->
         "environment": _changed(a.get("environment") or {}, b.get("environment") or {}),
         "inputs": {},
     }
-    result = {"a": summary(a), "b": summary(b), "same": False, "changes": changes}
+    result = {"a": identity(a), "b": identity(b), "same": False, "changes": changes}
     memo[key] = result
     ins_a = {i["name"]: i for i in a.get("inputs", [])}
     ins_b = {i["name"]: i for i in b.get("inputs", [])}
@@ -87,24 +77,12 @@ def diff_manifests(store: Store, a: dict, b: dict, _memo: dict | None = None) ->
             changes["inputs"][name] = diff_manifests(store, ma, mb, memo)
         else:  # added, removed, or a side no longer in the store: say what is known
             changes["inputs"][name] = {
-                "a": (summary(ma) if ma else _recorded(ia)) if ia else None,
-                "b": (summary(mb) if mb else _recorded(ib)) if ib else None,
+                "a": identity(ma or ia) if ia else None,
+                "b": identity(mb or ib) if ib else None,
                 "missing": [s for s, i, m in (("a", ia, ma), ("b", ib, mb)) if i is not None and m is None],
             }
     result["same"] = a["id"] == b["id"] or not any(changes.values())
     return result
-
-
-def _recorded(inp: dict) -> dict:
-    """What the consumer's manifest recorded about an input no longer in the store."""
-    return {
-        "id": inp["id"],
-        "ref": f"{inp['stage']}:v{inp['version']}",
-        "stage": inp["stage"],
-        "version": inp["version"],
-        "kind": inp["kind"],
-        "digest": inp["digest"],
-    }
 
 
 def diff(store: Store, ref_a: str, ref_b: str) -> dict:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from artifacts.manifest import identity
 from artifacts.store import Store
 
 # Kinds whose individual files are the raw evidence (listed with digests in lineage).
@@ -18,18 +19,6 @@ def parents(m: dict) -> list[tuple[str, str]]:
     return out
 
 
-def _identity(m: dict) -> dict:
-    """What names an artifact in every graph listing."""
-    return {
-        "id": m["id"],
-        "ref": f"{m['stage']}:v{m['version']}",
-        "kind": m["kind"],
-        "stage": m["stage"],
-        "version": m["version"],
-        "digest": m["digest"],
-    }
-
-
 def lineage(store: Store, ref: str) -> dict:
     root = store.get(ref)
     nodes: dict[str, dict] = {}
@@ -40,7 +29,7 @@ def lineage(store: Store, ref: str) -> dict:
         if m["id"] in nodes:
             continue
         node = {
-            **_identity(m),
+            **identity(m),
             "fingerprint": m["fingerprint"],
             "program": m.get("program"),
             "params": m.get("params", {}),
@@ -118,7 +107,7 @@ def downstream(store: Store, ref: str) -> dict:
         check = "corrupt" if store.check(m) else "ok"
         latest = m["version"] == newest[m["stage"]]
         nodes[m["id"]] = {
-            **_identity(m),
+            **identity(m),
             "depth": depth[m["id"]],
             "step": m.get("step"),
             "created": m.get("created"),

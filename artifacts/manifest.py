@@ -78,3 +78,16 @@ def check_files(root: Path, files: dict[str, dict], cache: DigestCache | None) -
     extra = set(list_files(root)) - set(files)
     problems.extend(f"{root / rel}: not in manifest" for rel in sorted(extra))
     return problems
+
+
+def identity(m: dict) -> dict:
+    """What names an artifact in every listing (diff, lineage): from its manifest, or from
+    the input record a consumer's manifest keeps of it."""
+    return {
+        "id": m["id"],
+        "ref": f"{m['stage']}:v{m['version']}",
+        "stage": m["stage"],
+        "version": m["version"],
+        "kind": m["kind"],
+        "digest": m["digest"],
+    }
