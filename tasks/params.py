@@ -1,6 +1,7 @@
 """The params every training stage declares, and the configs they become.
 
-* `common_params` — the recipe (AdamW, the schedule of `training.optim.SCHEDULES`),
+* `common_params` — the recipe (the optimizer and schedule of `training.optim`'s
+  `OPTIMIZERS` and `SCHEDULES`),
   cadence and switches every training stage declares; `check_params` their ranges;
   `train_config` turns them into the trainer's `TrainConfig`;
 * `scoring_params`, `metric_cache_input` — how a stage plans and scores its val scenes;
@@ -17,7 +18,7 @@ from base.errors import FieldError, UserError
 from base.sample import CONFIG_NAMES
 from pipeline.program import Input, Param, ParamSpace
 from training.config import TrainConfig
-from training.optim import SCHEDULES, AdamW, schedule_named
+from training.optim import OPTIMIZERS, SCHEDULES, optimizer_named, schedule_named
 
 SHARDINGS = ("auto", "ddp", "zero2")
 
@@ -28,6 +29,7 @@ def common_params(**defaults: Any) -> dict[str, Param]:
         "model": "tiny",
         "steps": 100_000,
         "batch_size": 48,
+        "optimizer": "adamw",
         "lr": 5e-5,
         "schedule": "warmup-cosine",
         "warmup": 200,
@@ -61,7 +63,13 @@ def common_params(**defaults: Any) -> dict[str, Param]:
             d["batch_size"],
             "global batch per micro-batch, all ranks together (per-rank batch = batch_size / world size)",
         ),
-        "lr": Param(float, d["lr"], "peak AdamW learning rate"),
+        "optimizer": Param(
+            str,
+            d["optimizer"],
+            "the optimizer (training.optim.OPTIMIZERS); lr and weight_decay set every one, adam_* Adam's",
+            choices=tuple(OPTIMIZERS),
+        ),
+        "lr": Param(float, d["lr"], "peak learning rate"),
         "schedule": Param(
             str,
             d["schedule"],
@@ -247,8 +255,8 @@ def train_config(p: dict[str, Any]) -> TrainConfig:
     """The trainer's config for a stage's params: AdamW, the lr schedule, cadence, switches."""
     return TrainConfig(
         steps=p["steps"],
-        optimizer=AdamW(
-            lr=p["lr"], betas=(p["adam_beta1"], p["adam_beta2"]), eps=p["adam_eps"], weight_decay=p["weight_decay"]
+        optimizer=optimizer_named(
+            p["optimizer"], p["lr"], (p["adam_beta1"], p["adam_beta2"]), p["adam_eps"], p["weight_decay"]
         ),
         schedule=schedule_named(p["schedule"], p["warmup"], p["min_lr_ratio"]),
         save_every=p["save_every"],

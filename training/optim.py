@@ -3,10 +3,10 @@
 A program's `TrainConfig` holds an optimizer config (`AdamW`) and a schedule config
 (`WarmupCosine`, `Constant`); the trainer calls `build_optimizer` and `build_schedule`
 once, after the model is parallelized.  `OPTIMIZERS` and `SCHEDULES` map a name to its
-config: adding an optimizer is a frozen dataclass with `check(root)` (a `FieldError` per
+builder: adding an optimizer is a frozen dataclass with `check(root)` (a `FieldError` per
 field out of range) and `build(param_groups)` and its entry in `OPTIMIZERS`; adding a
-schedule is one with `factor(k, steps)` and `check(root)` and its entry in `SCHEDULES` (the training stages'
-`schedule` param offers every entry).
+schedule is one with `factor(k, steps)` and `check(root)` and its entry in `SCHEDULES`.
+The training stages' `optimizer` and `schedule` params offer every entry.
 
 Weight decay applies to matrices (tensors of rank >= 2) only: biases and norm weights
 (rank 0 and 1) form a second group with weight decay 0.
@@ -53,7 +53,11 @@ class AdamW:
 Optimizer = AdamW
 
 # name -> the optimizer's config class (its `build` makes the torch optimizer)
-OPTIMIZERS: dict[str, type[Optimizer]] = {"adamw": AdamW}
+# name -> (lr, betas, eps, weight_decay) -> the optimizer's config (an optimizer ignores
+# what it has not; every one has lr and weight_decay, which `param_groups` reads)
+OPTIMIZERS: dict[str, Callable[[float, tuple[float, float], float, float], Optimizer]] = {
+    "adamw": lambda lr, betas, eps, weight_decay: AdamW(lr, tuple(betas), eps, weight_decay),
+}
 
 
 @dataclass(frozen=True)
@@ -101,11 +105,13 @@ SCHEDULES: dict[str, Callable[[int, float], Schedule]] = {
 }
 
 
-def optimizer_named(name: str, **settings) -> Optimizer:
-    """The optimizer config of an `OPTIMIZERS` name with these settings."""
+def optimizer_named(
+    name: str, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8, weight_decay: float = 0.0
+) -> Optimizer:
+    """The optimizer a stage param names (a key of `OPTIMIZERS`) with these settings."""
     if name not in OPTIMIZERS:
         raise UserError(f"optimizer {name!r} is not one of {list(OPTIMIZERS)}")
-    return OPTIMIZERS[name](**settings)
+    return OPTIMIZERS[name](lr, betas, eps, weight_decay)
 
 
 def schedule_named(name: str, warmup: int, min_lr_ratio: float = 0.0) -> Schedule:

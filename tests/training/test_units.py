@@ -73,18 +73,20 @@ def test_optimizers_and_schedules_are_one_registry_entry_each():
     )
 
     assert optimizer_named("adamw", lr=2e-3, weight_decay=0.1) == AdamW(lr=2e-3, weight_decay=0.1)
+    assert optimizer_named("adamw", 2e-3, [0.8, 0.9], 1e-6, 0.1) == AdamW(2e-3, (0.8, 0.9), 1e-6, 0.1)
     assert schedule_named("warmup-cosine", 5, 0.2) == WarmupCosine(5, 0.2)
     assert schedule_named("constant", 5, 0.2) == Constant(5)  # a schedule ignores what it has not
     for name, build in SCHEDULES.items():
         build(3, 0.5).check(name)
-    for name, config in OPTIMIZERS.items():
-        config().check(name)
+    for name, build in OPTIMIZERS.items():
+        build(1e-3, (0.9, 0.99), 1e-8, 0.01).check(name)
     # The stages' `schedule` param offers every entry, and nothing else.
     assert vla.PROGRAM.params["schedule"].choices == tuple(SCHEDULES)
+    assert vla.PROGRAM.params["optimizer"].choices == tuple(OPTIMIZERS)
     with pytest.raises(UserError, match=r"schedule 'linear' is not one of \['warmup-cosine', 'constant'\]"):
         schedule_named("linear", 0)
     with pytest.raises(UserError, match=r"optimizer 'sgd' is not one of \['adamw'\]"):
-        optimizer_named("sgd")
+        optimizer_named("sgd", 1e-3)
 
 
 def test_the_multi_tensor_adamw_makes_the_per_tensor_loop_s_bits():
