@@ -25,8 +25,9 @@ die_with_parent()
 import torch.distributed as dist
 dist.init_process_group("gloo")
 rank = dist.get_rank()
-open(os.path.join({ready!r}, f"{{rank}}-{{os.getpid()}}"), "w").close()
+# The line first, then the ready mark: a test that acts on the mark finds the line logged.
 print(f"train: step 3 loss 1.25 rank {{rank}}", flush=True)
+open(os.path.join({ready!r}, f"{{rank}}-{{os.getpid()}}"), "w").close()
 mode = sys.argv[1]
 if mode == "kill" and rank == 1:
     os.kill(os.getpid(), signal.SIGKILL)
