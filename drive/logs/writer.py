@@ -130,6 +130,7 @@ class LogWriter:
         `base_link`: the ego rear axle at t_ns)."""
         if frame_id not in L.ENTITY_FRAMES:
             raise ValueError(f"agents: frame_id {frame_id!r} is not one of {list(L.ENTITY_FRAMES)}")
+        from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
         from foxglove_schemas_protobuf.SceneEntityDeletion_pb2 import SceneEntityDeletion
         from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
@@ -139,22 +140,24 @@ class LogWriter:
             _stamp(d.timestamp, t_ns)
             d.type = SceneEntityDeletion.MATCHING_ID
             d.id = tid
+        # What every entity of this update shares, set once and copied (one C call) into
+        # each: a protobuf field set from Python costs about as much as the copy.
+        shared = SceneEntity(frame_id=frame_id)
+        _stamp(shared.timestamp, t_ns)
+        shared.lifetime.FromNanoseconds(lifetime_ns)  # shown until the next refresh
+        for key in ("category", "vx", "vy"):
+            shared.metadata.add().key = key
+        shared.cubes.add().color.a = 1.0
         for a in entities:
             e = m.entities.add()
-            _stamp(e.timestamp, t_ns)
-            e.frame_id = frame_id
+            e.CopyFrom(shared)
             e.id = a["id"]
-            e.lifetime.FromNanoseconds(lifetime_ns)  # shown until the next refresh
-            for key in ("category", "vx", "vy"):
-                kv = e.metadata.add()
-                kv.key = key
-                kv.value = a[key] if key == "category" else f"{a[key]:.4f}"
-            c = e.cubes.add()
-            c.pose.position.x, c.pose.position.y = a["x"], a["y"]
-            c.pose.position.z = a.get("z", a["height"] / 2.0)
-            qx, qy, qz, qw = quat_from_yaw(a["heading"])
-            c.pose.orientation.x, c.pose.orientation.y, c.pose.orientation.z, c.pose.orientation.w = qx, qy, qz, qw
-            c.size.x, c.size.y, c.size.z = a["length"], a["width"], a["height"]
-            r, g, b = a.get("color", (0.6, 0.6, 0.6))
-            c.color.r, c.color.g, c.color.b, c.color.a = r, g, b, 1.0
+            category, vx, vy = e.metadata
+            category.value, vx.value, vy.value = a["category"], f"{a['vx']:.4f}", f"{a['vy']:.4f}"
+            c = e.cubes[0]
+            position, orientation, size, color = c.pose.position, c.pose.orientation, c.size, c.color
+            position.x, position.y, position.z = a["x"], a["y"], a.get("z", a["height"] / 2.0)
+            orientation.x, orientation.y, orientation.z, orientation.w = quat_from_yaw(a["heading"])
+            size.x, size.y, size.z = a["length"], a["width"], a["height"]
+            color.r, color.g, color.b = a.get("color", (0.6, 0.6, 0.6))
         self.proto(L.AGENTS_TOPIC, m, t_ns)

@@ -76,6 +76,15 @@ class Frame:
         return float(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
 
 
+# A camera's calibration arrays, in `Camera`'s field order after data_path.
+CAMERA_ARRAYS = (
+    ("sensor2lidar_rotation", (3, 3)),
+    ("sensor2lidar_translation", (3,)),
+    ("cam_intrinsic", (3, 3)),
+    ("distortion", (None,)),
+)
+
+
 class _Check:
     """Key access with one-line errors: `path: frame I (token T): key K: ...`."""
 
@@ -102,6 +111,20 @@ class _Check:
     def array(
         self, key: str, shape: tuple, container: dict | None = None, name: str | None = None, dtype=np.float64
     ) -> np.ndarray:
+        return self.arrays([(key, shape, container, name)], dtype)[0]
+
+    def arrays(self, items: list[tuple], dtype=np.float64) -> list[np.ndarray]:
+        """`array` for each (key, shape, container, name), the finiteness of all of them
+        checked in one pass (a frame holds dozens of tiny arrays); the first failing key,
+        in order, is the one named."""
+        out = [self._numeric(key, shape, container, name, dtype) for key, shape, container, name in items]
+        if not np.isfinite(np.concatenate([a.ravel() for a in out])).all():
+            for (key, _, _, name), a in zip(items, out):
+                if not np.isfinite(a).all():
+                    raise self.fail(name or key, "holds a non-finite value")
+        return out
+
+    def _numeric(self, key: str, shape: tuple, container: dict | None, name: str | None, dtype) -> np.ndarray:
         value = self.has(key, container, name)
         if isinstance(value, (list, tuple)):
             value = np.asarray(value)
@@ -114,10 +137,7 @@ class _Check:
         got = value.shape
         if len(got) != len(shape) or not all(s is None or s == v for s, v in zip(shape, got)):
             raise self.fail(name or key, f"expected shape {shape}, got {tuple(got)}")
-        out = np.asarray(value, dtype=dtype)
-        if not np.isfinite(out).all():
-            raise self.fail(name or key, "holds a non-finite value")
-        return out
+        return np.asarray(value, dtype=dtype)
 
 
 def _parse_frame(path: Path, index: int, frame) -> Frame:
@@ -157,18 +177,15 @@ def _parse_frame(path: Path, index: int, frame) -> Frame:
     cams = c.has("cams")
     if not isinstance(cams, dict):
         raise c.fail("cams", f"expected a dict of 8 cameras, got {type(cams).__name__}")
-    cameras = {}
+    paths, items = {}, []
     for cam in CAMERAS:
         entry = c.has(cam, cams, f"cams.{cam}")
         if not isinstance(entry, dict):
             raise c.fail(f"cams.{cam}", f"expected a dict, got {type(entry).__name__}")
-        cameras[cam] = Camera(
-            data_path=c.string("data_path", entry, f"cams.{cam}.data_path"),
-            rotation=c.array("sensor2lidar_rotation", (3, 3), entry, f"cams.{cam}.sensor2lidar_rotation"),
-            translation=c.array("sensor2lidar_translation", (3,), entry, f"cams.{cam}.sensor2lidar_translation"),
-            intrinsic=c.array("cam_intrinsic", (3, 3), entry, f"cams.{cam}.cam_intrinsic"),
-            distortion=c.array("distortion", (None,), entry, f"cams.{cam}.distortion"),
-        )
+        paths[cam] = c.string("data_path", entry, f"cams.{cam}.data_path")
+        items += [(key, shape, entry, f"cams.{cam}.{key}") for key, shape in CAMERA_ARRAYS]
+    arrays = iter(c.arrays(items))
+    cameras = {cam: Camera(paths[cam], *(next(arrays) for _ in CAMERA_ARRAYS)) for cam in CAMERAS}
     c.string("lidar_path")
     dyn = c.array("ego_dynamic_state", (4,))
     boxes, names, vel, tracks, has_anns = np.zeros((0, 7)), (), np.zeros((0, 3)), (), "anns" in frame
