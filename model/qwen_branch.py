@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 from transformers.models.qwen3_vl.modeling_qwen3_vl import apply_rotary_pos_emb, rotate_half
 
 from .attention import attend, key_mask
@@ -71,6 +72,26 @@ def patchify(images: torch.Tensor, patch: int, merge: int, temporal: int, mean, 
     return x, grid
 
 
+class MatmulPatchEmbed(nn.Module):
+    """Qwen3-VL's patch embedding as one matmul on the flattened patches.
+
+    The `Conv3d` it replaces has its kernel equal to its stride, so each output is one
+    flattened patch dotted with one flattened filter: the same function, its sums taken in
+    another order (within 1e-5 of transformers', `tests/model/test_parity.py`). On CPU the
+    convolution's backward costs about ten times the matmul's (docs/performance.md). It
+    keeps transformers' `proj` module, so the parameters and state-dict keys are unchanged.
+    """
+
+    def __init__(self, embed: nn.Module) -> None:
+        super().__init__()
+        self.proj = embed.proj
+        self.embed_dim = embed.embed_dim
+
+    def forward(self, hidden_states: torch.Tensor) -> torch.Tensor:
+        w = self.proj.weight
+        return F.linear(hidden_states.to(w.dtype).reshape(-1, w[0].numel()), w.flatten(1), self.proj.bias)
+
+
 def prefix_positions(views: int, grid_h: int, grid_w: int, text_len: int) -> tuple[torch.Tensor, int]:
     """M-RoPE ids [3, P] for [vs, image, ve] * views + text, as Qwen3-VL's get_rope_index."""
     parts, cur = [], 0
@@ -99,6 +120,7 @@ class QwenBranch(nn.Module):
     ) -> None:
         super().__init__()
         self.vlm = vlm  # Qwen3VLModel (.visual, .language_model)
+        vlm.visual.patch_embed = MatmulPatchEmbed(vlm.visual.patch_embed)
         # No expert when another module (the Tri-MoT expert) owns the action tokens.
         self.expert = None if expert_geometry is None else ActionExpert(expert_geometry)
         self.tokenizer = tokenizer

@@ -1,12 +1,14 @@
 """Our Dual-MoT forward of the backbone tokens reproduces the reference libraries."""
 
+import copy
+
 import torch
 
 from model.backbones import build_video_backbone, build_vlm_backbone
 from model.configs import get_config
 from model.counters import LayerCounter
 from model.expert import ExpertGeometry
-from model.qwen_branch import QwenBranch, QwenRun, patchify
+from model.qwen_branch import MatmulPatchEmbed, QwenBranch, QwenRun, patchify
 from model.tokenizer import ByteTokenizer
 from model.wan_branch import WanBranch, WanRun
 
@@ -63,6 +65,7 @@ def test_qwen_backbone_parity_with_transformers():
     cfg = get_config("tiny")
     torch.manual_seed(0)
     vlm = build_vlm_backbone(cfg.vlm).eval()
+    reference = copy.deepcopy(vlm)  # transformers' own modules: the branch swaps the patch embedding
     v = cfg.vlm
     tok = ByteTokenizer(v.byte_token_offset, v.pad_token_id, len(b"turn left at the next intersection"))
     branch = QwenBranch(
@@ -81,7 +84,7 @@ def test_qwen_backbone_parity_with_transformers():
         ids += text_ids
         types += [0] * len(text_ids)
         with torch.no_grad():
-            ref = vlm(
+            ref = reference(
                 input_ids=torch.tensor([ids]),
                 pixel_values=pixels,
                 image_grid_thw=grid,
@@ -94,6 +97,31 @@ def test_qwen_backbone_parity_with_transformers():
             ours = run.prefix_hidden()
         assert ours.shape == ref.shape
         assert (ours - ref).abs().max().item() <= 1e-5
+
+
+def test_matmul_patch_embedding_matches_the_convolution():
+    from transformers.models.qwen3_vl.modeling_qwen3_vl import Qwen3VLVisionPatchEmbed
+
+    cfg = get_config("small").vlm.hf_config().vision_config
+    torch.manual_seed(0)
+    conv = Qwen3VLVisionPatchEmbed(cfg)
+    ours = MatmulPatchEmbed(copy.deepcopy(conv))
+    assert type(ours.proj) is torch.nn.Conv3d and ours.state_dict().keys() == conv.state_dict().keys()
+    images = torch.randint(0, 256, (4, 3, 64, 128), generator=torch.Generator().manual_seed(1), dtype=torch.uint8)
+    pixels, _ = patchify(
+        images, cfg.patch_size, cfg.spatial_merge_size, cfg.temporal_patch_size, (0.5,) * 3, (0.5,) * 3
+    )
+    ref_out, our_out = conv(pixels), ours(pixels)
+    assert our_out.shape == ref_out.shape == (pixels.shape[0], cfg.hidden_size)
+    assert (our_out - ref_out).abs().max().item() <= 1e-5
+    assert not torch.equal(our_out, ref_out)  # another summation order: the test sees the swap
+    upstream = torch.randn(ref_out.shape, generator=torch.Generator().manual_seed(2))
+    (ref_out * upstream).sum().backward()
+    (our_out * upstream).sum().backward()
+    for name, p in conv.named_parameters():
+        q = dict(ours.named_parameters())[name]
+        scale = p.grad.abs().max().item()
+        assert (q.grad - p.grad).abs().max().item() <= 1e-6 * scale, name  # fp32 sums over 3072 patches
 
 
 def test_patchify_matches_qwen_image_processor():
