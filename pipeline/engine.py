@@ -204,7 +204,7 @@ class Engine:
                         self.reporter.done(name, results[name])
                         pending.remove(name)
                         continue
-                    need = min(b.spec.resources.nproc_per_node, self.executor.slots())
+                    need = min(b.spec.resources.cpus_per_node(), self.executor.slots())
                     if running and used + need > self.executor.slots():
                         continue
                     used += need

@@ -103,6 +103,15 @@ class Resources:
     def world_size(self) -> int:
         return self.nodes * self.nproc_per_node
 
+    def cpus_per_node(self) -> int:
+        """The CPUs a node's ranks hold: `cpus_per_task` (one task per node runs torchrun),
+        or else one core per rank."""
+        return self.cpus_per_task or self.nproc_per_node
+
+    def rank_threads(self) -> int:
+        """Each rank's intra-op threads: its share of the node's CPUs, at least one."""
+        return max(1, self.cpus_per_node() // self.nproc_per_node)
+
     def time_limit_s(self) -> int:
         days, _, hms = self.time_limit.rpartition("-")
         h, m, s = (int(x) for x in hms.split(":"))

@@ -56,14 +56,18 @@ class Executor(ABC):
 
 
 def worker_env(job: StageJob) -> dict[str, str]:
-    return {
+    env = {
         **os.environ,
         "PYTHONUNBUFFERED": "1",
         # A restarted worker group must not reuse the agent's store: in torch 2.13
         # it can read the dead workers' gloo addresses and hang or refuse.
         "TORCH_DISABLE_SHARE_RDZV_TCP_STORE": "1",
-        **job.env,
     }
+    # A rank uses its share of the stage's CPUs, as the stages are packed by them: left
+    # alone, a 1-rank stage's torch takes every core, and two such stages side by side
+    # spin against each other at a tenth of the speed.  A user's OMP_NUM_THREADS wins.
+    env.setdefault("OMP_NUM_THREADS", str(job.resources.rank_threads()))
+    return {**env, **job.env}
 
 
 def run_logged(cmd: list[str], job: StageJob, stop: threading.Event, stop_signal: int, echo: bool = False) -> int:

@@ -87,11 +87,6 @@ def default_signal_lead(resources: Resources) -> int:
     return max(10, min(300, resources.time_limit_s() // 10))
 
 
-def cpus_per_task(resources: Resources) -> int:
-    """One task per node runs torchrun, whose ranks need at least a core each."""
-    return resources.cpus_per_task or resources.nproc_per_node
-
-
 def sbatch_directives(resources: Resources, *, job_name: str, output: Path, chdir: Path, signal_lead: int) -> list[str]:
     """The `#SBATCH` lines for a stage with these resources."""
     r = resources
@@ -99,7 +94,7 @@ def sbatch_directives(resources: Resources, *, job_name: str, output: Path, chdi
         f"--job-name={job_name}",
         f"--nodes={r.nodes}",
         "--ntasks-per-node=1",
-        f"--cpus-per-task={cpus_per_task(r)}",
+        f"--cpus-per-task={r.cpus_per_node()}",
         f"--time={r.time_limit}",
         # The warning reaches the job steps (torchrun agents), which forward it to the ranks.
         f"--signal=USR2@{signal_lead}",
@@ -332,7 +327,7 @@ class SrunExecutor(Executor):
             f"--nodes={r.nodes}",
             f"--ntasks={r.nodes}",
             "--ntasks-per-node=1",
-            f"--cpus-per-task={cpus_per_task(r)}",
+            f"--cpus-per-task={r.cpus_per_node()}",
             # Stated again for the step: it does not inherit the job's GPUs everywhere.
             *([f"--gpus-per-node={r.gpus_per_node}"] if r.gpus_per_node else []),
             "--kill-on-bad-exit=1",
