@@ -150,3 +150,23 @@ def test_the_spec_binds_and_plans_with_one_shared_upstream(spec, cli):
     # `--set` on a matrix stage reaches every seed; on one expansion, that seed only.
     res = cli("plan", "ablations", "--json", "--set", "wam.steps=50", "--set", "wam@2.steps=60")
     assert [res.json()["stages"][f"wam@{s}"]["params"]["steps"] for s in SEEDS] == [50, 50, 60]
+
+
+# What val chose for `tiny` and the ablation rows must share: the budget, the optimiser's
+# schedule, the batch, and the sampling of val scores and of plans.
+RECIPE = ("steps", "lr", "warmup", "batch_size", "val_every", "val_samples", "score_noise", "noise")
+
+
+def test_every_row_trains_and_plans_with_the_recipe_val_chose_for_tiny(spec):
+    tiny = load_spec("tiny").stages
+    by_program = {st.program: st for st in tiny.values()}
+    checked = set()
+    for name, st in spec.stages.items():
+        ref = by_program.get(st.program)
+        if ref is None or st.program in ("world_generate", "cache_latents", "metric_cache"):
+            continue
+        for key in RECIPE:
+            if key in ref.params or key in st.params:
+                assert st.params.get(key) == ref.params.get(key), f"{name}.{key}"
+        checked.add(st.program)
+    assert checked == {"train_wam", "train_vla", "train_ego_mlp", "train_coord", "eval_async"}
