@@ -72,24 +72,29 @@ def patchify(images: torch.Tensor, patch: int, merge: int, temporal: int, mean, 
     return x, grid
 
 
-class MatmulPatchEmbed(nn.Module):
-    """Qwen3-VL's patch embedding as one matmul on the flattened patches.
+class MatmulPatchProjection(nn.Module):
+    """Qwen3-VL's patch projection, a `Conv3d` whose kernel equals its stride, as one matmul
+    on the flattened patches.
 
-    The `Conv3d` it replaces has its kernel equal to its stride, so each output is one
-    flattened patch dotted with one flattened filter: the same function, its sums taken in
-    another order (within 1e-5 of transformers', `tests/model/test_parity.py`). On CPU the
-    convolution's backward costs about ten times the matmul's (docs/performance.md). It
-    keeps transformers' `proj` module, so the parameters and state-dict keys are unchanged.
+    Each output is one flattened patch volume dotted with one flattened filter: the same
+    function, its sums taken in another order (within 1e-5 of transformers',
+    `tests/model/test_parity.py`). On CPU the convolution's backward costs about ten times
+    the matmul's (docs/performance.md). It holds the convolution's own `weight` and `bias`,
+    so parameter names, shapes and state-dict keys are unchanged, and it is the leaf module
+    whose forward runs (FSDP2 gathers a sharded weight in that forward's hook).
     """
 
-    def __init__(self, embed: nn.Module) -> None:
+    def __init__(self, conv: nn.Conv3d) -> None:
         super().__init__()
-        self.proj = embed.proj
-        self.embed_dim = embed.embed_dim
+        if tuple(conv.kernel_size) != tuple(conv.stride) or any(conv.padding) or conv.groups != 1:
+            raise ValueError(f"not a patch projection: {conv}")
+        self.weight = conv.weight
+        self.bias = conv.bias
 
-    def forward(self, hidden_states: torch.Tensor) -> torch.Tensor:
-        w = self.proj.weight
-        return F.linear(hidden_states.to(w.dtype).reshape(-1, w[0].numel()), w.flatten(1), self.proj.bias)
+    def forward(self, volumes: torch.Tensor) -> torch.Tensor:
+        """[N, C, T, P, P] patch volumes -> [N, out, 1, 1, 1], as the convolution gives."""
+        out = F.linear(volumes.flatten(1), self.weight.flatten(1), self.bias)
+        return out.view(out.shape[0], -1, 1, 1, 1)
 
 
 def prefix_positions(views: int, grid_h: int, grid_w: int, text_len: int) -> tuple[torch.Tensor, int]:
@@ -120,7 +125,7 @@ class QwenBranch(nn.Module):
     ) -> None:
         super().__init__()
         self.vlm = vlm  # Qwen3VLModel (.visual, .language_model)
-        vlm.visual.patch_embed = MatmulPatchEmbed(vlm.visual.patch_embed)
+        vlm.visual.patch_embed.proj = MatmulPatchProjection(vlm.visual.patch_embed.proj)
         # No expert when another module (the Tri-MoT expert) owns the action tokens.
         self.expert = None if expert_geometry is None else ActionExpert(expert_geometry)
         self.tokenizer = tokenizer

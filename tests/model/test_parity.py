@@ -8,7 +8,7 @@ from model.backbones import build_video_backbone, build_vlm_backbone
 from model.configs import get_config
 from model.counters import LayerCounter
 from model.expert import ExpertGeometry
-from model.qwen_branch import MatmulPatchEmbed, QwenBranch, QwenRun, patchify
+from model.qwen_branch import MatmulPatchProjection, QwenBranch, QwenRun, patchify
 from model.tokenizer import ByteTokenizer
 from model.wan_branch import WanBranch, WanRun
 
@@ -105,8 +105,10 @@ def test_matmul_patch_embedding_matches_the_convolution():
     cfg = get_config("small").vlm.hf_config().vision_config
     torch.manual_seed(0)
     conv = Qwen3VLVisionPatchEmbed(cfg)
-    ours = MatmulPatchEmbed(copy.deepcopy(conv))
-    assert type(ours.proj) is torch.nn.Conv3d and ours.state_dict().keys() == conv.state_dict().keys()
+    ours = copy.deepcopy(conv)
+    ours.proj = MatmulPatchProjection(ours.proj)
+    assert ours.state_dict().keys() == conv.state_dict().keys()
+    assert {k: v.shape for k, v in ours.state_dict().items()} == {k: v.shape for k, v in conv.state_dict().items()}
     images = torch.randint(0, 256, (4, 3, 64, 128), generator=torch.Generator().manual_seed(1), dtype=torch.uint8)
     pixels, _ = patchify(
         images, cfg.patch_size, cfg.spatial_merge_size, cfg.temporal_patch_size, (0.5,) * 3, (0.5,) * 3
