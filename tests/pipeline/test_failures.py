@@ -26,7 +26,10 @@ import torch.distributed as dist
 dist.init_process_group("gloo")
 rank = dist.get_rank()
 # The line first, then the ready mark: a test that acts on the mark finds the line logged.
-print(f"train: step 3 loss 1.25 rank {{rank}}", flush=True)
+# One write with its newline: unbuffered, print() writes the text and the newline apart,
+# and the two ranks' lines interleave in the shared log.
+sys.stdout.write(f"train: step 3 loss 1.25 rank {{rank}}\\n")
+sys.stdout.flush()
 open(os.path.join({ready!r}, f"{{rank}}-{{os.getpid()}}"), "w").close()
 mode = sys.argv[1]
 if mode == "kill" and rank == 1:
