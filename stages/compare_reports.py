@@ -12,9 +12,12 @@ report. Reports must have scored the same scenes (same metric-cache artifact, sc
 and scene tokens), otherwise the rows would not be comparable. Per row: every score's
 mean over seeds, for PDMS and EPDMS a 95 % bootstrap interval over scenes and seeds
 (`drive.report.stats.bootstrap` on the per-scene scores of each report's scenes.json),
-each seed's value, and the paired difference to constant velocity (each seed's plans
-against the constant-velocity plans of the same report, scene by scene). The paper's
-PDMS for the row is shown beside the measured one where the paper gives it.
+each seed's value, and the paired differences to constant velocity (each seed's plans
+against the constant-velocity plans of the same report, scene by scene) and, where an
+`ego_mlp` row is given, to the ego-status MLP (seed s against its seed s). The same
+rows follow over the scenes NAVSIM's filter keeps and over the camera-event scenes, as
+each report's scenes.json flags them. The paper's PDMS for the row is shown beside the
+measured one where the paper gives it.
 
 Artifact: comparison.json, comparison.md.
 """

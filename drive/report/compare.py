@@ -3,10 +3,14 @@
 Each row is one or more eval_async reports (one per training seed) of the same scenes.
 Per row: every score's mean over seeds, for PDMS and EPDMS a 95 % bootstrap interval over
 scenes and seeds (`stats.bootstrap` on the per-scene scores of each report's
-scenes.json), each seed's value, and the paired difference to constant velocity (each
-seed's plans against the constant-velocity plans of the same report, scene by scene).
-The reference planners come from the first report.  The `compare_reports` stage reads
-the reports and writes what `compare` and `comparison_markdown` return.
+scenes.json), each seed's value, and the paired differences to constant velocity (each
+seed's plans against the constant-velocity plans of the same report, scene by scene) and
+to the ego-status MLP row when the table has one (seed s of a row against seed s of the
+MLP; a one-seed side against every seed of the other).  The same rows are computed again
+over two subsets of the scenes, as the eval report has them: the scenes NAVSIM's filter
+keeps and the camera-event scenes (`drive.report.filter`), read from the per-scene flags of
+scenes.json.  The reference planners come from the first report.  The `compare_reports`
+stage reads the reports and writes what `compare` and `comparison_markdown` return.
 """
 
 from __future__ import annotations
@@ -41,20 +45,35 @@ ROWS: dict[str, Row] = {
     "other_4": Row("", None),
 }
 REFERENCE = "constant_velocity"  # the paired differences are against this planner
+MLP_ROW = "ego_mlp"  # and against this row, where the table has it
 HEADLINE = ("pdms", "epdms")  # the scores with intervals, per-seed values and differences
+SUBSETS = ("filtered", "camera_events")  # the eval report's subsets of the scenes
+
+
+@dataclass(frozen=True)
+class ReportScenes:
+    """A report's scenes.json: per-scene scores by (method, video_steps), and the scenes of
+    each subset (None where the report's records do not carry its flag)."""
+
+    scores: dict[tuple[str, int | None], dict[str, dict[str, float]]]
+    subsets: dict[str, frozenset[str] | None]
 
 
 def _tail_order(tail: str) -> tuple:
     return (0, int(tail), "") if re.fullmatch(r"-?\d+", tail) else (1, 0, tail)
 
 
-def read_scene_scores(path: Path, where: str) -> dict[tuple[str, int | None], dict[str, dict[str, float]]]:
-    """A report's scenes.json as (method, video_steps) -> token -> scores (NaN for null).
+def read_scene_scores(path: Path, where: str) -> ReportScenes:
+    """A report's scenes.json: (method, video_steps) -> token -> scores (NaN for null),
+    and the tokens of each subset.
 
     Only what comparing needs is required of a record: a string token and method, an
     integer or null video_steps, and numbers or null for the headline scores; other
-    columns may come and go between report versions (a missing score reads as NaN)."""
+    columns may come and go between report versions (a missing score reads as NaN).  A
+    record's `navsim_filter` (bool) and `events` (list of names) put its scene in the
+    subsets; a report whose records lack one has no such subset."""
     from base.errors import UserError
+    from drive.report.filter import CAMERA_EVENTS
     from drive.report.jsonfile import read_json
     from drive.report.metrics import SCORE_KEYS
 
@@ -64,6 +83,8 @@ def read_scene_scores(path: Path, where: str) -> dict[tuple[str, int | None], di
     if not isinstance(records, list):
         raise UserError(f"compare_reports: {where}: {file}: key 'records' missing or not a list")
     out: dict[tuple[str, int | None], dict[str, dict[str, float]]] = {}
+    kept: dict[str, bool] | None = {}
+    camera: dict[str, bool] | None = {}
     for i, rec in enumerate(records):
         at = f"compare_reports: {where}: {file}: records[{i}]"
         if not isinstance(rec, dict) or not isinstance(rec.get("token"), str) or not isinstance(rec.get("method"), str):
@@ -83,7 +104,32 @@ def read_scene_scores(path: Path, where: str) -> dict[tuple[str, int | None], di
         if rec["token"] in by_token:
             raise UserError(f"{at}: a second record of scene {rec['token']} for {rec['method']} at {k}")
         by_token[rec["token"]] = scores
-    return out
+        flag, events = rec.get("navsim_filter"), rec.get("events")
+        if flag is not None and not isinstance(flag, bool):
+            raise UserError(f"{at}.navsim_filter: expected true, false or null, got {flag!r}")
+        if events is not None and not (isinstance(events, list) and all(isinstance(e, str) for e in events)):
+            raise UserError(f"{at}.events: expected a list of event names, got {events!r}")
+        if kept is not None:
+            kept = None if flag is None else _same_flag(kept, rec["token"], flag, f"{at}.navsim_filter")
+        if camera is not None:
+            on = None if events is None else bool(set(events) & set(CAMERA_EVENTS))
+            camera = None if on is None else _same_flag(camera, rec["token"], on, f"{at}.events")
+    return ReportScenes(
+        out,
+        {
+            "filtered": None if kept is None else frozenset(t for t, v in kept.items() if v),
+            "camera_events": None if camera is None else frozenset(t for t, v in camera.items() if v),
+        },
+    )
+
+
+def _same_flag(flags: dict[str, bool], token: str, value: bool, where: str) -> dict[str, bool]:
+    """`flags` with the scene's flag; every method's record of a scene must agree."""
+    from base.errors import UserError
+
+    if flags.setdefault(token, value) != value:
+        raise UserError(f"{where}: scene {token} is {value} here and {flags[token]} in another method's record")
+    return flags
 
 
 def _tokens(scenes: dict) -> list[str]:
@@ -106,12 +152,13 @@ def _mean(values) -> float:
     return sum(kept) / len(kept) if kept else float("nan")
 
 
-def _row_stats(model: list[dict], reference: list[dict] | None, tokens: list[str]) -> dict:
-    """Means, per-seed values, intervals and the paired difference of one row over its seeds."""
+def _row_stats(model: list[dict], references: dict[str, list[dict] | None], tokens: list[str]) -> dict:
+    """Means, per-seed values, intervals and the paired differences (`vs_<reference>`, None
+    where the table has no such reference for the row) of one row over its seeds."""
     from drive.report.metrics import SCORE_KEYS
     from drive.report.stats import bootstrap, paired_difference
 
-    out: dict = {"per_seed": {}, "intervals": {}, "vs_constant_velocity": None}
+    out: dict = {"per_seed": {}, "intervals": {}}
     for key in SCORE_KEYS:
         m = _matrix(model, tokens, key)
         seed_means = [_mean(row) for row in m]
@@ -120,12 +167,24 @@ def _row_stats(model: list[dict], reference: list[dict] | None, tokens: list[str
         if key in HEADLINE:
             out["per_seed"][key] = seed_means
             out["intervals"][key] = bootstrap(m).to_json()
-    if reference is not None:
-        out["vs_constant_velocity"] = {
-            key: paired_difference(_matrix(model, tokens, key), _matrix(reference, tokens, key)).to_json()
-            for key in HEADLINE
-        }
+    for name, reference in references.items():
+        out[f"vs_{name}"] = (
+            None
+            if reference is None
+            else {
+                key: paired_difference(_matrix(model, tokens, key), _matrix(reference, tokens, key)).to_json()
+                for key in HEADLINE
+            }
+        )
     return out
+
+
+def _paired_seeds(seeds: list[str], mlp_seeds: list[str], mlp: list[dict]) -> list[dict] | None:
+    """The MLP row's seeds to pair with a row of `seeds`: seed s with seed s, or a one-seed
+    side with every seed of the other; None where the seeds cannot be paired."""
+    if len(mlp) == 1 or len(seeds) == 1 or seeds == mlp_seeds:
+        return mlp
+    return None
 
 
 def row_labels(items: list, where: str) -> dict[str, str]:
@@ -146,15 +205,15 @@ def compare(
     reports: dict[str, dict],
     video_steps: int,
     where: dict[str, str],
-    scenes: dict[str, dict] | None = None,
+    scenes: dict[str, ReportScenes] | None = None,
     row_names: dict[str, str] | None = None,
     rows_of: dict[str, tuple[str, str]] | None = None,
 ) -> dict:
     """Rows of the comparison: one per row of inputs (in ROWS order, each over its seeds),
-    then the first report's reference planners.  `scenes[input]` is the input's
-    `read_scene_scores`; `where[input]` names its artifact in errors; `row_names[row]`
-    overrides a row's label; `rows_of[input]` is its (row, seed label) (default: the
-    input's name is its row, of one seed)."""
+    then the first report's reference planners; and the same rows over each subset of
+    the scenes.  `scenes[input]` is the input's `read_scene_scores`; `where[input]` names
+    its artifact in errors; `row_names[row]` overrides a row's label; `rows_of[input]` is
+    its (row, seed label) (default: the input's name is its row, of one seed)."""
     from base.errors import UserError
     from drive.report.summary import find_row
     from drive.report.tables import VARIANT_NAMES
@@ -176,23 +235,30 @@ def compare(
     first_name = families[order[0]][0]
     first = reports[first_name]
     cache_id = first.get("inputs", {}).get("metric_cache", {}).get("id")
-    tokens = _tokens(scenes[first_name])
-    rows = []
+    tokens = _tokens(scenes[first_name].scores)
+    entries = []  # (row record without stats, per-seed scores, per-seed CV scores or None)
     for row_name in order:
         spec = ROWS[row_name]
         k = video_steps if spec.method == "brainwam" else None
         model, refs, labels = [], [], []
         for name in families[row_name]:
-            rep = reports[name]
+            rep, got = reports[name], scenes[name]
             other_cache = rep.get("inputs", {}).get("metric_cache", {}).get("id")
-            if rep["scenes"] != first["scenes"] or other_cache != cache_id or _tokens(scenes[name]) != tokens:
+            if rep["scenes"] != first["scenes"] or other_cache != cache_id or _tokens(got.scores) != tokens:
                 raise UserError(
                     f"compare_reports: input {name} ({where[name]}) scored other scenes than input "
                     f"{first_name} ({rep['scenes']} vs {first['scenes']} scenes, metric cache "
                     f"{other_cache} vs {cache_id})"
                 )
+            for subset, held in got.subsets.items():
+                theirs = scenes[first_name].subsets[subset]
+                if held is not None and theirs is not None and held != theirs:
+                    raise UserError(
+                        f"compare_reports: input {name} ({where[name]}) puts other scenes in its {subset} "
+                        f"subset than input {first_name} ({len(held)} vs {len(theirs)} scenes)"
+                    )
             summary_row = find_row(rep, spec.method, k)
-            per_scene = scenes[name].get((spec.method, k))
+            per_scene = got.scores.get((spec.method, k))
             if summary_row is None or per_scene is None:
                 if k is None:
                     raise UserError(
@@ -212,62 +278,97 @@ def compare(
                         f"{mean!r}, report.json {summary_row[key]!r}"
                     )
             model.append(per_scene)
-            refs.append(scenes[name].get((REFERENCE, None)))
+            refs.append(got.scores.get((REFERENCE, None)))
             labels.append(rows_of[name][1])
-        reference = None if any(r is None for r in refs) else refs
         variant = reports[families[row_name][0]].get("variant") if spec.method == "brainwam" else None
         label = (row_names or {}).get(row_name) or spec.label or VARIANT_NAMES.get(variant, str(variant))
-        rows.append(
-            {
-                "kind": "row",
-                "input": row_name,
-                "inputs": families[row_name],
-                "label": label,
-                "variant": variant,
-                "video_steps": k,
-                "paper_pdms": spec.paper_pdms,
-                "seeds": labels,
-                "report_seeds": [reports[n].get("seed") for n in families[row_name]],
-                **_row_stats(model, reference, tokens),
-            }
-        )
+        meta = {
+            "kind": "row",
+            "input": row_name,
+            "inputs": families[row_name],
+            "label": label,
+            "variant": variant,
+            "video_steps": k,
+            "paper_pdms": spec.paper_pdms,
+            "seeds": labels,
+            "report_seeds": [reports[n].get("seed") for n in families[row_name]],
+        }
+        entries.append((meta, model, None if any(r is None for r in refs) else refs))
     taken = {"brainwam", *(ROWS[r].method for r in order)}
+    first_scores = scenes[first_name].scores
     for base in first["rows"]:
         method = base["method"]
         if method in taken:
             continue
-        per_scene = scenes[first_name].get((method, base.get("video_steps")))
+        per_scene = first_scores.get((method, base.get("video_steps")))
         if per_scene is None:
             raise UserError(f"compare_reports: input {first_name} ({where[first_name]}): no per-scene {method} scores")
-        reference = scenes[first_name].get((REFERENCE, None))
-        rows.append(
-            {
-                "kind": "planner",
-                "input": first_name,
-                "inputs": [first_name],
-                "label": method,
-                "variant": None,
-                "video_steps": None,
-                "paper_pdms": None,
-                "seeds": [rows_of[first_name][1]],
-                "report_seeds": [first.get("seed")],
-                **_row_stats([per_scene], None if method == REFERENCE or reference is None else [reference], tokens),
-            }
-        )
+        reference = first_scores.get((REFERENCE, None))
+        meta = {
+            "kind": "planner",
+            "input": first_name,
+            "inputs": [first_name],
+            "label": method,
+            "variant": None,
+            "video_steps": None,
+            "paper_pdms": None,
+            "seeds": [rows_of[first_name][1]],
+            "report_seeds": [first.get("seed")],
+        }
+        entries.append((meta, [per_scene], None if method == REFERENCE or reference is None else [reference]))
+    mlp = next(((m["seeds"], model) for m, model, _ in entries if m["kind"] == "row" and m["input"] == MLP_ROW), None)
+
+    def stats(meta: dict, model: list[dict], cv: list[dict] | None, over: list[str]) -> dict:
+        vs_mlp = None
+        if mlp is not None and not (meta["kind"] == "row" and meta["input"] == MLP_ROW):
+            vs_mlp = _paired_seeds(meta["seeds"], *mlp)
+        return _row_stats(model, {REFERENCE: cv, MLP_ROW: vs_mlp}, over)
+
+    from drive.report.filter import CAMERA_EVENTS
+
+    what = {
+        "filtered": "kept by the NAVSIM filter",
+        "camera_events": f"with a camera event ({' ∪ '.join(CAMERA_EVENTS)})",
+    }
+    subsets = {}
+    for subset in SUBSETS:
+        held = scenes[first_name].subsets[subset]
+        over = None if held is None else sorted(held)
+        subsets[subset] = {
+            "what": what[subset],
+            "scenes": None if over is None else len(over),
+            "rows": []
+            if over is None
+            else [
+                {"kind": meta["kind"], "input": meta["input"], "label": meta["label"], "seeds": meta["seeds"]}
+                | {k: v for k, v in stats(meta, model, cv, over).items() if k in _SUBSET_KEYS}
+                for meta, model, cv in entries
+            ],
+        }
     return {
         "format": "brainwam-comparison",
-        "version": 2,
+        "version": 3,
         "scenes": first["scenes"],
         "video_steps": video_steps,
         "metric_cache": cache_id,
-        "rows": rows,
+        "rows": [meta | stats(meta, model, cv, tokens) for meta, model, cv in entries],
+        "subsets": subsets,
     }
+
+
+_SUBSET_KEYS = ("per_seed", "intervals", f"vs_{REFERENCE}", f"vs_{MLP_ROW}")
 
 
 def _seed_values(r: dict, key: str) -> str:
     from drive.report.tables import pct
 
     return ", ".join(f"{s}: {pct(v)}" if s else pct(v) for s, v in zip(r["seeds"], r["per_seed"][key]))
+
+
+def _diff(r: dict, reference: str, key: str) -> str:
+    from drive.report.stats import fmt_interval
+
+    return fmt_interval((r[f"vs_{reference}"] or {}).get(key), signed=True)
 
 
 def comparison_markdown(comp: dict, title: str) -> str:
@@ -283,6 +384,8 @@ def comparison_markdown(comp: dict, title: str) -> str:
         *(t for t, _ in V1_TABLE[:-1]),
         *(f"v2 {t}" for t, _ in V2_TABLE[:-1]),
     ]
+    has_mlp = any(r["kind"] == "row" and r["input"] == MLP_ROW for r in comp["rows"])
+    refs = [(REFERENCE, "CV"), *([(MLP_ROW, "MLP")] if has_mlp else [])]
     body, seeds_body = [], []
     for r in comp["rows"]:
         label = NAMES.get(r["label"], r["label"])
@@ -297,23 +400,49 @@ def comparison_markdown(comp: dict, title: str) -> str:
                 *(pct(r[k]) for _, k in V2_TABLE[:-1]),
             ]
         )
-        diff = r["vs_constant_velocity"] or {}
         seeds_body.append(
             [
                 label,
                 str(len(r["seeds"])),
                 _seed_values(r, "pdms"),
                 _seed_values(r, "epdms"),
-                fmt_interval(diff.get("pdms")),
-                fmt_interval(diff.get("epdms")),
+                *(_diff(r, ref, key) for ref, _ in refs for key in HEADLINE),
             ]
         )
-    seeds_header = ["Method", "Seeds", "PDMS per seed", "EPDMS per seed", "ΔPDMS vs CV", "ΔEPDMS vs CV"]
-    return (
+    deltas = [f"Δ{key.upper()} vs {short}" for _, short in refs for key in HEADLINE]
+    seeds_header = ["Method", "Seeds", "PDMS per seed", "EPDMS per seed", *deltas]
+    against = "constant velocity (CV)" + (" and to the ego-status MLP (MLP)" if has_mlp else "")
+    mlp_note = " (seed s against the MLP's seed s; a one-seed row against every MLP seed)" if has_mlp else ""
+    out = (
         f"# {title}\n\n{comp['scenes']} scenes, models at {comp['video_steps']} video steps; scores x 100. "
         f"PDMS and EPDMS: mean over seeds [95 % bootstrap interval over scenes and seeds]; "
         f"the other scores: mean over seeds.\n\n{markdown_table(header, body)}\n"
-        f"## Seeds, and the paired difference to constant velocity (CV)\n\n"
-        f"Each seed's mean over the scenes; Δ: the row minus constant velocity on the same scenes "
+        f"## Seeds, and the paired differences to {against}\n\n"
+        f"Each seed's mean over the scenes; Δ: the row minus the reference on the same scenes{mlp_note} "
         f"[95 % paired bootstrap interval].\n\n{markdown_table(seeds_header, seeds_body)}"
     )
+    unpaired = [
+        NAMES.get(r["label"], r["label"])
+        for r in comp["rows"]
+        if has_mlp and r["vs_ego_mlp"] is None and not (r["kind"] == "row" and r["input"] == MLP_ROW)
+    ]
+    if unpaired:
+        out += f"\nNo Δ vs MLP for {', '.join(unpaired)}: their seeds are not the MLP's, nor is either side one seed.\n"
+    for subset in comp["subsets"].values():
+        if subset["scenes"] is None:
+            out += f"\n## Scenes {subset['what']}\n\nNot in the reports (their scenes.json has no such flag).\n"
+            continue
+        sub_body = [
+            [
+                NAMES.get(r["label"], r["label"]),
+                fmt_interval(r["intervals"]["pdms"]),
+                fmt_interval(r["intervals"]["epdms"]),
+                *(_diff(r, ref, key) for ref, _ in refs for key in HEADLINE),
+            ]
+            for r in subset["rows"]
+        ]
+        out += (
+            f"\n## The {subset['scenes']} of {comp['scenes']} scenes {subset['what']}\n\n"
+            f"{markdown_table(['Method', 'PDMS', 'EPDMS', *deltas], sub_body)}"
+        )
+    return out

@@ -149,10 +149,13 @@ def test_compare_reports_refuses_incomparable_inputs(eval_report, tmp_path):
 TOKENS = [f"tok{i}" for i in range(6)]
 
 
-def crafted_report(root, name: str, model: dict, *, cache: str = "mc-1", variant: str = "brainwam", seed: int = 0):
+def crafted_report(
+    root, name: str, model: dict, *, cache: str = "mc-1", variant: str = "brainwam", seed: int = 0, flags=None
+):
     """A report folder: report.json rows that are the means of the scenes.json records.
     `model` maps (method, video_steps) -> per-scene PDMS list (None: no plan for that scene);
-    every other score of a scene is derived from its PDMS, EC is missing on the first scene."""
+    every other score of a scene is derived from its PDMS, EC is missing on the first scene.
+    `flags`: per scene (kept by the NAVSIM filter, events), written into every record."""
     records, rows = [], []
     for (method, k), pdms in model.items():
         per_scene = []
@@ -162,7 +165,11 @@ def crafted_report(root, name: str, model: dict, *, cache: str = "mc-1", variant
             rec = {key: p for key in SCORE_KEYS} | {"epdms": p / 2, "ep": 1 - p, "progress_m": 10 * p}
             rec["v2_ec"] = None if token == TOKENS[0] else p / 4
             per_scene.append(rec)
-            records.append({"token": token, "log": "L", "timestamp_s": 0.0, "method": method, "video_steps": k} | rec)
+            where = {"token": token, "log": "L", "timestamp_s": 0.0, "method": method, "video_steps": k}
+            if flags is not None:
+                kept, events = flags[TOKENS.index(token)]
+                where |= {"navsim_filter": kept, "events": list(events)}
+            records.append(where | rec)
         row = mean_rows([{key: float("nan") if r[key] is None else r[key] for key in SCORE_KEYS} for r in per_scene])
         rows.append({"method": method, "video_steps": k, "scenes": len(per_scene), **row})
     out = root / name
@@ -255,7 +262,7 @@ def test_compare_reports_gives_each_row_the_mean_over_seeds_with_its_interval(tm
     )
     per_seed = ", ".join(f"{s}: {100 * v:.1f}" for s, v in zip("012", model.mean(axis=1)))
     assert f"| BrainWAM (stage 3 frozen) | 3 | {per_seed} |" in md
-    assert f"| {fmt_interval(diff)} |" in md and "| Constant velocity | 1 |" in md
+    assert f"| {fmt_interval(diff, signed=True)} |" in md and "| Constant velocity | 1 |" in md
 
 
 def test_the_ego_mlp_row_takes_the_baseline_row_of_its_reports(tmp_path):
@@ -334,3 +341,100 @@ def test_compare_reports_refuses_seeds_it_cannot_pair(tmp_path):
         run(bad, "o4")
     with pytest.raises(UserError, match="input zz@0: no row 'zz'"):
         run({"zz@0": next(iter(inputs.values()))}, "o5")
+
+
+FLAGS = [  # per scene of TOKENS: (kept by the NAVSIM filter, events)
+    (True, ["red_light"]),
+    (False, []),
+    (True, ["curve"]),
+    (True, ["braking_lead", "stop_and_go"]),
+    (False, ["pedestrian_crossing"]),
+    (True, []),
+]
+MLP = {0: [0.5, 0.6, 0.4, 0.7, 0.5, 0.3], 1: [0.55, 0.6, 0.45, 0.65, 0.5, 0.35], 2: [0.6, 0.7, 0.5, 0.6, 0.4, 0.5]}
+
+
+def test_every_row_is_paired_with_the_ego_mlp_over_all_scenes_and_each_subset(tmp_path):
+    import numpy as np
+
+    from drive.report.stats import bootstrap, fmt_interval, paired_difference
+
+    def report(name, s, **kw):
+        scores = {("brainwam", 2): MODEL[s], ("constant_velocity", None): CV, ("human", None): HUMAN}
+        return crafted_report(tmp_path, name, scores | kw.pop("extra", {}), flags=FLAGS, seed=s, **kw)
+
+    inputs = {f"brainwam@{s}": artifact(f"eval_b@{s}", "report", report(f"b{s}", s)) for s in (0, 1, 2)}
+    inputs |= {
+        f"ego_mlp@{s}": artifact(f"eval_v@{s}", "report", report(f"v{s}", s, extra={("ego_status_mlp", None): MLP[s]}))
+        for s in (0, 1, 2)
+    }
+    inputs["vla_only"] = artifact("eval_vla", "report", report("one", 0, variant="vla-only"))
+    cr.main(make_ctx(cr.PROGRAM, {"video_steps": 2}, inputs, tmp_path / "out"))
+    comp = json.loads((tmp_path / "out" / "comparison.json").read_text())
+    rows = {r["label"]: r for r in comp["rows"]}
+    model = np.array([MODEL[s] for s in (0, 1, 2)])
+    mlp = np.array([MLP[s] for s in (0, 1, 2)])
+
+    # seed s against the MLP's seed s, not any other pairing
+    by_seed = paired_difference(model, mlp).to_json()
+    assert rows["BrainWAM (stage 3 frozen)"]["vs_ego_mlp"]["pdms"] == pytest.approx(by_seed, abs=1e-12)
+    assert by_seed != pytest.approx(paired_difference(model, mlp[[1, 2, 0]]).to_json())
+    # a one-seed row and a planner against every seed of the MLP; the MLP row against none
+    assert rows["VLA-only"]["vs_ego_mlp"]["pdms"] == pytest.approx(
+        paired_difference([MODEL[0]] * 3, mlp).to_json(), abs=1e-12
+    )
+    assert rows["constant_velocity"]["vs_ego_mlp"]["epdms"] == pytest.approx(
+        paired_difference(np.array([CV] * 3) / 2, mlp / 2).to_json(), abs=1e-12
+    )
+    assert rows["Ego-status MLP"]["vs_ego_mlp"] is None
+    assert rows["Ego-status MLP"]["vs_constant_velocity"]["pdms"]["mean"] == pytest.approx(mlp.mean() - np.mean(CV))
+
+    # the subsets: the same statistics over the flagged scenes only
+    kept = [i for i, (k, _) in enumerate(FLAGS) if k]
+    camera = [0, 3, 4]  # red light, braking lead, pedestrian crossing; not curve or stop-and-go alone
+    for name, idx in (("filtered", kept), ("camera_events", camera)):
+        sub = comp["subsets"][name]
+        assert sub["scenes"] == len(idx)
+        got = {r["label"]: r for r in sub["rows"]}
+        assert list(got) == list(rows)
+        brainwam = got["BrainWAM (stage 3 frozen)"]
+        assert brainwam["intervals"]["pdms"] == pytest.approx(bootstrap(model[:, idx]).to_json(), abs=1e-12)
+        assert brainwam["vs_ego_mlp"]["pdms"] == pytest.approx(
+            paired_difference(model[:, idx], mlp[:, idx]).to_json(), abs=1e-12
+        )
+        assert got["Ego-status MLP"]["vs_constant_velocity"]["pdms"] == pytest.approx(
+            paired_difference(mlp[:, idx], np.array([CV] * 3)[:, idx]).to_json(), abs=1e-12
+        )
+    md = (tmp_path / "out" / "comparison.md").read_text()
+    assert "ΔPDMS vs MLP" in md and f"| {fmt_interval(by_seed, signed=True)} |" in md
+    assert "## The 4 of 6 scenes kept by the NAVSIM filter" in md
+    assert "## The 3 of 6 scenes with a camera event (red_light ∪ pedestrian_crossing ∪ braking_lead)" in md
+
+
+def test_reports_that_disagree_on_a_subset_or_pair_no_seeds_are_refused_or_shown_unpaired(tmp_path):
+    def report(name, s, flags, extra=None):
+        scores = {("brainwam", 2): MODEL[s], ("constant_velocity", None): CV} | (extra or {})
+        return crafted_report(tmp_path, name, scores, flags=flags, seed=s)
+
+    other = [(not k, e) for k, e in FLAGS]
+    inputs = {"brainwam@0": artifact("e0", "report", report("a", 0, FLAGS))}
+    inputs["brainwam@1"] = artifact("e1", "report", report("b", 1, other))
+    with pytest.raises(UserError, match=r"input brainwam@1 \(e1:v1\) puts other scenes in its filtered subset"):
+        cr.main(make_ctx(cr.PROGRAM, {}, inputs, tmp_path / "o1"))
+    mixed = report("c", 2, FLAGS)
+    data = json.loads((mixed / "scenes.json").read_text())
+    data["records"][-1]["navsim_filter"] = not data["records"][-1]["navsim_filter"]
+    (mixed / "scenes.json").write_text(json.dumps(data))
+    with pytest.raises(UserError, match=r"records\[\d+\]\.navsim_filter: scene tok5 is False here and True"):
+        cr.main(make_ctx(cr.PROGRAM, {}, {"brainwam": artifact("e2", "report", mixed)}, tmp_path / "o2"))
+    # two seeds of a row against three differently named MLP seeds: no pairing, said so as "–"
+    inputs = {f"brainwam@{s}": artifact(f"b{s}", "report", report(f"d{s}", s, FLAGS)) for s in (0, 1)}
+    inputs |= {
+        f"ego_mlp@{t}": artifact(f"m{t}", "report", report(f"m{t}", 0, FLAGS, {("ego_status_mlp", None): MLP[t]}))
+        for t in (0, 1, 2)
+    }
+    cr.main(make_ctx(cr.PROGRAM, {}, inputs, tmp_path / "o3"))
+    rows = json.loads((tmp_path / "o3" / "comparison.json").read_text())["rows"]
+    assert rows[0]["seeds"] == ["0", "1"] and rows[0]["vs_ego_mlp"] is None
+    md = (tmp_path / "o3" / "comparison.md").read_text()
+    assert "No Δ vs MLP for BrainWAM (stage 3 frozen): their seeds are not the MLP's" in md
