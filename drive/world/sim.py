@@ -703,7 +703,7 @@ def populate(world: WorldMap, rng: np.random.Generator, seconds: float, warmup: 
         if event == "braking_lead":
             t0 = onset
             lead.brakes = (
-                (t0, t0 + float(rng.uniform(2.0, 3.0)), float(rng.uniform(2.2, 3.2)), float(rng.uniform(0.0, 2.5))),
+                (t0, t0 + float(rng.uniform(3.0, 4.0)), float(rng.uniform(4.5, 6.0)), float(rng.uniform(0.0, 0.5))),
             )
         elif event == "stop_and_go":
             # already oscillating when the log starts

@@ -110,14 +110,16 @@ def originals(log_paths) -> dict[int, list]:
 # world's map gained NAVSIM's roadblocks (each road's directions, the junction's roadblock
 # connectors) and its route their ids: the commit before (a106f08) cutting the new logs,
 # which the current cutter matches with route_rule="lanes"; by NAVSIM's rule (the default)
-# only the route differs (NAVSIM_ROUTE).
+# only the route differs (NAVSIM_ROUTE). Recomputed so again (a106f08's cutter, the
+# current one agreeing) when the braking lead was made to brake to a stop, which changes
+# the logs of recipe 0 (log 0 and the three-view log).
 BEFORE = {
-    0: (9, "e914e6eba7781bb0", "be416633c5b608f0"),
+    0: (9, "e914e6eba7781bb0", "ebbccda6cb869b5a"),
     1: (9, "8ea8ed342fa1df8a", "6d280b2e5a32b6dc"),
     2: (9, "bc2015f97403e651", "fd1fee8410fefae0"),
 }
-BEFORE_THREE_VIEW = (3, "887fe33bc16b79c9", "1860bec8651a9ffd")
-NAVSIM_ROUTE = {0: "de81818f12620c4a", 1: "bfe1e5566624c24a", 2: "4aac99107d5e8451", "three": "d0bf300c7fabdb45"}
+BEFORE_THREE_VIEW = (3, "887fe33bc16b79c9", "b7e0f48ba0028c84")
+NAVSIM_ROUTE = {0: "931953d79e868d68", 1: "bfe1e5566624c24a", 2: "4aac99107d5e8451", "three": "ef79caf3dbc04dcc"}
 
 
 def test_synthetic_scenes_are_unchanged(log_paths, three_view):
