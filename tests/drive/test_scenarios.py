@@ -93,6 +93,23 @@ def test_braking_lead_brakes_hard_within_40_m(runs, seconds):
 
 
 @pytest.mark.parametrize("seconds", [20.0, 10.0])
+def test_an_ego_that_keeps_its_speed_hits_the_braking_lead_within_4_s(runs, seconds):
+    """The event costs a planner that ignores it a collision inside the scored horizon,
+    while the expert stops behind the lead, which comes to a stop."""
+    run = _run(runs, seconds, "braking_lead")
+    a, b = _window(run, "braking_lead")
+    ego, path = _ego(run), run.scenario.world.ego.route.path
+    lead = next(v for v in run.scenario.world.vehicles if v.id == run.scenario.lead)
+    end = min(a + 4 * HZ, len(run.frames) - 1)
+    rows = [next(r for r in run.frames[i].vehicles if r[0] == lead.id) for i in range(a, end + 1)]
+    rear = path.project(np.array([r[1:3] for r in rows]))[0] - lead.length / 2
+    kept = ego["front"][a] + ego["v"][a] * np.arange(len(rows)) / HZ
+    assert (kept >= rear).any(), "constant speed from the window's start reaches the lead within 4 s"
+    assert (ego["front"][a : end + 1] < rear).all(), "the expert stays behind it"
+    assert min(r[4] for r in rows) <= 0.5, "the lead brakes to a stop"
+
+
+@pytest.mark.parametrize("seconds", [20.0, 10.0])
 def test_red_light_stops_the_ego_before_the_stop_line(runs, seconds):
     run = _run(runs, seconds, "red_light")
     a, b = _window(run, "red_light")
