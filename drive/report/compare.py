@@ -48,6 +48,11 @@ REFERENCE = "constant_velocity"  # the paired differences are against this plann
 MLP_ROW = "ego_mlp"  # and against this row, where the table has it
 HEADLINE = ("pdms", "epdms")  # the scores with intervals, per-seed values and differences
 SUBSETS = ("filtered", "camera_events")  # the eval report's subsets of the scenes
+SUBSET_KEYS = ("per_seed", "intervals", f"vs_{REFERENCE}", f"vs_{MLP_ROW}")  # what a subset's rows keep
+
+
+def _is_mlp(row: dict) -> bool:
+    return row["kind"] == "row" and row["input"] == MLP_ROW
 
 
 @dataclass(frozen=True)
@@ -215,6 +220,7 @@ def compare(
     its artifact in errors; `row_names[row]` overrides a row's label; `rows_of[input]` is
     its (row, seed label) (default: the input's name is its row, of one seed)."""
     from base.errors import UserError
+    from drive.report.filter import CAMERA_EVENTS
     from drive.report.summary import find_row
     from drive.report.tables import VARIANT_NAMES
 
@@ -316,15 +322,11 @@ def compare(
             "report_seeds": [first.get("seed")],
         }
         entries.append((meta, [per_scene], None if method == REFERENCE or reference is None else [reference]))
-    mlp = next(((m["seeds"], model) for m, model, _ in entries if m["kind"] == "row" and m["input"] == MLP_ROW), None)
+    mlp = next(((m["seeds"], model) for m, model, _ in entries if _is_mlp(m)), None)
 
     def stats(meta: dict, model: list[dict], cv: list[dict] | None, over: list[str]) -> dict:
-        vs_mlp = None
-        if mlp is not None and not (meta["kind"] == "row" and meta["input"] == MLP_ROW):
-            vs_mlp = _paired_seeds(meta["seeds"], *mlp)
+        vs_mlp = None if mlp is None or _is_mlp(meta) else _paired_seeds(meta["seeds"], *mlp)
         return _row_stats(model, {REFERENCE: cv, MLP_ROW: vs_mlp}, over)
-
-    from drive.report.filter import CAMERA_EVENTS
 
     what = {
         "filtered": "kept by the NAVSIM filter",
@@ -341,7 +343,7 @@ def compare(
             if over is None
             else [
                 {"kind": meta["kind"], "input": meta["input"], "label": meta["label"], "seeds": meta["seeds"]}
-                | {k: v for k, v in stats(meta, model, cv, over).items() if k in _SUBSET_KEYS}
+                | {k: v for k, v in stats(meta, model, cv, over).items() if k in SUBSET_KEYS}
                 for meta, model, cv in entries
             ],
         }
@@ -354,9 +356,6 @@ def compare(
         "rows": [meta | stats(meta, model, cv, tokens) for meta, model, cv in entries],
         "subsets": subsets,
     }
-
-
-_SUBSET_KEYS = ("per_seed", "intervals", f"vs_{REFERENCE}", f"vs_{MLP_ROW}")
 
 
 def _seed_values(r: dict, key: str) -> str:
@@ -384,7 +383,7 @@ def comparison_markdown(comp: dict, title: str) -> str:
         *(t for t, _ in V1_TABLE[:-1]),
         *(f"v2 {t}" for t, _ in V2_TABLE[:-1]),
     ]
-    has_mlp = any(r["kind"] == "row" and r["input"] == MLP_ROW for r in comp["rows"])
+    has_mlp = any(_is_mlp(r) for r in comp["rows"])
     refs = [(REFERENCE, "CV"), *([(MLP_ROW, "MLP")] if has_mlp else [])]
     body, seeds_body = [], []
     for r in comp["rows"]:
@@ -424,7 +423,7 @@ def comparison_markdown(comp: dict, title: str) -> str:
     unpaired = [
         NAMES.get(r["label"], r["label"])
         for r in comp["rows"]
-        if has_mlp and r["vs_ego_mlp"] is None and not (r["kind"] == "row" and r["input"] == MLP_ROW)
+        if has_mlp and r[f"vs_{MLP_ROW}"] is None and not _is_mlp(r)
     ]
     if unpaired:
         out += f"\nNo Δ vs MLP for {', '.join(unpaired)}: their seeds are not the MLP's, nor is either side one seed.\n"
