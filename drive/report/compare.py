@@ -47,7 +47,6 @@ ROWS: dict[str, Row] = {
 REFERENCE = "constant_velocity"  # the paired differences are against this planner
 MLP_ROW = "ego_mlp"  # and against this row, where the table has it
 HEADLINE = ("pdms", "epdms")  # the scores with intervals, per-seed values and differences
-SUBSETS = ("filtered", "camera_events")  # the eval report's subsets of the scenes
 SUBSET_KEYS = ("per_seed", "intervals", f"vs_{REFERENCE}", f"vs_{MLP_ROW}")  # what a subset's rows keep
 
 
@@ -328,16 +327,16 @@ def compare(
         vs_mlp = None if mlp is None or _is_mlp(meta) else _paired_seeds(meta["seeds"], *mlp)
         return _row_stats(model, {REFERENCE: cv, MLP_ROW: vs_mlp}, over)
 
-    what = {
+    what = {  # the eval report's subsets of the scenes (ReportScenes.subsets)
         "filtered": "kept by the NAVSIM filter",
         "camera_events": f"with a camera event ({' ∪ '.join(CAMERA_EVENTS)})",
     }
     subsets = {}
-    for subset in SUBSETS:
+    for subset, description in what.items():
         held = scenes[first_name].subsets[subset]
         over = None if held is None else sorted(held)
         subsets[subset] = {
-            "what": what[subset],
+            "what": description,
             "scenes": None if over is None else len(over),
             "rows": []
             if over is None

@@ -97,7 +97,7 @@ def test_an_ego_that_keeps_its_speed_hits_the_braking_lead_within_4_s(runs, seco
     """The event costs a planner that ignores it a collision inside the scored horizon,
     while the expert stops behind the lead, which comes to a stop."""
     run = _run(runs, seconds, "braking_lead")
-    a, b = _window(run, "braking_lead")
+    a, _ = _window(run, "braking_lead")
     ego, path = _ego(run), run.scenario.world.ego.route.path
     lead = next(v for v in run.scenario.world.vehicles if v.id == run.scenario.lead)
     end = min(a + 4 * HZ, len(run.frames) - 1)
