@@ -418,12 +418,14 @@ class CheckpointManager:
         optimizer=None,
         scheduler=None,
         rank_state: dict[str, Any] | None = None,
+        average: dict[str, Any] | None = None,
         extra: dict[str, Any] | None = None,
     ) -> Path:
         """Collectively write step `step`; returns the committed folder.
 
         `rank_state` holds this rank's tensors (RNG, data position) and is stored under
-        `rank{r}.`; `extra` is JSON, taken from rank 0.
+        `rank{r}.`; `average` is the weight average by parameter name (sharded like the
+        model, `training.average`); `extra` is JSON, taken from rank 0.
         """
         import torch
         import torch.distributed.checkpoint as dcp
@@ -469,6 +471,9 @@ class CheckpointManager:
             "rank_keys": rank_keys,
             "extra": extra or {},
         }
+        if average is not None:
+            payload["average"] = dict(average)
+            state["average_keys"] = sorted(average)
 
         # Each write phase ends in `_settle`, where every rank learns whether any failed,
         # so a rank whose write failed never leaves the others waiting in a collective.
@@ -521,11 +526,13 @@ class CheckpointManager:
         optimizer=None,
         scheduler=None,
         rank_state: dict[str, Any] | None = None,
+        average: dict[str, Any] | None = None,
     ) -> Restored:
         """Restore step `step` into the live objects (collective).
 
         `rank_state` is a template of this rank's tensors (same names and shapes as
-        saved); it is filled only when the world size matches the saved one.
+        saved); it is filled only when the world size matches the saved one.  `average`
+        (the live weight average) is filled in place and must be what was saved.
         """
         import torch.distributed.checkpoint as dcp
         from torch.distributed.checkpoint.state_dict import (
@@ -566,6 +573,13 @@ class CheckpointManager:
             if sorted(rank_state) != sorted(saved_keys):
                 raise CheckpointError(f"{folder}: per-rank state keys {saved_keys} differ from {sorted(rank_state)}")
             payload[rank_key] = dict(rank_state)
+        saved_average = state.get("average_keys")
+        if (average is None) != (saved_average is None) or (average is not None and sorted(average) != saved_average):
+            have = "no weight average" if saved_average is None else f"a weight average of {len(saved_average)} tensors"
+            want = "none" if average is None else f"one of {len(average)}"
+            raise CheckpointError(f"{folder}: holds {have}, this run keeps {want}")
+        if average is not None:
+            payload["average"] = dict(average)
         from torch.distributed.checkpoint.api import CheckpointException
 
         try:

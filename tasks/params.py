@@ -42,6 +42,7 @@ def common_params(**defaults: Any) -> dict[str, Param]:
         "keep_last": 2,
         "grad_clip": 1.0,
         "grad_accum": 1,
+        "ema": 0.0,
         "bf16": False,
         "activation_checkpointing": False,
         "sharding": "auto",
@@ -86,6 +87,11 @@ def common_params(**defaults: Any) -> dict[str, Param]:
         "keep_last": Param(int, d["keep_last"], "complete checkpoints kept (>= 2)", affects_result=False),
         "grad_clip": Param(float, d["grad_clip"], "max global gradient norm (<= 0 disables)"),
         "grad_accum": Param(int, d["grad_accum"], "micro-batches per optimizer step"),
+        "ema": Param(
+            float,
+            d["ema"],
+            "decay of a moving average of the weights, which validation scores and the export writes (0: none)",
+        ),
         "bf16": Param(bool, d["bf16"], "bfloat16 autocast of the forward pass"),
         "activation_checkpointing": Param(
             bool, d["activation_checkpointing"], "recompute per-layer FFN activations in backward"
@@ -263,6 +269,7 @@ def train_config(p: dict[str, Any]) -> TrainConfig:
         keep_last=p["keep_last"],
         grad_clip=p["grad_clip"],
         grad_accum=p["grad_accum"],
+        ema=p["ema"],
         bf16=p["bf16"],
         log_every=p["log_every"],
         val_every=p["val_every"],

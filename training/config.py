@@ -29,6 +29,7 @@ class TrainConfig:
     bf16: bool = False  # autocast the step (and validation) to bfloat16
     log_every: int = 1  # metrics.jsonl / TensorBoard every N steps
     val_every: int = 0  # validate after every N-th step (0: after the last only)
+    ema: float = 0.0  # decay of the weight average validated and exported (training.average); 0: none
     progress_every_s: float = 5.0  # progress line and progress.json cadence
 
     def check(self, root: str = "trainer") -> None:
@@ -40,6 +41,8 @@ class TrainConfig:
         for name in ("val_every", "progress_every_s"):
             if getattr(self, name) < 0:
                 raise FieldError(root, name, f"must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.ema < 1.0:
+            raise FieldError(root, "ema", f"must be 0 (no weight average) or a decay in (0, 1), got {self.ema}")
         check_cadence(self.save_every, self.keep_last, root)
         self.optimizer.check(f"{root}.optimizer")
         self.schedule.check(f"{root}.schedule")

@@ -17,7 +17,9 @@ program needs alike:
 * metrics, a progress line and `progress.json` (`training.reporting`);
 * checkpoint selection by validation (`training.selection`): with a `Selection` the best
   validation's weights are exported, and a resumed run chooses as an uninterrupted one
-  would.
+  would;
+* with `ema`, a moving average of the weights (`training.average`) is what is validated,
+  kept as a best snapshot and exported.
 
 Final outputs in `env.out_dir`: what `export` writes and `train_state.json`.  On CPU a
 killed-and-resumed run ends bit-identical to an uninterrupted one.
@@ -37,6 +39,7 @@ from artifacts.atomic import write_json
 from base.errors import UserError
 from base.ranks import Ranks
 from base.seeds import derive_seed
+from training.average import WeightAverage
 from training.config import DataSpec, StepInfo, TrainConfig
 from training.env import RunEnv
 from training.optim import build_optimizer, build_schedule
@@ -166,6 +169,7 @@ class _Run:
         self.data = task.build_data(DataSpec(env.seed, where.rank, where.world_size))
         self.samples_per_step = self.data.global_batch * cfg.grad_accum
         self.params = [p for p in self.model.parameters() if p.requires_grad]
+        self.average = WeightAverage(self.model, self.params, cfg.ema) if cfg.ema > 0 else None
         self.manager = CheckpointManager(
             env.checkpoint_dir,
             cfg.save_every,
@@ -210,6 +214,7 @@ class _Run:
             optimizer=self.optimizer,
             scheduler=self.scheduler,
             rank_state=capture_rank_state(self.stream, self.data),
+            average=self._average_state(),
         )
         # Validations before `latest` (the one at `latest` itself runs again right away).
         self.curve = [dict(r) for r in restored.extra.get(CURVE_KEY, []) if r["step"] < latest]
@@ -297,7 +302,16 @@ class _Run:
         self.optimizer.step()
         self.scheduler.step()
         self.step += 1
+        if self.average is not None:
+            self.average.update(self.step)
         return lr
+
+    def _average_state(self) -> dict[str, Any] | None:
+        return None if self.average is None else self.average.state()
+
+    def _averaged(self):
+        """The weights that are validated and exported: the average, where one is kept."""
+        return contextlib.nullcontext() if self.average is None else self.average.swapped_in()
 
     def record(self, sums: dict[str, Any], grad_norm, lr: float, dt: float, waited: float) -> dict[str, Any]:
         keys = sorted(sums)
@@ -321,6 +335,7 @@ class _Run:
             optimizer=self.optimizer,
             scheduler=self.scheduler,
             rank_state=capture_rank_state(self.stream, self.data),
+            average=self._average_state(),
             extra={
                 "samples_seen": self.step * self.samples_per_step,
                 "samples_per_step": self.samples_per_step,
@@ -337,10 +352,11 @@ class _Run:
         if self.task.validate is None:
             return
         t0 = time.perf_counter()
-        with self._autocast():
-            values = self.task.validate(self.model, self.step)
-        if self.selection is not None:
-            self._add_to_curve(values)
+        with self._averaged():
+            with self._autocast():
+                values = self.task.validate(self.model, self.step)
+            if self.selection is not None:
+                self._add_to_curve(values)  # a best snapshot holds the weights just validated
         self.val_s += time.perf_counter() - t0
 
     def _add_to_curve(self, values: dict[str, float] | None) -> None:
@@ -371,6 +387,8 @@ class _Run:
 
     def finish(self) -> dict[str, Any]:
         """The final validation and export, and train_state.json; returns the export's additions."""
+        if self.average is not None:
+            self.average.apply()  # from here on the model is the average: validated, then exported
         self.validate()
         if self.where.rank == 0:
             self.env.out_dir.mkdir(parents=True, exist_ok=True)
