@@ -58,7 +58,15 @@ def write_report(out_dir, metric, scenes, plans, scores, ks, methods, facts: dic
                     **dict(zip(SCORE_KEYS, map(float, vals[i]))),
                 }
             )
-    report = build_report(per_method, len(scenes), facts, navsim=navsim, events=events)
+    report = build_report(
+        per_method,
+        len(scenes),
+        facts,
+        navsim=navsim,
+        events=events,
+        logs=[s.log for s in scenes],
+        strata=[metric.stratum(s.token) for s in scenes],
+    )
     write_json(out_dir / REPORT_JSON, report)
     tables = paper_tables(report)
     write_text(out_dir / "tables.md", tables)

@@ -97,6 +97,34 @@ def paired_difference(a, b, level: float = LEVEL, draws: int = DRAWS, seed: int 
     return bootstrap(x - y, level, draws, seed)
 
 
+def log_bootstrap(values, logs, level: float = LEVEL, draws: int = DRAWS, seed: int = SEED) -> Interval:
+    """Mean of [scenes] `values` (NaN: no score) and the percentile interval from
+    resampling whole logs with replacement: each draw is the mean over every scene of the
+    drawn logs.  Scenes of one log share its layout, traffic and event, so they are far
+    from independent; this is the interval for another set of logs like these.  With one
+    log no spread between logs can be measured and the interval is the mean itself."""
+    v = np.asarray(values, dtype=np.float64)
+    g = np.asarray(logs)
+    if v.ndim != 1 or g.shape != v.shape:
+        raise ValueError(f"log_bootstrap: one log per value expected, got {v.shape} values and {g.shape} logs")
+    scored = ~np.isnan(v)
+    v, g = v[scored], g[scored]
+    if len(v) == 0:
+        nan = float("nan")
+        return Interval(nan, nan, nan, 0)
+    names, which = np.unique(g, return_inverse=True)
+    sums = np.bincount(which, weights=v, minlength=len(names))
+    counts = np.bincount(which, minlength=len(names)).astype(np.float64)
+    mean = float(v.mean())
+    if len(names) == 1:
+        return Interval(mean, mean, mean, len(v))
+    idx = np.random.default_rng(seed).integers(0, len(names), size=(draws, len(names)))
+    means = sums[idx].sum(axis=1) / counts[idx].sum(axis=1)
+    tail = (1.0 - level) / 2.0
+    lo, hi = np.quantile(means, [tail, 1.0 - tail])
+    return Interval(mean, float(lo), float(hi), len(v))
+
+
 def fmt_interval(iv: Interval | dict | None, scale: float = 100.0, digits: int = 1, signed: bool = False) -> str:
     """'91.2 [89.0, 93.1]' (scores shown × 100, as the tables do); '–' for no value.
     `signed` writes every number with its sign, for differences: '+1.5 [-0.4, +3.2]'."""

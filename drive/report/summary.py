@@ -7,6 +7,10 @@
      "events": {"tagged": bool, "names": [...], "scenes": {event: n},
                 "rows": [{"method", "video_steps", "by_event": {event: {"scenes", "pdms", "epdms"}}}]},
      "camera_events": {"events": [...], "scenes": n, "rows": [ROW, ...]},
+     "by_log": {"logs": [{"log", "stratum", "scenes", "kept"}],       (when the scenes' logs are known)
+                "rows": [{"method", "video_steps", "reference",
+                          "all": {"pdms": IV, "epdms": IV}, "kept": {...},   logs resampled
+                          "per_log": {log: {"all": {"pdms", "epdms"}, "kept": {...}}}}]},
      ...run facts (model, variant, action steps, inputs)}
 
     ROW = {"method": "brainwam" | "constant_velocity" | ..., "video_steps": k | null,
@@ -21,7 +25,10 @@ percentile bootstrap over the row's scenes; a difference is the row minus the re
 row over the scenes both scored, with its paired bootstrap interval, for each reference
 in REFERENCES that the report has (never a row against itself).  `filtered` holds the
 same rows over the scenes NAVSIM's filter keeps (`drive.report.filter`); `events` and
-`camera_events` over the scenes tagged with events.  Version 1 reports (rows without
+`camera_events` over the scenes tagged with events.  `by_log` repeats the differences that
+the acceptance order names (each BrainWAM row against each reference, the ego-status MLP
+against constant velocity) with whole logs resampled instead of scenes, and each log's
+own mean difference.  Version 1 reports (rows without
 intervals, no subsets) are still read.  Sub-metric keys are listed in `drive.report.metrics`.
 """
 
@@ -39,7 +46,7 @@ from drive.report.filter import CAMERA_EVENTS, THRESHOLD, FilterResult, event_ma
 from drive.report.jsonfile import read_json
 from drive.report.metrics import HEADLINE_KEYS, SCORE_KEYS, V1_KEYS, V2_KEYS, mean_rows
 from drive.report.score import BASELINES, Method
-from drive.report.stats import DRAWS, LEVEL, bootstrap, paired_difference
+from drive.report.stats import DRAWS, LEVEL, bootstrap, log_bootstrap, paired_difference
 
 FORMAT = "brainwam-eval-report"
 VERSION = 2  # 2: per-row intervals and differences, the filtered rows, event subsets
@@ -121,6 +128,63 @@ def summary_rows(per_scene: Mapping[Method, np.ndarray], mask: np.ndarray | None
     return rows
 
 
+def _by_log_pairs(per_scene: Mapping[Method, np.ndarray]) -> list[tuple[Method, str]]:
+    """(row, reference) pairs of the by-log section: each BrainWAM row against each
+    reference, then the ego-status MLP against constant velocity."""
+    refs = [name for name in REFERENCES if (name, None) in per_scene]
+    pairs = [(m, ref) for m in sorted(per_scene, key=method_order) if m[0] == "brainwam" for ref in refs]
+    if ("ego_status_mlp", None) in per_scene and "constant_velocity" in refs:
+        pairs.append((("ego_status_mlp", None), "constant_velocity"))
+    return pairs
+
+
+def by_log_section(
+    per_scene: Mapping[Method, np.ndarray], logs: Sequence[str], keep: np.ndarray, strata: Sequence[str | None]
+) -> dict:
+    """The acceptance-order differences with logs as the resampled unit, and per log."""
+    logs = np.asarray([str(x) for x in logs])
+    keep = np.asarray(keep, dtype=bool)
+    names = sorted(set(logs.tolist()))
+    first = {log: i for i, log in reversed(list(enumerate(logs.tolist())))}
+    rows = []
+    for method, ref in _by_log_pairs(per_scene):
+        diff = np.asarray(per_scene[method]) - np.asarray(per_scene[(ref, None)])
+        cols = {key: diff[:, _COL[key]] for key in HEADLINE_KEYS}
+
+        def mean(values: np.ndarray) -> float | None:
+            values = values[~np.isnan(values)]
+            return float(values.mean()) if len(values) else None
+
+        rows.append(
+            {
+                "method": method[0],
+                "video_steps": method[1],
+                "reference": ref,
+                "all": {key: log_bootstrap(v, logs).to_json() for key, v in cols.items()},
+                "kept": {key: log_bootstrap(v[keep], logs[keep]).to_json() for key, v in cols.items()},
+                "per_log": {
+                    log: {
+                        part: {key: mean(v[(logs == log) & sel]) for key, v in cols.items()}
+                        for part, sel in (("all", np.ones_like(keep)), ("kept", keep))
+                    }
+                    for log in names
+                },
+            }
+        )
+    return {
+        "logs": [
+            {
+                "log": log,
+                "stratum": strata[first[log]],
+                "scenes": int((logs == log).sum()),
+                "kept": int(((logs == log) & keep).sum()),
+            }
+            for log in names
+        ],
+        "rows": rows,
+    }
+
+
 def event_rows(per_scene: Mapping[Method, np.ndarray], events: Sequence[Sequence[str]], names: list[str]) -> list[dict]:
     """Per method, each event's subset: its scene count and headline intervals."""
     masks = {e: event_mask(events, [e]) for e in names}
@@ -142,11 +206,14 @@ def build_report(
     *,
     navsim: FilterResult | None = None,
     events: Sequence[Sequence[str]] | None = None,
+    logs: Sequence[str] | None = None,
+    strata: Sequence[str | None] | None = None,
 ) -> dict:
     """The report of scene-aligned scores: `per_scene[method]` is [scenes, len(SCORE_KEYS)]
     (NaN rows where the method had no plan).  `navsim`: the filter's outcome (computed from
     the constant-velocity and human rows when None); `events`: each scene's event names
-    (None: the metric cache records none)."""
+    (None: the metric cache records none); `logs` and `strata`: each scene's log and its
+    stratum (the by-log section is there only with `logs`)."""
     _check(per_scene, scenes)
     navsim = navsim if navsim is not None else scene_filter(per_scene, scenes)
     if len(navsim.reasons) != scenes:
@@ -157,6 +224,12 @@ def build_report(
     events = [tuple(e) for e in events] if tagged else [()] * scenes
     names = event_names(events) if tagged else []
     camera = event_mask(events, CAMERA_EVENTS)
+    if logs is not None and len(logs) != scenes:
+        raise ValueError(f"build_report: logs of {len(logs)} scenes, not {scenes}")
+    by_log = {}
+    if logs is not None:
+        strata = list(strata) if strata is not None else [None] * scenes
+        by_log = {"by_log": by_log_section(per_scene, logs, navsim.keep, strata)}
     return json_safe(
         {
             "format": FORMAT,
@@ -180,6 +253,7 @@ def build_report(
                 "scenes": int(camera.sum()),
                 "rows": summary_rows(per_scene, camera),
             },
+            **by_log,
             "intervals": {"level": LEVEL, "draws": DRAWS, "method": "percentile bootstrap over scenes"},
             "metrics": {"v1": list(V1_KEYS), "v2": list(V2_KEYS), "row_keys": list(SCORE_KEYS)},
             **facts,

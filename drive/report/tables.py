@@ -4,8 +4,9 @@ NAVSIM v1: Method | Video steps | NC DAC TTC C EP | PDMS [95 % CI] | Δ vs CV | 
 NAVSIM v2: Method | Video steps | NC DAC DDC TLC EP TTC LK HC EC | EPDMS [95 % CI] | Δ ...
 
 Each table is printed for all scenes and for the scenes NAVSIM's filter keeps, with the
-scene count in its heading; then PDMS per event subset and the camera-event rows.  A Δ
-column appears for each reference row the report has (drive.report.summary.REFERENCES).
+scene count in its heading; then PDMS per event subset and the camera-event rows, and the
+acceptance-order differences with whole logs resampled, per log.  A Δ column appears for
+each reference row the report has (drive.report.summary.REFERENCES).
 """
 
 from __future__ import annotations
@@ -148,6 +149,61 @@ def camera_table(rows: list[dict], variant: str | None) -> str:
     return markdown_table(header, body)
 
 
+def _signed_pct(value: float | None) -> str:
+    return "–" if value is None else f"{100.0 * float(value):+.1f}"
+
+
+def _difference_name(row: dict, variant: str | None) -> str:
+    k = row.get("video_steps")
+    steps = "" if k is None else f" ({k} video steps)"
+    return f"{method_name(row, variant)}{steps} − {NAMES.get(row['reference'], row['reference'])}"
+
+
+def by_log_tables(by_log: dict, variant: str | None, scenes: int, kept: int) -> str:
+    """The differences with logs resampled, then per log those of the first BrainWAM row."""
+    logs = by_log["logs"]
+    rows = by_log["rows"]
+    text = (
+        f"## By log: the differences with whole logs resampled ({len(logs)} logs)\n\n"
+        "The scenes of one log share its layout, traffic and event, so they are not independent: the "
+        "intervals above resample scenes, these resample whole logs, the interval for another set of "
+        "logs like these.\n\n"
+        + markdown_table(
+            ["Difference", f"Δ PDMS, all {scenes}", f"Δ EPDMS, all {scenes}", f"Δ PDMS, {kept} kept"],
+            [
+                [
+                    _difference_name(r, variant),
+                    fmt_interval(r["all"]["pdms"], signed=True),
+                    fmt_interval(r["all"]["epdms"], signed=True),
+                    fmt_interval(r["kept"]["pdms"], signed=True),
+                ]
+                for r in rows
+            ],
+        )
+    )
+    first = [r for r in rows if r["method"] == "brainwam"]
+    first = [r for r in first if r["video_steps"] == first[0]["video_steps"]] if first else rows[:1]
+    if not first:
+        return text
+    header = ["Log", "Stratum", "Scenes", "Kept"]
+    for r in first:
+        ref = SHORT.get(r["reference"], r["reference"])
+        header += [f"Δ PDMS vs {ref}, all", f"Δ PDMS vs {ref}, kept"]
+    body = []
+    for log in logs:
+        cells = [log["log"], log["stratum"] or "–", str(log["scenes"]), str(log["kept"])]
+        for r in first:
+            own = r["per_log"][log["log"]]
+            cells += [_signed_pct(own["all"]["pdms"]), _signed_pct(own["kept"]["pdms"])]
+        body.append(cells)
+    label = method_name(first[0], variant)
+    k = first[0].get("video_steps")
+    return (
+        text + f"\nPer log, {label}{'' if k is None else f' ({k} video steps)'}: its mean PDMS difference "
+        "over the log's scenes, and over those the filter kept.\n\n" + markdown_table(header, body)
+    )
+
+
 def paper_tables(report: dict) -> str:
     """Every table of one eval report as a markdown document (version 1 reports: the two
     tables over all scenes, without intervals)."""
@@ -179,4 +235,6 @@ def paper_tables(report: dict) -> str:
             f"## Camera events ({' ∪ '.join(CAMERA_EVENTS)}; {camera['scenes']} scenes)\n\n"
             + camera_table(camera["rows"], variant)
         )
+    if report.get("by_log", {}).get("rows"):
+        parts.append(by_log_tables(report["by_log"], variant, n, counts["kept"]))
     return "\n".join(parts)

@@ -13,7 +13,7 @@ import pytest
 from base.errors import UserError
 from drive.report.metrics import SCORE_KEYS
 from drive.report.scenes import COLUMNS, write_scene_tables
-from drive.report.stats import DRAWS, Interval, bootstrap, fmt_interval, paired_difference
+from drive.report.stats import DRAWS, Interval, bootstrap, fmt_interval, log_bootstrap, paired_difference
 from drive.report.summary import build_report, read_report, scene_matrix
 from drive.report.tables import paper_tables
 
@@ -329,3 +329,63 @@ def test_a_version_1_report_is_still_read(tmp_path):
 
 def test_draws_are_the_documented_count():
     assert DRAWS == 2000
+
+
+# --------------------------------------------------------------------------- by log
+
+LOGS = ["a", "a", "a", "b", "b", "c"]  # kept scenes 1, 2 (log a) and 5 (log c)
+
+
+def test_resampling_logs_spans_the_logs_own_means():
+    # Two logs of constant values: scenes resampled give a narrow interval around the
+    # pooled mean, logs resampled span from one log's value to the other's.
+    values = [1.0] * 10 + [0.0] * 30
+    logs = ["x"] * 10 + ["y"] * 30
+    iv = log_bootstrap(values, logs)
+    assert iv.mean == pytest.approx(0.25) and iv.n == 40
+    assert (iv.lo, iv.hi) == (0.0, 1.0)  # a quarter of the draws hold only y, a quarter only x
+    narrow = bootstrap(values)
+    assert 0.05 < narrow.lo < 0.25 < narrow.hi < 0.45
+    assert log_bootstrap([0.5, float("nan"), 0.7], ["x", "y", "x"]).to_json() == Interval(0.6, 0.6, 0.6, 2).to_json()
+    with pytest.raises(ValueError, match="one log per value expected"):
+        log_bootstrap([1.0, 2.0, 3.0], ["x", "y"])
+
+
+def test_the_by_log_section_resamples_logs_and_gives_each_logs_mean():
+    per = {
+        ("brainwam", 2): matrix(MODEL),
+        ("constant_velocity", None): matrix(CV),
+        ("human", None): matrix(HUMAN),
+        ("ego_status_mlp", None): matrix(EGO),
+    }
+    strata = ["s/a"] * 3 + ["s/b"] * 2 + ["s/c"]
+    report = build_report(per, N, {"variant": "brainwam"}, events=EVENTS, logs=LOGS, strata=strata)
+    section = report["by_log"]
+    assert section["logs"] == [
+        {"log": "a", "stratum": "s/a", "scenes": 3, "kept": 2},
+        {"log": "b", "stratum": "s/b", "scenes": 2, "kept": 0},
+        {"log": "c", "stratum": "s/c", "scenes": 1, "kept": 1},
+    ]
+    pairs = [(r["method"], r["video_steps"], r["reference"]) for r in section["rows"]]
+    assert pairs == [
+        ("brainwam", 2, "constant_velocity"),
+        ("brainwam", 2, "ego_status_mlp"),
+        ("ego_status_mlp", None, "constant_velocity"),
+    ]
+    vs_mlp = section["rows"][1]
+    diff = np.subtract(MODEL, EGO)
+    assert vs_mlp["all"]["pdms"] == log_bootstrap(diff, LOGS).to_json()
+    assert vs_mlp["kept"]["pdms"] == log_bootstrap(diff[KEPT], np.asarray(LOGS)[KEPT]).to_json()
+    assert vs_mlp["per_log"]["a"]["all"]["pdms"] == pytest.approx(np.mean(diff[:3]), abs=1e-15)
+    assert vs_mlp["per_log"]["a"]["kept"]["pdms"] == pytest.approx(np.mean(diff[1:3]), abs=1e-15)
+    assert vs_mlp["per_log"]["b"]["kept"]["pdms"] is None  # no kept scene
+    text = paper_tables(report)
+    assert "## By log: the differences with whole logs resampled (3 logs)" in text
+    want = fmt_interval(vs_mlp["all"]["pdms"], signed=True)
+    assert f"| BrainWAM (2 video steps) − Ego-status MLP | {want} |" in text
+    assert f"| b | s/b | 2 | 0 | {100 * np.mean(np.subtract(MODEL, CV)[3:5]):+.1f} | – |" in text
+
+
+def test_without_logs_there_is_no_by_log_section():
+    report = crafted()
+    assert "by_log" not in report and "By log" not in paper_tables(report)
