@@ -9,7 +9,10 @@ to the ego-status MLP row when the table has one (seed s of a row against seed s
 MLP; a one-seed side against every seed of the other).  The same rows are computed again
 over two subsets of the scenes, as the eval report has them: the scenes NAVSIM's filter
 keeps and the camera-event scenes (`drive.report.filter`), read from the per-scene flags of
-scenes.json.  The reference planners come from the first report.  The `compare_reports`
+scenes.json.  Where the records name each scene's log, every paired difference is given a
+second time with whole logs resampled instead of scenes (`stats.log_bootstrap`): the
+scenes of one log are far from independent.  The reference planners come from the first
+report.  The `compare_reports`
 stage reads the reports and writes what `compare` and `comparison_markdown` return.
 """
 
@@ -47,7 +50,9 @@ ROWS: dict[str, Row] = {
 REFERENCE = "constant_velocity"  # the paired differences are against this planner
 MLP_ROW = "ego_mlp"  # and against this row, where the table has it
 HEADLINE = ("pdms", "epdms")  # the scores with intervals, per-seed values and differences
-SUBSET_KEYS = ("per_seed", "intervals", f"vs_{REFERENCE}", f"vs_{MLP_ROW}")  # what a subset's rows keep
+DIFFERENCES = (f"vs_{REFERENCE}", f"vs_{MLP_ROW}")
+BY_LOG = "_by_log"  # the key suffix of a difference with logs resampled
+SUBSET_KEYS = ("per_seed", "intervals", *DIFFERENCES, *(d + BY_LOG for d in DIFFERENCES))  # a subset row's keys
 
 
 def _is_mlp(row: dict) -> bool:
@@ -56,11 +61,13 @@ def _is_mlp(row: dict) -> bool:
 
 @dataclass(frozen=True)
 class ReportScenes:
-    """A report's scenes.json: per-scene scores by (method, video_steps), and the scenes of
-    each subset (None where the report's records do not carry its flag)."""
+    """A report's scenes.json: per-scene scores by (method, video_steps), the scenes of
+    each subset (None where the report's records do not carry its flag), and each scene's
+    log (None where the records do not name it)."""
 
     scores: dict[tuple[str, int | None], dict[str, dict[str, float]]]
     subsets: dict[str, frozenset[str] | None]
+    logs: dict[str, str] | None = None
 
 
 def _tail_order(tail: str) -> tuple:
@@ -75,7 +82,8 @@ def read_scene_scores(path: Path, where: str) -> ReportScenes:
     integer or null video_steps, and numbers or null for the headline scores; other
     columns may come and go between report versions (a missing score reads as NaN).  A
     record's `navsim_filter` (bool) and `events` (list of names) put its scene in the
-    subsets; a report whose records lack one has no such subset."""
+    subsets; a report whose records lack one has no such subset.  A record's `log` (a
+    string) names its scene's log."""
     from base.errors import UserError
     from drive.report.filter import CAMERA_EVENTS
     from drive.report.jsonfile import read_json
@@ -89,6 +97,7 @@ def read_scene_scores(path: Path, where: str) -> ReportScenes:
     out: dict[tuple[str, int | None], dict[str, dict[str, float]]] = {}
     kept: dict[str, bool] | None = {}
     camera: dict[str, bool] | None = {}
+    logs: dict[str, str] | None = {}
     for i, rec in enumerate(records):
         at = f"compare_reports: {where}: {file}: records[{i}]"
         if not isinstance(rec, dict) or not isinstance(rec.get("token"), str) or not isinstance(rec.get("method"), str):
@@ -118,17 +127,23 @@ def read_scene_scores(path: Path, where: str) -> ReportScenes:
         if camera is not None:
             on = None if events is None else bool(set(events) & set(CAMERA_EVENTS))
             camera = None if on is None else _same_flag(camera, rec["token"], on, f"{at}.events")
+        log = rec.get("log")
+        if log is not None and not isinstance(log, str):
+            raise UserError(f"{at}.log: expected a log name, got {log!r}")
+        if logs is not None:
+            logs = None if log is None else _same_flag(logs, rec["token"], log, f"{at}.log")
     return ReportScenes(
         out,
         {
             "filtered": None if kept is None else frozenset(t for t, v in kept.items() if v),
             "camera_events": None if camera is None else frozenset(t for t, v in camera.items() if v),
         },
+        logs,
     )
 
 
-def _same_flag(flags: dict[str, bool], token: str, value: bool, where: str) -> dict[str, bool]:
-    """`flags` with the scene's flag; every method's record of a scene must agree."""
+def _same_flag(flags: dict, token: str, value, where: str) -> dict:
+    """`flags` with the scene's flag (or log); every method's record of a scene must agree."""
     from base.errors import UserError
 
     if flags.setdefault(token, value) != value:
@@ -156,9 +171,12 @@ def _mean(values) -> float:
     return sum(kept) / len(kept) if kept else float("nan")
 
 
-def _row_stats(model: list[dict], references: dict[str, list[dict] | None], tokens: list[str]) -> dict:
+def _row_stats(
+    model: list[dict], references: dict[str, list[dict] | None], tokens: list[str], logs: dict[str, str] | None
+) -> dict:
     """Means, per-seed values, intervals and the paired differences (`vs_<reference>`, None
-    where the table has no such reference for the row) of one row over its seeds."""
+    where the table has no such reference for the row) of one row over its seeds; with
+    `logs`, each difference again with logs resampled (`vs_<reference>_by_log`)."""
     from drive.report.metrics import SCORE_KEYS
     from drive.report.stats import bootstrap, paired_difference
 
@@ -171,15 +189,19 @@ def _row_stats(model: list[dict], references: dict[str, list[dict] | None], toke
         if key in HEADLINE:
             out["per_seed"][key] = seed_means
             out["intervals"][key] = bootstrap(m).to_json()
+    groups = None if logs is None else [logs[t] for t in tokens]
     for name, reference in references.items():
-        out[f"vs_{name}"] = (
-            None
-            if reference is None
-            else {
-                key: paired_difference(_matrix(model, tokens, key), _matrix(reference, tokens, key)).to_json()
-                for key in HEADLINE
-            }
-        )
+        for suffix, by in (("", None), *(((BY_LOG, groups),) if groups is not None else ())):
+            out[f"vs_{name}{suffix}"] = (
+                None
+                if reference is None
+                else {
+                    key: paired_difference(
+                        _matrix(model, tokens, key), _matrix(reference, tokens, key), logs=by
+                    ).to_json()
+                    for key in HEADLINE
+                }
+            )
     return out
 
 
@@ -255,6 +277,11 @@ def compare(
                     f"{first_name} ({rep['scenes']} vs {first['scenes']} scenes, metric cache "
                     f"{other_cache} vs {cache_id})"
                 )
+            if got.logs != scenes[first_name].logs:
+                raise UserError(
+                    f"compare_reports: input {name} ({where[name]}) names other logs for its scenes than "
+                    f"input {first_name}"
+                )
             for subset, held in got.subsets.items():
                 theirs = scenes[first_name].subsets[subset]
                 if held is not None and theirs is not None and held != theirs:
@@ -325,7 +352,7 @@ def compare(
 
     def stats(meta: dict, model: list[dict], cv: list[dict] | None, over: list[str]) -> dict:
         vs_mlp = None if mlp is None or _is_mlp(meta) else _paired_seeds(meta["seeds"], *mlp)
-        return _row_stats(model, {REFERENCE: cv, MLP_ROW: vs_mlp}, over)
+        return _row_stats(model, {REFERENCE: cv, MLP_ROW: vs_mlp}, over, scenes[first_name].logs)
 
     what = {  # the eval report's subsets of the scenes (ReportScenes.subsets)
         "filtered": "kept by the NAVSIM filter",
@@ -348,8 +375,9 @@ def compare(
         }
     return {
         "format": "brainwam-comparison",
-        "version": 3,
+        "version": 4,
         "scenes": first["scenes"],
+        "logs": None if scenes[first_name].logs is None else len(set(scenes[first_name].logs.values())),
         "video_steps": video_steps,
         "metric_cache": cache_id,
         "rows": [meta | stats(meta, model, cv, tokens) for meta, model, cv in entries],
@@ -363,10 +391,10 @@ def _seed_values(r: dict, key: str) -> str:
     return ", ".join(f"{s}: {pct(v)}" if s else pct(v) for s, v in zip(r["seeds"], r["per_seed"][key]))
 
 
-def _diff(r: dict, reference: str, key: str) -> str:
+def _diff(r: dict, reference: str, key: str, suffix: str = "") -> str:
     from drive.report.stats import fmt_interval
 
-    return fmt_interval((r[f"vs_{reference}"] or {}).get(key), signed=True)
+    return fmt_interval((r.get(f"vs_{reference}{suffix}") or {}).get(key), signed=True)
 
 
 def comparison_markdown(comp: dict, title: str) -> str:
@@ -443,4 +471,28 @@ def comparison_markdown(comp: dict, title: str) -> str:
             f"\n## The {subset['scenes']} of {comp['scenes']} scenes {subset['what']}\n\n"
             f"{markdown_table(['Method', 'PDMS', 'EPDMS', *deltas], sub_body)}"
         )
+    if comp.get("logs"):
+        out += _by_log_markdown(comp, refs)
     return out
+
+
+def _by_log_markdown(comp: dict, refs: list[tuple[str, str]]) -> str:
+    """The PDMS differences again, over all scenes and each subset, with logs resampled."""
+    from drive.report.tables import NAMES, markdown_table
+
+    parts = [("all", comp["scenes"], comp["rows"])] + [
+        (name, sub["scenes"], sub["rows"]) for name, sub in comp["subsets"].items() if sub["scenes"] is not None
+    ]
+    header = ["Method", *(f"Δ PDMS vs {short}, {name} ({n})" for name, n, _ in parts for _, short in refs)]
+    body = []
+    for i, r in enumerate(comp["rows"]):
+        cells = [NAMES.get(r["label"], r["label"])]
+        for _, _, rows in parts:
+            cells += [_diff(rows[i], ref, "pdms", BY_LOG) for ref, _ in refs]
+        body.append(cells)
+    return (
+        f"\n## The paired differences with whole logs resampled ({comp['logs']} logs)\n\n"
+        "The scenes of one log share its layout, traffic and event, so they are not independent; here each "
+        "bootstrap draw resamples the logs (and the seeds), not the scenes: the interval for another set of "
+        "logs like these.\n\n" + markdown_table(header, body)
+    )

@@ -79,8 +79,9 @@ def bootstrap(values, level: float = LEVEL, draws: int = DRAWS, seed: int = SEED
     return Interval(mean, float(lo), float(hi), n, seeds)
 
 
-def paired_difference(a, b, level: float = LEVEL, draws: int = DRAWS, seed: int = SEED) -> Interval:
-    """Mean of a - b over the scenes both scored, with its paired bootstrap interval.
+def paired_difference(a, b, level: float = LEVEL, draws: int = DRAWS, seed: int = SEED, logs=None) -> Interval:
+    """Mean of a - b over the scenes both scored, with its paired bootstrap interval
+    (scenes resampled; with `logs`, each scene's log, whole logs: `log_bootstrap`).
 
     `a` and `b` are [scenes] or [seeds, scenes] over the same scenes in the same order; a
     one-seed side (a baseline) is compared with every seed of the other."""
@@ -94,35 +95,43 @@ def paired_difference(a, b, level: float = LEVEL, draws: int = DRAWS, seed: int 
             x = np.repeat(x, y.shape[0], axis=0)
         else:
             raise ValueError(f"paired_difference: {x.shape[0]} seeds against {y.shape[0]}")
+    if logs is not None:
+        return log_bootstrap(x - y, logs, level, draws, seed)
     return bootstrap(x - y, level, draws, seed)
 
 
 def log_bootstrap(values, logs, level: float = LEVEL, draws: int = DRAWS, seed: int = SEED) -> Interval:
-    """Mean of [scenes] `values` (NaN: no score) and the percentile interval from
-    resampling whole logs with replacement: each draw is the mean over every scene of the
-    drawn logs.  Scenes of one log share its layout, traffic and event, so they are far
-    from independent; this is the interval for another set of logs like these.  With one
-    log no spread between logs can be measured and the interval is the mean itself."""
-    v = np.asarray(values, dtype=np.float64)
+    """Mean of `values`, [scenes] or [seeds, scenes] (NaN: no score), and the percentile
+    interval from resampling whole logs (`logs`: each scene's log) with replacement: a
+    draw's mean is over every scene of the drawn logs (the same logs for every seed; with
+    several seeds, the seeds are resampled too, as in `bootstrap`).  Scenes of one log
+    share its layout, traffic and event, so they are far from independent; this is the
+    interval for another set of logs like these.  With one log and one seed no spread can
+    be measured and the interval is the mean itself."""
+    a = _as_matrix(values)
     g = np.asarray(logs)
-    if v.ndim != 1 or g.shape != v.shape:
-        raise ValueError(f"log_bootstrap: one log per value expected, got {v.shape} values and {g.shape} logs")
-    scored = ~np.isnan(v)
-    v, g = v[scored], g[scored]
-    if len(v) == 0:
+    if g.shape != (a.shape[1],):
+        raise ValueError(f"log_bootstrap: one log per scene expected, got {a.shape[1]} scenes and {g.shape} logs")
+    scored = ~np.isnan(a).any(axis=0)
+    a, g = a[:, scored], g[scored]
+    seeds, n = a.shape
+    if n == 0:
         nan = float("nan")
-        return Interval(nan, nan, nan, 0)
+        return Interval(nan, nan, nan, 0, seeds)
     names, which = np.unique(g, return_inverse=True)
-    sums = np.bincount(which, weights=v, minlength=len(names))
+    sums = np.stack([np.bincount(which, weights=row, minlength=len(names)) for row in a])  # [seeds, logs]
     counts = np.bincount(which, minlength=len(names)).astype(np.float64)
-    mean = float(v.mean())
-    if len(names) == 1:
-        return Interval(mean, mean, mean, len(v))
-    idx = np.random.default_rng(seed).integers(0, len(names), size=(draws, len(names)))
-    means = sums[idx].sum(axis=1) / counts[idx].sum(axis=1)
+    mean = float(a.mean())
+    if len(names) == 1 and seeds == 1:
+        return Interval(mean, mean, mean, n)
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(names), size=(draws, len(names)))
+    per_seed = (sums[:, idx].sum(axis=2) / counts[idx].sum(axis=1)).T  # [draws, seeds]
+    seed_idx = rng.integers(0, seeds, size=(draws, seeds)) if seeds > 1 else np.zeros((draws, 1), dtype=np.int64)
+    means = np.take_along_axis(per_seed, seed_idx, axis=1).mean(axis=1)
     tail = (1.0 - level) / 2.0
     lo, hi = np.quantile(means, [tail, 1.0 - tail])
-    return Interval(mean, float(lo), float(hi), len(v))
+    return Interval(mean, float(lo), float(hi), n, seeds)
 
 
 def fmt_interval(iv: Interval | dict | None, scale: float = 100.0, digits: int = 1, signed: bool = False) -> str:

@@ -150,12 +150,21 @@ TOKENS = [f"tok{i}" for i in range(6)]
 
 
 def crafted_report(
-    root, name: str, model: dict, *, cache: str = "mc-1", variant: str = "brainwam", seed: int = 0, flags=None
+    root,
+    name: str,
+    model: dict,
+    *,
+    cache: str = "mc-1",
+    variant: str = "brainwam",
+    seed: int = 0,
+    flags=None,
+    logs=None,
 ):
     """A report folder: report.json rows that are the means of the scenes.json records.
     `model` maps (method, video_steps) -> per-scene PDMS list (None: no plan for that scene);
     every other score of a scene is derived from its PDMS, EC is missing on the first scene.
-    `flags`: per scene (kept by the NAVSIM filter, events), written into every record."""
+    `flags`: per scene (kept by the NAVSIM filter, events), written into every record;
+    `logs`: per scene its log (default: one log, "L")."""
     records, rows = [], []
     for (method, k), pdms in model.items():
         per_scene = []
@@ -165,7 +174,8 @@ def crafted_report(
             rec = {key: p for key in SCORE_KEYS} | {"epdms": p / 2, "ep": 1 - p, "progress_m": 10 * p}
             rec["v2_ec"] = None if token == TOKENS[0] else p / 4
             per_scene.append(rec)
-            where = {"token": token, "log": "L", "timestamp_s": 0.0, "method": method, "video_steps": k}
+            log = "L" if logs is None else logs[TOKENS.index(token)]
+            where = {"token": token, "log": log, "timestamp_s": 0.0, "method": method, "video_steps": k}
             if flags is not None:
                 kept, events = flags[TOKENS.index(token)]
                 where |= {"navsim_filter": kept, "events": list(events)}
@@ -438,3 +448,51 @@ def test_reports_that_disagree_on_a_subset_or_pair_no_seeds_are_refused_or_shown
     assert rows[0]["seeds"] == ["0", "1"] and rows[0]["vs_ego_mlp"] is None
     md = (tmp_path / "o3" / "comparison.md").read_text()
     assert "No Δ vs MLP for BrainWAM (stage 3 frozen): their seeds are not the MLP's" in md
+
+
+LOGS = ["A", "A", "B", "B", "B", "C"]
+
+
+def test_the_differences_are_given_again_with_whole_logs_resampled(tmp_path):
+    import numpy as np
+
+    from drive.report.stats import fmt_interval, paired_difference
+
+    def report(name, s, logs=LOGS, extra=None):
+        scores = {("brainwam", 2): MODEL[s], ("constant_velocity", None): CV} | (extra or {})
+        return crafted_report(tmp_path, name, scores, flags=FLAGS, seed=s, logs=logs)
+
+    inputs = {f"brainwam@{s}": artifact(f"b{s}", "report", report(f"b{s}", s)) for s in (0, 1, 2)}
+    inputs |= {
+        f"ego_mlp@{s}": artifact(f"m{s}", "report", report(f"m{s}", s, extra={("ego_status_mlp", None): MLP[s]}))
+        for s in (0, 1, 2)
+    }
+    cr.main(make_ctx(cr.PROGRAM, {"video_steps": 2}, inputs, tmp_path / "out"))
+    comp = json.loads((tmp_path / "out" / "comparison.json").read_text())
+    assert comp["version"] == 4 and comp["logs"] == 3
+    rows = {r["label"]: r for r in comp["rows"]}
+    model = np.array([MODEL[s] for s in (0, 1, 2)])
+    mlp = np.array([MLP[s] for s in (0, 1, 2)])
+    brainwam = rows["BrainWAM (stage 3 frozen)"]
+    by_log = paired_difference(model, mlp, logs=LOGS).to_json()
+    assert brainwam["vs_ego_mlp_by_log"]["pdms"] == pytest.approx(by_log, abs=1e-12)
+    assert brainwam["vs_ego_mlp"]["pdms"] == pytest.approx(paired_difference(model, mlp).to_json(), abs=1e-12)
+    assert by_log["mean"] == pytest.approx(brainwam["vs_ego_mlp"]["pdms"]["mean"], abs=1e-12)
+    assert (by_log["lo"], by_log["hi"]) != pytest.approx(
+        (brainwam["vs_ego_mlp"]["pdms"]["lo"], brainwam["vs_ego_mlp"]["pdms"]["hi"])
+    )
+    kept = [i for i, (k, _) in enumerate(FLAGS) if k]
+    sub = {r["label"]: r for r in comp["subsets"]["filtered"]["rows"]}
+    assert sub["BrainWAM (stage 3 frozen)"]["vs_ego_mlp_by_log"]["pdms"] == pytest.approx(
+        paired_difference(model[:, kept], mlp[:, kept], logs=[LOGS[i] for i in kept]).to_json(), abs=1e-12
+    )
+    md = (tmp_path / "out" / "comparison.md").read_text()
+    assert "## The paired differences with whole logs resampled (3 logs)" in md
+    assert "| Δ PDMS vs MLP, filtered (4) |" in md and fmt_interval(by_log, signed=True) in md
+    # reports that name other logs for the same scenes are not comparable
+    other = {
+        "brainwam@0": inputs["brainwam@0"],
+        "brainwam@1": artifact("x", "report", report("x", 1, logs=list("ABCDEF"))),
+    }
+    with pytest.raises(UserError, match=r"input brainwam@1 \(x:v1\) names other logs for its scenes"):
+        cr.main(make_ctx(cr.PROGRAM, {}, other, tmp_path / "o2"))

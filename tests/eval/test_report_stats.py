@@ -347,7 +347,10 @@ def test_resampling_logs_spans_the_logs_own_means():
     narrow = bootstrap(values)
     assert 0.05 < narrow.lo < 0.25 < narrow.hi < 0.45
     assert log_bootstrap([0.5, float("nan"), 0.7], ["x", "y", "x"]).to_json() == Interval(0.6, 0.6, 0.6, 2).to_json()
-    with pytest.raises(ValueError, match="one log per value expected"):
+    # seeds are resampled too: one log, two seeds of constant scores
+    two = log_bootstrap([[1.0, 1.0], [0.0, 0.0]], ["x", "x"])
+    assert (two.mean, two.lo, two.hi, two.seeds) == (0.5, 0.0, 1.0, 2)
+    with pytest.raises(ValueError, match="one log per scene expected"):
         log_bootstrap([1.0, 2.0, 3.0], ["x", "y"])
 
 
