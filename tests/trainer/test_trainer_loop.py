@@ -281,13 +281,16 @@ def test_the_best_validation_is_exported_bit_identically_after_retention_removed
     assert best_files(job) == ["step-000000006.safetensors"]
 
 
+@pytest.mark.parametrize("ema", [0.0, 0.8], ids=["raw", "weight-average"])
 @pytest.mark.parametrize("stop, at", [("preempt", 5), ("preempt", 8), ("crash", 8)])
-def test_a_stopped_run_resumes_to_the_same_choice_and_bytes(tmp_path, stop, at):
+def test_a_stopped_run_resumes_to_the_same_choice_and_bytes(tmp_path, stop, at, ema):
     """Preempted before or after the best step (saved there), or crashed after it (resumed
-    from step 6, whose curve ends at step 4; the killed attempt's later snapshot is stale)."""
+    from step 6, whose curve ends at step 4; the killed attempt's later snapshot is stale);
+    with a weight average too (training.average: part of every checkpoint)."""
+    cfg = replace(select_config(), ema=ema)
     ref = Job(tmp_path / "ref")
     ctx, task = task_for(ref, {})
-    want = train(run_env(ctx), select_config(), selecting(task))
+    want = train(run_env(ctx), cfg, selecting(task))
     job = Job(tmp_path / "job")
     ctx, task = task_for(job, {})
     inner = task.step
@@ -300,11 +303,11 @@ def test_a_stopped_run_resumes_to_the_same_choice_and_bytes(tmp_path, stop, at):
         return inner(model, batch, info)
 
     with pytest.raises(TrainingStopped if stop == "preempt" else RuntimeError):
-        train(run_env(ctx), select_config(), selecting(replace(task, step=step)))
+        train(run_env(ctx), cfg, selecting(replace(task, step=step)))
     resumed_from = at if stop == "preempt" else 6
     assert job.steps()[-1] == resumed_from
     ctx, task = task_for(job, {})
-    got = train(run_env(ctx), select_config(), selecting(task))
+    got = train(run_env(ctx), cfg, selecting(task))
     assert got["resumed_from_step"] == resumed_from
     assert got["selection"] == want["selection"]
     assert job.model_bytes() == ref.model_bytes()

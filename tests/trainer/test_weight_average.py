@@ -1,11 +1,10 @@
 """The weight average (`ema`): it is what validation scores, a best snapshot holds and
-the export writes; it leaves the optimizer's raw weights alone; a stopped run resumes
-to the same bytes; a checkpoint without it is refused by a run that keeps one."""
+the export writes; it leaves the optimizer's raw weights alone; a checkpoint without it
+is refused by a run that keeps one.  A stopped run with an average resuming to the same
+bytes is test_trainer_loop's `test_a_stopped_run_resumes_to_the_same_choice_and_bytes`."""
 
 from __future__ import annotations
 
-import os
-import signal
 from dataclasses import replace
 
 import pytest
@@ -17,7 +16,6 @@ from base.errors import UserError
 from tasks.env import run_env
 from training.average import WeightAverage, decay_at
 from training.loop import train
-from training.stops import TrainingStopped
 
 from .jobs import Job
 from .test_trainer_loop import PEAK, config, select_config, selecting, task_for
@@ -113,32 +111,6 @@ def test_without_a_selection_the_last_average_is_exported(tmp_path):
     for n, value in exported.items():
         torch.testing.assert_close(value, want[n], rtol=0, atol=1e-6)
         assert not torch.equal(value, raw[12][n]), n
-
-
-@pytest.mark.parametrize("stop, at", [("preempt", 5), ("crash", 8)])
-def test_a_stopped_run_with_an_average_resumes_to_the_same_bytes(tmp_path, stop, at):
-    cfg = replace(select_config(), ema=EMA)
-    ref = Job(tmp_path / "ref")
-    ctx, task = task_for(ref, {})
-    want = train(run_env(ctx), cfg, selecting(task))
-    job = Job(tmp_path / "job")
-    ctx, task = task_for(job, {})
-    inner = task.step
-
-    def step(model, batch, info):
-        if info.step == at and stop == "preempt":
-            os.kill(os.getpid(), signal.SIGUSR2)
-        if info.step == at and stop == "crash":
-            raise RuntimeError("node lost")
-        return inner(model, batch, info)
-
-    with pytest.raises(TrainingStopped if stop == "preempt" else RuntimeError):
-        train(run_env(ctx), cfg, selecting(replace(task, step=step)))
-    ctx, task = task_for(job, {})
-    got = train(run_env(ctx), cfg, selecting(task))
-    assert got["resumed_from_step"] == (at if stop == "preempt" else 6)
-    assert got["selection"] == want["selection"]
-    assert job.model_bytes() == ref.model_bytes()
 
 
 def test_a_checkpoint_without_an_average_is_refused_by_a_run_that_keeps_one(tmp_path):
