@@ -138,23 +138,25 @@ def _by_log_pairs(per_scene: Mapping[Method, np.ndarray]) -> list[tuple[Method, 
     return pairs
 
 
+def _mean_or_none(values: np.ndarray) -> float | None:
+    values = values[~np.isnan(values)]
+    return float(values.mean()) if len(values) else None
+
+
 def by_log_section(
     per_scene: Mapping[Method, np.ndarray], logs: Sequence[str], keep: np.ndarray, strata: Sequence[str | None]
 ) -> dict:
     """The acceptance-order differences with logs as the resampled unit, and per log."""
     logs = np.asarray([str(x) for x in logs])
     keep = np.asarray(keep, dtype=bool)
-    names = sorted(set(logs.tolist()))
-    first = {log: i for i, log in reversed(list(enumerate(logs.tolist())))}
+    stratum: dict[str, str | None] = {}
+    for log, st in zip(logs.tolist(), strata):
+        stratum.setdefault(log, st)
+    names = sorted(stratum)
     rows = []
     for method, ref in _by_log_pairs(per_scene):
         diff = np.asarray(per_scene[method]) - np.asarray(per_scene[(ref, None)])
         cols = {key: diff[:, _COL[key]] for key in HEADLINE_KEYS}
-
-        def mean(values: np.ndarray) -> float | None:
-            values = values[~np.isnan(values)]
-            return float(values.mean()) if len(values) else None
-
         rows.append(
             {
                 "method": method[0],
@@ -164,7 +166,7 @@ def by_log_section(
                 "kept": {key: log_bootstrap(v[keep], logs[keep]).to_json() for key, v in cols.items()},
                 "per_log": {
                     log: {
-                        part: {key: mean(v[(logs == log) & sel]) for key, v in cols.items()}
+                        part: {key: _mean_or_none(v[(logs == log) & sel]) for key, v in cols.items()}
                         for part, sel in (("all", np.ones_like(keep)), ("kept", keep))
                     }
                     for log in names
@@ -175,7 +177,7 @@ def by_log_section(
         "logs": [
             {
                 "log": log,
-                "stratum": strata[first[log]],
+                "stratum": stratum[log],
                 "scenes": int((logs == log).sum()),
                 "kept": int(((logs == log) & keep).sum()),
             }
