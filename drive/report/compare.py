@@ -189,18 +189,19 @@ def _row_stats(
         if key in HEADLINE:
             out["per_seed"][key] = seed_means
             out["intervals"][key] = bootstrap(m).to_json()
-    groups = None if logs is None else [logs[t] for t in tokens]
+    # Scenes resampled, and with logs, whole logs resampled too.
+    ways = {"": None} if logs is None else {"": None, BY_LOG: [logs[t] for t in tokens]}
     for name, reference in references.items():
-        for suffix, by in (("", None), *(((BY_LOG, groups),) if groups is not None else ())):
+        pairs = (
+            None
+            if reference is None
+            else {key: (_matrix(model, tokens, key), _matrix(reference, tokens, key)) for key in HEADLINE}
+        )
+        for suffix, by in ways.items():
             out[f"vs_{name}{suffix}"] = (
                 None
-                if reference is None
-                else {
-                    key: paired_difference(
-                        _matrix(model, tokens, key), _matrix(reference, tokens, key), logs=by
-                    ).to_json()
-                    for key in HEADLINE
-                }
+                if pairs is None
+                else {key: paired_difference(a, b, logs=by).to_json() for key, (a, b) in pairs.items()}
             )
     return out
 
