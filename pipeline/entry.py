@@ -79,10 +79,45 @@ def _shutdown_distributed(clean: bool) -> None:
         dist.destroy_process_group()
 
 
+# What decides which CPU kernels run, and so the last bits of every result: the vector
+# extensions the (virtual) CPU exposes, and the variables that cap what torch's own kernels
+# (ATen), oneDNN (convolutions) and MKL may use.
+VECTOR_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16")
+KERNEL_CAPS = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "MKL_ENABLE_INSTRUCTIONS", "MKL_CBWR")
+
+
+def _cpu() -> dict:
+    """The first processor's name (with family and model: a virtual machine's name
+    alone, "AMD EPYC", hides the generation) and its vector extensions, from
+    /proc/cpuinfo; empty where there is none."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return {}
+    fields: dict[str, str] = {}
+    for line in text.splitlines():
+        if not line.strip():
+            break  # the first processor's block is enough
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    if "model name" not in fields:
+        return {}
+    flags = set(fields.get("flags", "").split())
+    return {
+        "cpu": f"{fields['model name']} (family {fields.get('cpu family')}, model {fields.get('model')})",
+        "cpu_vector": " ".join(f for f in VECTOR_FLAGS if f in flags),
+    }
+
+
 def _environment(world_size: int) -> dict:
-    """What only the stage process can see: torch build, device, threads.  A program
+    """What only the stage process can see: CPU, torch build, device, threads.  A program
     that never imported torch is not made to pay for importing it here."""
-    record = {"world_size": world_size, "restart_count": int(os.environ.get("TORCHELASTIC_RESTART_COUNT", 0))}
+    record = {
+        "world_size": world_size,
+        "restart_count": int(os.environ.get("TORCHELASTIC_RESTART_COUNT", 0)),
+        **_cpu(),
+        "kernel_caps": " ".join(f"{k}={os.environ[k]}" for k in KERNEL_CAPS if k in os.environ),
+    }
     torch = sys.modules.get("torch")
     if torch is not None:
         cuda = torch.cuda.is_available()
@@ -91,6 +126,8 @@ def _environment(world_size: int) -> dict:
             cuda=torch.version.cuda,
             device=torch.cuda.get_device_name(0) if cuda else "cpu",
             threads=torch.get_num_threads(),
+            # The vector width ATen's kernels (softmax and attention among them) run at.
+            cpu_capability=torch.backends.cpu.get_cpu_capability(),
         )
     return record
 
