@@ -56,12 +56,40 @@ def waypoint_times(cfg: ModelConfig) -> torch.Tensor:
     return torch.arange(1, cfg.horizon + 1, dtype=torch.float32) * cfg.data.waypoint_interval_s
 
 
+# Below this speed the yaw rate is not read off the lateral acceleration (it would divide
+# by nearly nothing); the turn rollout then keeps the heading.
+TURN_MIN_SPEED = 1.0  # m/s
+
+
+def ego_rollout(origin: str, ego_status: torch.Tensor, times: torch.Tensor, pose_dim: int) -> torch.Tensor:
+    """[B, L, pose_dim]: where the ego would be at `times` if it kept its current speed
+    (`origin = "velocity"`: straight ahead) or its speed and yaw rate (`"turn"`: the yaw
+    rate is ay / vx, exact for a car that does not slip), in its own frame."""
+    v = ego_status[:, :1]
+    out = torch.zeros(ego_status.shape[0], times.shape[0], pose_dim, dtype=ego_status.dtype, device=ego_status.device)
+    if origin == "velocity":
+        out[..., 0] = v * times
+        return out
+    moving = v > TURN_MIN_SPEED
+    w = torch.where(moving, ego_status[:, 3:4] / torch.where(moving, v, torch.ones_like(v)), torch.zeros_like(v))
+    heading = w * times
+    # x = v sin(wt) / w, y = v (1 - cos(wt)) / w, with their limits as w -> 0
+    small = heading.abs() < 1e-4
+    safe_w = torch.where(small, torch.ones_like(heading), w.expand_as(heading))
+    out[..., 0] = torch.where(small, v * times, v * torch.sin(heading) / safe_w)
+    out[..., 1] = torch.where(small, v * heading * times / 2, v * (1 - torch.cos(heading)) / safe_w)
+    if pose_dim > 2:
+        out[..., 2] = heading
+    return out
+
+
 def action_statistics(cfg: ModelConfig, target: torch.Tensor, ego_status: torch.Tensor) -> torch.Tensor:
     """[L, 3] float32: per waypoint and coordinate, the population std over N samples of
-    the offset from the constant-velocity rollout (`action_norm = "train"`), by the rule of
-    `model.standardise` (exactly rounded sums; a std below its floor becomes 1)."""
-    offset = target.detach().to(torch.float64).clone()
-    offset[..., 0] -= ego_status[:, :1].to(torch.float64) * waypoint_times(cfg).to(torch.float64)
+    the offset from the rollout of `cfg.action_origin` (`action_norm = "train"`), by the
+    rule of `model.standardise` (exactly rounded sums; a std below its floor becomes 1)."""
+    times = waypoint_times(cfg).to(torch.float64)
+    rollout = ego_rollout(cfg.action_origin, ego_status.to(torch.float64), times, cfg.data.pose_dim)
+    offset = target.detach().to(torch.float64) - rollout
     _, std = feature_statistics(offset.flatten(1), slice(0, 0), "action statistics")
     return std.view(cfg.horizon, cfg.data.pose_dim)
 
@@ -213,11 +241,10 @@ class BrainWAM(nn.Module):
         self.action_scale.copy_(torch.tensor(cfg.action_reach)[: cfg.data.pose_dim] * frac[:, None] ** power)
 
     def _action_origin(self, ego_status: torch.Tensor) -> torch.Tensor:
-        """[B, L, 3]: where the actions are measured from (the constant-velocity rollout)."""
-        origin = self.action_offset.expand(ego_status.shape[0], -1, -1).clone()
+        """[B, L, 3]: where the actions are measured from (the rollout of `action_origin`)."""
         if self.cfg.action_norm in ("train", "residual"):
-            origin[..., 0] = ego_status[:, :1] * self.action_times
-        return origin
+            return ego_rollout(self.cfg.action_origin, ego_status, self.action_times, self.cfg.data.pose_dim)
+        return self.action_offset.expand(ego_status.shape[0], -1, -1).clone()
 
     def set_action_stats(self, std: torch.Tensor) -> None:
         """Set the action standardisation (from `action_statistics` of the train split)."""

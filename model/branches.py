@@ -12,7 +12,16 @@ from __future__ import annotations
 # runs them under: each must agree. Loss weights, timestep samplers and stage-3-only
 # switches (CAB, fusion) are not among them: they shape no branch computation.
 BRANCH_FIELDS = {
-    "common": ("expert", "mask", "ego_norm", "action_norm", "action_reach", "action_low", "action_high"),
+    "common": (
+        "expert",
+        "mask",
+        "ego_norm",
+        "action_norm",
+        "action_origin",
+        "action_reach",
+        "action_low",
+        "action_high",
+    ),
     "wam": ("video", "flow.video_shift"),
     "vla": ("vlm",),
 }

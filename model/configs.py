@@ -32,6 +32,7 @@ FUSIONS = ("cif", "mlp", "gated", "mean")
 MASKS = ("prefix", "bidirectional")
 SAMPLERS = ("uniform", "logit_normal", "beta")
 ACTION_NORMS = ("train", "residual", "global")
+ACTION_ORIGINS = ("velocity", "turn")
 EGO_TOKENS = ("vla", "both")
 EGO_NORMS = ("train", "none")
 CIF_TIMES = ("linear", "mlp")
@@ -223,6 +224,10 @@ class ModelConfig:
     #   rollout; heading by t / T).
     # "global": every waypoint min-max mapped from [action_low, action_high] to [-1, 1].
     action_norm: str = "train"
+    # The rollout "train" and "residual" measure the offset from, from the current ego
+    # status: "velocity" keeps the speed straight ahead; "turn" keeps the speed and the
+    # yaw rate (lateral acceleration over speed), an arc of constant curvature.
+    action_origin: str = "velocity"
     action_reach: tuple[float, float, float] = (20.0, 20.0, 1.8)  # at the last waypoint
     action_low: tuple[float, float, float] = (-1.57, -19.68, -1.67)
     action_high: tuple[float, float, float] = (65.17, 22.32, 1.86)
@@ -235,6 +240,11 @@ class ModelConfig:
         if self.action_norm not in ACTION_NORMS:
             raise UserError(
                 f"model config {self.name}: unknown action_norm {self.action_norm!r} (use {', '.join(ACTION_NORMS)})"
+            )
+        if self.action_origin not in ACTION_ORIGINS:
+            raise UserError(
+                f"model config {self.name}: unknown action_origin {self.action_origin!r} "
+                f"(use {', '.join(ACTION_ORIGINS)})"
             )
         if self.ego_token not in EGO_TOKENS:
             raise UserError(
@@ -341,6 +351,7 @@ FIELD_CHOICES = {
     "cif_time": CIF_TIMES,
     "ego_norm": EGO_NORMS,
     "action_norm": ACTION_NORMS,
+    "action_origin": ACTION_ORIGINS,
     "flow.video_sampler": SAMPLERS,
     "flow.action_sampler": SAMPLERS,
 }
@@ -563,8 +574,15 @@ def get_config(name: str) -> ModelConfig:
 # before `ego_token`, `cif_time` or `flow.video_shift` existed has E in both experts, the
 # 2-layer-MLP CIF time embedding and an unshifted video schedule (and, before
 # `action_norm`, global min-max actions; before `ego_norm`, raw ego inputs and no ego
-# statistics among its tensors). Fill these in before building the config.
-LEGACY_FIELDS = {"action_norm": "global", "ego_token": "both", "cif_time": "mlp", "ego_norm": "none"}
+# statistics among its tensors; before `action_origin`, offsets from constant velocity).
+# Fill these in before building the config.
+LEGACY_FIELDS = {
+    "action_norm": "global",
+    "ego_token": "both",
+    "cif_time": "mlp",
+    "ego_norm": "none",
+    "action_origin": "velocity",
+}
 LEGACY_FLOW_FIELDS = {"video_shift": 1.0}
 # `data` recorded before the sample contract (base/sample.py) was DataShape's: a view
 # count, and NAVSIM's fixed sizes as fields, which the contract now holds as constants.

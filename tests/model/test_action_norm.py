@@ -1,5 +1,6 @@
-"""How waypoints become the flow's actions: the offset from constant velocity standardised
-by train-split statistics (the default), scaled by a fixed reach, or global min-max."""
+"""How waypoints become the flow's actions: the offset from constant velocity (or from a
+constant-turn arc) standardised by train-split statistics (the default), scaled by a fixed
+reach, or global min-max."""
 
 import dataclasses
 
@@ -8,7 +9,7 @@ import torch
 
 from base.errors import UserError
 from model import build
-from model.brainwam import action_statistics
+from model.brainwam import TURN_MIN_SPEED, action_statistics, ego_rollout
 
 
 def _status(speeds):
@@ -98,3 +99,53 @@ def test_bad_action_statistics_are_one_line(tiny_cfg):
     with pytest.raises(UserError, match="keeps no action statistics"):
         other.set_action_stats(torch.ones(8, 3))
     assert other.action_stats() is None
+
+
+def _arc(speed: float, curvature: float, t: torch.Tensor) -> torch.Tensor:
+    """[1, L, 3]: the poses of a car that keeps its speed on a circle of this curvature."""
+    s = speed * t
+    return torch.stack(
+        [torch.sin(curvature * s) / curvature, (1 - torch.cos(curvature * s)) / curvature, curvature * s], -1
+    )[None]
+
+
+def test_turn_origin_is_the_arc_the_lateral_acceleration_names(tiny_cfg):
+    net = build(dataclasses.replace(tiny_cfg, action_norm="residual", action_origin="turn"), seed=0)
+    t = 0.5 * torch.arange(1, 9)
+    for speed, kappa in ((10.0, 0.02), (4.0, -0.05)):
+        status = _status([speed])
+        status[0, 3] = speed * speed * kappa  # ay = v^2 kappa, as the logs record it
+        arc = _arc(speed, kappa, t)
+        assert torch.allclose(net.normalize_actions(arc, status), torch.zeros(1, 8, 3), atol=1e-5)
+        # the constant-velocity origin leaves the whole bend to the flow
+        cv = build(dataclasses.replace(tiny_cfg, action_norm="residual"), seed=0)
+        assert cv.normalize_actions(arc, status)[0, -1, 1].abs() > 0.1
+        back = net.denormalize_actions(net.normalize_actions(arc, status), status)
+        assert torch.allclose(back, arc, atol=1e-5)
+
+
+def test_turn_origin_without_lateral_acceleration_or_speed_is_straight(tiny_cfg):
+    t = 0.5 * torch.arange(1, 9)
+    status = _status([0.0, 0.5 * TURN_MIN_SPEED, 8.0])
+    status[:2, 3] = 0.7  # too slow for ay to name a yaw rate
+    turn, straight = (ego_rollout(o, status, t, 3) for o in ("turn", "velocity"))
+    assert torch.equal(turn, straight)
+    status[2, 3] = 1e-9  # a yaw rate far below what the series needs
+    assert torch.allclose(ego_rollout("turn", status, t, 3), straight, atol=1e-6)
+
+
+def test_train_statistics_follow_the_origin(tiny_cfg):
+    turn = dataclasses.replace(tiny_cfg, action_origin="turn")
+    target, status, _ = _offsets_of(tiny_cfg)
+    status[:, 3] = torch.linspace(-2.0, 2.0, len(status))
+    t = 0.5 * torch.arange(1, 9)
+    want = (target.double() - ego_rollout("turn", status.double(), t.double(), 3)).std(dim=0, unbiased=False)
+    assert torch.allclose(action_statistics(turn, target, status), want.float(), rtol=1e-5, atol=0)
+    # the velocity origin's statistics do not read ay
+    flat = status.masked_fill(torch.arange(8) == 3, 0.0)
+    assert torch.equal(action_statistics(tiny_cfg, target, status), action_statistics(tiny_cfg, target, flat))
+
+
+def test_unknown_action_origin_is_one_line(tiny_cfg):
+    with pytest.raises(UserError, match="action_origin 'arc'"):
+        dataclasses.replace(tiny_cfg, action_origin="arc")

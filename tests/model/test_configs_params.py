@@ -123,18 +123,19 @@ def test_legacy_model_config_fills_what_older_artifacts_were_trained_with():
 
     cfg = get_config("paper")
     old = _plain(cfg)
-    for key in ("ego_token", "cif_time", "action_norm", "ego_norm"):
+    for key in ("ego_token", "cif_time", "action_norm", "ego_norm", "action_origin"):
         del old[key]
     del old["flow"]["video_shift"]
     back = config_from_dict(with_legacy_fields(old), type(cfg), "model_config")
-    assert (back.ego_token, back.cif_time, back.action_norm, back.ego_norm, back.flow.video_shift) == (
-        "both",
-        "mlp",
-        "global",
-        "none",
-        1.0,
-    )
-    assert set(LEGACY_FIELDS) == {"action_norm", "ego_token", "cif_time", "ego_norm"}
+    assert (
+        back.ego_token,
+        back.cif_time,
+        back.action_norm,
+        back.ego_norm,
+        back.action_origin,
+        back.flow.video_shift,
+    ) == ("both", "mlp", "global", "none", "velocity", 1.0)
+    assert set(LEGACY_FIELDS) == {"action_norm", "ego_token", "cif_time", "ego_norm", "action_origin"}
     c = param_counts(back)
     assert (c["cif"], c["wam_action_expert"]) == (49_571_840, 637_625_347)
     # a config that records its fields keeps them

@@ -116,3 +116,7 @@ def test_stage_three_refuses_a_branch_trained_under_other_model_fields():
     other = dataclasses.replace(wam, expert=dataclasses.replace(wam.expert, width=wam.expert.width * 2))
     with pytest.raises(UserError, match="its model field expert differs$"):
         check_branch_fields(Net(other), "wam", art, cfg)
+    # actions measured from another rollout mean other things to the branch's expert
+    turned = dataclasses.replace(wam, action_origin="turn")
+    with pytest.raises(UserError, match="its model field action_origin is 'turn', this stage builds 'velocity'$"):
+        check_branch_fields(Net(turned), "wam", art, cfg)
