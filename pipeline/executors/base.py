@@ -33,6 +33,13 @@ class StageJob:
     def worker_command(self) -> list[str]:
         return ["-m", "pipeline.entry", "--context", str(self.context_path)]
 
+    def launcher_log_dir(self) -> Path:
+        """Where torchrun keeps its per-rank folders (and a failed rank's error file): beside
+        the attempt's log, in the stage's own work directory.  Left to itself torchrun
+        makes a `torchelastic_*` folder in the system's temp directory at every launch
+        and never removes it."""
+        return self.log_path.with_suffix(".torchrun")
+
 
 class Executor(ABC):
     name: str = "?"

@@ -349,6 +349,8 @@ class SrunExecutor(Executor):
             str(r.max_restarts),
             "--signals-to-handle",
             FORWARDED_SIGNALS,
+            "--log-dir",
+            str(job.launcher_log_dir()),
             *job.worker_command(),
         ]
 

@@ -114,6 +114,18 @@ def test_failure_skips_dependents_and_rerun_resubmits_only_those(tmp_path, cli, 
     assert logs, "each attempt keeps its log in the store"
 
 
+def test_launches_leave_nothing_in_the_temp_dir(tmp_path, cli, plugins, monkeypatch):
+    """torchrun's own folders live beside each attempt's log, not in $TMPDIR."""
+    tmp = tmp_path / "tmpdir"
+    tmp.mkdir()
+    monkeypatch.setenv("TMPDIR", str(tmp))
+    assert cli("run", spec(tmp_path), "--json").rc == 0
+    assert not list(tmp.glob("torchelastic_*"))
+    for stage in ("a", "b", "c", "r"):
+        (folder,) = (cli.store / "work" / stage).glob("*/logs/attempt-1.torchrun")
+        assert folder.is_dir() and any(folder.iterdir()), stage
+
+
 def test_verify_and_corrupt_inputs(tmp_path, cli, plugins):
     path = spec(tmp_path)
     assert cli("run", path).rc == 0

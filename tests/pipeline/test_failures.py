@@ -47,7 +47,8 @@ def torchrun(tmp_path: Path, mode: str) -> tuple[subprocess.Popen, Path, Path]:
     script.write_text(WORKER.format(repo=str(REPO), ready=str(ready)))
     log = tmp_path / "attempt-1.log"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nnodes", "1", "--nproc-per-node", "2"]
-    cmd += ["--max-restarts", "0", "--signals-to-handle", FORWARDED_SIGNALS, str(script), mode]
+    cmd += ["--max-restarts", "0", "--signals-to-handle", FORWARDED_SIGNALS, "--log-dir", str(tmp_path / "torchrun")]
+    cmd += [str(script), mode]
     with open(log, "wb") as out:
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
     return proc, log, ready

@@ -117,6 +117,7 @@ def test_srun_torchrun_launch_line(monkeypatch, tmp_path):
         "-m torch.distributed.run --nnodes 2 --nproc-per-node 8",
         "--rdzv-backend c10d --rdzv-endpoint gpu01:29400 --rdzv-id 42-2",
         "--signals-to-handle SIGTERM,SIGINT,SIGHUP,SIGQUIT,SIGUSR2",
+        f"--log-dir {job.log_path.with_suffix('.torchrun')} -m pipeline.entry",
         f"-m pipeline.entry --context {tmp_path / 'context.json'}",
     ):
         assert part in joined, part

@@ -91,6 +91,8 @@ class Job:
             "0.2",
             "--signals-to-handle",
             SIGNALS,
+            "--log-dir",
+            str(self.root / "torchrun"),  # not a torchelastic_* folder in the temp dir
             "-m",
             "pipeline.entry",
             "--context",

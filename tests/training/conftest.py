@@ -196,6 +196,8 @@ def torchrun_cmd(context: Path, nproc: int = 2, max_restarts: int = 0) -> list[s
         "0.2",
         "--signals-to-handle",
         "SIGTERM,SIGINT,SIGHUP,SIGQUIT,SIGUSR2",
+        "--log-dir",
+        str(context.parent / "torchrun"),  # not a torchelastic_* folder in the temp dir
         "-m",
         "pipeline.entry",
         "--context",
