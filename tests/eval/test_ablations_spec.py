@@ -124,7 +124,7 @@ def test_the_lambda_row_differs_from_brainwam_in_its_wam_branch_lambda_alone(spe
         assert stage_config(bound[lam.name].params, "wam-only").flow.lambda_pred == 0.5
         assert stage_config(bound[wam.name].params, "wam-only").flow.lambda_pred == 1.0
     others = [n for n, b in bound.items() if not n.startswith("wam_lambda_half@")]
-    assert all(not k.startswith("model.") for n in others for k in bound[n].params)
+    assert all(k != "model.flow.lambda_pred" for n in others for k in bound[n].params)
 
 
 def test_the_spec_binds_and_plans_with_one_shared_upstream(spec, cli):
@@ -153,8 +153,18 @@ def test_the_spec_binds_and_plans_with_one_shared_upstream(spec, cli):
 
 
 # What val chose for `tiny` and the ablation rows must share: the budget, the optimiser's
-# schedule, the batch, and the sampling of val scores and of plans.
-RECIPE = ("steps", "lr", "warmup", "batch_size", "val_every", "val_samples", "score_noise", "noise")
+# schedule, the batch, the actions' origin, and the sampling of val scores and of plans.
+RECIPE = (
+    "steps",
+    "lr",
+    "warmup",
+    "batch_size",
+    "val_every",
+    "val_samples",
+    "score_noise",
+    "noise",
+    "model.action_origin",
+)
 
 
 def test_every_row_trains_and_plans_with_the_recipe_val_chose_for_tiny(spec):
