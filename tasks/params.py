@@ -201,8 +201,22 @@ def _check_model_fields(p: dict[str, Any]) -> list[tuple[str, str]]:
     except FieldError as exc:
         return [(f"{MODEL_FIELDS}.{exc.key.partition('[')[0]}", exc.problem)]
     except UserError as exc:
-        return [(model_field_params(p)[0], str(exc))]
+        return [(_refused_field(p), str(exc))]
     return []
+
+
+def _refused_field(p: dict[str, Any]) -> str:
+    """The `model.FIELD` param the config refuses on its own (the first one, when only
+    their combination is refused): a config check names no key, and a stage may set
+    several fields."""
+    keys = model_field_params(p)
+    others = {k: v for k, v in p.items() if k not in keys}
+    for key in keys:
+        try:
+            stage_config({**others, key: p[key]}, p["variant"])
+        except UserError:
+            return key
+    return keys[0]
 
 
 def model_field_params(p: dict[str, Any]) -> list[str]:

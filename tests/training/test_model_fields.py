@@ -49,8 +49,13 @@ def test_a_set_field_enters_the_fingerprint_and_no_other_stage_changes():
     for name, b in base.items():
         if name not in moved:
             assert result_params(b) == result_params(changed[name])
-        if b.spec.table != "wam_lambda_half":  # no model field given: the declared params only
-            assert set(b.params) == set(load_program(b.spec.program, "test").program.params), name
+        # Beyond the declared params, only the model fields the spec gives: every network
+        # stage's action origin (tiny's recipe) and one branch's λ.
+        given = set(b.params) - set(load_program(b.spec.program, "test").program.params)
+        expected = {"model.action_origin"} if b.spec.program in ("train_wam", "train_vla", "train_coord") else set()
+        if b.spec.table == "wam_lambda_half":
+            expected.add(LAMBDA)
+        assert given == expected, name
 
 
 @pytest.mark.parametrize(
