@@ -201,9 +201,12 @@ class SceneScorer:
         *,
         previous: list[Rollout | None] | None = None,
         human_filter: bool | None = None,
+        ec_detail: list[dict[str, float] | None] | None = None,
     ) -> dict[str, list[dict[str, float]]]:
         """`score` for each version, the footprints and what else does not depend on the
-        version computed once."""
+        version computed once.  With v2, `ec_detail` (a list) receives per plan the RMS
+        difference of each signal EC compares (`extended_comfort`), or None where EC is not
+        scored; the rows themselves stay NAVSIM's."""
         states = np.asarray(states, dtype=np.float64)
         filters = {v: self._use_filter(check_version(v), human_filter) for v in versions}
         inputs, ref = self.inputs, self.reference_states()
@@ -239,8 +242,11 @@ class SceneScorer:
                 for i, row in enumerate(rows):
                     row["ec"] = float("nan")
                     prev = previous[i] if previous is not None else None
+                    rms = None
                     if prev is not None:
-                        row["ec"], _ = extended_comfort(states[i], prev.states, inputs.timestamp_s - prev.timestamp_s)
+                        row["ec"], rms = extended_comfort(states[i], prev.states, inputs.timestamp_s - prev.timestamp_s)
+                    if ec_detail is not None:
+                        ec_detail.append(rms)
                 if filters[v]:
                     rows = [apply_human_filter(row, self._human[v]) for row in rows]
             out[v] = [ordered_row(row, v) for row in rows]

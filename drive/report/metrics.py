@@ -12,6 +12,12 @@ import math
 V1_KEYS: tuple[str, ...] = ("nc", "dac", "ddc", "ttc", "ep", "c", "pdms", "progress_m")
 V2_KEYS: tuple[str, ...] = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "epdms", "progress_m")
 
+# Beside NAVSIM's scores: the RMS difference of each signal EC compares with its bound
+# (drive.pdm.comfort.ExtendedComfortBounds), NaN where EC is not scored.  They say which
+# bound an EC failure crossed.
+EC_SIGNALS: tuple[str, ...] = ("acceleration", "jerk", "yaw_rate", "yaw_accel")
+EC_DETAIL_KEYS: tuple[str, ...] = tuple(f"v2_ec_{signal}" for signal in EC_SIGNALS)
+
 # Flat row keys, in report order.
 SCORE_KEYS: tuple[str, ...] = (
     "pdms",
@@ -33,6 +39,7 @@ SCORE_KEYS: tuple[str, ...] = (
     "v2_hc",
     "v2_ec",
     "v2_progress_m",
+    *EC_DETAIL_KEYS,
 )
 
 # The headline scores: each report row carries their intervals and paired differences.
@@ -61,13 +68,16 @@ V2_TABLE: tuple[tuple[str, str], ...] = (
 )
 
 
-def flat_row(v1: dict[str, float], v2: dict[str, float]) -> dict[str, float]:
-    """One scene's v1 and v2 scores as a flat row with every key of SCORE_KEYS."""
+def flat_row(v1: dict[str, float], v2: dict[str, float], ec: dict[str, float] | None = None) -> dict[str, float]:
+    """One scene's v1 and v2 scores as a flat row with every key of SCORE_KEYS; `ec`: the
+    RMS difference of each EC signal (`extended_comfort`), None where EC is not scored."""
     row: dict[str, float] = {}
     for key in V1_KEYS:
         row[key] = float(v1[key])
     for key in V2_KEYS:
         row["epdms" if key == "epdms" else f"v2_{key}"] = float(v2[key])
+    for signal, key in zip(EC_SIGNALS, EC_DETAIL_KEYS):
+        row[key] = float("nan") if ec is None else float(ec[signal])
     return {k: row[k] for k in SCORE_KEYS}
 
 

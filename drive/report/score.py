@@ -129,8 +129,9 @@ def score_scene_methods(
         for i in wanted:
             prev[i] = Rollout(previous.timestamp_s, known[i])
     use_filter = bool(human_filter) and inputs.human_future is not None
-    rows = scorer.score_versions(states, ("v1", "v2"), previous=prev, human_filter=use_filter)
-    return {m: flat_row(rows["v1"][i], rows["v2"][i]) for i, m in enumerate(methods)}
+    ec: list = []
+    rows = scorer.score_versions(states, ("v1", "v2"), previous=prev, human_filter=use_filter, ec_detail=ec)
+    return {m: flat_row(rows["v1"][i], rows["v2"][i], ec[i]) for i, m in enumerate(methods)}
 
 
 def score_scenes(

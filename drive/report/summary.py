@@ -7,6 +7,8 @@
      "events": {"tagged": bool, "names": [...], "scenes": {event: n},
                 "rows": [{"method", "video_steps", "by_event": {event: {"scenes", "pdms", "epdms"}}}]},
      "camera_events": {"events": [...], "scenes": n, "rows": [ROW, ...]},
+     "ec": {"bounds": {signal: bound}, "rows": [{"method", "video_steps", "scored", "failed",
+            "over_bound": {signal: n}, "failed_where_human_passes"}]},
      "by_log": {"logs": [{"log", "stratum", "scenes", "kept"}],       (when the scenes' logs are known)
                 "rows": [{"method", "video_steps", "reference",
                           "all": {"pdms": IV, "epdms": IV}, "kept": {...},   logs resampled
@@ -28,8 +30,11 @@ same rows over the scenes NAVSIM's filter keeps (`drive.report.filter`); `events
 `camera_events` over the scenes tagged with events.  `by_log` repeats the differences that
 the acceptance order names (each BrainWAM row against each reference, the ego-status MLP
 against constant velocity) with whole logs resampled instead of scenes, and each log's
-own mean difference.  Version 1 reports (rows without
-intervals, no subsets) are still read.  Sub-metric keys are listed in `drive.report.metrics`.
+own mean difference.  `ec` says, per method, which of EC's four bounds its failures
+cross (a failure may cross several) and how many fall on scenes where the human passes.
+Version 1 reports (rows without intervals, no subsets) and version 2 reports (no EC
+signals: they read as NaN, and no `ec` section) are still read.  Sub-metric keys are
+listed in `drive.report.metrics`.
 """
 
 from __future__ import annotations
@@ -44,13 +49,13 @@ import numpy as np
 from base.errors import UserError
 from drive.report.filter import CAMERA_EVENTS, THRESHOLD, FilterResult, event_mask, event_names, navsim_filter
 from drive.report.jsonfile import read_json
-from drive.report.metrics import HEADLINE_KEYS, SCORE_KEYS, V1_KEYS, V2_KEYS, mean_rows
+from drive.report.metrics import EC_DETAIL_KEYS, EC_SIGNALS, HEADLINE_KEYS, SCORE_KEYS, V1_KEYS, V2_KEYS, mean_rows
 from drive.report.score import BASELINES, Method
 from drive.report.stats import DRAWS, LEVEL, bootstrap, log_bootstrap, paired_difference
 
 FORMAT = "brainwam-eval-report"
-VERSION = 2  # 2: per-row intervals and differences, the filtered rows, event subsets
-READABLE = (1, 2)
+VERSION = 3  # 2: per-row intervals and differences, the filtered rows, event subsets; 3: EC's signals
+READABLE = (1, 2, 3)
 REPORT_JSON = "report.json"
 # Rows every other row is compared with, scene by scene, where the report has them.
 REFERENCES: tuple[str, ...] = ("constant_velocity", "ego_status_mlp")
@@ -201,6 +206,35 @@ def event_rows(per_scene: Mapping[Method, np.ndarray], events: Sequence[Sequence
     return out
 
 
+def ec_section(per_scene: Mapping[Method, np.ndarray]) -> dict:
+    """Per method, over the scenes where EC is scored: how many fail it, how many of those
+    cross each bound, and how many fail where the human passes."""
+    from drive.pdm.comfort import ExtendedComfortBounds
+
+    bounds = ExtendedComfortBounds()
+    human = per_scene.get(("human", None))
+    rows = []
+    for method in sorted(per_scene, key=method_order):
+        m = np.asarray(per_scene[method])
+        ec = m[:, _COL["v2_ec"]]
+        scored = ~np.isnan(ec)
+        failed = scored & (ec == 0.0)
+        row: dict[str, Any] = {
+            "method": method[0],
+            "video_steps": method[1],
+            "scored": int(scored.sum()),
+            "failed": int(failed.sum()),
+            "over_bound": {
+                signal: int((failed & (m[:, _COL[key]] > getattr(bounds, signal))).sum())
+                for signal, key in zip(EC_SIGNALS, EC_DETAIL_KEYS)
+            },
+        }
+        if human is not None and method != ("human", None):
+            row["failed_where_human_passes"] = int((failed & (np.asarray(human)[:, _COL["v2_ec"]] == 1.0)).sum())
+        rows.append(row)
+    return {"bounds": {signal: getattr(bounds, signal) for signal in EC_SIGNALS}, "rows": rows}
+
+
 def build_report(
     per_scene: Mapping[Method, np.ndarray],
     scenes: int,
@@ -255,6 +289,7 @@ def build_report(
                 "scenes": int(camera.sum()),
                 "rows": summary_rows(per_scene, camera),
             },
+            "ec": ec_section(per_scene),
             **by_log,
             "intervals": {"level": LEVEL, "draws": DRAWS, "method": "percentile bootstrap over scenes"},
             "metrics": {"v1": list(V1_KEYS), "v2": list(V2_KEYS), "row_keys": list(SCORE_KEYS)},
@@ -314,6 +349,9 @@ def _method(row: Any, where: str) -> dict:
 def _row(row: Any, where: str, version: int) -> dict:
     clean = _method(row, where)
     for key in SCORE_KEYS:
+        if version < 3 and key in EC_DETAIL_KEYS:
+            clean[key] = float("nan")  # not recorded before version 3
+            continue
         if key not in row:
             raise UserError(f"{where}: missing key {key!r}")
         clean[key] = _number(row[key], f"{where}.{key}")
@@ -347,7 +385,7 @@ def _subsets(data: dict, path: Path) -> dict:
     if counts["total"] != data["scenes"] or sum(counts[k] for k in keys[1:]) != counts["total"]:
         raise UserError(f"{where}.counts: kept and dropped do not add up to the report's {data['scenes']} scenes")
     out = {"filtered": {**filtered, "threshold": threshold, "counts": counts}}
-    out["filtered"]["rows"] = _rows(filtered.get("rows"), f"{where}.rows", 2)
+    out["filtered"]["rows"] = _rows(filtered.get("rows"), f"{where}.rows", data["version"])
 
     where = f"{path}: events"
     events = _dict(data.get("events"), where)
@@ -381,9 +419,29 @@ def _subsets(data: dict, path: Path) -> dict:
     out["camera_events"] = {
         **camera,
         "scenes": _count(camera.get("scenes"), f"{where}.scenes"),
-        "rows": _rows(camera.get("rows"), f"{where}.rows", 2),
+        "rows": _rows(camera.get("rows"), f"{where}.rows", data["version"]),
     }
+    if data["version"] >= 3:
+        out["ec"] = _ec(data.get("ec"), f"{path}: ec")
     return out
+
+
+def _ec(value: Any, where: str) -> dict:
+    ec = _dict(value, where)
+    rows = []
+    for i, row in enumerate(_list(ec.get("rows"), f"{where}.rows")):
+        w = f"{where}.rows[{i}]"
+        clean = _method(row, w)
+        for key in ("scored", "failed"):
+            clean[key] = _count(row.get(key), f"{w}.{key}")
+        over = _dict(row.get("over_bound"), f"{w}.over_bound")
+        clean["over_bound"] = {s: _count(over.get(s), f"{w}.over_bound.{s}") for s in EC_SIGNALS}
+        if "failed_where_human_passes" in row:
+            clean["failed_where_human_passes"] = _count(
+                row["failed_where_human_passes"], f"{w}.failed_where_human_passes"
+            )
+        rows.append(clean)
+    return {**ec, "rows": rows}
 
 
 def read_report(path: str | Path) -> dict:

@@ -149,6 +149,33 @@ def camera_table(rows: list[dict], variant: str | None) -> str:
     return markdown_table(header, body)
 
 
+def ec_table(ec: dict, variant: str | None) -> str:
+    """Per method: EC's failures over the scenes it scores, and the bounds they cross."""
+    signals = list(ec["bounds"])
+    header = [
+        "Method",
+        "Video steps",
+        "EC scored",
+        "EC failed",
+        *(f"over {s.replace('_', ' ')} ({ec['bounds'][s]:g})" for s in signals),
+        "failed where the human passes",
+    ]
+    body = []
+    for row in ec["rows"]:
+        k = row.get("video_steps")
+        body.append(
+            [
+                method_name(row, variant),
+                "–" if k is None else str(k),
+                str(row["scored"]),
+                str(row["failed"]),
+                *(str(row["over_bound"][s]) for s in signals),
+                str(row["failed_where_human_passes"]) if "failed_where_human_passes" in row else "–",
+            ]
+        )
+    return markdown_table(header, body)
+
+
 def _signed_pct(value: float | None) -> str:
     return "–" if value is None else f"{100.0 * float(value):+.1f}"
 
@@ -234,6 +261,12 @@ def paper_tables(report: dict) -> str:
         parts.append(
             f"## Camera events ({' ∪ '.join(CAMERA_EVENTS)}; {camera['scenes']} scenes)\n\n"
             + camera_table(camera["rows"], variant)
+        )
+    if report.get("ec", {}).get("rows"):
+        parts.append(
+            "## EC: which bounds the failures cross\n\nEC compares each plan with the same method's plan 0.5 s "
+            "earlier: the RMS difference of acceleration, jerk, yaw rate and yaw acceleration, each against its "
+            "bound. A failure may cross several bounds.\n\n" + ec_table(report["ec"], variant)
         )
     if report.get("by_log", {}).get("rows"):
         parts.append(by_log_tables(report["by_log"], variant, n, counts["kept"]))

@@ -10,7 +10,7 @@ import pytest
 
 import stages.eval_async as ev
 from base.errors import UserError
-from drive.report.metrics import SCORE_KEYS
+from drive.report.metrics import EC_SIGNALS, SCORE_KEYS
 from drive.report.summary import read_report
 from tasks.planning import plan_batches, waves
 from tests.eval.conftest import EVAL_KS as KS
@@ -51,6 +51,29 @@ def test_report_json_has_every_method_and_sub_metric(evaluated, eval_data):
     human = read_report(out)["rows"][4]
     assert human["pdms"] > 0.7 and human["nc"] == 1.0 and human["dac"] == 1.0
     assert raw["rows"][0]["pdms"] < human["pdms"]
+
+
+def test_ec_signals_decide_ec_and_the_ec_section_counts_them(evaluated):
+    from drive.pdm.comfort import ExtendedComfortBounds
+
+    out, _ = evaluated
+    report = read_report(out)
+    bounds = ExtendedComfortBounds()
+    records = json.loads((out / "scenes.json").read_text())["records"]
+    scored = [r for r in records if r["v2_ec"] is not None]
+    assert scored and len(scored) < len(records)  # each log's first scene has no EC
+    for r in records:
+        signals = [r[f"v2_ec_{s}"] for s in EC_SIGNALS]
+        if r["v2_ec"] is None:
+            assert signals == [None] * 4
+        else:  # EC passes iff every signal is within its bound
+            assert r["v2_ec"] == float(all(v <= getattr(bounds, s) for s, v in zip(EC_SIGNALS, signals)))
+    for row in report["ec"]["rows"]:
+        mine = [r for r in scored if (r["method"], r["video_steps"]) == (row["method"], row["video_steps"])]
+        assert row["scored"] == len(mine) and row["failed"] == sum(r["v2_ec"] == 0.0 for r in mine)
+        for s in EC_SIGNALS:
+            assert row["over_bound"][s] == sum(r["v2_ec"] == 0.0 and r[f"v2_ec_{s}"] > getattr(bounds, s) for r in mine)
+    assert "## EC: which bounds the failures cross" in (out / "tables.md").read_text()
 
 
 def test_rows_are_per_scene_means_and_tables_show_them(evaluated):

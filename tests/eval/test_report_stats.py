@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from base.errors import UserError
-from drive.report.metrics import SCORE_KEYS
+from drive.report.metrics import EC_SIGNALS, SCORE_KEYS
 from drive.report.scenes import COLUMNS, write_scene_tables
 from drive.report.stats import DRAWS, Interval, bootstrap, fmt_interval, log_bootstrap, paired_difference
 from drive.report.summary import build_report, read_report, scene_matrix
@@ -239,6 +239,7 @@ def test_tables_show_both_tables_with_scene_counts(tmp_path):
         "### NAVSIM v2 (EPDMS), 3 of 6 scenes kept by the NAVSIM filter",
         "## Events: PDMS per event subset (its scene count beside each event)",
         "## Camera events (red_light ∪ pedestrian_crossing ∪ braking_lead; 3 scenes)",
+        "## EC: which bounds the failures cross",
     ]
     assert "| Method | Video steps | NC | DAC | TTC | C | EP | PDMS | Δ vs CV | Δ vs ego-MLP |" in md
     model = row(report["rows"], "brainwam")
@@ -285,7 +286,8 @@ def test_scene_files_carry_the_filter_flag_events_and_stratum(tmp_path):
 def test_scene_matrix_and_bad_shapes():
     m = scene_matrix([dict(zip(SCORE_KEYS, [0.5] * len(SCORE_KEYS))), None])
     assert m.shape == (2, len(SCORE_KEYS)) and np.isnan(m[1]).all() and (m[0] == 0.5).all()
-    with pytest.raises(ValueError, match=r"scores are \[2, 19\], not \[3, 19\]"):
+    s = len(SCORE_KEYS)
+    with pytest.raises(ValueError, match=rf"scores are \[2, {s}\], not \[3, {s}\]"):
         build_report({("brainwam", 0): m}, 3, {})
 
 
@@ -305,15 +307,65 @@ def test_scene_matrix_and_bad_shapes():
         (lambda d: d["events"].update(tagged="yes"), r"events\.tagged: expected true or false"),
         (lambda d: d["events"]["rows"][0]["by_event"].pop("curve"), r"by_event\.curve: missing or not an object"),
         (lambda d: d["camera_events"].update(scenes=None), r"camera_events\.scenes: expected a non-negative"),
-        (lambda d: d.update(version=3), "not a brainwam-eval-report report of version 1 or 2"),
+        (lambda d: d.update(version=4), "not a brainwam-eval-report report of version 1 or 2 or 3"),
+        (lambda d: d.pop("ec"), "ec: missing or not an object"),
+        (
+            lambda d: d["ec"]["rows"][0]["over_bound"].pop("jerk"),
+            r"ec\.rows\[0\]\.over_bound\.jerk: expected a non-negative",
+        ),
+        (lambda d: d["ec"]["rows"][1].update(failed=-1), r"ec\.rows\[1\]\.failed: expected a non-negative"),
     ],
 )
-def test_a_malformed_v2_report_is_refused_naming_the_key(tmp_path, edit, message):
+def test_a_malformed_report_is_refused_naming_the_key(tmp_path, edit, message):
     data = json.loads(json.dumps(crafted()))
     edit(data)
     (tmp_path / "report.json").write_text(json.dumps(data))
     with pytest.raises(UserError, match=message):
         read_report(tmp_path)
+
+
+def test_ec_section_counts_failures_by_bound_and_against_the_human():
+    ec, sig = SCORE_KEYS.index("v2_ec"), {s: SCORE_KEYS.index(f"v2_ec_{s}") for s in EC_SIGNALS}
+
+    def ec_matrix(scores: list[float], over: dict[str, list[int]]) -> np.ndarray:
+        m = matrix(MODEL)
+        m[:, ec] = scores
+        for col in sig.values():
+            m[:, col] = np.where(np.isnan(scores), np.nan, 0.0)  # within every bound
+        for s, scenes in over.items():
+            m[scenes, sig[s]] = {"acceleration": 0.71, "jerk": 0.51, "yaw_rate": 0.11, "yaw_accel": 0.11}[s]
+        return m
+
+    nan = float("nan")
+    human = ec_matrix([nan, 1, 1, 0, 1, 1], {"jerk": [3]})
+    model = ec_matrix([nan, 0, 1, 0, 0, 1], {"jerk": [1, 3], "yaw_rate": [1, 4], "yaw_accel": [4]})
+    # a signal exactly at its bound passes (EC needs RMS <= bound)
+    model[2, sig["acceleration"]] = 0.7
+    report = crafted({("brainwam", 2): model, ("human", None): human})
+    assert report["ec"]["bounds"] == {"acceleration": 0.7, "jerk": 0.5, "yaw_rate": 0.1, "yaw_accel": 0.1}
+    got = {(r["method"], r["video_steps"]): r for r in report["ec"]["rows"]}
+    bw = got[("brainwam", 2)]
+    assert (bw["scored"], bw["failed"]) == (5, 3)
+    assert bw["over_bound"] == {"acceleration": 0, "jerk": 2, "yaw_rate": 2, "yaw_accel": 1}
+    assert bw["failed_where_human_passes"] == 2  # scenes 1 and 4; the human fails scene 3 too
+    assert "failed_where_human_passes" not in got[("human", None)]
+    assert got[("human", None)]["over_bound"]["jerk"] == 1
+    md = paper_tables(report)
+    assert "| BrainWAM | 2 | 5 | 3 | 0 | 2 | 2 | 1 | 2 |" in md
+
+
+def test_a_version_2_report_is_still_read(tmp_path):
+    data = json.loads(json.dumps(crafted()))
+    data["version"] = 2
+    data.pop("ec")
+    for section in (data, data["filtered"], data["camera_events"]):
+        section["rows"] = [{k: v for k, v in r.items() if not k.startswith("v2_ec_")} for r in section["rows"]]
+    (tmp_path / "report.json").write_text(json.dumps(data))
+    back = read_report(tmp_path)
+    assert back["version"] == 2 and "ec" not in back
+    assert np.isnan(back["rows"][0]["v2_ec_jerk"]) and np.isnan(back["filtered"]["rows"][0]["v2_ec_jerk"])
+    assert back["rows"][0]["v2_ec"] == data["rows"][0]["v2_ec"]
+    assert "## EC" not in paper_tables(back)
 
 
 def test_a_version_1_report_is_still_read(tmp_path):

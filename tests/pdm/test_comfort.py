@@ -48,3 +48,14 @@ def test_history_resampling_and_hc():
     harsh[:, 6] = 5.0  # logged lateral acceleration above 4.89: only the history can break it
     assert history_comfort(sim, EgoHistory(times, harsh), 1.461)[0] == 0.0
     assert history_comfort(sim, None, 1.461)[0] == 1.0
+
+
+def test_the_reports_ec_signals_are_the_bounds_extended_comfort_checks():
+    from dataclasses import fields
+
+    from drive.pdm.comfort import ExtendedComfortBounds, extended_comfort
+    from drive.report.metrics import EC_SIGNALS
+
+    states = np.zeros((41, 11))
+    _, rms = extended_comfort(states, states, 0.5)
+    assert tuple(rms) == EC_SIGNALS == tuple(f.name for f in fields(ExtendedComfortBounds))

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from drive.pdm import SceneGeometry, SceneInputError, SceneInputs, constant_velocity, pdm_closed, score_scene
+from drive.pdm.comfort import extended_comfort
 from drive.pdm.crafted import LANE_WIDTH, AgentSpec, _rect, straight_road
 from drive.pdm.inputs import SIM_DT_S, EgoState, VehicleParams
 from drive.pdm.scorer import SceneScorer, simulate_plan, with_reference_states
@@ -153,6 +154,19 @@ def test_world_reference_plans_and_states_are_the_old_ones(world):
         )
 
 
+def _old_ec_signals(inputs: SceneInputs, plan: np.ndarray, previous) -> dict[str, float] | None:
+    """EC's signal differences the old way: both plans simulated alone."""
+    if previous is None:
+        return None
+    prev_inputs, prev_plan = previous
+    _, rms = extended_comfort(
+        old.simulate_plan(inputs, plan),
+        old.simulate_plan(prev_inputs, prev_plan),
+        inputs.timestamp_s - prev_inputs.timestamp_s,
+    )
+    return rms
+
+
 def test_world_report_rows_are_the_old_loop(world):
     # drive/report/score.py scores every method of a scene together and hands the
     # simulated plans on to the next frame's EC; the old report called the old
@@ -178,6 +192,7 @@ def test_world_report_rows_are_the_old_loop(world):
             ref = flat_row(
                 old.score_scene(inputs, plan, "v1", geometry=geo),
                 old.score_scene(inputs, plan, "v2", geometry=geo, previous=p, human_filter=True),
+                _old_ec_signals(inputs, plan, p),
             )
             assert_same_row(new[method], ref, f"{inputs.token} {method}")
             assert_same_row(again[method], ref, f"{inputs.token} {method} (no rollouts)")
