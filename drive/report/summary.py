@@ -428,6 +428,12 @@ def _subsets(data: dict, path: Path) -> dict:
 
 def _ec(value: Any, where: str) -> dict:
     ec = _dict(value, where)
+    given = _dict(ec.get("bounds"), f"{where}.bounds")
+    bounds = {}
+    for s in EC_SIGNALS:
+        bounds[s] = _number(given.get(s), f"{where}.bounds.{s}")
+        if math.isnan(bounds[s]):
+            raise UserError(f"{where}.bounds.{s}: expected a number, got null")
     rows = []
     for i, row in enumerate(_list(ec.get("rows"), f"{where}.rows")):
         w = f"{where}.rows[{i}]"
@@ -441,7 +447,7 @@ def _ec(value: Any, where: str) -> dict:
                 row["failed_where_human_passes"], f"{w}.failed_where_human_passes"
             )
         rows.append(clean)
-    return {**ec, "rows": rows}
+    return {**ec, "bounds": bounds, "rows": rows}
 
 
 def read_report(path: str | Path) -> dict:

@@ -314,6 +314,7 @@ def test_scene_matrix_and_bad_shapes():
             r"ec\.rows\[0\]\.over_bound\.jerk: expected a non-negative",
         ),
         (lambda d: d["ec"]["rows"][1].update(failed=-1), r"ec\.rows\[1\]\.failed: expected a non-negative"),
+        (lambda d: d["ec"]["bounds"].pop("yaw_rate"), r"ec\.bounds\.yaw_rate: expected a number"),
     ],
 )
 def test_a_malformed_report_is_refused_naming_the_key(tmp_path, edit, message):
@@ -339,8 +340,8 @@ def test_ec_section_counts_failures_by_bound_and_against_the_human():
     nan = float("nan")
     human = ec_matrix([nan, 1, 1, 0, 1, 1], {"jerk": [3]})
     model = ec_matrix([nan, 0, 1, 0, 0, 1], {"jerk": [1, 3], "yaw_rate": [1, 4], "yaw_accel": [4]})
-    # a signal exactly at its bound passes (EC needs RMS <= bound)
-    model[2, sig["acceleration"]] = 0.7
+    # a signal exactly at its bound is within it (EC needs RMS <= bound), even on a failure
+    model[1, sig["acceleration"]] = 0.7
     report = crafted({("brainwam", 2): model, ("human", None): human})
     assert report["ec"]["bounds"] == {"acceleration": 0.7, "jerk": 0.5, "yaw_rate": 0.1, "yaw_accel": 0.1}
     got = {(r["method"], r["video_steps"]): r for r in report["ec"]["rows"]}
