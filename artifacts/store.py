@@ -60,7 +60,9 @@ class Store:
     def __init__(self, root: Path | str | None = None, *, create: bool = True):
         """`create`: make the store's folders if missing (commands that write); a
         read-only command passes False and is refused a store that does not exist."""
-        self.root = Path(root) if root is not None else default_store_path()
+        # Absolute, so the paths a stage's context.json names hold in a rank started from
+        # another folder (a Slurm step, a rerun by hand).
+        self.root = (Path(root) if root is not None else default_store_path()).absolute()
         if self.root.exists() and not self.root.is_dir():
             raise UserError(f"--store {self.root}: not a folder")
         if not create and not (self.root / "artifacts").is_dir():

@@ -246,3 +246,17 @@ def test_gc_keeps_referenced_and_newest_checkpoints(tmp_path, cli):
     assert not (cli.store / "work" / "train").exists() or not any((cli.store / "work" / "train").iterdir())
     assert cli("verify").rc == 0
     assert set(statuses(cli("run", path, "--json")).values()) == {"cached"}
+
+
+def test_a_relative_store_gives_stages_absolute_paths(tmp_path, cli, plugins, monkeypatch):
+    # A rank started from another folder (a Slurm step, a rerun by hand) reads its
+    # context.json; the paths there must not depend on where `brainwam run` was typed.
+    path = spec(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    assert statuses(cli("run", path, "--json", "--store", "rel-store")) == dict.fromkeys("abcr", "ran")
+    (context,) = (tmp_path / "rel-store" / "work" / "b").glob("*/context.json")
+    ctx = json.loads(context.read_text())
+    monkeypatch.chdir(REPO)
+    named = [ctx["out_dir"], ctx["checkpoint_dir"], *(i["path"] for i in ctx["inputs"].values())]
+    assert named and all(Path(p).is_absolute() for p in named), named
+    assert Path(ctx["inputs"]["src"]["path"]).is_dir()
