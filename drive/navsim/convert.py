@@ -18,6 +18,10 @@ from drive.navsim.route import lane_path
 from drive.navsim.source import NavsimError
 
 FRAME_PERIOD_US = 500_000
+# JPEGs are most of the bytes and do not compress: plain chunks (zstd cost ~20 %).
+# 256 KiB chunks: the writer copies each message several times, and copies that stay in
+# cache cost less than 1 MiB ones (ops/bench/bench_navsim_import.py).
+CHUNK_BYTES = 256 * 1024
 AGENT_LIFETIME_NS = 600_000_000  # a 2 Hz marker stays visible until the next frame replaces it
 INSTRUCTIONS = {
     "left": "The route goes left ahead.",
@@ -208,11 +212,8 @@ def convert_log(
     first = frames[0]
     try:
         with open(tmp, "wb") as fh:
-            # JPEGs are most of the bytes and do not compress: plain chunks (zstd cost ~20 %).
-            # 256 KiB chunks: the writer copies each message several times, and copies that
-            # stay in cache cost less than 1 MiB ones (ops/bench/bench_navsim_import.py).
             out = _TimedFile(fh)
-            w = LogWriter(chunk_size=256 * 1024, stream=out, compress=False)
+            w = LogWriter(chunk_size=CHUNK_BYTES, stream=out, compress=False)
             tw, write_s = time.perf_counter(), 0.0
             w.metadata(
                 L.LOG_INFO_METADATA,

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from drive.navsim.convert import convert_log
 from drive.navsim.frames import parse_log
+from drive.navsim.heap import collector_paused
 from drive.navsim.maps import LocationMap, load_location
 from drive.navsim.scene_filter import SceneFilter, read_scene_filter
 from drive.navsim.source import NavsimError, load_log_pickle
@@ -79,6 +80,10 @@ class Importer:
 
     def convert(self, pickle_path: Path, scene_filter: SceneFilter | None) -> tuple[dict | None, dict]:
         """(log-set entry, stats); the entry is None when the scene filter keeps no frame."""
+        with collector_paused():  # drive/navsim/heap.py
+            return self._convert(pickle_path, scene_filter)
+
+    def _convert(self, pickle_path: Path, scene_filter: SceneFilter | None) -> tuple[dict | None, dict]:
         start = time.perf_counter()
         obj, source_digest = load_log_pickle(pickle_path)
         frames = parse_log(obj, pickle_path)

@@ -229,3 +229,37 @@ def test_a_pickle_that_imports_anything_else_is_never_run(small, tmp_path, monke
     with pytest.raises(NavsimError, match=r"pickle refers to posix\.system, which a NAVSIM log never holds"):
         _convert(ds, name, importer)
     assert not importer.out_dir.exists() or not list(importer.out_dir.iterdir())
+
+
+def test_a_log_converts_with_the_collector_paused_and_resumes_it_after(small, monkeypatch):
+    # The collector is paused for one log (drive/navsim/heap.py): on during a conversion it
+    # walks the location's map every so often and finds nothing to free.
+    import gc
+
+    import drive.navsim.importer as importer_module
+
+    ds, name, importer = small
+    seen = []
+    real = importer_module.parse_log
+
+    def parse(obj, path):
+        seen.append(gc.isenabled())
+        return real(obj, path)
+
+    monkeypatch.setattr(importer_module, "parse_log", parse)
+    assert gc.isenabled()
+    _convert(ds, name, importer)
+    assert seen == [False] and gc.isenabled()
+    frames = copy.deepcopy(F.frames_of(ds, name))
+    frames[3]["timestamp"] = str(frames[3]["timestamp"])
+    F.rewrite_log(ds, name, frames)
+    with pytest.raises(NavsimError):
+        _convert(ds, name, importer)
+    assert seen == [False, False] and gc.isenabled()  # on again after a failure too
+    gc.disable()
+    try:
+        with pytest.raises(NavsimError):
+            _convert(ds, name, importer)
+        assert not gc.isenabled()  # a caller's disabled collector stays disabled
+    finally:
+        gc.enable()
