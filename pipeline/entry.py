@@ -24,6 +24,7 @@ from pathlib import Path
 
 from artifacts.locks import register_worker
 from base.errors import RunError, UserError
+from pipeline import collector
 from pipeline.program import EXIT_BAD_INPUT, StageContext, load_program
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
@@ -167,6 +168,7 @@ def run(context_path: Path) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    collector.pause_for_startup()  # until the first progress record (pipeline/collector.py)
     parser = argparse.ArgumentParser(prog="pipeline.entry")
     parser.add_argument("--context", required=True, type=Path)
     args = parser.parse_args(argv)

@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from base.errors import SpecError
-from pipeline import site
+from pipeline import collector, site
 
 PARAM_TYPES = (int, float, str, bool, list)
 
@@ -316,6 +316,7 @@ class StageContext:
         computed ones.  The engine reads `exit_code` and `message` (how a stopped stage
         ended and why, one line), `signal` (the signal a preempted stage saved on) and
         `resumed_from` (the checkpoint step the attempt resumed from)."""
+        collector.startup_done()  # the rank's start-up ends here (pipeline/collector.py)
         now = time.monotonic()
         if self._progress.get("unit") != unit:  # a new phase: its own clock
             self._progress.update(unit=unit, start=now, last=float("-inf"))

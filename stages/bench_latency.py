@@ -103,7 +103,9 @@ def main(ctx: StageContext) -> dict:
     device = pick_device(p["device"], ctx.local_rank, "bench_latency.device")
     report = read_report(ctx.inputs["report"].path) if "report" in ctx.inputs else None
     net = load_model(ctx.inputs["model"].path, device=device)
+    ctx.progress(0, 1, "benchmark")  # start-up ends here: the timings run as the work does
     bench = benchmark(net, cfg, device)
+    ctx.progress(1, 1, "benchmark")
     bench["inputs"] = {
         k: {"id": a.id, "stage": a.stage, "kind": a.kind, "version": a.version} for k, a in ctx.inputs.items()
     }

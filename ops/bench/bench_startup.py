@@ -1,8 +1,9 @@
 """Rank start-up: how long a stage's rank takes from exec to its first progress record,
 against the floor of a bare `python -c "import torch"`.
 
-A rank's start-up is the interpreter, the imports, the context, the inputs opened and
-the model built: everything before the first `progress.json` the rank writes (the
+A rank's start-up is the interpreter, the imports (with the cycle collector paused, as
+pipeline/collector.py runs them; two more floors import that way), the context, the
+inputs opened and the model built: everything before the first `progress.json` the rank writes (the
 trainer's step-0 record, a program's `ctx.progress(0, ...)`). The benchmark takes the
 stages of a finished run from a store (their `context.json`), rewrites each as one rank
 whose work, output and checkpoint folders are a scratch folder (the store is only
@@ -122,12 +123,17 @@ LIBRARIES = (
 )
 
 
-def import_torch() -> None:
-    subprocess.run([sys.executable, "-c", "import torch"], check=True, env=ENV)
+# A rank imports with the cycle collector paused (pipeline/collector.py); these floors
+# import the same way, so start-up / them is the rank's own work beyond its imports.
+PAUSED = "import gc; gc.disable(); "
 
 
-def import_libraries() -> None:
-    subprocess.run([sys.executable, "-c", LIBRARIES], check=True, env=ENV)
+def import_torch(paused: bool = False) -> None:
+    subprocess.run([sys.executable, "-c", (PAUSED if paused else "") + "import torch"], check=True, env=ENV)
+
+
+def import_libraries(paused: bool = False) -> None:
+    subprocess.run([sys.executable, "-c", (PAUSED if paused else "") + LIBRARIES], check=True, env=ENV)
 
 
 def main() -> None:
@@ -152,7 +158,12 @@ def main() -> None:
         except NoProgress:
             print(f"skipped: stage {stage} finished without a progress record (no start-up to time)")
             del contexts[stage]
-    variants = {"import torch": import_torch, "libraries": import_libraries}
+    variants = {
+        "import torch": import_torch,
+        "libraries": import_libraries,
+        "import torch, paused": lambda: import_torch(paused=True),
+        "libraries, paused": lambda: import_libraries(paused=True),
+    }
     for stage, ctx in contexts.items():
         for name, code in codes.items():
             variants[f"{stage} [{name}]"] = lambda code=code, ctx=ctx: start_rank(code, ctx, root)
@@ -168,18 +179,27 @@ def main() -> None:
         f"libraries floor, python -c '{LIBRARIES}': {result.spread('libraries').text(3)} s, "
         f"{result.ratio('libraries', 'import torch').text(2)} × the torch floor"
     )
+    for what in ("import torch", "libraries"):
+        paused = f"{what}, paused"
+        print(
+            f"{what} with the cycle collector paused, as a rank imports: {result.spread(paused).text(3)} s, "
+            f"{result.ratio(paused, what).text(2)} × the same with it on"
+        )
     print(
         "| stage | code | start-up (s), median (IQR, min-max) | start-up / floor, paired (goal ≤ 1.5) "
-        "| start-up / libraries floor |"
+        "| start-up / libraries floor | start-up / libraries floor, collector paused |"
     )
-    print("|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|")
     for stage in contexts:
         for name in codes:
             key = f"{stage} [{name}]"
             ratio = result.ratio(key, "import torch")
             mark = "met" if ratio.median <= GOAL else "not met"
-            libs = result.ratio(key, "libraries")
-            print(f"| {stage} | {name} | {result.spread(key).text(3)} | {ratio.text(2)} {mark} | {libs.text(2)} |")
+            libs, libs_paused = result.ratio(key, "libraries"), result.ratio(key, "libraries, paused")
+            print(
+                f"| {stage} | {name} | {result.spread(key).text(3)} | {ratio.text(2)} {mark} | {libs.text(2)} "
+                f"| {libs_paused.text(2)} |"
+            )
 
 
 if __name__ == "__main__":
