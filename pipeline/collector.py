@@ -3,11 +3,12 @@
 A rank's start-up (exec to its first progress record) imports torch and the libraries a
 stage uses: some 400 000 objects that live as long as the process.  With the collector
 on, every few hundred allocations start a collection, and each full one walks every
-object made so far; a bare `import torch` takes about a quarter less time without them.
-So a rank pauses the collector when it starts.  Its first progress record ends the pause:
-what start-up built is frozen (later full collections skip it, and it is never
-collected: the few cycles an import leaves behind stay) and the collector runs again
-for the work.  A program that never reports progress gets it back after STARTUP_LIMIT_S.
+object made so far; a bare `import torch` takes 0.86 of the time without them
+(docs/performance.md, "Rank start-up").  So a rank pauses the collector when it starts.
+Its first progress record ends the pause: what start-up built is frozen (later full
+collections skip it, and it is never collected: the few cycles an import leaves behind
+stay) and the collector runs again for the work.  A program that never reports progress
+gets it back after STARTUP_LIMIT_S.
 """
 
 from __future__ import annotations
