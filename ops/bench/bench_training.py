@@ -9,7 +9,9 @@
    autograd, `BrainWAM.forward_pass(frozen=True)`) and a full fine-tuning step,
    interleaved with a 1024^3 fp32 matmul in one paired run.  Per variant its median and
    min; the median of the per-round frozen / full ratios with its spread (goal <= 0.5 on
-   `tiny` and `small`); each step's FLOP/s over the matmul's in the same round (FLOPs
+   `tiny` and `small`), and the forward floor: the loss's forward alone under inference
+   mode, which every frozen step runs, so floor / full is the lowest frozen / full any
+   frozen step can reach; each step's FLOP/s over the matmul's in the same round (FLOPs
    counted once under `FlopCounterMode`, attention forward and backward by
    `model.counters`; goal >= 40 % for `small`).
 2. Trainer overhead (`tiny`, train_coord frozen, batches from a latent cache): our trainer
@@ -140,6 +142,15 @@ def stage3(config: str, batch_size: int, pairs: int, warmup: int) -> dict:
             optimizer.step()
 
         calls[mode] = step
+        if mode == "frozen":
+            # The floor of any frozen step: the network's forward once, with no graph and no
+            # update.  A frozen step runs this forward and then CAB's, CIF's and the
+            # decoder's backward and AdamW, so floor / full bounds frozen / full from below.
+            def forward(objective=objective):
+                with torch.inference_mode():
+                    objective(batch, torch.Generator().manual_seed(0))
+
+            calls["forward floor"] = forward
     gen = torch.Generator().manual_seed(0)
     mm_a, mm_b = (torch.randn(PEAK_N, PEAK_N, generator=gen) for _ in range(2))
     calls["peak/matmul"] = lambda: torch.mm(mm_a, mm_b)
@@ -159,7 +170,8 @@ def stage3(config: str, batch_size: int, pairs: int, warmup: int) -> dict:
         }
         if name != "peak/matmul":
             # per round: (step FLOPs / step time) / (matmul FLOPs / matmul time)
-            out["trainable"] = trainable[name]
+            if name in trainable:  # the floor trains nothing
+                out["trainable"] = trainable[name]
             out["peak_fraction"] = _both_clocks(
                 res, lambda r: _spread([x * flops[name] / mm for x in r.ratios("peak/matmul", name)])
             )
@@ -175,6 +187,8 @@ def stage3(config: str, batch_size: int, pairs: int, warmup: int) -> dict:
         "load_text": res.load.text(),
         "variants": {name: variant(name) for name in calls},
         "frozen_over_full": _both_clocks(res, lambda r: r.ratio("frozen", "full").as_dict()),
+        "floor_over_full": _both_clocks(res, lambda r: r.ratio("forward floor", "full").as_dict()),
+        "frozen_over_floor": _both_clocks(res, lambda r: r.ratio("frozen", "forward floor").as_dict()),
         "goals": {
             "frozen_over_full_max": GOAL_FROZEN,
             "peak_fraction_min": GOAL_PEAK if config == PEAK_CONFIG else None,
@@ -370,9 +384,14 @@ def report(out: dict) -> str:
         goal = s["goals"]["frozen_over_full_max"]
         for clock in ("wall", "cpu"):
             r = s["frozen_over_full"][clock]
+            name = "wall clock" if clock == "wall" else "CPU time"
             lines.append(
-                f"  frozen / full, paired ({'wall clock' if clock == 'wall' else 'CPU time'}): {_ratio_text(r)}"
+                f"  frozen / full, paired ({name}): {_ratio_text(r)}"
                 f"   goal <= {goal:.2f}: {_verdict(r['median'], goal, True)}"
+            )
+            lines.append(
+                f"    forward floor / full ({name}): {_ratio_text(s['floor_over_full'][clock])}, the lowest "
+                f"frozen / full; frozen / forward floor: {_ratio_text(s['frozen_over_floor'][clock])}"
             )
         peak_goal = s["goals"]["peak_fraction_min"]
         if peak_goal is not None:

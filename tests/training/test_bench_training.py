@@ -24,14 +24,16 @@ def test_bench_reports_paired_ratios_flops_and_goals(cache_dir, capsys):
 
     [s] = out["stage3"]
     assert s["pairs"] == 2 and {len(v) for v in s["times_ms"].values()} == {2}
-    assert set(s["variants"]) == {"frozen", "full", "peak/matmul"}
-    frozen, full = s["variants"]["frozen"], s["variants"]["full"]
+    assert set(s["variants"]) == {"frozen", "full", "forward floor", "peak/matmul"}
+    frozen, full, floor = s["variants"]["frozen"], s["variants"]["full"], s["variants"]["forward floor"]
     assert 0 < frozen["trainable"] < full["trainable"]
-    # full fine-tuning computes the weight gradients the frozen step skips
-    assert 0 < frozen["flops"] < full["flops"]
+    # full fine-tuning computes the weight gradients the frozen step skips; the floor is
+    # the forward alone, which the frozen step runs before its backward
+    assert 0 < floor["flops"] < frozen["flops"] < full["flops"]
     assert s["variants"]["peak/matmul"]["flops"] == 2 * 1024**3
     for clock in ("wall", "cpu"):
         assert s["frozen_over_full"][clock]["n"] == 2
+        assert s["floor_over_full"][clock]["n"] == s["frozen_over_floor"][clock]["n"] == 2
         assert frozen["peak_fraction"][clock]["n"] == 2
     assert s["goals"] == {"frozen_over_full_max": 0.5, "peak_fraction_min": None}  # the peak goal is small's
 
@@ -42,6 +44,7 @@ def test_bench_reports_paired_ratios_flops_and_goals(cache_dir, capsys):
     assert set(out["stages"]) == {"train_wam", "train_vla", "train_coord"}
 
     assert "frozen / full, paired (wall clock):" in text and "goal <= 0.50" in text
+    assert "forward floor / full (CPU time):" in text
     assert "trainer / bare, per step, paired (CPU time):" in text and "goal <= 1.05" in text
     assert "load average" in text
 
