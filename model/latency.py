@@ -18,7 +18,13 @@ from base.timing import MIN_PAIRS
 
 PEAK_N = 1024  # the matmul that measures the peak: PEAK_N^3 multiply-adds
 GOAL_FLOOR = 1.05  # latency / floor, every cached async k
-GOAL_PEAK = 0.30  # planning FLOP/s over the matmul peak
+GOAL_PEAK = 0.30  # planning FLOP/s over the matmul peak, for PEAK_GOAL_CONFIG at the eval's batch
+PEAK_GOAL_CONFIG, PEAK_GOAL_BATCH = "small", 8  # tiny's widths are too small for a matmul-peak goal
+
+
+def peak_goal(config: str, batch_size: int) -> float | None:
+    """The planning goal over the matmul peak where one is set (`small`, batch >= 8), else None."""
+    return GOAL_PEAK if config == PEAK_GOAL_CONFIG and batch_size >= PEAK_GOAL_BATCH else None
 
 
 @dataclass(frozen=True)
@@ -296,6 +302,10 @@ def benchmark(net, cfg: BenchConfig, device) -> dict:
             "best_gflop_per_s": mm_flops / res.min("peak/matmul") / 1e9,
             "cpu_gflop_per_s": None if cpu is None else mm_flops / cpu.median("peak/matmul") / 1e9,
         },
-        "goals": {"latency_over_floor_max": GOAL_FLOOR, "peak_fraction_min": GOAL_PEAK},
+        "goals": {
+            "latency_over_floor_max": GOAL_FLOOR,
+            "peak_fraction_min": peak_goal(net.cfg.name, cfg.batch_size),
+            "peak_fraction_set_for": f">= {100 * GOAL_PEAK:.0f} % for `{PEAK_GOAL_CONFIG}` at batch >= {PEAK_GOAL_BATCH}",
+        },
         "rows": rows,
     }

@@ -140,7 +140,15 @@ def goal_lines(bench: dict, lines: list[dict]) -> list[str]:
         out.append(f"- goal latency / floor <= {limit:.2f} for every k: " + "; ".join(text))
     peak_min = goals["peak_fraction_min"]
     parts = clocks("peak_fraction", False, 100.0, "{:.1f} %")
-    if parts:
+    if parts and peak_min is None:  # no goal at this config and batch
+        text = [f"{clock}: lowest {figure} at k = {worst['video_steps']}" for clock, k, worst, figure in parts]
+        scope = goals.get("peak_fraction_set_for")
+        out.append(
+            "- planning, % of the matmul peak: "
+            + "; ".join(text)
+            + (f" (its goal is set for {scope})" if scope else "")
+        )
+    elif parts:
         text = [
             f"{clock}: {'met' if worst[k]['median'] >= peak_min else 'NOT met'} (lowest {figure} at k = "
             f"{worst['video_steps']})"
@@ -163,7 +171,7 @@ def hardware_table(bench: dict, lines: list[dict]) -> str:
         "Floor (ms)",
         f"Latency / floor [IQR] (goal <= {limit:.2f})",
         "GFLOP/s",
-        f"% of peak [IQR] (goal >= {100 * peak_min:.0f} %)",
+        "% of peak [IQR]" if peak_min is None else f"% of peak [IQR] (goal >= {100 * peak_min:.0f} %)",
     ]
     cpu = any(ln["cpu_latency_over_floor"] is not None for ln in lines)
     if cpu:
@@ -181,9 +189,8 @@ def hardware_table(bench: dict, lines: list[dict]) -> str:
     def peak_cell(pk):
         if pk is None:
             return "–"
-        return (
-            f"{100 * pk['median']:.1f} [{100 * pk['q1']:.1f}–{100 * pk['q3']:.1f}] {_verdict(pk['median'] >= peak_min)}"
-        )
+        cell = f"{100 * pk['median']:.1f} [{100 * pk['q1']:.1f}–{100 * pk['q3']:.1f}]"
+        return cell if peak_min is None else f"{cell} {_verdict(pk['median'] >= peak_min)}"
 
     body = []
     for ln in lines:

@@ -11,7 +11,7 @@ import pytest
 import model.latency as latency
 import stages.bench_latency as bl
 from base.errors import UserError
-from drive.report.latency import table_lines
+from drive.report.latency import latency_markdown, table_lines
 from drive.report.summary import read_report
 from ops.bench import bench_latency as script
 from tests.eval.conftest import artifact, make_ctx
@@ -109,7 +109,17 @@ def test_rounds_are_paired_and_the_load_is_recorded(bench):
     for key in ("load_before", "load_after"):
         assert set(timing[key]) == {"load_avg_1min", "cores", "overloaded"}
     assert data["cores"] >= 1 and data["load_overloaded"] == (data["load_avg_1min"] > data["cores"])
-    assert data["version"] == 2 and data["goals"] == {"latency_over_floor_max": 1.05, "peak_fraction_min": 0.30}
+    # tiny at batch 1: no goal over the matmul peak (it is set for small at the eval's batch)
+    assert data["version"] == 2 and data["goals"] == {
+        "latency_over_floor_max": 1.05,
+        "peak_fraction_min": None,
+        "peak_fraction_set_for": ">= 30 % for `small` at batch >= 8",
+    }
+
+
+def test_the_peak_goal_is_set_for_small_at_the_eval_batch_only():
+    assert latency.peak_goal("small", 8) == latency.peak_goal("small", 16) == 0.30
+    assert latency.peak_goal("small", 1) is None and latency.peak_goal("tiny", 8) is None
 
 
 def test_the_floor_is_the_passes_times_the_pieces_of_the_same_round(bench):
@@ -171,14 +181,22 @@ def test_flops_and_the_fraction_of_the_peak(bench):
 def test_the_markdown_prints_the_goals_beside_the_figures(bench):
     out, _, _ = bench
     md = (out / "latency.md").read_text()
-    assert "Latency / floor [IQR] (goal <= 1.05)" in md and "% of peak [IQR] (goal >= 30 %)" in md
+    assert "Latency / floor [IQR] (goal <= 1.05)" in md and "| % of peak [IQR] |" in md
+    assert "% of peak [IQR] (goal" not in md  # no verdict where no peak goal is set
     assert "paired: 1 warm-up + 3 timed interleaved rounds" in md and "fewer than the 30 rounds" in md
     goals = [ln for ln in md.splitlines() if ln.startswith("- ")]
     assert goals[0].startswith("- cached <= recomputed for every k (paired median): wall clock: ")
     assert goals[1].startswith("- goal latency / floor <= 1.05 for every k: wall clock: ")
-    assert goals[2].startswith("- goal planning >= 30 % of the matmul peak for every k: wall clock: ")
+    assert goals[2].startswith("- planning, % of the matmul peak: wall clock: lowest ")
+    assert goals[2].endswith("(its goal is set for >= 30 % for `small` at batch >= 8)")
     assert all("; CPU time: " in g for g in goals)
     data = json.loads((out / "latency.json").read_text())
+    # where the goal is set, each cell and the summary carry its verdict
+    goal_set = dict(data, goals=dict(data["goals"], peak_fraction_min=0.30))
+    md_goal = latency_markdown(goal_set, None)
+    assert "% of peak [IQR] (goal >= 30 %)" in md_goal
+    [peak_line] = [ln for ln in md_goal.splitlines() if "of the matmul peak" in ln and ln.startswith("- ")]
+    assert peak_line.startswith("- goal planning >= 30 % of the matmul peak for every k: wall clock: ")
     cached = [r for r in data["rows"] if r["schedule"] == "async" and r["cache"]]
     for clock, get in (
         ("wall clock", lambda r: r["latency_over_floor"]),
@@ -189,7 +207,8 @@ def test_the_markdown_prints_the_goals_beside_the_figures(bench):
         assert f"{clock}: {verdict} (highest {get(worst)['median']:.2f} at k = {worst['video_steps']})" in goals[1]
     worst = min(cached, key=lambda r: r["peak_fraction"]["median"])
     verdict = "met" if worst["peak_fraction"]["median"] >= 0.30 else "NOT met"
-    assert f"wall clock: {verdict} (lowest {100 * worst['peak_fraction']['median']:.1f} % at k = " in goals[2]
+    assert f"wall clock: {verdict} (lowest {100 * worst['peak_fraction']['median']:.1f} % at k = " in peak_line
+    assert f"wall clock: lowest {100 * worst['peak_fraction']['median']:.1f} % at k = " in goals[2]
 
 
 def test_a_loaded_machine_is_flagged_and_version_1_records_still_render():
