@@ -11,6 +11,8 @@ Ranks plan and score batches of `batch_size` scenes in turn and sum the results;
 noise of a batch is drawn from (seed, batch index), the same for every k, so rows compare
 paired plans and nothing depends on the rank count (tasks/planning.py).  With
 `warm_start_steps`, a scene starts from its previous frame's plan, planned a wave before.
+With `temporal_ensemble` w, each BrainWAM plan is (1 - w) itself + w the previous frame's
+own plan seen from this frame (tasks/planning.py: `ensemble_previous`).
 
 Artifact: report.json, tables.md, scenes.csv, scenes.json, plots/<token>.png.
 """
@@ -59,6 +61,13 @@ PROGRAM = Program(
             choices=NOISES,
         ),
         "draws": Param(int, 1, "noise draws per plan; > 1: the plan is the mean of that many (noise = draw)"),
+        "temporal_ensemble": Param(
+            float,
+            0.0,
+            "weight in [0, 1) of the previous frame's own plan, moved into this frame and 0.5 s on, "
+            "blended into each BrainWAM plan where that frame was evaluated (temporal ensembling, "
+            "one frame back); 0: each plan alone, as the paper plans",
+        ),
         "human_filter": Param(bool, True, "NAVSIM v2 human-penalty filter"),
         "plots": Param(int, 4, "BEV plots of this many sample scenes"),
         "device": Param(str, "auto", "auto (this rank's GPU if any), cpu or cuda", choices=("auto", "cpu", "cuda")),
@@ -115,6 +124,9 @@ def _check_params(p: dict) -> list[int]:
             f"eval_async.warm_start_steps: must be in 0..{p['action_steps'] - 1} "
             f"(below action_steps), got {p['warm_start_steps']}"
         )
+    w = p["temporal_ensemble"]
+    if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0.0 <= w < 1.0:
+        raise UserError(f"eval_async.temporal_ensemble: must be a number in [0, 1), got {w!r}")
     return ks
 
 

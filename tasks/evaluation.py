@@ -23,7 +23,15 @@ from drive.report.summary import json_safe
 from model.persist import BRAINWAM, load_model, read_model_json
 from model.persist import EGO_MLP as MLP_NETWORK
 from pipeline.program import StageContext
-from tasks.planning import check_ego_layout, check_layout, plan_batches, plan_ego_mlp, plan_scenes, select_scenes
+from tasks.planning import (
+    check_ego_layout,
+    check_layout,
+    ensemble_previous,
+    plan_batches,
+    plan_ego_mlp,
+    plan_scenes,
+    select_scenes,
+)
 
 
 @dataclass(frozen=True)
@@ -71,8 +79,9 @@ def _open(ctx: StageContext) -> EvalInputs:
 
 
 def plan_methods(run: EvalInputs, ctx: StageContext, ranks, ks: list[int], progress):
-    """BrainWAM's plans [N, K, H, 3] at each video-step count in `ks`, and the other
-    planners' (name -> plans [N, H, 3]): every scene's, on every rank."""
+    """BrainWAM's plans [N, K, H, 3] at each video-step count in `ks` (blended with the
+    previous frame's by `temporal_ensemble`), and the other planners' (name -> plans
+    [N, H, 3]): every scene's, on every rank."""
     p = ctx.params
     plans = plan_scenes(
         run.net,
@@ -93,6 +102,9 @@ def plan_methods(run: EvalInputs, ctx: StageContext, ranks, ks: list[int], progr
         noise=p["noise"],
         draws=p["draws"],
     )
+    if p["temporal_ensemble"] > 0:
+        poses = run.latent.gather(torch.tensor(run.rows), ("ego_history",))["ego_history"][:, -1]
+        plans = ensemble_previous(plans, run.scenes, poses.double().numpy(), p["temporal_ensemble"])
     others = {}
     if run.ego is not None:
         others[EGO_MLP] = plan_ego_mlp(run.ego, run.latent, run.rows, run.rounds, ctx.rank, ranks, run.device)
@@ -167,6 +179,7 @@ def report_facts(ctx: StageContext, run: EvalInputs, ks: list[int]) -> dict:
         "warm_start_steps": p["warm_start_steps"],
         "noise": p["noise"],
         "draws": p["draws"],
+        "temporal_ensemble": p["temporal_ensemble"],
         "split": p["split"],
         "human_filter": p["human_filter"],
         "dtype": p["dtype"],

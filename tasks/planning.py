@@ -7,6 +7,7 @@ plans are summed across ranks, so every rank holds every plan and nothing depend
 rank count.  A batch's noise is drawn from (seed, batch[, draw]), the same for every
 video-step count, so the plans of one scene at different counts are paired.  With warm
 starts a scene starts from its previous frame's plan, so scenes are planned in waves.
+With a temporal ensemble a plan is blended, after planning, with the previous frame's.
 The ego-status MLP plans the same batches, without noise.
 """
 
@@ -180,6 +181,36 @@ def mean_plan(plans):
     out = plans.mean(axis=0)
     heading = plans[..., 2]
     out[..., 2] = np.arctan2(np.sin(heading).mean(axis=0), np.cos(heading).mean(axis=0))
+    return out
+
+
+def blend_plans(current: np.ndarray, other: np.ndarray, weight: float) -> np.ndarray:
+    """(1 - weight) current + weight other, for plans [..., H, 3]: x and y linearly, the
+    heading as the direction of the weighted unit vectors (as `mean_plan`)."""
+    out = (1.0 - weight) * current + weight * other
+    a, b = current[..., 2], other[..., 2]
+    out[..., 2] = np.arctan2(
+        (1.0 - weight) * np.sin(a) + weight * np.sin(b), (1.0 - weight) * np.cos(a) + weight * np.cos(b)
+    )
+    return out
+
+
+def ensemble_previous(plans: np.ndarray, scenes, previous_poses: np.ndarray, weight: float) -> np.ndarray:
+    """Temporal ensembling one frame back: each scene's plans [N, K, H, 3] blended with
+    its previous frame's own plans (not their blends), moved into the scene's frame and one
+    waypoint on (`shift_plan`), `weight` on the previous.  A scene whose previous frame was
+    not planned keeps its plan.  `previous_poses` [N, 3]: each scene's previous ego pose in
+    its own frame, the last row of its `ego_history`."""
+    index = {s.token: i for i, s in enumerate(scenes)}
+    out = np.array(plans, dtype=np.float64)
+    have = [i for i, s in enumerate(scenes) if s.previous in index]
+    if weight == 0 or not have:
+        return out
+    before = [index[scenes[i].previous] for i in have]
+    pose = torch.as_tensor(previous_poses[have], dtype=torch.float64)
+    for j in range(plans.shape[1]):  # each video-step count
+        moved = shift_plan(torch.as_tensor(plans[before, j], dtype=torch.float64), pose).numpy()
+        out[have, j] = blend_plans(out[have, j], moved, weight)
     return out
 
 
