@@ -17,9 +17,9 @@ floor, per round; FLOPs (`FlopCounterMode` with the CPU attention kernel counted
 `model.counters.count_flops`), GFLOP/s and the fraction of the matmul peak, per round.
 Goals printed beside them: latency / floor <= 1.05 for each cached k; planning >= 30 %
 of the peak on `small` at batch >= 8, where that goal is set (`model.latency.peak_goal`;
-elsewhere the fraction is printed without a verdict). Also recorded: device, dtype, thread count, peak memory, the load average
-before and after the rounds (a warning when it exceeds the usable cores) and each
-setting's backbone passes. On a GPU the clock is read after `torch.cuda.synchronize`.
+elsewhere the fraction is printed without a verdict). Also recorded: device, dtype,
+thread count, peak memory, the load average before and after the rounds (a warning when
+it exceeds the usable cores) and each setting's backbone passes. On a GPU the clock is read after `torch.cuda.synchronize`.
 
 Only rank 0 measures (a latency is one process's figure). Artifact: latency.json,
 latency.md (the paper's "video steps / latency / PDMS / EPDMS" table when an eval report
