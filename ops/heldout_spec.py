@@ -17,9 +17,10 @@ from __future__ import annotations
 import argparse
 import json
 import re
+from dataclasses import fields
 
 from base.errors import SpecError
-from pipeline.spec import load_spec, read_spec_text
+from pipeline.spec import Resources, load_spec, read_spec_text
 
 NEEDED = ("world_generate", "cache_latents", "metric_cache", "train_coord", "train_ego_mlp", "eval_async")
 
@@ -27,6 +28,18 @@ NEEDED = ("world_generate", "cache_latents", "metric_cache", "train_coord", "tra
 def _toml(value) -> str:
     """A TOML value: JSON's spelling of strings, numbers, booleans and lists is TOML's."""
     return json.dumps(value)
+
+
+def _table(values: dict) -> str:
+    return "{ " + ", ".join(f"{k} = {_toml(v)}" for k, v in values.items()) + " }"
+
+
+def _resources(stage) -> str:
+    """The `resources = ...` line of a mirrored stage: the fields the spec's stage sets."""
+    default = Resources()
+    changed = {f.name: getattr(stage.resources, f.name) for f in fields(Resources)}
+    changed = {k: v for k, v in changed.items() if v != getattr(default, k)}
+    return f"resources = {_table(changed)}\n" if changed else ""
 
 
 def heldout_spec(spec: str, seed: int, ensemble: list[float]) -> str:
@@ -37,44 +50,41 @@ def heldout_spec(spec: str, seed: int, ensemble: list[float]) -> str:
         raise SpecError(f"{spec}: no stage {missing[0]!r}; a held-out world needs the stages {list(NEEDED)}")
     if seed == parsed.seed_of("world_generate"):
         raise SpecError(f"--seed {seed}: the spec's own world has that seed; pick another")
-    world = parsed.stages["world_generate"].params
-    cache = parsed.stages["cache_latents"].params
-    ev = parsed.stages["eval_async"].params
+    stages = parsed.stages
+    world, cache, ev = (stages[s].params for s in ("world_generate", "cache_latents", "eval_async"))
     _, text = read_spec_text(spec)
     text, renamed = re.subn(r'^name = "([^"]*)"', lambda m: f'name = "{m.group(1)}-heldout"', text, count=1, flags=re.M)
     if not renamed:
         raise SpecError(f"{spec}: no `name = ...` line in its [pipeline] table")
     world_params = {k: world[k] for k in ("logs", "seconds") if k in world}
     eval_params = {k: ev[k] for k in ("video_steps", "action_steps", "noise", "draws") if k in ev}
+    eval_params |= {"split": "all", "temporal_ensemble": "${temporal_ensemble}", "plots": 0}
     block = f"""
 # A second held-out world (ops/heldout_spec.py): the same generator with seed {seed}; no
 # stage trains or chooses on it, and eval_async scores every one of its scenes.
 [stages.world_heldout]
 program = "world_generate"
 seed = {seed}
-params = {{ {", ".join(f"{k} = {_toml(v)}" for k, v in world_params.items())} }}
-
+params = {_table(world_params)}
+{_resources(stages["world_generate"])}
 [stages.cache_heldout]
 program = "cache_latents"
 seed = {seed}
 inputs = {{ logs = "world_heldout" }}
-params = {{ {", ".join(f"{k} = {_toml(v)}" for k, v in cache.items())} }}
-resources = {{ nproc_per_node = 2, time_limit = "00:10:00" }}
-
+params = {_table(cache)}
+{_resources(stages["cache_latents"])}
 [stages.metric_heldout]
 program = "metric_cache"
 seed = {seed}
 inputs = {{ logs = "world_heldout" }}
 params = {{ splits = ["train", "val", "test"] }}
-resources = {{ nproc_per_node = 2, time_limit = "00:10:00" }}
-
+{_resources(stages["metric_cache"])}
 [stages.eval_heldout]
 program = "eval_async"
 matrix = {{ temporal_ensemble = {_toml(ensemble)} }}
 inputs = {{ model = "train_coord", metric_cache = "metric_heldout", latent_cache = "cache_heldout", ego_mlp = "train_ego_mlp" }}
-params = {{ {", ".join(f"{k} = {_toml(v)}" for k, v in eval_params.items())}, split = "all", temporal_ensemble = "${{temporal_ensemble}}", plots = 0 }}
-resources = {{ nproc_per_node = 2, time_limit = "00:10:00" }}
-"""
+params = {_table(eval_params)}
+{_resources(stages["eval_async"])}"""
     return text.rstrip("\n") + "\n" + block
 
 

@@ -24,10 +24,14 @@ def test_the_heldout_spec_binds_and_keeps_the_spec_s_own_stages(capsys):
     assert {s: spec.seed_of(s) for s in NEW} == dict.fromkeys(NEW, 3) and spec.seed_of("train_coord") == 0
     assert bound["world_heldout"].params["logs"] == bound["world_generate"].params["logs"]
     assert bound["cache_heldout"].params["model"] == bound["cache_latents"].params["model"]
+    for new, own in (("world_heldout", "world_generate"), ("cache_heldout", "cache_latents")):
+        assert spec.stages[new].resources == tiny.stages[own].resources  # as the spec runs its own
+    assert spec.stages["metric_heldout"].resources == tiny.stages["metric_cache"].resources
     evals = sorted(s for s in bound if s.startswith("eval_heldout@"))
     assert [bound[s].params["temporal_ensemble"] for s in evals] == [0.0, 0.5]
     for s in evals:
         assert bound[s].params["split"] == "all" and bound[s].params["noise"] == bound["eval_async"].params["noise"]
+        assert spec.stages[s].resources == tiny.stages["eval_async"].resources
         assert spec.stages[s].inputs == {
             "model": "train_coord",
             "metric_cache": "metric_heldout",
