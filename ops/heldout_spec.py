@@ -42,6 +42,14 @@ def _resources(stage) -> str:
     return f"resources = {_table(changed)}\n" if changed else ""
 
 
+def _stage(name: str, mirrors, **entries) -> str:
+    """A `[stages.NAME]` table running `mirrors`'s program with `entries` (tables as inline
+    tables), under the resources the spec gives `mirrors`."""
+    lines = [f"[stages.{name}]", f"program = {_toml(mirrors.program)}"]
+    lines += [f"{k} = {_table(v) if isinstance(v, dict) else _toml(v)}" for k, v in entries.items()]
+    return "\n".join(lines) + "\n" + _resources(mirrors) + "\n"
+
+
 def heldout_spec(spec: str, seed: int, ensemble: list[float]) -> str:
     """The TOML text of `spec` renamed, with the held-out world's four stages appended."""
     parsed = load_spec(spec)
@@ -59,33 +67,28 @@ def heldout_spec(spec: str, seed: int, ensemble: list[float]) -> str:
     world_params = {k: world[k] for k in ("logs", "seconds") if k in world}
     eval_params = {k: ev[k] for k in ("video_steps", "action_steps", "noise", "draws") if k in ev}
     eval_params |= {"split": "all", "temporal_ensemble": "${temporal_ensemble}", "plots": 0}
-    block = f"""
-# A second held-out world (ops/heldout_spec.py): the same generator with seed {seed}; no
-# stage trains or chooses on it, and eval_async scores every one of its scenes.
-[stages.world_heldout]
-program = "world_generate"
-seed = {seed}
-params = {_table(world_params)}
-{_resources(stages["world_generate"])}
-[stages.cache_heldout]
-program = "cache_latents"
-seed = {seed}
-inputs = {{ logs = "world_heldout" }}
-params = {_table(cache)}
-{_resources(stages["cache_latents"])}
-[stages.metric_heldout]
-program = "metric_cache"
-seed = {seed}
-inputs = {{ logs = "world_heldout" }}
-params = {{ splits = ["train", "val", "test"] }}
-{_resources(stages["metric_cache"])}
-[stages.eval_heldout]
-program = "eval_async"
-matrix = {{ temporal_ensemble = {_toml(ensemble)} }}
-inputs = {{ model = "train_coord", metric_cache = "metric_heldout", latent_cache = "cache_heldout", ego_mlp = "train_ego_mlp" }}
-params = {_table(eval_params)}
-{_resources(stages["eval_async"])}"""
-    return text.rstrip("\n") + "\n" + block
+    block = (
+        f"\n# A second held-out world (ops/heldout_spec.py): the same generator with seed {seed}; no\n"
+        "# stage trains or chooses on it, and eval_async scores every one of its scenes.\n"
+    )
+    logs = {"logs": "world_heldout"}
+    block += _stage("world_heldout", stages["world_generate"], seed=seed, params=world_params)
+    block += _stage("cache_heldout", stages["cache_latents"], seed=seed, inputs=logs, params=dict(cache))
+    splits = {"splits": ["train", "val", "test"]}
+    block += _stage("metric_heldout", stages["metric_cache"], seed=seed, inputs=logs, params=splits)
+    block += _stage(
+        "eval_heldout",
+        stages["eval_async"],
+        matrix={"temporal_ensemble": ensemble},
+        inputs={
+            "model": "train_coord",
+            "metric_cache": "metric_heldout",
+            "latent_cache": "cache_heldout",
+            "ego_mlp": "train_ego_mlp",
+        },
+        params=eval_params,
+    )
+    return text.rstrip("\n") + "\n" + block.rstrip("\n") + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:

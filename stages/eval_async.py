@@ -124,9 +124,8 @@ def _check_params(p: dict) -> list[int]:
             f"eval_async.warm_start_steps: must be in 0..{p['action_steps'] - 1} "
             f"(below action_steps), got {p['warm_start_steps']}"
         )
-    w = p["temporal_ensemble"]
-    if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0.0 <= w < 1.0:
-        raise UserError(f"eval_async.temporal_ensemble: must be a number in [0, 1), got {w!r}")
+    if not 0.0 <= p["temporal_ensemble"] < 1.0:  # a float already: the param is typed
+        raise UserError(f"eval_async.temporal_ensemble: must be a number in [0, 1), got {p['temporal_ensemble']!r}")
     return ks
 
 
